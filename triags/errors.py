@@ -1,0 +1,22 @@
+"""User-facing errors.
+
+Anything a user can cause (a missing folder, a broken file, an impossible option) raises a
+``TriagsError`` subclass with a message that names the file and the problem. The CLI prints the
+message without a traceback (``--debug`` shows it) and exits non-zero.
+"""
+
+
+class TriagsError(Exception):
+    """An error the user can fix; its message is shown as is."""
+
+
+class DatasetError(TriagsError, ValueError):
+    """A scene folder or file is missing, malformed or inconsistent."""
+
+
+class ConfigError(TriagsError, ValueError):
+    """An option or config value is invalid."""
+
+
+class BackendError(TriagsError, RuntimeError):
+    """A requested compute backend (C++ CPU kernels, CUDA) is not available or failed to build."""
