@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# Installs everything triags needs on a Debian machine, idempotently: the system libraries
+# (Open3D's libusb, OpenMP, a C++ compiler, Python headers), the package with its test extra, and
+# the C++ CPU kernels (compiled once and cached). Safe to run again; it only adds what is missing.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+PY=${PYTHON:-python3}
+SUDO=""
+if [ "$(id -u)" -ne 0 ] && command -v sudo >/dev/null 2>&1; then SUDO=sudo; fi
+
+missing=()
+for pkg in libusb-1.0-0 libgomp1 g++; do
+  dpkg -s "$pkg" >/dev/null 2>&1 || missing+=("$pkg")
+done
+if ! "$PY" -c 'import sysconfig, os, sys; sys.exit(0 if os.path.exists(os.path.join(sysconfig.get_paths()["include"], "Python.h")) else 1)'; then
+  missing+=("python3-dev")
+fi
+if [ ${#missing[@]} -gt 0 ]; then
+  echo "[install] apt packages: ${missing[*]}"
+  $SUDO apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${missing[@]}" >/dev/null
+fi
+
+echo "[install] python packages (torch is large the first time: ~5 GB, a few minutes)"
+"$PY" -m pip install -q --disable-pip-version-check -e ".[dev]"
+
+echo "[install] building the C++ CPU kernels (cached after the first build)"
+"$PY" -m triags.render.build
+echo "[install] done. Try: triags demo"
