@@ -1,0 +1,199 @@
+"""The RaDe-GS rasterizer: colour, alpha, expected/median z-depth and normals of 3D Gaussians.
+
+One public function, :func:`rasterize`, several backends:
+
+* ``"reference"``: dense PyTorch (:mod:`triags.render.reference`), float32/float64, autograd. The
+  executable definition of the contract; slow, for tests and tiny scenes.
+* ``"cpu"``: C++ kernels (tile binning, compositing, hand-written backward), float32.
+* ``"cuda"``: a later issue; asking for it raises :class:`~triags.errors.BackendError`.
+* ``"auto"``: CUDA tensors -> ``"cuda"``, otherwise ``"cpu"`` (an error that says how to get the
+  extension if it does not build; never a silent fall-back to the slow reference).
+
+Conventions and decisions (the coordinator's, see ``../shared/spec/reference_impl.md`` section 2):
+
+1. Cameras as :mod:`triags.cameras`: ``viewmat`` world-to-camera (OpenCV axes), ``K`` pixel
+   intrinsics with the principal point honoured, skew ``K[0, 1]`` honoured; pixel (i, j) is
+   evaluated at (i + 0.5, j + 0.5). The screen clamp of the EWA Jacobian uses per-side limits
+   from cx, cy (``(W - cx)/fx + 0.15 W/fx`` etc., as gsplat) instead of RaDe-GS's centred
+   1.3 tan(fov/2).
+2. Culling: z <= near_plane or z > far_plane -> radius 0, no contribution; also a 2D covariance
+   with det <= 1e-6 before or after the low-pass (RaDe-GS gives those zero opacity; we also
+   report radius 0) and Gaussians whose tile rectangle is empty. Radius = ceil(3 sqrt(l_max)),
+   l = mid + sqrt(max(0.1, mid^2 - det)). A Gaussian reaches only pixels of the 16x16 tiles of
+   its rectangle. Alpha = min(0.99, o exp(power)); skipped if power > 0 or alpha < 1/255; the
+   pixel stops *before* compositing a Gaussian that would take T (1 - alpha) below 1e-4.
+   Order: camera z of the centre, ties by index.
+3. Depth of Gaussian i at a pixel: the exact intersection of the pixel's ray with the plane of
+   maximum density (normal ∝ Sigma_c^-1 mu_c through mu_c), stored as an inverse depth affine in
+   (u, v): 1/z = a u + b v + c. At grazing incidence the exact intersection runs away, so the
+   inverse depth is clamped to [1/(z_c + 3 s_max), 1/max(z_c - 3 s_max, near)] (bounds are
+   constants for the gradient). Inside the 3-sigma ellipsoid the clamp never acts. RaDe-GS uses
+   the first-order Taylor expansion of the ray distance instead.
+4. ``median_depth``: plane depth of the last contributor composited while T_before > 0.5 (the
+   one taking T across 0.5, or the last contributor if T stays above); 0 if none. Its gradient
+   reaches only that Gaussian's plane (no opacity gradient), as in RaDe-GS.
+5. ``normal`` = normalise(sum_i w_i n_i), the norm floored at 1e-12; n_i = -m/|m| faces the
+   camera. ``depth`` = sum_i w_i z_i / sum_i w_i (0 where nothing contributes). ``alpha`` =
+   sum_i w_i; ``color`` = sum_i w_i c_i + T_final * background.
+6. SH colours: ``max(SH(dir) + 0.5, 0)`` with dir = (mean - camera centre)/|.|, degrees <= 3.
+7. Densification taps: ``grad_tap`` (N, 3) is a zero leaf added to the projected centres; after
+   ``backward()``, ``grad_tap.grad[:, :2]`` is dL/d(centre in pixels) and ``grad_tap.grad[:, 2]``
+   the GOF/AbsGS sum over pixels of |dL_pix/du| + |dL_pix/dv|, from the falloff term only (in
+   this parameterisation the depth planes do not depend on the projected centre).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ..errors import BackendError
+from . import reference
+from .projection import preprocess
+
+__all__ = ["rasterize", "RenderResult", "BackendError", "available_backends"]
+
+BACKENDS = ("auto", "reference", "cpu", "cuda")
+
+
+@dataclass
+class RenderResult:
+    """Images are (H, W, .) in the input dtype (float32 for the C++ backends)."""
+
+    color: torch.Tensor          # (H, W, C)
+    alpha: torch.Tensor          # (H, W, 1)
+    depth: torch.Tensor          # (H, W, 1) alpha-normalised expected z-depth
+    median_depth: torch.Tensor   # (H, W, 1)
+    normal: torch.Tensor         # (H, W, 3) camera space, facing the camera, unit (0 if none)
+    radii: torch.Tensor          # (N,) int32, 0 = culled
+    means2d: torch.Tensor        # (N, 2) projected centres in pixels (detached)
+    depths: torch.Tensor         # (N,) camera z of the centres (detached)
+    grad_tap: torch.Tensor | None = None  # (N, 3) zero leaf; .grad = (du, dv, abs) after backward
+    backend: str = ""
+
+
+def _check(name, t, shape):
+    if not isinstance(t, torch.Tensor):
+        raise ValueError(f"rasterize: {name} must be a torch.Tensor, got {type(t).__name__}")
+    if t.dim() != len(shape) or any(s is not None and s != d for s, d in zip(shape, t.shape)):
+        want = "(" + ", ".join("?" if s is None else str(s) for s in shape) + ")"
+        raise ValueError(f"rasterize: {name} must have shape {want}, got {tuple(t.shape)}")
+    if not t.is_floating_point():
+        raise ValueError(f"rasterize: {name} must be a floating-point tensor, got {t.dtype}")
+    if not torch.isfinite(t).all():
+        raise ValueError(f"rasterize: {name} contains NaN or infinite values")
+
+
+def _validate(means, quats, scales, opacities, colors, viewmat, K, width, height, sh_degree,
+              background, filter_3d, near_plane, far_plane, kernel_size):
+    _check("means", means, (None, 3))
+    N = means.shape[0]
+    _check("quats", quats, (N, 4))
+    _check("scales", scales, (N, 3))
+    if opacities.dim() == 2 and opacities.shape[1:] == (1,):
+        opacities = opacities[:, 0]
+    _check("opacities", opacities, (N,))
+    if sh_degree is None:
+        _check("colors", colors, (N, None))
+        C = colors.shape[1]
+    else:
+        _check("colors", colors, (N, None, 3))
+        if not 0 <= int(sh_degree) <= 3 or (int(sh_degree) + 1) ** 2 > colors.shape[1]:
+            raise ValueError(f"rasterize: sh_degree={sh_degree} needs (d+1)^2 <= "
+                             f"{colors.shape[1]} SH coefficients and d in 0..3")
+        C = 3
+    _check("viewmat", viewmat, (4, 4))
+    _check("K", K, (3, 3))
+    if int(width) <= 0 or int(height) <= 0:
+        raise ValueError(f"rasterize: image size must be positive, got {width}x{height}")
+    if not (K[0, 0] > 0 and K[1, 1] > 0):
+        raise ValueError("rasterize: K must have positive focal lengths")
+    if background is not None:
+        _check("background", background, (C,))
+    if filter_3d is not None:
+        if filter_3d.dim() == 2 and filter_3d.shape[1:] == (1,):
+            filter_3d = filter_3d[:, 0]
+        _check("filter_3d", filter_3d, (N,))
+    if (scales <= 0).any():
+        raise ValueError("rasterize: scales must be positive (linear, not log)")
+    for name, val in (("near_plane", near_plane), ("far_plane", far_plane),
+                      ("kernel_size", kernel_size)):
+        if not torch.isfinite(torch.as_tensor(float(val))):
+            raise ValueError(f"rasterize: {name} must be finite, got {val}")
+    if not 0 < near_plane < far_plane:
+        raise ValueError(f"rasterize: need 0 < near_plane < far_plane, got {near_plane}, "
+                         f"{far_plane}")
+    return opacities, filter_3d, C
+
+
+def available_backends() -> list[str]:
+    """Backends that work in this process (``"reference"`` always)."""
+    out = ["reference"]
+    try:
+        from . import _ext
+        _ext.load()
+        out.append("cpu")
+    except BackendError:
+        pass
+    return out
+
+
+def _pick_backend(backend: str, device: torch.device) -> str:
+    if backend not in BACKENDS:
+        raise BackendError(f"rasterize: unknown backend {backend!r}; choose one of {BACKENDS}")
+    if backend == "auto":
+        backend = "cuda" if device.type == "cuda" else "cpu"
+    if backend == "cuda":
+        raise BackendError("rasterize: the CUDA backend is not built yet (a later issue); use "
+                           "backend='cpu' with CPU tensors, or backend='reference'")
+    if backend == "cpu" and device.type != "cpu":
+        raise BackendError(f"rasterize: backend 'cpu' needs CPU tensors, got {device}")
+    return backend
+
+
+def rasterize(means, quats, scales, opacities, colors, viewmat, K, width, height, *,
+              sh_degree=None, background=None, near_plane=0.01, far_plane=1e10,
+              filter_3d=None, kernel_size=0.0, backend="auto") -> RenderResult:
+    """Render N Gaussians into one pinhole view.
+
+    Args:
+        means (N, 3), quats (N, 4) wxyz (normalised inside), scales (N, 3) linear, opacities
+        (N,) in [0, 1]; colors (N, C) features, or (N, K, 3) SH with ``sh_degree`` d
+        ((d+1)^2 <= K); viewmat (4, 4) world-to-camera; K (3, 3); width, height in pixels.
+        background (C,) (default zeros), near/far planes on camera z, filter_3d (N,) the
+        Mip-Splatting 3D filter size, kernel_size the 2D low-pass, backend (see module doc).
+    Returns:
+        :class:`RenderResult`.
+    Raises:
+        ValueError for NaN/inf or badly shaped inputs (naming the argument); BackendError.
+    """
+    width, height = int(width), int(height)
+    opacities, filter_3d, C = _validate(means, quats, scales, opacities, colors, viewmat, K,
+                                        width, height, sh_degree, background, filter_3d,
+                                        near_plane, far_plane, kernel_size)
+    backend = _pick_backend(backend, means.device)
+    dt = means.dtype if backend == "reference" else torch.float32
+    cast = lambda t: None if t is None else t.to(dt)  # noqa: E731
+    means, quats, scales, opacities, colors, viewmat, K, filter_3d = map(
+        cast, (means, quats, scales, opacities, colors, viewmat, K, filter_3d))
+    bg = torch.zeros(C, dtype=dt, device=means.device) if background is None else cast(background)
+
+    inputs = (means, quats, scales, opacities, colors, viewmat, K, filter_3d, bg)
+    wants_grad = torch.is_grad_enabled() and any(
+        t is not None and t.requires_grad for t in inputs)
+    grad_tap = None
+    if wants_grad:
+        grad_tap = torch.zeros(means.shape[0], 3, dtype=dt, device=means.device,
+                               requires_grad=True)
+
+    p = preprocess(means, quats, scales, opacities, colors, viewmat, K, width, height,
+                   sh_degree=sh_degree, near_plane=near_plane, far_plane=far_plane,
+                   filter_3d=filter_3d, kernel_size=kernel_size)
+    if backend == "reference":
+        color, alpha, depth, med, normal = reference.composite(p, width, height, bg, grad_tap)
+    else:
+        from . import cpu
+        color, alpha, depth, med, normal = cpu.composite(p, width, height, bg, grad_tap)
+    return RenderResult(color, alpha, depth, med, normal, p.radii, p.means2d.detach(),
+                        p.depths.detach(), grad_tap, backend)
