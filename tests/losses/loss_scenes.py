@@ -1,0 +1,68 @@
+"""Analytic test scenes for the loss tests: cameras around a target and exact z-depth maps."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from triags.cameras import Camera, backproject_depth, look_at, pixel_centers
+
+
+def make_camera(eye, target=(0.0, 0.0, 0.0), width=64, height=48, f=70.0, uid=0, name=None):
+    K = torch.tensor([[f, 0.0, width / 2 + 0.3], [0.0, f, height / 2 - 0.2], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    return Camera(K=K, viewmat=look_at(eye, target, up=(0.0, 0.0, 1.0)), width=width, height=height,
+                  uid=uid, name=name or f"v{uid}")
+
+
+def ring_cameras(n=9, radius=3.0, height=2.0, spread_deg=40.0, **kw):
+    """``n`` cameras on an arc facing the origin; neighbouring ones ~``spread/n`` degrees apart."""
+    cams = []
+    for i in range(n):
+        a = math.radians(-spread_deg / 2 + spread_deg * i / max(n - 1, 1))
+        eye = (radius * math.cos(a), radius * math.sin(a), height)
+        cams.append(make_camera(eye, uid=i, **kw))
+    return cams
+
+
+def rays(cam, dtype=torch.float64):
+    """(H, W, 3) world ray directions with unit camera-z (so the ray parameter is z-depth)."""
+    K, V = cam.K.to(dtype), cam.viewmat.to(dtype)
+    ones = torch.ones(cam.height, cam.width, dtype=dtype)
+    return backproject_depth(ones, K, V) - cam.center.to(dtype)
+
+
+def plane_depth(cam, normal, offset, dtype=torch.float64):
+    """Exact z-depth of the plane ``normal . X = offset`` (0 where missed or behind)."""
+    n = torch.as_tensor(normal, dtype=dtype)
+    d = rays(cam, dtype)
+    C = cam.center.to(dtype)
+    t = (offset - n @ C) / (d @ n)
+    return torch.where(t > 0, t, torch.zeros_like(t))
+
+
+def rect_occluder_depth(cam, depth, center, half, normal):
+    """``depth`` with an axis-aligned square patch of plane through ``center`` in front of it."""
+    n = torch.as_tensor(normal, dtype=depth.dtype)
+    c = torch.as_tensor(center, dtype=depth.dtype)
+    t = plane_depth(cam, n, float(n @ c), depth.dtype)
+    X = cam.center.to(depth.dtype) + t[..., None] * rays(cam, depth.dtype)
+    inside = ((X - c).abs() <= half).all(-1) & (t > 0) & ((t < depth) | (depth <= 0))
+    return torch.where(inside, t, depth)
+
+
+def plane_texture(cam, normal, offset, dtype=torch.float64):
+    """Grey image of a smoothly textured plane seen by ``cam`` (texture fixed in world space)."""
+    t = plane_depth(cam, normal, offset, dtype)
+    X = cam.center.to(dtype) + t[..., None] * rays(cam, dtype)
+    g = 0.5 + 0.25 * torch.sin(7.0 * X[..., 0] + 1.0) * torch.cos(5.0 * X[..., 1]) + 0.2 * torch.sin(11.0 * X[..., 1] + 3.0 * X[..., 0])
+    return torch.where(t > 0, g, torch.zeros_like(g))
+
+
+def camera_normal(cam, normal, dtype=torch.float64):
+    """(H, W, 3) camera-space plane normal, oriented toward the camera."""
+    n = cam.R.to(dtype) @ torch.as_tensor(normal, dtype=dtype)
+    n = n / n.norm()
+    if n[2] > 0:  # face the camera (negative z); fine for planes seen from one side
+        n = -n
+    return n.expand(cam.height, cam.width, 3).clone()

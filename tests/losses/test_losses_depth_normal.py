@@ -1,0 +1,45 @@
+import torch
+
+from loss_scenes import camera_normal, make_camera, plane_depth
+from triags.losses.depth_normal import depth_normal_loss, depth_to_normal
+
+
+def _plane_view():
+    cam = make_camera((2.0, 1.0, 2.5), width=48, height=40)
+    nw = torch.tensor([0.3, -0.2, 1.0], dtype=torch.float64)
+    nw = nw / nw.norm()
+    return cam, nw, plane_depth(cam, nw, 0.1)
+
+
+def test_depth_to_normal_plane_faces_camera():
+    cam, nw, D = _plane_view()
+    n = depth_to_normal(D[..., None], cam.K)
+    n_true = camera_normal(cam, nw)
+    inner = (n[1:-1, 1:-1] * n_true[1:-1, 1:-1]).sum(-1)
+    assert torch.allclose(inner, torch.ones_like(inner), atol=1e-9)
+    assert (n[0] == 0).all() and (n[:, -1] == 0).all()
+    assert (n[1:-1, 1:-1, 2] < 0).all()  # toward the camera
+
+
+def test_depth_normal_loss_values_and_gradient():
+    cam, nw, D = _plane_view()
+    n_true = camera_normal(cam, nw)
+    H, W = D.shape
+    border = 1.0 - (H - 2) * (W - 2) / (H * W)  # border pixels have n_d = 0, error 1
+    loss = depth_normal_loss(n_true, D, D, cam.K)
+    assert abs(float(loss) - border) < 1e-9
+    # a wrong normal costs more; masking the border removes its contribution
+    mask = torch.zeros(H, W, dtype=torch.bool)
+    mask[1:-1, 1:-1] = True
+    assert float(depth_normal_loss(n_true, D, D, cam.K, mask=mask)) < 1e-9
+    flipped = depth_normal_loss(-n_true, D, D, cam.K, mask=mask)
+    assert abs(float(flipped) - 2.0) < 1e-9
+    # 0.4 / 0.6 split between expected and median depth
+    Dbump = D.clone()
+    Dbump[10:20, 10:20] *= 1.05
+    l_e = depth_normal_loss(n_true, Dbump, D, cam.K, mask=mask)
+    l_m = depth_normal_loss(n_true, D, Dbump, cam.K, mask=mask)
+    assert abs(float(l_m) / float(l_e) - 1.5) < 1e-6
+    d = Dbump.clone().requires_grad_(True)
+    depth_normal_loss(n_true, d, d, cam.K).backward()
+    assert d.grad.abs().sum() > 0

@@ -1,0 +1,84 @@
+"""Photometric losses: L1, SSIM and their 3DGS blend.
+
+Images are ``(H, W, C)`` float tensors in [0, 1] (the layout the renderer returns). Everything is
+differentiable; SSIM is a depthwise ``conv2d`` with a separable Gaussian window, as in 3DGS.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import torch
+import torch.nn.functional as F
+
+__all__ = ["l1", "ssim", "ssim_map", "photometric_loss"]
+
+_C1 = 0.01**2
+_C2 = 0.03**2
+
+
+def l1(img: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
+    """Mean absolute error over all pixels and channels (scalar)."""
+    return (img - gt).abs().mean()
+
+
+@functools.lru_cache(maxsize=8)
+def _gauss_1d(size: int, sigma: float) -> torch.Tensor:
+    x = torch.arange(size, dtype=torch.float64) - (size - 1) / 2.0
+    g = torch.exp(-(x**2) / (2.0 * sigma**2))
+    return g / g.sum()
+
+
+def _filter(x: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+    """Separable Gaussian filter of ``(1, C, H, W)`` with zero padding (output the same size)."""
+    C = x.shape[1]
+    pad = g.numel() // 2
+    gx = g.view(1, 1, 1, -1).expand(C, 1, 1, -1)
+    gy = g.view(1, 1, -1, 1).expand(C, 1, -1, 1)
+    x = F.conv2d(x, gx, padding=(0, pad), groups=C)
+    return F.conv2d(x, gy, padding=(pad, 0), groups=C)
+
+
+def ssim_map(
+    img: torch.Tensor, gt: torch.Tensor, window: int = 11, sigma: float = 1.5
+) -> torch.Tensor:
+    """Per-pixel, per-channel SSIM ``(H, W, C)``.
+
+    Local statistics use a ``window x window`` Gaussian (std ``sigma``) and zero padding at the
+    border, like 3DGS; away from the border (``window // 2`` pixels) the values equal
+    scikit-image's ``structural_similarity(gaussian_weights=True, use_sample_covariance=False)``.
+    """
+    if img.shape != gt.shape or img.dim() != 3:
+        raise ValueError(f"ssim: images must both be (H, W, C), got {tuple(img.shape)} and {tuple(gt.shape)}")
+    g = _gauss_1d(window, float(sigma)).to(device=img.device, dtype=img.dtype)
+    x = img.permute(2, 0, 1)[None]
+    y = gt.permute(2, 0, 1)[None]
+    mu_x = _filter(x, g)
+    mu_y = _filter(y, g)
+    sxx = _filter(x * x, g) - mu_x**2
+    syy = _filter(y * y, g) - mu_y**2
+    sxy = _filter(x * y, g) - mu_x * mu_y
+    num = (2 * mu_x * mu_y + _C1) * (2 * sxy + _C2)
+    den = (mu_x**2 + mu_y**2 + _C1) * (sxx + syy + _C2)
+    return (num / den)[0].permute(1, 2, 0)
+
+
+def ssim(
+    img: torch.Tensor, gt: torch.Tensor, window: int = 11, sigma: float = 1.5, crop_border: bool = False
+) -> torch.Tensor:
+    """Mean SSIM (scalar).
+
+    ``crop_border=False`` (training, 3DGS convention) averages the whole zero-padded map;
+    ``crop_border=True`` averages only pixels whose window lies inside the image, which is exactly
+    scikit-image's scalar.
+    """
+    m = ssim_map(img, gt, window, sigma)
+    if crop_border:
+        p = window // 2
+        m = m[p:-p, p:-p]
+    return m.mean()
+
+
+def photometric_loss(img: torch.Tensor, gt: torch.Tensor, lambda_dssim: float = 0.2) -> torch.Tensor:
+    """The 3DGS image loss ``(1 - lambda) L1 + lambda (1 - SSIM)`` (scalar)."""
+    return (1.0 - lambda_dssim) * l1(img, gt) + lambda_dssim * (1.0 - ssim(img, gt))
