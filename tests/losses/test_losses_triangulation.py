@@ -1,0 +1,188 @@
+import numpy as np
+import pytest
+import torch
+
+from loss_scenes import plane_depth, rect_occluder_depth, ring_cameras
+from triags.errors import ConfigError
+from triags.losses.triangulation import (
+    DepthCache, TGGCConfig, dlt_rows, solve_dlt, tggc_loss, tggc_sigma, residual_image,
+)
+
+NW = torch.tensor([0.2, -0.1, 1.0], dtype=torch.float64)
+NW = NW / NW.norm()
+OFF = 0.05
+EXTENT = 3.0
+REF = 3
+NBS = [0, 1, 2, 4, 5, 6]
+
+
+@pytest.fixture(scope="module")
+def scene():
+    cams = ring_cameras(n=7, spread_deg=30.0, width=80, height=60, f=80.0)
+    D = [plane_depth(c, NW, OFF) for c in cams]
+    return cams, D
+
+
+def _run(scene, ref_depth, nb_depths=None, **kw):
+    cams, D = scene
+    nb_depths = [D[j] for j in NBS] if nb_depths is None else nb_depths
+    cfg = TGGCConfig(**{k: v for k, v in kw.items() if k in TGGCConfig.__dataclass_fields__})
+    rest = {k: v for k, v in kw.items() if k not in TGGCConfig.__dataclass_fields__}
+    return tggc_loss(cams[REF], ref_depth, [cams[j] for j in NBS], nb_depths, extent=EXTENT, cfg=cfg,
+                     generator=torch.Generator().manual_seed(0), **rest)
+
+
+def test_consensus_is_the_rendered_point_when_depths_are_exact(scene):
+    _, D = scene
+    loss, info = _run(scene, D[REF])
+    v = info["valid"]
+    assert info["n_valid"] > 0.9 * 4096
+    assert info["n_views"][v].float().mean() > 4
+    assert info["residual"][v].max() < 1e-5 * EXTENT
+    assert float(loss) < 1e-10
+    # float32 round-off stays small too
+    _, info32 = _run(scene, D[REF].float(), [D[j].float() for j in NBS])
+    assert info32["residual"][info32["valid"]].max() < 2e-5 * EXTENT
+
+
+@pytest.mark.parametrize("delta", [0.01, -0.02, 0.05])
+def test_perturbed_reference_depth_gives_residual_of_right_sign_and_size(scene, delta):
+    cams, D = scene
+    d = (D[REF] + delta).requires_grad_(True)
+    loss, info = _run(scene, d, detach_consensus=True)
+    v = info["valid"]
+    pix = info["pixels"][v]
+    # X* sits on the neighbours' surface: X_r - X* is delta along the reference ray (z = 1 ray)
+    from triags.cameras import backproject_depth
+    uv = pix.double() + 0.5
+    X_true = backproject_depth(D[REF][pix[:, 1], pix[:, 0]], cams[REF].K, cams[REF].viewmat, uv)
+    ray_len = (backproject_depth(torch.ones(len(uv), dtype=torch.float64), cams[REF].K, cams[REF].viewmat, uv)
+               - cams[REF].center).norm(dim=-1)
+    err_true = (info["X_star"][v] - X_true).norm(dim=-1)
+    assert err_true.median() < 0.05 * abs(delta)
+    ratio = info["residual"][v] / (abs(delta) * ray_len)
+    assert 0.9 < ratio.median() < 1.05 and ratio.min() > 0.7
+    loss.backward()
+    g = d.grad[pix[:, 1], pix[:, 0]]
+    # the loss pulls the depth back: gradient has the sign of delta at (nearly) every pixel
+    assert (torch.sign(g) == np.sign(delta)).float().mean() > 0.99
+
+
+def test_occluded_neighbour_is_gated_out(scene):
+    cams, D = scene
+    occ = rect_occluder_depth(cams[1], D[1], center=(0.0, 0.0, 1.0), half=0.5, normal=(0.0, 0.0, 1.0))
+    hit = occ < D[1] - 1e-9
+    assert hit.float().mean() > 0.03
+    nbd = [occ if j == 1 else D[j] for j in NBS]
+    col = NBS.index(1)
+    _, info = _run(scene, D[REF], nbd)
+    _, nogate = _run(scene, D[REF], nbd, occlusion_px=1e9, irls_iters=0)
+    # views the forward-backward gate removed are views whose pixel sees the occluder
+    newly = nogate["view_valid"][:, col] & ~info["view_valid"][:, col]
+    assert newly.sum() > 20
+    from triags.cameras import backproject_depth, project
+    pix = info["pixels"][newly]
+    X = backproject_depth(D[REF][pix[:, 1], pix[:, 0]], cams[REF].K, cams[REF].viewmat, pix.double() + 0.5)
+    uv, _ = project(X, cams[1].K, cams[1].viewmat)
+    ij = uv.floor().long()
+    near = torch.zeros(len(ij), dtype=torch.bool)
+    for du in (-1, 0, 1):  # bilinear taps: the occluder within a pixel
+        for dv in (-1, 0, 1):
+            u = (ij[:, 0] + du).clamp(0, 79)
+            v = (ij[:, 1] + dv).clamp(0, 59)
+            near |= hit[v, u]
+    assert near.all()
+    # the occluders the gate cannot tell from a depth error are outvoted by IRLS
+    assert info["residual"][info["valid"]].max() < 0.01
+    assert nogate["residual"][nogate["valid"]].max() > 0.3
+
+
+def test_batched_solver_matches_float64_reference():
+    g = torch.Generator().manual_seed(1)
+    P = torch.randn(5, 3, 4, generator=g, dtype=torch.float64)
+    X = torch.randn(200, 3, generator=g, dtype=torch.float64)
+    q = torch.einsum("vij,pj->pvi", P[:, :, :3], X) + P[None, :, :, 3]
+    uv = q[..., :2] / q[..., 2:] + 0.01 * torch.randn(200, 5, 2, generator=g, dtype=torch.float64)
+    A = dlt_rows(P[None].expand(200, -1, -1, -1), uv)
+    w = torch.rand(200, 5, generator=g, dtype=torch.float64) + 0.1
+    Aw = (A * w.sqrt()[..., None, None]).reshape(200, 10, 4).numpy()
+    ref = np.stack([np.linalg.svd(a)[2][-1] for a in Aw])
+    for solver, dt, tol in [("eigh", torch.float64, 1e-9), ("svd", torch.float64, 1e-9),
+                            ("svd", torch.float32, 1e-3), ("eigh", torch.float32, 1e-2)]:
+        h = solve_dlt(A.to(dt), w.to(dt), solver, dt).double().numpy()
+        cos = np.abs((h * ref).sum(-1)) / np.linalg.norm(h, axis=-1)
+        assert np.all(1 - cos < tol), (solver, dt, (1 - cos).max())
+
+
+def test_gradient_reaches_the_rendered_neighbour_only_when_not_detached(scene):
+    _, D = scene
+    for detach in (False, True):
+        d_ref = (D[REF] + 0.02).requires_grad_(True)
+        d_nb = D[4].clone().requires_grad_(True)
+        nbd = [d_nb if j == 4 else D[j] for j in NBS]
+        loss, _ = _run(scene, d_ref, nbd, detach_consensus=detach)
+        loss.backward()
+        assert d_ref.grad.abs().sum() > 0
+        if detach:
+            assert d_nb.grad is None or d_nb.grad.abs().sum() == 0
+        else:
+            assert d_nb.grad.abs().sum() > 0
+
+
+def test_literal_mode_is_degenerate(scene):
+    """The paper read literally: X* = X_r to round-off, whatever the depth, and no gradient."""
+    _, D = scene
+    for dt, solver in [(torch.float64, "eigh"), (torch.float32, "svd")]:
+        d = (D[REF].to(dt) * 1.1 + 0.05).requires_grad_(True)
+        loss, info = _run(scene, d, mode="literal", solver=solver, solve_dtype="float32" if dt == torch.float32 else "float64")
+        v = info["valid"]
+        assert info["n_valid"] > 0.9 * 4096
+        assert info["residual"][v].max() < 1e-5 * EXTENT
+        loss.backward()
+        assert d.grad.abs().max() < 1e-6
+    # the consensus mode on the same perturbed depth carries a real gradient
+    d = (D[REF] * 1.1 + 0.05).requires_grad_(True)
+    loss, _ = _run(scene, d)
+    loss.backward()
+    assert d.grad.abs().max() > 1e-6
+
+
+def test_released_mode_reproduces_the_sign_bug(scene):
+    _, D = scene
+    loss, info = _run(scene, D[REF].float(), [D[j].float() for j in NBS], mode="released")
+    v = info["valid"]
+    X_r_norm = info["X_star"][v].norm(dim=-1)
+    res = info["residual"][v]
+    flipped = res > 1e-3
+    # every point is either right (residual ~0) or mirrored through the origin (residual 2|X_r|)
+    assert torch.allclose(res[flipped], 2 * X_r_norm[flipped], rtol=1e-3)
+    assert 0.0 < info["flipped_frac"] < 1.0
+    assert abs(flipped.float().mean().item() - info["flipped_frac"]) < 1e-6
+    assert float(loss) > 1e-3
+
+
+def test_l2_and_sigma_schedule_and_config_errors(scene):
+    _, D = scene
+    lg, ig = _run(scene, D[REF] + 0.05)
+    ll, il = _run(scene, D[REF] + 0.05, robust="l2")
+    assert float(ll) > float(lg)  # GM saturates, L2 does not
+    cfg = TGGCConfig()
+    assert tggc_sigma(cfg, 0, 100, 2.0) == pytest.approx(cfg.sigma_start_rel * 2.0)
+    assert tggc_sigma(cfg, 100, 100, 2.0) == pytest.approx(cfg.sigma_end_rel * 2.0)
+    mid = tggc_sigma(cfg, 75, 100, 2.0)
+    assert mid == pytest.approx(2.0 * (cfg.sigma_start_rel * cfg.sigma_end_rel) ** 0.5)
+    with pytest.raises(ConfigError):
+        TGGCConfig(mode="bogus").validate()
+    img = residual_image(ig, 60, 80)
+    assert torch.isfinite(img).sum() == ig["n_valid"]
+
+
+def test_depth_cache():
+    c = DepthCache()
+    c.update(3, torch.ones(4, 5, 1, requires_grad=True) * 2, step=10)
+    assert 3 in c and len(c) == 1 and c.nbytes == 4 * 5 * 4
+    assert not c.get(3).requires_grad and c.get(3).shape == (4, 5)
+    assert c.age(3, 25) == 15 and c.age(7, 25) is None
+    live = torch.zeros(4, 5, requires_grad=True)
+    kept, depths = c.gather([3, 7, 8], live={8: live})
+    assert kept == [3, 8] and depths[1] is live

@@ -1,0 +1,397 @@
+"""TriaGS triangulation-guided geometric consistency (TGGC), built so that it carries signal.
+
+The paper (section 4.2-4.3) triangulates observations that are projections of the rendered point
+``X_r`` itself, so ``A [X_r; 1] = 0`` and the consensus equals ``X_r`` identically (spec section 5).
+Three modes:
+
+* ``consensus`` (default): each neighbour ``j`` contributes an observation that comes from *its own*
+  rendered depth. ``p'_j = pi_j(X_r)``; the neighbour's surface point ``X_j`` is its depth at ``p'_j``
+  back-projected; the observation is ``pi_j`` of the point of the reference ray nearest to ``X_j``
+  (it lies on the epipolar line of the reference pixel). With the reference observation ``p`` the
+  ``2(k+1) x 4`` DLT system is solved per pixel, optionally re-solved with robust per-view weights
+  (IRLS), and ``rho(||X_r - X*||^2)`` is penalised. When every depth map is right ``X* = X_r``; when the
+  reference depth is off by ``delta`` along its ray, ``X*`` sits where the neighbours put the surface
+  and the residual is ``~delta``.
+* ``literal``: the paper's formulation, correctly signed. Its residual is round-off (kept to document
+  the degeneracy; the tests assert it).
+* ``released``: ABLATION ONLY, the released code's arithmetic: world-frame DLT, float32 SVD,
+  ``h[:3] / |h4|`` (drops the sign, so ``X* = -X_r`` for the pixels where the SVD returns ``h4 < 0``),
+  per-coordinate Geman-McClure with a fixed sigma and the ``1/D`` weights (spec 4.8).
+
+Numerics (consensus): the system is solved in a per-point frame centred on the detached ``X_r`` and
+scaled by its depth (Hartley-style conditioning), where the solution is ``(~0, 1)`` and ``h4`` is far
+from zero; the 4x4 normal equations are solved with a batched ``eigh`` in float64 (see the tests for
+the comparison against a float64 SVD reference and bench/ for timings).
+
+The returned loss already carries ``cfg.weight``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from triags.cameras import backproject_depth, project
+from triags.errors import ConfigError
+from triags.losses.multiview import _hw, _in_image, sample_depth
+
+__all__ = [
+    "TGGCConfig",
+    "DepthCache",
+    "tggc_loss",
+    "tggc_sigma",
+    "tggc_active",
+    "solve_dlt",
+    "dlt_rows",
+    "residual_image",
+]
+
+_MODES = ("consensus", "literal", "released")
+
+
+@dataclass
+class TGGCConfig:
+    """TGGC hyper-parameters. Distances are relative to the scene extent unless named ``_px``."""
+
+    mode: str = "consensus"  # consensus | literal | released (ablation)
+    weight: float = 0.1
+    k: int = 12  # neighbours in the consensus (one rendered, the rest from the DepthCache)
+    n_pixels: int = 4096  # reference pixels sampled per step (CPU-sized)
+    sigma_start_rel: float = 0.03  # Geman-McClure scale at the start of the TGGC phase
+    sigma_end_rel: float = 0.003  # ... decayed exponentially to this at the end of the run
+    robust: str = "gm"  # gm | l2 (ablation: rho(r2) = r2 / sigma^2, no saturation)
+    detach_consensus: bool = False  # True: X* is a fixed target; False: gradient also moves X*
+    irls_iters: int = 2  # re-solves with robust per-view weights
+    irls_scale_sigma: float = 0.5  # Cauchy scale of a view's 3D disagreement, in units of sigma
+    occlusion_px: float = 4.0  # forward-backward disagreement (px) above which a view is occluded
+    min_views: int = 1  # valid neighbours needed for a pixel to count
+    solver: str = "eigh"  # eigh (4x4 normal equations) | svd (the 2(k+1)x4 system)
+    solve_dtype: str = "float64"
+    max_residual_rel: float = 0.5  # consensus farther than this from X_r is discarded as broken
+    start_frac: float = 0.5  # TGGC switches on after this fraction of the run (paper: 15k of 30k)
+    released_sigma: float = 0.1  # world units, as in the released code (released mode only)
+
+    def validate(self) -> "TGGCConfig":
+        if self.mode not in _MODES:
+            raise ConfigError(f"tggc.mode must be one of {_MODES}, got {self.mode!r}")
+        if self.robust not in ("gm", "l2"):
+            raise ConfigError(f"tggc.robust must be 'gm' or 'l2', got {self.robust!r}")
+        if self.solver not in ("eigh", "svd"):
+            raise ConfigError(f"tggc.solver must be 'eigh' or 'svd', got {self.solver!r}")
+        if self.solve_dtype not in ("float32", "float64"):
+            raise ConfigError(f"tggc.solve_dtype must be float32 or float64, got {self.solve_dtype!r}")
+        if self.k < 1 or self.n_pixels < 1:
+            raise ConfigError(f"tggc.k and tggc.n_pixels must be >= 1, got {self.k}, {self.n_pixels}")
+        if not (0 < self.sigma_end_rel <= self.sigma_start_rel):
+            raise ConfigError(
+                f"tggc sigma must satisfy 0 < end <= start, got {self.sigma_start_rel}, {self.sigma_end_rel}"
+            )
+        return self
+
+
+def tggc_active(cfg: TGGCConfig, step: int, total_steps: int) -> bool:
+    """Whether TGGC runs at ``step`` (1-based) of a ``total_steps`` run (strictly after warm-up)."""
+    return step > cfg.start_frac * total_steps
+
+
+def tggc_sigma(cfg: TGGCConfig, step: int, total_steps: int, extent: float) -> float:
+    """Geman-McClure sigma in world units: exponential decay from start to end over the TGGC phase."""
+    t0 = cfg.start_frac * total_steps
+    f = min(max((step - t0) / max(total_steps - t0, 1.0), 0.0), 1.0)
+    rel = math.exp((1 - f) * math.log(cfg.sigma_start_rel) + f * math.log(cfg.sigma_end_rel))
+    return rel * extent
+
+
+class DepthCache:
+    """Each view's last rendered median depth, detached, for the neighbours not rendered this step.
+
+    Memory: one float32 (H, W) map per view that has been rendered, ``n_views * H * W * 4`` bytes
+    (49 DTU views at 800x600: 94 MB). Staleness: a view's map is as old as the last step it was
+    rendered (as reference or as the rendered neighbour); with one random view per step and one
+    neighbour it is refreshed about every ``n_views / 2`` steps. ``age`` reports it.
+    """
+
+    def __init__(self):
+        self._depth: dict[int, torch.Tensor] = {}
+        self._step: dict[int, int] = {}
+
+    def update(self, uid: int, depth: torch.Tensor, step: int) -> None:
+        self._depth[int(uid)] = _hw(depth).detach().to(torch.float32)
+        self._step[int(uid)] = int(step)
+
+    def get(self, uid: int) -> torch.Tensor | None:
+        return self._depth.get(int(uid))
+
+    def age(self, uid: int, step: int) -> int | None:
+        s = self._step.get(int(uid))
+        return None if s is None else int(step) - s
+
+    def __contains__(self, uid) -> bool:
+        return int(uid) in self._depth
+
+    def __len__(self) -> int:
+        return len(self._depth)
+
+    @property
+    def nbytes(self) -> int:
+        return sum(t.numel() * t.element_size() for t in self._depth.values())
+
+    def gather(self, uids, live: dict | None = None):
+        """Depths for ``uids``: the live (differentiable) map where given, else the cached one.
+
+        Returns ``(kept_uids, depths)`` leaving out views with neither.
+        """
+        live = live or {}
+        kept, depths = [], []
+        for u in uids:
+            d = live.get(u)
+            if d is None:
+                d = self.get(u)
+            if d is not None:
+                kept.append(u)
+                depths.append(d)
+        return kept, depths
+
+
+# -- DLT -------------------------------------------------------------------------------------
+def dlt_rows(P: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
+    """DLT rows of observations ``uv (..., 2)`` under ``P (..., 3, 4)``: ``(..., 2, 4)``.
+
+    ``(u P3 - P1, v P3 - P2)``, the 2x4 block of each view divided by its Frobenius norm (so every
+    view weighs the same whatever its distance and focal length).
+    """
+    r1 = uv[..., 0:1] * P[..., 2, :] - P[..., 0, :]
+    r2 = uv[..., 1:2] * P[..., 2, :] - P[..., 1, :]
+    A = torch.stack([r1, r2], dim=-2)
+    return A / A.flatten(-2).norm(dim=-1).clamp_min(1e-30)[..., None, None]
+
+
+def solve_dlt(A: torch.Tensor, view_weights: torch.Tensor | None = None, solver: str = "eigh",
+              dtype: torch.dtype = torch.float64) -> torch.Tensor:
+    """Unit null vectors ``(P, 4)`` of ``A (P, V, 2, 4)`` in the least-squares sense.
+
+    ``view_weights (P, V)`` scale each view's squared residual. ``eigh`` takes the eigenvector of the
+    smallest eigenvalue of ``A^T W A`` (4x4, cheap); ``svd`` the last right singular vector of
+    ``sqrt(W) A``. Sign is arbitrary: dehomogenise by dividing by the signed ``h4``.
+    """
+    Pn, V = A.shape[:2]
+    Ad = A.to(dtype)
+    if view_weights is not None:
+        Ad = Ad * view_weights.to(dtype).clamp_min(0).sqrt()[..., None, None]
+    Ad = Ad.reshape(Pn, 2 * V, 4)
+    if solver == "eigh":
+        M = Ad.transpose(1, 2) @ Ad
+        _, vecs = torch.linalg.eigh(M)
+        h = vecs[..., 0]
+    else:
+        _, _, Vh = torch.linalg.svd(Ad, full_matrices=False)
+        h = Vh[..., -1, :]
+    return h.to(A.dtype)
+
+
+def _conditioned_P(P: torch.Tensor, X0: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+    """``P_v @ T_p`` with ``T_p = [[s_p I, X0_p], [0, 1]]``: (V, 3, 4), (P, 3), (P,) -> (P, V, 3, 4)."""
+    M = P[None, :, :, :3] * s[:, None, None, None]
+    c = torch.einsum("vij,pj->pvi", P[:, :, :3], X0) + P[None, :, :, 3]
+    return torch.cat([M, c[..., None]], dim=-1)
+
+
+def _project_h(P: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
+    """Pixels of world points ``X (P, 3)`` in every view ``P (V, 3, 4)``: (P, V, 2)."""
+    q = torch.einsum("vij,pj->pvi", P[:, :, :3], X) + P[None, :, :, 3]
+    z = q[..., 2:]
+    z = torch.where(z.abs() < 1e-12, torch.full_like(z, 1e-12), z)
+    return q[..., :2] / z
+
+
+def _sample_pixels(D: torch.Tensor, n: int, generator) -> torch.Tensor:
+    rows, cols = torch.nonzero(D > 0, as_tuple=True)
+    if rows.numel() > n:
+        sel = torch.randperm(rows.numel(), generator=generator)[:n].to(rows.device)
+        rows, cols = rows[sel], cols[sel]
+    return torch.stack([cols, rows], -1)
+
+
+def residual_image(info: dict, height: int, width: int) -> torch.Tensor:
+    """(H, W) map of ``||X_r - X*||`` at the sampled pixels (NaN elsewhere), for diagnosis."""
+    img = torch.full((height, width), float("nan"))
+    pix = info["pixels"].cpu()
+    res = info["residual"].cpu().float()
+    ok = info["valid"].cpu()
+    img[pix[ok, 1], pix[ok, 0]] = res[ok]
+    return img
+
+
+# -- the loss ----------------------------------------------------------------------------------
+def tggc_loss(
+    ref_cam,
+    ref_depth: torch.Tensor,
+    nb_cams,
+    nb_depths,
+    *,
+    extent: float,
+    cfg: TGGCConfig | None = None,
+    sigma: float | None = None,
+    mode: str | None = None,
+    pixels: torch.Tensor | None = None,
+    pixel_weights: torch.Tensor | None = None,
+    generator: torch.Generator | None = None,
+):
+    """Triangulation consistency of the reference depth against ``k`` neighbour views.
+
+    Args:
+        ref_cam, nb_cams: :class:`triags.cameras.Camera` of the reference and the neighbours.
+        ref_depth: (H, W[, 1]) rendered (median) z-depth of the reference, differentiable.
+        nb_depths: per neighbour, an (H_j, W_j[, 1]) depth map (the rendered one carries gradient,
+            cached ones are detached) or None to skip that view. ``literal`` and ``released`` do not
+            read them.
+        extent: scene scale in world units (sigma and thresholds are relative to it).
+        sigma: Geman-McClure scale in world units; default ``cfg.sigma_start_rel * extent``
+            (``cfg.released_sigma`` in released mode). Use :func:`tggc_sigma` for the schedule.
+        mode: overrides ``cfg.mode``.
+        pixels: (P, 2) long ``(col, row)`` reference pixels; default ``cfg.n_pixels`` random ones
+            with positive depth.
+        pixel_weights: optional (H, W) detached per-pixel weights (released mode uses them like
+            the released code's geo weights).
+    Returns:
+        ``(loss, info)``: ``cfg.weight * mean rho`` over valid pixels (a zero tensor when none) and a
+        dict: ``residual`` (P,) ``||X_r - X*||`` (detached), ``valid`` (P,) bool, ``pixels`` (P, 2),
+        ``n_views`` (P,) valid neighbours, ``view_valid`` (P, k) bool, ``X_star`` (P, 3),
+        ``sigma``, ``raw`` (unweighted loss), ``n_valid``, ``flipped_frac`` (released).
+    """
+    cfg = (cfg or TGGCConfig()).validate()
+    mode = mode or cfg.mode
+    if mode not in _MODES:
+        raise ConfigError(f"tggc mode must be one of {_MODES}, got {mode!r}")
+    if not extent > 0:
+        raise ConfigError(f"tggc_loss: scene extent must be positive, got {extent}")
+    D = _hw(ref_depth)
+    dt, dev = D.dtype, D.device
+    K = ref_cam.K.to(dev, dt)
+    Vm = ref_cam.viewmat.to(dev, dt)
+    pix = _sample_pixels(D, cfg.n_pixels, generator) if pixels is None else pixels.to(dev).long()
+    uv = pix.to(dt) + 0.5
+    d = D[pix[:, 1], pix[:, 0]]
+    X_r = backproject_depth(d, K, Vm, uv)  # (P, 3)
+    if sigma is None:
+        sigma = cfg.released_sigma if mode == "released" else cfg.sigma_start_rel * extent
+
+    views = [(c, nd) for c, nd in zip(nb_cams, nb_depths) if (nd is not None or mode != "consensus")]
+    zero = D.sum() * 0.0
+    empty = {
+        "residual": torch.zeros(len(pix), dtype=dt), "valid": torch.zeros(len(pix), dtype=torch.bool),
+        "pixels": pix, "n_views": torch.zeros(len(pix), dtype=torch.long), "sigma": sigma,
+        "raw": 0.0, "n_valid": 0, "flipped_frac": 0.0,
+    }
+    if len(views) == 0 or len(pix) == 0:
+        return zero, empty
+
+    Pmats = [K @ Vm[:3]]
+    obs = [uv]
+    vvalid = []
+    ys = []
+    C_r = -(Vm[:3, :3].T @ Vm[:3, 3])
+    ray = backproject_depth(torch.ones_like(d), K, Vm, uv) - C_r
+    ray = ray / ray.norm(dim=-1, keepdim=True)
+    for cam, nd in views:
+        Kj, Vj = cam.K.to(dev, dt), cam.viewmat.to(dev, dt)
+        Pmats.append(Kj @ Vj[:3])
+        uv_j, z_j = project(X_r, Kj, Vj)
+        ok = _in_image(uv_j, cam.width, cam.height) & (z_j > 0)
+        if mode == "consensus":
+            dj, dok = sample_depth(_hw(nd).to(dt), uv_j)
+            X_j = backproject_depth(dj, Kj, Vj, uv_j)  # the neighbour's own surface point
+            t = ((X_j - C_r) * ray).sum(-1)
+            Y_j = C_r + t[:, None] * ray  # nearest point of the reference ray
+            o_j, zy = project(Y_j, Kj, Vj)
+            back, _ = project(X_j, K, Vm)
+            fb = (back - uv).norm(dim=-1)
+            ok = ok & dok & (t > 0) & (zy > 0) & (fb < cfg.occlusion_px)
+        else:
+            o_j, Y_j = uv_j, X_r
+        obs.append(o_j)
+        ys.append(Y_j.detach())
+        vvalid.append(ok)
+    P_all = torch.stack(Pmats)  # (V, 3, 4)
+    O = torch.stack(obs, 1)  # (P, V, 2)
+    view_valid = torch.stack(vvalid, 1)  # (P, k)
+    Y_all = torch.stack(ys, 1)  # (P, k, 3) each neighbour's point on the reference ray
+    n_views = view_valid.sum(1)
+    O = torch.where(torch.cat([torch.ones_like(view_valid[:, :1]), view_valid], 1)[..., None], O, uv[:, None])
+    w = torch.cat([torch.ones_like(d[:, None]), view_valid.to(dt)], 1).detach()
+    sdt = torch.float64 if cfg.solve_dtype == "float64" else torch.float32
+
+    if mode == "released":
+        return _released(cfg, D, pix, d, X_r, P_all, O, w, n_views, view_valid, sigma, pixel_weights, empty)
+
+    if mode == "consensus":
+        X0 = X_r.detach()
+        s = d.detach().clamp_min(1e-8)
+        if cfg.detach_consensus:
+            O = O.detach()
+        Pc = _conditioned_P(P_all, X0, s)
+        A = dlt_rows(Pc, O)
+        h = solve_dlt(A, w, cfg.solver, sdt)
+        for _ in range(cfg.irls_iters):
+            # Cauchy weights on each neighbour's 3D disagreement with the current consensus, at the
+            # Geman-McClure scale: a view whose surface point on the reference ray is many sigma
+            # away (an occluder the forward-backward gate let through) stops pulling X*.
+            with torch.no_grad():
+                Xs = X0 + s[:, None] * h[:, :3] / h[:, 3:].where(h[:, 3:].abs() > 1e-12, torch.full_like(h[:, 3:], 1e-12))
+                err = (Xs[:, None] - Y_all).norm(dim=-1)  # (P, k)
+                w_irls = w.clone()
+                w_irls[:, 1:] = w[:, 1:] / (1.0 + (err / (cfg.irls_scale_sigma * sigma)) ** 2)
+            h = solve_dlt(A, w_irls, cfg.solver, sdt)
+        h4 = h[:, 3]
+        h4_ok = h4.abs() > 1e-6
+        X_star = X0 + s[:, None] * h[:, :3] / torch.where(h4_ok, h4, torch.ones_like(h4))[:, None]
+    else:  # literal: the paper, world frame, signed dehomogenisation
+        A = dlt_rows(P_all[None].expand(len(pix), -1, -1, -1), O)
+        h = solve_dlt(A, w, cfg.solver, sdt)
+        h4 = h[:, 3]
+        h4_ok = h4.abs() > 1e-6
+        X_star = h[:, :3] / torch.where(h4_ok, h4, torch.ones_like(h4))[:, None]
+
+    r = X_r - X_star
+    r2 = (r * r).sum(-1)
+    valid = h4_ok & (n_views >= cfg.min_views) & torch.isfinite(r2)
+    valid = valid & (r2.detach() < (cfg.max_residual_rel * extent) ** 2)
+    if cfg.robust == "gm":
+        rho = r2 / (r2 + sigma**2)
+    else:
+        rho = r2 / sigma**2
+    raw = rho[valid].mean() if valid.any() else zero
+    info = {
+        "residual": r2.detach().clamp_min(0).sqrt(), "valid": valid, "pixels": pix,
+        "n_views": n_views, "view_valid": view_valid, "X_star": X_star.detach(),
+        "sigma": sigma, "raw": float(raw.detach()), "n_valid": int(valid.sum()), "flipped_frac": 0.0,
+    }
+    return cfg.weight * raw, info
+
+
+def _released(cfg, D, pix, d, X_r, P_all, O, w, n_views, view_valid, sigma, pixel_weights, empty):
+    """The released code's arithmetic (spec 4.8), kept as a labelled ablation."""
+    A = dlt_rows(P_all[None].expand(len(pix), -1, -1, -1).float(), O.float())
+    A = (A * w.float()[..., None, None]).reshape(len(pix), -1, 4)
+    _, _, Vh = torch.linalg.svd(A, full_matrices=False)
+    h = Vh[..., -1, :].to(D.dtype)
+    h4 = h[:, 3:]
+    # Bug reproduced: the sign factor is sign(max(h4, 1e-8)) = +1, so X* = h[:3] / |h4|.
+    X_star = h[:, :3] / (h4.abs().clamp_min(1e-8) * torch.sign(h4.clamp_min(1e-8)))
+    e = X_r - X_star
+    rho = ((e * e / 2) / (e * e / 2 + sigma**2)).sum(-1)
+    inv = (1.0 / d).detach()
+    wt = inv / inv.max()
+    if pixel_weights is not None:
+        wt = wt * _hw(pixel_weights).detach()[pix[:, 1], pix[:, 0]]
+    valid = n_views >= 1
+    raw = (wt * rho)[valid].mean() if valid.any() else D.sum() * 0.0
+    info = dict(empty)
+    info.update(
+        residual=e.detach().norm(dim=-1), valid=valid, n_views=n_views, view_valid=view_valid,
+        X_star=X_star.detach(), raw=float(raw.detach()), n_valid=int(valid.sum()),
+        flipped_frac=float((h4[:, 0] < 0)[valid].float().mean()) if valid.any() else 0.0,
+    )
+    return cfg.weight * raw, info
