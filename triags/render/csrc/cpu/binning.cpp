@@ -1,0 +1,92 @@
+// Per-Gaussian packing and 16x16 tile binning with a depth order.
+#include <ATen/Parallel.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstring>
+
+#include "raster_cpu.h"
+
+namespace triags {
+
+void pack_splats(int64_t n, const float* means2d, const float* conic, const float* opac,
+                 const float* plane, const float* bounds, const float* normal, Splat* out) {
+  at::parallel_for(0, n, 4096, [&](int64_t b, int64_t e) {
+    for (int64_t i = b; i < e; ++i) {
+      Splat s;
+      s.mx = means2d[2 * i];
+      s.my = means2d[2 * i + 1];
+      s.A = conic[3 * i];
+      s.B = conic[3 * i + 1];
+      s.C = conic[3 * i + 2];
+      s.o = opac[i];
+      s.pa = plane[3 * i];
+      s.pb = plane[3 * i + 1];
+      s.pc = plane[3 * i + 2];
+      s.lo = bounds[2 * i];
+      s.hi = bounds[2 * i + 1];
+      s.nx = normal[3 * i];
+      s.ny = normal[3 * i + 1];
+      s.nz = normal[3 * i + 2];
+      float ey = alpha_extent_y(s.A, s.B, s.C, s.o);
+      if (ey < 0.0f || !std::isfinite(s.my)) {
+        s.y0 = 1e30f;  // no row can be reached
+        s.y1 = -1e30f;
+      } else {
+        s.y0 = s.my - ey;
+        s.y1 = s.my + ey;
+      }
+      out[i] = s;
+    }
+  });
+}
+
+// LSD radix sort of visible Gaussians by the bits of their (positive) depth; stable, so equal
+// depths keep index order, as the reference's stable sort.
+static void sort_by_depth(const float* depths, std::vector<int32_t>& ids) {
+  const size_t m = ids.size();
+  std::vector<uint32_t> key(m), key2(m);
+  std::vector<int32_t> ids2(m);
+  for (size_t i = 0; i < m; ++i) std::memcpy(&key[i], &depths[ids[i]], 4);
+  for (int shift = 0; shift < 32; shift += 8) {
+    size_t cnt[257] = {0};
+    for (size_t i = 0; i < m; ++i) cnt[((key[i] >> shift) & 255) + 1]++;
+    for (int b = 0; b < 256; ++b) cnt[b + 1] += cnt[b];
+    for (size_t i = 0; i < m; ++i) {
+      size_t d = cnt[(key[i] >> shift) & 255]++;
+      key2[d] = key[i];
+      ids2[d] = ids[i];
+    }
+    key.swap(key2);
+    ids.swap(ids2);
+  }
+}
+
+void bin_tiles(int64_t n, const float* depths, const int32_t* radii, const int32_t* rect,
+               int width, int height, std::vector<int32_t>& offsets,
+               std::vector<int32_t>& list) {
+  const int gx = (width + kTile - 1) / kTile, gy = (height + kTile - 1) / kTile;
+  const int ntiles = gx * gy;
+  std::vector<int32_t> ids;
+  ids.reserve(n);
+  for (int64_t i = 0; i < n; ++i)
+    if (radii[i] > 0) ids.push_back((int32_t)i);
+  sort_by_depth(depths, ids);
+
+  offsets.assign(ntiles + 1, 0);
+  for (int32_t g : ids) {
+    const int32_t* r = rect + 4 * (int64_t)g;
+    for (int ty = r[1]; ty < r[3]; ++ty)
+      for (int tx = r[0]; tx < r[2]; ++tx) offsets[ty * gx + tx + 1]++;
+  }
+  for (int t = 0; t < ntiles; ++t) offsets[t + 1] += offsets[t];
+  list.resize(offsets[ntiles]);
+  std::vector<int32_t> fill(offsets.begin(), offsets.end() - 1);
+  for (int32_t g : ids) {  // in depth order, so every tile list comes out sorted
+    const int32_t* r = rect + 4 * (int64_t)g;
+    for (int ty = r[1]; ty < r[3]; ++ty)
+      for (int tx = r[0]; tx < r[2]; ++tx) list[fill[ty * gx + tx]++] = g;
+  }
+}
+
+}  // namespace triags
