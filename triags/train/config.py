@@ -1,0 +1,336 @@
+"""One typed training config, with method and dataset presets.
+
+Every default is the public TriaGS/RaDe-GS recipe (spec ``reference_impl.md`` §3-4.1) for a
+30k-step run. Step counts are written in that 30k frame; :meth:`TrainConfig.schedule` rescales
+them to the actual ``iterations`` so a 3k-step CPU run keeps the proportions of the full recipe
+(densify from 1/60 of the run until its half, reset opacity every 1/10, ...), except for two
+intervals with a floor in real steps (see :meth:`Schedule.from_config`).
+
+Resolution order, later wins: defaults -> dataset preset -> ``cpu`` scale (when training on CPU
+and not told otherwise) -> method preset -> explicit overrides (CLI flags, ``overrides=`` dict).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+from ..errors import ConfigError
+
+__all__ = [
+    "TrainConfig",
+    "MeshConfig",
+    "Schedule",
+    "METHODS",
+    "DATASET_PRESETS",
+    "CPU_SCALE",
+    "build_config",
+    "load_config",
+]
+
+REFERENCE_ITERATIONS = 30000
+
+
+@dataclass
+class MeshConfig:
+    """TSDF fusion settings (spec §6.1). ``None`` means: derive from the scene scale."""
+
+    voxel_size: float | None = None
+    sdf_trunc: float | None = None  # default 5 voxels
+    depth_trunc: float | None = None  # default 2x the focus-sphere radius
+    resolution: int = 512  # voxels across the bounding sphere's diameter when voxel_size is None
+    num_cluster: int = 1  # keep the clusters at least as large as the n-th largest
+    min_cluster_triangles: int = 50
+    color: bool = True
+    unbounded: bool = False  # 360 scenes: no focus-sphere crop, depth trunc from the extent
+    alpha_threshold: float = 0.5
+
+
+@dataclass
+class TrainConfig:
+    """Everything a run needs (written to ``OUT/config.json``; enough to rerun it)."""
+
+    method: str = "radegs"
+    preset: str = "auto"
+    iterations: int = 30000
+    seed: int = 0
+    device: str = "cpu"
+    backend: str = "auto"
+
+    # data
+    downscale: int | None = None  # None: the dataset preset decides (auto: width <= max_width)
+    max_width: int = 1600
+    eval_split: bool = False
+    white_background: bool | None = None
+
+    # model
+    sh_degree: int = 3
+    sh_increase_interval: int = 1000  # steps (30k frame)
+    init_opacity: float = 0.1
+    filter_3d: bool = True
+    kernel_size: float = 0.0
+    max_gaussians: int | None = None  # hard cap on densification (CPU budgets)
+
+    # optimiser (spec §4.1)
+    position_lr_init: float = 1.6e-4  # x scene extent
+    position_lr_final: float = 1.6e-6  # x scene extent
+    feature_lr: float = 2.5e-3
+    feature_rest_div: float = 20.0
+    opacity_lr: float = 0.05
+    scaling_lr: float = 0.005
+    rotation_lr: float = 0.001
+    appearance_embeddings_lr: float = 1e-3
+    appearance_network_lr: float = 1e-3
+    adam_eps: float = 1e-15
+
+    # densification (spec §3.3; steps in the 30k frame)
+    percent_dense: float = 0.001
+    densification_interval: int = 100
+    opacity_reset_interval: int = 3000
+    densify_from_iter: int = 500
+    densify_until_iter: int = 15000
+    densify_grad_threshold: float = 2e-4
+    prune_opacity: float = 0.05
+    prune_max_screen: float = 20.0
+    prune_max_world_frac: float = 0.1
+    filter_3d_interval: int = 100
+
+    # losses (spec §4.3-4.4)
+    lambda_dssim: float = 0.2
+    lambda_depth_normal: float = 0.05
+    depth_normal_median_weight: float = 0.6
+    regularization_from_iter: int = 15000
+    use_decoupled_appearance: bool = False
+    exposure_compensation: bool = False
+    # PGSR / TriaGS multi-view terms: filled by triags.losses (MultiViewConfig / TGGCConfig as
+    # dicts so the config stays JSON). Empty = off.
+    multi_view: dict = field(default_factory=dict)
+    tggc: dict = field(default_factory=dict)
+
+    # robustness / IO
+    checkpoint_interval: int = 1000  # real steps (not rescaled): disk I/O cost is per checkpoint
+    keep_checkpoints: int = 2
+    divergence_factor: float = 10.0  # loss above this x its running mean counts as exploding
+    max_rollbacks: int = 3
+    rollback_lr_factor: float = 0.5
+    log_interval: int = 10
+
+    mesh: MeshConfig = field(default_factory=MeshConfig)
+
+    # -- derived ---------------------------------------------------------------------------
+    def schedule(self) -> "Schedule":
+        """The step schedule rescaled from the 30k recipe to ``iterations``."""
+        return Schedule.from_config(self)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(self.to_dict(), indent=2, sort_keys=True) + "\n")
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TrainConfig":
+        d = dict(d)
+        mesh = MeshConfig(**_known(MeshConfig, d.pop("mesh", {}) or {}, "mesh"))
+        return cls(mesh=mesh, **_known(cls, d, ""))
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """Concrete step numbers for one run (all 1-based iteration indices, as in train.py)."""
+
+    iterations: int
+    sh_increase_interval: int
+    densification_interval: int
+    opacity_reset_interval: int
+    densify_from_iter: int
+    densify_until_iter: int
+    regularization_from_iter: int
+    filter_3d_interval: int
+
+    @classmethod
+    def from_config(cls, cfg: TrainConfig) -> "Schedule":
+        f = cfg.iterations / REFERENCE_ITERATIONS
+
+        def sc(n: int, lo: int = 1) -> int:
+            return max(lo, int(round(n * f)))
+
+        # Phases scale with the run; two intervals keep a floor in real steps, because they
+        # measure how fast Adam can move a parameter (about lr per step), not a fraction of the
+        # run: after an opacity reset, opacities need ~100 steps to recover before the next
+        # prune, or a short run prunes every Gaussian the reset touched.
+        dens = max(sc(cfg.densification_interval), min(cfg.densification_interval, 100))
+        reset = max(sc(cfg.opacity_reset_interval), 3 * dens)
+        return cls(
+            iterations=cfg.iterations,
+            sh_increase_interval=sc(cfg.sh_increase_interval),
+            densification_interval=dens,
+            opacity_reset_interval=reset,
+            densify_from_iter=sc(cfg.densify_from_iter),
+            densify_until_iter=sc(cfg.densify_until_iter),
+            regularization_from_iter=sc(cfg.regularization_from_iter, lo=0),
+            filter_3d_interval=sc(cfg.filter_3d_interval, lo=min(10, cfg.filter_3d_interval)),
+        )
+
+
+# -- presets -----------------------------------------------------------------------------------
+# Method presets: the loss terms that define each method. All share the same code and data.
+METHODS: dict[str, dict] = {
+    "3dgs": {"lambda_depth_normal": 0.0},
+    "radegs": {"lambda_depth_normal": 0.05},
+    # The multi-view presets carry a marker the losses package expands into its own configs
+    # (triags.losses.multiview.MultiViewConfig / triangulation.TGGCConfig).
+    "pgsr": {"lambda_depth_normal": 0.05, "multi_view": {"enabled": True}},
+    "triags": {
+        "lambda_depth_normal": 0.05,
+        "multi_view": {"enabled": True},
+        "tggc": {"enabled": True},
+    },
+}
+
+# Dataset presets: the paper's resolutions and schedules (spec §4.1, per-dataset command lines).
+DATASET_PRESETS: dict[str, dict] = {
+    "dtu": {
+        "downscale": 2,
+        "regularization_from_iter": 12000,
+        "use_decoupled_appearance": True,
+        "multi_view": {"num_neighbors": 12, "ncc_scale": 0.5},
+        "mesh": {"voxel_size": 0.002, "depth_trunc": 20.0, "num_cluster": 1},
+    },
+    "tnt": {
+        "downscale": 2,
+        "eval_split": True,
+        "regularization_from_iter": 12000,
+        "use_decoupled_appearance": True,
+        "exposure_compensation": True,
+        "multi_view": {"num_neighbors": 12, "ncc_scale": 0.5},
+        "mesh": {"voxel_size": 0.002, "depth_trunc": 20.0, "num_cluster": 1},
+    },
+    "blender": {
+        "downscale": 1,
+        "eval_split": True,
+        "regularization_from_iter": 15000,
+        "multi_view": {"num_neighbors": 12},
+        "mesh": {"voxel_size": 0.002, "depth_trunc": 20.0, "num_cluster": 50},
+    },
+    "mip360": {
+        "downscale": 4,
+        "eval_split": True,
+        "exposure_compensation": True,
+        "mesh": {"unbounded": True, "num_cluster": 50},
+    },
+}
+
+# The CPU scale: what a 2-core machine can train in minutes. Applied after the dataset preset
+# when the device is the CPU, unless the caller passes iterations/downscale explicitly.
+CPU_SCALE: dict = {
+    "iterations": 3000,
+    "max_width": 256,
+    "max_gaussians": 60000,
+    "checkpoint_interval": 500,
+    # fixed voxel sizes of the GPU recipes are far too fine at CPU resolution: derive from scale
+    "mesh": {"voxel_size": None, "depth_trunc": None, "resolution": 256},
+}
+
+# map scene.format values to dataset presets for preset="auto"
+_FORMAT_TO_PRESET = {"dtu": "dtu", "tnt": "tnt", "blender": "blender", "mip360": "mip360"}
+
+
+def _known(cls, d: dict, where: str) -> dict:
+    names = {f.name for f in fields(cls)}
+    unknown = sorted(set(d) - names)
+    if unknown:
+        loc = f" in {where!r}" if where else ""
+        raise ConfigError(
+            f"unknown config key(s){loc}: {', '.join(unknown)}; "
+            f"valid keys: {', '.join(sorted(names))}"
+        )
+    return d
+
+
+def _merge(base: dict, upd: dict) -> dict:
+    out = dict(base)
+    for k, v in upd.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def resolve_preset(preset: str, scene_format: str | None) -> str | None:
+    """The dataset preset name for ``preset`` ('auto' maps the scene's format; may be None)."""
+    if preset in (None, "", "auto"):
+        return _FORMAT_TO_PRESET.get((scene_format or "").lower())
+    if preset not in DATASET_PRESETS and preset != "none":
+        raise ConfigError(
+            f"unknown preset {preset!r}; choose one of auto, none, {', '.join(DATASET_PRESETS)}"
+        )
+    return None if preset == "none" else preset
+
+
+def build_config(
+    method: str = "radegs",
+    preset: str = "auto",
+    *,
+    scene_format: str | None = None,
+    device: str = "cpu",
+    cpu_scale: bool | None = None,
+    overrides: dict | None = None,
+) -> TrainConfig:
+    """Compose a config from the presets.
+
+    Args:
+        method: one of :data:`METHODS`.
+        preset: ``auto`` (from ``scene_format``), ``none`` or a :data:`DATASET_PRESETS` name.
+        scene_format: the loaded scene's ``format`` (used by ``auto``).
+        device: ``cpu`` or ``cuda``; ``cpu`` applies :data:`CPU_SCALE` unless ``cpu_scale=False``.
+        overrides: flat keys of :class:`TrainConfig` (``mesh`` may be a nested dict); applied last.
+    """
+    if method not in METHODS:
+        raise ConfigError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+    d = TrainConfig().to_dict()
+    name = resolve_preset(preset, scene_format)
+    if name:
+        d = _merge(d, DATASET_PRESETS[name])
+    if cpu_scale is None:
+        cpu_scale = str(device).startswith("cpu")
+    if cpu_scale:
+        d = _merge(d, CPU_SCALE)
+        if name and DATASET_PRESETS[name].get("downscale"):
+            d["downscale"] = None  # let max_width choose the CPU resolution
+    d = _merge(d, METHODS[method])
+    d = _merge(d, overrides or {})
+    d["method"], d["preset"], d["device"] = method, name or "none", str(device)
+    cfg = TrainConfig.from_dict(d)
+    validate(cfg)
+    return cfg
+
+
+def validate(cfg: TrainConfig) -> None:
+    if cfg.iterations < 1:
+        raise ConfigError(f"iterations must be >= 1, got {cfg.iterations}")
+    if cfg.downscale is not None and cfg.downscale < 1:
+        raise ConfigError(f"downscale (-r) must be >= 1, got {cfg.downscale}")
+    if not 0 <= cfg.sh_degree <= 3:
+        raise ConfigError(f"sh_degree must be in 0..3, got {cfg.sh_degree}")
+    if cfg.max_gaussians is not None and cfg.max_gaussians < 1:
+        raise ConfigError(f"max_gaussians must be positive, got {cfg.max_gaussians}")
+
+
+def load_config(path: str | Path) -> TrainConfig:
+    """Read a run's ``config.json`` back (``triags mesh``/``--resume`` use it)."""
+    p = Path(path)
+    try:
+        d = json.loads(p.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: no config.json here; is this a triags run folder?") from None
+    except json.JSONDecodeError as e:
+        raise ConfigError(f"{p}: not valid JSON ({e})") from None
+    return TrainConfig.from_dict(d)
+
+
+def replace(cfg: TrainConfig, **kw) -> TrainConfig:
+    return dataclasses.replace(cfg, **kw)

@@ -1,0 +1,438 @@
+"""The training loop (spec §4.2): one camera per step, photometric + depth-normal losses, Adam,
+densification on the rescaled schedule, checkpoints, divergence rollback.
+
+Use::
+
+    trainer = Trainer(cfg, scene, out_dir)      # or resume=True to continue from OUT/checkpoints
+    trainer.train()                              # tqdm bar, OUT/log.csv, checkpoints
+    trainer.model                                # the trained GaussianModel
+
+The library pieces stay usable without this class: ``GaussianModel``, ``DensifyStrategy``,
+``triags.render.rasterize`` and ``triags.losses``.
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import logging
+import math
+import random
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..errors import TriagsError
+from ..model.appearance import DecoupledAppearance, ExposureModel
+from ..model.densify import DensifyConfig, DensifyStrategy
+from ..model.gaussians import GaussianModel
+from .checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
+from .config import TrainConfig
+
+__all__ = ["Trainer", "TrainingDiverged", "expon_lr"]
+
+log = logging.getLogger("triags.train")
+
+PHASES = ("render", "losses", "backward", "densify", "optimizer")
+LOG_FIELDS = ("step", "loss", "l1", "ssim", "depth_normal", "multiview", "psnr", "n_gaussians",
+              "lr_means", "sh_degree", "elapsed_s")
+
+
+class TrainingDiverged(TriagsError):
+    """The loss kept blowing up after every allowed rollback."""
+
+
+def expon_lr(step: int, lr_init: float, lr_final: float, max_steps: int) -> float:
+    """Log-linear interpolation from ``lr_init`` to ``lr_final`` over ``max_steps`` (no delay)."""
+    t = min(max(step / max(max_steps, 1), 0.0), 1.0)
+    return math.exp(math.log(lr_init) * (1 - t) + math.log(lr_final) * t)
+
+
+class Trainer:
+    """Trains a :class:`GaussianModel` on a ``triags.data.Scene``.
+
+    Args:
+        cfg: the run's config (``cfg.schedule()`` gives the rescaled step numbers).
+        scene: the loaded scene (train cameras at training resolution).
+        out_dir: run folder for ``log.csv`` and ``checkpoints/``; None keeps everything in memory.
+        progress: show a tqdm bar.
+        resume: continue from the newest checkpoint in ``out_dir/checkpoints`` if there is one.
+    """
+
+    def __init__(self, cfg: TrainConfig, scene, out_dir=None, progress: bool = True,
+                 resume: bool = False):
+        self.cfg = cfg
+        self.sched = cfg.schedule()
+        self.scene = scene
+        self.out_dir = Path(out_dir) if out_dir is not None else None
+        self.progress = progress
+        self.device = torch.device(cfg.device)
+        self._seed_everything(cfg.seed)
+
+        self.cameras = list(scene.train_cameras)
+        self.extent = float(scene.extent)
+        self.bg = scene.background.to(self.device, torch.float32)
+        self._cam_cache: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+        self._gt_cache: dict[int, torch.Tensor] = {}
+
+        self.model = GaussianModel.from_points(
+            scene.points, scene.point_colors, sh_degree=cfg.sh_degree,
+            init_opacity=cfg.init_opacity, device=self.device,
+        )
+        if cfg.filter_3d:
+            self.model.compute_filter_3d(self.cameras)
+        self.optimizer = self._make_optimizer()
+        self.appearance = self.exposure = self.app_optimizer = None
+        app_params = []
+        if cfg.use_decoupled_appearance:
+            self.appearance = DecoupledAppearance(len(self.cameras)).to(self.device)
+            app_params += [
+                {"params": self.appearance.embeddings.parameters(),
+                 "lr": cfg.appearance_embeddings_lr, "name": "app_embeddings"},
+                {"params": [p for n, p in self.appearance.named_parameters()
+                            if not n.startswith("embeddings")],
+                 "lr": cfg.appearance_network_lr, "name": "app_network"},
+            ]
+        if cfg.exposure_compensation:
+            self.exposure = ExposureModel(len(self.cameras)).to(self.device)
+            app_params.append({"params": self.exposure.parameters(), "lr": 1e-3, "name": "exposure"})
+        if app_params:
+            self.app_optimizer = torch.optim.Adam(app_params, betas=(0.9, 0.99), eps=1e-15)
+        self.densifier = DensifyStrategy(self._densify_config(), self.extent, generator=self.gen)
+
+        self.step = 0
+        self.cam_stack: list[int] = []
+        self.lr_scale = 1.0
+        self.rollbacks = 0
+        self.loss_ema: float | None = None
+        self.psnr_ema: float | None = None
+        self.log_rows: list[dict] = []
+        self.events: list[str] = []  # divergence/rollback messages, for the report
+        self.timing = dict.fromkeys(PHASES, 0.0)
+        self.timed_steps = 0
+        self.elapsed = 0.0
+        self._last_good: dict | None = None
+        if resume and self.out_dir is not None:
+            ck = latest_checkpoint(self.ckpt_dir)
+            if ck is not None:
+                self.load_state(load_checkpoint(ck))
+                log.info("resumed from %s (step %d)", ck, self.step)
+
+    # -- setup -----------------------------------------------------------------------------
+    def _seed_everything(self, seed: int) -> None:
+        random.seed(seed)
+        np.random.seed(seed)
+        torch.manual_seed(seed)
+        self.gen = torch.Generator(device=self.device).manual_seed(seed)
+        self.rng = np.random.default_rng(seed)
+
+    def _densify_config(self) -> DensifyConfig:
+        s, c = self.sched, self.cfg
+        return DensifyConfig(
+            densify_from_iter=s.densify_from_iter, densify_until_iter=s.densify_until_iter,
+            densification_interval=s.densification_interval,
+            opacity_reset_interval=s.opacity_reset_interval,
+            filter_3d_interval=s.filter_3d_interval, iterations=s.iterations,
+            grad_threshold=c.densify_grad_threshold, percent_dense=c.percent_dense,
+            prune_opacity=c.prune_opacity, max_screen=c.prune_max_screen,
+            max_world_frac=c.prune_max_world_frac,
+            white_background=bool(self.bg.min() > 0.99), filter_3d=c.filter_3d,
+            max_gaussians=c.max_gaussians,
+        )
+
+    def _base_lrs(self) -> dict[str, float]:
+        c = self.cfg
+        return {
+            "means": c.position_lr_init * self.extent,
+            "sh_dc": c.feature_lr,
+            "sh_rest": c.feature_lr / c.feature_rest_div,
+            "opacity_logits": c.opacity_lr,
+            "log_scales": c.scaling_lr,
+            "quats": c.rotation_lr,
+        }
+
+    def _make_optimizer(self) -> torch.optim.Adam:
+        groups = [{"params": [self.model.params[n]], "lr": lr, "name": n}
+                  for n, lr in self._base_lrs().items()]
+        return torch.optim.Adam(groups, lr=0.0, eps=self.cfg.adam_eps)
+
+    @property
+    def ckpt_dir(self) -> Path:
+        return self.out_dir / "checkpoints"
+
+    def _set_lrs(self, step: int) -> float:
+        base = self._base_lrs()
+        lr_xyz = expon_lr(step, self.cfg.position_lr_init * self.extent,
+                          self.cfg.position_lr_final * self.extent, self.sched.iterations)
+        for g in self.optimizer.param_groups:
+            g["lr"] = (lr_xyz if g["name"] == "means" else base[g["name"]]) * self.lr_scale
+        return lr_xyz * self.lr_scale
+
+    # -- per-view data -------------------------------------------------------------------------
+    def cam_tensors(self, cam) -> tuple[torch.Tensor, torch.Tensor]:
+        """(viewmat (4,4), K (3,3)) float32 on the training device, cached per view."""
+        key = id(cam)
+        if key not in self._cam_cache:
+            self._cam_cache[key] = (cam.viewmat.to(self.device, torch.float32),
+                                    cam.K.to(self.device, torch.float32))
+        return self._cam_cache[key]
+
+    def gt_image(self, cam) -> torch.Tensor:
+        key = id(cam)
+        if key not in self._gt_cache:
+            self._gt_cache[key] = self.scene.image(cam).to(self.device, torch.float32)
+        return self._gt_cache[key]
+
+    def render(self, cam, sh_degree: int | None = None, model: GaussianModel | None = None):
+        """Render one view with the current model (a ``triags.render.RenderResult``)."""
+        from ..render import rasterize
+
+        m = model or self.model
+        viewmat, K = self.cam_tensors(cam)
+        inputs = m.render_inputs(sh_degree)
+        if not self.cfg.filter_3d:
+            inputs["filter_3d"] = None
+        return rasterize(
+            **inputs, viewmat=viewmat, K=K, width=cam.width, height=cam.height,
+            background=self.bg, kernel_size=self.cfg.kernel_size, backend=self.cfg.backend,
+        )
+
+    def _next_camera(self):
+        # a shuffled pass over the views, refilled when empty (train.py's viewpoint stack)
+        if not self.cam_stack:
+            self.cam_stack = self.rng.permutation(len(self.cameras)).tolist()
+        return self.cameras[self.cam_stack.pop()]
+
+    # -- losses ----------------------------------------------------------------------------
+    def _losses(self, step: int, cam, r) -> tuple[torch.Tensor, dict]:
+        from ..losses.depth_normal import depth_normal_loss
+        from ..losses.photometric import l1 as l1_loss
+        from ..losses.photometric import ssim
+
+        c = self.cfg
+        gt = self.gt_image(cam)
+        img = r.color
+        if self.appearance is not None:
+            l1 = self.appearance.l1(img, gt, cam.uid)
+        elif self.exposure is not None and step > self.sched.sh_increase_interval:
+            l1 = l1_loss(self.exposure(img, cam.uid), gt)
+        else:
+            l1 = l1_loss(img, gt)
+        s = ssim(img, gt)  # always on the raw render (spec §4.3)
+        loss = (1.0 - c.lambda_dssim) * l1 + c.lambda_dssim * (1.0 - s)
+        terms = {"l1": float(l1.detach()), "ssim": float(s.detach()), "depth_normal": 0.0,
+                 "multiview": 0.0}
+        if c.lambda_depth_normal > 0 and step >= self.sched.regularization_from_iter:
+            _, K = self.cam_tensors(cam)
+            dn = depth_normal_loss(r.normal, r.depth, r.median_depth, K,
+                                   median_weight=c.depth_normal_median_weight)
+            loss = loss + c.lambda_depth_normal * dn
+            terms["depth_normal"] = float(dn.detach())
+        mv, mv_terms = self._multiview_terms(step, cam, r)
+        if mv is not None:
+            loss = loss + mv
+            terms["multiview"] = float(mv.detach())
+            terms.update(mv_terms)
+        with torch.no_grad():
+            mse = torch.mean((img.detach().clamp(0, 1) - gt) ** 2).item()
+        terms["psnr"] = -10.0 * math.log10(max(mse, 1e-12))
+        return loss, terms
+
+    # ---- multi-view hook: OWNED BY THE LOSSES ENGINEER (triags.losses) --------------------
+    # PGSR geometric/NCC terms and the TriaGS TGGC term plug in here. Available: self.cfg
+    # (multi_view / tggc dicts from the `pgsr` / `triags` presets), self.render(cam),
+    # self.gt_image(cam), self.cameras, self.gen (seeded torch RNG), self.sched
+    # (regularization_from_iter). Return (weighted loss or None, {name: float} for the log).
+    # Keep the rest of the trainer out of this region.
+    def _multiview_terms(self, step: int, cam, render) -> tuple[torch.Tensor | None, dict]:
+        return None, {}
+    # ---- end of multi-view hook ------------------------------------------------------------
+
+    # -- the loop --------------------------------------------------------------------------
+    def train_step(self) -> dict | None:
+        """One iteration. Returns the log terms, or None when the step was rolled back."""
+        step = self.step + 1
+        t0 = time.perf_counter()
+        lr_xyz = self._set_lrs(step)
+        if step % self.sched.sh_increase_interval == 0:
+            self.model.oneup_sh_degree()
+        cam = self._next_camera()
+        r = self.render(cam)
+        t1 = time.perf_counter()
+        loss, terms = self._losses(step, cam, r)
+        t2 = time.perf_counter()
+        lv = float(loss.detach())
+        if self._diverging(lv):
+            self._rollback(step, lv)
+            return None
+        loss.backward()
+        t3 = time.perf_counter()
+        if step < self.sched.densify_until_iter:
+            self.densifier.update_stats(self.model, r, cam.width, cam.height)
+        self.densifier.step_post_backward(step, self.model, self.optimizer, self.cameras)
+        t4 = time.perf_counter()
+        if step < self.sched.iterations:
+            self.optimizer.step()
+            if self.app_optimizer is not None:
+                self.app_optimizer.step()
+        self.optimizer.zero_grad(set_to_none=True)
+        if self.app_optimizer is not None:
+            self.app_optimizer.zero_grad(set_to_none=True)
+        t5 = time.perf_counter()
+
+        for k, dt in zip(PHASES, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4)):
+            self.timing[k] += dt
+        self.timed_steps += 1
+        self.elapsed += t5 - t0
+        self.step = step
+        a = 0.9 if self.loss_ema is not None else 0.0
+        self.loss_ema = a * (self.loss_ema or 0.0) + (1 - a) * lv
+        self.psnr_ema = a * (self.psnr_ema or 0.0) + (1 - a) * terms["psnr"]
+        terms.update(step=step, loss=lv, n_gaussians=self.model.num, lr_means=lr_xyz,
+                     sh_degree=self.model.active_sh_degree, elapsed_s=self.elapsed)
+        if step % self.cfg.log_interval == 0 or step == self.sched.iterations or step == 1:
+            self.log_rows.append({k: terms.get(k, 0.0) for k in LOG_FIELDS})
+        return terms
+
+    def train(self) -> GaussianModel:
+        """Run to ``cfg.iterations`` (from the current step), with checkpoints and a progress bar."""
+        from tqdm import tqdm
+
+        total = self.sched.iterations
+        if self.out_dir is not None:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+        if self._last_good is None:
+            self._last_good = self.state_dict()  # rollback target before the first checkpoint
+        bar = tqdm(total=total, initial=self.step, disable=not self.progress, unit="it",
+                   dynamic_ncols=True, desc=f"train {self.cfg.method}")
+        try:
+            while self.step < total:
+                terms = self.train_step()
+                if terms is None:
+                    bar.n = self.step
+                    bar.refresh()
+                    continue
+                bar.update(1)
+                if self.step % 10 == 0 or self.step == total:
+                    bar.set_postfix(loss=f"{self.loss_ema:.4f}", psnr=f"{self.psnr_ema:.2f}",
+                                    n=self.model.num, refresh=False)
+                if self.step % self.cfg.checkpoint_interval == 0 and self.step < total:
+                    self.checkpoint()
+        finally:
+            bar.close()
+        self.checkpoint()
+        self.write_log()
+        return self.model
+
+    # -- robustness ----------------------------------------------------------------------------
+    def _diverging(self, lv: float) -> bool:
+        if not math.isfinite(lv):
+            return True
+        if self.loss_ema is None or self.step < 20:
+            return False
+        # opacity resets legitimately multiply the loss several times; the absolute floor keeps
+        # those from counting (a photometric loss of in-range images stays well under 2)
+        return lv > max(self.cfg.divergence_factor * self.loss_ema, 2.0)
+
+    def _rollback(self, step: int, lv: float) -> None:
+        self.rollbacks += 1
+        what = "NaN/inf" if not math.isfinite(lv) else f"exploding ({lv:.3g} vs mean {self.loss_ema:.3g})"
+        if self.rollbacks > self.cfg.max_rollbacks:
+            raise TrainingDiverged(
+                f"training diverged at step {step}: loss {what}, still after "
+                f"{self.cfg.max_rollbacks} rollbacks with lower learning rates; try a lower "
+                f"--iterations, another --preset, or check the scene's poses"
+            )
+        target = self._last_good or self.state_dict()
+        rollbacks, scale = self.rollbacks, self.lr_scale * self.cfg.rollback_lr_factor
+        self.load_state(target)
+        self.rollbacks, self.lr_scale = rollbacks, scale
+        # a different camera order from here on, or the same view would diverge the same way
+        self.rng = np.random.default_rng(self.cfg.seed + 1000 * rollbacks)
+        self.cam_stack = []
+        msg = (f"step {step}: loss {what}; rolled back to step {self.step} with learning "
+               f"rates x{self.lr_scale:g}")
+        self.events.append(msg)
+        log.warning(msg)
+        try:
+            from tqdm import tqdm
+            tqdm.write(f"triags train: {msg}")
+        except ImportError:  # pragma: no cover
+            pass
+
+    # -- state -------------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        return {
+            "step": self.step,
+            "model": self.model.state_dict(),
+            # deep copies: optimiser state dicts alias the live moments, updated in place
+            "optimizer": copy.deepcopy(self.optimizer.state_dict()),
+            "appearance": None if self.appearance is None else copy.deepcopy(self.appearance.state_dict()),
+            "exposure": None if self.exposure is None else copy.deepcopy(self.exposure.state_dict()),
+            "app_optimizer": None if self.app_optimizer is None
+            else copy.deepcopy(self.app_optimizer.state_dict()),
+            "densifier": self.densifier.state_dict(),
+            "cam_stack": list(self.cam_stack),
+            "rng": {"torch": torch.get_rng_state(), "gen": self.gen.get_state(),
+                    "numpy": self.rng.bit_generator.state, "np_global": np.random.get_state(),
+                    "python": random.getstate()},
+            "lr_scale": self.lr_scale,
+            "rollbacks": self.rollbacks,
+            "loss_ema": self.loss_ema,
+            "psnr_ema": self.psnr_ema,
+            "log_rows": [dict(r) for r in self.log_rows],
+            "events": list(self.events),
+            "elapsed": self.elapsed,
+            "config": self.cfg.to_dict(),
+        }
+
+    def load_state(self, s: dict) -> None:
+        self.step = int(s["step"])
+        self.model = GaussianModel.from_state_dict(s["model"], self.device)
+        self.optimizer = self._make_optimizer()
+        self.optimizer.load_state_dict(s["optimizer"])
+        if self.appearance is not None and s.get("appearance"):
+            self.appearance.load_state_dict(s["appearance"])
+        if self.exposure is not None and s.get("exposure"):
+            self.exposure.load_state_dict(s["exposure"])
+        if self.app_optimizer is not None and s.get("app_optimizer"):
+            self.app_optimizer.load_state_dict(s["app_optimizer"])
+        self.densifier.load_state_dict(s["densifier"])
+        self.cam_stack = list(s["cam_stack"])
+        torch.set_rng_state(s["rng"]["torch"])
+        self.gen.set_state(s["rng"]["gen"])
+        self.rng = np.random.default_rng()
+        self.rng.bit_generator.state = s["rng"]["numpy"]
+        np.random.set_state(s["rng"]["np_global"])
+        random.setstate(s["rng"]["python"])
+        self.lr_scale = float(s["lr_scale"])
+        self.rollbacks = int(s["rollbacks"])
+        self.loss_ema, self.psnr_ema = s["loss_ema"], s["psnr_ema"]
+        self.log_rows = [dict(r) for r in s["log_rows"]]
+        self.events = list(s.get("events", []))
+        self.elapsed = float(s.get("elapsed", 0.0))
+
+    def checkpoint(self) -> Path | None:
+        state = self.state_dict()
+        self._last_good = state
+        if self.out_dir is None:
+            return None
+        self.write_log()
+        return save_checkpoint(self.ckpt_dir, self.step, state, keep=self.cfg.keep_checkpoints)
+
+    def write_log(self) -> Path | None:
+        if self.out_dir is None:
+            return None
+        path = self.out_dir / "log.csv"
+        with open(path, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=LOG_FIELDS)
+            w.writeheader()
+            w.writerows(self.log_rows)
+        return path
+
+    def timing_split(self) -> dict[str, float]:
+        """Mean seconds per step in each phase."""
+        n = max(self.timed_steps, 1)
+        return {k: v / n for k, v in self.timing.items()}
