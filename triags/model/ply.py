@@ -1,0 +1,144 @@
+"""Gaussian models as the 3DGS PLY layout, which SuperSplat, the SIBR viewer and antimatter15's
+splat viewer open.
+
+One binary little-endian ``vertex`` element of float32 properties, in this order::
+
+    x y z  nx ny nz  f_dc_0..2  f_rest_0..3(K-1)-1  opacity  scale_0..2  rot_0..3  [extras]
+
+* ``scale_*`` are log-scales, ``opacity`` is the logit, ``rot_*`` a (w, x, y, z) quaternion
+  (not necessarily normalised; viewers normalise).
+* SH channel order as 3DGS: ``f_dc_c = sh[:, 0, c]``; the rest is ``sh[:, 1:, :]`` transposed to
+  (N, 3, K-1) and flattened, so ``f_rest_{c * (K-1) + k - 1} = sh[:, k, c]``.
+* Normals are written as zeros (the layout has them; nothing reads them).
+* Extras (e.g. the 3D filter ``filter_3D``) are extra float properties after ``rot_3``; viewers
+  ignore unknown properties.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import DatasetError
+
+__all__ = ["write_gaussian_ply", "read_gaussian_ply"]
+
+_BASE = ["x", "y", "z", "nx", "ny", "nz"]
+
+
+def _np(a, name: str, shape_tail: tuple, n: int | None) -> np.ndarray:
+    if hasattr(a, "detach"):
+        a = a.detach().cpu().numpy()
+    a = np.asarray(a, dtype=np.float32)
+    if a.shape[1:] != shape_tail or (n is not None and a.shape[0] != n):
+        want = ("N",) + shape_tail
+        raise ValueError(f"write_gaussian_ply: {name} must have shape {want} with N = {n}, "
+                         f"got {a.shape}")
+    return a
+
+
+def write_gaussian_ply(path, means, log_scales, quats, opacity_logits, sh, extras=None) -> Path:
+    """Write Gaussians to ``path`` (atomically: temp file + os.replace).
+
+    Args:
+        means: (N, 3); log_scales: (N, 3); quats: (N, 4) (w, x, y, z); opacity_logits: (N,) or
+        (N, 1); sh: (N, K, 3) with K = (degree + 1)^2; extras: dict name -> (N,) array.
+        Tensors or arrays; written as float32.
+    """
+    from plyfile import PlyData, PlyElement
+
+    means = _np(means, "means", (3,), None)
+    n = len(means)
+    log_scales = _np(log_scales, "log_scales", (3,), n)
+    quats = _np(quats, "quats", (4,), n)
+    opacity = _np(opacity_logits, "opacity_logits", (), n) if np.ndim(opacity_logits) == 1 \
+        else _np(opacity_logits, "opacity_logits", (1,), n)[:, 0]
+    sh = np.asarray(sh.detach().cpu().numpy() if hasattr(sh, "detach") else sh, np.float32)
+    if sh.ndim != 3 or sh.shape[0] != n or sh.shape[2] != 3:
+        raise ValueError(f"write_gaussian_ply: sh must have shape (N, K, 3) with N = {n}, got {sh.shape}")
+    K = sh.shape[1]
+    if int(round(np.sqrt(K))) ** 2 != K:
+        raise ValueError(f"write_gaussian_ply: sh has K = {K} coefficients, not (degree + 1)^2")
+    rest = sh[:, 1:, :].transpose(0, 2, 1).reshape(n, -1)  # (N, 3 * (K - 1)), channel-major
+    cols = [means, np.zeros((n, 3), np.float32), sh[:, 0, :], rest, opacity[:, None],
+            log_scales, quats]
+    names = (_BASE + [f"f_dc_{i}" for i in range(3)] + [f"f_rest_{i}" for i in range(rest.shape[1])]
+             + ["opacity"] + [f"scale_{i}" for i in range(3)] + [f"rot_{i}" for i in range(4)])
+    for name, arr in (extras or {}).items():
+        if name in names:
+            raise ValueError(f"write_gaussian_ply: extra {name!r} clashes with a 3DGS property")
+        cols.append(_np(np.reshape(np.asarray(arr.detach().cpu() if hasattr(arr, "detach") else arr),
+                                   (-1,)), name, (), n)[:, None])
+        names.append(name)
+    data = np.concatenate(cols, axis=1)
+    if not np.all(np.isfinite(data)):
+        raise ValueError("write_gaussian_ply: non-finite values in the Gaussian parameters")
+    rec = np.empty(n, dtype=[(nm, "<f4") for nm in names])
+    for i, nm in enumerate(names):
+        rec[nm] = data[:, i]
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        PlyData([PlyElement.describe(rec, "vertex")], text=False, byte_order="<").write(str(tmp))
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
+def read_gaussian_ply(path) -> dict:
+    """Read a 3DGS PLY. Returns numpy float32 arrays ``means`` (N, 3), ``log_scales`` (N, 3),
+    ``quats`` (N, 4), ``opacity_logits`` (N,), ``sh`` (N, K, 3), and ``extras`` (name -> (N,)).
+
+    Raises DatasetError naming the file and the first missing property when it is not a 3DGS
+    Gaussian file.
+    """
+    from plyfile import PlyData
+
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"{path}: Gaussian PLY not found")
+    try:
+        ply = PlyData.read(str(path))
+    except Exception as e:
+        raise DatasetError(f"{path}: not a readable PLY file ({e})") from None
+    if "vertex" not in ply:
+        raise DatasetError(f"{path}: PLY has no 'vertex' element, not a 3DGS Gaussian file")
+    v = ply["vertex"].data
+    names = v.dtype.names
+    required = (["x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity"]
+                + [f"scale_{i}" for i in range(3)] + [f"rot_{i}" for i in range(4)])
+    for nm in required:
+        if nm not in names:
+            raise DatasetError(f"{path}: not a 3DGS Gaussian PLY (missing vertex property {nm!r})")
+    rest_names = sorted((nm for nm in names if nm.startswith("f_rest_")),
+                        key=lambda s: int(s.split("_")[-1]))
+    n_rest = len(rest_names)
+    if n_rest % 3 or int(round(np.sqrt(n_rest // 3 + 1))) ** 2 != n_rest // 3 + 1:
+        raise DatasetError(f"{path}: {n_rest} f_rest properties do not make a whole SH degree")
+    if rest_names != [f"f_rest_{i}" for i in range(n_rest)]:
+        raise DatasetError(f"{path}: f_rest properties are not numbered 0..{n_rest - 1}")
+
+    def col(*nms):
+        return np.stack([np.asarray(v[nm], np.float32) for nm in nms], axis=1)
+
+    n = len(v)
+    K = n_rest // 3 + 1
+    sh = np.empty((n, K, 3), np.float32)
+    sh[:, 0, :] = col("f_dc_0", "f_dc_1", "f_dc_2")
+    if K > 1:
+        sh[:, 1:, :] = col(*rest_names).reshape(n, 3, K - 1).transpose(0, 2, 1)
+    known = set(required) | set(rest_names) | {"nx", "ny", "nz"}
+    extras = {nm: np.asarray(v[nm], np.float32) for nm in names if nm not in known}
+    return {
+        "means": col("x", "y", "z"),
+        "log_scales": col("scale_0", "scale_1", "scale_2"),
+        "quats": col("rot_0", "rot_1", "rot_2", "rot_3"),
+        "opacity_logits": np.asarray(v["opacity"], np.float32),
+        "sh": sh,
+        "extras": extras,
+    }
