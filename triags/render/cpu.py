@@ -18,8 +18,9 @@ KGRAD = 13  # fixed part of the per-Gaussian gradient record (see csrc/cpu/raste
 class _Composite(torch.autograd.Function):
     @staticmethod
     def forward(ctx, means2d, tap_abs, conic, opac, plane, normal, colors, bg, bounds, depths,
-                radii, rect, width, height):
-        ext = _ext.load()
+                radii, rect, width, height, ext_load=None):
+        ctx.ext_load = ext_load or _ext.load  # the CUDA backend passes its own loader
+        ext = ctx.ext_load()
         nt = torch.get_num_threads()
         c = lambda t: t.detach().contiguous()  # noqa: E731
         (color, alpha, depth, median, nimg, t_final, nnorm, last, medpos, splats, offsets,
@@ -35,7 +36,7 @@ class _Composite(torch.autograd.Function):
         (colors, bg, alpha, depth, nimg, t_final, nnorm, last, medpos, splats, offsets,
          lst) = ctx.saved_tensors
         width, height = ctx.dims
-        ext = _ext.load()
+        ext = ctx.ext_load()
 
         def z(g, like):
             return torch.zeros_like(like) if g is None else g.contiguous()
@@ -51,12 +52,17 @@ class _Composite(torch.autograd.Function):
         if ctx.needs_input_grad[7]:
             g_bg = (t_final.view(height, width, 1) * g_color).sum((0, 1))
         return (grads[:, 0:2], grads[:, 2], grads[:, 3:6], grads[:, 6], grads[:, 7:10],
-                grads[:, 10:13], grads[:, KGRAD:], g_bg, None, None, None, None, None, None)
+                grads[:, 10:13], grads[:, KGRAD:], g_bg, None, None, None, None, None, None, None)
 
 
 def composite(p: Projected, width: int, height: int, background: torch.Tensor,
-              grad_tap: torch.Tensor | None):
-    """Same contract as :func:`triags.render.reference.composite`, in C++."""
+              grad_tap: torch.Tensor | None, ext_load=None):
+    """Same contract as :func:`triags.render.reference.composite`, in C++.
+
+    ``ext_load`` returns the extension module (default: the CPU one, :func:`_ext.load`); the CUDA
+    backend passes :func:`triags.render._cuda_build.load`, whose forward/backward take the same
+    arguments.
+    """
     means2d = p.means2d
     tap_abs = means2d.new_zeros(means2d.shape[0])
     if grad_tap is not None:
@@ -64,4 +70,4 @@ def composite(p: Projected, width: int, height: int, background: torch.Tensor,
         tap_abs = grad_tap[:, 2]
     return _Composite.apply(means2d, tap_abs, p.conic, p.opacity, p.plane, p.normal, p.colors,
                             background, p.invz_bounds, p.depths, p.radii,
-                            p.rect.to(torch.int32), width, height)
+                            p.rect.to(torch.int32), width, height, ext_load)
