@@ -5,7 +5,9 @@ One public function, :func:`rasterize`, several backends:
 * ``"reference"``: dense PyTorch (:mod:`triags.render.reference`), float32/float64, autograd. The
   executable definition of the contract; slow, for tests and tiny scenes.
 * ``"cpu"``: C++ kernels (tile binning, compositing, hand-written backward), float32.
-* ``"cuda"``: a later issue; asking for it raises :class:`~triags.errors.BackendError`.
+* ``"cuda"``: the same compositing stage in CUDA (``csrc/cuda``, built by
+  :mod:`triags.render._cuda_build` when nvcc is found), float32, CUDA tensors; a clear
+  :class:`~triags.errors.BackendError` without a GPU or nvcc.
 * ``"auto"``: CUDA tensors -> ``"cuda"``, otherwise ``"cpu"`` (an error that says how to get the
   extension if it does not build; never a silent fall-back to the slow reference).
 
@@ -136,6 +138,13 @@ def available_backends() -> list[str]:
         out.append("cpu")
     except BackendError:
         pass
+    if torch.cuda.is_available():
+        try:
+            from . import _cuda_build
+            _cuda_build.load()
+            out.append("cuda")
+        except BackendError:
+            pass
     return out
 
 
@@ -145,8 +154,13 @@ def _pick_backend(backend: str, device: torch.device) -> str:
     if backend == "auto":
         backend = "cuda" if device.type == "cuda" else "cpu"
     if backend == "cuda":
-        raise BackendError("rasterize: the CUDA backend is not built yet (a later issue); use "
-                           "backend='cpu' with CPU tensors, or backend='reference'")
+        if device.type != "cuda":
+            why = ("" if torch.cuda.is_available() else
+                   " (and torch sees no GPU here: torch.cuda.is_available() is False)")
+            raise BackendError(f"rasterize: backend 'cuda' needs CUDA tensors, got {device}"
+                               f"{why}; use backend='cpu' for CPU tensors")
+        from . import _cuda_build
+        _cuda_build.load()  # builds once; BackendError naming what is missing
     if backend == "cpu" and device.type != "cpu":
         raise BackendError(f"rasterize: backend 'cpu' needs CPU tensors, got {device}")
     return backend
@@ -192,6 +206,10 @@ def rasterize(means, quats, scales, opacities, colors, viewmat, K, width, height
                    filter_3d=filter_3d, kernel_size=kernel_size)
     if backend == "reference":
         color, alpha, depth, med, normal = reference.composite(p, width, height, bg, grad_tap)
+    elif backend == "cuda":
+        from . import _cuda_build, cpu
+        color, alpha, depth, med, normal = cpu.composite(p, width, height, bg, grad_tap,
+                                                         ext_load=_cuda_build.load)
     else:
         from . import cpu
         color, alpha, depth, med, normal = cpu.composite(p, width, height, bg, grad_tap)

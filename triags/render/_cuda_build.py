@@ -34,8 +34,8 @@ CSRC = Path(__file__).resolve().parent / "csrc"
 CUDA_DIR = CSRC / "cuda"
 EXT_NAME = "triags_cuda"
 # Flags shared by the compile check and the real build, so the check compiles what ships.
-NVCC_FLAGS = ["-std=c++20", "-O3", "--use_fast_math", "-lineinfo", "--expt-relaxed-constexpr",
-              "-DTRIAGS_CUDA=1"]
+# No --use_fast_math: IEEE division/sqrt keep the GPU within float rounding of the CPU kernels.
+NVCC_FLAGS = ["-std=c++20", "-O3", "-lineinfo", "--expt-relaxed-constexpr"]
 INSTALL_HINT = ('install a CUDA toolkit whose major version matches torch.version.cuda, or '
                 'pip install "triags[cuda]" (PyPI nvcc: nvidia-cuda-nvcc, nvidia-nvvm and '
                 'nvidia-cuda-crt of the same version), or set CUDA_HOME to a folder with bin/nvcc')
@@ -217,6 +217,7 @@ def _cudart_shim(tc: Toolchain, build_dir: Path) -> list[str]:
 
 
 _MODULE = None
+_ERROR: BackendError | None = None
 
 
 def build_dir() -> Path:
@@ -233,9 +234,20 @@ def load(verbose: bool = False):
     The architectures are torch's choice: ``TORCH_CUDA_ARCH_LIST`` if set, else those of the
     visible GPUs.
     """
-    global _MODULE
+    global _MODULE, _ERROR
     if _MODULE is not None:
         return _MODULE
+    if _ERROR is not None:  # a failed build is not retried on every render call
+        raise _ERROR
+    try:
+        _MODULE = _build(verbose)
+    except BackendError as exc:
+        _ERROR = exc
+        raise
+    return _MODULE
+
+
+def _build(verbose: bool):
     import torch
     tc = require_toolchain(check_torch=True)
     if not torch.cuda.is_available() and not os.environ.get("TORCH_CUDA_ARCH_LIST"):
@@ -250,14 +262,13 @@ def load(verbose: bool = False):
     sources = [str(CUDA_DIR / "bindings.cpp")] + [str(s) for s in cuda_sources()]
     incs = [str(CSRC), str(CUDA_DIR)] + [str(d) for d in tc.include_dirs]
     try:
-        _MODULE = cpp_ext.load(
+        return cpp_ext.load(
             name=EXT_NAME, sources=sources, extra_include_paths=incs,
-            extra_cflags=["-O3", "-DTRIAGS_CUDA=1"], extra_cuda_cflags=NVCC_FLAGS,
+            extra_cflags=["-O3"], extra_cuda_cflags=NVCC_FLAGS,
             extra_ldflags=_cudart_shim(tc, bdir), build_directory=str(bdir), verbose=verbose)
     except Exception as exc:  # the build log is the useful part; keep it
         raise BackendError(f"CUDA backend: building the extension in {bdir} with nvcc "
                            f"{tc.version} ({tc.nvcc}) failed: {exc}") from exc
-    return _MODULE
 
 
 def main(argv=None) -> int:
