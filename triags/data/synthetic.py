@@ -239,7 +239,7 @@ def make_scene(out_dir, layout: str = "dtu", seed: int = 0, width: int = 200, he
         f = 0.5 * height / np.tan(np.arcsin(min(r_obj / dist, 0.9)))
         bg = np.zeros(3)
     else:
-        scale = 1.35  # NeRF-Synthetic objects fill about [-1.5, 1.5]^3
+        scale = 1.6  # NeRF-Synthetic objects fill about [-1.5, 1.5]^3
         for p in parts:
             p.vertices = (p.vertices - np.array([0, 0, GROUND_Z / 2])) * scale
         n_views = 100 if n_views is None else int(n_views)
