@@ -1,0 +1,87 @@
+"""TSDF fusion on analytic depth maps of a sphere: the mesh must sit on the sphere."""
+
+import numpy as np
+import torch
+
+from triags.cameras import Camera, look_at
+from triags.mesh.tsdf import clean_mesh, fuse, mesh_bounds
+
+R_SPHERE = 0.5
+W, H, F = 96, 72, 90.0
+
+
+def _sphere_depth(cam: Camera) -> np.ndarray:
+    """Exact z-depth of the origin-centred sphere seen by ``cam`` (0 where the ray misses)."""
+    K, V = cam.K.numpy(), cam.viewmat.numpy()
+    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+    dw = rays @ V[:3, :3]  # camera -> world directions (z-normalised rays)
+    c = cam.center.numpy()
+    a = (dw**2).sum(-1)
+    b = 2 * dw @ c
+    disc = b * b - 4 * a * (c @ c - R_SPHERE**2)
+    t = (-b - np.sqrt(np.maximum(disc, 0))) / (2 * a)  # along a z=1 ray, t is the z-depth
+    return np.where(disc > 0, t, 0.0)
+
+
+def _cameras(n=24, dist=2.0, seed=0):
+    rng = np.random.default_rng(seed)
+    cams = []
+    for i in range(n):
+        e = rng.normal(size=3)
+        e = e / np.linalg.norm(e) * dist
+        # an off-centre principal point: the +0.5 / cx handling must still be exact
+        K = [[F, 0, W / 2 + 3.0], [0, F, H / 2 - 2.0], [0, 0, 1]]
+        cams.append(Camera(K, look_at(e, [0, 0, 0]), W, H, name=f"v{i}", uid=i))
+    return cams
+
+
+def test_sphere_mesh_is_on_the_sphere():
+    cams = _cameras()
+    params = mesh_bounds(cams, center=[0, 0, 0], object_radius=R_SPHERE, resolution=64)
+    assert abs(params.radius - 2.0) < 1e-9 and abs(params.depth_trunc - 4.0) < 1e-9
+    frames = [(c, _sphere_depth(c), np.full((H, W, 3), 0.25)) for c in cams]
+    mesh = clean_mesh(fuse(frames, params, color=True), num_cluster=1)
+    v = np.asarray(mesh.vertices)
+    assert len(mesh.triangles) > 1000
+    err = np.linalg.norm(v, axis=1) - R_SPHERE
+    # Open3D looks depth up at the nearest pixel, so the error scale is the pixel footprint on
+    # the surface (1.5 units away at focal 90: 0.017), not the voxel
+    footprint = (2.0 - R_SPHERE) / F
+    assert abs(err.mean()) < 0.25 * footprint  # no bias (a +-0.5 px convention slip gives ~0.5)
+    assert np.median(np.abs(err)) < 0.5 * footprint
+    assert np.percentile(np.abs(err), 99) < 1.5 * footprint
+    # the whole sphere is covered (normals all around), and colours came through
+    assert (v.max(0) - v.min(0)).min() > 1.9 * R_SPHERE
+    assert np.allclose(np.asarray(mesh.vertex_colors).mean(0), 0.25, atol=0.02)
+
+
+def test_focus_sphere_drops_background_and_cleaning_keeps_largest():
+    cams = _cameras(n=12)
+    params = mesh_bounds(cams, center=[0, 0, 0], object_radius=R_SPHERE, resolution=96)
+    frames = []
+    for c in cams:
+        d = _sphere_depth(c)
+        d[d == 0] = 50.0  # a far "background" plane beyond the sphere and depth_trunc
+        frames.append((c, d, None))
+    mesh = fuse(frames, params, color=False)
+    r = np.linalg.norm(np.asarray(mesh.vertices), axis=1)
+    # the far plane (50 units) is outside the focus sphere (radius 2): nothing of it is fused
+    assert len(r) > 0 and r.max() < R_SPHERE + 3 * params.voxel_size
+    # add a small detached blob: cleaning to one cluster removes it
+    import open3d as o3d
+    mesh = clean_mesh(mesh, num_cluster=1)
+    blob = o3d.geometry.TriangleMesh.create_sphere(radius=0.05).translate([1.2, 0, 0])
+    both = mesh + blob
+    assert len(both.triangles) == len(mesh.triangles) + len(blob.triangles)
+    cleaned = clean_mesh(both, num_cluster=1)
+    assert len(cleaned.triangles) == len(mesh.triangles)
+    assert np.linalg.norm(np.asarray(cleaned.vertices), axis=1).max() < R_SPHERE + 3 * params.voxel_size
+
+
+def test_empty_depth_gives_empty_mesh():
+    cams = _cameras(n=3)
+    params = mesh_bounds(cams, center=[0, 0, 0], object_radius=R_SPHERE, resolution=64)
+    mesh = fuse([(c, np.zeros((H, W)), None) for c in cams], params, color=False)
+    assert len(mesh.triangles) == 0
+    assert len(clean_mesh(mesh).triangles) == 0
