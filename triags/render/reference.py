@@ -109,7 +109,7 @@ def composite(p: Projected, width: int, height: int, background: torch.Tensor,
         uv = torch.stack([uu.reshape(-1), vv.reshape(-1)], -1)
         npx = uv.shape[0]
         if len(sel) == 0:
-            rows.append((bg.expand(npx, C).clone(), uv.new_zeros(npx), uv.new_zeros(npx),
+            rows.append((background.expand(npx, C).clone(), uv.new_zeros(npx), uv.new_zeros(npx),
                          uv.new_zeros(npx, 3), uv.new_zeros(npx)))
             continue
         tx = (torch.arange(width, device=dev) // TILE).repeat(y1 - y0)
