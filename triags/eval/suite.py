@@ -1,0 +1,533 @@
+"""``triags suite``: train, mesh and score every scene of a benchmark, then print the paper's tables.
+
+    triags suite --dataset dtu|tnt|nerf|mip360 --root PATH -o OUT [--method triags]
+                 [--scenes 24 37 ...] [--gt-root PATH] [--no-cull] [--jobs N] [--ray ADDRESS]
+
+Per scene: ``OUT/<scene>/`` is the pipeline's run directory; the protocol's outputs go to
+``OUT/<scene>/eval_<dataset>/`` and the scene's row to ``OUT/<scene>/suite_result.json``. A scene
+whose ``suite_result.json`` says done is skipped (resumable); one whose training finished
+(``metrics.json`` and the mesh / renders exist) is only re-scored. At the end
+``OUT/results.md`` and ``OUT/results.csv`` hold our numbers beside the published ones.
+
+Scenes run in parallel, one per GPU (``--jobs`` defaults to the number of visible GPUs, 1 on a CPU
+machine). ``--ray ADDRESS`` ("local" starts a local Ray instance, "auto" joins a running cluster)
+dispatches the scenes as Ray tasks with one GPU each when the cluster has GPUs; the dataset and
+output folders must then be on storage every node sees.
+
+Dataset layouts read (``--root``):
+
+* dtu: ``scan<id>/`` IDR-style folders (``images/``, ``mask/``, ``cameras.npz``, ``sparse/``); GT
+  in ``--gt-root`` (default ``<root>/Offical_DTU_Dataset``) with ``Points/stl`` and ``ObsMask``.
+* tnt: ``<Scene>/`` COLMAP folders; GT files (``<Scene>.ply``, ``.json``, ``_trans.txt``,
+  ``_COLMAP_SfM.log``) in ``--gt-root/<Scene>/`` (default: the scene folder itself).
+* nerf: ``<scene>/`` Blender folders; GT mesh ``--gt-root/<scene>/<scene>.{ply,obj}`` or the
+  scene's own ``gt_mesh.ply``; test cameras from ``transforms_test.json``.
+* mip360: ``<scene>/`` folders; ``images_4`` outdoor, ``images_2`` indoor, every 8th image test.
+
+The train step is injectable (``run_suite(train_fn=...)``): by default it is
+``triags.train.pipeline.run_pipeline``.
+"""
+
+from __future__ import annotations
+
+import csv
+import importlib
+import json
+import os
+import re
+import time
+import traceback
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from ..errors import ConfigError, DatasetError, TriagsError
+from . import published
+
+DATASETS = ("dtu", "tnt", "nerf", "mip360")
+PRESETS = {"dtu": "dtu", "tnt": "tnt", "nerf": "blender", "mip360": "mip360"}
+DEFAULT_TRAIN = "triags.train.pipeline:run_pipeline"
+RESULT_FILE = "suite_result.json"
+
+
+@dataclass
+class Job:
+    """Everything one scene needs, picklable so it can cross a process or a Ray task."""
+
+    dataset: str
+    scene: str
+    scene_dir: str
+    run_dir: str
+    gt: dict
+    method: str = "triags"
+    train: str = DEFAULT_TRAIN  # "module:function", or a callable
+    train_kwargs: dict = field(default_factory=dict)
+    score: dict = field(default_factory=dict)
+    device: str | None = None
+    force: bool = False
+    rescore: bool = False
+
+
+# -- discovery ----------------------------------------------------------------------------------
+def _pick(names: list[str], wanted, canon) -> list[str]:
+    if not wanted:
+        return names
+    want = {canon(str(w)) for w in wanted}
+    missing = want - {canon(n) for n in names}
+    if missing:
+        raise DatasetError(f"scenes not found under the root: {', '.join(sorted(missing))} "
+                           f"(found: {', '.join(names) or 'none'})")
+    return [n for n in names if canon(n) in want]
+
+
+def discover(dataset: str, root: str, scenes=None, gt_root: str | None = None) -> list[dict]:
+    """``[{scene, scene_dir, gt: {...}}]`` for every scene of ``dataset`` under ``root``."""
+    if dataset not in DATASETS:
+        raise ConfigError(f"unknown dataset {dataset!r} (choose {', '.join(DATASETS)})")
+    if not os.path.isdir(root):
+        raise DatasetError(f"{root}: dataset root not found")
+    dirs = sorted(d for d in os.listdir(root) if os.path.isdir(os.path.join(root, d)))
+    out = []
+    if dataset == "dtu":
+        names = sorted((d for d in dirs if re.fullmatch(r"scan\d+", d)), key=lambda d: int(d[4:]))
+        names = _pick(names, scenes, lambda s: "scan" + s.lower().removeprefix("scan"))
+        gt_dir = gt_root or os.path.join(root, "Offical_DTU_Dataset")
+        for n in names:
+            out.append({"scene": n, "scene_dir": os.path.join(root, n),
+                        "gt": {"gt_dir": gt_dir, "scan": int(n[4:])}})
+    elif dataset == "tnt":
+        names = [d for d in dirs if os.path.isdir(os.path.join(root, d, "sparse"))
+                 or os.path.isfile(os.path.join(root, d, f"{d}_COLMAP_SfM.log"))]
+        names = _pick(names, scenes, str)
+        for n in names:
+            out.append({"scene": n, "scene_dir": os.path.join(root, n),
+                        "gt": {"gt_dir": os.path.join(gt_root, n) if gt_root
+                               else os.path.join(root, n)}})
+    elif dataset == "nerf":
+        names = [d for d in dirs if os.path.isfile(os.path.join(root, d, "transforms_test.json"))]
+        names = _pick(names, scenes, str)
+        for n in names:
+            cands = ([os.path.join(gt_root, n, f"{n}{e}") for e in (".ply", ".obj")]
+                     if gt_root else []) + [os.path.join(root, n, "gt_mesh.ply")]
+            mesh = next((c for c in cands if os.path.isfile(c)), cands[0])
+            out.append({"scene": n, "scene_dir": os.path.join(root, n), "gt": {"mesh": mesh}})
+    else:
+        names = [d for d in dirs if any(os.path.isdir(os.path.join(root, d, s))
+                                        for s in ("images", "images_2", "images_4", "sparse"))]
+        names = _pick(names, scenes, str)
+        for n in names:
+            out.append({"scene": n, "scene_dir": os.path.join(root, n), "gt": {}})
+    if not out:
+        raise DatasetError(f"{root}: no {dataset} scenes found (see `triags suite --help` for the "
+                           "expected layout)")
+    return out
+
+
+def train_kwargs_for(dataset: str, scene: str, *, iterations=None, downscale=None,
+                     overrides=None, preset=None) -> dict:
+    """The paper's settings for one scene as ``run_pipeline`` keywords (presets in
+    ``triags.train.config``; Mip-NeRF 360 picks images_4 / images_2 per scene)."""
+    kw = {"preset": preset or PRESETS[dataset], "iterations": iterations, "downscale": downscale,
+          "eval_split": None, "overrides": overrides}
+    if dataset == "mip360":
+        from .mip360 import MIP360_SCENES, downscale_for
+
+        if downscale is None and scene in MIP360_SCENES:
+            kw["downscale"] = downscale_for(scene)
+        kw["eval_split"] = True
+    return kw
+
+
+# -- one scene ------------------------------------------------------------------------------------
+def _resolve(train):
+    if callable(train):
+        return train
+    mod, _, fn = str(train).partition(":")
+    try:
+        return getattr(importlib.import_module(mod), fn)
+    except (ImportError, AttributeError) as e:
+        raise ConfigError(f"train function {train!r} is not available ({e}); the pipeline "
+                          "(triags.train.pipeline.run_pipeline) may not be installed") from e
+
+
+def _trained(job: Job) -> bool:
+    if not os.path.isfile(os.path.join(job.run_dir, "metrics.json")):
+        return False
+    if job.dataset == "mip360":
+        return os.path.isdir(os.path.join(job.run_dir, "renders", "test"))
+    return os.path.isfile(os.path.join(job.run_dir, "mesh.ply"))
+
+
+def score(job: Job) -> dict:
+    """Run the dataset's official protocol on a finished run directory."""
+    mesh = os.path.join(job.run_dir, "mesh.ply")
+    ev = os.path.join(job.run_dir, f"eval_{job.dataset}")
+    o = job.score
+    if job.dataset == "dtu":
+        from . import dtu
+
+        r = dtu.evaluate_scan(mesh, job.gt["scan"], job.scene_dir, job.gt["gt_dir"], ev,
+                              cull=o.get("cull", True), density=o.get("density", 0.2))
+        return {"accuracy": r["mean_d2s"], "completeness": r["mean_s2d"],
+                "chamfer": r["overall"], "culling": r["culling"], "units": r["units"],
+                "density": r["params"]["downsample_density"]}
+    if job.dataset == "tnt":
+        from . import tnt
+
+        r = tnt.evaluate_scene(mesh, job.scene, job.gt["gt_dir"], ev, tau=o.get("tau"),
+                               points=o.get("points", "vertices"))
+        return {"precision": r["precision"], "recall": r["recall"], "f1": r["fscore"],
+                "tau": r["tau"], "points": r["points"]}
+    if job.dataset == "nerf":
+        from ..data import load_scene
+        from . import nerf
+
+        cams = load_scene(job.scene_dir).test_cameras
+        r = nerf.evaluate_mesh(mesh, job.gt["mesh"], cams, n_points=o.get("n_points", 2_500_000),
+                               squared=o.get("squared", False), combine=o.get("combine", "sum"),
+                               stride=o.get("stride", 1), out_dir=ev)
+        return {"chamfer": r["chamfer"], "chamfer_x1e2": r["chamfer_x1e2"],
+                "accuracy": r["accuracy"], "completeness": r["completeness"],
+                "convention": r["convention"]}
+    from . import mip360
+
+    r = mip360.evaluate_run(job.run_dir, lpips=o.get("lpips", "3dgs"))
+    return {k: r[k] for k in ("psnr", "ssim", "lpips", "lpips_status", "n_images")}
+
+
+def run_scene(job: Job) -> dict:
+    """Train (unless done), score, and record one scene. Never raises for a scene's own failure:
+    the error is recorded in its row so the other scenes still run."""
+    res_path = os.path.join(job.run_dir, RESULT_FILE)
+    if not job.force and not job.rescore and os.path.isfile(res_path):
+        with open(res_path) as f:
+            prev = json.load(f)
+        if prev.get("status") == "done":
+            prev["skipped"] = True
+            return prev
+    os.makedirs(job.run_dir, exist_ok=True)
+    row = {"dataset": job.dataset, "scene": job.scene, "method": job.method,
+           "scene_dir": job.scene_dir, "run_dir": job.run_dir, "device": job.device}
+    t0 = time.time()
+    try:
+        if job.force or not _trained(job):
+            fn = _resolve(job.train)
+            fn(job.scene_dir, job.run_dir, method=job.method, device=job.device, resume=True,
+               mesh=job.dataset != "mip360", progress=False, **job.train_kwargs)
+            row["trained"] = True
+        else:
+            row["trained"] = False  # training had finished before: re-scored only
+        row["train_seconds"] = round(time.time() - t0, 2)
+        t1 = time.time()
+        row["scores"] = score(job)
+        row["score_seconds"] = round(time.time() - t1, 2)
+        row["status"] = "done"
+    except TriagsError as e:
+        row.update(status="failed", error=f"{type(e).__name__}: {e}")
+    except Exception as e:  # a bug or a crash in one scene must not lose the others
+        row.update(status="failed", error=f"{type(e).__name__}: {e}",
+                   traceback=traceback.format_exc())
+    with open(res_path, "w") as f:
+        json.dump(row, f, indent=2, default=str)
+    return row
+
+
+# -- dispatch -------------------------------------------------------------------------------------
+def _devices(jobs: int | None) -> list[str]:
+    try:
+        import torch
+
+        n = torch.cuda.device_count()
+    except Exception:  # a broken CUDA install still lets the suite run on the CPU
+        n = 0
+    devs = [f"cuda:{i}" for i in range(n)] or ["cpu"]
+    if jobs and jobs > len(devs):
+        devs = [devs[i % len(devs)] for i in range(jobs)]
+    return devs[: jobs or len(devs)]
+
+
+def _pool_worker(job: Job, queue) -> dict:
+    dev = queue.get()
+    try:
+        job.device = dev
+        return run_scene(job)
+    finally:
+        queue.put(dev)
+
+
+def _run_local(jobs: list[Job], devices: list[str]) -> list[dict]:
+    if len(devices) <= 1:
+        for j in jobs:
+            j.device = devices[0]
+        return [run_scene(j) for j in jobs]
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")  # CUDA cannot be forked
+    with ctx.Manager() as manager:
+        q = manager.Queue()
+        for d in devices:
+            q.put(d)
+        with ProcessPoolExecutor(max_workers=len(devices), mp_context=ctx) as ex:
+            return list(ex.map(_pool_worker, jobs, [q] * len(jobs)))
+
+
+def _run_ray(jobs: list[Job], address: str) -> list[dict]:
+    try:
+        import ray
+    except ImportError as e:
+        raise ConfigError("--ray needs the 'ray' package (pip install ray)") from e
+    ray.init(address=None if address == "local" else address, ignore_reinit_error=True,
+             include_dashboard=False, log_to_driver=False)
+    gpus = 1 if ray.cluster_resources().get("GPU", 0) > 0 else 0
+    task = ray.remote(num_gpus=gpus, num_cpus=1)(run_scene)
+    for j in jobs:
+        j.device = "cuda" if gpus else "cpu"  # Ray sets CUDA_VISIBLE_DEVICES per task
+    return ray.get([task.remote(j) for j in jobs])
+
+
+def run_suite(
+    dataset: str,
+    root: str,
+    out: str,
+    *,
+    method: str = "triags",
+    scenes=None,
+    gt_root: str | None = None,
+    train_fn=DEFAULT_TRAIN,
+    iterations: int | None = None,
+    downscale: int | None = None,
+    preset: str | None = None,
+    overrides: dict | None = None,
+    score_opts: dict | None = None,
+    jobs: int | None = None,
+    ray_address: str | None = None,
+    force: bool = False,
+    rescore: bool = False,
+    ablation_k=None,
+) -> dict:
+    """Run the benchmark; returns ``{"rows": [...], "markdown": path, "csv": path}``.
+
+    ``ablation_k`` (TnT): also train the first scene once per k in the list with
+    ``overrides={"tggc": {"k": k}}`` (the paper's Table 5 uses Truck).
+    """
+    found = discover(dataset, root, scenes, gt_root)
+    os.makedirs(out, exist_ok=True)
+    todo = []
+    for s in found:
+        kw = train_kwargs_for(dataset, s["scene"], iterations=iterations, downscale=downscale,
+                              overrides=overrides, preset=preset)
+        todo.append(Job(dataset, s["scene"], s["scene_dir"], os.path.join(out, s["scene"]),
+                        s["gt"], method, train_fn, kw, dict(score_opts or {}), force=force,
+                        rescore=rescore))
+    for k in ablation_k or []:
+        base = todo[0]
+        ov = json.loads(json.dumps(overrides or {}))
+        ov.setdefault("tggc", {})["k"] = int(k)
+        kw = dict(base.train_kwargs, overrides=ov)
+        todo.append(Job(dataset, base.scene, base.scene_dir,
+                        os.path.join(out, "ablation_k", f"k{k}"), base.gt, method, train_fn, kw,
+                        dict(base.score), force=force, rescore=rescore))
+    rows = _run_ray(todo, ray_address) if ray_address else _run_local(todo, _devices(jobs))
+    for j, r in zip(todo, rows):
+        if "ablation_k" in j.run_dir:
+            r["ablation_k"] = j.train_kwargs["overrides"]["tggc"]["k"]
+    md, csv_path = write_tables(dataset, rows, out, method)
+    with open(os.path.join(out, "suite.json"), "w") as f:
+        json.dump({"dataset": dataset, "root": root, "method": method,
+                   "jobs": [asdict(j) | {"train": str(j.train)} for j in todo], "rows": rows},
+                  f, indent=2, default=str)
+    return {"rows": rows, "markdown": md, "csv": csv_path}
+
+
+# -- tables ---------------------------------------------------------------------------------------
+def _f(x, nd=2):
+    return "–" if x is None or (isinstance(x, float) and not np.isfinite(x)) else f"{x:.{nd}f}"
+
+
+def _md_table(header, rows) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def write_tables(dataset: str, rows: list[dict], out: str, method: str = "triags"):
+    """Write ``results.md`` and ``results.csv``; returns their paths."""
+    main = [r for r in rows if "ablation_k" not in r]
+    done = [r for r in main if r.get("status") == "done"]
+    ours = f"{method} (this run)"
+    csv_rows = []  # (dataset, scene, method, metric, value, source)
+    for r in rows:
+        for k, v in (r.get("scores") or {}).items():
+            if isinstance(v, (int, float)) and v is not None:
+                csv_rows.append((dataset, r["scene"], method + (f" k={r['ablation_k']}"
+                                 if "ablation_k" in r else ""), k, v, "this run"))
+    md = [f"# triags suite: {dataset}", ""]
+    per_scene_hdr, per_scene = [], []
+    if dataset == "dtu":
+        culling = sorted({r["scores"]["culling"] for r in done})
+        dens = sorted({r["scores"]["density"] for r in done})
+        md.append(f"Chamfer distance (mm, DTU world frame), lower is better. Culling: "
+                  f"{'; '.join(culling) or 'n/a'}. Sampling/thinning density: "
+                  f"{', '.join(map(str, dens)) or 'n/a'} mm.")
+        per_scene_hdr = ["scene", "accuracy", "completeness", "chamfer", "status"]
+        for r in main:
+            s = r.get("scores") or {}
+            per_scene.append([r["scene"], _f(s.get("accuracy"), 3), _f(s.get("completeness"), 3),
+                              _f(s.get("chamfer"), 3), r.get("status")])
+        by = {r["scene"]: r["scores"]["chamfer"] for r in done}
+        cols = [f"scan{s}" for s in published.DTU_SCANS]
+        ours_vals = [by.get(c) for c in cols]
+        have = [v for v in ours_vals if v is not None]
+        paper = [[m, *[_f(v) for v in vals], _f(published.DTU_MEAN[m]), published.DTU_TIME[m]]
+                 for m, vals in published.DTU_CD.items()]
+        paper.append([ours, *[_f(v) for v in ours_vals],
+                      _f(np.mean(have)) if len(have) == 15 else
+                      (f"{_f(np.mean(have))} ({len(have)}/15)" if have else "–"), ""])
+        paper_hdr = ["Method", *map(str, published.DTU_SCANS), "Mean", "Time"]
+        for m, vals in published.DTU_CD.items():
+            csv_rows += [(dataset, f"scan{s}", m, "chamfer", v, "paper Table 1")
+                         for s, v in zip(published.DTU_SCANS, vals)]
+    elif dataset == "tnt":
+        md.append("F1 at the per-scene tau (official training-set protocol), higher is better.")
+        per_scene_hdr = ["scene", "tau", "precision", "recall", "F1", "status"]
+        for r in main:
+            s = r.get("scores") or {}
+            per_scene.append([r["scene"], s.get("tau", "–"), _f(s.get("precision"), 3),
+                              _f(s.get("recall"), 3), _f(s.get("f1"), 3), r.get("status")])
+        by = {r["scene"]: r["scores"]["f1"] for r in done}
+        ours_vals = [by.get(s) for s in published.TNT_SCENES]
+        have = [v for v in ours_vals if v is not None]
+        paper = [[m, *[_f(v) for v in vals], _f(published.TNT_MEAN[m]), published.TNT_TIME[m]]
+                 for m, vals in published.TNT_F1.items()]
+        paper.append([ours, *[_f(v) for v in ours_vals],
+                      _f(np.mean(have)) + ("" if len(have) == 6 else f" ({len(have)}/6)")
+                      if have else "–", ""])
+        paper_hdr = ["Method", *published.TNT_SCENES, "Mean", "Time"]
+        for m, vals in published.TNT_F1.items():
+            csv_rows += [(dataset, s, m, "f1", v, "paper Table 2")
+                         for s, v in zip(published.TNT_SCENES, vals)]
+    elif dataset == "nerf":
+        conv = done[0]["scores"]["convention"] if done else {}
+        md.append("Chamfer distance x1e-2 (scene units), lower is better. Convention: "
+                  f"{conv.get('protocol', 'n/a')}; {conv.get('distance', '')}; "
+                  f"{conv.get('combine', '')}; {conv.get('n_points', '')} points.")
+        per_scene_hdr = ["scene", "accuracy", "completeness", "CD x1e-2", "status"]
+        for r in main:
+            s = r.get("scores") or {}
+            per_scene.append([r["scene"], _f(s.get("accuracy"), 4), _f(s.get("completeness"), 4),
+                              _f(s.get("chamfer_x1e2")), r.get("status")])
+        by = {r["scene"]: r["scores"]["chamfer_x1e2"] for r in done}
+        ours_vals = [by.get(s) for s in published.NERF_SCENES]
+        have = [v for v in ours_vals if v is not None]
+        paper = [[m, *[_f(v) for v in vals], _f(published.NERF_MEAN[m])]
+                 for m, vals in published.NERF_CD.items()]
+        paper.append([ours, *[_f(v) for v in ours_vals],
+                      _f(np.mean(have)) + ("" if len(have) == 8 else f" ({len(have)}/8)")
+                      if have else "–"])
+        paper_hdr = ["Method", *published.NERF_SCENES, "AVG"]
+        for m, vals in published.NERF_CD.items():
+            csv_rows += [(dataset, s, m, "chamfer_x1e2", v, "paper Table 3")
+                         for s, v in zip(published.NERF_SCENES, vals)]
+    else:
+        from .mip360 import group_means
+
+        md.append("Test views = every 8th image; images_4 outdoor, images_2 indoor. LPIPS: VGG, "
+                  "3DGS convention ([0,1] input), or n/a when no weights are on disk.")
+        per_scene_hdr = ["scene", "PSNR", "SSIM", "LPIPS", "status"]
+        for r in main:
+            s = r.get("scores") or {}
+            per_scene.append([r["scene"], _f(s.get("psnr")), _f(s.get("ssim"), 3),
+                              _f(s.get("lpips"), 3) if s.get("lpips") is not None
+                              else ("n/a" if s else "–"), r.get("status")])
+        g = group_means({r["scene"]: r["scores"] for r in done})
+        paper = [[m, *[_f(v, 3 if i % 3 else 2) for i, v in enumerate(o + i_)]]
+                 for m, (o, i_) in published.MIP360.items()]
+
+        def grp(name):
+            x = g.get(name)
+            if not x:
+                return ["–"] * 3
+            return [_f(x["psnr"]), _f(x["ssim"], 3), _f(x["lpips"], 3) if x["lpips"] is not None
+                    else "n/a"]
+
+        paper.append([ours, *grp("outdoor"), *grp("indoor")])
+        paper_hdr = ["Method", "out PSNR", "out SSIM", "out LPIPS", "in PSNR", "in SSIM",
+                     "in LPIPS"]
+    md += ["", "## This run, per scene", "", _md_table(per_scene_hdr, per_scene), ""]
+    md += ["## Beside the paper", "", _md_table(paper_hdr, paper), ""]
+    abl = [r for r in rows if "ablation_k" in r]
+    if abl:
+        hdr = ["Variant", "F1 (this run)", "PSNR (paper)", "F1 5mm (paper)", "it/s (paper)"]
+        tab = []
+        for r in sorted(abl, key=lambda r: r["ablation_k"]):
+            p = published.ABLATION_K.get(r["ablation_k"], (None, None, None))
+            tab.append([f"k={r['ablation_k']}", _f((r.get("scores") or {}).get("f1"), 3),
+                        _f(p[0]), _f(p[1]), _f(p[2], 1)])
+        md += ["## Ablation on k (TGGC neighbours)", "", _md_table(hdr, tab), ""]
+    failed = [r for r in rows if r.get("status") != "done"]
+    if failed:
+        md += ["## Failed scenes", ""] + [f"- {r['scene']}: {r.get('error')}" for r in failed] + [""]
+    md_path = os.path.join(out, "results.md")
+    with open(md_path, "w") as f:
+        f.write("\n".join(md))
+    csv_path = os.path.join(out, "results.csv")
+    with open(csv_path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["dataset", "scene", "method", "metric", "value", "source"])
+        w.writerows(csv_rows)
+    return md_path, csv_path
+
+
+# -- CLI ------------------------------------------------------------------------------------------
+def add_arguments(p) -> None:
+    p.add_argument("--dataset", required=True, choices=DATASETS)
+    p.add_argument("--root", required=True, help="folder holding one sub-folder per scene")
+    p.add_argument("-o", "--out", required=True, help="output folder (one run dir per scene)")
+    p.add_argument("--method", default="triags", help="method preset (triags, pgsr, radegs, 3dgs)")
+    p.add_argument("--scenes", nargs="+", help="only these scenes (DTU: 24 or scan24)")
+    p.add_argument("--gt-root", help="ground-truth folder (DTU: Offical_DTU_Dataset; TnT: one "
+                   "sub-folder per scene; NeRF: <scene>/<scene>.ply)")
+    p.add_argument("--iterations", type=int, help="training iterations (default: the preset's)")
+    p.add_argument("--downscale", type=int, help="image downscale (default: the paper's)")
+    p.add_argument("--no-cull", action="store_true",
+                   help="DTU: skip mask culling (the PGSR convention); default culls (2DGS)")
+    p.add_argument("--dtu-density", type=float, default=0.2,
+                   help="DTU sampling/thinning step in mm (the protocol's 0.2; coarser only for "
+                   "quick checks, and it is printed in the table)")
+    p.add_argument("--tau", type=float, help="TnT threshold for scenes without an official tau")
+    p.add_argument("--tnt-points", choices=("vertices", "vertices+centroids"), default="vertices",
+                   help="TnT: mesh to points as the official toolbox / PGSR (vertices) or 2DGS")
+    p.add_argument("--nerf-points", type=int, default=2_500_000)
+    p.add_argument("--nerf-squared", action="store_true", help="NeRF CD with squared distances")
+    p.add_argument("--nerf-combine", choices=("sum", "mean"), default="sum")
+    p.add_argument("--lpips", choices=("3dgs", "lpips", "none"), default="3dgs")
+    p.add_argument("--ablation-k", type=int, nargs="+", help="TnT: also run these k values")
+    p.add_argument("--jobs", type=int, help="scenes in parallel (default: one per visible GPU)")
+    p.add_argument("--ray", metavar="ADDRESS", help="dispatch scenes to Ray ('local', 'auto', "
+                   "or ray://host:port)")
+    p.add_argument("--force", action="store_true", help="retrain and rescore finished scenes")
+    p.add_argument("--rescore", action="store_true", help="rescore without retraining")
+    p.add_argument("--train-fn", default=DEFAULT_TRAIN, help=argparse_suppress())
+
+
+def argparse_suppress():
+    import argparse
+
+    return argparse.SUPPRESS
+
+
+def run(args) -> int:
+    score_opts = {"cull": not args.no_cull, "density": args.dtu_density, "tau": args.tau,
+                  "points": args.tnt_points, "n_points": args.nerf_points,
+                  "squared": args.nerf_squared, "combine": args.nerf_combine,
+                  "lpips": None if args.lpips == "none" else args.lpips}
+    res = run_suite(args.dataset, args.root, args.out, method=args.method, scenes=args.scenes,
+                    gt_root=args.gt_root, train_fn=args.train_fn, iterations=args.iterations,
+                    downscale=args.downscale, score_opts=score_opts, jobs=args.jobs,
+                    ray_address=args.ray, force=args.force, rescore=args.rescore,
+                    ablation_k=args.ablation_k)
+    with open(res["markdown"]) as f:
+        print(f.read())
+    print(f"tables: {res['markdown']}, {res['csv']}")
+    return 0 if all(r.get("status") == "done" for r in res["rows"]) else 1
