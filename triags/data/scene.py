@@ -89,6 +89,7 @@ class Scene:
         self.radius = float(self.radius)
         self._cache = LRUCache(self.cache_bytes)
         self._mask_cache = LRUCache(max(self.cache_bytes // 8, 1 << 24))
+        self._no_mask: set[str] = set()  # alpha_mask views whose files turned out to be RGB
 
     # -- geometry summaries --------------------------------------------------------------------
     @property
@@ -177,12 +178,14 @@ class Scene:
         if mask is not None:
             m = torch.from_numpy(mask > 0.5)
             self._mask_cache.put(key, m, m.numel())
+        elif self._source(cam).alpha_mask:
+            self._no_mask.add(cam.name)
         return img
 
     def mask(self, cam: Camera) -> torch.Tensor | None:
         """(H, W) bool foreground mask at the camera's size, or None when the data has none."""
         src = self._source(cam)
-        if src.mask_path is None and not src.alpha_mask:
+        if (src.mask_path is None and not src.alpha_mask) or cam.name in self._no_mask:
             return None
         key = (cam.name, cam.width, cam.height)
         hit = self._mask_cache.get(key)
@@ -190,6 +193,7 @@ class Scene:
             return hit
         _, mask = self._decode(cam)
         if mask is None:  # alpha_mask set but the file has no alpha channel
+            self._no_mask.add(cam.name)
             return None
         m = torch.from_numpy(mask > 0.5)
         self._mask_cache.put(key, m, m.numel())
