@@ -2,7 +2,9 @@
 
 Per-Gaussian preprocessing (projection, EWA, planes, normals, SH) is the shared PyTorch code of
 :mod:`triags.render.projection`; this module bins, composites and back-propagates in C++
-(:mod:`triags.render._ext`), float32, threads = ``torch.get_num_threads()``.
+(:mod:`triags.render._ext`), float32, with ``torch.get_num_threads()`` threads. Buffers are
+allocated here and handed to C++ by address, so every tensor passed is checked to be a
+contiguous float32/int32 CPU tensor first.
 """
 
 from __future__ import annotations
@@ -10,64 +12,92 @@ from __future__ import annotations
 import torch
 
 from . import _ext
-from .projection import Projected
+from .projection import TILE, Projected
 
-KGRAD = 13  # fixed part of the per-Gaussian gradient record (see csrc/cpu/raster_cpu.h)
+
+def _c(t: torch.Tensor, dtype=torch.float32) -> torch.Tensor:
+    t = t.detach().to(dtype).contiguous()
+    assert t.device.type == "cpu"
+    return t
 
 
 class _Composite(torch.autograd.Function):
     @staticmethod
     def forward(ctx, means2d, tap_abs, conic, opac, plane, normal, colors, bg, bounds, depths,
-                radii, rect, width, height, ext_load=None):
-        ctx.ext_load = ext_load or _ext.load  # the CUDA backend passes its own loader
-        ext = ctx.ext_load()
+                radii, rect, width, height):
+        ext = _ext.load()
         nt = torch.get_num_threads()
-        c = lambda t: t.detach().contiguous()  # noqa: E731
-        (color, alpha, depth, median, nimg, t_final, nnorm, last, medpos, splats, offsets,
-         lst) = ext.forward(c(means2d), c(conic), c(opac), c(plane), c(bounds), c(normal),
-                            c(colors), c(bg), c(depths), c(radii), c(rect), width, height, nt)
+        n, C = means2d.shape[0], colors.shape[1]
+        gx, gy = (width + TILE - 1) // TILE, (height + TILE - 1) // TILE
+        means2d, conic, opac, plane, bounds, normal, colors, bg, depths = map(
+            _c, (means2d, conic, opac, plane, bounds, normal, colors, bg, depths))
+        radii, rect = _c(radii, torch.int32), _c(rect, torch.int32)
+        splats = torch.empty(n * ext.SPLAT_BYTES + 64, dtype=torch.uint8)
+        sp_addr = (splats.data_ptr() + 63) // 64 * 64  # the records are 64-byte aligned
+        ext.pack(n, means2d.data_ptr(), conic.data_ptr(), opac.data_ptr(), plane.data_ptr(),
+                 bounds.data_ptr(), normal.data_ptr(), sp_addr)
+        ids = torch.empty(n, dtype=torch.int32)
+        offsets = torch.empty(gx * gy + 1, dtype=torch.int32)
+        m = ext.sort_and_count(n, depths.data_ptr(), radii.data_ptr(), rect.data_ptr(), width,
+                               height, ids.data_ptr(), offsets.data_ptr())
+        lst = torch.empty(int(offsets[-1]), dtype=torch.int32)
+        ext.fill_tiles(m, ids.data_ptr(), rect.data_ptr(), width, height, offsets.data_ptr(),
+                       lst.data_ptr())
+
+        f = dict(dtype=torch.float32)
+        color = torch.empty(height, width, C, **f)
+        alpha, depth, median = (torch.empty(height, width, 1, **f) for _ in range(3))
+        nimg = torch.empty(height, width, 3, **f)
+        t_final, nnorm = torch.empty(height * width, **f), torch.empty(height * width, **f)
+        last = torch.empty(height * width, dtype=torch.int32)
+        medpos = torch.empty(height * width, dtype=torch.int32)
+        ext.forward(sp_addr, colors.data_ptr(), C, bg.data_ptr(), offsets.data_ptr(),
+                    lst.data_ptr() if lst.numel() else 0, width, height, nt, color.data_ptr(),
+                    alpha.data_ptr(), depth.data_ptr(), median.data_ptr(), nimg.data_ptr(),
+                    t_final.data_ptr(), nnorm.data_ptr(), last.data_ptr(), medpos.data_ptr())
         ctx.save_for_backward(colors, bg, alpha, depth, nimg, t_final, nnorm, last, medpos,
                               splats, offsets, lst)
-        ctx.dims = (width, height)
+        ctx.meta = (width, height, sp_addr - splats.data_ptr())
         return color, alpha, depth, median, nimg
 
     @staticmethod
     def backward(ctx, g_color, g_alpha, g_depth, g_median, g_normal):
         (colors, bg, alpha, depth, nimg, t_final, nnorm, last, medpos, splats, offsets,
          lst) = ctx.saved_tensors
-        width, height = ctx.dims
-        ext = ctx.ext_load()
+        width, height, sp_off = ctx.meta
+        ext = _ext.load()
+        n, C = colors.shape
 
-        def z(g, like):
-            return torch.zeros_like(like) if g is None else g.contiguous()
+        def z(g, shape):
+            return torch.zeros(shape) if g is None else _c(g)
 
-        g_color = z(g_color, t_final.new_empty(height, width, colors.shape[1]))
-        g_alpha, g_depth, g_median = (z(g, alpha) for g in (g_alpha, g_depth, g_median))
-        g_normal = z(g_normal, nimg)
-        grads = ext.backward(splats, colors.detach().contiguous(), bg.detach().contiguous(),
-                             offsets, lst, width, height, torch.get_num_threads(), alpha,
-                             depth, nimg, t_final, nnorm, last, medpos, g_color, g_alpha,
-                             g_depth, g_median, g_normal)
+        g_color = z(g_color, (height, width, C))
+        g_alpha, g_depth, g_median = (z(g, (height, width, 1))
+                                      for g in (g_alpha, g_depth, g_median))
+        g_normal = z(g_normal, (height, width, 3))
+        grads = torch.empty(n, ext.GRAD_FIXED + C, dtype=torch.float32)
+        ext.backward(n, splats.data_ptr() + sp_off, colors.data_ptr(), C, bg.data_ptr(),
+                     offsets.data_ptr(), lst.data_ptr() if lst.numel() else 0, width, height,
+                     torch.get_num_threads(), alpha.data_ptr(), depth.data_ptr(),
+                     nimg.data_ptr(), t_final.data_ptr(), nnorm.data_ptr(), last.data_ptr(),
+                     medpos.data_ptr(), g_color.data_ptr(), g_alpha.data_ptr(),
+                     g_depth.data_ptr(), g_median.data_ptr(), g_normal.data_ptr(),
+                     grads.data_ptr())
         g_bg = None
         if ctx.needs_input_grad[7]:
             g_bg = (t_final.view(height, width, 1) * g_color).sum((0, 1))
+        k = ext.GRAD_FIXED
         return (grads[:, 0:2], grads[:, 2], grads[:, 3:6], grads[:, 6], grads[:, 7:10],
-                grads[:, 10:13], grads[:, KGRAD:], g_bg, None, None, None, None, None, None, None)
+                grads[:, 10:13], grads[:, k:], g_bg, None, None, None, None, None, None)
 
 
 def composite(p: Projected, width: int, height: int, background: torch.Tensor,
-              grad_tap: torch.Tensor | None, ext_load=None):
-    """Same contract as :func:`triags.render.reference.composite`, in C++.
-
-    ``ext_load`` returns the extension module (default: the CPU one, :func:`_ext.load`); the CUDA
-    backend passes :func:`triags.render._cuda_build.load`, whose forward/backward take the same
-    arguments.
-    """
+              grad_tap: torch.Tensor | None):
+    """Same contract as :func:`triags.render.reference.composite`, in C++."""
     means2d = p.means2d
     tap_abs = means2d.new_zeros(means2d.shape[0])
     if grad_tap is not None:
         means2d = means2d + grad_tap[:, :2]
         tap_abs = grad_tap[:, 2]
     return _Composite.apply(means2d, tap_abs, p.conic, p.opacity, p.plane, p.normal, p.colors,
-                            background, p.invz_bounds, p.depths, p.radii,
-                            p.rect.to(torch.int32), width, height, ext_load)
+                            background, p.invz_bounds, p.depths, p.radii, p.rect, width, height)

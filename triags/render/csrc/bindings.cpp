@@ -1,100 +1,69 @@
-// Thin torch layer over the CPU stages: checks, tensor allocation, pointer passing.
-#include <torch/extension.h>
+// Thin Python layer over the CPU stages. Tensors are allocated, type-checked and made
+// contiguous on the Python side (triags/render/cpu.py), which passes raw data addresses; this
+// keeps the extension free of the torch C++ headers, so it builds in seconds, not minutes.
+#include <pybind11/pybind11.h>
 
-#include <vector>
+#include <cstdint>
 
 #include "cpu/raster_cpu.h"
 
-namespace {
+namespace py = pybind11;
+using addr = std::uintptr_t;
 
-using torch::Tensor;
-
-void check(const Tensor& t, const char* name, at::ScalarType dt) {
-  TORCH_CHECK(t.device().is_cpu(), name, " must be a CPU tensor");
-  TORCH_CHECK(t.is_contiguous(), name, " must be contiguous");
-  TORCH_CHECK(t.scalar_type() == dt, name, " has dtype ", t.scalar_type(), ", expected ", dt);
+template <class T>
+static T* P(addr a) {
+  return reinterpret_cast<T*>(a);
 }
 
-std::vector<Tensor> forward(Tensor means2d, Tensor conic, Tensor opac, Tensor plane,
-                            Tensor bounds, Tensor normal, Tensor colors, Tensor bg,
-                            Tensor depths, Tensor radii, Tensor rect, int64_t width,
-                            int64_t height, int64_t nthreads) {
-  const auto f32 = at::kFloat, i32 = at::kInt;
-  check(means2d, "means2d", f32);
-  check(conic, "conic", f32);
-  check(opac, "opacity", f32);
-  check(plane, "plane", f32);
-  check(bounds, "bounds", f32);
-  check(normal, "normal", f32);
-  check(colors, "colors", f32);
-  check(bg, "background", f32);
-  check(depths, "depths", f32);
-  check(radii, "radii", i32);
-  check(rect, "rect", i32);
-  const int64_t n = means2d.size(0), C = colors.size(1), HW = width * height;
-  Tensor splats = torch::empty({n * (int64_t)sizeof(triags::Splat)}, at::kByte);
-  auto* sp = reinterpret_cast<triags::Splat*>(splats.data_ptr());
-  triags::pack_splats(n, means2d.data_ptr<float>(), conic.data_ptr<float>(),
-                      opac.data_ptr<float>(), plane.data_ptr<float>(), bounds.data_ptr<float>(),
-                      normal.data_ptr<float>(), sp);
-  std::vector<int32_t> offsets, list;
-  triags::bin_tiles(n, depths.data_ptr<float>(), radii.data_ptr<int32_t>(),
-                    rect.data_ptr<int32_t>(), (int)width, (int)height, offsets, list);
-  Tensor t_off = torch::from_blob(offsets.data(), {(int64_t)offsets.size()}, at::kInt).clone();
-  Tensor t_list = torch::from_blob(list.data(), {(int64_t)list.size()}, at::kInt).clone();
-
-  auto fopt = torch::TensorOptions().dtype(f32);
-  Tensor color = torch::empty({height, width, C}, fopt);
-  Tensor alpha = torch::empty({height, width, 1}, fopt);
-  Tensor depth = torch::empty({height, width, 1}, fopt);
-  Tensor median = torch::empty({height, width, 1}, fopt);
-  Tensor nimg = torch::empty({height, width, 3}, fopt);
-  Tensor t_final = torch::empty({HW}, fopt);
-  Tensor nnorm = torch::empty({HW}, fopt);
-  Tensor last = torch::empty({HW}, at::kInt);
-  Tensor medpos = torch::empty({HW}, at::kInt);
-  triags::ForwardOut out{color.data_ptr<float>(),  alpha.data_ptr<float>(),
-                         depth.data_ptr<float>(),  median.data_ptr<float>(),
-                         nimg.data_ptr<float>(),   t_final.data_ptr<float>(),
-                         nnorm.data_ptr<float>(),  last.data_ptr<int32_t>(),
-                         medpos.data_ptr<int32_t>()};
-  triags::forward_cpu(sp, colors.data_ptr<float>(), (int)C, bg.data_ptr<float>(),
-                      t_off.data_ptr<int32_t>(), t_list.data_ptr<int32_t>(), (int)width,
-                      (int)height, (int)nthreads, out);
-  return {color, alpha, depth, median, nimg, t_final, nnorm, last, medpos, splats, t_off, t_list};
+static void pack(int64_t n, addr means2d, addr conic, addr opac, addr plane, addr bounds,
+                 addr normal, addr out) {
+  triags::pack_splats(n, P<float>(means2d), P<float>(conic), P<float>(opac), P<float>(plane),
+                      P<float>(bounds), P<float>(normal), P<triags::Splat>(out));
 }
 
-Tensor backward(Tensor splats, Tensor colors, Tensor bg, Tensor offsets, Tensor list,
-                int64_t width, int64_t height, int64_t nthreads, Tensor alpha, Tensor depth,
-                Tensor nimg, Tensor t_final, Tensor nnorm, Tensor last, Tensor medpos,
-                Tensor g_color, Tensor g_alpha, Tensor g_depth, Tensor g_median,
-                Tensor g_normal) {
-  const auto f32 = at::kFloat;
-  for (auto* p : {&g_color, &g_alpha, &g_depth, &g_median, &g_normal}) check(*p, "grad", f32);
-  const int64_t n = colors.size(0), C = colors.size(1);
-  Tensor grads = torch::empty({n, triags::kGradFixed + C}, torch::TensorOptions().dtype(f32));
-  triags::ForwardOut fwd{nullptr,
-                         alpha.data_ptr<float>(),
-                         depth.data_ptr<float>(),
-                         nullptr,
-                         nimg.data_ptr<float>(),
-                         t_final.data_ptr<float>(),
-                         nnorm.data_ptr<float>(),
-                         last.data_ptr<int32_t>(),
-                         medpos.data_ptr<int32_t>()};
-  triags::BackwardIn gin{g_color.data_ptr<float>(), g_alpha.data_ptr<float>(),
-                         g_depth.data_ptr<float>(), g_median.data_ptr<float>(),
-                         g_normal.data_ptr<float>()};
-  triags::backward_cpu(n, reinterpret_cast<const triags::Splat*>(splats.data_ptr()),
-                       colors.data_ptr<float>(), (int)C, bg.data_ptr<float>(),
-                       offsets.data_ptr<int32_t>(), list.data_ptr<int32_t>(), (int)width,
-                       (int)height, (int)nthreads, fwd, gin, grads.data_ptr<float>());
-  return grads;
+static int64_t sort_and_count(int64_t n, addr depths, addr radii, addr rect, int w, int h,
+                              addr sorted_ids, addr offsets) {
+  return triags::sort_and_count(n, P<float>(depths), P<int32_t>(radii), P<int32_t>(rect), w, h,
+                                P<int32_t>(sorted_ids), P<int32_t>(offsets));
 }
 
-}  // namespace
+static void fill_tiles(int64_t m, addr sorted_ids, addr rect, int w, int h, addr offsets,
+                       addr list) {
+  triags::fill_tiles(m, P<int32_t>(sorted_ids), P<int32_t>(rect), w, h, P<int32_t>(offsets),
+                     P<int32_t>(list));
+}
+
+static void forward(addr splats, addr colors, int C, addr bg, addr offsets, addr list, int w,
+                    int h, int nthreads, addr color, addr alpha, addr depth, addr median,
+                    addr normal, addr t_final, addr nnorm, addr last, addr medpos) {
+  triags::ForwardOut out{P<float>(color),   P<float>(alpha),   P<float>(depth),
+                         P<float>(median),  P<float>(normal),  P<float>(t_final),
+                         P<float>(nnorm),   P<int32_t>(last),  P<int32_t>(medpos)};
+  triags::forward_cpu(P<triags::Splat>(splats), P<float>(colors), C, P<float>(bg),
+                      P<int32_t>(offsets), P<int32_t>(list), w, h, nthreads, out);
+}
+
+static void backward(int64_t n, addr splats, addr colors, int C, addr bg, addr offsets,
+                     addr list, int w, int h, int nthreads, addr alpha, addr depth, addr normal,
+                     addr t_final, addr nnorm, addr last, addr medpos, addr g_color,
+                     addr g_alpha, addr g_depth, addr g_median, addr g_normal, addr grads) {
+  triags::ForwardOut fwd{nullptr,          P<float>(alpha),  P<float>(depth),
+                         nullptr,          P<float>(normal), P<float>(t_final),
+                         P<float>(nnorm),  P<int32_t>(last), P<int32_t>(medpos)};
+  triags::BackwardIn gin{P<float>(g_color), P<float>(g_alpha), P<float>(g_depth),
+                         P<float>(g_median), P<float>(g_normal)};
+  triags::backward_cpu(n, P<triags::Splat>(splats), P<float>(colors), C, P<float>(bg),
+                       P<int32_t>(offsets), P<int32_t>(list), w, h, nthreads, fwd, gin,
+                       P<float>(grads));
+}
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  m.def("forward", &forward, "RaDe-GS compositing forward (CPU)");
-  m.def("backward", &backward, "RaDe-GS compositing backward (CPU)");
+  const auto nogil = py::call_guard<py::gil_scoped_release>();
+  m.attr("SPLAT_BYTES") = (int)sizeof(triags::Splat);
+  m.attr("GRAD_FIXED") = triags::kGradFixed;
+  m.def("pack", &pack, nogil);
+  m.def("sort_and_count", &sort_and_count, nogil);
+  m.def("fill_tiles", &fill_tiles, nogil);
+  m.def("forward", &forward, nogil);
+  m.def("backward", &backward, nogil);
 }

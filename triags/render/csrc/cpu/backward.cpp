@@ -2,7 +2,7 @@
 // Same Gaussian-major tile loop as the forward pass; each Gaussian's gradient over the tile is
 // summed in vector registers and added once to the calling thread's private buffer, and the
 // buffers are reduced in a fixed order at the end (no lost updates, deterministic results).
-#include <ATen/Parallel.h>
+#include <omp.h>
 
 #include <algorithm>
 #include <cmath>
@@ -33,7 +33,9 @@ void backward_cpu(int64_t n, const Splat* sp, const float* colors, int C, const 
   nthreads = std::max(1, std::min(nthreads, ntiles));
   std::vector<float> buf((size_t)nthreads * n * S, 0.0f);
 
-  at::parallel_for(0, nthreads, 1, [&](int64_t tb, int64_t te) {
+#pragma omp parallel num_threads(nthreads)
+  {
+    const int tid = omp_get_thread_num(), nth = omp_get_num_threads();
     // Per-row pixel state: T, rest R, d/d(depth sum), d/d(alpha) total, d/d(normal sum),
     // d/d(median), d/d(colour) rows, last and median positions.
     std::vector<v16f> st((size_t)(C + 8) * kTile);
@@ -48,9 +50,9 @@ void backward_cpu(int64_t n, const Splat* sp, const float* colors, int C, const 
     v16f* GM = GN2 + kTile;
     v16f* GC = GM + kTile;
     std::vector<v16f> acc_c(C);
-    for (int64_t task = tb; task < te; ++task) {
-      float* my = buf.data() + (size_t)task * n * S;
-      for (int tile = (int)task; tile < ntiles; tile += nthreads) {
+    {
+      float* my = buf.data() + (size_t)tid * n * S;
+      for (int tile = tid; tile < ntiles; tile += nth) {
         const int x0 = (tile % gx) * kTile, y0 = (tile / gx) * kTile;
         const int nrows = std::min(kTile, height - y0);
         const v16f xs = lanes() + ((float)x0 + 0.5f);
@@ -179,17 +181,16 @@ void backward_cpu(int64_t n, const Splat* sp, const float* colors, int C, const 
         }
       }
     }
-  });
+  }
 
   // Reduce the per-thread buffers in thread order.
   const int64_t total = n * S;
-  at::parallel_for(0, total, 1 << 16, [&](int64_t b, int64_t e) {
-    for (int64_t i = b; i < e; ++i) {
-      float s = 0.0f;
-      for (int t = 0; t < nthreads; ++t) s += buf[(size_t)t * total + i];
-      grads[i] = s;
-    }
-  });
+#pragma omp parallel for num_threads(nthreads) schedule(static)
+  for (int64_t i = 0; i < total; ++i) {
+    float s = 0.0f;
+    for (int t = 0; t < nthreads; ++t) s += buf[(size_t)t * total + i];
+    grads[i] = s;
+  }
 }
 
 }  // namespace triags

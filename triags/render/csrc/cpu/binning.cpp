@@ -1,9 +1,8 @@
 // Per-Gaussian packing and 16x16 tile binning with a depth order.
-#include <ATen/Parallel.h>
-
 #include <algorithm>
 #include <cmath>
 #include <cstring>
+#include <vector>
 
 #include "raster_cpu.h"
 
@@ -11,8 +10,8 @@ namespace triags {
 
 void pack_splats(int64_t n, const float* means2d, const float* conic, const float* opac,
                  const float* plane, const float* bounds, const float* normal, Splat* out) {
-  at::parallel_for(0, n, 4096, [&](int64_t b, int64_t e) {
-    for (int64_t i = b; i < e; ++i) {
+#pragma omp parallel for schedule(static, 4096)
+    for (int64_t i = 0; i < n; ++i) {
       Splat s;
       s.mx = means2d[2 * i];
       s.my = means2d[2 * i + 1];
@@ -38,7 +37,6 @@ void pack_splats(int64_t n, const float* means2d, const float* conic, const floa
       }
       out[i] = s;
     }
-  });
 }
 
 // LSD radix sort of visible Gaussians by the bits of their (positive) depth; stable, so equal
@@ -62,9 +60,8 @@ static void sort_by_depth(const float* depths, std::vector<int32_t>& ids) {
   }
 }
 
-void bin_tiles(int64_t n, const float* depths, const int32_t* radii, const int32_t* rect,
-               int width, int height, std::vector<int32_t>& offsets,
-               std::vector<int32_t>& list) {
+int64_t sort_and_count(int64_t n, const float* depths, const int32_t* radii, const int32_t* rect,
+                       int width, int height, int32_t* sorted_ids, int32_t* offsets) {
   const int gx = (width + kTile - 1) / kTile, gy = (height + kTile - 1) / kTile;
   const int ntiles = gx * gy;
   std::vector<int32_t> ids;
@@ -72,17 +69,23 @@ void bin_tiles(int64_t n, const float* depths, const int32_t* radii, const int32
   for (int64_t i = 0; i < n; ++i)
     if (radii[i] > 0) ids.push_back((int32_t)i);
   sort_by_depth(depths, ids);
-
-  offsets.assign(ntiles + 1, 0);
+  std::memcpy(sorted_ids, ids.data(), ids.size() * sizeof(int32_t));
+  std::fill(offsets, offsets + ntiles + 1, 0);
   for (int32_t g : ids) {
     const int32_t* r = rect + 4 * (int64_t)g;
     for (int ty = r[1]; ty < r[3]; ++ty)
       for (int tx = r[0]; tx < r[2]; ++tx) offsets[ty * gx + tx + 1]++;
   }
   for (int t = 0; t < ntiles; ++t) offsets[t + 1] += offsets[t];
-  list.resize(offsets[ntiles]);
-  std::vector<int32_t> fill(offsets.begin(), offsets.end() - 1);
-  for (int32_t g : ids) {  // in depth order, so every tile list comes out sorted
+  return (int64_t)ids.size();
+}
+
+void fill_tiles(int64_t m, const int32_t* sorted_ids, const int32_t* rect, int width, int height,
+                const int32_t* offsets, int32_t* list) {
+  const int gx = (width + kTile - 1) / kTile, gy = (height + kTile - 1) / kTile;
+  std::vector<int32_t> fill(offsets, offsets + gx * gy);
+  for (int64_t i = 0; i < m; ++i) {  // in depth order, so every tile list comes out sorted
+    const int32_t g = sorted_ids[i];
     const int32_t* r = rect + 4 * (int64_t)g;
     for (int ty = r[1]; ty < r[3]; ++ty)
       for (int tx = r[0]; tx < r[2]; ++tx) list[fill[ty * gx + tx]++] = g;

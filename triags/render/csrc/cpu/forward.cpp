@@ -1,7 +1,7 @@
 // Front-to-back compositing, one tile at a time. The loop runs Gaussian-major: each Gaussian of
 // the tile's depth-sorted list updates the 16-pixel rows it can reach, one SIMD vector per row,
 // so the per-pair work is branch-free vector code and every pixel keeps its own early stop.
-#include <ATen/Parallel.h>
+#include <omp.h>
 
 #include <algorithm>
 #include <cmath>
@@ -29,8 +29,10 @@ void forward_cpu(const Splat* sp, const float* colors, int C, const float* bg,
   const int gx = (width + kTile - 1) / kTile, gy = (height + kTile - 1) / kTile;
   const int ntiles = gx * gy;
   nthreads = std::max(1, std::min(nthreads, ntiles));
-  // One task per thread, tiles interleaved across tasks (deterministic and balanced enough).
-  at::parallel_for(0, nthreads, 1, [&](int64_t tb, int64_t te) {
+  // Tiles interleaved across threads (static, so the work split is reproducible).
+#pragma omp parallel num_threads(nthreads)
+  {
+    const int tid = omp_get_thread_num(), nth = omp_get_num_threads();
     // Per-row state of the tile: T, done, colour, alpha, depth sum, normal sum, median.
     std::vector<v16f> acc((size_t)(C + 7) * kTile);
     std::vector<v16i> done(kTile), last(kTile), medpos(kTile);
@@ -42,8 +44,8 @@ void forward_cpu(const Splat* sp, const float* colors, int C, const float* bg,
     v16f* N2 = N1 + kTile;
     v16f* MD = N2 + kTile;
     v16f* CC = MD + kTile;  // C rows of kTile vectors
-    for (int64_t task = tb; task < te; ++task) {
-      for (int tile = (int)task; tile < ntiles; tile += nthreads) {
+    {
+      for (int tile = tid; tile < ntiles; tile += nth) {
         const int x0 = (tile % gx) * kTile, y0 = (tile / gx) * kTile;
         const int nrows = std::min(kTile, height - y0);
         const v16f xs = lanes() + ((float)x0 + 0.5f);
@@ -121,7 +123,7 @@ void forward_cpu(const Splat* sp, const float* colors, int C, const float* bg,
         }
       }
     }
-  });
+  }
 }
 
 }  // namespace triags

@@ -3,7 +3,6 @@
 #pragma once
 
 #include <cstdint>
-#include <vector>
 
 #include "../gaussian_math.h"
 
@@ -13,9 +12,15 @@ namespace triags {
 void pack_splats(int64_t n, const float* means2d, const float* conic, const float* opac,
                  const float* plane, const float* bounds, const float* normal, Splat* out);
 
-// Tile lists: offsets (ntiles + 1) into list; each tile's Gaussians sorted by (depth, index).
-void bin_tiles(int64_t n, const float* depths, const int32_t* radii, const int32_t* rect,
-               int width, int height, std::vector<int32_t>& offsets, std::vector<int32_t>& list);
+// Tile binning, step 1: visible Gaussians (radii > 0) sorted by (depth, index) into
+// sorted_ids (n slots), per-tile counts turned into offsets (ntiles + 1). Returns how many
+// Gaussians are visible; offsets[ntiles] is the number of tile-Gaussian pairs.
+int64_t sort_and_count(int64_t n, const float* depths, const int32_t* radii, const int32_t* rect,
+                       int width, int height, int32_t* sorted_ids, int32_t* offsets);
+
+// Step 2: fill each tile's list in depth order (list holds offsets[ntiles] entries).
+void fill_tiles(int64_t m, const int32_t* sorted_ids, const int32_t* rect, int width, int height,
+                const int32_t* offsets, int32_t* list);
 
 struct ForwardOut {
   float* color;      // (HW, C)
