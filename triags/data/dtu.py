@@ -108,13 +108,13 @@ def load_dtu(root: Path, downscale=1, eval_split=False, white_background=None,
     extra.setdefault("radius", 1.0)          # ... in the unit sphere
     if any(has_model(d) for d in (root / "sparse" / "0", root / "sparse")):
         scene = load_colmap(root, downscale, eval_split, white_background, images=images,
-                            fmt="dtu", mask_for=mask_for, **extra)
+                            fmt="dtu", mask_for=mask_for, **{**extra, **kw})
         scene.gt.update(gt)
         return scene
     if mats is None:
         raise DatasetError(f"{root}: DTU folder needs a COLMAP sparse/ model or cameras.npz")
     return _from_npz(root, root / images, mats, mask_for, downscale, eval_split,
-                     white_background, gt, extra)
+                     white_background, gt, {**extra, **kw})
 
 
 def _from_npz(root, image_dir, mats, mask_for, downscale, eval_split, white_background, gt, extra):
