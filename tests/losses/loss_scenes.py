@@ -15,12 +15,12 @@ def make_camera(eye, target=(0.0, 0.0, 0.0), width=64, height=48, f=70.0, uid=0,
                   uid=uid, name=name or f"v{uid}")
 
 
-def ring_cameras(n=9, radius=3.0, height=2.0, spread_deg=40.0, **kw):
+def ring_cameras(n=9, radius=3.0, elev=2.0, spread_deg=40.0, **kw):
     """``n`` cameras on an arc facing the origin; neighbouring ones ~``spread/n`` degrees apart."""
     cams = []
     for i in range(n):
         a = math.radians(-spread_deg / 2 + spread_deg * i / max(n - 1, 1))
-        eye = (radius * math.cos(a), radius * math.sin(a), height)
+        eye = (radius * math.cos(a), radius * math.sin(a), elev)
         cams.append(make_camera(eye, uid=i, **kw))
     return cams
 

@@ -112,6 +112,23 @@ def test_batched_solver_matches_float64_reference():
         h = solve_dlt(A.to(dt), w.to(dt), solver, dt).double().numpy()
         cos = np.abs((h * ref).sum(-1)) / np.linalg.norm(h, axis=-1)
         assert np.all(1 - cos < tol), (solver, dt, (1 - cos).max())
+    # the closed-form inhomogeneous solver (h4 = 1) against float64 least squares
+    x_ref = np.stack([np.linalg.lstsq(a[:, :3], -a[:, 3], rcond=None)[0] for a in Aw])
+    h = solve_dlt(A, w, "normal", torch.float64).numpy()
+    np.testing.assert_allclose(h[:, :3] / h[:, 3:], x_ref, rtol=1e-8, atol=1e-10)
+
+
+def test_solvers_agree_in_the_consensus(scene):
+    """In the conditioned frame all three solvers give the same consensus (to 1e-3 of the residual)."""
+    _, D = scene
+    out = {}
+    for solver in ("normal", "eigh", "svd"):
+        _, info = _run(scene, D[REF] + 0.03, solver=solver)
+        out[solver] = info
+    v = out["svd"]["valid"] & out["normal"]["valid"] & out["eigh"]["valid"]
+    for solver in ("normal", "eigh"):
+        diff = (out[solver]["X_star"][v] - out["svd"]["X_star"][v]).norm(dim=-1)
+        assert diff.max() < 1e-3 * 0.03, (solver, diff.max())
 
 
 def test_gradient_reaches_the_rendered_neighbour_only_when_not_detached(scene):

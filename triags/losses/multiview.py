@@ -12,7 +12,7 @@ in ``info``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import torch
 import torch.nn.functional as F
@@ -26,17 +26,34 @@ __all__ = ["MultiViewConfig", "multiview_losses", "forward_backward", "sample_ma
 class MultiViewConfig:
     """Hyper-parameters of the PGSR multi-view terms and of neighbour selection (spec 4.1, 4.5)."""
 
+    enabled: bool = False
     geo_weight: float = 0.03
     ncc_weight: float = 0.15
     patch_size: int = 7  # odd; PGSR's multi_view_patch_size 3 -> 7x7
     pixel_noise_th: float = 1.0  # forward-backward error (px) under which a pixel counts
-    sample_num: int = 102400  # NCC patches per step (PGSR); the trainer may lower it on CPU
+    sample_num: int = 102400  # NCC patches per step (PGSR)
+    cpu_sample_num: int = 8192  # ... when training on the CPU
+    ncc_scale: float = 1.0  # PGSR's grey-image scale; the trainer hook uses training resolution
     ncc_valid_th: float = 0.9  # patches with 1 - ncc^2 >= this are dropped
     num_neighbors: int = 12
     max_angle_deg: float = 30.0
     min_dist_rel: float = 0.004  # of the scene extent
     max_dist_rel: float = 0.6
-    start_frac: float = 0.5  # fraction of the run before the multi-view terms switch on (15k/30k)
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> "MultiViewConfig":
+        """From the trainer config's ``multi_view`` dict; unknown keys are a ConfigError."""
+        return _from_dict(cls, d or {}, "multi_view")
+
+
+def _from_dict(cls, d: dict, where: str):
+    from triags.errors import ConfigError
+
+    names = {f.name for f in fields(cls)}
+    bad = sorted(set(d) - names)
+    if bad:
+        raise ConfigError(f"unknown {where} key(s): {', '.join(bad)}; valid: {', '.join(sorted(names))}")
+    return cls(**d)
 
 
 def get_map(maps, name: str) -> torch.Tensor:

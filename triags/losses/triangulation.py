@@ -20,8 +20,10 @@ Three modes:
 
 Numerics (consensus): the system is solved in a per-point frame centred on the detached ``X_r`` and
 scaled by its depth (Hartley-style conditioning), where the solution is ``(~0, 1)`` and ``h4`` is far
-from zero; the 4x4 normal equations are solved with a batched ``eigh`` in float64 (see the tests for
-the comparison against a float64 SVD reference and bench/ for timings).
+from zero; the normal equations are solved in float64 (see the tests for
+the comparison against a float64 SVD reference and bench/ for timings). The default solver
+fixes ``h4 = 1`` in that frame and solves the 3x3 normal equations in closed form (``eigh`` and
+``svd`` are kept and tested: batched LAPACK on 4x4 systems is 40-75 ms per 4096 points on CPU).
 
 The returned loss already carries ``cfg.weight``.
 """
@@ -35,7 +37,7 @@ import torch
 
 from triags.cameras import backproject_depth, project
 from triags.errors import ConfigError
-from triags.losses.multiview import _hw, _in_image, sample_depth
+from triags.losses.multiview import _from_dict, _hw, _in_image, sample_depth
 
 __all__ = [
     "TGGCConfig",
@@ -55,6 +57,7 @@ _MODES = ("consensus", "literal", "released")
 class TGGCConfig:
     """TGGC hyper-parameters. Distances are relative to the scene extent unless named ``_px``."""
 
+    enabled: bool = False
     mode: str = "consensus"  # consensus | literal | released (ablation)
     weight: float = 0.1
     k: int = 12  # neighbours in the consensus (one rendered, the rest from the DepthCache)
@@ -67,19 +70,25 @@ class TGGCConfig:
     irls_scale_sigma: float = 0.5  # Cauchy scale of a view's 3D disagreement, in units of sigma
     occlusion_px: float = 4.0  # forward-backward disagreement (px) above which a view is occluded
     min_views: int = 1  # valid neighbours needed for a pixel to count
-    solver: str = "eigh"  # eigh (4x4 normal equations) | svd (the 2(k+1)x4 system)
+    solver: str = "normal"  # normal (h4 = 1, closed-form 3x3) | eigh (4x4 A^T A) | svd (full A)
     solve_dtype: str = "float64"
     max_residual_rel: float = 0.5  # consensus farther than this from X_r is discarded as broken
-    start_frac: float = 0.5  # TGGC switches on after this fraction of the run (paper: 15k of 30k)
+    start_frac: float | None = None  # TGGC starts after this fraction of the run; None: with the
+    # other multi-view terms, at the trainer's regularization_from_iter (paper: 15k of 30k)
     released_sigma: float = 0.1  # world units, as in the released code (released mode only)
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> "TGGCConfig":
+        """From the trainer config's ``tggc`` dict; unknown keys are a ConfigError."""
+        return _from_dict(cls, d or {}, "tggc").validate()
 
     def validate(self) -> "TGGCConfig":
         if self.mode not in _MODES:
             raise ConfigError(f"tggc.mode must be one of {_MODES}, got {self.mode!r}")
         if self.robust not in ("gm", "l2"):
             raise ConfigError(f"tggc.robust must be 'gm' or 'l2', got {self.robust!r}")
-        if self.solver not in ("eigh", "svd"):
-            raise ConfigError(f"tggc.solver must be 'eigh' or 'svd', got {self.solver!r}")
+        if self.solver not in ("normal", "eigh", "svd"):
+            raise ConfigError(f"tggc.solver must be normal, eigh or svd, got {self.solver!r}")
         if self.solve_dtype not in ("float32", "float64"):
             raise ConfigError(f"tggc.solve_dtype must be float32 or float64, got {self.solve_dtype!r}")
         if self.k < 1 or self.n_pixels < 1:
@@ -91,14 +100,25 @@ class TGGCConfig:
         return self
 
 
-def tggc_active(cfg: TGGCConfig, step: int, total_steps: int) -> bool:
-    """Whether TGGC runs at ``step`` (1-based) of a ``total_steps`` run (strictly after warm-up)."""
-    return step > cfg.start_frac * total_steps
+def _start(cfg: TGGCConfig, total_steps: int, start_step: int | None) -> float:
+    if cfg.start_frac is not None:
+        return cfg.start_frac * total_steps
+    return 0.5 * total_steps if start_step is None else start_step
 
 
-def tggc_sigma(cfg: TGGCConfig, step: int, total_steps: int, extent: float) -> float:
+def tggc_active(cfg: TGGCConfig, step: int, total_steps: int, start_step: int | None = None) -> bool:
+    """Whether TGGC runs at ``step`` (1-based): strictly after the warm-up.
+
+    The warm-up ends at ``cfg.start_frac * total_steps`` when set, else at ``start_step`` (the
+    trainer's rescaled regularization start), else at half the run.
+    """
+    return step > _start(cfg, total_steps, start_step)
+
+
+def tggc_sigma(cfg: TGGCConfig, step: int, total_steps: int, extent: float,
+               start_step: int | None = None) -> float:
     """Geman-McClure sigma in world units: exponential decay from start to end over the TGGC phase."""
-    t0 = cfg.start_frac * total_steps
+    t0 = _start(cfg, total_steps, start_step)
     f = min(max((step - t0) / max(total_steps - t0, 1.0), 0.0), 1.0)
     rel = math.exp((1 - f) * math.log(cfg.sigma_start_rel) + f * math.log(cfg.sigma_end_rel))
     return rel * extent
@@ -173,15 +193,27 @@ def solve_dlt(A: torch.Tensor, view_weights: torch.Tensor | None = None, solver:
     """Unit null vectors ``(P, 4)`` of ``A (P, V, 2, 4)`` in the least-squares sense.
 
     ``view_weights (P, V)`` scale each view's squared residual. ``eigh`` takes the eigenvector of the
-    smallest eigenvalue of ``A^T W A`` (4x4, cheap); ``svd`` the last right singular vector of
-    ``sqrt(W) A``. Sign is arbitrary: dehomogenise by dividing by the signed ``h4``.
+    smallest eigenvalue of ``A^T W A`` (4x4); ``svd`` the last right singular vector of
+    ``sqrt(W) A``; ``normal`` fixes ``h4 = 1`` and solves the 3x3 normal equations in closed form
+    (the inhomogeneous DLT: equal to the others to first order in a frame where the solution is
+    near ``(0, 0, 0, 1)``, the conditioned frame of the consensus mode). Sign is arbitrary:
+    dehomogenise by dividing by the signed ``h4``.
     """
     Pn, V = A.shape[:2]
     Ad = A.to(dtype)
     if view_weights is not None:
         Ad = Ad * view_weights.to(dtype).clamp_min(0).sqrt()[..., None, None]
     Ad = Ad.reshape(Pn, 2 * V, 4)
-    if solver == "eigh":
+    if solver == "normal":
+        # Inhomogeneous DLT: fix h4 = 1 and solve the 3x3 normal equations in closed form
+        # (Cramer's rule, fully vectorised). Only meaningful in a conditioned frame where the
+        # solution is near (0, 0, 0, 1); batched LAPACK eigh/svd loop over tiny matrices and cost
+        # ~40-75 ms per 4096 systems on CPU, this costs ~1 ms.
+        M = Ad.transpose(1, 2) @ Ad
+        x, ok = _solve3(M[:, :3, :3], M[:, :3, 3])
+        h = torch.cat([-x, ok[:, None].to(x.dtype)], -1)  # h4 = 0 marks a singular system
+        h = h / h.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+    elif solver == "eigh":
         M = Ad.transpose(1, 2) @ Ad
         _, vecs = torch.linalg.eigh(M)
         h = vecs[..., 0]
@@ -189,6 +221,24 @@ def solve_dlt(A: torch.Tensor, view_weights: torch.Tensor | None = None, solver:
         _, _, Vh = torch.linalg.svd(Ad, full_matrices=False)
         h = Vh[..., -1, :]
     return h.to(A.dtype)
+
+
+def _solve3(M: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Batched ``M^-1 b`` for (P, 3, 3) symmetric M, by cofactors. Returns ``(x, ok)``; x = 0 where
+    M is singular."""
+    r0, r1, r2 = M[:, 0], M[:, 1], M[:, 2]
+    c0 = torch.linalg.cross(r1, r2, dim=-1)
+    c1 = torch.linalg.cross(r2, r0, dim=-1)
+    c2 = torch.linalg.cross(r0, r1, dim=-1)
+    det = (r0 * c0).sum(-1, keepdim=True)
+    # singular systems (a pixel left with only its own ray) get a safe denominator, so that no
+    # inf/nan reaches the backward pass through the rows that are masked out later
+    scale = (M.diagonal(dim1=-2, dim2=-1).abs().sum(-1, keepdim=True) / 3) ** 3
+    ok = det.abs() > 1e-10 * scale
+    det = torch.where(ok, det, torch.ones_like(det))
+    # inverse = [c0 c1 c2] / det (columns); M^-1 b = (c0 b0 + c1 b1 + c2 b2) / det
+    x = (c0 * b[:, :1] + c1 * b[:, 1:2] + c2 * b[:, 2:3]) / det
+    return torch.where(ok, x, torch.zeros_like(x)), ok[:, 0]
 
 
 def _conditioned_P(P: torch.Tensor, X0: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
@@ -319,6 +369,14 @@ def tggc_loss(
     view_valid = torch.stack(vvalid, 1)  # (P, k)
     Y_all = torch.stack(ys, 1)  # (P, k, 3) each neighbour's point on the reference ray
     n_views = view_valid.sum(1)
+    if mode != "released":
+        # drop pixels without enough views before solving: their systems are singular, and a
+        # singular eigh/svd poisons the backward pass even for masked-out rows
+        keep = n_views >= cfg.min_views
+        empty.update(n_views=n_views, view_valid=view_valid)
+        if not keep.any():
+            return zero, empty
+        uv, d, X_r, O, view_valid, Y_all = (t[keep] for t in (uv, d, X_r, O, view_valid, Y_all))
     O = torch.where(torch.cat([torch.ones_like(view_valid[:, :1]), view_valid], 1)[..., None], O, uv[:, None])
     w = torch.cat([torch.ones_like(d[:, None]), view_valid.to(dt)], 1).detach()
     sdt = torch.float64 if cfg.solve_dtype == "float64" else torch.float32
@@ -348,24 +406,30 @@ def tggc_loss(
         h4_ok = h4.abs() > 1e-6
         X_star = X0 + s[:, None] * h[:, :3] / torch.where(h4_ok, h4, torch.ones_like(h4))[:, None]
     else:  # literal: the paper, world frame, signed dehomogenisation
-        A = dlt_rows(P_all[None].expand(len(pix), -1, -1, -1), O)
-        h = solve_dlt(A, w, cfg.solver, sdt)
+        A = dlt_rows(P_all[None].expand(len(O), -1, -1, -1), O)
+        h = solve_dlt(A, w, "svd" if cfg.solver == "normal" else cfg.solver, sdt)  # the paper's SVD
         h4 = h[:, 3]
         h4_ok = h4.abs() > 1e-6
         X_star = h[:, :3] / torch.where(h4_ok, h4, torch.ones_like(h4))[:, None]
 
     r = X_r - X_star
     r2 = (r * r).sum(-1)
-    valid = h4_ok & (n_views >= cfg.min_views) & torch.isfinite(r2)
-    valid = valid & (r2.detach() < (cfg.max_residual_rel * extent) ** 2)
+    valid = h4_ok & torch.isfinite(r2) & (r2.detach() < (cfg.max_residual_rel * extent) ** 2)
     if cfg.robust == "gm":
         rho = r2 / (r2 + sigma**2)
     else:
         rho = r2 / sigma**2
     raw = rho[valid].mean() if valid.any() else zero
+    # results for every sampled pixel (those dropped before solving are invalid, residual 0)
+    res_full = torch.zeros(len(pix), dtype=dt, device=dev)
+    res_full[keep] = r2.detach().clamp_min(0).sqrt()
+    valid_full = torch.zeros(len(pix), dtype=torch.bool, device=dev)
+    valid_full[keep] = valid
+    xs_full = torch.zeros(len(pix), 3, dtype=dt, device=dev)
+    xs_full[keep] = X_star.detach()
     info = {
-        "residual": r2.detach().clamp_min(0).sqrt(), "valid": valid, "pixels": pix,
-        "n_views": n_views, "view_valid": view_valid, "X_star": X_star.detach(),
+        "residual": res_full, "valid": valid_full, "pixels": pix,
+        "n_views": n_views, "view_valid": empty["view_valid"], "X_star": xs_full,
         "sigma": sigma, "raw": float(raw.detach()), "n_valid": int(valid.sum()), "flipped_frac": 0.0,
     }
     return cfg.weight * raw, info
