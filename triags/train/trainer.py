@@ -247,7 +247,15 @@ class Trainer:
     # (regularization_from_iter). Return (weighted loss or None, {name: float} for the log).
     # Keep the rest of the trainer out of this region.
     def _multiview_terms(self, step: int, cam, render) -> tuple[torch.Tensor | None, dict]:
-        return None, {}
+        if getattr(self, "_mv_terms", None) is None:  # built on first use: neighbours, depth cache
+            from ..losses.hook import MultiViewTerms
+
+            self._mv_terms = MultiViewTerms(
+                self.cfg.multi_view, self.cfg.tggc, self.cameras, self.extent,
+                self.sched.iterations, self.sched.regularization_from_iter, device=self.device,
+                out_dir=self.out_dir, dump_residuals=getattr(self, "dump_residuals", None),
+            )
+        return self._mv_terms(self, step, cam, render)
     # ---- end of multi-view hook ------------------------------------------------------------
 
     # -- the loop --------------------------------------------------------------------------
