@@ -67,6 +67,7 @@ class Job:
     device: str | None = None
     force: bool = False
     rescore: bool = False
+    ablation_k: int | None = None  # set on the k-ablation runs (Table 5)
 
 
 # -- discovery ----------------------------------------------------------------------------------
@@ -263,7 +264,8 @@ def _run_local(jobs: list[Job], devices: list[str]) -> list[dict]:
         return [run_scene(j) for j in jobs]
     import multiprocessing as mp
 
-    ctx = mp.get_context("spawn")  # CUDA cannot be forked
+    # CUDA cannot be forked: spawn for GPU workers; CPU-only workers fork (seconds faster each)
+    ctx = mp.get_context("fork" if all(d == "cpu" for d in devices) else "spawn")
     with ctx.Manager() as manager:
         q = manager.Queue()
         for d in devices:
@@ -277,8 +279,15 @@ def _run_ray(jobs: list[Job], address: str) -> list[dict]:
         import ray
     except ImportError as e:
         raise ConfigError("--ray needs the 'ray' package (pip install ray)") from e
+    kw = {}
+    if address == "local":
+        # a local instance's workers see this interpreter's import path (an uninstalled checkout,
+        # injected train functions); cluster nodes need triags installed on each of them
+        import sys
+
+        kw["runtime_env"] = {"env_vars": {"PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}}
     ray.init(address=None if address == "local" else address, ignore_reinit_error=True,
-             include_dashboard=False, log_to_driver=False)
+             include_dashboard=False, log_to_driver=False, **kw)
     gpus = 1 if ray.cluster_resources().get("GPU", 0) > 0 else 0
     task = ray.remote(num_gpus=gpus, num_cpus=1)(run_scene)
     for j in jobs:
@@ -327,11 +336,11 @@ def run_suite(
         kw = dict(base.train_kwargs, overrides=ov)
         todo.append(Job(dataset, base.scene, base.scene_dir,
                         os.path.join(out, "ablation_k", f"k{k}"), base.gt, method, train_fn, kw,
-                        dict(base.score), force=force, rescore=rescore))
+                        dict(base.score), force=force, rescore=rescore, ablation_k=int(k)))
     rows = _run_ray(todo, ray_address) if ray_address else _run_local(todo, _devices(jobs))
     for j, r in zip(todo, rows):
-        if "ablation_k" in j.run_dir:
-            r["ablation_k"] = j.train_kwargs["overrides"]["tggc"]["k"]
+        if j.ablation_k is not None:
+            r["ablation_k"] = j.ablation_k
     md, csv_path = write_tables(dataset, rows, out, method)
     with open(os.path.join(out, "suite.json"), "w") as f:
         json.dump({"dataset": dataset, "root": root, "method": method,
