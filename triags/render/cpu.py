@@ -16,17 +16,30 @@ from .projection import TILE, Projected
 
 
 def _c(t: torch.Tensor, dtype=torch.float32) -> torch.Tensor:
-    t = t.detach().to(dtype).contiguous()
-    assert t.device.type == "cpu"
-    return t
+    return t.detach().to(dtype).contiguous()
 
 
 class _Composite(torch.autograd.Function):
+    """Tensors in, images out. ``ext_load`` returns either the CPU extension (raw-address
+    protocol: ``pack``/``sort_and_count``/``fill_tiles``/``forward``/``backward``) or an
+    extension with the tensor protocol (``forward`` returning the 12 tensors below and
+    ``backward`` returning the (N, 13 + C) gradient record), as the CUDA backend provides."""
+
     @staticmethod
     def forward(ctx, means2d, tap_abs, conic, opac, plane, normal, colors, bg, bounds, depths,
-                radii, rect, width, height):
-        ext = _ext.load()
+                radii, rect, width, height, ext_load):
+        ext = ext_load()
+        ctx.ext_load = ext_load
         nt = torch.get_num_threads()
+        if not hasattr(ext, "pack"):
+            c = lambda t: t.detach().contiguous()  # noqa: E731
+            outs = ext.forward(c(means2d), c(conic), c(opac), c(plane), c(bounds), c(normal),
+                               c(colors), c(bg), c(depths), _c(radii, torch.int32),
+                               _c(rect, torch.int32), width, height, nt)
+            color, alpha, depth, median, nimg = outs[:5]
+            ctx.save_for_backward(colors, bg, *outs[1:3], *outs[4:])
+            ctx.meta = (width, height, None)
+            return color, alpha, depth, median, nimg
         n, C = means2d.shape[0], colors.shape[1]
         gx, gy = (width + TILE - 1) // TILE, (height + TILE - 1) // TILE
         means2d, conic, opac, plane, bounds, normal, colors, bg, depths = map(
@@ -65,16 +78,26 @@ class _Composite(torch.autograd.Function):
         (colors, bg, alpha, depth, nimg, t_final, nnorm, last, medpos, splats, offsets,
          lst) = ctx.saved_tensors
         width, height, sp_off = ctx.meta
-        ext = _ext.load()
+        ext = ctx.ext_load()
         n, C = colors.shape
+        dev = colors.device
 
         def z(g, shape):
-            return torch.zeros(shape) if g is None else _c(g)
+            return torch.zeros(shape, device=dev) if g is None else _c(g)
 
         g_color = z(g_color, (height, width, C))
         g_alpha, g_depth, g_median = (z(g, (height, width, 1))
                                       for g in (g_alpha, g_depth, g_median))
         g_normal = z(g_normal, (height, width, 3))
+        g_bg = None
+        if ctx.needs_input_grad[7]:
+            g_bg = (t_final.view(height, width, 1) * g_color).sum((0, 1))
+        if sp_off is None:  # tensor protocol
+            grads = ext.backward(splats, colors.detach().contiguous(), bg.detach().contiguous(),
+                                 offsets, lst, width, height, torch.get_num_threads(), alpha,
+                                 depth, nimg, t_final, nnorm, last, medpos, g_color, g_alpha,
+                                 g_depth, g_median, g_normal)
+            return _split(grads, g_bg)
         grads = torch.empty(n, ext.GRAD_FIXED + C, dtype=torch.float32)
         ext.backward(n, splats.data_ptr() + sp_off, colors.data_ptr(), C, bg.data_ptr(),
                      offsets.data_ptr(), lst.data_ptr() if lst.numel() else 0, width, height,
@@ -83,21 +106,26 @@ class _Composite(torch.autograd.Function):
                      medpos.data_ptr(), g_color.data_ptr(), g_alpha.data_ptr(),
                      g_depth.data_ptr(), g_median.data_ptr(), g_normal.data_ptr(),
                      grads.data_ptr())
-        g_bg = None
-        if ctx.needs_input_grad[7]:
-            g_bg = (t_final.view(height, width, 1) * g_color).sum((0, 1))
-        k = ext.GRAD_FIXED
-        return (grads[:, 0:2], grads[:, 2], grads[:, 3:6], grads[:, 6], grads[:, 7:10],
-                grads[:, 10:13], grads[:, k:], g_bg, None, None, None, None, None, None)
+        return _split(grads, g_bg)
+
+
+KGRAD = 13  # fixed part of the per-Gaussian gradient record (csrc/cpu/raster_cpu.h)
+
+
+def _split(grads, g_bg):
+    return (grads[:, 0:2], grads[:, 2], grads[:, 3:6], grads[:, 6], grads[:, 7:10],
+            grads[:, 10:13], grads[:, KGRAD:], g_bg, None, None, None, None, None, None, None)
 
 
 def composite(p: Projected, width: int, height: int, background: torch.Tensor,
-              grad_tap: torch.Tensor | None):
-    """Same contract as :func:`triags.render.reference.composite`, in C++."""
+              grad_tap: torch.Tensor | None, ext_load=None):
+    """Same contract as :func:`triags.render.reference.composite`, in C++ (or, with
+    ``ext_load`` returning a tensor-protocol extension, on its device)."""
     means2d = p.means2d
     tap_abs = means2d.new_zeros(means2d.shape[0])
     if grad_tap is not None:
         means2d = means2d + grad_tap[:, :2]
         tap_abs = grad_tap[:, 2]
     return _Composite.apply(means2d, tap_abs, p.conic, p.opacity, p.plane, p.normal, p.colors,
-                            background, p.invz_bounds, p.depths, p.radii, p.rect, width, height)
+                            background, p.invz_bounds, p.depths, p.radii, p.rect, width, height,
+                            ext_load or _ext.load)
