@@ -177,6 +177,21 @@ class GaussianModel:
             filter_3d=self.filter_3d,
         )
 
+    def render(self, cam: Camera, background=None, *, sh_degree: int | None = None,
+               backend: str = "auto", kernel_size: float = 0.0, use_filter_3d: bool = True):
+        """Render one view (``triags.render.rasterize``; a ``RenderResult``)."""
+        from ..render import rasterize
+
+        inputs = self.render_inputs(sh_degree)
+        if not use_filter_3d:
+            inputs["filter_3d"] = None
+        dev = self.device
+        bg = None if background is None else torch.as_tensor(background, dtype=torch.float32,
+                                                              device=dev).reshape(3)
+        return rasterize(**inputs, viewmat=cam.viewmat.to(dev, torch.float32),
+                         K=cam.K.to(dev, torch.float32), width=cam.width, height=cam.height,
+                         background=bg, kernel_size=kernel_size, backend=backend)
+
     def oneup_sh_degree(self) -> None:
         self.active_sh_degree = min(self.active_sh_degree + 1, self.max_sh_degree)
 

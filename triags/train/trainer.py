@@ -185,19 +185,11 @@ class Trainer:
             self._gt_cache[key] = self.scene.image(cam).to(self.device, torch.float32)
         return self._gt_cache[key]
 
-    def render(self, cam, sh_degree: int | None = None, model: GaussianModel | None = None):
+    def render(self, cam, sh_degree: int | None = None):
         """Render one view with the current model (a ``triags.render.RenderResult``)."""
-        from ..render import rasterize
-
-        m = model or self.model
-        viewmat, K = self.cam_tensors(cam)
-        inputs = m.render_inputs(sh_degree)
-        if not self.cfg.filter_3d:
-            inputs["filter_3d"] = None
-        return rasterize(
-            **inputs, viewmat=viewmat, K=K, width=cam.width, height=cam.height,
-            background=self.bg, kernel_size=self.cfg.kernel_size, backend=self.cfg.backend,
-        )
+        return self.model.render(cam, self.bg, sh_degree=sh_degree, backend=self.cfg.backend,
+                                 kernel_size=self.cfg.kernel_size,
+                                 use_filter_3d=self.cfg.filter_3d)
 
     def _next_camera(self):
         # a shuffled pass over the views, refilled when empty (train.py's viewpoint stack)
