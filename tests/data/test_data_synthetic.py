@@ -119,9 +119,13 @@ def test_cameras_npz_matches_colmap_and_scale_mat(dtu_scene):
     S = np.array(meta["scale_mat"])
     lo = np.array(meta["scoring_box"][0])
     np.testing.assert_allclose(S[:3, :3] @ lo + S[:3, 3], meta["scoring_box_mm"][0])
-    # the scoring box holds the object and excludes most of the ground plane
+    # the scoring box holds the object above the ground plane, and not the plane itself
     v = np.asarray(o3d.io.read_triangle_mesh(str(dtu_scene / "gt_mesh.ply")).vertices)
-    assert np.all(v >= lo) and np.all(v <= np.array(meta["scoring_box"][1]))
+    above = v[:, 2] > -0.5 + 0.01
+    assert above.mean() > 0.95
+    assert np.all(v[above] >= lo) and np.all(v <= np.array(meta["scoring_box"][1]))
+    a, b, c, d = meta["ground_plane"]
+    assert a * 0 + b * 0 + c * lo[2] + d > 0  # box floor is above the plane
 
 
 def test_masks_match_object_depth(dtu_scene):

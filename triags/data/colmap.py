@@ -207,7 +207,9 @@ def colmap_views(rec, model_dir: Path, images_dir: Path, downscale: float = 1.0,
         K = rescale_K(K, w0, h0, w, h)
         V = check_pose(_cam_from_world(im), im.name, model_dir / "images")
         mask = mask_for(im.name) if mask_for else None
-        views.append(View(im.name, K, V, w, h, ViewSource(path, mask_path=mask, undistort=und)))
+        # RGBA files (NeRF-Synthetic run through COLMAP) give their alpha as the mask
+        views.append(View(im.name, K, V, w, h, ViewSource(path, mask_path=mask,
+                                                          alpha_mask=mask is None, undistort=und)))
     return views
 
 

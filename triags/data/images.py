@@ -31,6 +31,15 @@ def image_size(path: str | Path) -> tuple[int, int]:
         raise DatasetError(f"{path}: cannot read image header ({e})") from None
 
 
+def has_alpha(path: str | Path) -> bool:
+    """Whether an image file carries an alpha channel (header only)."""
+    try:
+        with Image.open(path) as im:
+            return im.mode in ("RGBA", "LA", "PA", "La", "RGBa") or "transparency" in im.info
+    except Exception:
+        return False
+
+
 def read_image(path: str | Path) -> np.ndarray:
     """Decode an image file to float32 (H, W, C) in [0, 1], C in {1, 3, 4}.
 

@@ -18,7 +18,7 @@ import torch
 
 from ..cameras import Camera, camera_center, focus_point
 from ..errors import DatasetError
-from .images import LRUCache, Undistorter, composite, read_image, resize
+from .images import LRUCache, Undistorter, composite, has_alpha, read_image, resize
 
 log = logging.getLogger("triags.data")
 
@@ -167,7 +167,10 @@ class Scene:
         return rgb, mask
 
     def image(self, cam: Camera) -> torch.Tensor:
-        """(H, W, 3) float32 in [0, 1] at the camera's size, composited on ``background``."""
+        """(H, W, 3) float32 in [0, 1] at the camera's size, composited on ``background``.
+
+        The tensor is shared with the cache: copy it before modifying it in place.
+        """
         key = (cam.name, cam.width, cam.height)
         hit = self._cache.get(key)
         if hit is not None:
@@ -200,7 +203,14 @@ class Scene:
         return m
 
     def has_masks(self) -> bool:
-        return any(s.mask_path is not None or s.alpha_mask for s in self.sources.values())
+        """Whether ``mask`` returns masks: a mask folder, or RGBA images (alpha as the mask).
+
+        Alpha is judged from the first such file's header (datasets do not mix RGB and RGBA).
+        """
+        if any(s.mask_path is not None for s in self.sources.values()):
+            return True
+        alpha = [s for s in self.sources.values() if s.alpha_mask]
+        return bool(alpha) and has_alpha(alpha[0].image_path)
 
     def __repr__(self) -> str:
         c = self.train_cameras[0]

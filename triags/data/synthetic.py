@@ -106,10 +106,10 @@ def perturb(V: np.ndarray, rng, deg: float, trans: float) -> np.ndarray:
 def render_view(caster: Caster, K: np.ndarray, V: np.ndarray, W: int, H: int, ss: int, bg):
     """Ray-cast one view.
 
-    Colour is shaded at the pixel centre; pixels whose ss x ss subsamples strike different parts
-    (silhouettes, part boundaries) are shaded at every subsample and box-filtered, which
-    anti-aliases edges at a fraction of the cost of shading every subsample (the texture's
-    finest period is ~10 px at the default framing, so it needs no supersampling).
+    Colour is shaded at the pixel centre; pixels next to a part boundary or a depth jump
+    (``_edge_pixels``) are re-cast and shaded at ss x ss subsamples and box-filtered, which
+    anti-aliases silhouettes at a fraction of the cost of supersampling everything (the
+    texture's finest period is ~10 px at the default framing, so it needs no supersampling).
 
     Returns dict: rgb (H, W, 3) (misses show ``bg``), rgb_fg (H, W, 3) the mean colour of the
     object samples only (straight alpha), coverage (H, W) object fraction, depth (H, W) z-depth at
@@ -136,33 +136,42 @@ def render_view(caster: Caster, K: np.ndarray, V: np.ndarray, W: int, H: int, ss
     fg = np.where(obj_c[:, None], col_c, 0.0)
     cov = obj_c.astype(np.float64)
     if ss > 1:
-        off = (np.arange(ss) + 0.5) / ss
-        us = (np.arange(W)[:, None] + off[None]).reshape(-1)
-        vs = (np.arange(H)[:, None] + off[None]).reshape(-1)
-        uu, vv = np.meshgrid(us, vs)
-        o2, d2 = rays(uu, vv)
-        t2, g2, n2 = caster.cast(o2, d2)
-        # (H, ss, W, ss) -> (HW, ss*ss) samples per pixel
-        g2 = g2.reshape(H, ss, W, ss).transpose(0, 2, 1, 3).reshape(H * W, ss * ss)
-        obj2 = (g2 >= 0) & is_obj[np.maximum(g2, 0)]
-        cov = obj2.mean(1)
-        edge = np.nonzero((g2 != gid[:, None]).any(1))[0]
+        edge = _edge_pixels(gid.reshape(H, W), np.where(hit, t, np.inf).reshape(H, W))
         if len(edge):
-            def per_pixel(a):
-                return a.reshape(H, ss, W, ss, -1).transpose(0, 2, 1, 3, 4).reshape(H * W, ss * ss, -1)[edge]
-            te, oe, de, ne = (per_pixel(x) for x in (t2[:, None], o2, d2, n2))
-            ge = g2[edge]
-            pe = oe + np.where(ge >= 0, te[..., 0], 0)[..., None] * de
-            ce = caster.color(pe.reshape(-1, 3), ge.reshape(-1), ne.reshape(-1, 3), bg)
-            ce = ce.reshape(len(edge), ss * ss, 3)
-            oe_mask = obj2[edge][..., None]
+            off = (np.arange(ss) + 0.5) / ss
+            ey, ex = np.divmod(edge, W)
+            su = (ex[:, None, None] + off[None, None, :]).repeat(ss, 1)  # (E, ss, ss)
+            sv = (ey[:, None, None] + off[None, :, None]).repeat(ss, 2)
+            o2, d2 = rays(su.reshape(-1), sv.reshape(-1))
+            t2, g2, n2 = caster.cast(o2, d2)
+            p2 = o2 + np.where(g2 >= 0, t2, 0)[:, None] * d2
+            ce = caster.color(p2, g2, n2, bg).reshape(len(edge), ss * ss, 3)
+            g2 = g2.reshape(len(edge), ss * ss)
+            obj2 = ((g2 >= 0) & is_obj[np.maximum(g2, 0)])[..., None]
             rgb[edge] = ce.mean(1)
-            fg[edge] = (ce * oe_mask).sum(1) / np.maximum(oe_mask.sum(1), 1)
+            fg[edge] = (ce * obj2).sum(1) / np.maximum(obj2.sum(1), 1)
+            cov[edge] = obj2[..., 0].mean(1)
     depth = np.where(hit, t, 0.0).reshape(H, W)
     normal = np.where(hit[:, None], n, 0.0).reshape(H, W, 3)
     return dict(rgb=rgb.reshape(H, W, 3), rgb_fg=fg.reshape(H, W, 3), coverage=cov.reshape(H, W),
                 depth=depth, normal=normal, hit_points=pts[hit], hit_ids=gid[hit],
                 hit_normals=n[hit])
+
+
+def _edge_pixels(gid: np.ndarray, depth: np.ndarray) -> np.ndarray:
+    """Flat indices of pixels whose 8-neighbourhood holds another part or a depth jump > 2%:
+    the only pixels supersampling changes (silhouettes, part boundaries, self-occlusions)."""
+    H, W = gid.shape
+    g = np.pad(gid, 1, mode="edge")
+    d = np.pad(depth, 1, mode="edge")
+    edge = np.zeros((H, W), bool)
+    for dy in (0, 1, 2):
+        for dx in (0, 1, 2):
+            gn, dn = g[dy:dy + H, dx:dx + W], d[dy:dy + H, dx:dx + W]
+            with np.errstate(invalid="ignore"):
+                jump = np.abs(dn - depth) > 0.02 * np.minimum(dn, depth)
+            edge |= (gn != gid) | jump
+    return np.flatnonzero(edge)
 
 
 def _bounding_sphere(parts) -> tuple[np.ndarray, float]:
@@ -173,7 +182,7 @@ def _bounding_sphere(parts) -> tuple[np.ndarray, float]:
 
 def _save_png(path: Path, arr: np.ndarray) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    Image.fromarray(np.clip(np.round(arr * 255), 0, 255).astype(np.uint8)).save(path)
+    Image.fromarray(np.clip(np.round(arr * 255), 0, 255).astype(np.uint8)).save(path, compress_level=1)
 
 
 def _visible_tracks(pts: np.ndarray, Ks, Vs, depths, W, H, min_views=2, rtol=0.01):
@@ -294,8 +303,10 @@ def make_scene(out_dir, layout: str = "dtu", seed: int = 0, width: int = 200, he
     lo, hi = verts.min(0), verts.max(0)
     pad = 0.05 * (hi - lo).max()
     box = (lo - pad, hi + pad)
-    if layout == "blender":
-        box = (np.maximum(box[0], [-np.inf, -np.inf, lo[2] - pad]), box[1])
+    if layout == "dtu":
+        # start the box just above the ground so the table is not scored (GT points are the
+        # object only); this drops the parts' lowest centimetre, which the ground hides anyway
+        box[0][2] = GROUND_Z + 0.01
     sphere_c, sphere_r = _bounding_sphere(parts)
     meta = {
         "generator": "triags.data.synthetic", "layout": layout, "seed": seed,
