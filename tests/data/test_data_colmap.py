@@ -139,9 +139,12 @@ def test_opencv_camera_is_undistorted(tmp_path, caplog):
         errs.append(np.hypot((wgt * xx).sum() / wgt.sum() - u, (wgt * yy).sum() / wgt.sum() - v))
     assert len(errs) >= 8
     assert max(errs) < 0.35
-    # the raw image is visibly distorted: its dots are not at the pinhole positions
-    assert np.abs(uv_d - cam.cam_from_img(uv_d)[:, :2] * 0).max() > 0  # sanity
+    # the raw image is visibly distorted: its corner dot is far from the pinhole position
     assert np.linalg.norm(uv_d[0] - uv_p.numpy()[0]) > 2.0
+    # downscaling composes with undistortion
+    c2 = load_scene(root, downscale=2).train_cameras[0]
+    assert (c2.width, c2.height) == (round(c.width / 2), round(c.height / 2))
+    np.testing.assert_allclose(c2.K.numpy()[0], c.K.numpy()[0] * c2.width / c.width)
 
 
 def test_fisheye_is_a_clear_error(tmp_path):

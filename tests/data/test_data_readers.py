@@ -162,3 +162,54 @@ def test_blender_bad_input(blender_scene, tmp_path):
     (root / "transforms_train.json").write_text("{ not json")
     with pytest.raises(DatasetError, match=r"transforms_train\.json: not valid JSON"):
         load_scene(root)
+
+
+def test_masks_from_alpha_in_colmap_and_has_masks(dtu_scene, tmp_path):
+    root = _copy(dtu_scene, tmp_path / "rgba")
+    for f in ("cameras.npz", "meta.json"):
+        (root / f).unlink()
+    shutil.rmtree(root / "mask")
+    s = load_scene(root)
+    assert s.format == "colmap" and not s.has_masks() and s.mask(s.train_cameras[0]) is None
+    for p in (root / "images").iterdir():
+        rgb = np.asarray(Image.open(p))
+        alpha = np.zeros(rgb.shape[:2], np.uint8)
+        alpha[:, : rgb.shape[1] // 2] = 255
+        Image.fromarray(np.dstack([rgb, alpha])).save(p)
+    s = load_scene(root, white_background=True)
+    assert s.has_masks()
+    cam = s.train_cameras[0]
+    m = s.mask(cam)
+    assert m[:, :40].all() and not m[:, 40:].any()
+    assert torch.all(s.image(cam)[:, 40:] == 1.0)  # composited on white
+
+
+def test_nerfstudio_mask_paths_and_bad_frames(dtu_scene, tmp_path):
+    ref = load_scene(dtu_scene, format="colmap")
+    root = tmp_path / "nsm"
+    shutil.copytree(dtu_scene / "images", root / "images")
+    shutil.copytree(dtu_scene / "mask", root / "masks")
+    _to_nerfstudio(ref, root)
+    meta = json.loads((root / "transforms.json").read_text())
+    for fr in meta["frames"]:
+        fr["mask_path"] = fr["file_path"].replace("images/", "masks/")
+    (root / "transforms.json").write_text(json.dumps(meta))
+    s = load_scene(root)
+    assert s.has_masks()
+    torch.testing.assert_close(s.mask(s.train_cameras[3]),
+                               load_scene(dtu_scene).mask(ref.camera(s.train_cameras[3].name[7:])))
+    meta["frames"][1]["mask_path"] = "masks/nope.png"
+    (root / "transforms.json").write_text(json.dumps(meta))
+    with pytest.raises(DatasetError, match=r"mask masks/nope\.png .* not found"):
+        load_scene(root)
+    del meta["fl_x"]
+    meta["frames"][1]["mask_path"] = meta["frames"][0]["mask_path"]
+    (root / "transforms.json").write_text(json.dumps(meta))
+    with pytest.raises(DatasetError, match=r"transforms\.json: missing intrinsic 'fl_x'"):
+        load_scene(root)
+
+
+def test_scene_path_is_a_file(tmp_path):
+    (tmp_path / "x.ply").write_text("")
+    with pytest.raises(DatasetError, match=r"x\.ply: is a file"):
+        load_scene(tmp_path / "x.ply")
