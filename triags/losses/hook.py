@@ -35,7 +35,7 @@ class MultiViewTerms:
     """
 
     def __init__(self, mv: dict, tggc: dict, cameras, extent: float, iterations: int, start_step: int,
-                 device="cpu", out_dir=None, dump_residuals=None, dump_every: int = 100):
+                 device="cpu", out_dir=None, dump_residuals=None, dump_every: int | None = None):
         self.mv = MultiViewConfig.from_dict(mv) if mv else MultiViewConfig()
         self.tg = TGGCConfig.from_dict(tggc) if tggc else TGGCConfig()
         self.enabled = bool(self.mv.enabled or self.tg.enabled)
@@ -53,8 +53,9 @@ class MultiViewTerms:
         if out_dir is not None and self.enabled:
             save_neighbors(str(Path(out_dir) / "multi_view.json"), self.neighbors, self.cameras)
         self.cache = DepthCache()
-        self.dump_dir = Path(dump_residuals) if dump_residuals else None
-        self.dump_every = int(dump_every)
+        dump = dump_residuals or self.tg.dump_dir
+        self.dump_dir = Path(dump) if dump else None
+        self.dump_every = int(dump_every or self.tg.dump_every)
         self._gen = None
         self.timing = {"mv_s": 0.0, "tggc_s": 0.0, "nb_render_s": 0.0, "steps": 0}
 
@@ -125,14 +126,20 @@ class MultiViewTerms:
         return self._gen
 
     def _dump(self, step, cam, info):
+        """Residual map of this step: ``.npy`` (world units, NaN = not sampled) and a PNG where
+        grey is 0 and white is >= 3 sigma (black = not sampled)."""
         import numpy as np
+        from PIL import Image
 
         self.dump_dir.mkdir(parents=True, exist_ok=True)
         img = residual_image(info, cam.height, cam.width).numpy()
-        np.save(self.dump_dir / f"tggc_{step:06d}_{cam.name or cam.uid}.npy", img)
+        stem = f"tggc_{step:06d}_{Path(cam.name).stem if cam.name else cam.uid}"
+        np.save(self.dump_dir / f"{stem}.npy", img)
+        vis = np.where(np.isfinite(img), 0.25 + 0.75 * np.clip(img / (3 * info["sigma"]), 0, 1), 0.0)
+        Image.fromarray((vis * 255).astype(np.uint8)).save(self.dump_dir / f"{stem}.png")
+        res = info["residual"][info["valid"]]
         meta = {"step": step, "view": cam.name, "sigma": info["sigma"], "n_valid": info["n_valid"],
-                "median_residual": float(info["residual"][info["valid"]].median())}
+                "median_residual": float(res.median()), "p90_residual": float(res.quantile(0.9)),
+                "mean_views": float(info["n_views"].float().mean())}
         with open(self.dump_dir / "index.jsonl", "a") as f:
             f.write(json.dumps(meta) + "\n")
-
-

@@ -76,6 +76,8 @@ class TGGCConfig:
     start_frac: float | None = None  # TGGC starts after this fraction of the run; None: with the
     # other multi-view terms, at the trainer's regularization_from_iter (paper: 15k of 30k)
     released_sigma: float = 0.1  # world units, as in the released code (released mode only)
+    dump_dir: str | None = None  # write residual maps (PNG + npy) here, for diagnosis
+    dump_every: int = 100  # steps between dumps
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "TGGCConfig":

@@ -1,0 +1,159 @@
+"""TGGC ablation on synthetic scenes with exact ground truth (issue 5).
+
+Every variant trains with the same step budget on the same scenes through the full pipeline
+(``triags.train.pipeline.run_pipeline``: train, test renders, TSDF mesh, Chamfer/F1 against the
+scene's ground-truth points) and reports mesh Chamfer, F1, test PSNR and iterations/s.
+
+Variants (``--variants``, comma separated; default all):
+    3dgs, radegs, pgsr            method presets (pgsr: one rendered neighbour per step, pairwise)
+    triags_k1/_k4/_k8/_k12        TGGC consensus with k neighbours (+ the PGSR terms)
+    triags_l2                     k=12 with L2 (r^2/sigma^2) instead of Geman-McClure
+    triags_detached               k=12 with the consensus X* detached (a fixed target)
+    literal                       the paper's formulation read literally (degenerate; control)
+    released                      the released code's sign handling (ablation of the bug)
+Scenes (``--scenes``): ``dtu:<seed>`` / ``blender:<seed>``; ``--noise-scene dtu:0`` adds a copy
+with 0.5 degree rotation noise on the written poses, trained with ``--noise-variants``.
+
+Example (a small CPU version; the coordinator's full run uses more steps and views)::
+
+    python bench/ablation.py --steps 300 --width 128 --height 96 --views 20 \\
+        --scenes dtu:0,dtu:1,dtu:2,blender:0 --out /tmp/ablation --md bench/results/ablation.md
+
+Timings on a shared 2-core machine are noisy; the table says so.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+VARIANTS: dict[str, tuple[str, dict]] = {
+    "3dgs": ("3dgs", {}),
+    "radegs": ("radegs", {}),
+    "pgsr": ("pgsr", {}),
+    "triags_k1": ("triags", {"tggc": {"k": 1}}),
+    "triags_k4": ("triags", {"tggc": {"k": 4}}),
+    "triags_k8": ("triags", {"tggc": {"k": 8}}),
+    "triags_k12": ("triags", {"tggc": {"k": 12}}),
+    "triags_l2": ("triags", {"tggc": {"k": 12, "robust": "l2"}}),
+    "triags_detached": ("triags", {"tggc": {"k": 12, "detach_consensus": True}}),
+    "literal": ("triags", {"tggc": {"k": 12, "mode": "literal"}}),
+    "released": ("triags", {"tggc": {"k": 12, "mode": "released"}}),
+}
+
+
+def _merge(a: dict, b: dict) -> dict:
+    out = dict(a)
+    for k, v in b.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def make_scenes(specs, root: Path, width: int, height: int, views: int | None, noise_spec=None):
+    from triags.data.synthetic import make_scene
+
+    scenes = {}
+    for spec in specs + ([noise_spec] if noise_spec else []):
+        layout, seed = spec.split(":")
+        noisy = spec == noise_spec
+        name = f"{layout}{seed}" + ("_noise0.5deg" if noisy else "")
+        path = root / name
+        if not (path / "meta.json").is_file():
+            make_scene(path, layout=layout, seed=int(seed), width=width, height=height, n_views=views,
+                       n_gt_points=50_000, pose_noise_deg=0.5 if noisy else 0.0)
+        scenes[name] = path
+    return scenes
+
+
+def run_one(scene_path: Path, out: Path, variant: str, steps: int, extra: dict, dump: bool) -> dict:
+    from triags.train.pipeline import run_pipeline
+
+    method, ov = VARIANTS[variant]
+    ov = _merge(ov, extra)
+    if dump and method == "triags":
+        ov = _merge(ov, {"tggc": {"dump_dir": str(out / "residuals"), "dump_every": max(steps // 10, 1)}})
+    t = time.perf_counter()
+    m = run_pipeline(scene_path, out, method=method, iterations=steps, device="cpu", progress=False,
+                     overrides=ov)
+    geo = m.get("geometry") or {}
+    return {
+        "chamfer": geo.get("chamfer"), "f1": geo.get("f1"), "accuracy": geo.get("accuracy"),
+        "completeness": geo.get("completeness"), "psnr": (m.get("images") or {}).get("psnr"),
+        "its_per_s": m["train"]["its_per_s"], "train_s": m["train"]["seconds"],
+        "split_s": m["train"].get("step_time_split_s"), "wall_s": round(time.perf_counter() - t, 1),
+        "n_gaussians": m["train"]["n_gaussians"], "events": m["train"].get("events"),
+    }
+
+
+def _fmt(x, nd=4):
+    return "-" if x is None else (f"{x:.{nd}f}" if isinstance(x, float) else str(x))
+
+
+def write_markdown(results: dict, path: Path, args) -> None:
+    scenes = sorted({s for s, _ in results})
+    variants = [v for v in VARIANTS if any(v == vv for _, vv in results)]
+    lines = [
+        "# TGGC ablation (small CPU run)", "",
+        f"Steps {args.steps}, images {args.width}x{args.height}, {args.views or 'default'} views per scene, "
+        "CPU (2 shared cores: iterations/s are noisy, compare within a column only).", "",
+    ]
+    for metric, nd in (("chamfer", 4), ("f1", 3), ("psnr", 2), ("its_per_s", 2)):
+        lines += [f"## {metric}", "", "| variant | " + " | ".join(scenes) + " | mean DTU-like |",
+                  "|---|" + "---|" * (len(scenes) + 1)]
+        for v in variants:
+            vals = [results.get((s, v), {}).get(metric) for s in scenes]
+            dtu = [x for s, x in zip(scenes, vals) if s.startswith("dtu") and "noise" not in s and x is not None]
+            mean = sum(dtu) / len(dtu) if dtu else None
+            lines.append(f"| {v} | " + " | ".join(_fmt(x, nd) for x in vals) + f" | {_fmt(mean, nd)} |")
+        lines.append("")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines) + "\n")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenes", default="dtu:0,dtu:1,dtu:2,blender:0")
+    ap.add_argument("--variants", default=",".join(VARIANTS))
+    ap.add_argument("--noise-scene", default="dtu:0", help="scene copied with 0.5 deg pose noise ('' = none)")
+    ap.add_argument("--noise-variants", default="3dgs,pgsr,triags_k12")
+    ap.add_argument("--steps", type=int, default=300)
+    ap.add_argument("--width", type=int, default=128)
+    ap.add_argument("--height", type=int, default=96)
+    ap.add_argument("--views", type=int, default=None)
+    ap.add_argument("--n-pixels", type=int, default=None, help="TGGC pixels per step (default: TGGCConfig)")
+    ap.add_argument("--out", default="/tmp/triags_ablation")
+    ap.add_argument("--md", default="bench/results/ablation.md")
+    ap.add_argument("--dump-residuals", action="store_true", help="write TGGC residual maps (PNG + npy)")
+    args = ap.parse_args(argv)
+
+    root = Path(args.out)
+    specs = [s for s in args.scenes.split(",") if s]
+    scenes = make_scenes(specs, root / "scenes", args.width, args.height, args.views, args.noise_scene or None)
+    extra = {"tggc": {"n_pixels": args.n_pixels}} if args.n_pixels else {}
+    res_path = root / "results.json"
+    results = {}
+    if res_path.is_file():  # resume: skip finished runs
+        results = {tuple(k.split("|")): v for k, v in json.loads(res_path.read_text()).items()}
+    jobs = [(s, v) for s in scenes if "noise" not in s for v in args.variants.split(",") if v]
+    if args.noise_scene:
+        jobs += [(s, v) for s in scenes if "noise" in s for v in args.noise_variants.split(",") if v]
+    for s, v in jobs:
+        if (s, v) in results:
+            continue
+        print(f"[ablation] {s} / {v} ...", file=sys.stderr, flush=True)
+        try:
+            results[(s, v)] = run_one(scenes[s], root / "runs" / s / v, v, args.steps, extra, args.dump_residuals)
+        except Exception as e:  # one failing variant must not lose the others
+            results[(s, v)] = {"error": f"{type(e).__name__}: {e}"}
+        print(f"[ablation] {s} / {v}: {results[(s, v)]}", file=sys.stderr, flush=True)
+        res_path.write_text(json.dumps({"|".join(k): r for k, r in results.items()}, indent=1))
+        write_markdown(results, Path(args.md), args)
+    write_markdown(results, Path(args.md), args)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
