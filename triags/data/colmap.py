@@ -67,8 +67,15 @@ def read_model(model_dir: Path):
         rec = pycolmap.Reconstruction()
         try:
             if ext == ".bin":
-                validate_binary(model_dir)  # pycolmap may misread a truncated file silently
-                rec.read_binary(str(model_dir))
+                try:
+                    rec.read_binary(str(model_dir))
+                except Exception:
+                    validate_binary(model_dir)  # names the broken file and record
+                    raise
+                if not _binary_sizes_match(model_dir, rec):
+                    # the slow exact walk decides; a model whose tracks and 2D points disagree
+                    # can miss the size formula and still be well-formed
+                    validate_binary(model_dir)
             else:
                 rec.read_text(str(model_dir))
             if errors:
@@ -83,24 +90,30 @@ def read_model(model_dir: Path):
 
 
 class _Reader:
+    """Bounds-checked cursor over a binary file; ``what``/``index`` name the record on error
+    (formatted only then, since a points3D.bin can hold millions of records)."""
+
     def __init__(self, path: Path):
         self.path = path
         self.buf = path.read_bytes()
         self.pos = 0
 
-    def take(self, fmt: str, what: str):
+    def _fail(self, what: str, index):
+        where = what if index is None else f"{what} {index}"
+        raise DatasetError(f"{self.path}: truncated or corrupt binary file (ends inside {where}, "
+                           f"at byte {self.pos} of {len(self.buf)})")
+
+    def take(self, fmt: str, what: str, index=None):
         n = struct.calcsize(fmt)
         if self.pos + n > len(self.buf):
-            raise DatasetError(f"{self.path}: truncated or corrupt binary file (ends inside "
-                               f"{what}, at byte {self.pos} of {len(self.buf)})")
+            self._fail(what, index)
         out = struct.unpack_from(fmt, self.buf, self.pos)
         self.pos += n
         return out
 
-    def skip(self, n: int, what: str):
+    def skip(self, n: int, what: str, index=None):
         if n < 0 or self.pos + n > len(self.buf):
-            raise DatasetError(f"{self.path}: truncated or corrupt binary file (ends inside "
-                               f"{what}, at byte {self.pos} of {len(self.buf)})")
+            self._fail(what, index)
         self.pos += n
 
     def done(self):
@@ -111,35 +124,48 @@ class _Reader:
 
 def validate_binary(model_dir: Path) -> None:
     """Walk cameras.bin, images.bin and points3D.bin record by record; DatasetError on the
-    first inconsistency (names the file and the record). Cheap: no per-point decoding."""
+    first inconsistency (names the file and the record). No per-point decoding."""
     r = _Reader(model_dir / "cameras.bin")
     (n,) = r.take("<Q", "the camera count")
     for i in range(n):
-        _, model, w, h = r.take("<iiQQ", f"camera record {i}")
+        _, model, w, h = r.take("<iiQQ", "camera record", i)
         if model not in _NUM_PARAMS:
             raise DatasetError(f"{r.path}: corrupt binary file (camera record {i} has unknown "
                                f"model id {model})")
-        r.skip(8 * _NUM_PARAMS[model], f"camera record {i}")
+        r.skip(8 * _NUM_PARAMS[model], "camera record", i)
     r.done()
     r = _Reader(model_dir / "images.bin")
     (n,) = r.take("<Q", "the image count")
     for i in range(n):
-        r.skip(4 + 7 * 8 + 4, f"image record {i}")
+        r.skip(4 + 7 * 8 + 4, "image record", i)
         end = r.buf.find(b"\0", r.pos)
         if end < 0:
             raise DatasetError(f"{r.path}: truncated or corrupt binary file (image record {i} has "
                                f"no terminated name)")
         r.pos = end + 1
-        (n2d,) = r.take("<Q", f"image record {i}")
-        r.skip(24 * n2d, f"the 2D points of image record {i}")
+        (n2d,) = r.take("<Q", "image record", i)
+        r.skip(24 * n2d, "the 2D points of image record", i)
     r.done()
     r = _Reader(model_dir / "points3D.bin")
     (n,) = r.take("<Q", "the point count")
     for i in range(n):
-        r.skip(8 + 24 + 3 + 8, f"point record {i}")
-        (tl,) = r.take("<Q", f"point record {i}")
-        r.skip(8 * tl, f"the track of point record {i}")
+        r.skip(8 + 24 + 3 + 8, "point record", i)
+        (tl,) = r.take("<Q", "point record", i)
+        r.skip(8 * tl, "the track of point record", i)
     r.done()
+
+
+def _binary_sizes_match(model_dir: Path, rec) -> bool:
+    """Whether the three .bin files have exactly the sizes the records pycolmap read imply.
+
+    pycolmap does not notice trailing bytes or (always) a file cut inside its last record; this
+    catches both without walking millions of point records in Python.
+    """
+    cams = 8 + sum(24 + 8 * len(c.params) for c in rec.cameras.values())
+    ims = 8 + sum(73 + len(im.name.encode()) + 24 * len(im.points2D) for im in rec.images.values())
+    pts = 8 + 51 * rec.num_points3D() + 8 * rec.compute_num_observations()
+    return all((model_dir / f).stat().st_size == n for f, n in
+               (("cameras.bin", cams), ("images.bin", ims), ("points3D.bin", pts)))
 
 
 def _cam_from_world(im) -> np.ndarray:
