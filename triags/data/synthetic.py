@@ -233,6 +233,8 @@ def make_scene(out_dir, layout: str = "dtu", seed: int = 0, width: int = 200, he
         raise ConfigError(f"unknown synthetic layout {layout!r} (choose {' or '.join(LAYOUTS)})")
     if width < 8 or height < 8 or supersample < 1:
         raise ConfigError(f"synthetic image size must be at least 8x8, got {width}x{height}")
+    if n_views is not None and int(n_views) < 1:
+        raise ConfigError(f"n_views must be >= 1, got {n_views}")
     t0 = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -259,25 +261,40 @@ def make_scene(out_dir, layout: str = "dtu", seed: int = 0, width: int = 200, he
                  "test": ring_poses(n_test, radius, 30.0)}
         f = 0.5 * width / np.tan(0.5 * 0.6911112070083618)
         bg = np.zeros(3)
-    if n_views < 1:
-        raise ConfigError(f"n_views must be >= 1, got {n_views}")
     caster = Caster(parts)
     cx, cy = width / 2, height / 2
     if layout == "dtu":
         cx, cy = cx + principal_offset[0], cy + principal_offset[1]
     K = np.array([[f, 0, cx], [0, f, cy], [0, 0, 1.0]])
     noise_rng = np.random.default_rng(seed + 7919)
-    meta_views, renders = [], {}
-    hit_pts, hit_nrm = [], []
+    n_total = sum(len(v) for v in poses.values())
+    # per-view sample budgets keep memory bounded for big captures (nothing full-size is kept
+    # beyond the current view except the dtu depth maps the sparse tracks need)
+    gt_per_view = int(np.ceil(2 * n_gt_points / n_total))
+    sp_per_view = int(np.ceil(4 * n_sparse_points / n_total))
+    meta_views, views = [], []
+    gt_pts, gt_nrm, sp = [], [], []
     for split, plist in poses.items():
         for i, V in enumerate(plist):
             name = f"{i:06d}.png" if layout == "dtu" else f"{split}/r_{i}"
             r = render_view(caster, K, V, width, height, supersample, bg)
             written = perturb(V, noise_rng, pose_noise_deg, pose_noise_trans)
-            renders[name] = (split, V, written, r)
-            objsel = caster.is_object[r["hit_ids"]]
-            hit_pts.append(r["hit_points"][objsel])
-            hit_nrm.append(r["hit_normals"][objsel])
+            views.append({"name": name, "split": split, "true": V, "written": written,
+                          "depth": r["depth"].astype(np.float32) if layout == "dtu" else None})
+            if layout == "dtu":
+                _save_png(out / "images" / name, r["rgb"])
+                _save_png(out / "mask" / name, (r["coverage"] > 0.5).astype(np.float32))
+            else:
+                cov = r["coverage"][..., None]
+                _save_png(out / f"{name}.png", np.concatenate([r["rgb_fg"] * (cov > 0), cov], -1))
+            objsel = np.flatnonzero(caster.is_object[r["hit_ids"]])
+            objsel = rng.choice(objsel, min(len(objsel), gt_per_view), replace=False)
+            gt_pts.append(r["hit_points"][objsel])
+            gt_nrm.append(r["hit_normals"][objsel])
+            # sparse-point candidates: visible object and nearby-ground samples
+            near = np.flatnonzero(np.linalg.norm(r["hit_points"][:, :2], axis=1) < 1.2)
+            near = rng.choice(near, min(len(near), sp_per_view), replace=False)
+            sp.append((r["hit_points"][near], r["hit_ids"][near], r["hit_normals"][near]))
             stem = Path(name).with_suffix("").as_posix()
             (out / "depth" / stem).parent.mkdir(parents=True, exist_ok=True)
             np.save(out / "depth" / f"{stem}.npy", r["depth"].astype(np.float32))
@@ -293,8 +310,8 @@ def make_scene(out_dir, layout: str = "dtu", seed: int = 0, width: int = 200, he
     o3d.io.write_triangle_mesh(str(out / "gt_mesh.ply"), obj_mesh)
     if layout == "dtu":
         o3d.io.write_triangle_mesh(str(out / "gt_scene_mesh.ply"), caster.full_mesh())
-    vis = np.concatenate(hit_pts)
-    vis_n = np.concatenate(hit_nrm)
+    vis = np.concatenate(gt_pts)
+    vis_n = np.concatenate(gt_nrm)
     if len(vis) > n_gt_points:
         sel = rng.choice(len(vis), n_gt_points, replace=False)
         vis, vis_n = vis[sel], vis_n[sel]
@@ -321,35 +338,31 @@ def make_scene(out_dir, layout: str = "dtu", seed: int = 0, width: int = 200, he
         "files": {"gt_mesh": "gt_mesh.ply", "gt_points": "gt_points.ply", "depth_dir": "depth"},
     }
     if layout == "dtu":
-        _write_dtu(out, caster, renders, K, width, height, rng, n_sparse_points, meta)
+        _write_dtu(out, caster, views, sp, K, width, height, rng, n_sparse_points, meta)
     else:
-        _write_blender(out, renders, K, width)
+        _write_blender(out, views, K, width)
     meta["seconds"] = round(time.perf_counter() - t0, 3)
     _atomic_json(out / "meta.json", meta)
     log.info("synthetic %s scene (seed %d, %d views, %dx%d) written to %s in %.1f s", layout,
-             seed, len(renders), width, height, out, meta["seconds"])
+             seed, len(views), width, height, out, meta["seconds"])
     return out
 
 
-def _write_dtu(out: Path, caster: Caster, renders: dict, K, W, H, rng, n_sparse, meta) -> None:
-    names = list(renders)
-    for name, (_, _, _, r) in renders.items():
-        _save_png(out / "images" / name, r["rgb"])
-        _save_png(out / "mask" / name, (r["coverage"] > 0.5).astype(np.float32))
-    # sparse SfM-like points: visible surface samples (object and the nearby ground) seen >= 2x
-    allp = np.concatenate([renders[n][3]["hit_points"] for n in names])
-    alli = np.concatenate([renders[n][3]["hit_ids"] for n in names])
-    alln = np.concatenate([renders[n][3]["hit_normals"] for n in names])
-    near = np.linalg.norm(allp[:, :2], axis=1) < 1.2
-    cand = np.nonzero(near)[0]
-    cand = rng.choice(cand, min(len(cand), 2 * n_sparse), replace=False)
-    true_V = [renders[n][1] for n in names]
-    keep, tracks = _visible_tracks(allp[cand], [K] * len(names), true_V,
-                                   [renders[n][3]["depth"] for n in names], W, H)
+def _write_dtu(out: Path, caster: Caster, views: list, sp: list, K, W, H, rng, n_sparse,
+               meta) -> None:
+    """COLMAP text model with SfM-like sparse points (surface samples seen by >= 2 views, with
+    their true 2D observations), IDR cameras.npz, and the DTU entries of the metadata."""
+    names = [v["name"] for v in views]
+    allp = np.concatenate([c[0] for c in sp])
+    alli = np.concatenate([c[1] for c in sp])
+    alln = np.concatenate([c[2] for c in sp])
+    cand = rng.choice(len(allp), min(len(allp), 2 * n_sparse), replace=False)
+    keep, tracks = _visible_tracks(allp[cand], [K] * len(names), [v["true"] for v in views],
+                                   [v["depth"] for v in views], W, H)
     keep, tracks = keep[:n_sparse], tracks[:n_sparse]
     pts = allp[cand][keep]
     cols = caster.color(pts, alli[cand][keep], alln[cand][keep], np.zeros(3))
-    written = [(n, renders[n][2]) for n in names]
+    written = [(v["name"], v["written"]) for v in views]
     write_colmap_text(out / "sparse" / "0", ("PINHOLE", W, H, [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]),
                       written, pts, cols, tracks, errors=np.full(len(pts), 0.3))
     # IDR cameras.npz: world_mat maps "mm" world points to pixels; P_norm = world_mat @ scale_mat
@@ -369,15 +382,13 @@ def _write_dtu(out: Path, caster: Caster, renders: dict, K, W, H, rng, n_sparse,
     meta["n_sparse_points"] = int(len(pts))
 
 
-def _write_blender(out: Path, renders: dict, K, W) -> None:
+def _write_blender(out: Path, views: list, K, W) -> None:
     angle_x = float(2 * np.arctan(W / (2 * K[0, 0])))
     frames = {"train": [], "val": [], "test": []}
-    for name, (split, _, written, r) in renders.items():
-        rgba = np.concatenate([r["rgb_fg"] * (r["coverage"][..., None] > 0), r["coverage"][..., None]], -1)
-        _save_png(out / f"{name}.png", rgba)
-        c2w = np.linalg.inv(written)
+    for v in views:
+        c2w = np.linalg.inv(v["written"])
         c2w[:3, 1:3] *= -1  # OpenCV -> OpenGL/Blender camera axes
-        frames[split].append({"file_path": f"./{name}", "rotation": 0.0,
-                              "transform_matrix": c2w.tolist()})
+        frames[v["split"]].append({"file_path": f"./{v['name']}", "rotation": 0.0,
+                                   "transform_matrix": c2w.tolist()})
     for split, fr in frames.items():
         _atomic_json(out / f"transforms_{split}.json", {"camera_angle_x": angle_x, "frames": fr})
