@@ -201,9 +201,13 @@ def rasterize(means, quats, scales, opacities, colors, viewmat, K, width, height
         grad_tap = torch.zeros(means.shape[0], 3, dtype=dt, device=means.device,
                                requires_grad=True)
 
-    p = preprocess(means, quats, scales, opacities, colors, viewmat, K, width, height,
-                   sh_degree=sh_degree, near_plane=near_plane, far_plane=far_plane,
-                   filter_3d=filter_3d, kernel_size=kernel_size)
+    project = preprocess
+    if backend == "cpu":
+        from . import cpu
+        project = cpu.preprocess
+    p = project(means, quats, scales, opacities, colors, viewmat, K, width, height,
+                sh_degree=sh_degree, near_plane=near_plane, far_plane=far_plane,
+                filter_3d=filter_3d, kernel_size=kernel_size)
     if backend == "reference":
         color, alpha, depth, med, normal = reference.composite(p, width, height, bg, grad_tap)
     elif backend == "cuda":

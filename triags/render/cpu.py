@@ -12,11 +12,72 @@ from __future__ import annotations
 import torch
 
 from . import _ext
-from .projection import TILE, Projected
+from .projection import TILE, Projected, apply_filter_3d, view_colors
 
 
 def _c(t: torch.Tensor, dtype=torch.float32) -> torch.Tensor:
     return t.detach().to(dtype).contiguous()
+
+
+class _Preprocess(torch.autograd.Function):
+    """C++ projection of every Gaussian (gaussian_math.h), with its hand-written backward."""
+
+    @staticmethod
+    def forward(ctx, means, quats, scales, opac, viewmat, K, width, height, near, far, kernel):
+        ext = _ext.load()
+        n = means.shape[0]
+        means, quats, scales, opac, viewmat, K = map(_c, (means, quats, scales, opac, viewmat, K))
+        Kinv = _c(torch.linalg.inv(K))
+        f = dict(dtype=torch.float32)
+        means2d, bounds = torch.empty(n, 2, **f), torch.empty(n, 2, **f)
+        conic, plane, normal = (torch.empty(n, 3, **f) for _ in range(3))
+        opac_out, depths = torch.empty(n, **f), torch.empty(n, **f)
+        radii = torch.empty(n, dtype=torch.int32)
+        rect = torch.empty(n, 4, dtype=torch.int32)
+        cam = (viewmat.data_ptr(), K.data_ptr(), Kinv.data_ptr(), width, height, float(near),
+               float(far), float(kernel))
+        ext.preprocess(n, means.data_ptr(), quats.data_ptr(), scales.data_ptr(), opac.data_ptr(),
+                       *cam, means2d.data_ptr(), conic.data_ptr(), opac_out.data_ptr(),
+                       plane.data_ptr(), bounds.data_ptr(), normal.data_ptr(), depths.data_ptr(),
+                       radii.data_ptr(), rect.data_ptr())
+        ctx.save_for_backward(means, quats, scales, opac, radii, viewmat, K, Kinv)
+        ctx.cam = (width, height, float(near), float(far), float(kernel))
+        ctx.mark_non_differentiable(bounds, depths, radii, rect)
+        return means2d, conic, opac_out, plane, normal, bounds, depths, radii, rect
+
+    @staticmethod
+    def backward(ctx, g_means2d, g_conic, g_opac, g_plane, g_normal, *_):
+        ext = _ext.load()
+        means, quats, scales, opac, radii, viewmat, K, Kinv = ctx.saved_tensors
+        n = means.shape[0]
+        parts = [g_means2d, g_conic, g_opac[:, None] if g_opac is not None else None, g_plane,
+                 g_normal]
+        widths = (2, 3, 1, 3, 3)
+        gin = torch.cat([torch.zeros(n, w) if g is None else g.float() for g, w in
+                         zip(parts, widths)], 1).contiguous()
+        g_means, g_scales = torch.empty(n, 3), torch.empty(n, 3)
+        g_quats, g_op = torch.empty(n, 4), torch.empty(n)
+        g_vm = torch.empty(4, 4)
+        width, height, near, far, kernel = ctx.cam
+        ext.preprocess_backward(n, means.data_ptr(), quats.data_ptr(), scales.data_ptr(),
+                                opac.data_ptr(), radii.data_ptr(), viewmat.data_ptr(),
+                                K.data_ptr(), Kinv.data_ptr(), width, height, near, far, kernel,
+                                gin.data_ptr(), g_means.data_ptr(), g_quats.data_ptr(),
+                                g_scales.data_ptr(), g_op.data_ptr(), g_vm.data_ptr(),
+                                torch.get_num_threads())
+        return g_means, g_quats, g_scales, g_op, g_vm, None, None, None, None, None, None
+
+
+def preprocess(means, quats, scales, opacities, colors, viewmat, K, width, height, *,
+               sh_degree=None, near_plane=0.01, far_plane=1e10, filter_3d=None,
+               kernel_size=0.0) -> Projected:
+    """:func:`triags.render.projection.preprocess` with the projection in C++ (float32)."""
+    scales, opacities = apply_filter_3d(scales, opacities, filter_3d)
+    (means2d, conic, opac, plane, normal, bounds, depths, radii,
+     rect) = _Preprocess.apply(means, quats, scales, opacities, viewmat, K, width, height,
+                               near_plane, far_plane, kernel_size)
+    rgb = view_colors(means, colors, viewmat, sh_degree)
+    return Projected(means2d, conic, opac, plane, bounds, normal, rgb, depths, radii, rect)
 
 
 class _Composite(torch.autograd.Function):

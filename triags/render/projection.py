@@ -82,17 +82,31 @@ def eval_sh(sh: torch.Tensor, dirs: torch.Tensor, degree: int) -> torch.Tensor:
             + SH_C3[5] * z * (xx - yy) * sh[:, 14] + SH_C3[6] * x * (xx - 3 * yy) * sh[:, 15])
 
 
+def apply_filter_3d(scales, opacities, filter_3d):
+    """Mip-Splatting 3D filter: dilate the scales, scale opacity so the integral is kept."""
+    if filter_3d is None:
+        return scales, opacities
+    s2 = scales * scales
+    f2 = (filter_3d * filter_3d)[:, None]
+    return torch.sqrt(s2 + f2), opacities * torch.sqrt((s2 / (s2 + f2)).prod(-1))
+
+
+def view_colors(means, colors, viewmat, sh_degree):
+    """(N, C) colours: features as given, or SH at the view direction + 0.5, clamped at 0."""
+    if sh_degree is None:
+        return colors
+    Rw, tw = viewmat[:3, :3], viewmat[:3, 3]
+    campos = -(Rw.T @ tw)
+    dirs = means - campos
+    dirs = dirs / dirs.norm(dim=-1, keepdim=True)
+    return torch.clamp_min(eval_sh(colors, dirs, sh_degree) + 0.5, 0.0)
+
+
 def preprocess(means, quats, scales, opacities, colors, viewmat, K, width, height, *,
                sh_degree=None, near_plane=0.01, far_plane=1e10, filter_3d=None,
                kernel_size=0.0) -> Projected:
     """Project every Gaussian (inputs validated by the caller; all in one dtype)."""
-    dt = means.dtype
-    # Mip-Splatting 3D filter: dilate scales, compensate opacity so the integral is kept.
-    if filter_3d is not None:
-        s2 = scales * scales
-        f2 = (filter_3d * filter_3d)[:, None]
-        opacities = opacities * torch.sqrt((s2 / (s2 + f2)).prod(-1))
-        scales = torch.sqrt(s2 + f2)
+    scales, opacities = apply_filter_3d(scales, opacities, filter_3d)
 
     Rw, tw = viewmat[:3, :3], viewmat[:3, 3]
     mc = means @ Rw.T + tw  # (N, 3) camera-space centres
@@ -168,12 +182,6 @@ def preprocess(means, quats, scales, opacities, colors, viewmat, K, width, heigh
         radii = torch.where(visible, radius, torch.zeros_like(radius)).to(torch.int32)
         rect = torch.where(visible[:, None], rect, torch.zeros_like(rect))
 
-    if sh_degree is not None:
-        campos = -(Rw.T @ tw)
-        dirs = means - campos
-        dirs = dirs / dirs.norm(dim=-1, keepdim=True)
-        rgb = torch.clamp_min(eval_sh(colors, dirs, sh_degree) + 0.5, 0.0)
-    else:
-        rgb = colors
+    rgb = view_colors(means, colors, viewmat, sh_degree)
     return Projected(torch.stack([u, v], -1), conic, opac, plane, invz_bounds, normal, rgb, z,
                      radii, rect)

@@ -57,10 +57,42 @@ static void backward(int64_t n, addr splats, addr colors, int C, addr bg, addr o
                        P<float>(grads));
 }
 
+static triags::Camera camera(addr viewmat, addr K, addr Kinv, int w, int h, float near_plane,
+                             float far_plane, float kernel) {
+  return triags::make_camera(P<float>(viewmat), P<float>(K), P<float>(Kinv), w, h, near_plane,
+                             far_plane, kernel);
+}
+
+static void preprocess(int64_t n, addr means, addr quats, addr scales, addr opac, addr viewmat,
+                       addr K, addr Kinv, int w, int h, float near_plane, float far_plane,
+                       float kernel, addr means2d, addr conic, addr opac_out, addr plane,
+                       addr bounds, addr normal, addr depths, addr radii, addr rect) {
+  const triags::Camera cam = camera(viewmat, K, Kinv, w, h, near_plane, far_plane, kernel);
+  triags::PreprocessOut out{P<float>(means2d), P<float>(conic),  P<float>(opac_out),
+                            P<float>(plane),   P<float>(bounds), P<float>(normal),
+                            P<float>(depths),  P<int32_t>(radii), P<int32_t>(rect)};
+  triags::preprocess_forward(n, P<float>(means), P<float>(quats), P<float>(scales), P<float>(opac),
+                             cam, out);
+}
+
+static void preprocess_backward(int64_t n, addr means, addr quats, addr scales, addr opac,
+                                addr radii, addr viewmat, addr K, addr Kinv, int w, int h,
+                                float near_plane, float far_plane, float kernel, addr grads_in,
+                                addr g_means, addr g_quats, addr g_scales, addr g_opac,
+                                addr g_viewmat, int nthreads) {
+  const triags::Camera cam = camera(viewmat, K, Kinv, w, h, near_plane, far_plane, kernel);
+  triags::preprocess_backward(n, P<float>(means), P<float>(quats), P<float>(scales),
+                              P<float>(opac), P<int32_t>(radii), cam, P<float>(grads_in),
+                              P<float>(g_means), P<float>(g_quats), P<float>(g_scales),
+                              P<float>(g_opac), P<float>(g_viewmat), nthreads);
+}
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   const auto nogil = py::call_guard<py::gil_scoped_release>();
   m.attr("SPLAT_BYTES") = (int)sizeof(triags::Splat);
   m.attr("GRAD_FIXED") = triags::kGradFixed;
+  m.def("preprocess", &preprocess, nogil);
+  m.def("preprocess_backward", &preprocess_backward, nogil);
   m.def("pack", &pack, nogil);
   m.def("sort_and_count", &sort_and_count, nogil);
   m.def("fill_tiles", &fill_tiles, nogil);

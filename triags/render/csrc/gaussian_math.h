@@ -100,4 +100,308 @@ TRIAGS_HD F exp_neg(F x) {
   return p * scale;
 }
 
+
+// ---------------------------------------------------------------------------------------------
+// Per-Gaussian preprocessing: projection, EWA, 2D-filter opacity, conic, depth plane, normal, and
+// the exact reverse-mode derivatives of all of it. Mirrors triags/render/projection.py.
+
+struct Camera {
+  float R[9];                // world-to-camera rotation, row-major
+  float t[3];                // world-to-camera translation
+  float fx, fy, cx, cy, sk;  // intrinsics, sk = K[0][1]
+  float Ki[9];               // K^-1, row-major
+  float lxp, lxn, lyp, lyn;  // screen clamp of the EWA Jacobian (x/z in [-lxn, lxp], ...)
+  float near_plane, far_plane, kernel;
+  int width, height;
+};
+
+struct Projected {
+  float u, v;          // projected centre
+  float A, B, C;       // conic
+  float o;             // opacity * 2D-filter factor
+  float pa, pb, pc;    // inverse depth plane
+  float lo, hi;        // inverse depth clamp
+  float nx, ny, nz;    // normal
+  float z;             // camera z of the centre
+  int radius;          // 0: culled
+  int rect[4];         // tiles [x0, y0, x1, y1)
+};
+
+TRIAGS_HD void quat_rotmat(const float* q, float* R, float* qn) {
+  const float inv = 1.0f / __builtin_sqrtf(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
+  const float w = q[0] * inv, x = q[1] * inv, y = q[2] * inv, z = q[3] * inv;
+  qn[0] = w; qn[1] = x; qn[2] = y; qn[3] = z;
+  R[0] = 1 - 2 * (y * y + z * z); R[1] = 2 * (x * y - w * z); R[2] = 2 * (x * z + w * y);
+  R[3] = 2 * (x * y + w * z); R[4] = 1 - 2 * (x * x + z * z); R[5] = 2 * (y * z - w * x);
+  R[6] = 2 * (x * z - w * y); R[7] = 2 * (y * z + w * x); R[8] = 1 - 2 * (x * x + y * y);
+}
+
+// Intermediates shared by the forward and the backward pass.
+struct ProjState {
+  float tc[3];          // camera-space centre
+  float zs;             // z, or 1 where culled (keeps the arithmetic finite)
+  float txz, tyz;       // clamped x/z, y/z
+  bool cx_free, cy_free;  // the clamp is inactive
+  float J[6];           // EWA Jacobian, 2x3 row-major
+  float M[9];           // Rw R(q)
+  float qn[4];          // normalised quaternion
+  float s2[3];          // squared scales
+  float Sc[9];          // camera-space covariance
+  float a0, b0, c0, det0, det1, coef;
+  bool coef_ok;
+  float D[3];           // min(s^2) / s^2
+  float m[3];           // ∝ Sigma_c^-1 t
+  float mm, mnorm;
+};
+
+TRIAGS_HD void project_state(const float* mean, const float* quat, const float* scale,
+                             const Camera& cam, ProjState& st) {
+  const float* Rw = cam.R;
+  for (int i = 0; i < 3; ++i)
+    st.tc[i] = Rw[3 * i] * mean[0] + Rw[3 * i + 1] * mean[1] + Rw[3 * i + 2] * mean[2] + cam.t[i];
+  const float z = st.tc[2];
+  st.zs = z > cam.near_plane ? z : 1.0f;
+  const float zs = st.zs;
+  const float rx = st.tc[0] / zs, ry = st.tc[1] / zs;
+  st.txz = rx < -cam.lxn ? -cam.lxn : (rx > cam.lxp ? cam.lxp : rx);
+  st.tyz = ry < -cam.lyn ? -cam.lyn : (ry > cam.lyp ? cam.lyp : ry);
+  st.cx_free = rx >= -cam.lxn && rx <= cam.lxp;
+  st.cy_free = ry >= -cam.lyn && ry <= cam.lyp;
+  st.J[0] = cam.fx / zs; st.J[1] = cam.sk / zs; st.J[2] = -(cam.fx * st.txz + cam.sk * st.tyz) / zs;
+  st.J[3] = 0.0f; st.J[4] = cam.fy / zs; st.J[5] = -cam.fy * st.tyz / zs;
+  float R[9];
+  quat_rotmat(quat, R, st.qn);
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j)
+      st.M[3 * i + j] = Rw[3 * i] * R[j] + Rw[3 * i + 1] * R[3 + j] + Rw[3 * i + 2] * R[6 + j];
+  float smin = 3.4e38f;
+  for (int k = 0; k < 3; ++k) {
+    st.s2[k] = scale[k] * scale[k];
+    smin = st.s2[k] < smin ? st.s2[k] : smin;
+  }
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) {
+      float a = 0.0f;
+      for (int k = 0; k < 3; ++k) a += st.M[3 * i + k] * st.s2[k] * st.M[3 * j + k];
+      st.Sc[3 * i + j] = a;
+    }
+  float T[6];  // J Sc
+  for (int r = 0; r < 2; ++r)
+    for (int j = 0; j < 3; ++j)
+      T[3 * r + j] = st.J[3 * r] * st.Sc[j] + st.J[3 * r + 1] * st.Sc[3 + j] +
+                     st.J[3 * r + 2] * st.Sc[6 + j];
+  st.a0 = T[0] * st.J[0] + T[1] * st.J[1] + T[2] * st.J[2];
+  st.b0 = T[0] * st.J[3] + T[1] * st.J[4] + T[2] * st.J[5];
+  st.c0 = T[3] * st.J[3] + T[4] * st.J[4] + T[5] * st.J[5];
+  st.det0 = st.a0 * st.c0 - st.b0 * st.b0;
+  const float a1 = st.a0 + cam.kernel, c1 = st.c0 + cam.kernel;
+  st.det1 = a1 * c1 - st.b0 * st.b0;
+  st.coef_ok = st.det0 > 1e-6f && st.det1 > 1e-6f;
+  const float d0c = st.det0 > 1e-6f ? st.det0 : 1e-6f, d1c = st.det1 > 1e-6f ? st.det1 : 1e-6f;
+  st.coef = st.coef_ok ? __builtin_sqrtf(d0c / (d1c + 1e-6f) + 1e-6f) : 0.0f;
+  // m = M D M^T t, D = min(s^2)/s^2 (the common factor cancels in the plane and the normal).
+  float Mt[3];
+  for (int k = 0; k < 3; ++k) {
+    st.D[k] = smin / st.s2[k];
+    Mt[k] = (st.M[k] * st.tc[0] + st.M[3 + k] * st.tc[1] + st.M[6 + k] * st.tc[2]) * st.D[k];
+  }
+  for (int i = 0; i < 3; ++i)
+    st.m[i] = st.M[3 * i] * Mt[0] + st.M[3 * i + 1] * Mt[1] + st.M[3 * i + 2] * Mt[2];
+  st.mm = st.m[0] * st.tc[0] + st.m[1] * st.tc[1] + st.m[2] * st.tc[2];
+  st.mnorm = __builtin_sqrtf(st.m[0] * st.m[0] + st.m[1] * st.m[1] + st.m[2] * st.m[2]);
+}
+
+TRIAGS_HD void project_forward(const float* mean, const float* quat, const float* scale,
+                               float opacity, const Camera& cam, Projected& out) {
+  ProjState st;
+  project_state(mean, quat, scale, cam, st);
+  const float x = st.tc[0], y = st.tc[1], z = st.tc[2], zs = st.zs;
+  out.u = (cam.fx * x + cam.sk * y) / zs + cam.cx;
+  out.v = cam.fy * y / zs + cam.cy;
+  out.z = z;
+  const float a1 = st.a0 + cam.kernel, c1 = st.c0 + cam.kernel;
+  const float det1s = st.det1 > 0.0f ? st.det1 : 1.0f;
+  out.A = c1 / det1s;
+  out.B = -st.b0 / det1s;
+  out.C = a1 / det1s;
+  out.o = opacity * st.coef;
+  for (int j = 0; j < 3; ++j) {
+    const float p = st.m[0] * cam.Ki[j] + st.m[1] * cam.Ki[3 + j] + st.m[2] * cam.Ki[6 + j];
+    (&out.pa)[j] = p / st.mm;
+  }
+  out.nx = -st.m[0] / st.mnorm;
+  out.ny = -st.m[1] / st.mnorm;
+  out.nz = -st.m[2] / st.mnorm;
+  const float smax = scale[0] > scale[1] ? (scale[0] > scale[2] ? scale[0] : scale[2])
+                                         : (scale[1] > scale[2] ? scale[1] : scale[2]);
+  const float zhi = z - 3.0f * smax, zlo = z + 3.0f * smax;
+  out.hi = 1.0f / (zhi > cam.near_plane ? zhi : cam.near_plane);
+  out.lo = 1.0f / (zlo > cam.near_plane ? zlo : cam.near_plane);
+  const float mid = 0.5f * (a1 + c1);
+  const float disc = mid * mid - st.det1;
+  const float lam = mid + __builtin_sqrtf(disc > 0.1f ? disc : 0.1f);
+  const float radius = __builtin_ceilf(3.0f * __builtin_sqrtf(lam > 0.0f ? lam : 0.0f));
+  const int gx = (cam.width + kTile - 1) / kTile, gy = (cam.height + kTile - 1) / kTile;
+  const float px = out.u - 0.5f, py = out.v - 0.5f;
+  float rf[4] = {__builtin_floorf((px - radius) / kTile), __builtin_floorf((py - radius) / kTile),
+                 __builtin_floorf((px + radius + kTile - 1) / kTile),
+                 __builtin_floorf((py + radius + kTile - 1) / kTile)};
+  const float lim[4] = {(float)gx, (float)gy, (float)gx, (float)gy};
+  for (int k = 0; k < 4; ++k) {
+    float r = rf[k] < 0.0f ? 0.0f : (rf[k] > lim[k] ? lim[k] : rf[k]);
+    out.rect[k] = r == r ? (int)r : 0;  // NaN -> 0
+  }
+  const int area = (out.rect[2] - out.rect[0]) * (out.rect[3] - out.rect[1]);
+  const bool visible = z > cam.near_plane && z <= cam.far_plane && st.det1 > 0.0f &&
+                       st.coef_ok && area > 0;
+  out.radius = visible ? (int)radius : 0;
+  if (!visible)
+    for (int k = 0; k < 4; ++k) out.rect[k] = 0;
+}
+
+// Gradient of one Gaussian's projected quantities back to its inputs and the camera pose.
+// g holds dL/d(u, v, A, B, C, o, pa, pb, pc, nx, ny, nz). Writes dL/dmean (3), dL/dquat (4,
+// w.r.t. the unnormalised input), dL/dscale (3), dL/dopacity and adds to dL/dRw (9, row-major)
+// and dL/dt (3).
+TRIAGS_HD void project_backward(const float* mean, const float* quat, const float* scale,
+                                float opacity, const Camera& cam, const float* g,
+                                float* g_mean, float* g_quat, float* g_scale, float* g_opac,
+                                float* g_Rw, float* g_tw) {
+  ProjState st;
+  project_state(mean, quat, scale, cam, st);
+  const float x = st.tc[0], y = st.tc[1], zs = st.zs;
+  const float gu = g[0], gv = g[1], gA = g[2], gB = g[3], gC = g[4], go = g[5];
+  float gt[3] = {0.0f, 0.0f, 0.0f};
+
+  // Opacity and the 2D-filter factor.
+  *g_opac = go * st.coef;
+  const float g_coef = go * opacity;
+  float g_det0 = 0.0f, g_det1 = 0.0f;
+  if (st.coef_ok) {
+    const float den = st.det1 + 1e-6f;
+    const float h = g_coef * 0.5f / st.coef;
+    g_det0 = h / den;
+    g_det1 = -h * st.det0 / (den * den);
+  }
+  // Conic = adj(cov2 + kI) / det1.
+  const float a1 = st.a0 + cam.kernel, c1 = st.c0 + cam.kernel, b0 = st.b0;
+  float g_a0 = 0.0f, g_b0 = 0.0f, g_c0 = 0.0f;
+  if (st.det1 > 0.0f) {
+    const float id = 1.0f / st.det1;
+    g_det1 += -(gA * c1 - gB * b0 + gC * a1) * id * id;
+    g_a0 = gC * id + g_det1 * c1;
+    g_c0 = gA * id + g_det1 * a1;
+    g_b0 = -gB * id - 2.0f * g_det1 * b0;
+  }
+  g_a0 += g_det0 * st.c0;
+  g_c0 += g_det0 * st.a0;
+  g_b0 += -2.0f * g_det0 * b0;
+  // cov2 = J Sc J^T with G2 = [[g_a0, g_b0/2], [g_b0/2, g_c0]].
+  const float G2[4] = {g_a0, 0.5f * g_b0, 0.5f * g_b0, g_c0};
+  float GJ[6];  // G2 J (2x3)
+  for (int r = 0; r < 2; ++r)
+    for (int j = 0; j < 3; ++j) GJ[3 * r + j] = G2[2 * r] * st.J[j] + G2[2 * r + 1] * st.J[3 + j];
+  float gSc[9];  // J^T G2 J
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) gSc[3 * i + j] = st.J[i] * GJ[j] + st.J[3 + i] * GJ[3 + j];
+  float gJ[6];  // 2 G2 J Sc
+  for (int r = 0; r < 2; ++r)
+    for (int j = 0; j < 3; ++j)
+      gJ[3 * r + j] = 2.0f * (GJ[3 * r] * st.Sc[j] + GJ[3 * r + 1] * st.Sc[3 + j] +
+                              GJ[3 * r + 2] * st.Sc[6 + j]);
+  // Sc = M diag(s2) M^T: dM = 2 gSc M diag(s2); ds2_k = (M^T gSc M)_kk.
+  float gM[9];
+  float gMS[9];  // gSc M
+  for (int i = 0; i < 3; ++i)
+    for (int k = 0; k < 3; ++k)
+      gMS[3 * i + k] = gSc[3 * i] * st.M[k] + gSc[3 * i + 1] * st.M[3 + k] +
+                       gSc[3 * i + 2] * st.M[6 + k];
+  float gs2[3];
+  for (int k = 0; k < 3; ++k) {
+    gs2[k] = st.M[k] * gMS[k] + st.M[3 + k] * gMS[3 + k] + st.M[6 + k] * gMS[6 + k];
+    for (int i = 0; i < 3; ++i) gM[3 * i + k] = 2.0f * gMS[3 * i + k] * st.s2[k];
+  }
+  // Plane p = Ki^T m / mm and normal n = -m/|m|.
+  float pl[3];
+  for (int j = 0; j < 3; ++j)
+    pl[j] = (st.m[0] * cam.Ki[j] + st.m[1] * cam.Ki[3 + j] + st.m[2] * cam.Ki[6 + j]) / st.mm;
+  const float* gp = g + 6;
+  const float* gn = g + 9;
+  const float gpp = gp[0] * pl[0] + gp[1] * pl[1] + gp[2] * pl[2];
+  float nrm[3] = {-st.m[0] / st.mnorm, -st.m[1] / st.mnorm, -st.m[2] / st.mnorm};
+  const float gnn = gn[0] * nrm[0] + gn[1] * nrm[1] + gn[2] * nrm[2];
+  float gm[3];
+  for (int i = 0; i < 3; ++i) {
+    const float kg = cam.Ki[3 * i] * gp[0] + cam.Ki[3 * i + 1] * gp[1] + cam.Ki[3 * i + 2] * gp[2];
+    gm[i] = (kg - gpp * st.tc[i]) / st.mm - (gn[i] - gnn * nrm[i]) / st.mnorm;
+    gt[i] += -gpp * st.m[i] / st.mm;
+  }
+  // m = M D M^T t.
+  float Mtt[3], Mtg[3];
+  for (int k = 0; k < 3; ++k) {
+    Mtt[k] = st.M[k] * st.tc[0] + st.M[3 + k] * st.tc[1] + st.M[6 + k] * st.tc[2];
+    Mtg[k] = st.M[k] * gm[0] + st.M[3 + k] * gm[1] + st.M[6 + k] * gm[2];
+  }
+  for (int i = 0; i < 3; ++i) {
+    gt[i] += st.M[3 * i] * st.D[0] * Mtg[0] + st.M[3 * i + 1] * st.D[1] * Mtg[1] +
+             st.M[3 * i + 2] * st.D[2] * Mtg[2];
+    for (int k = 0; k < 3; ++k)
+      gM[3 * i + k] += (gm[i] * Mtt[k] + st.tc[i] * Mtg[k]) * st.D[k];
+  }
+  for (int k = 0; k < 3; ++k) {
+    const float gD = Mtg[k] * Mtt[k];
+    // D_k = min(s2) / s2_k with min(s2) held constant (it cancels exactly).
+    gs2[k] += -gD * st.D[k] / st.s2[k];
+    g_scale[k] = 2.0f * scale[k] * gs2[k];
+  }
+  // J(t): entries fx/z, sk/z, -(fx txz + sk tyz)/z, fy/z, -fy tyz/z.
+  const float iz = 1.0f / zs, iz2 = iz * iz;
+  float gz = -(cam.fx * gJ[0] + cam.sk * gJ[1] + cam.fy * gJ[4]) * iz2 +
+             ((cam.fx * st.txz + cam.sk * st.tyz) * gJ[2] + cam.fy * st.tyz * gJ[5]) * iz2;
+  const float g_txz = -cam.fx * gJ[2] * iz;
+  const float g_tyz = -(cam.sk * gJ[2] + cam.fy * gJ[5]) * iz;
+  if (st.cx_free) {
+    gt[0] += g_txz * iz;
+    gz -= g_txz * st.txz * iz;
+  }
+  if (st.cy_free) {
+    gt[1] += g_tyz * iz;
+    gz -= g_tyz * st.tyz * iz;
+  }
+  // Projected centre.
+  gt[0] += gu * cam.fx * iz;
+  gt[1] += (gu * cam.sk + gv * cam.fy) * iz;
+  gz -= (gu * (cam.fx * x + cam.sk * y) + gv * cam.fy * y) * iz2;
+  gt[2] += gz;
+  if (!(st.tc[2] > cam.near_plane)) gt[0] = gt[1] = gt[2] = 0.0f;  // zs is a constant there
+  // t = Rw mean + tw; M = Rw R.
+  float R[9], qn[4];
+  quat_rotmat(quat, R, qn);
+  float gR[9];
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) {
+      gR[3 * i + j] = cam.R[i] * gM[j] + cam.R[3 + i] * gM[3 + j] + cam.R[6 + i] * gM[6 + j];
+      g_Rw[3 * i + j] += gM[3 * i] * R[3 * j] + gM[3 * i + 1] * R[3 * j + 1] +
+                         gM[3 * i + 2] * R[3 * j + 2] + gt[i] * mean[j];
+    }
+  for (int j = 0; j < 3; ++j) {
+    g_mean[j] = cam.R[j] * gt[0] + cam.R[3 + j] * gt[1] + cam.R[6 + j] * gt[2];
+    g_tw[j] += gt[j];
+  }
+  // R(qn) -> qn -> q.
+  const float w = qn[0], qx = qn[1], qy = qn[2], qz = qn[3];
+  float gq[4];
+  gq[0] = 2.0f * (-qz * gR[1] + qy * gR[2] + qz * gR[3] - qx * gR[5] - qy * gR[6] + qx * gR[7]);
+  gq[1] = 2.0f * (qy * gR[1] + qz * gR[2] + qy * gR[3] - 2.0f * qx * gR[4] - w * gR[5] +
+                  qz * gR[6] + w * gR[7] - 2.0f * qx * gR[8]);
+  gq[2] = 2.0f * (-2.0f * qy * gR[0] + qx * gR[1] + w * gR[2] + qx * gR[3] + qz * gR[5] -
+                  w * gR[6] + qz * gR[7] - 2.0f * qy * gR[8]);
+  gq[3] = 2.0f * (-2.0f * qz * gR[0] - w * gR[1] + qx * gR[2] + w * gR[3] - 2.0f * qz * gR[4] +
+                  qy * gR[5] + qx * gR[6] + qy * gR[7]);
+  const float qnorm = __builtin_sqrtf(quat[0] * quat[0] + quat[1] * quat[1] + quat[2] * quat[2] +
+                                      quat[3] * quat[3]);
+  const float dq = gq[0] * qn[0] + gq[1] * qn[1] + gq[2] * qn[2] + gq[3] * qn[3];
+  for (int k = 0; k < 4; ++k) g_quat[k] = (gq[k] - dq * qn[k]) / qnorm;
+}
+
 }  // namespace triags

@@ -8,6 +8,32 @@
 
 namespace triags {
 
+struct PreprocessOut {
+  float* means2d;  // (N, 2)
+  float* conic;    // (N, 3)
+  float* opac;     // (N)
+  float* plane;    // (N, 3)
+  float* bounds;   // (N, 2)
+  float* normal;   // (N, 3)
+  float* depths;   // (N)
+  int32_t* radii;  // (N)
+  int32_t* rect;   // (N, 4)
+};
+
+Camera make_camera(const float* viewmat, const float* K, const float* Kinv, int width, int height,
+                   float near_plane, float far_plane, float kernel);
+
+// Projection of every Gaussian (scales and opacities already through the 3D filter).
+void preprocess_forward(int64_t n, const float* means, const float* quats, const float* scales,
+                        const float* opac, const Camera& cam, const PreprocessOut& out);
+
+// grads_in (N, 12): dL/d(u, v, A, B, C, o, pa, pb, pc, nx, ny, nz). g_viewmat (4x4) is
+// overwritten with the sum over Gaussians (last row zero).
+void preprocess_backward(int64_t n, const float* means, const float* quats, const float* scales,
+                         const float* opac, const int32_t* radii, const Camera& cam,
+                         const float* grads_in, float* g_means, float* g_quats, float* g_scales,
+                         float* g_opac, float* g_viewmat, int nthreads);
+
 // Per-Gaussian records from the projected quantities (radii == 0 marks culled Gaussians).
 void pack_splats(int64_t n, const float* means2d, const float* conic, const float* opac,
                  const float* plane, const float* bounds, const float* normal, Splat* out);

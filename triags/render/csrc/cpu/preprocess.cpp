@@ -1,0 +1,98 @@
+// Per-Gaussian preprocessing on the CPU: the shared math of gaussian_math.h over all Gaussians
+// (forward), and its reverse mode with per-thread camera-pose gradient sums (backward).
+#include <omp.h>
+
+#include <cstddef>
+
+#include <vector>
+
+#include "raster_cpu.h"
+
+namespace triags {
+
+Camera make_camera(const float* viewmat, const float* K, const float* Kinv, int width, int height,
+                   float near_plane, float far_plane, float kernel) {
+  Camera c;
+  for (int i = 0; i < 3; ++i) {
+    for (int j = 0; j < 3; ++j) c.R[3 * i + j] = viewmat[4 * i + j];
+    c.t[i] = viewmat[4 * i + 3];
+  }
+  for (int k = 0; k < 9; ++k) c.Ki[k] = Kinv[k];
+  c.fx = K[0];
+  c.sk = K[1];
+  c.cx = K[2];
+  c.fy = K[4];
+  c.cy = K[5];
+  // Per-side screen limits with the principal point honoured (as projection.py).
+  c.lxp = ((float)width - c.cx) / c.fx + 0.3f * (float)width / (2.0f * c.fx);
+  c.lxn = c.cx / c.fx + 0.3f * (float)width / (2.0f * c.fx);
+  c.lyp = ((float)height - c.cy) / c.fy + 0.3f * (float)height / (2.0f * c.fy);
+  c.lyn = c.cy / c.fy + 0.3f * (float)height / (2.0f * c.fy);
+  c.near_plane = near_plane;
+  c.far_plane = far_plane;
+  c.kernel = kernel;
+  c.width = width;
+  c.height = height;
+  return c;
+}
+
+void preprocess_forward(int64_t n, const float* means, const float* quats, const float* scales,
+                        const float* opac, const Camera& cam, const PreprocessOut& out) {
+#pragma omp parallel for schedule(static, 2048)
+  for (int64_t i = 0; i < n; ++i) {
+    Projected p;
+    project_forward(means + 3 * i, quats + 4 * i, scales + 3 * i, opac[i], cam, p);
+    out.means2d[2 * i] = p.u;
+    out.means2d[2 * i + 1] = p.v;
+    out.conic[3 * i] = p.A;
+    out.conic[3 * i + 1] = p.B;
+    out.conic[3 * i + 2] = p.C;
+    out.opac[i] = p.o;
+    out.plane[3 * i] = p.pa;
+    out.plane[3 * i + 1] = p.pb;
+    out.plane[3 * i + 2] = p.pc;
+    out.bounds[2 * i] = p.lo;
+    out.bounds[2 * i + 1] = p.hi;
+    out.normal[3 * i] = p.nx;
+    out.normal[3 * i + 1] = p.ny;
+    out.normal[3 * i + 2] = p.nz;
+    out.depths[i] = p.z;
+    out.radii[i] = p.radius;
+    for (int k = 0; k < 4; ++k) out.rect[4 * i + k] = p.rect[k];
+  }
+}
+
+void preprocess_backward(int64_t n, const float* means, const float* quats, const float* scales,
+                         const float* opac, const int32_t* radii, const Camera& cam,
+                         const float* grads_in, float* g_means, float* g_quats, float* g_scales,
+                         float* g_opac, float* g_viewmat, int nthreads) {
+  std::vector<float> pose((std::size_t)nthreads * 12, 0.0f);
+#pragma omp parallel num_threads(nthreads)
+  {
+    const int tid = omp_get_thread_num(), nth = omp_get_num_threads();
+    float* gp = pose.data() + 12 * tid;
+    const int64_t chunk = (n + nth - 1) / nth;
+    const int64_t b = chunk * tid, e = b + chunk < n ? b + chunk : n;
+    for (int64_t i = b; i < e; ++i) {
+      float* gm = g_means + 3 * i;
+      float* gq = g_quats + 4 * i;
+      float* gs = g_scales + 3 * i;
+      if (radii[i] <= 0) {  // culled: nothing reached it
+        for (int k = 0; k < 3; ++k) gm[k] = gs[k] = 0.0f;
+        for (int k = 0; k < 4; ++k) gq[k] = 0.0f;
+        g_opac[i] = 0.0f;
+        continue;
+      }
+      project_backward(means + 3 * i, quats + 4 * i, scales + 3 * i, opac[i], cam,
+                       grads_in + 12 * i, gm, gq, gs, g_opac + i, gp, gp + 9);
+    }
+  }
+  for (int k = 0; k < 16; ++k) g_viewmat[k] = 0.0f;
+  for (int t = 0; t < nthreads; ++t)
+    for (int i = 0; i < 3; ++i) {
+      for (int j = 0; j < 3; ++j) g_viewmat[4 * i + j] += pose[12 * t + 3 * i + j];
+      g_viewmat[4 * i + 3] += pose[12 * t + 9 + i];
+    }
+}
+
+}  // namespace triags
