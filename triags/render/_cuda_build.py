@@ -18,6 +18,7 @@ the thin torch-facing layer is ``csrc/cuda/bindings.cpp``, compiled by the host 
 
 from __future__ import annotations
 
+import hashlib
 import os
 import re
 import shutil
@@ -220,11 +221,24 @@ _MODULE = None
 _ERROR: BackendError | None = None
 
 
+def source_hash() -> str:
+    """Hash of every file the CUDA build reads (kernels, headers, shared math, flags): torch's
+    JIT hashes only the listed sources, so a header edit alone would reuse a stale build."""
+    h = hashlib.sha256(" ".join(NVCC_FLAGS).encode())
+    files = sorted(p for p in CUDA_DIR.rglob("*") if p.is_file()) + [CSRC / "gaussian_math.h"]
+    for p in files:
+        h.update(str(p.relative_to(CSRC)).encode())
+        h.update(p.read_bytes())
+    return h.hexdigest()[:12]
+
+
 def build_dir() -> Path:
-    """Where the extension is built and cached (``TRIAGS_CACHE`` or ~/.cache/triags)."""
+    """Where the extension is built and cached (``TRIAGS_CACHE`` or ~/.cache/triags), keyed on
+    torch, Python and :func:`source_hash`."""
     root = Path(os.environ.get("TRIAGS_CACHE", Path.home() / ".cache" / "triags"))
     import torch
-    tag = f"{EXT_NAME}_torch{torch.__version__}_py{sys.version_info[0]}{sys.version_info[1]}"
+    tag = (f"{EXT_NAME}_torch{torch.__version__}_py{sys.version_info[0]}{sys.version_info[1]}"
+           f"_{source_hash()}")
     return root / re.sub(r"[^A-Za-z0-9_.]", "_", tag)
 
 
@@ -269,6 +283,26 @@ def _build(verbose: bool):
     except Exception as exc:  # the build log is the useful part; keep it
         raise BackendError(f"CUDA backend: building the extension in {bdir} with nvcc "
                            f"{tc.version} ({tc.nvcc}) failed: {exc}") from exc
+
+
+def load_emulator(verbose: bool = False):
+    """The CUDA kernels (pack, forward, backward) built by the host compiler against the CPU
+    emulation of ``csrc/cuda/emu/cuda_emu.h``: the kernels' own source run without a GPU or nvcc,
+    for tests on tiny scenes (binning, which uses CUB, is the caller's). Raises BackendError."""
+    import torch.utils.cpp_extension as cpp_ext
+    from . import _ext
+    bdir = build_dir().with_name(build_dir().name + "_emu")
+    bdir.mkdir(parents=True, exist_ok=True)
+    if _ext._missing():
+        raise BackendError("CUDA emulator: cannot build: missing " + "; ".join(_ext._missing()))
+    try:
+        return cpp_ext.load(name=EXT_NAME + "_emu", sources=[str(CUDA_DIR / "emu" / "emu_ext.cpp")],
+                            extra_include_paths=[str(CSRC), str(CUDA_DIR)],
+                            extra_cflags=["-O2", "-DTRIAGS_CUDA_EMU=1", "-pthread"],
+                            extra_ldflags=["-pthread"], build_directory=str(bdir),
+                            verbose=verbose)
+    except Exception as exc:
+        raise BackendError(f"CUDA emulator: building in {bdir} failed: {exc}") from exc
 
 
 def main(argv=None) -> int:

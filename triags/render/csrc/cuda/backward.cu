@@ -158,10 +158,10 @@ void backward(const Splat* sp, const float* colors, int C, const float* bg,
   const dim3 block(kTile, kTile);
   const auto* rg = reinterpret_cast<const int2*>(ranges);
   switch (C) {
-#define TRIAGS_CASE(N)                                                                     \
-  case N:                                                                                  \
-    backward_kernel<N><<<grid, block, 0, stream>>>(sp, colors, bg, rg, list, width, height, \
-                                                    fwd, gin, grads);                      \
+#define TRIAGS_CASE(N)                                                         \
+  case N:                                                                      \
+    TRIAGS_LAUNCH(backward_kernel<N>, grid, block, stream)                     \
+    (sp, colors, bg, rg, list, width, height, fwd, gin, grads);                \
     break;
     TRIAGS_CUDA_CHANNELS(TRIAGS_CASE)
 #undef TRIAGS_CASE

@@ -1,4 +1,4 @@
-// Per-Gaussian packing and 16x16 tile binning on the GPU: a pair count per Gaussian, an inclusive
+// 16x16 tile binning on the GPU: a pair count per Gaussian, an inclusive
 // scan for the write offsets, one 64-bit key (tile << 32 | depth bits) per (tile, Gaussian) pair,
 // a CUB radix sort of the keys (stable, so equal depths keep index order, as the CPU sort and
 // the reference's stable sort), and per-tile [start, end) ranges of the sorted list.
@@ -16,39 +16,6 @@ namespace {
 constexpr int kThreads = 256;
 
 inline int blocks_for(int64_t n) { return (int)((n + kThreads - 1) / kThreads); }
-
-__global__ void pack_kernel(int64_t n, const float* __restrict__ means2d,
-                            const float* __restrict__ conic, const float* __restrict__ opac,
-                            const float* __restrict__ plane, const float* __restrict__ bounds,
-                            const float* __restrict__ normal, Splat* __restrict__ out) {
-  const int64_t i = (int64_t)blockIdx.x * blockDim.x + threadIdx.x;
-  if (i >= n) return;
-  Splat s;
-  s.mx = means2d[2 * i];
-  s.my = means2d[2 * i + 1];
-  s.A = conic[3 * i];
-  s.B = conic[3 * i + 1];
-  s.C = conic[3 * i + 2];
-  s.o = opac[i];
-  s.pa = plane[3 * i];
-  s.pb = plane[3 * i + 1];
-  s.pc = plane[3 * i + 2];
-  s.lo = bounds[2 * i];
-  s.hi = bounds[2 * i + 1];
-  s.nx = normal[3 * i];
-  s.ny = normal[3 * i + 1];
-  s.nz = normal[3 * i + 2];
-  // Same row extent as the CPU pack (rows outside [y0, y1] cannot reach alpha >= 1/255).
-  const float ey = alpha_extent_y(s.A, s.B, s.C, s.o);
-  if (ey < 0.0f || !isfinite(s.my)) {
-    s.y0 = 1e30f;
-    s.y1 = -1e30f;
-  } else {
-    s.y0 = s.my - ey;
-    s.y1 = s.my + ey;
-  }
-  out[i] = s;
-}
 
 // Tiles [tx0, tx1) x [ty0, ty1) of Gaussian i: its rect cut to the tiles whose pixel centres
 // (tile t covers centres t*16 + 0.5 .. t*16 + 15.5) the alpha >= 1/255 box can reach. The x
@@ -133,14 +100,6 @@ int bit_length(uint32_t x) {
 
 }  // namespace
 
-void pack_splats(int64_t n, const float* means2d, const float* conic, const float* opac,
-                 const float* plane, const float* bounds, const float* normal, Splat* out,
-                 cudaStream_t stream) {
-  if (n == 0) return;
-  pack_kernel<<<blocks_for(n), kThreads, 0, stream>>>(n, means2d, conic, opac, plane, bounds,
-                                                      normal, out);
-}
-
 int64_t count_pairs(int64_t n, const Splat* sp, const int32_t* radii, const int32_t* rect,
                     int width, int height, int64_t* offsets, const Scratch& scratch,
                     cudaStream_t stream) {
@@ -182,8 +141,6 @@ void bin_pairs(int64_t n, const Splat* sp, const float* depths, const int32_t* r
                                   stream);
   ranges_kernel<<<blocks_for(npairs), kThreads, 0, stream>>>(npairs, keys_out, ranges);
 }
-
-cudaError_t last_error() { return cudaGetLastError(); }
 
 }  // namespace cuda
 }  // namespace triags

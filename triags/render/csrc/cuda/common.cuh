@@ -4,9 +4,14 @@
 // (gaussian_math.h), evaluated in the same order.
 #pragma once
 
-#include <cuda_runtime.h>
-
 #include "raster_cuda.h"
+
+// kernel<<<grid, block, 0, stream>>>(args), or its CPU emulation.
+#if defined(TRIAGS_CUDA_EMU)
+#define TRIAGS_LAUNCH(kernel, grid, block, stream) ::triags::emu::launch(grid, block, kernel)
+#else
+#define TRIAGS_LAUNCH(kernel, grid, block, stream) kernel<<<grid, block, 0, stream>>>
+#endif
 
 namespace triags {
 namespace cuda {
@@ -51,9 +56,13 @@ __device__ __forceinline__ float pair_inverse_depth(const Splat& s, float u, flo
 }
 
 __device__ __forceinline__ float warp_sum(float x) {
+#if defined(TRIAGS_CUDA_EMU)
+  return emu::warp_sum(x);  // 2 rendezvous instead of 10
+#else
 #pragma unroll
   for (int off = 16; off > 0; off >>= 1) x += __shfl_xor_sync(kFullMask, x, off);
   return x;
+#endif
 }
 
 }  // namespace cuda

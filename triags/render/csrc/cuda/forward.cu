@@ -101,7 +101,7 @@ __global__ void __launch_bounds__(kBlock)
 }  // namespace
 
 bool channels_supported(int C) {
-#define TRIAGS_CASE(N) \
+#define TRIAGS_CASE(N)                                                         \
   if (C == N) return true;
   TRIAGS_CUDA_CHANNELS(TRIAGS_CASE)
 #undef TRIAGS_CASE
@@ -109,7 +109,7 @@ bool channels_supported(int C) {
 }
 
 int padded_channels(int C) {
-#define TRIAGS_CASE(N) \
+#define TRIAGS_CASE(N)                                                         \
   if (C <= N) return N;
   TRIAGS_CUDA_CHANNELS(TRIAGS_CASE)
 #undef TRIAGS_CASE
@@ -123,10 +123,10 @@ void forward(const Splat* sp, const float* colors, int C, const float* bg, const
   const dim3 block(kTile, kTile);
   const auto* rg = reinterpret_cast<const int2*>(ranges);
   switch (C) {
-#define TRIAGS_CASE(N)                                                                   \
-  case N:                                                                                \
-    forward_kernel<N><<<grid, block, 0, stream>>>(sp, colors, bg, rg, list, width, height, \
-                                                   out);                                 \
+#define TRIAGS_CASE(N)                                                         \
+  case N:                                                                      \
+    TRIAGS_LAUNCH(forward_kernel<N>, grid, block, stream)                      \
+    (sp, colors, bg, rg, list, width, height, out);                            \
     break;
     TRIAGS_CUDA_CHANNELS(TRIAGS_CASE)
 #undef TRIAGS_CASE

@@ -5,7 +5,11 @@
 // the .cu files compile without torch's headers; bindings.cpp is the torch-facing layer.
 #pragma once
 
+#if defined(TRIAGS_CUDA_EMU)
+#include "emu/cuda_emu.h"  // host-compiler emulation for tests without a GPU
+#else
 #include <cuda_runtime.h>
+#endif
 
 #include <cstddef>
 #include <cstdint>

@@ -1,0 +1,62 @@
+// Per-Gaussian packing: the 64-byte Splat records the compositing kernels read, with the CPU
+// pack's row extent (rows outside [y0, y1] cannot reach alpha >= 1/255).
+#include <cmath>
+
+#include "common.cuh"
+
+namespace triags {
+namespace cuda {
+
+namespace {
+
+constexpr int kThreads = 256;
+
+inline int blocks_for(int64_t n) { return (int)((n + kThreads - 1) / kThreads); }
+
+__global__ void pack_kernel(int64_t n, const float* __restrict__ means2d,
+                            const float* __restrict__ conic, const float* __restrict__ opac,
+                            const float* __restrict__ plane, const float* __restrict__ bounds,
+                            const float* __restrict__ normal, Splat* __restrict__ out) {
+  const int64_t i = (int64_t)blockIdx.x * blockDim.x + threadIdx.x;
+  if (i >= n) return;
+  Splat s;
+  s.mx = means2d[2 * i];
+  s.my = means2d[2 * i + 1];
+  s.A = conic[3 * i];
+  s.B = conic[3 * i + 1];
+  s.C = conic[3 * i + 2];
+  s.o = opac[i];
+  s.pa = plane[3 * i];
+  s.pb = plane[3 * i + 1];
+  s.pc = plane[3 * i + 2];
+  s.lo = bounds[2 * i];
+  s.hi = bounds[2 * i + 1];
+  s.nx = normal[3 * i];
+  s.ny = normal[3 * i + 1];
+  s.nz = normal[3 * i + 2];
+  // Same row extent as the CPU pack (rows outside [y0, y1] cannot reach alpha >= 1/255).
+  const float ey = alpha_extent_y(s.A, s.B, s.C, s.o);
+  if (ey < 0.0f || !isfinite(s.my)) {
+    s.y0 = 1e30f;
+    s.y1 = -1e30f;
+  } else {
+    s.y0 = s.my - ey;
+    s.y1 = s.my + ey;
+  }
+  out[i] = s;
+}
+
+}  // namespace
+
+void pack_splats(int64_t n, const float* means2d, const float* conic, const float* opac,
+                 const float* plane, const float* bounds, const float* normal, Splat* out,
+                 cudaStream_t stream) {
+  if (n == 0) return;
+  TRIAGS_LAUNCH(pack_kernel, dim3(blocks_for(n)), dim3(kThreads), stream)
+  (n, means2d, conic, opac, plane, bounds, normal, out);
+}
+
+cudaError_t last_error() { return cudaGetLastError(); }
+
+}  // namespace cuda
+}  // namespace triags
