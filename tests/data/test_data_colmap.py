@@ -104,12 +104,17 @@ def test_image_cache_is_lazy_and_bounded(dtu_scene):
     torch.testing.assert_close(s.image(s.train_cameras[0]), a)
 
 
-def test_opencv_camera_is_undistorted(tmp_path, caplog):
+@pytest.mark.parametrize("model,params", [
+    ("OPENCV", [70.0, 72.0, 47.3, 35.6, -0.25, 0.06, 0.002, -0.001]),
+    ("SIMPLE_RADIAL", [70.0, 47.3, 35.6, -0.2]),
+    ("RADIAL", [70.0, 47.3, 35.6, -0.2, 0.04]),
+    ("FULL_OPENCV", [70.0, 72.0, 47.3, 35.6, -0.25, 0.06, 0.002, -0.001, 0.01, 0.0, 0.0, 0.0]),
+])
+def test_distorted_camera_is_undistorted(tmp_path, caplog, model, params):
     """Dots drawn at the distorted projections of 3D points land, after undistortion, at the
     pinhole projections through the undistorted K."""
     W, H = 96, 72
-    params = [70.0, 72.0, 47.3, 35.6, -0.25, 0.06, 0.002, -0.001]
-    cam = pycolmap.Camera(model="OPENCV", width=W, height=H, params=params, camera_id=1)
+    cam = pycolmap.Camera(model=model, width=W, height=H, params=params, camera_id=1)
     V = np.eye(4)
     grid = np.array([[x, y, 2.0] for x in (-0.9, -0.3, 0.3, 0.9) for y in (-0.6, 0.0, 0.6)])
     uv_d = cam.img_from_cam(grid)
@@ -121,7 +126,7 @@ def test_opencv_camera_is_undistorted(tmp_path, caplog):
     (root / "images").mkdir(parents=True)
     Image.fromarray((np.clip(img, 0, 1) * 255).astype(np.uint8)).convert("RGB").save(
         root / "images" / "a.png")
-    write_colmap_text(root / "sparse" / "0", ("OPENCV", W, H, params), [("a.png", V)])
+    write_colmap_text(root / "sparse" / "0", (model, W, H, params), [("a.png", V)])
     with caplog.at_level("INFO", logger="triags.data"):
         s = load_scene(root)
     assert "undistorted to PINHOLE" in caplog.text
