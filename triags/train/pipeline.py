@@ -63,7 +63,7 @@ def prepare_scene(scene_path, cfg: TrainConfig):
 
 
 def _config_for(scene_path, out: Path, method, preset, iterations, downscale, eval_split, device,
-                resume, overrides) -> TrainConfig:
+                resume, overrides, cpu_scale=None) -> TrainConfig:
     from ..data import detect_format
 
     if resume and (out / "config.json").is_file():
@@ -77,16 +77,20 @@ def _config_for(scene_path, out: Path, method, preset, iterations, downscale, ev
         ov["downscale"] = int(downscale)
     if eval_split is not None:
         ov["eval_split"] = bool(eval_split)
-    return build_config(method, preset, scene_format=fmt, device=device, overrides=ov)
+    return build_config(method, preset, scene_format=fmt, device=device, cpu_scale=cpu_scale,
+                        overrides=ov)
 
 
 def run_pipeline(scene_path, out_dir, *, method: str = "triags", preset: str = "auto",
                  iterations: int | None = None, downscale: int | None = None,
                  eval_split: bool | None = None, device: str | None = None, resume: bool = False,
-                 mesh: bool = True, overrides: dict | None = None, progress: bool = True) -> dict:
+                 mesh: bool = True, overrides: dict | None = None, progress: bool = True,
+                 cpu_scale: bool | None = None) -> dict:
     """Train, render the test views, mesh, score and report. Returns the metrics dict
     (also written to ``OUT/metrics.json``). See the module docstring for the folder layout.
 
+    ``cpu_scale``: None applies the reduced CPU recipe when training on the CPU (see
+    ``triags.train.config.CPU_SCALE``); False forces the full recipe.
     Raises TriagsError subclasses for anything the user can fix (bad scene, bad option).
     """
     from .trainer import Trainer
@@ -96,7 +100,7 @@ def run_pipeline(scene_path, out_dir, *, method: str = "triags", preset: str = "
     scene_path = Path(scene_path).expanduser()
     device = _pick_device(device)
     cfg = _config_for(scene_path, out, method, preset, iterations, downscale, eval_split, device,
-                      resume, overrides)
+                      resume, overrides, cpu_scale)
     if resume and cfg.device != device and device:
         cfg.device = device
     scene = prepare_scene(scene_path, cfg)

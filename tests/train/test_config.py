@@ -1,0 +1,56 @@
+"""Config composition, schedule rescaling and JSON round trips."""
+
+import json
+
+import pytest
+
+from triags.errors import ConfigError
+from triags.train.config import TrainConfig, build_config, load_config
+
+
+def test_schedule_keeps_the_30k_proportions():
+    full = build_config("radegs", "none", device="cuda").schedule()
+    assert (full.densify_from_iter, full.densify_until_iter, full.opacity_reset_interval) == (500, 15000, 3000)
+    assert (full.densification_interval, full.sh_increase_interval, full.regularization_from_iter) == (100, 1000, 15000)
+    s = build_config("radegs", "none", device="cpu").schedule()  # cpu scale: 3000 steps
+    assert s.iterations == 3000
+    assert s.densify_until_iter == 1500 and s.densify_from_iter == 50
+    assert s.regularization_from_iter == 1500 and s.sh_increase_interval == 100
+    assert s.opacity_reset_interval == 300
+    # floor in real steps: opacities need ~100 steps to recover from a reset before a prune
+    assert s.densification_interval == 100
+
+
+def test_presets_and_overrides_compose_in_order():
+    c = build_config("3dgs", "dtu", device="cuda")
+    assert c.lambda_depth_normal == 0.0 and c.use_decoupled_appearance and c.downscale == 2
+    assert c.regularization_from_iter == 12000 and c.mesh.num_cluster == 1
+    c = build_config("radegs", "dtu", device="cpu")
+    assert c.iterations == 3000 and c.downscale is None and c.max_width == 256
+    assert c.mesh.voxel_size is None  # the GPU recipe's 0.002 is too fine at CPU resolution
+    c = build_config("radegs", "auto", scene_format="blender", device="cpu",
+                     overrides={"iterations": 77, "mesh": {"resolution": 99}})
+    assert c.preset == "blender" and c.eval_split and c.iterations == 77 and c.mesh.resolution == 99
+    assert build_config("triags", device="cpu").tggc == {"enabled": True}
+
+
+def test_bad_options_raise_config_errors():
+    with pytest.raises(ConfigError, match="unknown method"):
+        build_config("nerf")
+    with pytest.raises(ConfigError, match="unknown preset"):
+        build_config("radegs", "llff")
+    with pytest.raises(ConfigError, match="lamda_dssim"):
+        build_config(overrides={"lamda_dssim": 0.1})
+    with pytest.raises(ConfigError, match="iterations"):
+        build_config(overrides={"iterations": 0})
+
+
+def test_config_json_round_trip(tmp_path):
+    c = build_config("radegs", "tnt", device="cpu", overrides={"seed": 5})
+    c.save(tmp_path / "config.json")
+    back = load_config(tmp_path / "config.json")
+    assert back == c
+    assert json.loads((tmp_path / "config.json").read_text())["mesh"]["resolution"] == 256
+    with pytest.raises(ConfigError, match="no config.json"):
+        load_config(tmp_path / "missing.json")
+    assert TrainConfig.from_dict(TrainConfig().to_dict()) == TrainConfig()
