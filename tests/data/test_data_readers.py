@@ -27,7 +27,7 @@ def _same_cameras(a, b, atol=1e-7, names=True):
 
 # -- DTU -----------------------------------------------------------------------------------------
 def test_dtu_from_cameras_npz_only(dtu_scene, tmp_path):
-    root = _copy(dtu_scene, tmp_path / "idr")
+    root = _copy(dtu_scene, tmp_path / "scan24")
     shutil.rmtree(root / "sparse")
     (root / "meta.json").unlink()  # a plain IDR/NeuS folder
     assert detect_format(root) == "dtu"
@@ -35,6 +35,7 @@ def test_dtu_from_cameras_npz_only(dtu_scene, tmp_path):
     _same_cameras(s.train_cameras, load_scene(dtu_scene, downscale=2).train_cameras)
     np.testing.assert_array_equal(s.gt["scale_mat"], np.load(root / "cameras.npz")["scale_mat_0"])
     assert s.center.tolist() == [0, 0, 0] and s.radius == 1.0
+    assert s.gt["dtu_scan"] == 24
     assert np.abs(s.points).max() <= 1.0 and len(s.points) == 100_000
     assert s.mask(s.train_cameras[0]).shape == (30, 40)
 

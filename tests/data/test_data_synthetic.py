@@ -107,6 +107,19 @@ def test_sparse_points_lie_on_surfaces_and_tracks_reproject(dtu_scene):
     assert col_err.median() < 0.03
 
 
+def test_texture_is_rich_enough_for_patch_matching(dtu_scene):
+    """NCC needs contrast in every patch: 7x7 patches on the object and ground are not flat
+    (the empty sky above the horizon of low views is excluded)."""
+    s = load_scene(dtu_scene)
+    for cam in s.train_cameras[::5]:
+        g = s.image(cam).mean(-1)[None, None]
+        mu = torch.nn.functional.avg_pool2d(g, 7, 1)
+        var = torch.nn.functional.avg_pool2d(g * g, 7, 1) - mu * mu
+        std = var.clamp_min(0).sqrt()[0, 0]
+        D = np.load(dtu_scene / "depth" / cam.name.replace(".png", ".npy"))[3:-3, 3:-3]
+        assert (std[torch.from_numpy(D > 0)] > 0.01).float().mean() > 0.95
+
+
 def test_cameras_npz_matches_colmap_and_scale_mat(dtu_scene):
     mats = read_cameras_npz(dtu_scene / "cameras.npz")
     s = load_scene(dtu_scene, format="colmap")

@@ -93,7 +93,7 @@ def load_dtu(root: Path, downscale=1, eval_split=False, white_background=None,
     root = Path(root)
     if not root.is_dir():
         raise DatasetError(f"{root}: scene folder not found")
-    images = "images" if (root / "images").is_dir() else "image"
+    images = kw.pop("images", "images" if (root / "images").is_dir() else "image")
     npz_path = root / "cameras.npz"
     mats = read_cameras_npz(npz_path) if npz_path.is_file() else None
     mask_for = _mask_lookup(root / "mask")
@@ -104,6 +104,9 @@ def load_dtu(root: Path, downscale=1, eval_split=False, white_background=None,
         gt["scale_mat"] = mats[min(mats)][1]
     if mask_for is not None:
         gt["mask_dir"] = root / "mask"
+    scan = re.fullmatch(r"scan(\d+)", root.name)
+    if scan:
+        gt["dtu_scan"] = int(scan.group(1))
     extra.setdefault("center", np.zeros(3))  # the normalised frame centres the object ...
     extra.setdefault("radius", 1.0)          # ... in the unit sphere
     if any(has_model(d) for d in (root / "sparse" / "0", root / "sparse")):
