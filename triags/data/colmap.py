@@ -209,6 +209,11 @@ def colmap_views(rec, model_dir: Path, images_dir: Path, downscale: float = 1.0,
             pre-downsampled ``images_4``); sizes within 1 px of that are accepted.
     """
     images = sorted(rec.images.values(), key=lambda im: im.name)
+    unposed = [im.name for im in images if not getattr(im, "has_pose", True)]
+    if unposed:
+        log.warning("%s: skipping %d images without a pose (e.g. %s)", model_dir, len(unposed),
+                    unposed[0])
+        images = [im for im in images if getattr(im, "has_pose", True)]
     if not images:
         raise DatasetError(f"{model_dir}: the COLMAP model has no images")
     if not images_dir.is_dir():
@@ -231,7 +236,7 @@ def colmap_views(rec, model_dir: Path, images_dir: Path, downscale: float = 1.0,
         K, w0, h0, und = colmap_intrinsics(cam, model_dir, cache)
         w, h = target_size(w0 * file_scale, h0 * file_scale, downscale)
         K = rescale_K(K, w0, h0, w, h)
-        V = check_pose(_cam_from_world(im), im.name, model_dir / "images")
+        V = check_pose(_cam_from_world(im), im.name, model_dir)
         mask = mask_for(im.name) if mask_for else None
         # RGBA files (NeRF-Synthetic run through COLMAP) give their alpha as the mask
         views.append(View(im.name, K, V, w, h, ViewSource(path, mask_path=mask,
