@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from triags.errors import DatasetError
-from triags.model.ply import read_gaussian_ply, write_gaussian_ply
+from triags.model.ply import (bake_filter_3d, read_gaussian_ply, write_gaussian_ply,
+                              write_viewer_ply)
 
 
 def _gaussians(n=7, degree=3, seed=0):
@@ -101,3 +102,27 @@ def test_shape_errors(tmp_path):
     g["sh"] = g["sh"][:, :5]
     with pytest.raises(ValueError, match="degree"):
         write_gaussian_ply(tmp_path / "x.ply", **g)
+
+
+def test_viewer_export_bakes_filter_and_pads_degree(tmp_path):
+    g = _gaussians(n=5, degree=1)
+    f = np.array([0.0, 0.01, 0.05, 0.1, 0.2], np.float32)
+    p = write_viewer_ply(tmp_path / "v.ply", **g, filter_3d=f)
+    lines, body = _header(p)
+    props = [ln.split()[-1] for ln in lines if ln.startswith("property")]
+    assert len(props) == 62 and props[-1] == "rot_3"  # SIBR's degree-3 struct, nothing more
+    assert len(body) == 5 * 62 * 4
+    v = read_gaussian_ply(p)
+    np.testing.assert_array_equal(v["sh"][:, :4], g["sh"])
+    np.testing.assert_array_equal(v["sh"][:, 4:], 0.0)
+    # the baked Gaussian's covariance and opacity, written out by hand
+    s2 = np.exp(2 * g["log_scales"].astype(np.float64))
+    np.testing.assert_allclose(np.exp(2 * v["log_scales"]), s2 + f[:, None] ** 2, rtol=1e-5)
+    a0 = 1 / (1 + np.exp(-g["opacity_logits"].astype(np.float64)))
+    a1 = 1 / (1 + np.exp(-v["opacity_logits"].astype(np.float64)))
+    np.testing.assert_allclose(a1, a0 * np.sqrt(np.prod(s2 / (s2 + f[:, None] ** 2), 1)),
+                               rtol=1e-5)
+    # no filter: unchanged
+    ls, op = bake_filter_3d(g["log_scales"], g["opacity_logits"], np.zeros(5))
+    np.testing.assert_allclose(ls, g["log_scales"], atol=1e-6)
+    np.testing.assert_allclose(op, g["opacity_logits"], atol=1e-4)

@@ -10,8 +10,11 @@ One binary little-endian ``vertex`` element of float32 properties, in this order
 * SH channel order as 3DGS: ``f_dc_c = sh[:, 0, c]``; the rest is ``sh[:, 1:, :]`` transposed to
   (N, 3, K-1) and flattened, so ``f_rest_{c * (K-1) + k - 1} = sh[:, k, c]``.
 * Normals are written as zeros (the layout has them; nothing reads them).
-* Extras (e.g. the 3D filter ``filter_3D``) are extra float properties after ``rot_3``; viewers
-  ignore unknown properties.
+* Extras (e.g. the 3D filter ``filter_3D``) are extra float properties after ``rot_3``.
+  Property-aware viewers (SuperSplat, antimatter15) ignore them, but the SIBR viewer reads a
+  fixed per-vertex struct for SH degree 3 and would misread a file with extras or another
+  degree: ``write_viewer_ply`` writes that exact struct, with the 3D filter baked into the
+  scales and opacities (as Mip-Splatting's fused export does) and SH zero-padded to degree 3.
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ import numpy as np
 
 from ..errors import DatasetError
 
-__all__ = ["write_gaussian_ply", "read_gaussian_ply"]
+__all__ = ["write_gaussian_ply", "read_gaussian_ply", "write_viewer_ply", "bake_filter_3d"]
 
 _BASE = ["x", "y", "z", "nx", "ny", "nz"]
 
@@ -142,3 +145,37 @@ def read_gaussian_ply(path) -> dict:
         "sh": sh,
         "extras": extras,
     }
+
+
+def bake_filter_3d(log_scales, opacity_logits, filter_3d):
+    """Fold a 3D smoothing filter into plain 3DGS parameters.
+
+    The filtered Gaussian has covariance ``Sigma + f^2 I`` (so scales ``sqrt(s^2 + f^2)``) and
+    opacity ``sigmoid(o) * sqrt(prod s^2 / prod (s^2 + f^2))``. Arrays (N, 3), (N,), (N,) ->
+    (log_scales (N, 3), opacity_logits (N,)) float32.
+    """
+    ls = np.asarray(log_scales, np.float64)
+    f2 = np.square(np.asarray(filter_3d, np.float64).reshape(-1, 1))
+    s2 = np.exp(2 * ls)
+    new_ls = 0.5 * np.log(s2 + f2)
+    coef = np.sqrt(np.prod(s2 / (s2 + f2), axis=1))
+    op = coef / (1 + np.exp(-np.asarray(opacity_logits, np.float64).reshape(-1)))
+    op = np.clip(op, 1e-7, 1 - 1e-7)
+    return new_ls.astype(np.float32), np.log(op / (1 - op)).astype(np.float32)
+
+
+def write_viewer_ply(path, means, log_scales, quats, opacity_logits, sh, filter_3d=None,
+                     degree: int = 3) -> Path:
+    """A PLY for fixed-layout viewers (SIBR): exactly the 3DGS properties at SH ``degree``
+    (zero-padded or truncated), the 3D filter baked in, no extras."""
+    def np32(a):
+        return np.asarray(a.detach().cpu().numpy() if hasattr(a, "detach") else a, np.float32)
+
+    sh = np32(sh)
+    log_scales, opacity_logits = np32(log_scales), np32(opacity_logits).reshape(-1)
+    if filter_3d is not None:
+        log_scales, opacity_logits = bake_filter_3d(log_scales, opacity_logits, np32(filter_3d))
+    K = (degree + 1) ** 2
+    out = np.zeros((sh.shape[0], K, 3), np.float32)
+    out[:, : min(K, sh.shape[1])] = sh[:, :K]
+    return write_gaussian_ply(path, np32(means), log_scales, np32(quats), opacity_logits, out)
