@@ -170,6 +170,16 @@ def test_pose_noise_changes_written_poses_only(tmp_path):
         # the centre is kept (rotation-only noise)
         np.testing.assert_allclose(-Vw[:3, :3].T @ Vw[:3, 3], -Vt[:3, :3].T @ Vt[:3, 3], atol=1e-9)
     assert 0.2 < np.mean(angles) < 3.0
+    # translation noise moves the centres by about its std and leaves the rotations alone
+    out = make_scene(tmp_path / "shifted", seed=1, width=40, height=30, n_views=12,
+                     supersample=1, n_sparse_points=100, n_gt_points=1000, pose_noise_deg=0.0,
+                     pose_noise_trans=0.05, write_normals=False)
+    shifts = []
+    for v in _meta(out)["views"]:
+        Vt, Vw = np.array(v["viewmat_true"]), np.array(v["viewmat_written"])
+        np.testing.assert_allclose(Vw[:3, :3], Vt[:3, :3], atol=1e-12)
+        shifts.append(-Vw[:3, :3].T @ Vw[:3, 3] + Vt[:3, :3].T @ Vt[:3, 3])
+    assert 0.03 < np.std(np.concatenate(shifts)) < 0.08
 
 
 def test_seed_determinism(tmp_path):
