@@ -37,7 +37,8 @@ def main() -> int:
     from triags.data import load_scene
     from triags.data.synthetic import make_scene
 
-    res = {"machine": platform.processor() or platform.machine(), "cpus": os.cpu_count()}
+    res = {"machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
+           "loadavg_before": os.getloadavg()[0]}
     with tempfile.TemporaryDirectory() as tmp:
         for layout in ("dtu", "blender"):
             times = []
@@ -51,6 +52,7 @@ def main() -> int:
         res["decode_49_images_cold_s"] = dt
         _, dt = _t(lambda: [scene.image(c) for c in scene.train_cameras])
         res["decode_49_images_cached_s"] = dt
+    res["loadavg_after"] = os.getloadavg()[0]
     print(json.dumps(res, indent=1))
     if args.out:
         Path(args.out).write_text(json.dumps(res, indent=1))
