@@ -42,6 +42,14 @@ def test_self_chamfer_is_the_sampling_floor(tmp_path, cams):
     assert r["chamfer"] < 0.02
 
 
+def test_uniform_sampling_variant(tmp_path, cams):
+    gt = write_mesh(str(tmp_path / "gt.ply"), *fixtures.sphere_mesh(1.0, resolution=80))
+    pr = write_mesh(str(tmp_path / "pr.ply"), *fixtures.sphere_mesh(1.05, resolution=80))
+    r = nerf.evaluate_mesh(pr, gt, cams, n_points=20_000, sampling="uniform", combine="mean")
+    assert r["chamfer"] == pytest.approx(0.05, rel=0.08)
+    assert r["convention"]["protocol"].startswith("uniform")
+
+
 def test_scale_undo(tmp_path, cams):
     gt = write_mesh(str(tmp_path / "gt.ply"), *fixtures.sphere_mesh(1.0, resolution=80))
     pr = write_mesh(str(tmp_path / "pr.ply"), *fixtures.sphere_mesh(0.8, resolution=80))

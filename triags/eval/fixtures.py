@@ -23,6 +23,7 @@ import numpy as np
 import open3d as o3d
 import scipy.io
 from scipy.ndimage import distance_transform_edt
+from scipy.spatial import cKDTree
 
 from ..cameras import Camera, camera_center
 from .dtu import gt_paths as dtu_gt_paths
@@ -38,6 +39,7 @@ __all__ = [
     "write_dtu_gt",
     "plane_to_mm",
     "write_tnt_gt",
+    "dtu_gt_from_synthetic",
 ]
 
 
@@ -117,7 +119,9 @@ def write_dtu_gt(
     res: float = 1.0,
     obs_margin: float = 10.0,
     spacing: float = 0.2,
-    seed: int = 0,
+    seed: int = 12345,
+    observed=None,
+    observed_radius: float = 2.0,
 ) -> dict:
     """The official DTU GT files for one scan from a GT mesh in the normalised frame.
 
@@ -128,6 +132,9 @@ def write_dtu_gt(
             default: a plane below every GT point (nothing is cut).
         res: ObsMask voxel edge (mm); obs_margin: ObsMask dilation around the points (mm).
         spacing: STL point spacing (mm): lattice sampling then greedy thinning, as DTU's 0.2 mm.
+        observed: optional (M, 3) points (normalised frame) of the surface the cameras saw; the
+            STL keeps only points within ``observed_radius`` mm of them (a scanner sees no hidden
+            faces).
     Returns:
         dict of the written paths and the STL point count.
     """
@@ -136,6 +143,10 @@ def write_dtu_gt(
         os.makedirs(os.path.dirname(p), exist_ok=True)
     V = np.asarray(mesh_norm[0], np.float64) * scale_mat[0, 0] + scale_mat[:3, 3]
     stl = radius_reduce(sample_lattice(V, mesh_norm[1], spacing), spacing, seed)
+    if observed is not None:
+        obs_mm = np.asarray(observed, np.float64) * scale_mat[0, 0] + scale_mat[:3, 3]
+        d, _ = cKDTree(obs_mm).query(stl, k=1, distance_upper_bound=observed_radius, workers=-1)
+        stl = stl[np.isfinite(d)]
     o3d.io.write_point_cloud(paths["stl"], o3d.geometry.PointCloud(o3d.utility.Vector3dVector(stl)))
 
     bb = np.stack([stl.min(0) - obs_margin, stl.max(0) + obs_margin])
@@ -194,3 +205,23 @@ def c2w_of(cam: Camera) -> np.ndarray:
     out[:3, :3] = V[:3, :3].T
     out[:3, 3] = camera_center(cam.viewmat.double()).numpy()
     return out
+
+
+def dtu_gt_from_synthetic(scene_dir: str, gt_dir: str, scan: int, **kw) -> dict:
+    """The official DTU GT files for a ``triags.data.synthetic`` DTU-layout scene.
+
+    Reads its ``gt_mesh.ply`` (object, normalised frame), ``gt_points.ply`` (the visible surface),
+    ``cameras.npz`` (scale_mat) and ``meta.json`` (ground plane), and calls :func:`write_dtu_gt`.
+    """
+    from .dtu import load_cameras_npz
+    from .geometry import read_geometry, read_points
+
+    _, _, scale_mat = load_cameras_npz(os.path.join(scene_dir, "cameras.npz"), 1)
+    V, F = read_geometry(os.path.join(scene_dir, "gt_mesh.ply"))
+    obs = read_points(os.path.join(scene_dir, "gt_points.ply"))
+    plane = None
+    meta_path = os.path.join(scene_dir, "meta.json")
+    if os.path.isfile(meta_path):
+        with open(meta_path) as f:
+            plane = json.load(f).get("ground_plane")
+    return write_dtu_gt(gt_dir, scan, (V, F), scale_mat, plane_norm=plane, observed=obs, **kw)

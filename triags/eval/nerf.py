@@ -23,7 +23,7 @@ import torch
 
 from ..cameras import Camera, backproject_depth, pixel_centers
 from ..errors import DatasetError
-from .geometry import nn_distances, read_geometry
+from .geometry import nn_distances, read_geometry, sample_mesh
 
 __all__ = ["NERF_SCENES", "camera_rays", "ray_hits", "visible_points", "chamfer", "evaluate_mesh"]
 
@@ -102,6 +102,7 @@ def evaluate_mesh(
     offset=(0.0, 0.0, 0.0),
     stride: int = 1,
     seed: int = 0,
+    sampling: str = "visible",
     out_dir: str | None = None,
 ) -> dict:
     """Visible-surface Chamfer of a predicted mesh against the GT mesh, seen by the test cameras.
@@ -110,6 +111,9 @@ def evaluate_mesh(
         cameras: the test cameras (200 at 800x800 on NeRF-Synthetic), in the GT frame.
         scale, offset: undo the method's scene normalisation, ``x_gt = (x_pred - offset) / scale``.
         stride: cast every stride-th pixel only (1 = the protocol; >1 for quick checks).
+        sampling: "visible" (NeRF2Mesh: test-camera ray hits) or "uniform" (``n_points`` area
+            samples on each whole mesh, as nvdiffrec and the TriaGS repo's ``eval_nerf.py``
+            do; that script's visual-hull mesh filter is not reproduced).
     Returns:
         dict with ``chamfer`` (scene units), ``chamfer_x1e2``, both directional means and the
         ``convention`` used; written to ``out_dir/nerf_cd.json`` when ``out_dir`` is given.
@@ -122,10 +126,17 @@ def evaluate_mesh(
         if f is None:
             raise DatasetError(f"{path}: the NeRF-Synthetic protocol needs a triangle mesh")
     pv = (pv - np.asarray(offset, np.float64)) / float(scale)
-    gt_pts, n_gt_hits = visible_points(gv, gf, cameras, n_points, replace=replace, seed=seed,
-                                       stride=stride)
-    pr_pts, n_pr_hits = visible_points(pv, pf, cameras, n_points, replace=replace,
-                                       seed=seed + 1, stride=stride)
+    if sampling == "visible":
+        gt_pts, n_gt_hits = visible_points(gv, gf, cameras, n_points, replace=replace, seed=seed,
+                                           stride=stride)
+        pr_pts, n_pr_hits = visible_points(pv, pf, cameras, n_points, replace=replace,
+                                           seed=seed + 1, stride=stride)
+    elif sampling == "uniform":
+        gt_pts = sample_mesh(gv, gf, n_points, seed)
+        pr_pts = sample_mesh(pv, pf, n_points, seed + 1) if len(pf) else np.zeros((0, 3))
+        n_gt_hits, n_pr_hits = len(gt_pts), len(pr_pts)
+    else:
+        raise ValueError(f"sampling must be 'visible' or 'uniform', got {sampling!r}")
     if len(gt_pts) == 0:
         raise DatasetError(f"{gt_mesh_path}: no test-camera ray hits the GT mesh "
                            "(wrong frame or cameras?)")
@@ -138,7 +149,8 @@ def evaluate_mesh(
         "n_gt_hits": int(n_gt_hits), "n_pred_hits": int(n_pr_hits),
         "n_gt_points": int(len(gt_pts)), "n_pred_points": int(len(pr_pts)),
         "convention": {
-            "protocol": "NeRF2Mesh visible surface (test-camera ray hits on both meshes)",
+            "protocol": "NeRF2Mesh visible surface (test-camera ray hits on both meshes)"
+            if sampling == "visible" else "uniform area samples on both whole meshes",
             "distance": "squared L2" if squared else "L2 (Euclidean)",
             "combine": "sum of the two directional means" if combine == "sum"
             else "mean of the two directional means",

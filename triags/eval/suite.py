@@ -169,7 +169,8 @@ def score(job: Job) -> dict:
         from . import dtu
 
         r = dtu.evaluate_scan(mesh, job.gt["scan"], job.scene_dir, job.gt["gt_dir"], ev,
-                              cull=o.get("cull", True), density=o.get("density", 0.2))
+                              cull=o.get("cull", True), density=o.get("density", 0.2),
+                              dilation_radius=o.get("dilation", 24))
         return {"accuracy": r["mean_d2s"], "completeness": r["mean_s2d"],
                 "chamfer": r["overall"], "culling": r["culling"], "units": r["units"],
                 "density": r["params"]["downsample_density"]}
@@ -504,6 +505,8 @@ def add_arguments(p) -> None:
     p.add_argument("--dtu-density", type=float, default=0.2,
                    help="DTU sampling/thinning step in mm (the protocol's 0.2; coarser only for "
                    "quick checks, and it is printed in the table)")
+    p.add_argument("--dtu-dilation", type=int, default=24,
+                   help="DTU mask dilation radius in px (the protocol's 24, at 1600x1200)")
     p.add_argument("--tau", type=float, help="TnT threshold for scenes without an official tau")
     p.add_argument("--tnt-points", choices=("vertices", "vertices+centroids"), default="vertices",
                    help="TnT: mesh to points as the official toolbox / PGSR (vertices) or 2DGS")
@@ -527,7 +530,8 @@ def argparse_suppress():
 
 
 def run(args) -> int:
-    score_opts = {"cull": not args.no_cull, "density": args.dtu_density, "tau": args.tau,
+    score_opts = {"cull": not args.no_cull, "density": args.dtu_density,
+                  "dilation": args.dtu_dilation, "tau": args.tau,
                   "points": args.tnt_points, "n_points": args.nerf_points,
                   "squared": args.nerf_squared, "combine": args.nerf_combine,
                   "lpips": None if args.lpips == "none" else args.lpips}
