@@ -59,7 +59,9 @@ class TrainConfig:
     device: str = "cpu"
     backend: str = "auto"
 
-    # data
+    # data (scene_path/scene_format are filled by the pipeline: config.json reruns the run)
+    scene_path: str | None = None
+    scene_format: str | None = None
     downscale: int | None = None  # None: the dataset preset decides (auto: width <= max_width)
     max_width: int = 1600
     eval_split: bool = False

@@ -165,10 +165,9 @@ def run_pipeline(scene_path, out_dir, *, method: str = "triags", preset: str = "
 
 # -- pieces ------------------------------------------------------------------------------------
 def _write_config(out: Path, cfg: TrainConfig, scene_path: Path, scene) -> None:
-    d = cfg.to_dict()
-    d["scene_path"] = str(scene_path.resolve())
-    d["scene_format"] = scene.format
-    (out / "config.json").write_text(json.dumps(d, indent=2, sort_keys=True) + "\n")
+    cfg.scene_path = str(scene_path.resolve())
+    cfg.scene_format = scene.format
+    cfg.save(out / "config.json")
 
 
 def _safe(name: str) -> str:
@@ -271,8 +270,7 @@ def load_run(run_dir, device: str | None = None):
     if not run.is_dir():
         raise DatasetError(f"{run}: run folder not found")
     cfg = load_config(run / "config.json")
-    raw = json.loads((run / "config.json").read_text())
-    scene_path = raw.get("scene_path")
+    scene_path = cfg.scene_path
     if not scene_path or not Path(scene_path).exists():
         raise DatasetError(f"{run / 'config.json'}: the scene it was trained on ({scene_path}) "
                            f"is not there any more")
