@@ -2,9 +2,9 @@
 (``csrc/cuda/emu``), against the C++ CPU backend: forward within 1e-5, every gradient within
 1e-4 relative. Catches indexing, barrier and recursion mistakes in ``pack.cu``, ``forward.cu``
 and ``backward.cu`` without a GPU, and exercises the tensor protocol of ``render/cpu.py`` that
-the CUDA backend uses. Binning (CUB) is not emulated: it is done here in torch, as the CPU does
-(per tile, the Gaussians of its rect in (depth, index) order). Tiny scenes: one OS thread per
-emulated CUDA thread.
+the CUDA backend uses. Binning runs binning.cu's own count/emit/ranges kernels (tiles.cuh) with
+torch's scan and stable sort standing in for CUB's, and is checked against the CPU's tile lists.
+Tiny scenes: one OS thread per emulated CUDA thread.
 """
 
 import pytest
@@ -77,7 +77,7 @@ class _EmuExt:
         sp = self._aligned(splats)
         m.pack(n, means2d.data_ptr(), conic.data_ptr(), opac.data_ptr(), plane.data_ptr(),
                bounds.data_ptr(), normal.data_ptr(), sp)
-        ranges, lst = _bin(depths, radii, rect, width, height)
+        ranges, lst = self._bin_emulated(n, sp, depths, radii, rect, width, height)
         f = dict(dtype=torch.float32)
         color = torch.empty(height, width, cp, **f)
         alpha, depth, median = (torch.empty(height, width, 1, **f) for _ in range(3))
@@ -92,6 +92,25 @@ class _EmuExt:
         color = color[..., :C].contiguous()
         return [color, alpha, depth, median, nimg, t_final, nnorm, last, medpos, splats, ranges,
                 lst]
+
+    def _bin_emulated(self, n, sp, depths, radii, rect, width, height):
+        """binning.cu's kernels (emulated) around torch's scan and stable sort in CUB's place."""
+        m = self.m
+        gx, gy = (width + TILE - 1) // TILE, (height + TILE - 1) // TILE
+        counts = torch.empty(n, dtype=torch.int64)
+        m.count(n, sp, radii.data_ptr(), rect.data_ptr(), counts.data_ptr())
+        offsets = torch.cumsum(counts, 0)
+        npairs = int(offsets[-1]) if n else 0
+        keys = torch.empty(npairs, dtype=torch.int64)
+        vals = torch.empty(npairs, dtype=torch.int32)
+        m.emit(n, sp, depths.data_ptr(), radii.data_ptr(), rect.data_ptr(), gx,
+               offsets.data_ptr(), keys.data_ptr(), vals.data_ptr())
+        skeys, idx = torch.sort(keys, stable=True)  # tile < 2^31: the keys are positive int64
+        lst = vals[idx].contiguous()
+        ranges = torch.zeros(gx * gy, 2, dtype=torch.int32)
+        m.ranges(npairs, skeys.data_ptr(), ranges.data_ptr())
+        self.bins = (ranges, lst, _bin(depths, radii, rect, width, height))
+        return ranges, lst
 
     def backward(self, splats, colors, bg, ranges, lst, width, height, nthreads, alpha, depth,
                  nimg, t_final, nnorm, last, medpos, g_color, g_alpha, g_depth, g_median,
@@ -153,6 +172,14 @@ def test_emulated_cuda_kernels_match_cpu(emu, seed, n, size, pose, C, sh, extra)
                   filter_3d=0.01 + 0.02 * torch.rand(n, generator=g) if extra else None)
     out_e, g_e = _render(emu, inputs, vm, K, W, H, sh)
     out_c, g_c = _render(None, inputs, vm, K, W, H, sh)
+    # The CUDA binning's tile lists are the full-rectangle lists (the CPU's) minus the pairs
+    # its alpha-extent cut drops, in the same (depth, index) order.
+    (ranges, lst), (fr, fl) = emu.bins[:2], emu.bins[2]
+    assert 0 < len(lst) <= len(fl)
+    for t in range(ranges.shape[0]):
+        sub = lst[ranges[t, 0]:ranges[t, 1]].tolist()
+        full = iter(fl[fr[t, 0]:fr[t, 1]].tolist())
+        assert all(g in full for g in sub), f"tile {t}: not an ordered subsequence"
     assert out_c[1].max() > 0.5
     for name, a, b in zip(OUTS, out_e, out_c):
         err = (a - b).abs().max().item()

@@ -149,6 +149,12 @@ inline float __shfl_xor_sync(unsigned, float x, int off) {
   return r;
 }
 
+inline unsigned __float_as_uint(float x) {
+  unsigned u;
+  __builtin_memcpy(&u, &x, sizeof(u));
+  return u;
+}
+
 inline float atomicAdd(float* p, float v) { return std::atomic_ref<float>(*p).fetch_add(v); }
 
 inline int atomicMax(int* p, int v) {

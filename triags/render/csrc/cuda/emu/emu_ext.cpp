@@ -1,11 +1,13 @@
 // The CUDA stages compiled by the host compiler against emu/cuda_emu.h: the exact kernel source
-// of pack.cu, forward.cu and backward.cu, run on the CPU (binning is done by the caller: CUB
-// has no host emulation). pybind11 only, raw addresses, for tests/render/test_cuda_emulated.py.
+// of pack.cu, tiles.cuh (binning's count/emit/ranges kernels), forward.cu and backward.cu, run on
+// the CPU. CUB's scan and radix sort have no host emulation: the caller does those two steps.
+// pybind11 only, raw addresses, for tests/render/test_cuda_emulated.py.
 #include <pybind11/pybind11.h>
 
 #include "../backward.cu"
 #include "../forward.cu"
 #include "../pack.cu"
+#include "../tiles.cuh"
 
 namespace {
 
@@ -52,6 +54,26 @@ void backward(uintptr_t sp, uintptr_t colors, int C, uintptr_t bg, uintptr_t ran
                P<float>(grads), nullptr);
 }
 
+void count(int64_t n, uintptr_t sp, uintptr_t radii, uintptr_t rect, uintptr_t counts) {
+  namespace tl = tc::tiles;
+  TRIAGS_LAUNCH(tl::count_kernel, dim3(tl::blocks_for(n)), dim3(tl::kThreads), nullptr)
+  (n, P<triags::Splat>(sp), P<int32_t>(radii), P<int32_t>(rect), P<int64_t>(counts));
+}
+
+void emit(int64_t n, uintptr_t sp, uintptr_t depths, uintptr_t radii, uintptr_t rect, int gx,
+          uintptr_t offsets, uintptr_t keys, uintptr_t vals) {
+  namespace tl = tc::tiles;
+  TRIAGS_LAUNCH(tl::emit_kernel, dim3(tl::blocks_for(n)), dim3(tl::kThreads), nullptr)
+  (n, P<triags::Splat>(sp), P<float>(depths), P<int32_t>(radii), P<int32_t>(rect), gx,
+   P<int64_t>(offsets), P<uint64_t>(keys), P<int32_t>(vals));
+}
+
+void ranges(int64_t npairs, uintptr_t keys, uintptr_t out) {
+  namespace tl = tc::tiles;
+  TRIAGS_LAUNCH(tl::ranges_kernel, dim3(tl::blocks_for(npairs)), dim3(tl::kThreads), nullptr)
+  (npairs, P<uint64_t>(keys), P<int32_t>(out));
+}
+
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
@@ -59,6 +81,9 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.attr("GRAD_FIXED") = tc::kGradFixed;
   m.def("padded_channels", &tc::padded_channels);
   m.def("pack", &pack);
+  m.def("count", &count);
+  m.def("emit", &emit);
+  m.def("ranges", &ranges);
   m.def("forward", &forward);
   m.def("backward", &backward);
 }
