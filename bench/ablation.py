@@ -56,9 +56,8 @@ def make_scenes(specs, root: Path, width: int, height: int, views: int | None, n
     from triags.data.synthetic import make_scene
 
     scenes = {}
-    for spec in specs + ([noise_spec] if noise_spec else []):
+    for spec, noisy in [(s, False) for s in specs] + ([(noise_spec, True)] if noise_spec else []):
         layout, seed = spec.split(":")
-        noisy = spec == noise_spec
         name = f"{layout}{seed}" + ("_noise0.5deg" if noisy else "")
         path = root / name
         if not (path / "meta.json").is_file():
@@ -110,7 +109,12 @@ def write_markdown(results: dict, path: Path, args) -> None:
             lines.append(f"| {v} | " + " | ".join(_fmt(x, nd) for x in vals) + f" | {_fmt(mean, nd)} |")
         lines.append("")
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("\n".join(lines) + "\n")
+    # hand-written notes below the marker survive regeneration of the tables
+    marker = "<!-- notes: kept when the tables are regenerated -->"
+    notes = ""
+    if path.is_file() and marker in path.read_text():
+        notes = path.read_text().split(marker, 1)[1]
+    path.write_text("\n".join(lines) + "\n" + marker + notes)
 
 
 def main(argv=None) -> int:

@@ -69,6 +69,7 @@ class TGGCConfig:
     irls_iters: int = 2  # re-solves with robust per-view weights
     irls_scale_sigma: float = 0.5  # Cauchy scale of a view's 3D disagreement, in units of sigma
     occlusion_px: float = 4.0  # forward-backward disagreement (px) above which a view is occluded
+    edge_rel: float = 0.1  # neighbour depth samples whose bilinear taps differ by more are dropped
     min_views: int = 1  # valid neighbours needed for a pixel to count
     solver: str = "normal"  # normal (h4 = 1, closed-form 3x3) | eigh (4x4 A^T A) | svd (full A)
     solve_dtype: str = "float64"
@@ -258,6 +259,23 @@ def _project_h(P: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
     return q[..., :2] / z
 
 
+def _taps_agree(depth: torch.Tensor, uv: torch.Tensor, rel: float) -> torch.Tensor:
+    """True where the 4 bilinear taps of ``depth`` at ``uv`` agree within ``1 + rel`` (max / min).
+
+    At a depth discontinuity the interpolated depth belongs to no surface; the forward-backward
+    gate only catches it when the jump is large in pixels, so those samples are dropped here.
+    """
+    H, W = depth.shape
+    x = (uv[..., 0] - 0.5).floor().long()
+    y = (uv[..., 1] - 0.5).floor().long()
+    x0, x1 = x.clamp(0, W - 1), (x + 1).clamp(0, W - 1)
+    y0, y1 = y.clamp(0, H - 1), (y + 1).clamp(0, H - 1)
+    d = depth.detach()
+    taps = torch.stack([d[y0, x0], d[y0, x1], d[y1, x0], d[y1, x1]], -1)
+    lo = taps.min(-1).values
+    return (lo > 0) & (taps.max(-1).values <= (1.0 + rel) * lo)
+
+
 def _sample_pixels(D: torch.Tensor, n: int, generator) -> torch.Tensor:
     rows, cols = torch.nonzero(D > 0, as_tuple=True)
     if rows.numel() > n:
@@ -353,7 +371,9 @@ def tggc_loss(
         uv_j, z_j = project(X_r, Kj, Vj)
         ok = _in_image(uv_j, cam.width, cam.height) & (z_j > 0)
         if mode == "consensus":
-            dj, dok = sample_depth(_hw(nd).to(dt), uv_j)
+            ndm = _hw(nd).to(dt)
+            dj, dok = sample_depth(ndm, uv_j)
+            dok = dok & _taps_agree(ndm, uv_j, cfg.edge_rel)  # no blends across depth edges
             X_j = backproject_depth(dj, Kj, Vj, uv_j)  # the neighbour's own surface point
             t = ((X_j - C_r) * ray).sum(-1)
             Y_j = C_r + t[:, None] * ray  # nearest point of the reference ray
