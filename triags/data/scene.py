@@ -105,12 +105,22 @@ class Scene:
         return 1.1 * d if d > 0 else 1.0
 
     def _default_center(self) -> np.ndarray:
+        # The point nearest all optical axes (the object of an inward-facing capture). For
+        # forward-facing captures the axes are near-parallel and that point runs off; then the
+        # median initial point (or the camera mean) is the better centre.
         vms = torch.stack([cam.viewmat.double().cpu() for cam in self.train_cameras])
+        cams = camera_center(vms).numpy()
+        pool = np.concatenate([cams, self.points.astype(np.float64)]) if len(self.points) else cams
+        lo, hi = pool.min(0), pool.max(0)
+        pad = 0.5 * (hi - lo).max()
         if len(vms) >= 2:
             p = focus_point(vms).numpy()
-            if np.all(np.isfinite(p)):
+            z = (vms[:, 2, :3].numpy() @ p) + vms[:, 2, 3].numpy()  # depth in each view
+            if (np.all(np.isfinite(p)) and np.all(p > lo - pad) and np.all(p < hi + pad)
+                    and np.mean(z > 0.05 * max(pad, 1e-9)) > 0.8):
                 return p
-        return camera_center(vms).mean(0).numpy()
+        return np.median(self.points, axis=0).astype(np.float64) if len(self.points) >= 10 \
+            else cams.mean(0)
 
     def _default_radius(self) -> float:
         # Robust radius of the initial points about the centre, capped by the camera distance so a
