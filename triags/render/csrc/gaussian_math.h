@@ -64,6 +64,23 @@ TRIAGS_HD float alpha_extent_y(float A, float B, float C, float o) {
   return __builtin_sqrtf(k * A / det) * 1.001f + 1e-3f;
 }
 
+// Threshold k of the ellipse A dx^2 + 2B dx dy + C dy^2 <= k outside which alpha < 1/255,
+// recovered from the (margin-inflated) row extent of the Splat so that it is conservative too.
+TRIAGS_HD float alpha_ellipse_k(const Splat& s) {
+  const float ey = 0.5f * (s.y1 - s.y0);
+  return ey * ey * (s.A * s.C - s.B * s.B) / s.A;
+}
+
+// Whether the row at offset dy can hold a pixel centre in [xlo, xhi] (absolute u) with
+// alpha >= 1/255: the row cuts the ellipse in u = mx - B dy / A +- sqrt(A k - det dy^2) / A.
+TRIAGS_HD bool row_reaches(const Splat& s, float k, float dy, float xlo, float xhi) {
+  const float det = s.A * s.C - s.B * s.B;
+  const float disc = s.A * k - det * dy * dy;
+  if (!(disc >= 0.0f)) return false;
+  const float xc = s.mx - s.B * dy / s.A, half = __builtin_sqrtf(disc) / s.A + 1e-3f;
+  return xc + half >= xlo && xc - half <= xhi;
+}
+
 // Exact inverse depth of the max-density plane along the ray through (u, v), and whether the
 // clamp is inactive (gradient passes only then; bounds inclusive, as torch.clamp).
 template <class F, class M>

@@ -14,6 +14,8 @@
 
 namespace triags {
 
+constexpr int kPrefetch = 8;
+
 static inline bool row_range(const Splat& s, int y0, int nrows, int& ra, int& rb) {
   float fa = std::floor(s.y0 - (float)y0 - 0.5f), fb = std::ceil(s.y1 - (float)y0 - 0.5f);
   fa = std::max(fa, 0.0f);
@@ -29,7 +31,7 @@ void backward_cpu(int64_t n, const Splat* sp, const float* colors, int C, const 
                   int nthreads, const ForwardOut& fwd, const BackwardIn& gin, float* grads) {
   const int gx = (width + kTile - 1) / kTile, gy = (height + kTile - 1) / kTile;
   const int ntiles = gx * gy;
-  const int S = kGradFixed + C;
+  const int S = kGradFixed + (C > 3 ? C : 3);  // >= 16: one vector per record
   nthreads = std::max(1, std::min(nthreads, ntiles));
   std::vector<float> buf((size_t)nthreads * n * S, 0.0f);
 
@@ -106,19 +108,30 @@ void backward_cpu(int64_t n, const Splat* sp, const float* colors, int C, const 
         const int kb = offsets[tile];
         for (int k = maxlast - 1; k >= kb; --k) {
           const int32_t g = list[k];
+          if (k - kPrefetch >= kb) {
+            __builtin_prefetch(sp + list[k - kPrefetch]);
+            __builtin_prefetch(colors + (int64_t)list[k - kPrefetch] * C);
+          }
           const Splat& s = sp[g];
           int ra, rb;
           if (!row_range(s, y0, nrows, ra, rb)) continue;
           const float* cg = colors + (int64_t)g * C;
           const v16f dx = xs - s.mx;
           const v16f iz_row = s.pa * xs + s.pc;
-          v16f a_mx{}, a_my{}, a_abs{}, a_A{}, a_B{}, a_C{}, a_o{}, a_pa{}, a_pb{}, a_pc{};
-          v16f a_n0{}, a_n1{}, a_n2{};
+          // Gradient sums over the tile, in the order of the record (raster_cpu.h).
+          v16f acc[16];
+          for (int q = 0; q < 16; ++q) acc[q] = v16f{};
+          v16f &a_mx = acc[0], &a_my = acc[1], &a_abs = acc[2], &a_A = acc[3], &a_B = acc[4],
+               &a_C = acc[5], &a_o = acc[6], &a_pa = acc[7], &a_pb = acc[8], &a_pc = acc[9],
+               &a_n0 = acc[10], &a_n1 = acc[11], &a_n2 = acc[12];
           for (int c = 0; c < C; ++c) acc_c[c] = v16f{};
           bool touched = false;
+          const float kell = alpha_ellipse_k(s);
+          const float xlo = (float)x0 + 0.5f, xhi = (float)x0 + (float)kTile - 0.5f;
           for (int r = ra; r <= rb; ++r) {
             const float v = (float)(y0 + r) + 0.5f;
             const float dy = v - s.my;
+            if (!row_reaches(s, kell, dy, xlo, xhi)) continue;
             const v16f vdy = v16f{} + dy;
             const v16f power = falloff_power(dx, vdy, s.A, s.B, s.C);
             const v16f ex = exp_neg<v16f, v16i>(power);
@@ -127,12 +140,12 @@ void backward_cpu(int64_t n, const Splat* sp, const float* colors, int C, const 
             const v16i ok = (power <= 0.0f) & (alpha >= kAlphaMin) & (splati(k) < last[r]);
             if (!any(ok)) continue;
             touched = true;
-            const v16f Tj = select(ok, T[r] / (1.0f - alpha), T[r]);
+            const v16f Tj = select(ok, T[r] * vrcp(1.0f - alpha), T[r]);
             const v16f w = select(ok, alpha * Tj, v16f{});
             v16f iz = iz_row + s.pb * v;
             const v16i unclamped = (iz >= s.lo) & (iz <= s.hi);
             iz = vmin(vmax(iz, splat(s.lo)), splat(s.hi));
-            const v16f z = 1.0f / iz;
+            const v16f z = vrcp(iz);
             v16f f = GD[r] * z + GN0[r] * s.nx + GN1[r] * s.ny + GN2[r] * s.nz + GA[r];
             for (int c = 0; c < C; ++c) {
               f += GC[c * kTile + r] * cg[c];
@@ -164,32 +177,34 @@ void backward_cpu(int64_t n, const Splat* sp, const float* colors, int C, const 
           }
           if (!touched) continue;
           float* o = my + (int64_t)g * S;
-          o[0] += hsum(a_mx);
-          o[1] += hsum(a_my);
-          o[2] += hsum(a_abs);
-          o[3] += hsum(a_A);
-          o[4] += hsum(a_B);
-          o[5] += hsum(a_C);
-          o[6] += hsum(a_o);
-          o[7] += hsum(a_pa);
-          o[8] += hsum(a_pb);
-          o[9] += hsum(a_pc);
-          o[10] += hsum(a_n0);
-          o[11] += hsum(a_n1);
-          o[12] += hsum(a_n2);
-          for (int c = 0; c < C; ++c) o[kGradFixed + c] += hsum(acc_c[c]);
+          for (int c = 0; c < C && c < 3; ++c) acc[kGradFixed + c] = acc_c[c];
+          v16f sums = hsum16(acc), cur;
+          __builtin_memcpy(&cur, o, sizeof(cur));
+          cur += sums;
+          __builtin_memcpy(o, &cur, sizeof(cur));
+          for (int c = 3; c < C; ++c) o[kGradFixed + c] += hsum(acc_c[c]);
+
         }
       }
     }
   }
 
-  // Reduce the per-thread buffers in thread order.
+  // Reduce the per-thread buffers in thread order into the (N, kGradFixed + C) output.
   const int64_t total = n * S;
-#pragma omp parallel for num_threads(nthreads) schedule(static)
-  for (int64_t i = 0; i < total; ++i) {
-    float s = 0.0f;
-    for (int t = 0; t < nthreads; ++t) s += buf[(size_t)t * total + i];
-    grads[i] = s;
+  const int So = kGradFixed + C;
+#pragma omp parallel for num_threads(nthreads) schedule(static, 1024)
+  for (int64_t i = 0; i < n; ++i) {
+    float r[64];
+    const int Sr = So < 64 ? So : 64;
+    for (int j = 0; j < Sr; ++j) r[j] = buf[i * S + j];
+    for (int t = 1; t < nthreads; ++t)
+      for (int j = 0; j < Sr; ++j) r[j] += buf[(size_t)t * total + i * S + j];
+    for (int j = 0; j < Sr; ++j) grads[i * So + j] = r[j];
+    for (int j = 64; j < So; ++j) {  // very many channels
+      float a = 0.0f;
+      for (int t = 0; t < nthreads; ++t) a += buf[(size_t)t * total + i * S + j];
+      grads[i * So + j] = a;
+    }
   }
 }
 

@@ -12,6 +12,8 @@
 
 namespace triags {
 
+constexpr int kPrefetch = 8;
+
 // Rows [ra, rb] of a tile (origin row y0, nrows rows) that the Gaussian may reach.
 static inline bool row_range(const Splat& s, int y0, int nrows, int& ra, int& rb) {
   float fa = std::floor(s.y0 - (float)y0 - 0.5f), fb = std::ceil(s.y1 - (float)y0 - 0.5f);
@@ -62,15 +64,22 @@ void forward_cpu(const Splat* sp, const float* colors, int C, const float* bg,
         const int kb = offsets[tile], ke = offsets[tile + 1];
         for (int k = kb; k < ke && ndone < kTile * kTile; ++k) {
           const int32_t g = list[k];
+          if (k + kPrefetch < ke) {  // Gaussians of a tile are scattered in memory
+            __builtin_prefetch(sp + list[k + kPrefetch]);
+            __builtin_prefetch(colors + (int64_t)list[k + kPrefetch] * C);
+          }
           const Splat& s = sp[g];
           int ra, rb;
           if (!row_range(s, y0, nrows, ra, rb)) continue;
           const float* cg = colors + (int64_t)g * C;
           const v16f dx = xs - s.mx;
           const v16f iz_row = s.pa * xs + s.pc;
+          const float kell = alpha_ellipse_k(s);
+          const float xlo = (float)x0 + 0.5f, xhi = (float)x0 + (float)kTile - 0.5f;
           for (int r = ra; r <= rb; ++r) {
             const float v = (float)(y0 + r) + 0.5f;
             const float dy = v - s.my;
+            if (!row_reaches(s, kell, dy, xlo, xhi)) continue;
             const v16f power = falloff_power(dx, v16f{} + dy, s.A, s.B, s.C);
             const v16f alpha = vmin(splat(kAlphaMax), s.o * exp_neg<v16f, v16i>(power));
             v16i ok = (power <= 0.0f) & (alpha >= kAlphaMin) & ~done[r];
@@ -86,7 +95,7 @@ void forward_cpu(const Splat* sp, const float* colors, int C, const float* bg,
             const v16f w = select(ok, alpha * Tr, v16f{});
             v16f iz = iz_row + s.pb * v;
             iz = vmin(vmax(iz, splat(s.lo)), splat(s.hi));
-            const v16f z = 1.0f / iz;
+            const v16f z = vrcp(iz);
             A[r] += w;
             D[r] += w * z;
             N0[r] += w * s.nx;

@@ -34,6 +34,20 @@ inline v16f vmin(v16f a, v16f b) { return a < b ? a : b; }
 inline v16f vmax(v16f a, v16f b) { return a > b ? a : b; }
 inline v16f vabs(v16f a) { return a < 0.0f ? -a : a; }
 
+// 1/x to ~1 ulp: the hardware estimate refined by one Newton step (vdivps is slow).
+inline v16f vrcp(v16f x) {
+#if defined(__AVX512F__)
+  __m512 xv, r;
+  __builtin_memcpy(&xv, &x, sizeof(xv));
+  r = _mm512_rcp14_ps(xv);
+  v16f e;
+  __builtin_memcpy(&e, &r, sizeof(e));
+  return e * (2.0f - x * e);
+#else
+  return 1.0f / x;
+#endif
+}
+
 inline bool any(v16i m) {
 #if defined(__AVX512F__)
   __m512i x;
@@ -50,6 +64,28 @@ inline int count(v16i m) {
   int n = 0;
   for (int i = 0; i < 16; ++i) n += m[i] != 0;
   return n;
+}
+
+// r[i] = sum of the lanes of a[i], for 16 vectors at once (a transpose-and-add tree: 15
+// shuffle pairs instead of 16 horizontal sums).
+inline v16f hsum16(const v16f* a) {
+  typedef int32_t m16 __attribute__((vector_size(64)));
+  const m16 lo8 = {0, 1, 2, 3, 4, 5, 6, 7, 16, 17, 18, 19, 20, 21, 22, 23};
+  const m16 hi8 = {8, 9, 10, 11, 12, 13, 14, 15, 24, 25, 26, 27, 28, 29, 30, 31};
+  const m16 lo4 = {0, 1, 2, 3, 16, 17, 18, 19, 8, 9, 10, 11, 24, 25, 26, 27};
+  const m16 hi4 = {4, 5, 6, 7, 20, 21, 22, 23, 12, 13, 14, 15, 28, 29, 30, 31};
+  const m16 lo2 = {0, 1, 16, 17, 4, 5, 20, 21, 8, 9, 24, 25, 12, 13, 28, 29};
+  const m16 hi2 = {2, 3, 18, 19, 6, 7, 22, 23, 10, 11, 26, 27, 14, 15, 30, 31};
+  const m16 lo1 = {0, 16, 2, 18, 4, 20, 6, 22, 8, 24, 10, 26, 12, 28, 14, 30};
+  const m16 hi1 = {1, 17, 3, 19, 5, 21, 7, 23, 9, 25, 11, 27, 13, 29, 15, 31};
+  v16f b[8], c[4], d[2];
+  for (int j = 0; j < 8; ++j)
+    b[j] = __builtin_shuffle(a[j], a[j + 8], lo8) + __builtin_shuffle(a[j], a[j + 8], hi8);
+  for (int j = 0; j < 4; ++j)
+    c[j] = __builtin_shuffle(b[j], b[j + 4], lo4) + __builtin_shuffle(b[j], b[j + 4], hi4);
+  for (int j = 0; j < 2; ++j)
+    d[j] = __builtin_shuffle(c[j], c[j + 2], lo2) + __builtin_shuffle(c[j], c[j + 2], hi2);
+  return __builtin_shuffle(d[0], d[1], lo1) + __builtin_shuffle(d[0], d[1], hi1);
 }
 
 inline float hsum(v16f a) {
