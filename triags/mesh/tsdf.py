@@ -52,7 +52,8 @@ def mesh_bounds(cameras: list[Camera], center=None, object_radius: float | None 
 
     Bounded (object scenes, 2DGS rule): the sphere about the focus point ``center`` whose radius
     is the nearest camera's distance; depth_trunc = 2 radius. The voxel is the object's
-    diameter (``2 object_radius``, else the sphere's) over ``resolution``; sdf_trunc = 5 voxels.
+    diameter (``2 object_radius``, else the sphere's) over ``resolution``, but at least the
+    median pixel footprint on the object's near side; sdf_trunc = 5 voxels.
     Unbounded: no sphere, depth_trunc and voxel from the camera ``extent``.
     """
     centers = camera_center(torch.stack([c.viewmat.double().cpu() for c in cameras])).numpy()
@@ -67,7 +68,12 @@ def mesh_bounds(cameras: list[Camera], center=None, object_radius: float | None 
         return TSDFParams(vs, sdf_trunc or 5.0 * vs, dt, None, None)
     radius = cam_r if cam_r > 0 else float(object_radius or 1.0)
     obj = float(object_radius) if object_radius else radius
-    vs = voxel_size or 2.0 * min(obj, radius) / resolution
+    # never finer than a pixel's footprint on the object: Open3D samples depth at the nearest
+    # pixel, so smaller voxels between neighbouring rays are never observed and become holes
+    fx = np.array([c.fx for c in cameras])
+    near = np.linalg.norm(centers - center, axis=1) - min(obj, radius)
+    footprint = float(np.median(np.maximum(near, 1e-6) / fx))
+    vs = voxel_size or max(2.0 * min(obj, radius) / resolution, footprint)
     return TSDFParams(vs, sdf_trunc or 5.0 * vs, depth_trunc or 2.0 * radius, center, radius)
 
 
