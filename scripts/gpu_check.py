@@ -145,9 +145,10 @@ def bench(out: Path, reps: int) -> dict:
     return res
 
 
-def train(out: Path, steps: int, width: int, height: int) -> dict:
+def train(out: Path, steps: int, width: int, height: int, device: str = "cuda") -> dict:
     import torch
-    res = dict(steps=steps, width=width, height=height)
+    sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
+    res = dict(steps=steps, width=width, height=height, device=device)
     try:
         from triags.train.pipeline import run_pipeline
         from triags.data.synthetic import make_scene
@@ -162,20 +163,37 @@ def train(out: Path, steps: int, width: int, height: int) -> dict:
     t0 = time.time()
     make_scene(scene_dir, layout="dtu", seed=0, width=width, height=height)
     res["scene_s"] = time.time() - t0
-    torch.cuda.synchronize()
+    sync()
     t0 = time.time()
     try:
+        # downscale=1: the scene is written at the training size (DTU -r 2 is 800x600).
         metrics = run_pipeline(scene_dir, out / "train_run", method="triags",
-                               iterations=steps, device="cuda", progress=False)
-        res["metrics"] = {k: v for k, v in (metrics or {}).items()
-                          if isinstance(v, (int, float, str))}
+                               iterations=steps, downscale=1, device=device, progress=False)
+        metrics = metrics or {}
+        tr = metrics.get("train") or {}
+        res["train_s"] = tr.get("seconds")
+        res["n_gaussians"] = tr.get("n_gaussians")
+        res["step_time_split_s"] = tr.get("step_time_split_s")
+        # Scalars one level deep (images/psnr, geometry/chamfer, ...), for the record.
+        flat = {}
+        for k, v in metrics.items():
+            if isinstance(v, (int, float)):
+                flat[k] = v
+            elif isinstance(v, dict):
+                flat.update({f"{k}.{kk}": vv for kk, vv in v.items()
+                             if isinstance(vv, (int, float)) and not isinstance(vv, bool)})
+        res["metrics"] = flat
     except Exception as exc:  # a failed run is a result to record, not a crash of the check
         res["error"] = f"{type(exc).__name__}: {exc}"
         res["traceback"] = traceback.format_exc()[-4000:]
-    torch.cuda.synchronize()
+    sync()
     res["wall_s"] = time.time() - t0
     res["ms_per_step_incl_mesh_eval"] = 1000 * res["wall_s"] / max(steps, 1)
-    res["extrapolated_30k_min"] = res["ms_per_step_incl_mesh_eval"] * 30000 / 60000
+    per_step = 1000 * (res.get("train_s") or res["wall_s"]) / max(steps, 1)
+    res["train_ms_per_step"] = per_step
+    # 30k training steps plus this run's fixed cost (scene load, render, mesh, eval).
+    fixed = res["wall_s"] - (res.get("train_s") or res["wall_s"])
+    res["extrapolated_30k_min"] = (per_step * 30000 / 1000 + fixed) / 60
     (out / "train.json").write_text(json.dumps(res, indent=1))
     return res
 
@@ -217,13 +235,17 @@ def report(out: Path) -> str:
         if "skipped" in d:
             lines.append(f"Skipped: {d['skipped']}.")
         else:
-            if math.isnan(d["wall_s"]):
-                d["ms_per_step_incl_mesh_eval"] = d["extrapolated_30k_min"] = float("nan")
-            lines += ["| steps | image | wall s | ms/step (incl. mesh+eval) | 30k extrapolated min "
-                      "| status |", "|---|---|---|---|---|---|",
-                      f"| {d['steps']} | {d['width']}x{d['height']} | {d['wall_s']:.1f} | "
-                      f"{d['ms_per_step_incl_mesh_eval']:.1f} | {d['extrapolated_30k_min']:.1f} | "
+            nan = float("nan")
+            f = lambda k: nan if d.get(k) is None else d[k]  # noqa: E731
+            lines += ["| steps | image | wall s (all) | train s | train ms/step | Gaussians "
+                      "| 30k extrapolated min | status |", "|---|---|---|---|---|---|---|---|",
+                      f"| {d['steps']} | {d['width']}x{d['height']} | {f('wall_s'):.1f} | "
+                      f"{f('train_s'):.1f} | {f('train_ms_per_step'):.1f} | "
+                      f"{d.get('n_gaussians')} | {f('extrapolated_30k_min'):.1f} | "
                       f"{'error: ' + d['error'] if 'error' in d else 'ok'} |"]
+            if d.get("step_time_split_s"):
+                lines += ["", "Step time split (s, whole run): `"
+                          + json.dumps(d["step_time_split_s"]) + "`"]
             if "metrics" in d:
                 lines += ["", "Metrics: `" + json.dumps(d["metrics"])[:1500] + "`"]
             lines += ["", "Target: 30k steps in under 12 minutes on an H100 (the extrapolation "
@@ -239,15 +261,16 @@ def main(argv=None) -> int:
     ap.add_argument("phase", choices=["bench", "train", "report"])
     ap.add_argument("--out", required=True, type=Path)
     ap.add_argument("--reps", type=int, default=10)
-    ap.add_argument("--steps", type=int, default=7000)
+    ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--width", type=int, default=800)
     ap.add_argument("--height", type=int, default=600)
+    ap.add_argument("--device", default="cuda", help="train phase only (cpu: a dry run)")
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     if args.phase == "bench":
         bench(args.out, args.reps)
     elif args.phase == "train":
-        print(json.dumps(train(args.out, args.steps, args.width, args.height), indent=1))
+        print(json.dumps(train(args.out, args.steps, args.width, args.height, args.device), indent=1))
     else:
         print(report(args.out))
     return 0

@@ -9,8 +9,8 @@
 #   OUT=/tmp/gpu bash scripts/gpu_check.sh
 #
 # Environment: OUT (default out/gpu_check); PYTHON (python3); TRIAGS_WHEELS, a folder of wheels
-# to install missing Python packages from (pip --no-index); TRAIN_STEPS (7000), TRAIN_W/TRAIN_H
-# (800x600), TRAIN_TIMEOUT (210 s); BENCH_REPS (10); SKIP_TRAIN=1.
+# to install missing Python packages from (pip --no-index); TRAIN_STEPS (3000), TRAIN_W/TRAIN_H
+# (800x600), TRAIN_TIMEOUT (240 s); BENCH_REPS (10); SKIP_TRAIN=1.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-out/gpu_check}
@@ -88,9 +88,9 @@ if [ "$cuda_rc" -eq 0 ]; then
 
   # --- one training run ---------------------------------------------------------------------
   if [ "${SKIP_TRAIN:-0}" != 1 ]; then
-    log "training run (${TRAIN_STEPS:-7000} steps)"
-    timeout "${TRAIN_TIMEOUT:-210}" "$PY" scripts/gpu_check.py train --out "$OUT" \
-      --steps "${TRAIN_STEPS:-7000}" --width "${TRAIN_W:-800}" --height "${TRAIN_H:-600}" \
+    log "training run (${TRAIN_STEPS:-3000} steps)"
+    timeout "${TRAIN_TIMEOUT:-240}" "$PY" scripts/gpu_check.py train --out "$OUT" \
+      --steps "${TRAIN_STEPS:-3000}" --width "${TRAIN_W:-800}" --height "${TRAIN_H:-600}" \
       > "$OUT/train.txt" 2>&1 || log "train phase ended with $? (timeout 124): $(tail -2 "$OUT/train.txt")"
     rm -rf "$OUT/train_scene" "$OUT/train_run/checkpoints" "$OUT"/train_run/*.ply
   fi
