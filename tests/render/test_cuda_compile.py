@@ -77,3 +77,29 @@ def test_cuda_backend_without_gpu_is_a_clear_error():
     K = torch.tensor([[40.0, 0.0, 16.0], [0.0, 40.0, 12.0], [0.0, 0.0, 1.0]])
     with pytest.raises(BackendError, match="CUDA"):
         rasterize(means, quats, scales, opac, colors, vm, K, 32, 24, backend="cuda")
+
+
+def _fake_home(root, release):
+    """A folder that looks like a CUDA home whose nvcc reports ``release``."""
+    (root / "bin").mkdir(parents=True)
+    (root / "include").mkdir()
+    (root / "include" / "cuda_runtime.h").write_text("// fake\n")
+    nvcc = root / "bin" / "nvcc"
+    nvcc.write_text(f"#!/bin/sh\necho 'Cuda compilation tools, release {release}, V{release}.0'\n")
+    nvcc.chmod(0o755)
+    return root
+
+
+def test_toolchain_search_prefers_torch_major_over_cuda_home(toolchain, tmp_path, monkeypatch):
+    if not torch.version.cuda:
+        pytest.skip("CPU-only torch build")
+    major = int(torch.version.cuda.split(".")[0])
+    other = _fake_home(tmp_path / "other", f"{major - 1}.8")
+    monkeypatch.setenv("CUDA_HOME", str(other))
+    monkeypatch.delenv("TRIAGS_CUDA_HOME", raising=False)
+    # A CUDA_HOME of another major version does not hide a matching nvcc further down the list.
+    assert cb.find_toolchain().home != other.resolve()
+    same = _fake_home(tmp_path / "same", f"{major}.9")
+    monkeypatch.setenv("TRIAGS_CUDA_HOME", str(same))
+    tc = cb.find_toolchain()  # a matching one is taken in search order: TRIAGS_CUDA_HOME first
+    assert tc.home == same.resolve() and tc.version == f"{major}.9"

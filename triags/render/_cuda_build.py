@@ -102,9 +102,20 @@ def _headers_for(home: Path) -> tuple[list[Path], list[Path]]:
     return keep(inc), keep(lib)
 
 
+def _torch_cuda_major() -> str | None:
+    try:
+        import torch
+    except ImportError:
+        return None
+    return torch.version.cuda.split(".")[0] if torch.version.cuda else None
+
+
 def find_toolchain() -> Toolchain | None:
-    """The first working nvcc with CUDA runtime headers (``cuda_runtime.h``), or None."""
-    for home in _candidates():
+    """A working nvcc with CUDA runtime headers (``cuda_runtime.h``), or None: the first in
+    search order whose major version matches torch's CUDA, else the first found (so that a
+    system toolkit of another major version does not hide pip's matching nvcc)."""
+    found = []
+    for home in dict.fromkeys(h.resolve() for h in _candidates() if h.is_dir()):
         nvcc = home / "bin" / "nvcc"
         if not nvcc.is_file():
             continue
@@ -114,8 +125,12 @@ def find_toolchain() -> Toolchain | None:
         ver = _nvcc_version(nvcc)
         if ver is None:
             continue
-        return Toolchain(home.resolve(), nvcc, tuple(inc), tuple(lib), ver)
-    return None
+        found.append(Toolchain(home, nvcc, tuple(inc), tuple(lib), ver))
+    major = _torch_cuda_major()
+    for tc in found:
+        if major is None or tc.version.split(".")[0] == major:
+            return tc
+    return found[0] if found else None
 
 
 def require_toolchain(check_torch: bool = True) -> Toolchain:
