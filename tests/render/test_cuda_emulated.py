@@ -133,6 +133,8 @@ def _render(emu, inputs, vm, K, W, H, sh_degree):
     """(outputs, grads) of a fixed random weighting of every output; emu=None: the CPU backend."""
     leaves = {k: v.detach().clone().requires_grad_(True) for k, v in inputs.items()
               if v is not None}
+    leaves["viewmat"] = vm.clone().requires_grad_(True)  # pose gradients pass through too
+    vm = leaves["viewmat"]
     bg = leaves.get("background")
     if emu is None:
         r = rasterize(leaves["means"], leaves["quats"], leaves["scales"], leaves["opacities"],

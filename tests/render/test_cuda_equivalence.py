@@ -28,8 +28,9 @@ def _run(backend, device, case):
     leaves = {k: v.detach().clone().to(device).requires_grad_(True)
               for k, v in case["inputs"].items() if v is not None}
     W, H = case["size"]
+    leaves["viewmat"] = case["vm"].clone().to(device).requires_grad_(True)  # pose gradients
     r = rasterize(leaves["means"], leaves["quats"], leaves["scales"], leaves["opacities"],
-                  leaves["colors"], case["vm"].to(device), case["K"].to(device), W, H,
+                  leaves["colors"], leaves["viewmat"], case["K"].to(device), W, H,
                   sh_degree=case.get("sh_degree"), background=leaves.get("background"),
                   filter_3d=leaves.get("filter_3d"), backend=backend)
     loss = 0.0
