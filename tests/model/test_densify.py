@@ -122,3 +122,20 @@ def test_schedule_densifies_then_refreshes_filter():
     s.reset_stats(5, "cpu")
     events = [k for k in range(1, 101) if s.step_post_backward(k, m, opt, []) is not None]
     assert events == [20, 40]
+
+
+def test_update_stats_converts_pixel_gradients_to_ndc_and_counts_visible():
+    from types import SimpleNamespace
+
+    m, _ = _model_and_adam(n=3)
+    tap = torch.zeros(3, 3, requires_grad=True)
+    tap.grad = torch.tensor([[1e-4, 0.0, 0.5], [0.0, 2e-4, -0.25], [0.0, 0.0, 0.0]])
+    r = SimpleNamespace(grad_tap=tap, radii=torch.tensor([4, 7, 0], dtype=torch.int32))
+    s = _strategy()
+    s.update_stats(m, r, width=200, height=100)
+    s.update_stats(m, r, width=200, height=100)
+    # d/d(ndc) = d/d(pixel) * (W/2, H/2)
+    assert torch.allclose(s.accum, torch.tensor([2 * 1e-4 * 100, 2 * 2e-4 * 50, 0.0]))
+    assert torch.allclose(s.accum_abs, torch.tensor([1.0, 0.5, 0.0]))
+    assert torch.equal(s.denom, torch.tensor([2.0, 2.0, 0.0]))
+    assert torch.equal(s.max_radii, torch.tensor([4.0, 7.0, 0.0]))

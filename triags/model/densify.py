@@ -122,17 +122,16 @@ class DensifyStrategy:
         if tap is None or tap.grad is None:
             return
         g = tap.grad
-        vis = render.radii.reshape(-1) > 0
+        radii = render.radii.reshape(-1)
+        vis = radii > 0
+        # culled Gaussians have zero gradients and radius 0, so masked elementwise updates
+        # (no boolean indexing: that is several gathers/scatters per step) give the same sums
         # pixels -> NDC, as RaDe-GS/gsplat compare against the 2e-4 threshold in NDC units
-        gx = g[:, 0] * (width * 0.5)
-        gy = g[:, 1] * (height * 0.5)
-        self.accum[vis] += torch.sqrt(gx[vis] ** 2 + gy[vis] ** 2)
+        self.accum.add_(torch.hypot(g[:, 0] * (width * 0.5), g[:, 1] * (height * 0.5)))
         # the abs threshold is a quantile, so only the ranking of this column matters
-        self.accum_abs[vis] += g[vis, 2].abs()
-        self.denom[vis] += 1
-        self.max_radii[vis] = torch.maximum(
-            self.max_radii[vis], render.radii.reshape(-1)[vis].to(self.max_radii.dtype)
-        )
+        self.accum_abs.add_(g[:, 2].abs())
+        self.denom.add_(vis.to(self.denom.dtype))
+        torch.maximum(self.max_radii, radii.to(self.max_radii.dtype), out=self.max_radii)
 
     # schedule -----------------------------------------------------------------------------
     def step_post_backward(self, step: int, model: GaussianModel, optimizer, cameras) -> dict | None:

@@ -75,7 +75,6 @@ class Trainer:
         self.extent = float(scene.extent)
         self.bg = scene.background.to(self.device, torch.float32)
         self._cam_cache: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
-        self._gt_cache: dict[int, torch.Tensor] = {}
 
         self.model = GaussianModel.from_points(
             scene.points, scene.point_colors, sh_degree=cfg.sh_degree,
@@ -180,10 +179,8 @@ class Trainer:
         return self._cam_cache[key]
 
     def gt_image(self, cam) -> torch.Tensor:
-        key = id(cam)
-        if key not in self._gt_cache:
-            self._gt_cache[key] = self.scene.image(cam).to(self.device, torch.float32)
-        return self._gt_cache[key]
+        """(H, W, 3) training image on the device (the scene's LRU cache bounds host memory)."""
+        return self.scene.image(cam).to(self.device, torch.float32)
 
     def render(self, cam, sh_degree: int | None = None):
         """Render one view with the current model (a ``triags.render.RenderResult``)."""
@@ -209,6 +206,7 @@ class Trainer:
         if self.appearance is not None:
             l1 = self.appearance.l1(img, gt, cam.uid)
         elif self.exposure is not None and step > self.sched.sh_increase_interval:
+            # PGSR switches exposure on after 1000 of 30k steps: the SH interval, rescaled
             l1 = l1_loss(self.exposure(img, cam.uid), gt)
         else:
             l1 = l1_loss(img, gt)
