@@ -308,8 +308,9 @@ def load_emulator(verbose: bool = False):
     from . import _ext
     bdir = build_dir().with_name(build_dir().name + "_emu")
     bdir.mkdir(parents=True, exist_ok=True)
-    if _ext._missing():
-        raise BackendError("CUDA emulator: cannot build: missing " + "; ".join(_ext._missing()))
+    missing = getattr(_ext, "_missing", lambda: [])()  # the CPU build's prerequisites
+    if missing:
+        raise BackendError("CUDA emulator: cannot build: missing " + "; ".join(missing))
     try:
         return cpp_ext.load(name=EXT_NAME + "_emu", sources=[str(CUDA_DIR / "emu" / "emu_ext.cpp")],
                             extra_include_paths=[str(CSRC), str(CUDA_DIR)],
