@@ -161,7 +161,13 @@ def train(out: Path, steps: int, width: int, height: int, device: str = "cuda") 
     (out / "train.json").write_text(json.dumps(dict(res, wall_s=float("nan"),
                                                     error="did not finish (timeout)")))
     t0 = time.time()
-    make_scene(scene_dir, layout="dtu", seed=0, width=width, height=height)
+    try:
+        make_scene(scene_dir, layout="dtu", seed=0, width=width, height=height)
+    except Exception as exc:  # e.g. Open3D missing on the GPU machine
+        res.update(skipped=f"synthetic scene failed ({type(exc).__name__}: {exc})",
+                   wall_s=float("nan"))
+        (out / "train.json").write_text(json.dumps(res, indent=1))
+        return res
     res["scene_s"] = time.time() - t0
     sync()
     t0 = time.time()

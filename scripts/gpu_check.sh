@@ -8,6 +8,10 @@
 #
 #   OUT=/tmp/gpu bash scripts/gpu_check.sh
 #
+# Needs besides torch: pytest (the tests), g++ and ninja (the builds), nvcc (a toolkit or pip's
+# nvidia-cuda-nvcc/nvvm/crt of torch's CUDA version), and for the training row the package's
+# dependencies (numpy, scipy, open3d, pycolmap, plyfile, imageio, scikit-image, tqdm, pillow).
+# Without network bring them as wheels (pip download -d wheels/ ...) and set TRIAGS_WHEELS.
 # Environment: OUT (default out/gpu_check); PYTHON (python3); TRIAGS_WHEELS, a folder of wheels
 # to install missing Python packages from (pip --no-index); TRAIN_STEPS (3000), TRAIN_W/TRAIN_H
 # (800x600), TRAIN_TIMEOUT (240 s); BENCH_REPS (10); SKIP_TRAIN=1.
