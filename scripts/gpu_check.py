@@ -69,16 +69,23 @@ def surface_scene(n: int, seed: int = 0, sh_degree: int = 3):
 def _camera(width: int, height: int):
     import torch
     from triags.cameras import look_at
-    vm = look_at([0.0, -2.6, 1.2], [0.0, 0.0, -0.2])
+    vm = look_at([0.0, -2.6, 1.2], [0.0, 0.0, -0.2]).float()
     f = 1.1 * width  # DTU's field of view (about 49 degrees horizontally)
     K = torch.tensor([[f, 0.0, width / 2 + 1.5], [0.0, f, height / 2 - 1.0], [0.0, 0.0, 1.0]])
     return vm, K
 
 
-def _time_ms(fn, reps: int, warmup: int = 3) -> float:
+def _time_ms(fn, reps: int, warmup: int = 3, cuda: bool = True) -> float:
     import torch
     for _ in range(warmup):
         fn()
+    if not cuda:  # the CPU dry run: wall clock
+        ts = []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            fn()
+            ts.append(1000 * (time.perf_counter() - t0))
+        return statistics.median(ts)
     torch.cuda.synchronize()
     ts = []
     for _ in range(reps):
@@ -91,22 +98,26 @@ def _time_ms(fn, reps: int, warmup: int = 3) -> float:
     return statistics.median(ts)
 
 
-def bench(out: Path, reps: int) -> dict:
+def bench(out: Path, reps: int, dry_run: bool = False) -> dict:
+    """The timing table; ``dry_run``: the CPU backend on tiny sizes, to test this script."""
     import torch
     from triags.render import rasterize
     from triags.render.projection import preprocess
 
+    dev, backend = ("cpu", "cpu") if dry_run else ("cuda", "cuda")
+    counts = (2_000, 5_000) if dry_run else (100_000, 1_000_000)
+    sizes = ((80, 60), (160, 120)) if dry_run else ((800, 600), (1600, 1200))
     rows = []
-    for n in (100_000, 1_000_000):
+    for n in counts:
         cpu = surface_scene(n)
-        leaves = [t.cuda().requires_grad_(True) for t in cpu]
+        leaves = [t.to(dev).requires_grad_(True) for t in cpu]
         means, quats, scales, opac, sh = leaves
-        for (W, H) in ((800, 600), (1600, 1200)):
-            vm, K = (t.cuda() for t in _camera(W, H))
+        for (W, H) in sizes:
+            vm, K = (t.to(dev) for t in _camera(W, H))
 
             def fwd():
                 return rasterize(means, quats, scales, opac, sh, vm, K, W, H, sh_degree=3,
-                                 backend="cuda")
+                                 backend=backend)
 
             def loss_of(r):
                 return (r.color.sum() + r.depth.sum() + r.median_depth.sum()
@@ -124,22 +135,26 @@ def bench(out: Path, reps: int) -> dict:
                 (p.means2d.sum() + p.conic.sum() + p.opacity.sum() + p.plane.sum()
                  + p.normal.sum() + p.colors.sum()).backward()
 
-            torch.cuda.reset_peak_memory_stats()
+            cuda = not dry_run
+            if cuda:
+                torch.cuda.reset_peak_memory_stats()
             r = fwd()
             row = dict(n=n, width=W, height=H, visible=int((r.radii > 0).sum()),
-                       mean_alpha=float(r.alpha.mean()))
+                       mean_alpha=float(r.alpha.detach().mean()))
             with torch.no_grad():
-                row["fwd_nograd_ms"] = _time_ms(fwd, reps)
-            row["fwd_ms"] = _time_ms(fwd, reps)
-            row["fwd_bwd_ms"] = _time_ms(fwd_bwd, reps)
-            row["pre_fwd_bwd_ms"] = _time_ms(pre_fwd_bwd, reps)
-            row["peak_mem_gib"] = torch.cuda.max_memory_allocated() / 2**30
+                row["fwd_nograd_ms"] = _time_ms(fwd, reps, cuda=cuda)
+            row["fwd_ms"] = _time_ms(fwd, reps, cuda=cuda)
+            row["fwd_bwd_ms"] = _time_ms(fwd_bwd, reps, cuda=cuda)
+            row["pre_fwd_bwd_ms"] = _time_ms(pre_fwd_bwd, reps, cuda=cuda)
+            row["peak_mem_gib"] = torch.cuda.max_memory_allocated() / 2**30 if cuda else 0.0
             rows.append(row)
             print(json.dumps(row), flush=True)
             del r
         del leaves, means, quats, scales, opac, sh
-        torch.cuda.empty_cache()
-    res = dict(device=torch.cuda.get_device_name(), torch=torch.__version__,
+        if not dry_run:
+            torch.cuda.empty_cache()
+    name = "CPU dry run (backend cpu)" if dry_run else torch.cuda.get_device_name()
+    res = dict(device=name, torch=torch.__version__,
                cuda=torch.version.cuda, reps=reps, rows=rows)
     (out / "bench.json").write_text(json.dumps(res, indent=1))
     return res
@@ -270,11 +285,11 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--width", type=int, default=800)
     ap.add_argument("--height", type=int, default=600)
-    ap.add_argument("--device", default="cuda", help="train phase only (cpu: a dry run)")
+    ap.add_argument("--device", default="cuda", help="cpu: a dry run of the phase")
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     if args.phase == "bench":
-        bench(args.out, args.reps)
+        bench(args.out, args.reps, dry_run=args.device == "cpu")
     elif args.phase == "train":
         print(json.dumps(train(args.out, args.steps, args.width, args.height, args.device), indent=1))
     else:

@@ -7,6 +7,7 @@
 # is recorded, not fatal.
 #
 #   OUT=/tmp/gpu bash scripts/gpu_check.sh
+#   python scripts/gpu_check.py bench|train --out DIR --device cpu   # CPU dry run of a phase
 #
 # Needs besides torch: pytest (the tests), g++ and ninja (the builds), nvcc (a toolkit or pip's
 # nvidia-cuda-nvcc/nvvm/crt of torch's CUDA version), and for the training row the package's
