@@ -186,7 +186,9 @@ def compile_objects(out_dir: Path, archs=("80", "90"), sources=None, jobs: int =
     srcs = [Path(s) for s in (sources if sources is not None else cuda_sources())]
     if not srcs:
         raise BackendError(f"CUDA backend: no .cu sources in {CUDA_DIR}")
-    incs = [f"-I{CSRC}", f"-I{CUDA_DIR}"] + [f"-I{d}" for d in tc.include_dirs]
+    incs = [f"-I{CSRC}", f"-I{CUDA_DIR}"]
+    for d in tc.include_dirs:  # system headers: their warnings must not trip -Werror
+        incs += ["-isystem", str(d)]
 
     def one(src: Path) -> Path:
         obj = out_dir / (src.stem + ".o")
