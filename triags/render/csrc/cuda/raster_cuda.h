@@ -31,8 +31,8 @@ void pack_splats(int64_t n, const float* means2d, const float* conic, const floa
                  const float* plane, const float* bounds, const float* normal, Splat* out,
                  cudaStream_t stream);
 
-// Number of (tile, Gaussian) pairs; counts[i] is written for every Gaussian (device, int64).
-// A Gaussian is binned to the tiles of its rect whose pixel centres its alpha >= 1/255
+// Number of (tile, Gaussian) pairs (synchronises the stream to read it back); offsets (n, device,
+// int64) receives the inclusive scan of the per-Gaussian pair counts. A Gaussian is binned to the tiles of its rect whose pixel centres its alpha >= 1/255
 // ellipse's bounding box can reach (conservative: only tiles that cannot get a contribution
 // are dropped, so the result equals binning the whole rect).
 int64_t count_pairs(int64_t n, const Splat* sp, const int32_t* radii, const int32_t* rect,
@@ -66,7 +66,8 @@ struct BackwardIn {
   const float* g_normal;  // (HW, 3)
 };
 
-// C must be one of supported_channels(); the bindings pad colours to it.
+// C must be a compiled channel count (channels_supported); the bindings pad colours up to
+// padded_channels(C).
 bool channels_supported(int C);
 int padded_channels(int C);  // smallest supported >= C, or -1 above kMaxChannels
 
