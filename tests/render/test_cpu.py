@@ -86,8 +86,8 @@ def test_cpu_is_deterministic_and_thread_count_independent(scene, camera):
         torch.set_num_threads(old)
     for o in OUTS:
         assert torch.equal(getattr(r1, o), getattr(r3, o))  # forward: no reductions across tiles
-    for a, b in zip(g1, g3):
-        assert ((a - b).abs().max() / a.abs().max()) < 1e-5
+    for a, b in zip(g1, g3):  # per-pair records summed in a fixed order: bit-identical
+        assert torch.equal(a, b)
 
 
 def test_cpu_float64_inputs_are_rendered_in_float32(scene, camera):

@@ -15,6 +15,11 @@ from . import _ext
 from .projection import TILE, Projected, apply_filter_3d, view_colors
 
 
+# Set STATS to a dict to have the next CPU renders add their work counters to it:
+# "rows" (16-pixel rows evaluated per Gaussian), "composited" (Gaussian-pixel pairs blended).
+STATS: dict | None = None
+
+
 def _c(t: torch.Tensor, dtype=torch.float32) -> torch.Tensor:
     return t.detach().to(dtype).contiguous()
 
@@ -99,7 +104,7 @@ class _Composite(torch.autograd.Function):
                                _c(rect, torch.int32), width, height, nt)
             color, alpha, depth, median, nimg = outs[:5]
             ctx.save_for_backward(colors, bg, *outs[1:3], *outs[4:])
-            ctx.meta = (width, height, None)
+            ctx.meta = (width, height, None, 0)
             return color, alpha, depth, median, nimg
         n, C = means2d.shape[0], colors.shape[1]
         gx, gy = (width + TILE - 1) // TILE, (height + TILE - 1) // TILE
@@ -114,9 +119,12 @@ class _Composite(torch.autograd.Function):
         offsets = torch.empty(gx * gy + 1, dtype=torch.int32)
         m = ext.sort_and_count(n, depths.data_ptr(), radii.data_ptr(), rect.data_ptr(), width,
                                height, ids.data_ptr(), offsets.data_ptr())
-        lst = torch.empty(int(offsets[-1]), dtype=torch.int32)
+        npairs = int(offsets[-1])
+        lst = torch.empty(max(npairs, 1), dtype=torch.int32)
+        ent = torch.empty(max(npairs, 1), dtype=torch.int32)
+        gstart = torch.empty(m + 1, dtype=torch.int32)
         ext.fill_tiles(m, ids.data_ptr(), rect.data_ptr(), width, height, offsets.data_ptr(),
-                       lst.data_ptr())
+                       lst.data_ptr(), ent.data_ptr(), gstart.data_ptr())
 
         f = dict(dtype=torch.float32)
         color = torch.empty(height, width, C, **f)
@@ -125,20 +133,26 @@ class _Composite(torch.autograd.Function):
         t_final, nnorm = torch.empty(height * width, **f), torch.empty(height * width, **f)
         last = torch.empty(height * width, dtype=torch.int32)
         medpos = torch.empty(height * width, dtype=torch.int32)
+        stats = torch.zeros(2, dtype=torch.int64) if STATS is not None else None
         ext.forward(sp_addr, colors.data_ptr(), C, bg.data_ptr(), offsets.data_ptr(),
-                    lst.data_ptr() if lst.numel() else 0, width, height, nt, color.data_ptr(),
+                    lst.data_ptr(), width, height, nt, color.data_ptr(),
                     alpha.data_ptr(), depth.data_ptr(), median.data_ptr(), nimg.data_ptr(),
-                    t_final.data_ptr(), nnorm.data_ptr(), last.data_ptr(), medpos.data_ptr())
+                    t_final.data_ptr(), nnorm.data_ptr(), last.data_ptr(), medpos.data_ptr(),
+                    stats.data_ptr() if stats is not None else 0)
+        if stats is not None:
+            STATS["rows"] = STATS.get("rows", 0) + int(stats[0])
+            STATS["composited"] = STATS.get("composited", 0) + int(stats[1])
+            STATS["pixels"] = STATS.get("pixels", 0) + width * height
         ctx.save_for_backward(colors, bg, alpha, depth, nimg, t_final, nnorm, last, medpos,
-                              splats, offsets, lst)
-        ctx.meta = (width, height, sp_addr - splats.data_ptr())
+                              splats, offsets, lst, ids, ent, gstart)
+        ctx.meta = (width, height, sp_addr - splats.data_ptr(), m)
         return color, alpha, depth, median, nimg
 
     @staticmethod
     def backward(ctx, g_color, g_alpha, g_depth, g_median, g_normal):
         (colors, bg, alpha, depth, nimg, t_final, nnorm, last, medpos, splats, offsets,
-         lst) = ctx.saved_tensors
-        width, height, sp_off = ctx.meta
+         lst, *bins) = ctx.saved_tensors
+        width, height, sp_off = ctx.meta[:3]
         ext = ctx.ext_load()
         n, C = colors.shape
         dev = colors.device
@@ -160,8 +174,10 @@ class _Composite(torch.autograd.Function):
                                  g_depth, g_median, g_normal)
             return _split(grads, g_bg)
         grads = torch.empty(n, ext.GRAD_FIXED + C, dtype=torch.float32)
+        ids, ent, gstart = bins
         ext.backward(n, splats.data_ptr() + sp_off, colors.data_ptr(), C, bg.data_ptr(),
-                     offsets.data_ptr(), lst.data_ptr() if lst.numel() else 0, width, height,
+                     offsets.data_ptr(), lst.data_ptr(), ids.data_ptr(), ent.data_ptr(),
+                     gstart.data_ptr(), ctx.meta[3], width, height,
                      torch.get_num_threads(), alpha.data_ptr(), depth.data_ptr(),
                      nimg.data_ptr(), t_final.data_ptr(), nnorm.data_ptr(), last.data_ptr(),
                      medpos.data_ptr(), g_color.data_ptr(), g_alpha.data_ptr(),

@@ -28,23 +28,25 @@ static int64_t sort_and_count(int64_t n, addr depths, addr radii, addr rect, int
 }
 
 static void fill_tiles(int64_t m, addr sorted_ids, addr rect, int w, int h, addr offsets,
-                       addr list) {
+                       addr list, addr ent, addr gstart) {
   triags::fill_tiles(m, P<int32_t>(sorted_ids), P<int32_t>(rect), w, h, P<int32_t>(offsets),
-                     P<int32_t>(list));
+                     P<int32_t>(list), P<int32_t>(ent), P<int32_t>(gstart));
 }
 
 static void forward(addr splats, addr colors, int C, addr bg, addr offsets, addr list, int w,
                     int h, int nthreads, addr color, addr alpha, addr depth, addr median,
-                    addr normal, addr t_final, addr nnorm, addr last, addr medpos) {
+                    addr normal, addr t_final, addr nnorm, addr last, addr medpos,
+                    addr stats) {
   triags::ForwardOut out{P<float>(color),   P<float>(alpha),   P<float>(depth),
                          P<float>(median),  P<float>(normal),  P<float>(t_final),
-                         P<float>(nnorm),   P<int32_t>(last),  P<int32_t>(medpos)};
+                         P<float>(nnorm),   P<int32_t>(last),  P<int32_t>(medpos),
+                         P<int64_t>(stats)};
   triags::forward_cpu(P<triags::Splat>(splats), P<float>(colors), C, P<float>(bg),
                       P<int32_t>(offsets), P<int32_t>(list), w, h, nthreads, out);
 }
 
 static void backward(int64_t n, addr splats, addr colors, int C, addr bg, addr offsets,
-                     addr list, int w, int h, int nthreads, addr alpha, addr depth, addr normal,
+                     addr list, addr sorted_ids, addr ent, addr gstart, int64_t m, int w, int h, int nthreads, addr alpha, addr depth, addr normal,
                      addr t_final, addr nnorm, addr last, addr medpos, addr g_color,
                      addr g_alpha, addr g_depth, addr g_median, addr g_normal, addr grads) {
   triags::ForwardOut fwd{nullptr,          P<float>(alpha),  P<float>(depth),
@@ -52,9 +54,10 @@ static void backward(int64_t n, addr splats, addr colors, int C, addr bg, addr o
                          P<float>(nnorm),  P<int32_t>(last), P<int32_t>(medpos)};
   triags::BackwardIn gin{P<float>(g_color), P<float>(g_alpha), P<float>(g_depth),
                          P<float>(g_median), P<float>(g_normal)};
-  triags::backward_cpu(n, P<triags::Splat>(splats), P<float>(colors), C, P<float>(bg),
-                       P<int32_t>(offsets), P<int32_t>(list), w, h, nthreads, fwd, gin,
-                       P<float>(grads));
+  const triags::Bins bins{P<int32_t>(offsets), P<int32_t>(list), P<int32_t>(sorted_ids),
+                          P<int32_t>(ent), P<int32_t>(gstart), m};
+  triags::backward_cpu(n, P<triags::Splat>(splats), P<float>(colors), C, P<float>(bg), bins, w, h,
+                       nthreads, fwd, gin, P<float>(grads));
 }
 
 static triags::Camera camera(addr viewmat, addr K, addr Kinv, int w, int h, float near_plane,

@@ -1,7 +1,8 @@
 // Back-to-front gradient of the compositing, recovering T by division (T_before = T / (1 - a)).
 // Same Gaussian-major tile loop as the forward pass; each Gaussian's gradient over the tile is
-// summed in vector registers and added once to the calling thread's private buffer, and the
-// buffers are reduced in a fixed order at the end (no lost updates, deterministic results).
+// summed in vector registers and stored once, in the record of that (tile, Gaussian) pair; the
+// records are then summed per Gaussian in a fixed order (no lost updates, and the result is the
+// same for any thread count or schedule).
 #include <omp.h>
 
 #include <algorithm>
@@ -27,17 +28,19 @@ static inline bool row_range(const Splat& s, int y0, int nrows, int& ra, int& rb
 }
 
 void backward_cpu(int64_t n, const Splat* sp, const float* colors, int C, const float* bg,
-                  const int32_t* offsets, const int32_t* list, int width, int height,
-                  int nthreads, const ForwardOut& fwd, const BackwardIn& gin, float* grads) {
+                  const Bins& bins, int width, int height, int nthreads, const ForwardOut& fwd,
+                  const BackwardIn& gin, float* grads) {
+  const int32_t* offsets = bins.offsets;
+  const int32_t* list = bins.list;
   const int gx = (width + kTile - 1) / kTile, gy = (height + kTile - 1) / kTile;
   const int ntiles = gx * gy;
   const int S = kGradFixed + (C > 3 ? C : 3);  // >= 16: one vector per record
   nthreads = std::max(1, std::min(nthreads, ntiles));
-  std::vector<float> buf((size_t)nthreads * n * S, 0.0f);
+  std::vector<float> rec((size_t)offsets[ntiles] * S);
 
 #pragma omp parallel num_threads(nthreads)
   {
-    const int tid = omp_get_thread_num(), nth = omp_get_num_threads();
+
     // Per-row pixel state: T, rest R, d/d(depth sum), d/d(alpha) total, d/d(normal sum),
     // d/d(median), d/d(colour) rows, last and median positions.
     std::vector<v16f> st((size_t)(C + 8) * kTile);
@@ -53,8 +56,8 @@ void backward_cpu(int64_t n, const Splat* sp, const float* colors, int C, const 
     v16f* GC = GM + kTile;
     std::vector<v16f> acc_c(C);
     {
-      float* my = buf.data() + (size_t)tid * n * S;
-      for (int tile = tid; tile < ntiles; tile += nth) {
+#pragma omp for schedule(dynamic, 1)
+      for (int tile = 0; tile < ntiles; ++tile) {
         const int x0 = (tile % gx) * kTile, y0 = (tile / gx) * kTile;
         const int nrows = std::min(kTile, height - y0);
         const v16f xs = lanes() + ((float)x0 + 0.5f);
@@ -105,8 +108,12 @@ void backward_cpu(int64_t n, const Splat* sp, const float* colors, int C, const 
             maxlast = std::max(maxlast, fwd.last[p]);
           }
         }
-        const int kb = offsets[tile];
+        const int kb = offsets[tile], ke = offsets[tile + 1];
+        if (ke > maxlast)  // never reached by a composited pixel
+          std::memset(rec.data() + (size_t)std::max(kb, maxlast) * S, 0,
+                      sizeof(float) * S * (ke - std::max(kb, maxlast)));
         for (int k = maxlast - 1; k >= kb; --k) {
+          float* o = rec.data() + (size_t)k * S;
           const int32_t g = list[k];
           if (k - kPrefetch >= kb) {
             __builtin_prefetch(sp + list[k - kPrefetch]);
@@ -114,7 +121,10 @@ void backward_cpu(int64_t n, const Splat* sp, const float* colors, int C, const 
           }
           const Splat& s = sp[g];
           int ra, rb;
-          if (!row_range(s, y0, nrows, ra, rb)) continue;
+          if (!row_range(s, y0, nrows, ra, rb)) {
+            std::memset(o, 0, sizeof(float) * S);
+            continue;
+          }
           const float* cg = colors + (int64_t)g * C;
           const v16f dx = xs - s.mx;
           const v16f iz_row = s.pa * xs + s.pc;
@@ -175,35 +185,29 @@ void backward_cpu(int64_t n, const Splat* sp, const float* colors, int C, const 
             a_B -= gpow * dx * vdy;
             a_C += gpow * (-0.5f) * vdy * vdy;
           }
-          if (!touched) continue;
-          float* o = my + (int64_t)g * S;
+          if (!touched) {
+            std::memset(o, 0, sizeof(float) * S);
+            continue;
+          }
           for (int c = 0; c < C && c < 3; ++c) acc[kGradFixed + c] = acc_c[c];
-          v16f sums = hsum16(acc), cur;
-          __builtin_memcpy(&cur, o, sizeof(cur));
-          cur += sums;
-          __builtin_memcpy(o, &cur, sizeof(cur));
-          for (int c = 3; c < C; ++c) o[kGradFixed + c] += hsum(acc_c[c]);
+          const v16f sums = hsum16(acc);
+          __builtin_memcpy(o, &sums, sizeof(sums));
+          for (int c = 3; c < C; ++c) o[kGradFixed + c] = hsum(acc_c[c]);
 
         }
       }
     }
   }
 
-  // Reduce the per-thread buffers in thread order into the (N, kGradFixed + C) output.
-  const int64_t total = n * S;
+  // Per Gaussian, sum its pair records in tile order.
   const int So = kGradFixed + C;
-#pragma omp parallel for num_threads(nthreads) schedule(static, 1024)
-  for (int64_t i = 0; i < n; ++i) {
-    float r[64];
-    const int Sr = So < 64 ? So : 64;
-    for (int j = 0; j < Sr; ++j) r[j] = buf[i * S + j];
-    for (int t = 1; t < nthreads; ++t)
-      for (int j = 0; j < Sr; ++j) r[j] += buf[(size_t)t * total + i * S + j];
-    for (int j = 0; j < Sr; ++j) grads[i * So + j] = r[j];
-    for (int j = 64; j < So; ++j) {  // very many channels
-      float a = 0.0f;
-      for (int t = 0; t < nthreads; ++t) a += buf[(size_t)t * total + i * S + j];
-      grads[i * So + j] = a;
+  std::memset(grads, 0, sizeof(float) * n * So);
+#pragma omp parallel for num_threads(nthreads) schedule(static, 256)
+  for (int64_t i = 0; i < bins.m; ++i) {
+    float* out = grads + (int64_t)bins.sorted_ids[i] * So;
+    for (int32_t e = bins.gstart[i]; e < bins.gstart[i + 1]; ++e) {
+      const float* r = rec.data() + (size_t)bins.ent[e] * S;
+      for (int j = 0; j < So; ++j) out[j] += r[j];
     }
   }
 }

@@ -81,15 +81,22 @@ int64_t sort_and_count(int64_t n, const float* depths, const int32_t* radii, con
 }
 
 void fill_tiles(int64_t m, const int32_t* sorted_ids, const int32_t* rect, int width, int height,
-                const int32_t* offsets, int32_t* list) {
+                const int32_t* offsets, int32_t* list, int32_t* ent, int32_t* gstart) {
   const int gx = (width + kTile - 1) / kTile, gy = (height + kTile - 1) / kTile;
   std::vector<int32_t> fill(offsets, offsets + gx * gy);
+  int32_t cursor = 0;
   for (int64_t i = 0; i < m; ++i) {  // in depth order, so every tile list comes out sorted
     const int32_t g = sorted_ids[i];
     const int32_t* r = rect + 4 * (int64_t)g;
+    gstart[i] = cursor;
     for (int ty = r[1]; ty < r[3]; ++ty)
-      for (int tx = r[0]; tx < r[2]; ++tx) list[fill[ty * gx + tx]++] = g;
+      for (int tx = r[0]; tx < r[2]; ++tx) {
+        const int32_t pos = fill[ty * gx + tx]++;
+        list[pos] = g;
+        ent[cursor++] = pos;
+      }
   }
+  gstart[m] = cursor;
 }
 
 }  // namespace triags

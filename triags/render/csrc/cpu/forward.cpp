@@ -31,10 +31,11 @@ void forward_cpu(const Splat* sp, const float* colors, int C, const float* bg,
   const int gx = (width + kTile - 1) / kTile, gy = (height + kTile - 1) / kTile;
   const int ntiles = gx * gy;
   nthreads = std::max(1, std::min(nthreads, ntiles));
-  // Tiles interleaved across threads (static, so the work split is reproducible).
+  // Tiles handed out dynamically: each writes only its own pixels.
 #pragma omp parallel num_threads(nthreads)
   {
-    const int tid = omp_get_thread_num(), nth = omp_get_num_threads();
+    int64_t n_rows = 0, n_comp = 0;  // statistics (only summed when asked for)
+    const bool want_stats = out.stats != nullptr;
     // Per-row state of the tile: T, done, colour, alpha, depth sum, normal sum, median.
     std::vector<v16f> acc((size_t)(C + 7) * kTile);
     std::vector<v16i> done(kTile), last(kTile), medpos(kTile);
@@ -47,7 +48,8 @@ void forward_cpu(const Splat* sp, const float* colors, int C, const float* bg,
     v16f* MD = N2 + kTile;
     v16f* CC = MD + kTile;  // C rows of kTile vectors
     {
-      for (int tile = tid; tile < ntiles; tile += nth) {
+#pragma omp for schedule(dynamic, 1)
+      for (int tile = 0; tile < ntiles; ++tile) {
         const int x0 = (tile % gx) * kTile, y0 = (tile / gx) * kTile;
         const int nrows = std::min(kTile, height - y0);
         const v16f xs = lanes() + ((float)x0 + 0.5f);
@@ -92,6 +94,10 @@ void forward_cpu(const Splat* sp, const float* colors, int C, const float* bg,
               ndone += count(stop);
               ok &= ~stop;
             }
+            if (want_stats) {
+              ++n_rows;
+              n_comp += count(ok);
+            }
             const v16f w = select(ok, alpha * Tr, v16f{});
             v16f iz = iz_row + s.pb * v;
             iz = vmin(vmax(iz, splat(s.lo)), splat(s.hi));
@@ -131,6 +137,12 @@ void forward_cpu(const Splat* sp, const float* colors, int C, const float* bg,
           }
         }
       }
+    }
+    if (want_stats) {
+#pragma omp atomic
+      out.stats[0] += n_rows;
+#pragma omp atomic
+      out.stats[1] += n_comp;
     }
   }
 }

@@ -1,7 +1,5 @@
 // Per-Gaussian preprocessing on the CPU: the shared math of gaussian_math.h over all Gaussians
 // (forward), and its reverse mode with per-thread camera-pose gradient sums (backward).
-#include <omp.h>
-
 #include <cstddef>
 
 #include <vector>
@@ -66,13 +64,15 @@ void preprocess_backward(int64_t n, const float* means, const float* quats, cons
                          const float* opac, const int32_t* radii, const Camera& cam,
                          const float* grads_in, float* g_means, float* g_quats, float* g_scales,
                          float* g_opac, float* g_viewmat, int nthreads) {
-  std::vector<float> pose((std::size_t)nthreads * 12, 0.0f);
-#pragma omp parallel num_threads(nthreads)
-  {
-    const int tid = omp_get_thread_num(), nth = omp_get_num_threads();
-    float* gp = pose.data() + 12 * tid;
-    const int64_t chunk = (n + nth - 1) / nth;
-    const int64_t b = chunk * tid, e = b + chunk < n ? b + chunk : n;
+  // Pose gradient: partial sums over fixed blocks of Gaussians, added in block order, so that
+  // the result does not depend on the number of threads.
+  constexpr int64_t kBlock = 4096;
+  const int64_t nblocks = (n + kBlock - 1) / kBlock;
+  std::vector<float> pose((std::size_t)nblocks * 12, 0.0f);
+#pragma omp parallel for num_threads(nthreads) schedule(dynamic, 1)
+  for (int64_t blk = 0; blk < nblocks; ++blk) {
+    float* gp = pose.data() + 12 * blk;
+    const int64_t b = blk * kBlock, e = b + kBlock < n ? b + kBlock : n;
     for (int64_t i = b; i < e; ++i) {
       float* gm = g_means + 3 * i;
       float* gq = g_quats + 4 * i;
@@ -88,7 +88,7 @@ void preprocess_backward(int64_t n, const float* means, const float* quats, cons
     }
   }
   for (int k = 0; k < 16; ++k) g_viewmat[k] = 0.0f;
-  for (int t = 0; t < nthreads; ++t)
+  for (int64_t t = 0; t < nblocks; ++t)
     for (int i = 0; i < 3; ++i) {
       for (int j = 0; j < 3; ++j) g_viewmat[4 * i + j] += pose[12 * t + 3 * i + j];
       g_viewmat[4 * i + 3] += pose[12 * t + 9 + i];

@@ -44,9 +44,11 @@ void pack_splats(int64_t n, const float* means2d, const float* conic, const floa
 int64_t sort_and_count(int64_t n, const float* depths, const int32_t* radii, const int32_t* rect,
                        int width, int height, int32_t* sorted_ids, int32_t* offsets);
 
-// Step 2: fill each tile's list in depth order (list holds offsets[ntiles] entries).
+// Step 2: fill each tile's list in depth order (list holds offsets[ntiles] entries). Also the
+// inverse map for the gradient reduction: the list positions of the i-th sorted Gaussian are
+// ent[gstart[i] .. gstart[i + 1]) (gstart has m + 1 slots).
 void fill_tiles(int64_t m, const int32_t* sorted_ids, const int32_t* rect, int width, int height,
-                const int32_t* offsets, int32_t* list);
+                const int32_t* offsets, int32_t* list, int32_t* ent, int32_t* gstart);
 
 struct ForwardOut {
   float* color;      // (HW, C)
@@ -58,6 +60,7 @@ struct ForwardOut {
   float* nnorm;      // (HW): |sum w n| (unfloored)
   int32_t* last;     // (HW): 1 + list position of the last contributor (0: none)
   int32_t* medpos;   // (HW): list position of the median contributor (-1: none)
+  int64_t* stats = nullptr;  // optional (2): rows evaluated (x16 lanes), pairs composited
 };
 
 void forward_cpu(const Splat* sp, const float* colors, int C, const float* bg,
@@ -75,8 +78,20 @@ struct BackwardIn {
 // Per-Gaussian gradient record: mx, my, abs, A, B, C, o, pa, pb, pc, nx, ny, nz, colours[C].
 constexpr int kGradFixed = 13;
 
+struct Bins {
+  const int32_t* offsets;     // (ntiles + 1)
+  const int32_t* list;        // (pairs)
+  const int32_t* sorted_ids;  // (m)
+  const int32_t* ent;         // (pairs)
+  const int32_t* gstart;      // (m + 1)
+  int64_t m;
+};
+
+// grads: (n, kGradFixed + C). Each (tile, Gaussian) pair writes its own gradient record and the
+// records are summed per Gaussian in tile order: results do not depend on the thread count or
+// on which thread ran which tile.
 void backward_cpu(int64_t n, const Splat* sp, const float* colors, int C, const float* bg,
-                  const int32_t* offsets, const int32_t* list, int width, int height,
-                  int nthreads, const ForwardOut& fwd, const BackwardIn& gin, float* grads);
+                  const Bins& bins, int width, int height, int nthreads, const ForwardOut& fwd,
+                  const BackwardIn& gin, float* grads);
 
 }  // namespace triags

@@ -1,0 +1,188 @@
+"""Rasterizer benchmark: forward and forward+backward wall time of the C++ CPU backend.
+
+Seeded scenes that resemble trained ones: N Gaussians on a surface in front of the camera (a
+wavy height field with a bump), flat along the surface, sized like a kNN initialisation
+(in-plane scale ~ the point spacing), opacities 0.3..1. Sizes 20k/100k/300k at 200x150,
+400x300, 800x600, on 1 and 2 threads, plus the PyTorch reference at the smallest size.
+Prints a Markdown table (and --out writes it) with the mean number of Gaussians evaluated and
+composited per pixel, pairs per second and the measured peak of this machine.
+
+    python bench/rasterizer.py [--quick] [--out bench/results/rasterizer.md]
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import math
+import platform
+import statistics
+import time
+
+import torch
+
+from triags.cameras import look_at
+from triags.render import rasterize
+
+
+def surface_scene(n: int, seed: int = 0):
+    """(means, quats, scales, opacities, colors) of n Gaussians on z = h(x, y), |x|,|y| <= 1."""
+    g = torch.Generator().manual_seed(seed)
+    xy = torch.rand(n, 2, generator=g) * 2 - 1
+    x, y = xy[:, 0], xy[:, 1]
+    z = 0.15 * torch.sin(3 * x) * torch.cos(2 * y) + 0.4 * torch.exp(-8 * (x * x + y * y))
+    # Surface normal from the height field's gradient.
+    dzdx = 0.45 * torch.cos(3 * x) * torch.cos(2 * y) - 6.4 * x * torch.exp(-8 * (x * x + y * y))
+    dzdy = -0.3 * torch.sin(3 * x) * torch.sin(2 * y) - 6.4 * y * torch.exp(-8 * (x * x + y * y))
+    nrm = torch.stack([-dzdx, -dzdy, torch.ones_like(x)], -1)
+    nrm = nrm / nrm.norm(dim=-1, keepdim=True)
+    # Quaternion (wxyz) rotating +z onto the normal: (1 + n_z, e_z x n) normalised.
+    quats = torch.stack([1 + nrm[:, 2], -nrm[:, 1], nrm[:, 0], torch.zeros_like(x)], -1)
+    quats = quats / quats.norm(dim=-1, keepdim=True)
+    spacing = math.sqrt(4.0 / n)
+    s = spacing * (0.6 + 0.8 * torch.rand(n, 2, generator=g))
+    scales = torch.cat([s, 0.05 * s[:, :1]], -1)
+    opac = 0.3 + 0.7 * torch.rand(n, generator=g)
+    colors = torch.rand(n, 3, generator=g)
+    means = torch.stack([x, y, z], -1)
+    return means, quats, scales, opac, colors
+
+
+def camera(width: int, height: int):
+    vm = look_at([0.0, -2.2, 2.0], [0.0, 0.0, 0.1], up=(0.0, 0.0, 1.0)).float()
+    f = 0.95 * width
+    K = torch.tensor([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1.0]])
+    return vm, K
+
+
+def timeit(fn, reps: int) -> float:
+    fn()  # warm-up (first call also builds/loads the extension outside the timing)
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts)
+
+
+def run_case(n, W, H, backend="cpu", reps=5):
+    means, quats, scales, opac, colors = surface_scene(n)
+    vm, K = camera(W, H)
+    params = [t.clone().requires_grad_() for t in (means, quats, scales, opac, colors)]
+
+    def fwd():
+        with torch.no_grad():
+            return rasterize(*params, vm, K, W, H, backend=backend)
+
+    def fwdbwd():
+        r = rasterize(*params, vm, K, W, H, backend=backend)
+        (r.color.sum() + r.depth.sum() + r.normal.sum() + r.alpha.sum()
+         + r.median_depth.sum()).backward()
+        return r
+
+    tf = timeit(fwd, reps)
+    tb = timeit(fwdbwd, reps)
+    return tf, tb
+
+
+def pair_stats(n, W, H):
+    """Per pixel: 16-pixel rows x 16 lanes evaluated, and Gaussians composited (C++ counters)."""
+    from triags.render import cpu as cpu_mod
+
+    means, quats, scales, opac, colors = surface_scene(n)
+    vm, K = camera(W, H)
+    cpu_mod.STATS = {}
+    try:
+        with torch.no_grad():
+            rasterize(means, quats, scales, opac, colors, vm, K, W, H, backend="cpu")
+        st = cpu_mod.STATS
+    finally:
+        cpu_mod.STATS = None
+    return 16 * st["rows"] / st["pixels"], st["composited"] / st["pixels"]
+
+
+def peak_gflops(threads: int) -> float:
+    """float32 matmul rate (MKL/oneDNN sgemm): a practical peak of this machine."""
+    torch.set_num_threads(threads)
+    a = torch.randn(2048, 2048)
+    b = torch.randn(2048, 2048)
+    t = timeit(lambda: a @ b, 5)
+    return 2 * 2048 ** 3 / t / 1e9
+
+
+# Floating-point operations per evaluated Gaussian-pixel pair (one SIMD lane of the inner
+# loops in csrc/cpu/forward.cpp and backward.cpp; an FMA counts 2, a compare/select 1):
+# forward: falloff 6, exp 25, alpha 2, tests 4, transmittance 3, plane depth + rcp 7,
+# accumulation (alpha, depth, normal, 3 colours) 15, median/last/T selects 5 -> 67.
+# backward: falloff+exp+alpha+tests 37, T recovery 5, plane depth 7, f (depth, normal, colour,
+# alpha) 16, colour/normal/plane gradients 21, rest update 4, opacity and falloff gradients 12,
+# mean/conic gradients 14, absolute gradient 5 -> 121.
+FLOP_FWD, FLOP_BWD = 67, 121
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true", help="only 20k Gaussians at 200x150")
+    ap.add_argument("--out", help="write the Markdown results here")
+    ap.add_argument("--reps", type=int, default=5)
+    args = ap.parse_args()
+    from triags.render import _ext
+
+    _ext.load()  # build (if needed) outside every timing
+    sizes = [(200, 150), (400, 300), (800, 600)]
+    counts = [20_000, 100_000, 300_000]
+    if args.quick:
+        sizes, counts = sizes[:1], counts[:1]
+    lines = []
+    out = lines.append
+    cpu_name = "?"
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                cpu_name = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    now = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    out(f"Run {now} on {platform.node()}: {cpu_name}, {torch.get_num_threads()} threads "
+        f"available, torch {torch.__version__}. Times are medians of {args.reps} runs after a "
+        "warm-up; forward+backward includes the loss backward of all five images.")
+    out("")
+    peaks = {t: peak_gflops(t) for t in (1, 2)}
+    out(f"Measured float32 peak (2048^3 sgemm): {peaks[1]:.0f} GFLOP/s on 1 thread, "
+        f"{peaks[2]:.0f} GFLOP/s on 2 threads.")
+    out("")
+    out("| Gaussians | image | threads | fwd ms | fwd+bwd ms | evaluated/px | composited/px "
+        "| fwd Mpairs/s | fwd+bwd Mpairs/s | % of peak (fwd, fwd+bwd) |")
+    out("|---|---|---|---|---|---|---|---|---|---|")
+    for (W, H) in sizes:
+        for n in counts:
+            ev, comp = pair_stats(n, W, H)
+            pairs = ev * W * H
+            for t in (1, 2):
+                torch.set_num_threads(t)
+                tf, tb = run_case(n, W, H, reps=args.reps)
+                rf, rb = pairs / tf / 1e6, pairs / tb / 1e6
+                pf = 100 * rf * 1e6 * FLOP_FWD / (peaks[t] * 1e9)
+                pb = 100 * rb * 1e6 * (FLOP_FWD + FLOP_BWD) / (peaks[t] * 1e9)
+                out(f"| {n // 1000}k | {W}x{H} | {t} | {1e3 * tf:.1f} | {1e3 * tb:.1f} | "
+                    f"{ev:.1f} | {comp:.1f} | {rf:.0f} | {rb:.0f} | {pf:.1f}, {pb:.1f} |")
+                print(lines[-1], flush=True)
+    torch.set_num_threads(2)
+    W, H = sizes[0]
+    n = counts[0]
+    tf_ref, tb_ref = run_case(n, W, H, backend="reference", reps=1)
+    tf_cpu, tb_cpu = run_case(n, W, H, reps=args.reps)
+    out("")
+    out(f"PyTorch reference, {n // 1000}k Gaussians at {W}x{H}, 2 threads: forward "
+        f"{tf_ref:.2f} s, forward+backward {tb_ref:.2f} s; the C++ backend is "
+        f"{tf_ref / tf_cpu:.0f}x (forward) and {tb_ref / tb_cpu:.0f}x (forward+backward) faster.")
+    text = "\n".join(lines) + "\n"
+    print(text)
+    if args.out:
+        with open(args.out, "w") as f:
+            f.write(text)
+
+
+if __name__ == "__main__":
+    main()
