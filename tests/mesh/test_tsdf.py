@@ -85,3 +85,21 @@ def test_empty_depth_gives_empty_mesh():
     mesh = fuse([(c, np.zeros((H, W)), None) for c in cams], params, color=False)
     assert len(mesh.triangles) == 0
     assert len(clean_mesh(mesh).triangles) == 0
+
+
+def test_contracted_tsdf_finds_the_sphere_and_round_trips_contraction():
+    from triags.mesh.tsdf import contract, fuse_contracted, uncontract
+
+    x = np.random.default_rng(0).normal(size=(100, 3)) * 3
+    assert np.allclose(uncontract(contract(x)), x)
+    assert np.linalg.norm(contract(x), axis=1).max() < 2
+    cams = _cameras(n=12)
+    # normalised frame: centre 0, unit radius 1, so the sphere (r 0.5) lies inside the
+    # uncontracted unit ball and the cameras (at 2) in the contracted shell
+    mesh = fuse_contracted([(c, _sphere_depth(c), None) for c in cams], [0, 0, 0], 1.0,
+                           resolution=64)
+    r = np.linalg.norm(np.asarray(mesh.vertices), axis=1)
+    vox = 2 * 1.9 / 64  # contracted voxel in world units inside the unit ball
+    assert len(mesh.triangles) > 500
+    assert abs(np.median(r) - R_SPHERE) < 0.25 * vox
+    assert np.percentile(np.abs(r - R_SPHERE), 95) < vox

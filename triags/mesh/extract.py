@@ -14,7 +14,7 @@ import numpy as np
 import open3d as o3d
 import torch
 
-from .tsdf import TSDFParams, clean_mesh, crop_to_sphere, fuse, mesh_bounds
+from .tsdf import TSDFParams, clean_mesh, crop_to_sphere, fuse, fuse_contracted, mesh_bounds
 
 __all__ = ["extract_mesh", "params_for_scene"]
 
@@ -61,9 +61,14 @@ def extract_mesh(model, scene, mesh_cfg, *, backend: str = "auto", kernel_size: 
             rgb = r.color.clamp(0, 1).cpu().numpy() if mesh_cfg.color else None
             yield cam, depth, rgb
 
-    mesh = fuse(frames(), params, color=mesh_cfg.color)
+    if params.unbounded:
+        # 360 scenes: dense TSDF over the contracted cube (no colour, no sphere crop)
+        mesh = fuse_contracted(frames(), params.center, params.radius,
+                               resolution=min(mesh_cfg.resolution, 192))
+    else:
+        mesh = fuse(frames(), params, color=mesh_cfg.color)
     n_raw = len(mesh.triangles)
-    if params.center is not None:
+    if params.center is not None and not params.unbounded:
         crop_to_sphere(mesh, params.center, params.radius)
     mesh = clean_mesh(mesh, num_cluster=mesh_cfg.num_cluster,
                       min_triangles=mesh_cfg.min_cluster_triangles)

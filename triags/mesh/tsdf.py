@@ -22,7 +22,8 @@ import torch
 
 from ..cameras import Camera, backproject_depth, camera_center
 
-__all__ = ["TSDFParams", "mesh_bounds", "fuse", "clean_mesh", "crop_to_sphere"]
+__all__ = ["TSDFParams", "mesh_bounds", "fuse", "clean_mesh", "crop_to_sphere", "contract",
+           "uncontract", "fuse_contracted"]
 
 
 @dataclass
@@ -32,8 +33,9 @@ class TSDFParams:
     voxel_size: float
     sdf_trunc: float
     depth_trunc: float
-    center: np.ndarray | None = None  # focus sphere; None = unbounded
+    center: np.ndarray | None = None  # focus sphere (bounded: the crop; unbounded: the unit ball)
     radius: float | None = None
+    unbounded: bool = False
 
     def to_dict(self) -> dict:
         return {
@@ -42,6 +44,7 @@ class TSDFParams:
             "depth_trunc": float(self.depth_trunc),
             "center": None if self.center is None else [float(x) for x in self.center],
             "radius": None if self.radius is None else float(self.radius),
+            "unbounded": self.unbounded,
         }
 
 
@@ -54,7 +57,8 @@ def mesh_bounds(cameras: list[Camera], center=None, object_radius: float | None 
     is the nearest camera's distance; depth_trunc = 2 radius. The voxel is the object's
     diameter (``2 object_radius``, else the sphere's) over ``resolution``, but at least the
     median pixel footprint on the object's near side; sdf_trunc = 5 voxels.
-    Unbounded: no sphere, depth_trunc and voxel from the camera ``extent``.
+    Unbounded: no sphere, depth_trunc and voxel from the camera ``extent`` (the focus sphere
+    still gives :func:`fuse_contracted` its centre and unit radius).
     """
     centers = camera_center(torch.stack([c.viewmat.double().cpu() for c in cameras])).numpy()
     if center is None:
@@ -65,7 +69,7 @@ def mesh_bounds(cameras: list[Camera], center=None, object_radius: float | None 
         ext = float(extent) if extent else max(cam_r, 1e-3)
         dt = depth_trunc or 4.0 * ext
         vs = voxel_size or 2.0 * ext / resolution
-        return TSDFParams(vs, sdf_trunc or 5.0 * vs, dt, None, None)
+        return TSDFParams(vs, sdf_trunc or 5.0 * vs, dt, center, cam_r, unbounded=True)
     radius = cam_r if cam_r > 0 else float(object_radius or 1.0)
     obj = float(object_radius) if object_radius else radius
     # never finer than a pixel's footprint on the object: Open3D samples depth at the nearest
@@ -105,7 +109,7 @@ def fuse(frames: Iterable[tuple[Camera, object, object]], params: TSDFParams,
     for cam, depth, rgb in frames:
         d = _as_np(depth).astype(np.float32).reshape(cam.height, cam.width)
         d = np.where(np.isfinite(d) & (d > 0) & (d < params.depth_trunc), d, 0.0).astype(np.float32)
-        if params.center is not None:
+        if params.center is not None and not params.unbounded:
             pts = backproject_depth(torch.from_numpy(d).double(), cam.K.double().cpu(),
                                     cam.viewmat.double().cpu()).numpy()
             outside = np.linalg.norm(pts - params.center, axis=-1) > params.radius
@@ -177,4 +181,92 @@ def clean_mesh(mesh: o3d.geometry.TriangleMesh, num_cluster: int = 1,
     mesh.remove_triangles_by_mask(counts[ids] < thr)
     mesh.remove_unreferenced_vertices()
     mesh.remove_degenerate_triangles()
+    return mesh
+
+
+# -- unbounded scenes: TSDF in contracted space (2DGS ``--unbounded``, spec §6.1) --------------
+def contract(x: np.ndarray) -> np.ndarray:
+    """Mip-NeRF 360 contraction of normalised points: identity in the unit ball, the rest of
+    space squeezed into the shell 1 < |y| < 2."""
+    n = np.linalg.norm(x, axis=-1, keepdims=True)
+    return np.where(n <= 1, x, (2 - 1 / np.maximum(n, 1e-12)) * x / np.maximum(n, 1e-12))
+
+
+def uncontract(y: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(y, axis=-1, keepdims=True)
+    return np.where(n <= 1, y, y / np.maximum(n, 1e-12) / np.maximum(2 - n, 1e-6))
+
+
+def fuse_contracted(frames: Iterable[tuple[Camera, object, object]], center, radius: float,
+                    resolution: int = 128, trunc_voxels: float = 5.0, bound: float = 1.9,
+                    min_weight: int = 2):
+    """TSDF of ``(camera, depth, _)`` frames on a dense grid over the contracted cube
+    ``[-bound, bound]^3`` (world = center + radius * uncontract(grid)); marching cubes; vertices
+    mapped back to the world. The truncation grows as 1/(2 - |y|) outside the unit ball, so far
+    surfaces, seen with coarser contracted voxels, still get a band several voxels wide.
+
+    Returns a legacy Open3D mesh (no colour).
+    """
+    from skimage.measure import marching_cubes
+
+    N = int(resolution)
+    vox = 2 * bound / N
+    g = -bound + (np.arange(N) + 0.5) * vox
+    Y = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+    yn = np.linalg.norm(Y, axis=1)
+    X = np.asarray(center, np.float64) + radius * uncontract(Y)
+    trunc = trunc_voxels * vox * radius * np.where(yn <= 1, 1.0, 1.0 / np.maximum(2 - yn, 1e-3))
+    tsdf = np.ones(len(Y), np.float32)
+    weight = np.zeros(len(Y), np.float32)
+    for cam, depth, _ in frames:
+        d = _as_np(depth).astype(np.float32).reshape(cam.height, cam.width)
+        V = cam.viewmat.double().cpu().numpy()
+        K = cam.K.double().cpu().numpy()
+        Xc = X @ V[:3, :3].T + V[:3, 3]
+        z = Xc[:, 2]
+        zs = np.where(z > 1e-6, z, 1.0)
+        u = K[0, 0] * Xc[:, 0] / zs + K[0, 1] * Xc[:, 1] / zs + K[0, 2]
+        v = K[1, 1] * Xc[:, 1] / zs + K[1, 2]
+        # nearest pixel under the +0.5 convention: pixel i covers [i, i+1)
+        iu, iv = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
+        ok = (z > 1e-6) & (iu >= 0) & (iu < cam.width) & (iv >= 0) & (iv < cam.height)
+        dd = np.zeros_like(z)
+        dd[ok] = d[iv[ok], iu[ok]]
+        ok &= dd > 0
+        sdf = dd - z
+        ok &= sdf > -trunc
+        t = np.clip(sdf / trunc, -1, 1).astype(np.float32)
+        w = ok.astype(np.float32)
+        tsdf = np.where(ok, (tsdf * weight + t) / np.maximum(weight + w, 1e-6), tsdf)
+        weight += w
+    vol = tsdf.reshape(N, N, N)
+    seen = weight.reshape(N, N, N) >= min_weight
+    mesh = o3d.geometry.TriangleMesh()
+    if not seen.any() or vol[seen].min() > 0 or vol[seen].max() < 0:
+        return mesh
+    # a cube is meshed only when all 8 corners were observed (skimage's mask is per cube
+    # origin): unobserved interior voxels keep the initial +1 and would fake a surface
+    cube = np.zeros_like(seen)
+    c = seen[:-1, :-1, :-1].copy()
+    for dx in (0, 1):
+        for dy in (0, 1):
+            for dz in (0, 1):
+                c &= seen[dx:N - 1 + dx, dy:N - 1 + dy, dz:N - 1 + dz]
+    cube[:-1, :-1, :-1] = c
+    if not cube.any():
+        return mesh
+    verts, faces, _, _ = marching_cubes(vol, level=0.0, mask=cube)
+    # skimage applies the mask per voxel, so still drop every triangle with a vertex in a cube
+    # that is not fully observed
+    ci = np.clip(np.floor(verts).astype(np.int64), 0, N - 1)
+    vert_ok = cube[ci[:, 0], ci[:, 1], ci[:, 2]]
+    faces = faces[vert_ok[faces].all(axis=1)]
+    if len(faces) == 0:
+        return mesh
+    Yv = -bound + (verts + 0.5) * vox
+    Xv = np.asarray(center, np.float64) + radius * uncontract(Yv)
+    mesh.vertices = o3d.utility.Vector3dVector(Xv)
+    # skimage's winding faces the negative side; flip so normals point to free space
+    mesh.triangles = o3d.utility.Vector3iVector(faces[:, ::-1].astype(np.int32))
+    mesh.remove_unreferenced_vertices()
     return mesh
