@@ -14,45 +14,23 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import math
 import platform
 import statistics
 import time
 
 import torch
 
-from triags.cameras import look_at
 from triags.render import rasterize
+from triags.render.scenes import builtin_camera, builtin_scene
 
 
 def surface_scene(n: int, seed: int = 0):
-    """(means, quats, scales, opacities, colors) of n Gaussians on z = h(x, y), |x|,|y| <= 1."""
-    g = torch.Generator().manual_seed(seed)
-    xy = torch.rand(n, 2, generator=g) * 2 - 1
-    x, y = xy[:, 0], xy[:, 1]
-    z = 0.15 * torch.sin(3 * x) * torch.cos(2 * y) + 0.4 * torch.exp(-8 * (x * x + y * y))
-    # Surface normal from the height field's gradient.
-    dzdx = 0.45 * torch.cos(3 * x) * torch.cos(2 * y) - 6.4 * x * torch.exp(-8 * (x * x + y * y))
-    dzdy = -0.3 * torch.sin(3 * x) * torch.sin(2 * y) - 6.4 * y * torch.exp(-8 * (x * x + y * y))
-    nrm = torch.stack([-dzdx, -dzdy, torch.ones_like(x)], -1)
-    nrm = nrm / nrm.norm(dim=-1, keepdim=True)
-    # Quaternion (wxyz) rotating +z onto the normal: (1 + n_z, e_z x n) normalised.
-    quats = torch.stack([1 + nrm[:, 2], -nrm[:, 1], nrm[:, 0], torch.zeros_like(x)], -1)
-    quats = quats / quats.norm(dim=-1, keepdim=True)
-    spacing = math.sqrt(4.0 / n)
-    s = spacing * (0.6 + 0.8 * torch.rand(n, 2, generator=g))
-    scales = torch.cat([s, 0.05 * s[:, :1]], -1)
-    opac = 0.3 + 0.7 * torch.rand(n, generator=g)
-    colors = torch.rand(n, 3, generator=g)
-    means = torch.stack([x, y, z], -1)
-    return means, quats, scales, opac, colors
+    """The built-in scene of ``triags render --builtin`` (triags/render/scenes.py)."""
+    return builtin_scene(n, seed)
 
 
 def camera(width: int, height: int):
-    vm = look_at([0.0, -2.2, 2.0], [0.0, 0.0, 0.1], up=(0.0, 0.0, 1.0)).float()
-    f = 0.95 * width
-    K = torch.tensor([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1.0]])
-    return vm, K
+    return builtin_camera(width, height)
 
 
 def timeit(fn, reps: int) -> float:
