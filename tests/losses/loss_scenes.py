@@ -6,7 +6,7 @@ import math
 
 import torch
 
-from triags.cameras import Camera, backproject_depth, look_at, pixel_centers
+from triags.cameras import Camera, backproject_depth, look_at
 
 
 def make_camera(eye, target=(0.0, 0.0, 0.0), width=64, height=48, f=70.0, uid=0, name=None):

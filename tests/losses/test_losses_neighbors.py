@@ -1,9 +1,6 @@
-import math
-
 import pytest
-import torch
 
-from loss_scenes import make_camera, ring_cameras
+from loss_scenes import ring_cameras
 from triags.cameras import Camera
 from triags.errors import ConfigError, DatasetError
 from triags.losses.neighbors import load_neighbors, save_neighbors, select_neighbors

@@ -251,14 +251,6 @@ def _conditioned_P(P: torch.Tensor, X0: torch.Tensor, s: torch.Tensor) -> torch.
     return torch.cat([M, c[..., None]], dim=-1)
 
 
-def _project_h(P: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
-    """Pixels of world points ``X (P, 3)`` in every view ``P (V, 3, 4)``: (P, V, 2)."""
-    q = torch.einsum("vij,pj->pvi", P[:, :, :3], X) + P[None, :, :, 3]
-    z = q[..., 2:]
-    z = torch.where(z.abs() < 1e-12, torch.full_like(z, 1e-12), z)
-    return q[..., :2] / z
-
-
 def _taps_agree(depth: torch.Tensor, uv: torch.Tensor, rel: float) -> torch.Tensor:
     """True where the 4 bilinear taps of ``depth`` at ``uv`` agree within ``1 + rel`` (max / min).
 
