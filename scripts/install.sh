@@ -23,7 +23,7 @@ if [ ${#missing[@]} -gt 0 ]; then
 fi
 
 echo "[install] python packages (torch is large the first time: ~5 GB, a few minutes)"
-"$PY" -m pip install -q --disable-pip-version-check -e ".[dev]"
+"$PY" -m pip install -q --disable-pip-version-check -e ".[dev,cuda]"
 
 echo "[install] building the C++ CPU kernels (cached after the first build)"
 "$PY" -m triags.render.build
