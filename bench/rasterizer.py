@@ -98,6 +98,62 @@ def peak_gflops(threads: int) -> float:
 FLOP_FWD, FLOP_BWD = 67, 121
 
 
+def taylor_vs_exact(n=20_000, W=200, H=150):
+    """Exact ray-plane depth (ours) against RaDe-GS's first-order ray distance (spec 2.3).
+
+    Over every Gaussian-pixel pair with alpha >= 1/255 of the benchmark scene: the relative
+    difference |z_taylor - z_exact| / z_exact, alpha-weighted quantiles.
+    """
+    from triags.render.projection import preprocess, quat_to_rotmat
+
+    means, quats, scales, opac, colors = surface_scene(n)
+    vm, K = camera(W, H)
+    with torch.no_grad():
+        p = preprocess(means.double(), quats.double(), scales.double(), opac.double(),
+                       colors.double(), vm.double(), K.double(), W, H)
+        vis = torch.nonzero(p.radii > 0)[:, 0]
+        Rw, tw = vm.double()[:3, :3], vm.double()[:3, 3]
+        t = means.double()[vis] @ Rw.T + tw
+        Rq = quat_to_rotmat(quats.double()[vis])
+        M = Rw @ Rq
+        inv = (M / scales.double()[vis, None, :] ** 2) @ M.transpose(1, 2)
+        u, v = t[:, 0] / t[:, 2], t[:, 1] / t[:, 2]
+        rc = torch.stack([u, v, torch.ones_like(u)], -1)
+        m = (inv @ rc[:, :, None])[..., 0]
+        m = m / m.norm(dim=-1, keepdim=True)
+        vbn = (m * rc).sum(-1)
+        p0 = ((v * v + 1) * m[:, 0] - u * v * m[:, 1] - u * m[:, 2]) / vbn
+        p1 = (-u * v * m[:, 0] + (u * u + 1) * m[:, 1] - v * m[:, 2]) / vbn
+        ell, nl = t.norm(dim=-1), (rc * rc).sum(-1)
+        fx, fy, cx, cy = K[0, 0].item(), K[1, 1].item(), K[0, 2].item(), K[1, 2].item()
+        gx, gy = p0 * ell / nl / fx, p1 * ell / nl / fy
+        rel_all, w_all = [], []
+        uu, vv = torch.meshgrid(torch.arange(W, dtype=torch.float64) + 0.5,
+                                torch.arange(H, dtype=torch.float64) + 0.5, indexing="xy")
+        for chunk in torch.split(torch.arange(len(vis)), 2000):
+            g = vis[chunk]
+            dx = uu.reshape(-1, 1) - p.means2d[g, 0]
+            dy = vv.reshape(-1, 1) - p.means2d[g, 1]
+            A, B, C = p.conic[g].unbind(-1)
+            power = -0.5 * (A * dx * dx + C * dy * dy) - B * dx * dy
+            alpha = (p.opacity[g] * torch.exp(power)).clamp_max(0.99)
+            ok = (power <= 0) & (alpha >= 1 / 255)
+            z_ex = 1 / (uu.reshape(-1, 1) * p.plane[g, 0] + vv.reshape(-1, 1) * p.plane[g, 1]
+                        + p.plane[g, 2])
+            t_ray = ell[chunk] - gx[chunk] * dx - gy[chunk] * dy  # t + g . (mu_pix - pix)
+            ln = torch.sqrt(((uu.reshape(-1, 1) - cx) / fx) ** 2
+                            + ((vv.reshape(-1, 1) - cy) / fy) ** 2 + 1)
+            z_tay = t_ray / ln
+            rel_all.append(((z_tay - z_ex).abs() / z_ex)[ok])
+            w_all.append(alpha[ok])
+        rel, w = torch.cat(rel_all), torch.cat(w_all)
+        order = torch.argsort(rel)
+        cw = torch.cumsum(w[order], 0) / w.sum()
+        q = {k: rel[order][torch.searchsorted(cw, torch.tensor(k, dtype=cw.dtype))].item()
+             for k in (0.5, 0.9, 0.99)}
+    return q, rel.max().item(), len(rel)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="only 20k Gaussians at 200x150")
@@ -155,6 +211,12 @@ def main():
     out(f"PyTorch reference, {n // 1000}k Gaussians at {W}x{H}, 2 threads: forward "
         f"{tf_ref:.2f} s, forward+backward {tb_ref:.2f} s; the C++ backend is "
         f"{tf_ref / tf_cpu:.0f}x (forward) and {tb_ref / tb_cpu:.0f}x (forward+backward) faster.")
+    q, mx, npairs = taylor_vs_exact(n, W, H)
+    out("")
+    out(f"Exact ray-plane depth vs RaDe-GS's first-order ray distance, {n // 1000}k Gaussians at "
+        f"{W}x{H}, over the {npairs} pairs with alpha >= 1/255: relative difference "
+        f"(alpha-weighted) median {q[0.5]:.1e}, 90% {q[0.9]:.1e}, 99% {q[0.99]:.1e}, "
+        f"max {mx:.1e}.")
     text = "\n".join(lines) + "\n"
     print(text)
     if args.out:

@@ -4,7 +4,11 @@ One public function, :func:`rasterize`, several backends:
 
 * ``"reference"``: dense PyTorch (:mod:`triags.render.reference`), float32/float64, autograd. The
   executable definition of the contract; slow, for tests and tiny scenes.
-* ``"cpu"``: C++ kernels (tile binning, compositing, hand-written backward), float32.
+* ``"cpu"``: C++ kernels (:mod:`triags.render.cpu`, sources in ``csrc/``), float32: per-Gaussian
+  projection with a hand-written backward (camera-pose gradients included), 16x16 tile
+  binning, SIMD front-to-back compositing, back-to-front backward recovering T. Threads =
+  ``torch.get_num_threads()``; results (gradients too) are bit-identical for any thread count.
+  SH evaluation and the 3D filter stay in PyTorch (cheap, elementwise).
 * ``"cuda"``: the same compositing stage in CUDA (``csrc/cuda``, built by
   :mod:`triags.render._cuda_build` when nvcc is found), float32, CUDA tensors; a clear
   :class:`~triags.errors.BackendError` without a GPU or nvcc.
@@ -38,7 +42,8 @@ Conventions and decisions (the coordinator's, see ``../shared/spec/reference_imp
    camera. ``depth`` = sum_i w_i z_i / sum_i w_i (0 where nothing contributes). ``alpha`` =
    sum_i w_i; ``color`` = sum_i w_i c_i + T_final * background.
 6. SH colours: ``max(SH(dir) + 0.5, 0)`` with dir = (mean - camera centre)/|.|, degrees <= 3.
-7. Densification taps: ``grad_tap`` (N, 3) is a zero leaf added to the projected centres; after
+7. Where a C++ backend needs it, inputs are cast to float32 (outputs are float32).
+8. Densification taps: ``grad_tap`` (N, 3) is a zero leaf added to the projected centres; after
    ``backward()``, ``grad_tap.grad[:, :2]`` is dL/d(centre in pixels) and ``grad_tap.grad[:, 2]``
    the GOF/AbsGS sum over pixels of |dL_pix/du| + |dL_pix/dv|, from the falloff term only (in
    this parameterisation the depth planes do not depend on the projected centre).

@@ -1,10 +1,12 @@
-"""The C++ CPU compositing stage as an autograd Function.
+"""The C++ CPU backend as two autograd Functions.
 
-Per-Gaussian preprocessing (projection, EWA, planes, normals, SH) is the shared PyTorch code of
-:mod:`triags.render.projection`; this module bins, composites and back-propagates in C++
-(:mod:`triags.render._ext`), float32, with ``torch.get_num_threads()`` threads. Buffers are
-allocated here and handed to C++ by address, so every tensor passed is checked to be a
-contiguous float32/int32 CPU tensor first.
+``_Preprocess`` projects every Gaussian (``csrc/gaussian_math.h``: EWA, 2D filter, conic, exact
+depth plane, normal) and back-propagates by hand into means, quaternions, scales, opacities and
+the camera pose; ``_Composite`` bins into 16x16 tiles, composites and back-propagates
+(``csrc/cpu``). SH colours and the 3D filter are PyTorch ops before them. float32, with
+``torch.get_num_threads()`` threads. Buffers are allocated here (torch) and handed to C++ by
+address, after being made contiguous float32/int32 CPU tensors. No buffer is per pixel per
+Gaussian: memory is linear in Gaussians + (tile, Gaussian) pairs + pixels.
 """
 
 from __future__ import annotations
