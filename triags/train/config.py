@@ -74,6 +74,7 @@ class TrainConfig:
     filter_3d: bool = True
     kernel_size: float = 0.0
     max_gaussians: int | None = None  # hard cap on densification (CPU budgets)
+    max_init_points: int | None = None  # random subset of the initial points beyond this
 
     # optimiser (spec §4.1)
     position_lr_init: float = 1.6e-4  # x scene extent
@@ -231,6 +232,8 @@ CPU_SCALE: dict = {
     "iterations": 3000,
     "max_width": 256,
     "max_gaussians": 60000,
+    # Blender-style scenes start from 100k random points: too many for a CPU step budget
+    "max_init_points": 20000,
     "checkpoint_interval": 500,
     # fixed voxel sizes of the GPU recipes are far too fine at CPU resolution: derive from scale
     "mesh": {"voxel_size": None, "depth_trunc": None, "resolution": 256},

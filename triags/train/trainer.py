@@ -76,9 +76,13 @@ class Trainer:
         self.bg = scene.background.to(self.device, torch.float32)
         self._cam_cache: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
 
+        pts, cols = scene.points, scene.point_colors
+        if cfg.max_init_points and len(pts) > cfg.max_init_points:
+            keep = np.sort(self.rng.choice(len(pts), cfg.max_init_points, replace=False))
+            pts, cols = pts[keep], cols[keep]
         self.model = GaussianModel.from_points(
-            scene.points, scene.point_colors, sh_degree=cfg.sh_degree,
-            init_opacity=cfg.init_opacity, device=self.device,
+            pts, cols, sh_degree=cfg.sh_degree, init_opacity=cfg.init_opacity,
+            device=self.device,
         )
         if cfg.filter_3d:
             self.model.compute_filter_3d(self.cameras)
