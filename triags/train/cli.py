@@ -79,7 +79,8 @@ def summary(m: dict, out) -> str:
     lines = [f"run folder: {out}",
              f"  {im.get('split', 'test')} views: PSNR {im.get('psnr', float('nan')):.2f} dB, "
              f"SSIM {im.get('ssim', float('nan')):.4f}, LPIPS "
-             f"{im['lpips'] if im.get('lpips') is not None else 'n/a'}",
+             + (f"{im['lpips']:.4f}" if im.get("lpips") is not None else
+                "n/a (no local VGG/LPIPS weights; see metrics.json)"),
              f"  training: {tr.get('seconds', 0):.0f} s, {tr.get('its_per_s', 0):.1f} it/s, "
              f"{tr.get('n_gaussians', 0)} Gaussians"]
     if "chamfer" in geo:

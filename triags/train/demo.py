@@ -44,7 +44,9 @@ def run(args) -> int:
     m = run_pipeline(scene_dir, run_dir, method=args.method, preset="auto",
                      iterations=args.iterations, device=args.device, eval_split=True,
                      # constant lighting: the per-image appearance network has nothing to learn
-                     overrides={"seed": args.seed, "use_decoupled_appearance": False},
+                     overrides={"seed": args.seed, "use_decoupled_appearance": False,
+                                # the object is several separate parts: keep them all
+                                "mesh": {"num_cluster": 50}},
                      progress=not args.quiet)
     print(summary(m, run_dir))
     print(f"  scene with ground truth: {scene_dir} (gt_mesh.ply, gt_points.ply)")
