@@ -1,7 +1,6 @@
 """TSDF fusion on analytic depth maps of a sphere: the mesh must sit on the sphere."""
 
 import numpy as np
-import torch
 
 from triags.cameras import Camera, look_at
 from triags.mesh.tsdf import clean_mesh, fuse, mesh_bounds

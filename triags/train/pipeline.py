@@ -15,7 +15,6 @@ Run folder layout (fixed; the suite runner and ``triags eval`` read it)::
 from __future__ import annotations
 
 import json
-import logging
 import math
 import resource
 import sys
@@ -25,12 +24,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..errors import ConfigError, DatasetError, TriagsError
+from ..errors import ConfigError, DatasetError
 from .config import TrainConfig, build_config, load_config
 
 __all__ = ["run_pipeline", "render_run", "load_run", "prepare_scene"]
-
-log = logging.getLogger("triags.train")
 
 
 def _say(msg: str, progress: bool) -> None:
