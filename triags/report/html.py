@@ -177,8 +177,10 @@ def write_report(out_dir, *, metrics: dict, log_rows: list[dict], views: dict | 
             valid = v["alpha"] > 0.5
             ims = [v["gt"], v["render"], colorize_depth(v["depth"], valid),
                    colorize_normal(v["normal"], valid), colorize_error(v["render"], v["gt"])]
+            # small CPU-scale renders are shown enlarged (pixelated) so they can be read
+            w = max(int(v["gt"].shape[1]), 240)
             parts.append(f"<div class='cap'>{html.escape(v['name'])}</div><div class='row'>"
-                         + "".join(f"<img src='{_png(i)}'>" for i in ims) + "</div>")
+                         + "".join(f"<img width='{w}' src='{_png(i)}'>" for i in ims) + "</div>")
 
     if mesh is not None and len(mesh.triangles) > 0:
         from ..mesh.extract import mesh_extent
