@@ -51,22 +51,27 @@ def main(argv=None) -> int:
     for _ in range(args.warmup):
         tr.train_step()
     hook = tr._mv_terms
-    on, off = [], []
+    on, off, on_cpu, off_cpu = [], [], [], []
     fwd0, n0 = hook.timing["tggc_s"], 0
     for i in range(args.steps):
         hook.tg.enabled = i % 2 == 0
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         tr.train_step()
         (on if hook.tg.enabled else off).append(time.perf_counter() - t)
+        # process CPU time is less sensitive than wall time to other jobs on a shared machine
+        (on_cpu if hook.tg.enabled else off_cpu).append(time.process_time() - c)
         n0 += hook.tg.enabled
     hook.tg.enabled = True
     fwd = (hook.timing["tggc_s"] - fwd0) / max(n0, 1)
     m_on, m_off = statistics.median(on), statistics.median(off)
+    c_on, c_off = statistics.median(on_cpu), statistics.median(off_cpu)
     res = {
         "image": [args.width, args.height], "views": args.views, "k": args.k, "n_pixels": args.n_pixels,
         "solver": args.solver, "n_gaussians": tr.model.num,
         "step_s_with_tggc": round(m_on, 4), "step_s_without": round(m_off, 4),
         "tggc_added_s": round(m_on - m_off, 4), "tggc_added_frac_of_step": round((m_on - m_off) / m_on, 3),
+        "cpu_s_with_tggc": round(c_on, 4), "cpu_s_without": round(c_off, 4),
+        "tggc_added_cpu_frac_of_step": round((c_on - c_off) / c_on, 3),
         "tggc_forward_s": round(fwd, 4), "tggc_forward_frac_of_step": round(fwd / m_on, 3),
         "cache_views": len(hook.cache), "cache_mb": round(hook.cache.nbytes / 2**20, 2),
     }
