@@ -105,8 +105,11 @@ def write_markdown(results: dict, path: Path, args) -> None:
         for v in variants:
             vals = [results.get((s, v), {}).get(metric) for s in scenes]
             dtu = [x for s, x in zip(scenes, vals) if s.startswith("dtu") and "noise" not in s and x is not None]
-            mean = sum(dtu) / len(dtu) if dtu else None
-            lines.append(f"| {v} | " + " | ".join(_fmt(x, nd) for x in vals) + f" | {_fmt(mean, nd)} |")
+            n_dtu = sum(1 for s in scenes if s.startswith("dtu") and "noise" not in s)
+            mean = _fmt(sum(dtu) / len(dtu), nd) if dtu else "-"
+            if dtu and len(dtu) < n_dtu:
+                mean += f" (n={len(dtu)})"  # not comparable with full rows
+            lines.append(f"| {v} | " + " | ".join(_fmt(x, nd) for x in vals) + f" | {mean} |")
         lines.append("")
     path.parent.mkdir(parents=True, exist_ok=True)
     # hand-written notes below the marker survive regeneration of the tables
