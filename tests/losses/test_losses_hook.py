@@ -59,3 +59,20 @@ def test_hook_disabled_does_nothing():
     hook = MultiViewTerms({}, {}, cams, extent=3.0, iterations=10, start_step=0)
     tr = FakeTrainer(cams)
     assert hook(tr, 5, cams[0], tr.render(cams[0])) == (None, {})
+
+
+def test_config_dicts_reject_unknown_keys():
+    import pytest
+
+    from triags.errors import ConfigError
+    from triags.losses.multiview import MultiViewConfig
+    from triags.losses.triangulation import TGGCConfig
+
+    assert MultiViewConfig.from_dict({"enabled": True, "num_neighbors": 12, "ncc_scale": 0.5}).enabled
+    assert TGGCConfig.from_dict({"enabled": True, "k": 4}).k == 4
+    with pytest.raises(ConfigError, match="multi_view"):
+        MultiViewConfig.from_dict({"enabeld": True})
+    with pytest.raises(ConfigError, match="tggc"):
+        TGGCConfig.from_dict({"kk": 4})
+    with pytest.raises(ConfigError):
+        TGGCConfig.from_dict({"robust": "huber"})
