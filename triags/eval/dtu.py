@@ -347,9 +347,13 @@ def evaluate_points(
     above = (np.concatenate([stl, np.ones((len(stl), 1))], axis=1) @ plane) > 0
     idx_above = np.flatnonzero(above)
 
-    d2s = cKDTree(stl).query(data_in_obs, k=1, workers=-1)[0] if len(data_in_obs) else np.zeros(0)
+    # Distances >= max_dist only count as outliers, so the searches stop there (inf beyond): the
+    # means are unchanged, and cKDTree no longer crawls a surface-like cloud from far away
+    # (minutes for STL points of a part the reconstruction lacks).
+    q = {"k": 1, "workers": -1, "distance_upper_bound": max_dist}
+    d2s = cKDTree(stl).query(data_in_obs, **q)[0] if len(data_in_obs) else np.zeros(0)
     if len(data_in):
-        s2d = cKDTree(data_in).query(stl[idx_above], k=1, workers=-1)[0]
+        s2d = cKDTree(data_in).query(stl[idx_above], **q)[0]
     else:
         s2d = np.full(len(idx_above), np.inf)
     acc_keep = d2s[d2s < max_dist]
@@ -373,7 +377,7 @@ def evaluate_points(
 def _write_vis(path, points, index, dist, vis_dist, max_dist):
     """Coloured PLY: blue = not evaluated, white->red up to vis_dist, green = outlier."""
     col = np.tile([0.0, 0.0, 1.0], (len(points), 1))
-    t = np.clip(dist, None, vis_dist)[:, None] / vis_dist
+    t = np.clip(np.nan_to_num(dist, posinf=vis_dist), None, vis_dist)[:, None] / vis_dist
     col[index] = np.array([1.0, 0, 0]) * t + np.array([1.0, 1, 1]) * (1 - t)
     col[index[dist >= max_dist]] = [0.0, 1.0, 0.0]
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
