@@ -63,6 +63,28 @@ def run_case(n, W, H, backend="cpu", reps=5):
     return tf, tb
 
 
+def cpu_time_1thread(n, W, H, reps=5):
+    """Min over runs of the main thread's CPU time for forward+backward with 1 thread.
+
+    With one thread all work runs on the calling thread, so this is what a quiet core would
+    take, and it is far less disturbed by other processes than wall time on a shared machine.
+    """
+    torch.set_num_threads(1)
+    means, quats, scales, opac, colors = surface_scene(n)
+    vm, K = camera(W, H)
+    params = [t.clone().requires_grad_() for t in (means, quats, scales, opac, colors)]
+    best_f = best_b = float("inf")
+    for _ in range(reps + 1):
+        t0 = time.thread_time()
+        r = rasterize(*params, vm, K, W, H, backend="cpu")
+        t1 = time.thread_time()
+        (r.color.sum() + r.depth.sum() + r.normal.sum() + r.alpha.sum()
+         + r.median_depth.sum()).backward()
+        t2 = time.thread_time()
+        best_f, best_b = min(best_f, t1 - t0), min(best_b, t2 - t0)
+    return best_f, best_b
+
+
 def pair_stats(n, W, H):
     """Per pixel: 16-pixel rows x 16 lanes evaluated, and Gaussians composited (C++ counters)."""
     from triags.render import cpu as cpu_mod
@@ -189,6 +211,7 @@ def main():
     out("| Gaussians | image | threads | fwd ms | fwd+bwd ms | evaluated/px | composited/px "
         "| fwd Mpairs/s | fwd+bwd Mpairs/s | % of peak (fwd, fwd+bwd) |")
     out("|---|---|---|---|---|---|---|---|---|---|")
+    cpu_rows = []
     for (W, H) in sizes:
         for n in counts:
             ev, comp = pair_stats(n, W, H)
@@ -202,6 +225,18 @@ def main():
                 out(f"| {n // 1000}k | {W}x{H} | {t} | {1e3 * tf:.1f} | {1e3 * tb:.1f} | "
                     f"{ev:.1f} | {comp:.1f} | {rf:.0f} | {rb:.0f} | {pf:.1f}, {pb:.1f} |")
                 print(lines[-1], flush=True)
+            cf, cb = cpu_time_1thread(n, W, H, reps=args.reps)
+            cpu_rows.append(f"| {n // 1000}k | {W}x{H} | {1e3 * cf:.1f} | {1e3 * cb:.1f} | "
+                            f"{pairs / cb / 1e6:.0f} | "
+                            f"{100 * pairs / cb * (FLOP_FWD + FLOP_BWD) / (peaks[1] * 1e9):.1f} |")
+            print(cpu_rows[-1], flush=True)
+    out("")
+    out("Single-thread CPU time (min over runs, main-thread CPU clock: insensitive to other "
+        "processes):")
+    out("")
+    out("| Gaussians | image | fwd CPU ms | fwd+bwd CPU ms | fwd+bwd Mpairs/s | % of 1-core peak |")
+    out("|---|---|---|---|---|---|")
+    lines.extend(cpu_rows)
     torch.set_num_threads(2)
     W, H = sizes[0]
     n = counts[0]
