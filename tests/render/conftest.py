@@ -24,13 +24,13 @@ def make_scene(n=200, seed=0, dtype=torch.float32, sh_degree=None, C=3, spread=0
 
 
 def make_camera(pose=0, width=64, height=48, dtype=torch.float32, fx=None, cx_off=0.0,
-                cy_off=0.0, dist=3.0):
+                cy_off=0.0, dist=3.0, skew=0.0):
     """A camera on a ring around the origin with an off-centre principal point."""
     ang = 0.9 * pose
     eye = [dist * math.sin(ang), -dist * math.cos(ang), 0.6 + 0.3 * pose]
     vm = look_at(eye, [0.05 * pose, 0.0, 0.0]).to(dtype)
     fx = fx or 1.1 * width
-    K = torch.tensor([[fx, 0.0, width / 2 + cx_off], [0.0, 1.05 * fx, height / 2 + cy_off],
+    K = torch.tensor([[fx, skew, width / 2 + cx_off], [0.0, 1.05 * fx, height / 2 + cy_off],
                       [0.0, 0.0, 1.0]], dtype=dtype)
     return vm, K
 

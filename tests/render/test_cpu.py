@@ -42,13 +42,13 @@ def _compare(args, kw):
         assert rel < 1e-4, (name, rel)
 
 
-@pytest.mark.parametrize("pose,size,off", [(0, (72, 40), (7.0, -5.0)),
-                                           (1, (50, 61), (-9.0, 4.0)),
-                                           (2, (64, 48), (0.0, 11.0))])
-def test_cpu_matches_reference_features(scene, camera, pose, size, off):
+@pytest.mark.parametrize("pose,size,off,skew", [(0, (72, 40), (7.0, -5.0), 0.0),
+                                                (1, (50, 61), (-9.0, 4.0), 3.0),
+                                                (2, (64, 48), (0.0, 11.0), 0.0)])
+def test_cpu_matches_reference_features(scene, camera, pose, size, off, skew):
     W, H = size
     means, quats, scales, opac, colors = scene(300, seed=pose)
-    vm, K = camera(pose, W, H, cx_off=off[0], cy_off=off[1])
+    vm, K = camera(pose, W, H, cx_off=off[0], cy_off=off[1], skew=skew)
     bg = torch.tensor([0.2, 0.4, 0.1])
     _compare([means, quats, scales, opac, colors, vm, K, W, H], {"background": bg})
 
