@@ -1,4 +1,6 @@
-"""Per-Gaussian preprocessing in PyTorch, shared by every backend that composites on the CPU.
+"""Per-Gaussian preprocessing in PyTorch: the definition used by the reference (and, for now,
+the CUDA) backend. The cpu backend runs the same math in C++ (``csrc/gaussian_math.h``, with a
+hand-written backward); ``apply_filter_3d`` and ``view_colors`` are shared by all of them.
 
 Turns 3D Gaussians and one pinhole camera into the screen-space quantities the compositing stage
 needs (everything the inner per-pixel loop reads), all differentiable by autograd:

@@ -202,7 +202,7 @@ void backward_cpu(int64_t n, const Splat* sp, const float* colors, int C, const 
   // Per Gaussian, sum its pair records in tile order.
   const int So = kGradFixed + C;
   std::memset(grads, 0, sizeof(float) * n * So);
-#pragma omp parallel for num_threads(nthreads) schedule(static, 256)
+#pragma omp parallel for num_threads(nthreads) schedule(dynamic, 256)
   for (int64_t i = 0; i < bins.m; ++i) {
     float* out = grads + (int64_t)bins.sorted_ids[i] * So;
     for (int32_t e = bins.gstart[i]; e < bins.gstart[i + 1]; ++e) {

@@ -10,7 +10,7 @@ namespace triags {
 
 void pack_splats(int64_t n, const float* means2d, const float* conic, const float* opac,
                  const float* plane, const float* bounds, const float* normal, Splat* out) {
-#pragma omp parallel for schedule(static, 4096)
+#pragma omp parallel for schedule(dynamic, 4096)
     for (int64_t i = 0; i < n; ++i) {
       Splat s;
       s.mx = means2d[2 * i];

@@ -36,7 +36,7 @@ Camera make_camera(const float* viewmat, const float* K, const float* Kinv, int 
 
 void preprocess_forward(int64_t n, const float* means, const float* quats, const float* scales,
                         const float* opac, const Camera& cam, const PreprocessOut& out) {
-#pragma omp parallel for schedule(static, 2048)
+#pragma omp parallel for schedule(dynamic, 2048)
   for (int64_t i = 0; i < n; ++i) {
     Projected p;
     project_forward(means + 3 * i, quats + 4 * i, scales + 3 * i, opac[i], cam, p);
