@@ -8,6 +8,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstring>
+#include <memory>
 #include <vector>
 
 #include "raster_cpu.h"
@@ -36,7 +37,9 @@ void backward_cpu(int64_t n, const Splat* sp, const float* colors, int C, const 
   const int ntiles = gx * gy;
   const int S = kGradFixed + (C > 3 ? C : 3);  // >= 16: one vector per record
   nthreads = std::max(1, std::min(nthreads, ntiles));
-  std::vector<float> rec((size_t)offsets[ntiles] * S);
+  // Every record is written below (zeros where nothing reached it): no initialisation.
+  std::unique_ptr<float[]> rec_buf(new float[(size_t)offsets[ntiles] * S + 1]);
+  float* const rec_data = rec_buf.get();
 
 #pragma omp parallel num_threads(nthreads)
   {
@@ -110,10 +113,10 @@ void backward_cpu(int64_t n, const Splat* sp, const float* colors, int C, const 
         }
         const int kb = offsets[tile], ke = offsets[tile + 1];
         if (ke > maxlast)  // never reached by a composited pixel
-          std::memset(rec.data() + (size_t)std::max(kb, maxlast) * S, 0,
+          std::memset(rec_data + (size_t)std::max(kb, maxlast) * S, 0,
                       sizeof(float) * S * (ke - std::max(kb, maxlast)));
         for (int k = maxlast - 1; k >= kb; --k) {
-          float* o = rec.data() + (size_t)k * S;
+          float* o = rec_data + (size_t)k * S;
           const int32_t g = list[k];
           if (k - kPrefetch >= kb) {
             __builtin_prefetch(sp + list[k - kPrefetch]);
@@ -206,7 +209,7 @@ void backward_cpu(int64_t n, const Splat* sp, const float* colors, int C, const 
   for (int64_t i = 0; i < bins.m; ++i) {
     float* out = grads + (int64_t)bins.sorted_ids[i] * So;
     for (int32_t e = bins.gstart[i]; e < bins.gstart[i + 1]; ++e) {
-      const float* r = rec.data() + (size_t)bins.ent[e] * S;
+      const float* r = rec_data + (size_t)bins.ent[e] * S;
       for (int j = 0; j < So; ++j) out[j] += r[j];
     }
   }
