@@ -34,7 +34,8 @@ Conventions and decisions (the coordinator's, see ``../shared/spec/reference_imp
    (u, v): 1/z = a u + b v + c. At grazing incidence the exact intersection runs away, so the
    inverse depth is clamped to [1/(z_c + 3 s_max), 1/max(z_c - 3 s_max, near)] (bounds are
    constants for the gradient). Inside the 3-sigma ellipsoid the clamp never acts. RaDe-GS uses
-   the first-order Taylor expansion of the ray distance instead.
+   the first-order Taylor expansion of the ray distance instead (on the benchmark scene the two
+   differ by 2e-5 relative at the median, 2e-4 at the 99th percentile: bench/results/).
 4. ``median_depth``: plane depth of the last contributor composited while T_before > 0.5 (the
    one taking T across 0.5, or the last contributor if T stays above); 0 if none. Its gradient
    reaches only that Gaussian's plane (no opacity gradient), as in RaDe-GS.
