@@ -10,6 +10,7 @@ only extra render, as in PGSR/TriaGS), computes the PGSR terms against it, and r
 from __future__ import annotations
 
 import json
+import logging
 import time
 from pathlib import Path
 
@@ -20,6 +21,8 @@ from triags.losses.neighbors import save_neighbors, select_neighbors
 from triags.losses.triangulation import DepthCache, TGGCConfig, residual_image, tggc_loss, tggc_sigma
 
 __all__ = ["MultiViewTerms"]
+
+log = logging.getLogger("triags.losses")
 
 
 class MultiViewTerms:
@@ -50,6 +53,11 @@ class MultiViewTerms:
             select_neighbors(self.cameras, self.extent, k, self.mv.max_angle_deg, self.mv.min_dist_rel, self.mv.max_dist_rel)
             if self.enabled else [[] for _ in self.cameras]
         )
+        if self.enabled and not any(self.neighbors):
+            # e.g. a sparse 360 capture: every pair of views is more than max_angle_deg apart
+            log.warning("multi-view terms are on but no view has a neighbour within %.0f degrees and "
+                        "%.2f x the scene extent: PGSR/TGGC will not run", self.mv.max_angle_deg,
+                        self.mv.max_dist_rel)
         if out_dir is not None and self.enabled:
             save_neighbors(str(Path(out_dir) / "multi_view.json"), self.neighbors, self.cameras)
         self.cache = DepthCache()
