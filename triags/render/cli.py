@@ -1,9 +1,9 @@
 """``triags render``: render views to PNG.
 
-For now one source: ``--builtin``, a small built-in Gaussian scene (a wavy surface with a bump),
-written as colour | depth | normal side by side. Rendering a trained run (``triags render
-RUN_DIR``) plugs in as another source: the positional ``run`` argument is reserved for it
-(see :func:`run`).
+Two sources: a trained run (``triags render RUN_DIR [-o OUT]``: its test views, or its training
+views when the scene has no test split, rendered and scored by
+:func:`triags.train.pipeline.render_run`), or ``--builtin OUT.png``, a small built-in Gaussian scene
+(a wavy surface with a bump) written as colour | depth | normal side by side.
 """
 
 from __future__ import annotations
@@ -19,7 +19,10 @@ from .scenes import builtin_camera, builtin_scene
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("run", nargs="?", help="a trained run folder (not available yet)")
+    p.add_argument("run", nargs="?", help="a trained run folder (from `triags train`)")
+    p.add_argument("-o", "--out", help="where renders/ goes for a run (default: the run folder)")
+    p.add_argument("--device", default=None, choices=["cpu", "cuda"],
+                   help="device for a run (default: the one it was trained on, if present)")
     p.add_argument("--builtin", metavar="OUT.png", help="render the built-in test scene here")
     p.add_argument("--width", type=int, default=400)
     p.add_argument("--height", type=int, default=300)
@@ -45,10 +48,14 @@ def panel(res) -> np.ndarray:
 
 def run(args) -> int:
     if args.run is not None:
-        raise ConfigError(f"{args.run}: rendering trained runs is not available "
-                          "yet; use --builtin OUT.png")
+        if args.builtin:
+            raise ConfigError("give either a run folder or --builtin OUT.png, not both")
+        from ..train.pipeline import render_run
+
+        render_run(args.run, args.out, device=args.device)
+        return 0
     if not args.builtin:
-        raise ConfigError("give --builtin OUT.png (the built-in test scene)")
+        raise ConfigError("give a run folder (triags render RUN_DIR) or --builtin OUT.png")
     if args.width <= 0 or args.height <= 0 or args.gaussians <= 0:
         raise ConfigError("--width, --height and --gaussians must be positive")
     import imageio.v3 as iio
