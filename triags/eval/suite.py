@@ -385,6 +385,10 @@ def write_tables(dataset: str, rows: list[dict], out: str, method: str = "triags
             s = r.get("scores") or {}
             per_scene.append([r["scene"], _f(s.get("accuracy"), 3), _f(s.get("completeness"), 3),
                               _f(s.get("chamfer"), 3), r.get("status")])
+        if len(done) > 1:
+            per_scene.append([f"mean ({len(done)} scenes)",
+                              *[_f(np.mean([r["scores"][k] for r in done]), 3)
+                                for k in ("accuracy", "completeness", "chamfer")], ""])
         by = {r["scene"]: r["scores"]["chamfer"] for r in done}
         cols = [f"scan{s}" for s in published.DTU_SCANS]
         ours_vals = [by.get(c) for c in cols]
@@ -395,6 +399,9 @@ def write_tables(dataset: str, rows: list[dict], out: str, method: str = "triags
                       _f(np.mean(have)) if len(have) == 15 else
                       (f"{_f(np.mean(have))} ({len(have)}/15)" if have else "–"), ""])
         paper_hdr = ["Method", *map(str, published.DTU_SCANS), "Mean", "Time"]
+        if not have:
+            md.append("\nNone of this run's scenes is one of the 15 benchmark scans, so our row "
+                      "in the paper's table is empty.")
         for m, vals in published.DTU_CD.items():
             csv_rows += [(dataset, f"scan{s}", m, "chamfer", v, "paper Table 1")
                          for s, v in zip(published.DTU_SCANS, vals)]
