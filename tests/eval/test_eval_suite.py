@@ -129,8 +129,8 @@ def test_parallel_local_workers(dtu_root, tmp_path):
     assert {r["device"] for r in res["rows"]} == {"cpu"}
 
 
-@pytest.mark.skipif(not os.environ.get("TRIAGS_TEST_RAY"),
-                    reason="starting a local Ray instance takes ~25 s; set TRIAGS_TEST_RAY=1")
+@pytest.mark.skipif(bool(os.environ.get("TRIAGS_SKIP_RAY")),
+                    reason="TRIAGS_SKIP_RAY set (a local Ray instance takes 8-27 s to start here)")
 def test_ray_backend_local(dtu_root, tmp_path):
     ray = pytest.importorskip("ray")
     try:

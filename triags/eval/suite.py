@@ -202,12 +202,16 @@ def run_scene(job: Job) -> dict:
     """Train (unless done), score, and record one scene. Never raises for a scene's own failure:
     the error is recorded in its row so the other scenes still run."""
     res_path = os.path.join(job.run_dir, RESULT_FILE)
-    if not job.force and not job.rescore and os.path.isfile(res_path):
-        with open(res_path) as f:
-            prev = json.load(f)
-        if prev.get("status") == "done":
-            prev["skipped"] = True
-            return prev
+    prev = {}
+    if os.path.isfile(res_path):
+        try:
+            with open(res_path) as f:
+                prev = json.load(f)
+        except json.JSONDecodeError:
+            prev = {}  # a half-written row from a killed run: redo the scene
+    if not job.force and not job.rescore and prev.get("status") == "done":
+        prev["skipped"] = True
+        return prev
     os.makedirs(job.run_dir, exist_ok=True)
     row = {"dataset": job.dataset, "scene": job.scene, "method": job.method,
            "scene_dir": job.scene_dir, "run_dir": job.run_dir, "device": job.device}
@@ -218,9 +222,10 @@ def run_scene(job: Job) -> dict:
             fn(job.scene_dir, job.run_dir, method=job.method, device=job.device, resume=True,
                mesh=job.dataset != "mip360", progress=False, **job.train_kwargs)
             row["trained"] = True
+            row["train_seconds"] = round(time.time() - t0, 2)
         else:
             row["trained"] = False  # training had finished before: re-scored only
-        row["train_seconds"] = round(time.time() - t0, 2)
+            row["train_seconds"] = prev.get("train_seconds")
         t1 = time.time()
         row["scores"] = score(job)
         row["score_seconds"] = round(time.time() - t1, 2)
