@@ -34,10 +34,11 @@ import math
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 
 from triags.cameras import backproject_depth, project
 from triags.errors import ConfigError
-from triags.losses.multiview import _from_dict, _hw, _in_image, sample_depth
+from triags.losses.multiview import _from_dict, _hw
 
 __all__ = [
     "TGGCConfig",
@@ -251,6 +252,65 @@ def _conditioned_P(P: torch.Tensor, X0: torch.Tensor, s: torch.Tensor) -> torch.
     return torch.cat([M, c[..., None]], dim=-1)
 
 
+def _project_many(X: torch.Tensor, Ks: torch.Tensor, Vs: torch.Tensor):
+    """Pixels and z of points ``X (P, k, 3)`` in views ``k``: ((P, k, 2), (P, k)); +0.5 centres."""
+    Xc = torch.einsum("kij,pkj->pki", Vs[:, :3, :3], X) + Vs[None, :, :3, 3]
+    z = Xc[..., 2]
+    zs = torch.where(z.abs() < 1e-12, torch.full_like(z, 1e-12), z)
+    x, y = Xc[..., 0] / zs, Xc[..., 1] / zs
+    u = Ks[None, :, 0, 0] * x + Ks[None, :, 0, 1] * y + Ks[None, :, 0, 2]
+    v = Ks[None, :, 1, 1] * y + Ks[None, :, 1, 2]
+    return torch.stack([u, v], -1), z
+
+
+def _backproject_many(depth: torch.Tensor, Ks: torch.Tensor, Vs: torch.Tensor, uv: torch.Tensor):
+    """World points from z-depths ``(P, k)`` at pixels ``uv (P, k, 2)`` of views ``k``: (P, k, 3)."""
+    fx, fy, cx, cy, sk = (Ks[None, :, 0, 0], Ks[None, :, 1, 1], Ks[None, :, 0, 2], Ks[None, :, 1, 2],
+                          Ks[None, :, 0, 1])
+    y = (uv[..., 1] - cy) / fy
+    x = (uv[..., 0] - cx - sk * y) / fx
+    Xc = torch.stack([x, y, torch.ones_like(x)], -1) * depth[..., None]
+    return torch.einsum("kji,pkj->pki", Vs[:, :3, :3], Xc - Vs[None, :, :3, 3])
+
+
+def _stack_maps(maps: list) -> torch.Tensor:
+    """(k, H, W) from maps of possibly different sizes, zero-padded (zero = no depth)."""
+    H = max(m.shape[0] for m in maps)
+    W = max(m.shape[1] for m in maps)
+    if all(m.shape == (H, W) for m in maps):
+        return torch.stack(maps)
+    return torch.stack([F.pad(m, (0, W - m.shape[1], 0, H - m.shape[0])) for m in maps])
+
+
+def _sample_depth_many(Dn: torch.Tensor, uv: torch.Tensor):
+    """:func:`sample_depth` for k maps ``(k, H, W)`` at ``uv (P, k, 2)``: ((P, k), (P, k) bool)."""
+    k, H, W = Dn.shape
+    pos = Dn > 0
+    inv = torch.where(pos, 1.0 / torch.where(pos, Dn, torch.ones_like(Dn)), torch.zeros_like(Dn))
+    g = uv.transpose(0, 1)[:, None]  # (k, 1, P, 2)
+    g = torch.stack([2.0 * g[..., 0] / W - 1.0, 2.0 * g[..., 1] / H - 1.0], -1)
+    s_inv = F.grid_sample(inv[:, None], g, mode="bilinear", padding_mode="border", align_corners=False)
+    full = F.grid_sample(pos[:, None].to(Dn.dtype), g, mode="bilinear", padding_mode="zeros", align_corners=False)
+    s_inv, full = s_inv[:, 0, 0].T, full[:, 0, 0].T  # (P, k)
+    ok = (full > 1.0 - 1e-6) & (s_inv > 0)
+    z = torch.where(ok, 1.0 / torch.where(ok, s_inv, torch.ones_like(s_inv)), torch.zeros_like(s_inv))
+    return z, ok
+
+
+def _taps_agree_many(Dn: torch.Tensor, uv: torch.Tensor, rel: float) -> torch.Tensor:
+    """:func:`_taps_agree` for k maps ``(k, H, W)`` at ``uv (P, k, 2)``: (P, k) bool."""
+    k, H, W = Dn.shape
+    x = (uv[..., 0] - 0.5).floor().long()
+    y = (uv[..., 1] - 0.5).floor().long()
+    x0, x1 = x.clamp(0, W - 1), (x + 1).clamp(0, W - 1)
+    y0, y1 = y.clamp(0, H - 1), (y + 1).clamp(0, H - 1)
+    d = Dn.detach()
+    vi = torch.arange(k, device=Dn.device)[None].expand_as(x)
+    taps = torch.stack([d[vi, y0, x0], d[vi, y0, x1], d[vi, y1, x0], d[vi, y1, x1]], -1)
+    lo = taps.min(-1).values
+    return (lo > 0) & (taps.max(-1).values <= (1.0 + rel) * lo)
+
+
 def _taps_agree(depth: torch.Tensor, uv: torch.Tensor, rel: float) -> torch.Tensor:
     """True where the 4 bilinear taps of ``depth`` at ``uv`` agree within ``1 + rel`` (max / min).
 
@@ -350,38 +410,33 @@ def tggc_loss(
     if len(views) == 0 or len(pix) == 0:
         return zero, empty
 
-    Pmats = [K @ Vm[:3]]
-    obs = [uv]
-    vvalid = []
-    ys = []
+    # All neighbours at once (one op per stage, not per view: op overhead dominated at k = 12).
+    Ks = torch.stack([c.K.to(dev, dt) for c, _ in views])  # (k, 3, 3)
+    Vs = torch.stack([c.viewmat.to(dev, dt) for c, _ in views])  # (k, 4, 4)
+    sizes = torch.tensor([[c.width, c.height] for c, _ in views], device=dev, dtype=dt)  # (k, 2)
+    P_all = torch.cat([(K @ Vm[:3])[None], Ks @ Vs[:, :3]], 0)  # (k+1, 3, 4)
     C_r = -(Vm[:3, :3].T @ Vm[:3, 3])
     ray = backproject_depth(torch.ones_like(d), K, Vm, uv) - C_r
     ray = ray / ray.norm(dim=-1, keepdim=True)
-    for cam, nd in views:
-        Kj, Vj = cam.K.to(dev, dt), cam.viewmat.to(dev, dt)
-        Pmats.append(Kj @ Vj[:3])
-        uv_j, z_j = project(X_r, Kj, Vj)
-        ok = _in_image(uv_j, cam.width, cam.height) & (z_j > 0)
-        if mode == "consensus":
-            ndm = _hw(nd).to(dt)
-            dj, dok = sample_depth(ndm, uv_j)
-            dok = dok & _taps_agree(ndm, uv_j, cfg.edge_rel)  # no blends across depth edges
-            X_j = backproject_depth(dj, Kj, Vj, uv_j)  # the neighbour's own surface point
-            t = ((X_j - C_r) * ray).sum(-1)
-            Y_j = C_r + t[:, None] * ray  # nearest point of the reference ray
-            o_j, zy = project(Y_j, Kj, Vj)
-            back, _ = project(X_j, K, Vm)
-            fb = (back - uv).norm(dim=-1)
-            ok = ok & dok & (t > 0) & (zy > 0) & (fb < cfg.occlusion_px)
-        else:
-            o_j, Y_j = uv_j, X_r
-        obs.append(o_j)
-        ys.append(Y_j.detach())
-        vvalid.append(ok)
-    P_all = torch.stack(Pmats)  # (V, 3, 4)
-    O = torch.stack(obs, 1)  # (P, V, 2)
-    view_valid = torch.stack(vvalid, 1)  # (P, k)
-    Y_all = torch.stack(ys, 1)  # (P, k, 3) each neighbour's point on the reference ray
+    uv_j, z_j = _project_many(X_r[:, None].expand(-1, len(views), -1), Ks, Vs)  # (P, k, 2), (P, k)
+    inside = (uv_j >= 0.5).all(-1) & (uv_j <= sizes - 0.5).all(-1)
+    ok = inside & (z_j > 0)
+    if mode == "consensus":
+        Dn = _stack_maps([_hw(nd).to(dt) for _, nd in views])  # (k, H, W), zero-padded
+        dj, dok = _sample_depth_many(Dn, uv_j)
+        dok = dok & _taps_agree_many(Dn, uv_j, cfg.edge_rel)  # no blends across depth edges
+        X_j = _backproject_many(dj, Ks, Vs, uv_j)  # each neighbour's own surface point
+        t = ((X_j - C_r) * ray[:, None]).sum(-1)
+        Y_j = C_r + t[..., None] * ray[:, None]  # nearest points of the reference ray
+        o_j, zy = _project_many(Y_j, Ks, Vs)
+        back, _ = project(X_j, K, Vm)
+        fb = (back - uv[:, None]).norm(dim=-1)
+        ok = ok & dok & (t > 0) & (zy > 0) & (fb < cfg.occlusion_px)
+    else:
+        o_j, Y_j = uv_j, X_r[:, None].expand(-1, len(views), -1)
+    O = torch.cat([uv[:, None], o_j], 1)  # (P, k+1, 2)
+    view_valid = ok  # (P, k)
+    Y_all = Y_j.detach()  # (P, k, 3) each neighbour's point on the reference ray
     n_views = view_valid.sum(1)
     if mode != "released":
         # drop pixels without enough views before solving: their systems are singular, and a
