@@ -139,7 +139,7 @@ def main(argv=None) -> int:
     root = Path(args.out)
     specs = [s for s in args.scenes.split(",") if s]
     scenes = make_scenes(specs, root / "scenes", args.width, args.height, args.views, args.noise_scene or None)
-    extra = {"tggc": {"n_pixels": args.n_pixels}} if args.n_pixels else {}
+    extra = {"tggc": {"n_pixels": args.n_pixels, "cpu_n_pixels": args.n_pixels}} if args.n_pixels else {}
     res_path = root / "results.json"
     results = {}
     if res_path.is_file():  # resume: skip finished runs

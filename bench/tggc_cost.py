@@ -45,7 +45,7 @@ def main(argv=None) -> int:
     total = args.warmup + args.steps
     cfg = build_config("triags", scene_format=scene.format, device="cpu", overrides={
         "iterations": 10 * total, "regularization_from_iter": 0,
-        "tggc": {"k": args.k, "n_pixels": args.n_pixels, "solver": args.solver},
+        "tggc": {"k": args.k, "n_pixels": args.n_pixels, "cpu_n_pixels": args.n_pixels, "solver": args.solver},
     })
     tr = Trainer(cfg, scene, None, progress=False)
     for _ in range(args.warmup):

@@ -110,8 +110,13 @@ class MultiViewTerms:
                 ids = ids[: self.tg.k - 1] + [j]
             kept, depths = self.cache.gather(ids, live={j: nb_render.median_depth})
             sigma = tggc_sigma(self.tg, step, self.iterations, self.extent, self.start_step)
+            tcfg = self.tg
+            if self.cpu and tcfg.n_pixels > tcfg.cpu_n_pixels:
+                from dataclasses import replace
+
+                tcfg = replace(tcfg, n_pixels=tcfg.cpu_n_pixels)
             tg, info = tggc_loss(cam, render.median_depth, [self.cameras[u] for u in kept], depths,
-                                 extent=self.extent, cfg=self.tg, sigma=sigma, generator=self._cpu_gen(trainer))
+                                 extent=self.extent, cfg=tcfg, sigma=sigma, generator=self._cpu_gen(trainer))
             total = total + tg
             ages = [self.cache.age(u, step) for u in kept if u != j]
             terms.update(tggc=info["raw"], tggc_valid=info["n_valid"], tggc_sigma=sigma,

@@ -62,7 +62,8 @@ class TGGCConfig:
     mode: str = "consensus"  # consensus | literal | released (ablation)
     weight: float = 0.1
     k: int = 12  # neighbours in the consensus (one rendered, the rest from the DepthCache)
-    n_pixels: int = 4096  # reference pixels sampled per step (CPU-sized)
+    n_pixels: int = 4096  # reference pixels sampled per step
+    cpu_n_pixels: int = 2048  # ... when training on the CPU (<= 15% of a 256x192 step at k = 12)
     sigma_start_rel: float = 0.03  # Geman-McClure scale at the start of the TGGC phase
     sigma_end_rel: float = 0.003  # ... decayed exponentially to this at the end of the run
     robust: str = "gm"  # gm | l2 (ablation: rho(r2) = r2 / sigma^2, no saturation)
