@@ -64,6 +64,37 @@ TRIAGS_HD float alpha_extent_y(float A, float B, float C, float o) {
   return __builtin_sqrtf(k * A / det) * 1.001f + 1e-3f;
 }
 
+// The Splat of Gaussian i from the projection's per-Gaussian arrays, with its row extent. Shared by
+// the CPU pack loop and the CUDA pack kernel so both lay the record out identically.
+TRIAGS_HD Splat make_splat(long long i, const float* means2d, const float* conic, const float* opac,
+                           const float* plane, const float* bounds, const float* normal) {
+  Splat s;
+  s.mx = means2d[2 * i];
+  s.my = means2d[2 * i + 1];
+  s.A = conic[3 * i];
+  s.B = conic[3 * i + 1];
+  s.C = conic[3 * i + 2];
+  s.o = opac[i];
+  s.pa = plane[3 * i];
+  s.pb = plane[3 * i + 1];
+  s.pc = plane[3 * i + 2];
+  s.lo = bounds[2 * i];
+  s.hi = bounds[2 * i + 1];
+  s.nx = normal[3 * i];
+  s.ny = normal[3 * i + 1];
+  s.nz = normal[3 * i + 2];
+  const float ey = alpha_extent_y(s.A, s.B, s.C, s.o);
+  // (my - my) == 0 exactly when my is finite (inf - inf and NaN give NaN); no math.h needed.
+  if (ey < 0.0f || !(s.my - s.my == 0.0f)) {
+    s.y0 = 1e30f;  // no row can be reached
+    s.y1 = -1e30f;
+  } else {
+    s.y0 = s.my - ey;
+    s.y1 = s.my + ey;
+  }
+  return s;
+}
+
 // Threshold k of the ellipse A dx^2 + 2B dx dy + C dy^2 <= k outside which alpha < 1/255,
 // recovered from the (margin-inflated) row extent of the Splat so that it is conservative too.
 TRIAGS_HD float alpha_ellipse_k(const Splat& s) {

@@ -12,30 +12,7 @@ void pack_splats(int64_t n, const float* means2d, const float* conic, const floa
                  const float* plane, const float* bounds, const float* normal, Splat* out) {
 #pragma omp parallel for schedule(dynamic, 4096)
     for (int64_t i = 0; i < n; ++i) {
-      Splat s;
-      s.mx = means2d[2 * i];
-      s.my = means2d[2 * i + 1];
-      s.A = conic[3 * i];
-      s.B = conic[3 * i + 1];
-      s.C = conic[3 * i + 2];
-      s.o = opac[i];
-      s.pa = plane[3 * i];
-      s.pb = plane[3 * i + 1];
-      s.pc = plane[3 * i + 2];
-      s.lo = bounds[2 * i];
-      s.hi = bounds[2 * i + 1];
-      s.nx = normal[3 * i];
-      s.ny = normal[3 * i + 1];
-      s.nz = normal[3 * i + 2];
-      float ey = alpha_extent_y(s.A, s.B, s.C, s.o);
-      if (ey < 0.0f || !std::isfinite(s.my)) {
-        s.y0 = 1e30f;  // no row can be reached
-        s.y1 = -1e30f;
-      } else {
-        s.y0 = s.my - ey;
-        s.y1 = s.my + ey;
-      }
-      out[i] = s;
+      out[i] = make_splat(i, means2d, conic, opac, plane, bounds, normal);
     }
 }
 

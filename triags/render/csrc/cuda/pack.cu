@@ -19,31 +19,7 @@ __global__ void pack_kernel(int64_t n, const float* __restrict__ means2d,
                             const float* __restrict__ normal, Splat* __restrict__ out) {
   const int64_t i = (int64_t)blockIdx.x * blockDim.x + threadIdx.x;
   if (i >= n) return;
-  Splat s;
-  s.mx = means2d[2 * i];
-  s.my = means2d[2 * i + 1];
-  s.A = conic[3 * i];
-  s.B = conic[3 * i + 1];
-  s.C = conic[3 * i + 2];
-  s.o = opac[i];
-  s.pa = plane[3 * i];
-  s.pb = plane[3 * i + 1];
-  s.pc = plane[3 * i + 2];
-  s.lo = bounds[2 * i];
-  s.hi = bounds[2 * i + 1];
-  s.nx = normal[3 * i];
-  s.ny = normal[3 * i + 1];
-  s.nz = normal[3 * i + 2];
-  // Same row extent as the CPU pack (rows outside [y0, y1] cannot reach alpha >= 1/255).
-  const float ey = alpha_extent_y(s.A, s.B, s.C, s.o);
-  if (ey < 0.0f || !isfinite(s.my)) {
-    s.y0 = 1e30f;
-    s.y1 = -1e30f;
-  } else {
-    s.y0 = s.my - ey;
-    s.y1 = s.my + ey;
-  }
-  out[i] = s;
+  out[i] = make_splat(i, means2d, conic, opac, plane, bounds, normal);
 }
 
 }  // namespace
