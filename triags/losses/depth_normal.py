@@ -27,6 +27,23 @@ def depth_to_points_camera(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor
     return backproject_depth(depth, K.to(device=depth.device, dtype=depth.dtype), eye)
 
 
+def _normals_from_points(P: torch.Tensor) -> torch.Tensor:
+    """Unit normals ``(..., H, W, 3)`` of point maps ``(..., H, W, 3)``; the border is 0."""
+    a = P[..., 2:, 1:-1, :] - P[..., :-2, 1:-1, :]  # d/drow
+    b = P[..., 1:-1, 2:, :] - P[..., 1:-1, :-2, :]  # d/dcol
+    a0, a1, a2 = a.unbind(-1)
+    b0, b1, b2 = b.unbind(-1)
+    # cross(a, b) written out: torch.linalg.cross is several times slower on CPU for this shape
+    n = torch.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], dim=-1)
+    n = F.normalize(n, dim=-1)
+    return F.pad(n, (0, 0, 1, 1, 1, 1))
+
+
+def _camera_rays(K: torch.Tensor, H: int, W: int, like: torch.Tensor) -> torch.Tensor:
+    """(H, W, 3) camera-space rays with z = 1 through the pixel centres (no gradient)."""
+    return depth_to_points_camera(torch.ones(H, W, dtype=like.dtype, device=like.device), K)
+
+
 def depth_to_normal(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     """Camera-space unit normals ``(H, W, 3)`` of a z-depth map, facing the camera.
 
@@ -34,12 +51,7 @@ def depth_to_normal(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     camera (negative z for a fronto-parallel plane), the orientation of the rendered normal. The
     one-pixel border, where a central difference does not exist, is 0.
     """
-    P = depth_to_points_camera(depth, K)
-    d_row = P[2:, 1:-1] - P[:-2, 1:-1]
-    d_col = P[1:-1, 2:] - P[1:-1, :-2]
-    n = F.normalize(torch.linalg.cross(d_row, d_col, dim=-1), dim=-1)
-    # Pad the border with zeros (F.pad on the two spatial dims of an (H, W, 3) tensor).
-    return F.pad(n.permute(2, 0, 1), (1, 1, 1, 1)).permute(1, 2, 0)
+    return _normals_from_points(depth_to_points_camera(depth, K))
 
 
 def depth_normal_loss(
@@ -61,10 +73,10 @@ def depth_normal_loss(
         K: (3, 3) intrinsics of the view.
         mask: optional (H, W[, 1]) bool/float mask; the means run over it.
     """
-    errs = []
-    for d in (depth, median_depth):
-        n_d = depth_to_normal(d, K)
-        errs.append(1.0 - (normal * n_d).sum(-1))
+    D = torch.stack([_as_map(depth), _as_map(median_depth)])  # both maps in one batched pass
+    rays = _camera_rays(K, D.shape[1], D.shape[2], D)
+    n_d = _normals_from_points(D[..., None] * rays)
+    errs = (1.0 - (normal[None] * n_d).sum(-1)).unbind(0)
     if mask is not None:
         m = _as_map(mask).to(errs[0].dtype)
         denom = m.sum().clamp_min(1.0)
