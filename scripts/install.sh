@@ -22,6 +22,16 @@ if [ ${#missing[@]} -gt 0 ]; then
   DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${missing[@]}" >/dev/null
 fi
 
+# Debian's own Python refuses pip installs (PEP 668): then use a project venv and put its
+# `triags` on the PATH, so that `triags demo` works right after this script.
+if [ -z "${VIRTUAL_ENV:-}" ] && "$PY" -c 'import sys, sysconfig, os; sys.exit(0 if os.path.exists(os.path.join(sysconfig.get_paths()["stdlib"], "EXTERNALLY-MANAGED")) else 1)'; then
+  echo "[install] $PY is managed by the system (PEP 668): installing into ./.venv"
+  "$PY" -m venv .venv 2>/dev/null || { DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq python3-venv >/dev/null && "$PY" -m venv .venv; }
+  PY="$PWD/.venv/bin/python"
+  bindir=/usr/local/bin; [ -w "$bindir" ] || { bindir="$HOME/.local/bin"; mkdir -p "$bindir"; }
+  ln -sf "$PWD/.venv/bin/triags" "$bindir/triags"
+fi
+
 echo "[install] python packages (torch is large the first time: ~5 GB, a few minutes)"
 "$PY" -m pip install -q --disable-pip-version-check -e ".[dev,cuda]"
 
