@@ -53,9 +53,12 @@ def ssim_map(
     g = _gauss_1d(window, float(sigma)).to(device=img.device, dtype=img.dtype)
     x = img.permute(2, 0, 1)
     y = gt.permute(2, 0, 1)
-    # one filter pass over all five statistics (a 20% faster step on CPU than five passes)
-    stats = _filter(torch.cat([x, y, x * x, y * y, x * y])[None], g)[0]
-    mu_x, mu_y, exx, eyy, exy = stats.split(x.shape[0])
+    C = x.shape[0]
+    # Grouped filter passes (one call per group, not five); the target's statistics are kept out
+    # of the autograd graph when it needs no gradient, which trims the backward convolution.
+    with torch.set_grad_enabled(gt.requires_grad and torch.is_grad_enabled()):
+        mu_y, eyy = _filter(torch.cat([y, y * y])[None], g)[0].split(C)
+    mu_x, exx, exy = _filter(torch.cat([x, x * x, x * y])[None], g)[0].split(C)
     sxx = exx - mu_x**2
     syy = eyy - mu_y**2
     sxy = exy - mu_x * mu_y
