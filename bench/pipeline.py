@@ -68,7 +68,9 @@ def step_timing(work: Path, threads: int, n_gauss: int = 20000, steps: int = 30)
         "checkpoint_interval": 10**9, "use_decoupled_appearance": False})
     tr = Trainer(cfg, sc, progress=False)
     assert tr.model.num == n_gauss
-    for _ in range(5):  # warm-up (allocator, extension load)
+    # warm-up: one pass over the views (allocator, extension load, and the per-view caches
+    # filled as they are after the first epoch of a real run)
+    for _ in range(max(5, len(sc.train_cameras))):
         tr.train_step()
     per = []
     tr.timing = dict.fromkeys(tr.timing, 0.0)
@@ -162,7 +164,7 @@ def main() -> int:
     lines += ["## Training step at 256x192, 20k Gaussians", "",
               "Full step: render (colour, expected and median depth, normals), 0.8 L1 + 0.2 "
               "D-SSIM + 0.05 depth-normal, backward, Adam; densification off. "
-              f"{st['steps']} timed steps after 5 warm-up steps, torch threads {st['threads']}.", "",
+              f"{st['steps']} timed steps after a warm-up pass over all views, torch threads {st['threads']}.", "",
               f"- median {st['median_ms']:.1f} ms/step, mean {st['mean_ms']:.1f} ms (target < 40 ms; "
               "OpenSplat's CPU trainer measured 200 ms at this size, colour only)", "",
               "| phase | ms/step |", "|---|---|"]

@@ -11,7 +11,7 @@ import functools
 import torch
 import torch.nn.functional as F
 
-__all__ = ["l1", "ssim", "ssim_map", "photometric_loss"]
+__all__ = ["l1", "ssim", "ssim_map", "ssim_target_stats", "photometric_loss"]
 
 _C1 = 0.01**2
 _C2 = 0.03**2
@@ -39,8 +39,19 @@ def _filter(x: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
     return F.conv2d(x, gy, padding=(pad, 0), groups=C)
 
 
+def ssim_target_stats(gt: torch.Tensor, window: int = 11, sigma: float = 1.5):
+    """The target's local mean and second moment ``(C, H, W)`` each, as :func:`ssim_map` uses them.
+
+    A trainer that sees the same ground-truth image many times can compute these once per view.
+    """
+    g = _gauss_1d(window, float(sigma)).to(device=gt.device, dtype=gt.dtype)
+    y = gt.permute(2, 0, 1)
+    return tuple(_filter(torch.cat([y, y * y])[None], g)[0].split(y.shape[0]))
+
+
 def ssim_map(
-    img: torch.Tensor, gt: torch.Tensor, window: int = 11, sigma: float = 1.5
+    img: torch.Tensor, gt: torch.Tensor, window: int = 11, sigma: float = 1.5,
+    target_stats: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> torch.Tensor:
     """Per-pixel, per-channel SSIM ``(H, W, C)``.
 
@@ -56,8 +67,11 @@ def ssim_map(
     C = x.shape[0]
     # Grouped filter passes (one call per group, not five); the target's statistics are kept out
     # of the autograd graph when it needs no gradient, which trims the backward convolution.
-    with torch.set_grad_enabled(gt.requires_grad and torch.is_grad_enabled()):
-        mu_y, eyy = _filter(torch.cat([y, y * y])[None], g)[0].split(C)
+    if target_stats is not None:
+        mu_y, eyy = target_stats
+    else:
+        with torch.set_grad_enabled(gt.requires_grad and torch.is_grad_enabled()):
+            mu_y, eyy = ssim_target_stats(gt, window, sigma)
     mu_x, exx, exy = _filter(torch.cat([x, x * x, x * y])[None], g)[0].split(C)
     sxx = exx - mu_x**2
     syy = eyy - mu_y**2
@@ -68,7 +82,8 @@ def ssim_map(
 
 
 def ssim(
-    img: torch.Tensor, gt: torch.Tensor, window: int = 11, sigma: float = 1.5, crop_border: bool = False
+    img: torch.Tensor, gt: torch.Tensor, window: int = 11, sigma: float = 1.5, crop_border: bool = False,
+    target_stats: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> torch.Tensor:
     """Mean SSIM (scalar).
 
@@ -76,7 +91,7 @@ def ssim(
     ``crop_border=True`` averages only pixels whose window lies inside the image, which is exactly
     scikit-image's scalar.
     """
-    m = ssim_map(img, gt, window, sigma)
+    m = ssim_map(img, gt, window, sigma, target_stats)
     if crop_border:
         p = window // 2
         m = m[p:-p, p:-p]

@@ -75,6 +75,7 @@ class Trainer:
         self.extent = float(scene.extent)
         self.bg = scene.background.to(self.device, torch.float32)
         self._cam_cache: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+        self._ssim_cache: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}  # gt_ssim_stats
 
         pts, cols = scene.points, scene.point_colors
         if cfg.max_init_points and len(pts) > cfg.max_init_points:
@@ -190,6 +191,21 @@ class Trainer:
         """(H, W, 3) training image on the device (the scene's LRU cache bounds host memory)."""
         return self.scene.image(cam).to(self.device, torch.float32)
 
+    # SSIM statistics of the ground truth never change: keep them per view while they are small
+    # (6 floats a pixel; 256x192 x 49 views = 58 MB), recompute beyond this budget.
+    _SSIM_CACHE_BYTES = 256 * 2**20
+
+    def gt_ssim_stats(self, cam, gt: torch.Tensor):
+        from ..losses.photometric import ssim_target_stats
+
+        stats = self._ssim_cache.get(cam.uid)
+        if stats is None:
+            stats = ssim_target_stats(gt)
+            per_view = 2 * stats[0].numel() * stats[0].element_size()
+            if per_view * len(self.cameras) <= self._SSIM_CACHE_BYTES:
+                self._ssim_cache[cam.uid] = stats
+        return stats
+
     def render(self, cam, sh_degree: int | None = None):
         """Render one view with the current model (a ``triags.render.RenderResult``)."""
         return self.model.render(cam, self.bg, sh_degree=sh_degree, backend=self.cfg.backend,
@@ -218,7 +234,7 @@ class Trainer:
             l1 = l1_loss(self.exposure(img, cam.uid), gt)
         else:
             l1 = l1_loss(img, gt)
-        s = ssim(img, gt)  # always on the raw render (spec §4.3)
+        s = ssim(img, gt, target_stats=self.gt_ssim_stats(cam, gt))  # on the raw render (§4.3)
         loss = (1.0 - c.lambda_dssim) * l1 + c.lambda_dssim * (1.0 - s)
         terms = {"l1": float(l1.detach()), "ssim": float(s.detach()), "depth_normal": 0.0,
                  "multiview": 0.0}
