@@ -16,18 +16,6 @@
 
 namespace triags {
 
-constexpr int kPrefetch = 8;
-
-static inline bool row_range(const Splat& s, int y0, int nrows, int& ra, int& rb) {
-  float fa = std::floor(s.y0 - (float)y0 - 0.5f), fb = std::ceil(s.y1 - (float)y0 - 0.5f);
-  fa = std::max(fa, 0.0f);
-  fb = std::min(fb, (float)(nrows - 1));
-  if (!(fa <= fb)) return false;
-  ra = (int)fa;
-  rb = (int)fb;
-  return true;
-}
-
 void backward_cpu(int64_t n, const Splat* sp, const float* colors, int C, const float* bg,
                   const Bins& bins, int width, int height, int nthreads, const ForwardOut& fwd,
                   const BackwardIn& gin, float* grads) {

@@ -12,19 +12,6 @@
 
 namespace triags {
 
-constexpr int kPrefetch = 8;
-
-// Rows [ra, rb] of a tile (origin row y0, nrows rows) that the Gaussian may reach.
-static inline bool row_range(const Splat& s, int y0, int nrows, int& ra, int& rb) {
-  float fa = std::floor(s.y0 - (float)y0 - 0.5f), fb = std::ceil(s.y1 - (float)y0 - 0.5f);
-  fa = std::max(fa, 0.0f);
-  fb = std::min(fb, (float)(nrows - 1));
-  if (!(fa <= fb)) return false;
-  ra = (int)fa;
-  rb = (int)fb;
-  return true;
-}
-
 void forward_cpu(const Splat* sp, const float* colors, int C, const float* bg,
                  const int32_t* offsets, const int32_t* list, int width, int height,
                  int nthreads, const ForwardOut& out) {

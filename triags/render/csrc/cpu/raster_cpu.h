@@ -2,6 +2,8 @@
 // Raw pointers only; the torch-facing glue is bindings.cpp. Images are row-major (H, W, .).
 #pragma once
 
+#include <algorithm>
+#include <cmath>
 #include <cstdint>
 
 #include "../gaussian_math.h"
@@ -93,5 +95,20 @@ struct Bins {
 void backward_cpu(int64_t n, const Splat* sp, const float* colors, int C, const float* bg,
                   const Bins& bins, int width, int height, int nthreads, const ForwardOut& fwd,
                   const BackwardIn& gin, float* grads);
+
+// Gaussians of a tile list prefetched ahead of the one being composited (scattered loads).
+constexpr int kPrefetch = 8;
+
+// Rows [ra, rb] of a tile (origin row y0, nrows rows) that the Gaussian may reach; shared by the
+// forward and backward loops so both visit exactly the same rows.
+inline bool row_range(const Splat& s, int y0, int nrows, int& ra, int& rb) {
+  float fa = std::floor(s.y0 - (float)y0 - 0.5f), fb = std::ceil(s.y1 - (float)y0 - 0.5f);
+  fa = std::max(fa, 0.0f);
+  fb = std::min(fb, (float)(nrows - 1));
+  if (!(fa <= fb)) return false;
+  ra = (int)fa;
+  rb = (int)fb;
+  return true;
+}
 
 }  // namespace triags
