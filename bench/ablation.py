@@ -139,7 +139,12 @@ def main(argv=None) -> int:
     root = Path(args.out)
     specs = [s for s in args.scenes.split(",") if s]
     scenes = make_scenes(specs, root / "scenes", args.width, args.height, args.views, args.noise_scene or None)
-    extra = {"tggc": {"n_pixels": args.n_pixels, "cpu_n_pixels": args.n_pixels}} if args.n_pixels else {}
+    # The synthetic object has several separate parts: keep every mesh cluster (the dtu preset's
+    # num_cluster=1 keeps only the largest part, and completeness then measures the missing parts,
+    # not the geometry: the results before 2026-12-13 10:35 UTC were scored that way).
+    extra = {"mesh": {"num_cluster": 50}}
+    if args.n_pixels:
+        extra["tggc"] = {"n_pixels": args.n_pixels, "cpu_n_pixels": args.n_pixels}
     res_path = root / "results.json"
     results = {}
     if res_path.is_file():  # resume: skip finished runs
