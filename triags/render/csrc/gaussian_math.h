@@ -8,6 +8,8 @@
 // affine in (u, v): 1/z = a u + b v + c, clamped to [lo, hi].
 #pragma once
 
+#include <cstdint>
+
 #if defined(__CUDACC__)
 #define TRIAGS_HD __host__ __device__ __forceinline__
 #else
@@ -32,6 +34,21 @@ struct alignas(64) Splat {
   float lo, hi;        // clamp of the inverse depth
   float nx, ny, nz;    // camera-space unit normal (faces the camera)
   float y0, y1;        // rows (pixel-centre v) outside [y0, y1] cannot reach alpha >= 1/255
+};
+
+// Per-pixel outputs of the forward pass, which the backward pass reads back: one layout for the
+// CPU and CUDA backends. Device pointers under CUDA, host pointers on the CPU.
+struct ForwardOut {
+  float* color;      // (HW, C)
+  float* alpha;      // (HW)
+  float* depth;      // (HW)
+  float* median;     // (HW)
+  float* normal;     // (HW, 3)
+  float* t_final;    // (HW)
+  float* nnorm;      // (HW): |sum w n| (unfloored)
+  int32_t* last;     // (HW): 1 + list position of the last contributor (0: none)
+  int32_t* medpos;   // (HW): list position of the median contributor (-1: none)
+  int64_t* stats = nullptr;  // optional (2), CPU only: rows evaluated (x16 lanes), pairs composited
 };
 
 // Falloff exponent at offset (dx, dy).

@@ -52,18 +52,6 @@ int64_t sort_and_count(int64_t n, const float* depths, const int32_t* radii, con
 void fill_tiles(int64_t m, const int32_t* sorted_ids, const int32_t* rect, int width, int height,
                 const int32_t* offsets, int32_t* list, int32_t* ent, int32_t* gstart);
 
-struct ForwardOut {
-  float* color;      // (HW, C)
-  float* alpha;      // (HW)
-  float* depth;      // (HW)
-  float* median;     // (HW)
-  float* normal;     // (HW, 3)
-  float* t_final;    // (HW)
-  float* nnorm;      // (HW): |sum w n| (unfloored)
-  int32_t* last;     // (HW): 1 + list position of the last contributor (0: none)
-  int32_t* medpos;   // (HW): list position of the median contributor (-1: none)
-  int64_t* stats = nullptr;  // optional (2): rows evaluated (x16 lanes), pairs composited
-};
 
 void forward_cpu(const Splat* sp, const float* colors, int C, const float* bg,
                  const int32_t* offsets, const int32_t* list, int width, int height,

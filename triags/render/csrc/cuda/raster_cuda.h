@@ -46,17 +46,8 @@ void bin_pairs(int64_t n, const Splat* sp, const float* depths, const int32_t* r
                int64_t npairs, int32_t* list, int32_t* ranges, const Scratch& scratch,
                cudaStream_t stream);
 
-struct ForwardOut {
-  float* color;      // (HW, C)
-  float* alpha;      // (HW)
-  float* depth;      // (HW)
-  float* median;     // (HW)
-  float* normal;     // (HW, 3)
-  float* t_final;    // (HW)
-  float* nnorm;      // (HW): |sum w n| (unfloored)
-  int32_t* last;     // (HW): 1 + list position of the last contributor (0: none)
-  int32_t* medpos;   // (HW): list position of the median contributor (-1: none)
-};
+// The forward outputs the backward reads: one layout for both backends (gaussian_math.h).
+using triags::ForwardOut;
 
 struct BackwardIn {
   const float* g_color;   // (HW, C)
