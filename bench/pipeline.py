@@ -48,7 +48,8 @@ def one_run(scene: str, method: str, out: str, iterations: int, threads: int) ->
                                                    "mesh": {"num_cluster": 50}})
 
 
-def step_timing(work: Path, threads: int, n_gauss: int = 20000, steps: int = 30) -> dict:
+def step_timing(work: Path, threads: int, n_gauss: int = 20000, steps: int = 30,
+                sh_degree: int = 3) -> dict:
     import numpy as np
     import torch
 
@@ -68,6 +69,9 @@ def step_timing(work: Path, threads: int, n_gauss: int = 20000, steps: int = 30)
         "checkpoint_interval": 10**9, "use_decoupled_appearance": False})
     tr = Trainer(cfg, sc, progress=False)
     assert tr.model.num == n_gauss
+    # SH degree 3 is what a step costs from step 3000 of 30k on (the degree rises every 1000
+    # steps); timing the first steps' degree 0 would flatter the figure
+    tr.model.active_sh_degree = min(sh_degree, tr.model.max_sh_degree)
     # warm-up: one pass over the views (allocator, extension load, and the per-view caches
     # filled as they are after the first epoch of a real run)
     for _ in range(max(5, len(sc.train_cameras))):
@@ -83,7 +87,8 @@ def step_timing(work: Path, threads: int, n_gauss: int = 20000, steps: int = 30)
     c = sc.train_cameras[0]
     return {"size": [c.width, c.height], "gaussians": tr.model.num, "steps": steps,
             "median_ms": 1e3 * float(np.median(per)), "mean_ms": 1e3 * float(np.mean(per)),
-            "split_ms": {k: 1e3 * v for k, v in split.items()}, "threads": threads}
+            "split_ms": {k: 1e3 * v for k, v in split.items()}, "threads": threads,
+            "sh_degree": tr.model.active_sh_degree}
 
 
 def _fmt_table(rows: list[dict]) -> list[str]:
@@ -109,6 +114,7 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 2)
     ap.add_argument("--quick", action="store_true", help="96 px, 300 steps")
     ap.add_argument("--step-only", action="store_true")
+    ap.add_argument("--sh-degree", type=int, default=3, help="active SH degree of the step timing")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "pipeline.md"))
     ap.add_argument("--one", nargs=3, metavar=("SCENE", "METHOD", "OUT"), help=argparse.SUPPRESS)
     a = ap.parse_args()
@@ -160,10 +166,11 @@ def main() -> int:
                              f"{100 * (by['3dgs'] - by['radegs']) / by['3dgs']:+.0f}%)")
         lines.append("")
     print("[bench] step timing at 256x192 with 20k Gaussians ...", flush=True)
-    st = step_timing(work, a.threads)
+    st = step_timing(work, a.threads, sh_degree=a.sh_degree)
     lines += ["## Training step at 256x192, 20k Gaussians", "",
               "Full step: render (colour, expected and median depth, normals), 0.8 L1 + 0.2 "
-              "D-SSIM + 0.05 depth-normal, backward, Adam; densification off. "
+              "D-SSIM + 0.05 depth-normal, backward, Adam; densification off; "
+              f"SH degree {st['sh_degree']}. "
               f"{st['steps']} timed steps after a warm-up pass over all views, torch threads {st['threads']}.", "",
               f"- median {st['median_ms']:.1f} ms/step, mean {st['mean_ms']:.1f} ms (target < 40 ms; "
               "OpenSplat's CPU trainer measured 200 ms at this size, colour only)", "",

@@ -1,3 +1,4 @@
+import pytest
 import torch
 
 from loss_scenes import camera_normal, make_camera, plane_depth
@@ -43,3 +44,24 @@ def test_depth_normal_loss_values_and_gradient():
     d = Dbump.clone().requires_grad_(True)
     depth_normal_loss(n_true, d, d, cam.K).backward()
     assert d.grad.abs().sum() > 0
+
+
+@pytest.mark.parametrize("use_mask", [False, True])
+def test_fused_depth_normal_matches_pytorch(use_mask):
+    """The C++ depth-normal errors (value and analytic gradients into the normal and both depth
+    maps) equal the autograd definition, including empty (zero) depth where no normal exists."""
+    g = torch.Generator().manual_seed(5)
+    H, W = 30, 44
+    K = torch.tensor([[50.0, 0.4, 21.7], [0.0, 52.0, 15.2], [0.0, 0.0, 1.0]])
+    n = torch.nn.functional.normalize(torch.randn(H, W, 3, generator=g), dim=-1)
+    n[..., 2] = -n[..., 2].abs()
+    d = 2 + 0.1 * torch.rand(H, W, 1, generator=g)
+    md = 2 + 0.1 * torch.rand(H, W, 1, generator=g)
+    md[4:9, 6:12] = 0.0  # background: degenerate cross products
+    mask = (torch.rand(H, W, generator=g) > 0.3) if use_mask else None
+    ins = [t.clone().requires_grad_(True) for t in (n, d, md)]
+    ref = depth_normal_loss(*ins, K, mask=mask, fused=False)
+    ours = depth_normal_loss(*ins, K, mask=mask, fused=True)
+    assert float(ours) == pytest.approx(float(ref), abs=1e-6)
+    for a, b in zip(torch.autograd.grad(ref, ins), torch.autograd.grad(ours, ins)):
+        assert float((a - b).abs().max() / a.abs().max()) < 1e-4

@@ -42,3 +42,34 @@ def test_l1():
     a = torch.zeros(2, 3, 3)
     b = torch.full((2, 3, 3), 0.25)
     assert float(l1(a, b)) == pytest.approx(0.25)
+
+
+@pytest.mark.parametrize("H,W", [(40, 52), (9, 30), (64, 17)])
+def test_fused_ssim_matches_pytorch(H, W):
+    """The C++ SSIM (value and analytic gradient) equals the autograd definition, also for images
+    smaller than the window, with and without the target's cached statistics."""
+    from triags.losses.photometric import ssim_target_stats
+
+    a, b = _pair(2, H, W)
+    x = b.float().requires_grad_(True)
+    y = a.float()
+    ref = ssim(x, y, fused=False)
+    (g_ref,) = torch.autograd.grad(ref, x)
+    for stats in (None, ssim_target_stats(y)):
+        ours = ssim(x, y, target_stats=stats, fused=True)
+        (g_ours,) = torch.autograd.grad(ours, x)
+        assert float(ours) == pytest.approx(float(ref), abs=2e-6)
+        assert float((g_ours - g_ref).abs().max() / g_ref.abs().max()) < 1e-4
+    assert 0.2 < float(ref) < 0.95
+
+
+def test_fused_ssim_used_only_where_it_applies():
+    a, b = _pair(3)
+    x = b.float().requires_grad_(True)
+    y = a.float().requires_grad_(True)  # a target with a gradient: the autograd path
+    s = ssim(x, y)
+    assert s.grad_fn is not None and "Fused" not in type(s.grad_fn).__name__
+    s2 = ssim(x, a.float())
+    assert "Fused" in type(s2.grad_fn).__name__
+    # cropped scores (evaluation) are never fused
+    assert float(ssim(x, a.float(), crop_border=True)) != pytest.approx(float(s2), abs=1e-6)

@@ -1,4 +1,9 @@
-"""Normals from depth and the RaDe-GS depth-normal consistency loss (spec section 4.4)."""
+"""Normals from depth and the RaDe-GS depth-normal consistency loss (spec section 4.4).
+
+The PyTorch functions here are the definition; on float32 CPU tensors the per-pixel errors of
+:func:`depth_normal_loss` run fused in C++ (``render/csrc/cpu/depth_normal.cpp``, analytic
+backward) when the extension is available, which is what a CPU training step uses.
+"""
 
 from __future__ import annotations
 
@@ -7,7 +12,7 @@ import torch.nn.functional as F
 
 from triags.cameras import backproject_depth
 
-__all__ = ["depth_to_points_camera", "depth_to_normal", "depth_normal_loss"]
+__all__ = ["depth_to_points_camera", "depth_to_normal", "depth_normal_errors", "depth_normal_loss"]
 
 
 def _as_map(depth: torch.Tensor) -> torch.Tensor:
@@ -54,6 +59,56 @@ def depth_to_normal(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     return _normals_from_points(depth_to_points_camera(depth, K))
 
 
+class _FusedErrors(torch.autograd.Function):
+    """(nmaps, H, W) errors ``1 - <normal, n_d(depths[m])>`` in C++ (float32 CPU)."""
+
+    @staticmethod
+    def forward(ctx, normal, depths, rays):
+        from ..render import _ext
+
+        normal, depths, rays = (t.detach().to(torch.float32).contiguous()
+                                for t in (normal, depths, rays))
+        nm, H, W = depths.shape
+        err = torch.empty(nm, H, W)
+        _ext.load().depth_normal_forward(H, W, nm, normal.data_ptr(), depths.data_ptr(),
+                                         rays.data_ptr(), err.data_ptr(), torch.get_num_threads())
+        ctx.save_for_backward(normal, depths, rays)
+        return err
+
+    @staticmethod
+    def backward(ctx, g_err):
+        from ..render import _ext
+
+        normal, depths, rays = ctx.saved_tensors
+        nm, H, W = depths.shape
+        g_normal, g_depths = torch.empty_like(normal), torch.empty_like(depths)
+        g_err = g_err.to(torch.float32).contiguous()  # held: a temporary's address would dangle
+        _ext.load().depth_normal_backward(H, W, nm, normal.data_ptr(), depths.data_ptr(),
+                                          rays.data_ptr(), g_err.data_ptr(),
+                                          g_normal.data_ptr(), g_depths.data_ptr(),
+                                          torch.get_num_threads())
+        return g_normal, g_depths, None
+
+
+def _can_fuse(*ts: torch.Tensor) -> bool:
+    from .photometric import _fused_available
+
+    return all(t.device.type == "cpu" and t.dtype == torch.float32 for t in ts) \
+        and _fused_available()
+
+
+def depth_normal_errors(normal: torch.Tensor, D: torch.Tensor, K: torch.Tensor,
+                        fused: bool | None = None) -> torch.Tensor:
+    """``(M, H, W)`` per-pixel errors ``1 - <normal, n_d(D[m])>`` for depth maps ``D (M, H, W)``."""
+    rays = _camera_rays(K, D.shape[1], D.shape[2], D)
+    if fused is None:
+        fused = _can_fuse(normal, D, rays)
+    if fused:
+        return _FusedErrors.apply(normal, D, rays)
+    n_d = _normals_from_points(D[..., None] * rays)
+    return 1.0 - (normal[None] * n_d).sum(-1)
+
+
 def depth_normal_loss(
     normal: torch.Tensor,
     depth: torch.Tensor,
@@ -61,6 +116,7 @@ def depth_normal_loss(
     K: torch.Tensor,
     median_weight: float = 0.6,
     mask: torch.Tensor | None = None,
+    fused: bool | None = None,
 ) -> torch.Tensor:
     """RaDe-GS depth-normal consistency (scalar, unweighted; the trainer applies its 0.05).
 
@@ -74,9 +130,7 @@ def depth_normal_loss(
         mask: optional (H, W[, 1]) bool/float mask; the means run over it.
     """
     D = torch.stack([_as_map(depth), _as_map(median_depth)])  # both maps in one batched pass
-    rays = _camera_rays(K, D.shape[1], D.shape[2], D)
-    n_d = _normals_from_points(D[..., None] * rays)
-    errs = (1.0 - (normal[None] * n_d).sum(-1)).unbind(0)
+    errs = depth_normal_errors(normal, D, K, fused).unbind(0)
     if mask is not None:
         m = _as_map(mask).to(errs[0].dtype)
         denom = m.sum().clamp_min(1.0)

@@ -2,6 +2,9 @@
 
 Images are ``(H, W, C)`` float tensors in [0, 1] (the layout the renderer returns). Everything is
 differentiable; SSIM is a depthwise ``conv2d`` with a separable Gaussian window, as in 3DGS.
+``ssim_map`` is the definition; the scalar ``ssim`` of a float32 CPU image runs the same
+arithmetic fused in C++ (``render/csrc/cpu/ssim.cpp``, analytic backward) when the extension
+is available, which is what a CPU training step uses.
 """
 
 from __future__ import annotations
@@ -81,16 +84,73 @@ def ssim_map(
     return (num / den).permute(1, 2, 0)
 
 
+class _FusedSSIM(torch.autograd.Function):
+    """Mean SSIM of ``img`` against a constant ``gt`` in C++ (float32 CPU)."""
+
+    @staticmethod
+    def forward(ctx, img, gt, ystats, g):
+        from ..render import _ext
+
+        ext = _ext.load()
+        H, W, C = img.shape
+        x, y = (t.detach().to(torch.float32).contiguous() for t in (img, gt))
+        xstats = torch.empty(3 * C, H, W)
+        nt = torch.get_num_threads()
+        total = ext.ssim_forward(H, W, C, x.data_ptr(), y.data_ptr(), ystats.data_ptr(),
+                                 g.data_ptr(), g.numel(), xstats.data_ptr(), nt)
+        ctx.save_for_backward(x, y, ystats, xstats, g)
+        return img.new_tensor(total / (H * W * C))
+
+    @staticmethod
+    def backward(ctx, grad):
+        from ..render import _ext
+
+        x, y, ystats, xstats, g = ctx.saved_tensors
+        H, W, C = x.shape
+        gx = torch.empty_like(x)
+        _ext.load().ssim_backward(H, W, C, x.data_ptr(), y.data_ptr(), ystats.data_ptr(),
+                                  xstats.data_ptr(), g.data_ptr(), g.numel(),
+                                  float(grad) / (H * W * C), gx.data_ptr(),
+                                  torch.get_num_threads())
+        return gx, None, None, None
+
+
+@functools.lru_cache(maxsize=1)
+def _fused_available() -> bool:
+    from ..errors import BackendError
+    from ..render import _ext
+
+    try:
+        _ext.load()
+        return True
+    except BackendError:
+        return False
+
+
+def _can_fuse(img: torch.Tensor, gt: torch.Tensor, window: int) -> bool:
+    return (img.device.type == "cpu" and img.dtype == torch.float32 and gt.dtype == torch.float32
+            and img.dim() == 3 and img.shape == gt.shape and not gt.requires_grad
+            and window % 2 == 1 and _fused_available())
+
+
 def ssim(
     img: torch.Tensor, gt: torch.Tensor, window: int = 11, sigma: float = 1.5, crop_border: bool = False,
-    target_stats: tuple[torch.Tensor, torch.Tensor] | None = None,
+    target_stats: tuple[torch.Tensor, torch.Tensor] | None = None, fused: bool | None = None,
 ) -> torch.Tensor:
     """Mean SSIM (scalar).
 
     ``crop_border=False`` (training, 3DGS convention) averages the whole zero-padded map;
     ``crop_border=True`` averages only pixels whose window lies inside the image, which is exactly
-    scikit-image's scalar.
+    scikit-image's scalar. ``fused`` (default: when possible) computes the uncropped mean in C++.
     """
+    if fused is None:
+        fused = not crop_border and _can_fuse(img, gt, window)
+    if fused:
+        g = _gauss_1d(window, float(sigma)).to(torch.float32)
+        if target_stats is None:
+            target_stats = ssim_target_stats(gt.detach(), window, sigma)
+        ystats = torch.cat([t.detach().to(torch.float32) for t in target_stats]).contiguous()
+        return _FusedSSIM.apply(img, gt, ystats, g)
     m = ssim_map(img, gt, window, sigma, target_stats)
     if crop_border:
         p = window // 2

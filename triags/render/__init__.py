@@ -89,7 +89,9 @@ def _check(name, t, shape):
         raise ValueError(f"rasterize: {name} must have shape {want}, got {tuple(t.shape)}")
     if not t.is_floating_point():
         raise ValueError(f"rasterize: {name} must be a floating-point tensor, got {t.dtype}")
-    if not torch.isfinite(t).all():
+    # one reduction instead of an elementwise test (this runs every training step): the sum is
+    # finite whenever every element is, and only then is the exact test needed to be sure
+    if not torch.isfinite(t.detach().sum()) and not torch.isfinite(t).all():
         raise ValueError(f"rasterize: {name} contains NaN or infinite values")
 
 

@@ -3,7 +3,8 @@
 ``_Preprocess`` projects every Gaussian (``csrc/gaussian_math.h``: EWA, 2D filter, conic, exact
 depth plane, normal) and back-propagates by hand into means, quaternions, scales, opacities and
 the camera pose; ``_Composite`` bins into 16x16 tiles, composites and back-propagates
-(``csrc/cpu``). SH colours and the 3D filter are PyTorch ops before them. float32, with
+(``csrc/cpu``); ``_ShColors`` evaluates the view-dependent SH colours (``csrc/cpu/sh.cpp``).
+The 3D filter is a PyTorch op before them. float32, with
 ``torch.get_num_threads()`` threads. Buffers are allocated here (torch) and handed to C++ by
 address, after being made contiguous float32/int32 CPU tensors. No buffer is per pixel per
 Gaussian: memory is linear in Gaussians + (tile, Gaussian) pairs + pixels.
@@ -75,6 +76,45 @@ class _Preprocess(torch.autograd.Function):
         return g_means, g_quats, g_scales, g_op, g_vm, None, None, None, None, None, None
 
 
+class _ShColors(torch.autograd.Function):
+    """``projection.view_colors`` for SH features in C++: one pass per Gaussian each way."""
+
+    @staticmethod
+    def forward(ctx, means, coeffs, campos, degree):
+        ext = _ext.load()
+        means, coeffs, campos = map(_c, (means, coeffs, campos))
+        n, K, C = coeffs.shape
+        out = torch.empty(n, C)
+        ext.sh_forward(n, K, C, degree, means.data_ptr(), coeffs.data_ptr(), campos.data_ptr(),
+                       out.data_ptr(), torch.get_num_threads())
+        ctx.save_for_backward(means, coeffs, campos)
+        ctx.degree = degree
+        return out
+
+    @staticmethod
+    def backward(ctx, g_out):
+        ext = _ext.load()
+        means, coeffs, campos = ctx.saved_tensors
+        n, K, C = coeffs.shape
+        g_coeffs, g_means = torch.empty(n, K, C), torch.empty(n, 3)
+        g_out = _c(g_out)  # held here: a temporary's address would dangle during the call
+        ext.sh_backward(n, K, C, ctx.degree, means.data_ptr(), coeffs.data_ptr(),
+                        campos.data_ptr(), g_out.data_ptr(), g_coeffs.data_ptr(),
+                        g_means.data_ptr(), torch.get_num_threads())
+        # the camera centre moves every direction at once: its gradient is minus their sum
+        return g_means, g_coeffs, -g_means.sum(0), None
+
+
+def sh_colors(means, colors, viewmat, sh_degree):
+    """:func:`triags.render.projection.view_colors` with the SH evaluation in C++."""
+    if sh_degree is None or colors.dim() != 3 or colors.shape[1] < (sh_degree + 1) ** 2 \
+            or sh_degree > 3:
+        return view_colors(means, colors, viewmat, sh_degree)
+    Rw, tw = viewmat[:3, :3], viewmat[:3, 3]
+    campos = -(Rw.T @ tw)  # autograd carries its gradient on to the pose
+    return _ShColors.apply(means, colors, campos, int(sh_degree))
+
+
 def preprocess(means, quats, scales, opacities, colors, viewmat, K, width, height, *,
                sh_degree=None, near_plane=0.01, far_plane=1e10, filter_3d=None,
                kernel_size=0.0) -> Projected:
@@ -83,7 +123,7 @@ def preprocess(means, quats, scales, opacities, colors, viewmat, K, width, heigh
     (means2d, conic, opac, plane, normal, bounds, depths, radii,
      rect) = _Preprocess.apply(means, quats, scales, opacities, viewmat, K, width, height,
                                near_plane, far_plane, kernel_size)
-    rgb = view_colors(means, colors, viewmat, sh_degree)
+    rgb = sh_colors(means, colors, viewmat, sh_degree)
     return Projected(means2d, conic, opac, plane, bounds, normal, rgb, depths, radii, rect)
 
 

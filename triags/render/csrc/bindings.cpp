@@ -90,6 +90,47 @@ static void preprocess_backward(int64_t n, addr means, addr quats, addr scales, 
                               P<float>(g_opac), P<float>(g_viewmat), nthreads);
 }
 
+static void sh_forward(int64_t n, int K, int C, int degree, addr means, addr coeffs,
+                       addr campos, addr out, int nt) {
+  triags::sh_forward(n, K, C, degree, P<float>(means), P<float>(coeffs), P<float>(campos),
+                     P<float>(out), nt);
+}
+
+static void sh_backward(int64_t n, int K, int C, int degree, addr means, addr coeffs,
+                        addr campos, addr g_out, addr g_coeffs, addr g_means, int nt) {
+  triags::sh_backward(n, K, C, degree, P<float>(means), P<float>(coeffs), P<float>(campos),
+                      P<float>(g_out), P<float>(g_coeffs), P<float>(g_means), nt);
+}
+
+static void ssim_target_stats(int H, int W, int C, addr y, addr g, int win, addr ystats,
+                              int nt) {
+  triags::ssim_target_stats(H, W, C, P<float>(y), P<float>(g), win, P<float>(ystats), nt);
+}
+
+static double ssim_forward(int H, int W, int C, addr x, addr y, addr ystats, addr g, int win,
+                           addr xstats, int nt) {
+  return triags::ssim_forward(H, W, C, P<float>(x), P<float>(y), P<float>(ystats), P<float>(g),
+                              win, P<float>(xstats), nt);
+}
+
+static void ssim_backward(int H, int W, int C, addr x, addr y, addr ystats, addr xstats, addr g,
+                          int win, float grad, addr gx, int nt) {
+  triags::ssim_backward(H, W, C, P<float>(x), P<float>(y), P<float>(ystats), P<float>(xstats),
+                        P<float>(g), win, grad, P<float>(gx), nt);
+}
+
+static void depth_normal_forward(int H, int W, int nmaps, addr normal, addr depths, addr rays,
+                                 addr err, int nt) {
+  triags::depth_normal_forward(H, W, nmaps, P<float>(normal), P<float>(depths), P<float>(rays),
+                               P<float>(err), nt);
+}
+
+static void depth_normal_backward(int H, int W, int nmaps, addr normal, addr depths, addr rays,
+                                  addr g_err, addr g_normal, addr g_depths, int nt) {
+  triags::depth_normal_backward(H, W, nmaps, P<float>(normal), P<float>(depths), P<float>(rays),
+                                P<float>(g_err), P<float>(g_normal), P<float>(g_depths), nt);
+}
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   const auto nogil = py::call_guard<py::gil_scoped_release>();
   m.attr("SPLAT_BYTES") = (int)sizeof(triags::Splat);
@@ -101,4 +142,11 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("fill_tiles", &fill_tiles, nogil);
   m.def("forward", &forward, nogil);
   m.def("backward", &backward, nogil);
+  m.def("sh_forward", &sh_forward, nogil);
+  m.def("sh_backward", &sh_backward, nogil);
+  m.def("ssim_target_stats", &ssim_target_stats, nogil);
+  m.def("ssim_forward", &ssim_forward, nogil);
+  m.def("ssim_backward", &ssim_backward, nogil);
+  m.def("depth_normal_forward", &depth_normal_forward, nogil);
+  m.def("depth_normal_backward", &depth_normal_backward, nogil);
 }

@@ -99,4 +99,35 @@ inline bool row_range(const Splat& s, int y0, int nrows, int& ra, int& rb) {
   return true;
 }
 
+
+// View-dependent colours, SH degree <= 3 (sh.cpp). coeffs (N, K, C) with K >= (degree+1)^2,
+// out (N, C) = max(SH(dir) + 0.5, 0) with dir = normalize(mean - campos). The backward writes
+// g_coeffs (N, K, C; rows above the degree zero) and the direction's gradient into g_means.
+void sh_forward(int64_t n, int K, int C, int degree, const float* means, const float* coeffs,
+                const float* campos, float* out, int nthreads);
+void sh_backward(int64_t n, int K, int C, int degree, const float* means, const float* coeffs,
+                 const float* campos, const float* g_out, float* g_coeffs, float* g_means,
+                 int nthreads);
+
+// SSIM, Gaussian window g (length win), zero padding (ssim.cpp). Images (H, W, C); statistics
+// planar: ystats (2C, H, W) = [mu_y; E[y^2]], xstats (3C, H, W) = [mu_x; E[x^2]; E[xy]].
+// ssim_forward returns the SUM of the SSIM map; ssim_backward writes gx = grad * d(sum)/dx.
+void ssim_target_stats(int H, int W, int C, const float* y, const float* g, int win,
+                       float* ystats, int nthreads);
+double ssim_forward(int H, int W, int C, const float* x, const float* y, const float* ystats,
+                    const float* g, int win, float* xstats, int nthreads);
+void ssim_backward(int H, int W, int C, const float* x, const float* y, const float* ystats,
+                   const float* xstats, const float* g, int win, float grad, float* gx,
+                   int nthreads);
+
+
+// Depth-normal consistency errors (depth_normal.cpp): err (nmaps, H, W) = 1 - <normal, n_d> with
+// n_d the normalised cross product of central differences of depths[m] * rays (border: 1).
+// normal and rays (H, W, 3), depths (nmaps, H, W). The backward takes g_err (nmaps, H, W).
+void depth_normal_forward(int H, int W, int nmaps, const float* normal, const float* depths,
+                          const float* rays, float* err, int nthreads);
+void depth_normal_backward(int H, int W, int nmaps, const float* normal, const float* depths,
+                           const float* rays, const float* g_err, float* g_normal,
+                           float* g_depths, int nthreads);
+
 }  // namespace triags
