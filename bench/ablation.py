@@ -60,7 +60,13 @@ def make_scenes(specs, root: Path, width: int, height: int, views: int | None, n
         layout, seed = spec.split(":")
         name = f"{layout}{seed}" + ("_noise0.5deg" if noisy else "")
         path = root / name
-        if not (path / "meta.json").is_file():
+        meta = path / "meta.json"
+        if meta.is_file():  # a cached scene is reused only if it was made at this size
+            m = json.loads(meta.read_text())
+            if (m.get("width"), m.get("height")) != (width, height):
+                raise SystemExit(f"ablation: {path} holds a {m.get('width')}x{m.get('height')} "
+                                 f"scene, not {width}x{height}: use another --out")
+        else:
             make_scene(path, layout=layout, seed=int(seed), width=width, height=height, n_views=views,
                        n_gt_points=50_000, pose_noise_deg=0.5 if noisy else 0.0)
         scenes[name] = path
@@ -84,6 +90,7 @@ def run_one(scene_path: Path, out: Path, variant: str, steps: int, extra: dict, 
         "its_per_s": m["train"]["its_per_s"], "train_s": m["train"]["seconds"],
         "split_s": m["train"].get("step_time_split_s"), "wall_s": round(time.perf_counter() - t, 1),
         "n_gaussians": m["train"]["n_gaussians"], "events": m["train"].get("events"),
+        "steps": steps,
     }
 
 
@@ -147,8 +154,12 @@ def main(argv=None) -> int:
         extra["tggc"] = {"n_pixels": args.n_pixels, "cpu_n_pixels": args.n_pixels}
     res_path = root / "results.json"
     results = {}
-    if res_path.is_file():  # resume: skip finished runs
+    if res_path.is_file():  # resume: skip finished runs (of the same step budget only)
         results = {tuple(k.split("|")): v for k, v in json.loads(res_path.read_text()).items()}
+        steps = {r.get("steps") for r in results.values() if isinstance(r, dict)}
+        if steps - {None, args.steps}:
+            raise SystemExit(f"ablation: {res_path} holds runs of {sorted(s for s in steps if s)} "
+                             f"steps, not {args.steps}: use another --out")
     jobs = [(s, v) for s in scenes if "noise" not in s for v in args.variants.split(",") if v]
     if args.noise_scene:
         jobs += [(s, v) for s in scenes if "noise" in s for v in args.noise_variants.split(",") if v]

@@ -12,14 +12,14 @@ from triags.train.trainer import Trainer, TrainingDiverged
 STEPS = 60
 
 
-def _cfg(**kw):
+def _cfg(method="radegs", **kw):
     ov = {"iterations": STEPS, "checkpoint_interval": 20, "log_interval": 5,
           "densification_interval": 15, "densify_from_iter": 200, "opacity_reset_interval": 3000,
           "regularization_from_iter": 10000, "sh_increase_interval": 500}
     # with these 30k-frame values and 60 steps: densify every 15 steps from step 1 to 30,
     # depth-normal from step 20, SH degree up every 10 steps
     ov.update(kw)
-    return build_config("radegs", "none", device="cpu", overrides=ov)
+    return build_config(method, "none", device="cpu", overrides=ov)
 
 
 class Killed(Exception):
@@ -74,6 +74,27 @@ def test_resume_after_kill_is_bit_for_bit(sphere_scene, tmp_path):
     assert strip(ref.log_rows) == strip(resumed.log_rows)
     head = (out / "log.csv").read_text().splitlines()
     assert head[0].startswith("step,loss") and len(head) == len(ref.log_rows) + 1
+
+
+def test_resume_with_multiview_terms_is_bit_for_bit(sphere_scene, tmp_path):
+    """pgsr/triags carry more state than the model: the depth cache of the k neighbours and the
+    pixel sampler. Both are in the checkpoint, so a killed triags run resumes bit-for-bit."""
+    kw = dict(method="triags", regularization_from_iter=5000,
+              tggc={"start_frac": 0.25, "n_pixels": 256, "cpu_n_pixels": 256})
+    ref = Trainer(_cfg(**kw), sphere_scene, tmp_path / "ref", progress=False)
+    ref.train()
+    # the multi-view terms ran before the step-40 checkpoint, with TGGC's depth cache filled
+    assert sum(r["multiview"] > 0 for r in ref.log_rows if r["step"] <= 40) >= 2
+    assert ref._mv_terms.tg.enabled and len(ref._mv_terms.cache) > 1
+    out = tmp_path / "killed"
+    with pytest.raises(Killed):
+        KilledAt(_cfg(**kw), sphere_scene, out, progress=False).train()
+    resumed = Trainer(_cfg(**kw), sphere_scene, out, progress=False, resume=True)
+    assert resumed.step == 40 and len(resumed._mv_terms.cache) > 1
+    resumed.train()
+    for name, p in ref.model.params.items():
+        assert torch.equal(p, resumed.model.params[name]), f"{name} differs after resume"
+    assert [r["loss"] for r in ref.log_rows] == [r["loss"] for r in resumed.log_rows]
 
 
 class NaNAt(Trainer):

@@ -48,6 +48,7 @@ class MultiViewTerms:
         self.iterations = int(iterations)
         self.start_step = int(start_step)
         self.cpu = str(device).startswith("cpu")
+        self.device = device
         k = max(self.mv.num_neighbors, self.tg.k if self.tg.enabled else 1)
         self.neighbors = (
             select_neighbors(self.cameras, self.extent, k, self.mv.max_angle_deg, self.mv.min_dist_rel, self.mv.max_dist_rel)
@@ -130,6 +131,18 @@ class MultiViewTerms:
         self.timing["tggc_s"] += t3 - t2
         self.timing["steps"] += 1
         return total, terms
+
+    def state_dict(self) -> dict:
+        """What a resumed run needs to continue bit-for-bit: the depth cache and the sampler."""
+        return {"cache": self.cache.state_dict(),
+                "gen": None if self._gen is None else self._gen.get_state()}
+
+    def load_state_dict(self, s: dict) -> None:
+        self.cache.load_state_dict(s["cache"], self.device)
+        self._gen = None
+        if s.get("gen") is not None:
+            self._gen = torch.Generator()
+            self._gen.set_state(s["gen"])
 
     def _cpu_gen(self, trainer):
         """A CPU generator for pixel sampling (randperm runs on the CPU), seeded from the trainer's."""

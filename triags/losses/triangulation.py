@@ -63,7 +63,7 @@ class TGGCConfig:
     weight: float = 0.1
     k: int = 12  # neighbours in the consensus (one rendered, the rest from the DepthCache)
     n_pixels: int = 4096  # reference pixels sampled per step
-    cpu_n_pixels: int = 2048  # ... when training on the CPU (<= 15% of a 256x192 step at k = 12)
+    cpu_n_pixels: int = 1024  # ... when training on the CPU (~15% of a 256x192 step at k = 12)
     sigma_start_rel: float = 0.03  # Geman-McClure scale at the start of the TGGC phase
     sigma_end_rel: float = 0.003  # ... decayed exponentially to this at the end of the run
     robust: str = "gm"  # gm | l2 (ablation: rho(r2) = r2 / sigma^2, no saturation)
@@ -162,6 +162,14 @@ class DepthCache:
     @property
     def nbytes(self) -> int:
         return sum(t.numel() * t.element_size() for t in self._depth.values())
+
+    def state_dict(self) -> dict:
+        # the maps are replaced on update, never written in place: no copy needed
+        return {"depth": dict(self._depth), "step": dict(self._step)}
+
+    def load_state_dict(self, s: dict, device=None) -> None:
+        self._depth = {int(k): v.to(device) if device is not None else v for k, v in s["depth"].items()}
+        self._step = {int(k): int(v) for k, v in s["step"].items()}
 
     def gather(self, uids, live: dict | None = None):
         """Depths for ``uids``: the live (differentiable) map where given, else the cached one.
@@ -283,33 +291,33 @@ def _stack_maps(maps: list) -> torch.Tensor:
     return torch.stack([F.pad(m, (0, W - m.shape[1], 0, H - m.shape[0])) for m in maps])
 
 
-def _sample_depth_many(Dn: torch.Tensor, uv: torch.Tensor):
-    """:func:`sample_depth` for k maps ``(k, H, W)`` at ``uv (P, k, 2)``: ((P, k), (P, k) bool)."""
+def _sample_depth_many(Dn: torch.Tensor, uv: torch.Tensor, rel: float):
+    """Depth of k maps ``(k, H, W)`` at ``uv (P, k, 2)``: ((P, k) z, (P, k) bool ok).
+
+    Bilinear in inverse depth (as :func:`triags.losses.multiview.sample_depth`) from the four taps
+    gathered directly (no full-map passes: cost scales with the samples, not the images). A
+    sample is ok when all four taps are inside the image with positive depth and agree within
+    ``1 + rel`` (max / min): at a depth discontinuity the interpolated depth belongs to no
+    surface, and the forward-backward gate only catches that when the jump is large in pixels.
+    """
     k, H, W = Dn.shape
-    pos = Dn > 0
-    inv = torch.where(pos, 1.0 / torch.where(pos, Dn, torch.ones_like(Dn)), torch.zeros_like(Dn))
-    g = uv.transpose(0, 1)[:, None]  # (k, 1, P, 2)
-    g = torch.stack([2.0 * g[..., 0] / W - 1.0, 2.0 * g[..., 1] / H - 1.0], -1)
-    s_inv = F.grid_sample(inv[:, None], g, mode="bilinear", padding_mode="border", align_corners=False)
-    full = F.grid_sample(pos[:, None].to(Dn.dtype), g, mode="bilinear", padding_mode="zeros", align_corners=False)
-    s_inv, full = s_inv[:, 0, 0].T, full[:, 0, 0].T  # (P, k)
-    ok = (full > 1.0 - 1e-6) & (s_inv > 0)
+    fx, fy = uv[..., 0] - 0.5, uv[..., 1] - 0.5
+    x0f, y0f = fx.detach().floor(), fy.detach().floor()
+    ax, ay = fx - x0f, fy - y0f  # bilinear weights (carry the gradient of uv)
+    x0, y0 = x0f.long(), y0f.long()
+    inside = (x0 >= 0) & (x0 + 1 < W) & (y0 >= 0) & (y0 + 1 < H)
+    x0, y0 = x0.clamp(0, max(W - 2, 0)), y0.clamp(0, max(H - 2, 0))
+    base = torch.arange(k, device=Dn.device)[None] * (H * W) + y0 * W + x0  # (P, k)
+    offs = torch.tensor([0, 1, W, W + 1], device=Dn.device)
+    taps = Dn.reshape(-1)[base[..., None] + offs]  # (P, k, 4): one gather, one scatter back
+    td = taps.detach()
+    lo, hi = td.min(-1).values, td.max(-1).values
+    ok = inside & (lo > 0) & (hi <= (1.0 + rel) * lo)
+    inv = 1.0 / torch.where(ok[..., None], taps, torch.ones_like(taps))
+    wts = torch.stack([(1 - ax) * (1 - ay), ax * (1 - ay), (1 - ax) * ay, ax * ay], -1)
+    s_inv = (wts * inv).sum(-1)
     z = torch.where(ok, 1.0 / torch.where(ok, s_inv, torch.ones_like(s_inv)), torch.zeros_like(s_inv))
     return z, ok
-
-
-def _taps_agree_many(Dn: torch.Tensor, uv: torch.Tensor, rel: float) -> torch.Tensor:
-    """:func:`_taps_agree` for k maps ``(k, H, W)`` at ``uv (P, k, 2)``: (P, k) bool."""
-    k, H, W = Dn.shape
-    x = (uv[..., 0] - 0.5).floor().long()
-    y = (uv[..., 1] - 0.5).floor().long()
-    x0, x1 = x.clamp(0, W - 1), (x + 1).clamp(0, W - 1)
-    y0, y1 = y.clamp(0, H - 1), (y + 1).clamp(0, H - 1)
-    d = Dn.detach()
-    vi = torch.arange(k, device=Dn.device)[None].expand_as(x)
-    taps = torch.stack([d[vi, y0, x0], d[vi, y0, x1], d[vi, y1, x0], d[vi, y1, x1]], -1)
-    lo = taps.min(-1).values
-    return (lo > 0) & (taps.max(-1).values <= (1.0 + rel) * lo)
 
 
 def _taps_agree(depth: torch.Tensor, uv: torch.Tensor, rel: float) -> torch.Tensor:
@@ -424,8 +432,7 @@ def tggc_loss(
     ok = inside & (z_j > 0)
     if mode == "consensus":
         Dn = _stack_maps([_hw(nd).to(dt) for _, nd in views])  # (k, H, W), zero-padded
-        dj, dok = _sample_depth_many(Dn, uv_j)
-        dok = dok & _taps_agree_many(Dn, uv_j, cfg.edge_rel)  # no blends across depth edges
+        dj, dok = _sample_depth_many(Dn, uv_j, cfg.edge_rel)  # no blends across depth edges
         X_j = _backproject_many(dj, Ks, Vs, uv_j)  # each neighbour's own surface point
         t = ((X_j - C_r) * ray[:, None]).sum(-1)
         Y_j = C_r + t[..., None] * ray[:, None]  # nearest points of the reference ray

@@ -260,7 +260,7 @@ class Trainer:
     # self.gt_image(cam), self.cameras, self.gen (seeded torch RNG), self.sched
     # (regularization_from_iter). Return (weighted loss or None, {name: float} for the log).
     # Keep the rest of the trainer out of this region.
-    def _multiview_terms(self, step: int, cam, render) -> tuple[torch.Tensor | None, dict]:
+    def _multiview_hook(self):
         if getattr(self, "_mv_terms", None) is None:  # built on first use: neighbours, depth cache
             from ..losses.hook import MultiViewTerms
 
@@ -269,7 +269,10 @@ class Trainer:
                 self.sched.iterations, self.sched.regularization_from_iter, device=self.device,
                 out_dir=self.out_dir, dump_residuals=getattr(self, "dump_residuals", None),
             )
-        return self._mv_terms(self, step, cam, render)
+        return self._mv_terms
+
+    def _multiview_terms(self, step: int, cam, render) -> tuple[torch.Tensor | None, dict]:
+        return self._multiview_hook()(self, step, cam, render)
     # ---- end of multi-view hook ------------------------------------------------------------
 
     # -- the loop --------------------------------------------------------------------------
@@ -408,6 +411,9 @@ class Trainer:
             "events": list(self.events),
             "elapsed": self.elapsed,
             "config": self.cfg.to_dict(),
+            # the multi-view hook's depth cache and pixel sampler (pgsr/triags resume bit-for-bit)
+            "multiview": None if getattr(self, "_mv_terms", None) is None
+            else self._mv_terms.state_dict(),
         }
 
     def load_state(self, s: dict) -> None:
@@ -435,6 +441,10 @@ class Trainer:
         self.log_rows = [dict(r) for r in s["log_rows"]]
         self.events = list(s.get("events", []))
         self.elapsed = float(s.get("elapsed", 0.0))
+        if s.get("multiview") is not None:
+            self._multiview_hook().load_state_dict(s["multiview"])
+        elif getattr(self, "_mv_terms", None) is not None:
+            self._mv_terms = None  # rolled back to before the hook existed: rebuilt on first use
 
     def checkpoint(self) -> Path | None:
         state = self.state_dict()
