@@ -43,6 +43,9 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     "literal": ("triags", {"tggc": {"k": 12, "mode": "literal"}}),
     "released": ("triags", {"tggc": {"k": 12, "mode": "released"}}),
 }
+# Not a method: the exact ground-truth depth maps through the same TSDF fusion and scoring. No
+# trained model can score better than this with this mesher at this resolution (the floor).
+FLOOR = "gt_depth_tsdf"
 
 
 def _merge(a: dict, b: dict) -> dict:
@@ -94,13 +97,53 @@ def run_one(scene_path: Path, out: Path, variant: str, steps: int, extra: dict, 
     }
 
 
+def tsdf_floor(scene_path: Path) -> dict:
+    """Chamfer/F1 of the TSDF of the scene's exact depth maps, meshed and scored as a run is."""
+    import dataclasses
+
+    import numpy as np
+    import open3d as o3d
+
+    from triags.data import load_scene
+    from triags.mesh.extract import params_for_scene
+    from triags.mesh.tsdf import clean_mesh, crop_to_sphere, fuse
+    from triags.train.config import build_config
+    from triags.train.pipeline import score_mesh
+
+    scene_path = Path(scene_path)
+    sc = load_scene(scene_path)
+    meta = json.loads((scene_path / "meta.json").read_text())
+    depth_of = {v["name"]: v["depth"] for v in meta["views"] if v.get("depth")}
+    mcfg = dataclasses.replace(build_config("triags", scene_format=sc.format).mesh, num_cluster=50)
+    params = params_for_scene(sc, mcfg)
+
+    def frames():
+        for cam in sc.train_cameras:
+            d = np.load(scene_path / depth_of[cam.name]).astype(np.float32).copy()
+            d[~np.isfinite(d)] = 0.0
+            m = sc.mask(cam) if sc.has_masks() else None
+            if m is not None:
+                d[~m.cpu().numpy().astype(bool).reshape(d.shape)] = 0.0
+            yield cam, d, None
+
+    mesh = fuse(frames(), params, color=False)
+    crop_to_sphere(mesh, params.center, params.radius)
+    mesh = clean_mesh(mesh, num_cluster=mcfg.num_cluster, min_triangles=mcfg.min_cluster_triangles)
+    out = scene_path / "gt_depth_tsdf.ply"
+    o3d.io.write_triangle_mesh(str(out), mesh)
+    geo = score_mesh(out, sc, {"triangles": len(mesh.triangles)}) or {}
+    return {"chamfer": geo.get("chamfer"), "f1": geo.get("f1"), "accuracy": geo.get("accuracy"),
+            "completeness": geo.get("completeness"), "psnr": None, "its_per_s": None,
+            "voxel_size": params.voxel_size}
+
+
 def _fmt(x, nd=4):
     return "-" if x is None else (f"{x:.{nd}f}" if isinstance(x, float) else str(x))
 
 
 def write_markdown(results: dict, path: Path, args) -> None:
     scenes = sorted({s for s, _ in results})
-    variants = [v for v in VARIANTS if any(v == vv for _, vv in results)]
+    variants = [v for v in list(VARIANTS) + [FLOOR] if any(v == vv for _, vv in results)]
     lines = [
         "# TGGC ablation (small CPU run)", "",
         f"Steps {args.steps}, images {args.width}x{args.height}, {args.views or 'default'} views per scene, "
@@ -141,6 +184,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="/tmp/triags_ablation")
     ap.add_argument("--md", default="bench/results/ablation.md")
     ap.add_argument("--dump-residuals", action="store_true", help="write TGGC residual maps (PNG + npy)")
+    ap.add_argument("--floor", action="store_true",
+                    help=f"add the '{FLOOR}' row: the exact depth maps through the same TSDF and scoring")
     args = ap.parse_args(argv)
 
     root = Path(args.out)
@@ -163,6 +208,12 @@ def main(argv=None) -> int:
     jobs = [(s, v) for s in scenes if "noise" not in s for v in args.variants.split(",") if v]
     if args.noise_scene:
         jobs += [(s, v) for s in scenes if "noise" in s for v in args.noise_variants.split(",") if v]
+    if args.floor:
+        for s in scenes:
+            if (s, FLOOR) not in results:
+                results[(s, FLOOR)] = tsdf_floor(scenes[s])
+                print(f"[ablation] {s} / {FLOOR}: {results[(s, FLOOR)]}", file=sys.stderr, flush=True)
+        res_path.write_text(json.dumps({"|".join(k): r for k, r in results.items()}, indent=1))
     for s, v in jobs:
         if (s, v) in results:
             continue
