@@ -214,3 +214,64 @@ def test_neighbour_samples_across_a_depth_edge_are_dropped():
     uv = torch.tensor([[2.0, 3.0], [4.0, 3.0], [4.6, 3.0], [6.0, 3.0]], dtype=torch.float64)
     assert _taps_agree(D, uv, 0.1).tolist() == [True, False, True, True]
     assert _taps_agree(D, uv, 0.6).all()
+
+
+def test_fused_consensus_solve_matches_pytorch(scene):
+    """The C++ consensus solve (float32 CPU) equals the PyTorch normal-equation path: consensus
+    points, and the gradients the loss sends to the reference depth and the rendered neighbour."""
+    import triags.losses.triangulation as T
+
+    _, D = scene
+    outs = []
+    for fused in (True, False):
+        orig = T.consensus_point
+        T.consensus_point = lambda *a, _f=fused, _o=orig, **k: _o(*a, fused=_f)
+        try:
+            d_ref = (D[REF] + 0.02 * torch.sin(torch.arange(D[REF].numel()).reshape(D[REF].shape)
+                                                .double() / 50)).float().requires_grad_(True)
+            d_nb = D[4].float().clone().requires_grad_(True)
+            nbd = [d_nb if j == 4 else D[j].float() for j in NBS]
+            loss, info = _run(scene, d_ref, nbd, irls_iters=2)
+            loss.backward()
+        finally:
+            T.consensus_point = orig
+        outs.append((float(loss.detach()), info["X_star"], info["valid"], d_ref.grad, d_nb.grad))
+    (l1, x1, v1, gr1, gn1), (l2, x2, v2, gr2, gn2) = outs
+    assert torch.equal(v1, v2) and v1.sum() > 1000
+    assert (x1[v1] - x2[v1]).norm(dim=-1).max() < 1e-5 * EXTENT
+    assert l1 == pytest.approx(l2, rel=1e-4)
+    for a, b in ((gr1, gr2), (gn1, gn2)):
+        assert b.abs().sum() > 0
+        assert float((a - b).abs().max() / b.abs().max()) < 1e-3
+
+
+def test_fused_consensus_point_gradient_in_the_observations():
+    """consensus_point's analytic backward (C++) against autograd through the PyTorch solve, on
+    random well-posed systems with some zero-weight views and one singular pixel."""
+    from triags.losses.triangulation import consensus_point
+
+    g = torch.Generator().manual_seed(1)
+    cams = ring_cameras(n=5, spread_deg=40.0, width=80, height=60, f=80.0)
+    P = torch.stack([c.K.double() @ c.viewmat.double()[:3] for c in cams]).float()
+    Pn = 64
+    X = 0.3 * torch.randn(Pn, 3, generator=g, dtype=torch.float64)
+    Xh = torch.cat([X, torch.ones(Pn, 1, dtype=torch.float64)], 1)
+    proj = torch.einsum("vij,pj->pvi", P.double(), Xh)
+    O = (proj[..., :2] / proj[..., 2:]).float() + 4.0 * torch.randn(Pn, 5, 2, generator=g)
+    w = (torch.rand(Pn, 5, generator=g) > 0.2).float()
+    w[:, 0] = 1.0
+    w[0, 1:] = 0.0  # only its own ray: singular
+    X0 = (X + 0.01 * torch.randn(Pn, 3, generator=g, dtype=torch.float64)).float()
+    s = (proj[:, 0, 2]).float()
+    ref_O = O.clone().requires_grad_(True)
+    ours_O = O.clone().requires_grad_(True)
+    Xr, okr = consensus_point(ref_O, P, w, X0, s, fused=False)
+    Xo, oko = consensus_point(ours_O, P, w, X0, s, fused=True)
+    assert torch.equal(okr, oko) and not oko[0] and oko[1:].all()
+    torch.testing.assert_close(Xo[oko], Xr[okr].float(), atol=1e-5, rtol=1e-5)
+    wts = torch.randn(Pn, 3, generator=g)
+    (Xr[okr] * wts[okr]).sum().backward()
+    (Xo[oko] * wts[oko]).sum().backward()
+    ga, gb = ours_O.grad, ref_O.grad
+    assert gb.abs().max() > 0
+    assert float((ga - gb).abs().max() / gb.abs().max()) < 1e-4

@@ -254,6 +254,63 @@ def _solve3(M: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return torch.where(ok, x, torch.zeros_like(x)), ok[:, 0]
 
 
+class _ConsensusSolve(torch.autograd.Function):
+    """``x (P, 3)`` and ``ok (P,)`` of the conditioned normal-equation DLT in C++
+    (``render/csrc/cpu/consensus.cpp``), differentiable in the observations ``O`` only (the
+    cameras, ``X0``, ``s`` and the weights are constants of the solve). Equal to
+    ``_solve3`` on ``dlt_rows(_conditioned_P(P, X0, s), O)`` with ``solve_dlt``'s weights."""
+
+    @staticmethod
+    def forward(ctx, O, P, w, X0, s):
+        from ..render import _ext
+
+        O, P, w, X0, s = (t.detach().to(torch.float32).contiguous() for t in (O, P, w, X0, s))
+        Pn, V = O.shape[:2]
+        x = torch.empty(Pn, 3)
+        ok = torch.empty(Pn, dtype=torch.uint8)
+        _ext.load().consensus_solve(Pn, V, P.data_ptr(), O.data_ptr(), w.data_ptr(), X0.data_ptr(),
+                                    s.data_ptr(), x.data_ptr(), ok.data_ptr(), torch.get_num_threads())
+        ctx.save_for_backward(O, P, w, X0, s)
+        ctx.mark_non_differentiable(ok)
+        return x, ok.bool()
+
+    @staticmethod
+    def backward(ctx, g_x, _g_ok):
+        from ..render import _ext
+
+        O, P, w, X0, s = ctx.saved_tensors
+        Pn, V = O.shape[:2]
+        g_x = g_x.to(torch.float32).contiguous()
+        g_O = torch.empty_like(O)
+        _ext.load().consensus_solve_backward(Pn, V, P.data_ptr(), O.data_ptr(), w.data_ptr(),
+                                             X0.data_ptr(), s.data_ptr(), g_x.data_ptr(),
+                                             g_O.data_ptr(), torch.get_num_threads())
+        return g_O, None, None, None, None
+
+
+def consensus_point(O, P, w, X0, s, fused: bool | None = None):
+    """The consensus ``X* (P, 3)`` and ``ok (P,)`` of the conditioned inhomogeneous DLT.
+
+    ``O (P, V, 2)`` observations in the views ``P (V, 3, 4)``, ``w (P, V)`` view weights,
+    ``X0 (P, 3)`` / ``s (P,)`` the conditioning (detached). ``fused`` (default: float32 CPU with
+    the extension) runs the C++ solve; otherwise ``solve_dlt(solver="normal")`` in float64.
+    """
+    if fused is None:
+        from .photometric import _fused_available
+
+        fused = O.device.type == "cpu" and O.dtype == torch.float32 and _fused_available()
+    if fused:
+        x, ok = _ConsensusSolve.apply(O, P, w, X0, s)
+        x = x.to(O.dtype)
+    else:
+        h = solve_dlt(dlt_rows(_conditioned_P(P, X0, s), O), w, "normal", torch.float64)
+        ok = h[:, 3].abs() > 0
+        x = -h[:, :3] / torch.where(ok, h[:, 3], torch.ones_like(h[:, 3]))[:, None]
+    # as the homogeneous path: h4 = 1 / |(-x, 1)| must exceed 1e-6
+    ok = ok & ((x.detach() * x.detach()).sum(-1) < 1e12)
+    return X0 - s[:, None] * torch.where(ok[:, None], x, torch.zeros_like(x)), ok
+
+
 def _conditioned_P(P: torch.Tensor, X0: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
     """``P_v @ T_p`` with ``T_p = [[s_p I, X0_p], [0, 1]]``: (V, 3, 4), (P, 3), (P,) -> (P, V, 3, 4)."""
     M = P[None, :, :, :3] * s[:, None, None, None]
@@ -466,22 +523,22 @@ def tggc_loss(
         s = d.detach().clamp_min(1e-8)
         if cfg.detach_consensus:
             O = O.detach()
-        Pc = _conditioned_P(P_all, X0, s)
-        A = dlt_rows(Pc, O)
-        h = solve_dlt(A, w, cfg.solver, sdt)
-        for _ in range(cfg.irls_iters):
-            # Cauchy weights on each neighbour's 3D disagreement with the current consensus, at the
-            # Geman-McClure scale: a view whose surface point on the reference ray is many sigma
-            # away (an occluder the forward-backward gate let through) stops pulling X*.
-            with torch.no_grad():
+        if cfg.solver == "normal" and sdt == torch.float64:
+            # the closed-form solve, fused in C++ on the CPU (same arithmetic, float64 inside)
+            X_star, h4_ok = consensus_point(O, P_all, w, X0, s)
+            for _ in range(cfg.irls_iters):
+                w_irls = _irls_weights(cfg, w, X_star.detach(), Y_all, sigma)
+                X_star, h4_ok = consensus_point(O, P_all, w_irls, X0, s)
+        else:
+            Pc = _conditioned_P(P_all, X0, s)
+            A = dlt_rows(Pc, O)
+            h = solve_dlt(A, w, cfg.solver, sdt)
+            for _ in range(cfg.irls_iters):
                 Xs = X0 + s[:, None] * h[:, :3] / h[:, 3:].where(h[:, 3:].abs() > 1e-12, torch.full_like(h[:, 3:], 1e-12))
-                err = (Xs[:, None] - Y_all).norm(dim=-1)  # (P, k)
-                w_irls = w.clone()
-                w_irls[:, 1:] = w[:, 1:] / (1.0 + (err / (cfg.irls_scale_sigma * sigma)) ** 2)
-            h = solve_dlt(A, w_irls, cfg.solver, sdt)
-        h4 = h[:, 3]
-        h4_ok = h4.abs() > 1e-6
-        X_star = X0 + s[:, None] * h[:, :3] / torch.where(h4_ok, h4, torch.ones_like(h4))[:, None]
+                h = solve_dlt(A, _irls_weights(cfg, w, Xs.detach(), Y_all, sigma), cfg.solver, sdt)
+            h4 = h[:, 3]
+            h4_ok = h4.abs() > 1e-6
+            X_star = X0 + s[:, None] * h[:, :3] / torch.where(h4_ok, h4, torch.ones_like(h4))[:, None]
     else:  # literal: the paper, world frame, signed dehomogenisation
         A = dlt_rows(P_all[None].expand(len(O), -1, -1, -1), O)
         h = solve_dlt(A, w, "svd" if cfg.solver == "normal" else cfg.solver, sdt)  # the paper's SVD
@@ -510,6 +567,17 @@ def tggc_loss(
         "sigma": sigma, "raw": float(raw.detach()), "n_valid": int(valid.sum()), "flipped_frac": 0.0,
     }
     return cfg.weight * raw, info
+
+
+@torch.no_grad()
+def _irls_weights(cfg, w, X_star, Y_all, sigma):
+    """Cauchy weights on each neighbour's 3D disagreement with the current consensus, at the
+    Geman-McClure scale: a view whose surface point on the reference ray is many sigma away (an
+    occluder the forward-backward gate let through) stops pulling X*."""
+    err = (X_star[:, None] - Y_all).norm(dim=-1)  # (P, k)
+    w_irls = w.clone()
+    w_irls[:, 1:] = w[:, 1:] / (1.0 + (err / (cfg.irls_scale_sigma * sigma)) ** 2)
+    return w_irls
 
 
 def _released(cfg, D, pix, d, X_r, P_all, O, w, n_views, view_valid, sigma, pixel_weights, empty):

@@ -131,6 +131,18 @@ static void depth_normal_backward(int H, int W, int nmaps, addr normal, addr dep
                                 P<float>(g_err), P<float>(g_normal), P<float>(g_depths), nt);
 }
 
+static void consensus_solve(int64_t Pn, int V, addr cams, addr O, addr w, addr X0, addr s,
+                            addr x, addr ok, int nt) {
+  triags::consensus_solve(Pn, V, P<float>(cams), P<float>(O), P<float>(w), P<float>(X0),
+                          P<float>(s), P<float>(x), P<uint8_t>(ok), nt);
+}
+
+static void consensus_solve_backward(int64_t Pn, int V, addr cams, addr O, addr w, addr X0,
+                                     addr s, addr g_x, addr g_O, int nt) {
+  triags::consensus_solve_backward(Pn, V, P<float>(cams), P<float>(O), P<float>(w), P<float>(X0),
+                                   P<float>(s), P<float>(g_x), P<float>(g_O), nt);
+}
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   const auto nogil = py::call_guard<py::gil_scoped_release>();
   m.attr("SPLAT_BYTES") = (int)sizeof(triags::Splat);
@@ -149,4 +161,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("ssim_backward", &ssim_backward, nogil);
   m.def("depth_normal_forward", &depth_normal_forward, nogil);
   m.def("depth_normal_backward", &depth_normal_backward, nogil);
+  m.def("consensus_solve", &consensus_solve, nogil);
+  m.def("consensus_solve_backward", &consensus_solve_backward, nogil);
 }

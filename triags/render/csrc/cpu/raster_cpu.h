@@ -130,4 +130,14 @@ void depth_normal_backward(int H, int W, int nmaps, const float* normal, const f
                            const float* rays, const float* g_err, float* g_normal,
                            float* g_depths, int nthreads);
 
+
+// TGGC consensus solve in the conditioned frame (consensus.cpp): P (V, 3, 4), O (Pn, V, 2),
+// w (Pn, V), X0 (Pn, 3), s (Pn) -> x (Pn, 3), ok (Pn); X* = X0 - s x. The backward maps
+// g_x (Pn, 3) to g_O (Pn, V, 2).
+void consensus_solve(int64_t Pn, int V, const float* P, const float* O, const float* w,
+                     const float* X0, const float* s, float* x, uint8_t* ok, int nthreads);
+void consensus_solve_backward(int64_t Pn, int V, const float* P, const float* O, const float* w,
+                              const float* X0, const float* s, const float* g_x, float* g_O,
+                              int nthreads);
+
 }  // namespace triags
