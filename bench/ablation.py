@@ -147,9 +147,9 @@ def write_markdown(results: dict, path: Path, args) -> None:
     lines = [
         "# TGGC ablation (small CPU run)", "",
         f"Steps {args.steps}, images {args.width}x{args.height}, {args.views or 'default'} views per scene, "
-        "CPU (2 shared cores: iterations/s are noisy, compare within a column only).", "",
+        "CPU, 2 cores (iterations/s are noisy when runs share the machine: see the notes).", "",
     ]
-    for metric, nd in (("chamfer", 4), ("f1", 3), ("psnr", 2), ("its_per_s", 2)):
+    for metric, nd in (("chamfer", 5), ("f1", 3), ("psnr", 2), ("its_per_s", 2)):
         lines += [f"## {metric}", "", "| variant | " + " | ".join(scenes) + " | mean DTU-like |",
                   "|---|" + "---|" * (len(scenes) + 1)]
         for v in variants:
