@@ -78,13 +78,8 @@ class _EmuExt:
         m.pack(n, means2d.data_ptr(), conic.data_ptr(), opac.data_ptr(), plane.data_ptr(),
                bounds.data_ptr(), normal.data_ptr(), sp)
         ranges, lst = self._bin_emulated(n, sp, depths, radii, rect, width, height)
-        f = dict(dtype=torch.float32)
-        color = torch.empty(height, width, cp, **f)
-        alpha, depth, median = (torch.empty(height, width, 1, **f) for _ in range(3))
-        nimg = torch.empty(height, width, 3, **f)
-        t_final, nnorm = torch.empty(height * width, **f), torch.empty(height * width, **f)
-        last = torch.empty(height * width, dtype=torch.int32)
-        medpos = torch.empty(height * width, dtype=torch.int32)
+        color, alpha, depth, median, nimg, t_final, nnorm, last, medpos = cpu.forward_buffers(
+            width, height, cp)
         m.forward(sp, colors_p.data_ptr(), cp, bg_p.data_ptr(), ranges.data_ptr(),
                   lst.data_ptr(), width, height, color.data_ptr(), alpha.data_ptr(),
                   depth.data_ptr(), median.data_ptr(), nimg.data_ptr(), t_final.data_ptr(),

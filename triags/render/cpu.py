@@ -127,6 +127,20 @@ def preprocess(means, quats, scales, opacities, colors, viewmat, K, width, heigh
     return Projected(means2d, conic, opac, plane, bounds, normal, rgb, depths, radii, rect)
 
 
+def forward_buffers(width: int, height: int, C: int):
+    """The raw-address forward's outputs, allocated: colour (H, W, C); alpha, depth, median
+    (H, W, 1); normal (H, W, 3); and what the backward reads per pixel: t_final, nnorm (H*W)
+    float32, last, medpos (H*W) int32."""
+    f = dict(dtype=torch.float32)
+    color = torch.empty(height, width, C, **f)
+    alpha, depth, median = (torch.empty(height, width, 1, **f) for _ in range(3))
+    nimg = torch.empty(height, width, 3, **f)
+    t_final, nnorm = torch.empty(height * width, **f), torch.empty(height * width, **f)
+    last = torch.empty(height * width, dtype=torch.int32)
+    medpos = torch.empty(height * width, dtype=torch.int32)
+    return color, alpha, depth, median, nimg, t_final, nnorm, last, medpos
+
+
 class _Composite(torch.autograd.Function):
     """Tensors in, images out. ``ext_load`` returns either the CPU extension (raw-address
     protocol: ``pack``/``sort_and_count``/``fill_tiles``/``forward``/``backward``) or an
@@ -168,13 +182,8 @@ class _Composite(torch.autograd.Function):
         ext.fill_tiles(m, ids.data_ptr(), rect.data_ptr(), width, height, offsets.data_ptr(),
                        lst.data_ptr(), ent.data_ptr(), gstart.data_ptr())
 
-        f = dict(dtype=torch.float32)
-        color = torch.empty(height, width, C, **f)
-        alpha, depth, median = (torch.empty(height, width, 1, **f) for _ in range(3))
-        nimg = torch.empty(height, width, 3, **f)
-        t_final, nnorm = torch.empty(height * width, **f), torch.empty(height * width, **f)
-        last = torch.empty(height * width, dtype=torch.int32)
-        medpos = torch.empty(height * width, dtype=torch.int32)
+        color, alpha, depth, median, nimg, t_final, nnorm, last, medpos = forward_buffers(
+            width, height, C)
         stats = torch.zeros(2, dtype=torch.int64) if STATS is not None else None
         ext.forward(sp_addr, colors.data_ptr(), C, bg.data_ptr(), offsets.data_ptr(),
                     lst.data_ptr(), width, height, nt, color.data_ptr(),
