@@ -206,14 +206,18 @@ def test_depth_cache():
 
 
 def test_neighbour_samples_across_a_depth_edge_are_dropped():
-    from triags.losses.triangulation import _taps_agree
+    from triags.losses.triangulation import _sample_depth_many
 
     D = torch.full((6, 8), 2.0, dtype=torch.float64)
     D[:, 4:] = 3.0  # a step edge between columns 3 and 4 (pixel centres 3.5 and 4.5)
     # u = 4.0 interpolates between the centres 3.5 (depth 2) and 4.5 (depth 3): dropped
     uv = torch.tensor([[2.0, 3.0], [4.0, 3.0], [4.6, 3.0], [6.0, 3.0]], dtype=torch.float64)
-    assert _taps_agree(D, uv, 0.1).tolist() == [True, False, True, True]
-    assert _taps_agree(D, uv, 0.6).all()
+
+    def agree(rel):
+        return _sample_depth_many(D[None], uv[:, None], rel)[1][:, 0]
+
+    assert agree(0.1).tolist() == [True, False, True, True]
+    assert agree(0.6).all()
 
 
 def test_fused_consensus_solve_matches_pytorch(scene):

@@ -91,10 +91,10 @@ class _FusedErrors(torch.autograd.Function):
 
 
 def _can_fuse(*ts: torch.Tensor) -> bool:
-    from .photometric import _fused_available
+    from ..render import _ext
 
     return all(t.device.type == "cpu" and t.dtype == torch.float32 for t in ts) \
-        and _fused_available()
+        and _ext.available()
 
 
 def depth_normal_errors(normal: torch.Tensor, D: torch.Tensor, K: torch.Tensor,

@@ -115,22 +115,12 @@ class _FusedSSIM(torch.autograd.Function):
         return gx, None, None, None
 
 
-@functools.lru_cache(maxsize=1)
-def _fused_available() -> bool:
-    from ..errors import BackendError
+def _can_fuse(img: torch.Tensor, gt: torch.Tensor, window: int) -> bool:
     from ..render import _ext
 
-    try:
-        _ext.load()
-        return True
-    except BackendError:
-        return False
-
-
-def _can_fuse(img: torch.Tensor, gt: torch.Tensor, window: int) -> bool:
     return (img.device.type == "cpu" and img.dtype == torch.float32 and gt.dtype == torch.float32
             and img.dim() == 3 and img.shape == gt.shape and not gt.requires_grad
-            and window % 2 == 1 and _fused_available())
+            and window % 2 == 1 and _ext.available())
 
 
 def ssim(

@@ -296,9 +296,9 @@ def consensus_point(O, P, w, X0, s, fused: bool | None = None):
     the extension) runs the C++ solve; otherwise ``solve_dlt(solver="normal")`` in float64.
     """
     if fused is None:
-        from .photometric import _fused_available
+        from ..render import _ext
 
-        fused = O.device.type == "cpu" and O.dtype == torch.float32 and _fused_available()
+        fused = O.device.type == "cpu" and O.dtype == torch.float32 and _ext.available()
     if fused:
         x, ok = _ConsensusSolve.apply(O, P, w, X0, s)
         x = x.to(O.dtype)
@@ -375,23 +375,6 @@ def _sample_depth_many(Dn: torch.Tensor, uv: torch.Tensor, rel: float):
     s_inv = (wts * inv).sum(-1)
     z = torch.where(ok, 1.0 / torch.where(ok, s_inv, torch.ones_like(s_inv)), torch.zeros_like(s_inv))
     return z, ok
-
-
-def _taps_agree(depth: torch.Tensor, uv: torch.Tensor, rel: float) -> torch.Tensor:
-    """True where the 4 bilinear taps of ``depth`` at ``uv`` agree within ``1 + rel`` (max / min).
-
-    At a depth discontinuity the interpolated depth belongs to no surface; the forward-backward
-    gate only catches it when the jump is large in pixels, so those samples are dropped here.
-    """
-    H, W = depth.shape
-    x = (uv[..., 0] - 0.5).floor().long()
-    y = (uv[..., 1] - 0.5).floor().long()
-    x0, x1 = x.clamp(0, W - 1), (x + 1).clamp(0, W - 1)
-    y0, y1 = y.clamp(0, H - 1), (y + 1).clamp(0, H - 1)
-    d = depth.detach()
-    taps = torch.stack([d[y0, x0], d[y0, x1], d[y1, x0], d[y1, x1]], -1)
-    lo = taps.min(-1).values
-    return (lo > 0) & (taps.max(-1).values <= (1.0 + rel) * lo)
 
 
 def _sample_pixels(D: torch.Tensor, n: int, generator) -> torch.Tensor:

@@ -139,13 +139,9 @@ def _validate(means, quats, scales, opacities, colors, viewmat, K, width, height
 
 def available_backends() -> list[str]:
     """Backends that work in this process (``"reference"`` always)."""
-    out = ["reference"]
-    try:
-        from . import _ext
-        _ext.load()
-        out.append("cpu")
-    except BackendError:
-        pass
+    from . import _ext
+
+    out = ["reference"] + (["cpu"] if _ext.available() else [])
     if torch.cuda.is_available():
         try:
             from . import _cuda_build

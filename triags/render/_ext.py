@@ -130,3 +130,12 @@ def load(verbose: bool = False):
                                   f"compiler output (last lines):\n{tail}")
             raise _error from None
         return _module
+
+
+def available() -> bool:
+    """Whether the extension loads here (building it on first call); never raises."""
+    try:
+        load()
+        return True
+    except BackendError:
+        return False
