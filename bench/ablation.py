@@ -97,6 +97,18 @@ def run_one(scene_path: Path, out: Path, variant: str, steps: int, extra: dict, 
     }
 
 
+def remesh_one(run_dir: Path) -> dict:
+    """Fuse and score a finished run's mesh again from its saved model (no training)."""
+    import datetime
+
+    from triags.train.pipeline import mesh_run
+
+    geo = mesh_run(run_dir, device="cpu", progress=False).get("geometry") or {}
+    return {"chamfer": geo.get("chamfer"), "f1": geo.get("f1"), "accuracy": geo.get("accuracy"),
+            "completeness": geo.get("completeness"),
+            "remeshed": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")}
+
+
 def tsdf_floor(scene_path: Path) -> dict:
     """Chamfer/F1 of the TSDF of the scene's exact depth maps, meshed and scored as a run is."""
     import dataclasses
@@ -184,6 +196,9 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="/tmp/triags_ablation")
     ap.add_argument("--md", default="bench/results/ablation.md")
     ap.add_argument("--dump-residuals", action="store_true", help="write TGGC residual maps (PNG + npy)")
+    ap.add_argument("--remesh", action="store_true",
+                    help="re-fuse and re-score the finished runs' meshes from their saved models "
+                         "(training is not repeated; use after a change to the mesher or scoring)")
     ap.add_argument("--floor", action="store_true",
                     help=f"add the '{FLOOR}' row: the exact depth maps through the same TSDF and scoring")
     args = ap.parse_args(argv)
@@ -208,7 +223,15 @@ def main(argv=None) -> int:
     jobs = [(s, v) for s in scenes if "noise" not in s for v in args.variants.split(",") if v]
     if args.noise_scene:
         jobs += [(s, v) for s in scenes if "noise" in s for v in args.noise_variants.split(",") if v]
-    if args.floor:
+    if args.remesh:
+        for key in sorted(k for k, r in results.items() if k[1] != FLOOR and "chamfer" in r):
+            results[key].update(remesh_one(root / "runs" / key[0] / key[1]))
+            print(f"[ablation] {'/'.join(key)} re-meshed: chamfer {results[key]['chamfer']:.5f}",
+                  file=sys.stderr, flush=True)
+        for key in [k for k in results if k[1] == FLOOR]:
+            del results[key]  # the floor is a mesh too: fuse it again below
+        res_path.write_text(json.dumps({"|".join(k): r for k, r in results.items()}, indent=1))
+    if args.floor or args.remesh:
         for s in scenes:
             if (s, FLOOR) not in results:
                 results[(s, FLOOR)] = tsdf_floor(scenes[s])

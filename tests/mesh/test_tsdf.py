@@ -44,12 +44,14 @@ def test_sphere_mesh_is_on_the_sphere():
     v = np.asarray(mesh.vertices)
     assert len(mesh.triangles) > 1000
     err = np.linalg.norm(v, axis=1) - R_SPHERE
-    # Open3D looks depth up at the nearest pixel, so the error scale is the pixel footprint on
-    # the surface (1.5 units away at focal 90: 0.017), not the voxel
+    # Open3D looks depth up at one pixel per voxel, so the error scale is the pixel footprint on
+    # the surface (1.5 units away at focal 90: 0.017), not the voxel. Measured 2026-12-13: mean
+    # 0.06, median |err| 0.09, 99th percentile 0.44 footprints; with the principal point off by
+    # half a pixel (the bug this guards against) 0.14 / 0.28 / 0.95.
     footprint = (2.0 - R_SPHERE) / F
-    assert abs(err.mean()) < 0.25 * footprint  # no bias (a +-0.5 px convention slip gives ~0.5)
-    assert np.median(np.abs(err)) < 0.5 * footprint
-    assert np.percentile(np.abs(err), 99) < 1.5 * footprint
+    assert abs(err.mean()) < 0.1 * footprint
+    assert np.median(np.abs(err)) < 0.15 * footprint
+    assert np.percentile(np.abs(err), 99) < 0.65 * footprint
     # the whole sphere is covered (normals all around), and colours came through
     assert (v.max(0) - v.min(0)).min() > 1.9 * R_SPHERE
     assert np.allclose(np.asarray(mesh.vertex_colors).mean(0), 0.25, atol=0.02)

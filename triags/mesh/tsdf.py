@@ -3,8 +3,9 @@
 Open3D 0.20's legacy ``ScalableTSDFVolume`` returns an empty mesh for input that 0.19 fuses
 (checked here: 30 views of a sphere give 0 triangles), so this module uses the tensor
 ``o3d.t.geometry.VoxelBlockGrid``, which works on 0.18-0.20 and is what RaDe-GS's own original
-``mesh_extract.py`` used. Depth is z-depth; Open3D indexes pixels by their integer corner, so
-its principal point is ours minus 0.5 (``triags.cameras`` puts pixel centres at +0.5).
+``mesh_extract.py`` used. Depth is z-depth. Open3D's integration reads the pixel
+``(int(u), int(v))`` for a voxel projecting to ``(u, v)``: pixel i covers [i, i+1), the same
+convention as ``triags.cameras`` (centres at +0.5), so our intrinsics go to Open3D unchanged.
 
 Pipeline: :func:`mesh_bounds` (focus sphere, voxel, truncation) -> :func:`fuse` over
 ``(camera, depth, colour)`` frames -> :func:`clean_mesh` (largest clusters) -> ``mesh.ply``.
@@ -82,9 +83,11 @@ def mesh_bounds(cameras: list[Camera], center=None, object_radius: float | None 
 
 
 def _o3d_intrinsics(K: torch.Tensor) -> o3c.Tensor:
+    # Unchanged on purpose: Open3D's integration projects a voxel to (u, v) and reads the pixel
+    # int(u), int(v), so pixel i covers [i, i+1), which is our +0.5-centre convention already.
+    # (Subtracting 0.5 here, as this function did until 2026-12-13, shifted every fused surface
+    # by half a pixel: on exact depth maps it tripled the mesh error.)
     k = K.detach().double().cpu().numpy().copy()
-    k[0, 2] -= 0.5  # our pixel centres are at +0.5; Open3D's at the integer index
-    k[1, 2] -= 0.5
     return o3c.Tensor(k, o3c.float64)
 
 
