@@ -37,6 +37,9 @@ def add_arguments(p) -> None:
     p.add_argument("--threshold", type=float, help="generic: F1 distance threshold")
     p.add_argument("--box", help="generic: crop box 'x0,y0,z0,x1,y1,z1' (default: the scene's)")
     p.add_argument("--samples", type=int, default=200_000, help="generic: points per mesh")
+    p.add_argument("--distance", choices=["surface", "points"], default="surface",
+                   help="generic: measure to the other side's triangles (exact) or to its "
+                        "nearest sample (point-to-point, has a sampling floor)")
     p.add_argument("--scan", type=int, help="dtu: scan id")
     p.add_argument("--no-cull", action="store_true", help="dtu: skip mask culling (PGSR)")
     p.add_argument("--scene-name", help="tnt: scene name (names the GT files)")
@@ -97,7 +100,7 @@ def evaluate_run(args) -> dict:
             thr = 0.01 * float(np.linalg.norm(g.max(0) - g.min(0)))
             out["threshold_rule"] = "1% of the GT bounding-box diagonal"
         out["geometry"] = score_geometry(mesh, args.gt, threshold=thr, box=box,
-                                         n_samples=args.samples)
+                                         n_samples=args.samples, distance=args.distance)
     elif args.protocol == "dtu":
         from .dtu import evaluate_scan
 

@@ -2,7 +2,14 @@
 
 Accuracy (prediction -> GT), completeness (GT -> prediction), Chamfer (their mean) and
 precision / recall / F1 at a distance threshold, on points sampled from the meshes and cropped to a
-scoring box. Nearest neighbours come from SciPy's cKDTree (``workers=-1``).
+scoring box.
+
+Distances go to the other side's *surface* wherever that side is a mesh (exact point-to-triangle
+distance, Open3D's ``RaycastingScene``), else to its nearest point (SciPy's cKDTree). Point-to-point
+distances between two finite samplings of the same surface are not zero: a perfect reconstruction
+scores about half the sample spacing (0.0015-0.002 on the synthetic scenes, a third of a good
+run's error there), which hides differences between methods. ``distance="points"`` gives the
+point-to-point variant.
 
 These are the generic metrics that ``triags train`` reports on synthetic scenes; the benchmark
 protocols (``dtu.py``, ``tnt.py``, ``nerf.py``) build on the same primitives but follow their own
@@ -24,6 +31,7 @@ __all__ = [
     "read_points",
     "sample_mesh",
     "nn_distances",
+    "surface_distances",
     "crop_to_box",
     "distance_metrics",
     "score_geometry",
@@ -86,6 +94,22 @@ def nn_distances(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     return d
 
 
+def surface_distances(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Unsigned distance from every point (N, 3) to the nearest point of a triangle mesh: (N,).
+
+    Computed in float32 by Open3D (relative round-off ~1e-7 of the coordinates' magnitude).
+    """
+    if len(points) == 0:
+        return np.zeros(0)
+    if faces is None or len(faces) == 0:
+        return np.full(len(points), np.inf)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(vertices, np.float32)),
+                        o3d.core.Tensor(np.ascontiguousarray(faces, np.uint32)))
+    q = o3d.core.Tensor(np.ascontiguousarray(points, np.float32))
+    return scene.compute_distance(q).numpy().astype(np.float64)
+
+
 def crop_to_box(points: np.ndarray, box_min, box_max) -> np.ndarray:
     """The points inside the axis-aligned box ``[box_min, box_max]`` (inclusive)."""
     lo = np.asarray(box_min, np.float64)
@@ -94,20 +118,26 @@ def crop_to_box(points: np.ndarray, box_min, box_max) -> np.ndarray:
     return points[keep]
 
 
-def distance_metrics(pred: np.ndarray, gt: np.ndarray, threshold: float) -> dict:
+def distance_metrics(pred: np.ndarray, gt: np.ndarray, threshold: float, *,
+                     pred_surface: tuple | None = None, gt_surface: tuple | None = None) -> dict:
     """Accuracy, completeness, Chamfer and precision / recall / F1 between two point sets.
 
     Args:
         pred: (N, 3) points of the reconstruction.
         gt: (M, 3) points of the ground truth.
         threshold: distance under which a point counts as correct (precision / recall).
+        pred_surface, gt_surface: optional ``(vertices, faces)`` meshes: distances *to* that side
+            are then measured to its surface (:func:`surface_distances`) instead of its points.
     Returns:
         dict with ``accuracy`` (mean pred->GT distance), ``completeness`` (mean GT->pred),
         ``chamfer`` ((acc + comp) / 2), ``precision``, ``recall``, ``f1``, ``threshold``,
         ``n_pred``, ``n_gt``. An empty prediction scores inf distances and zero F1.
     """
-    d_acc = nn_distances(pred, gt)
-    d_comp = nn_distances(gt, pred)
+    if len(pred) == 0:
+        d_acc, d_comp = np.zeros(0), np.full(len(gt), np.inf)
+    else:
+        d_acc = surface_distances(pred, *gt_surface) if gt_surface else nn_distances(pred, gt)
+        d_comp = surface_distances(gt, *pred_surface) if pred_surface else nn_distances(gt, pred)
     acc = float(d_acc.mean()) if len(d_acc) else float("inf")
     comp = float(d_comp.mean()) if len(d_comp) else float("inf")
     prec = float((d_acc < threshold).mean()) if len(d_acc) else 0.0
@@ -134,13 +164,20 @@ def score_geometry(
     box: tuple | None = None,
     n_samples: int = 200_000,
     seed: int = 0,
+    gt_surface_path: str | None = None,
+    distance: str = "surface",
 ) -> dict:
     """Score a reconstructed mesh (or point cloud) file against a GT mesh or point cloud file.
 
     Meshes are sampled uniformly with ``n_samples`` points (seeded); point clouds are used as they
     are. Both sets are cropped to ``box = (min_xyz, max_xyz)`` when given, then compared with
-    :func:`distance_metrics`. The returned dict also says how the points were obtained.
+    :func:`distance_metrics`. With ``distance="surface"`` (default) distances to a mesh are
+    measured to its triangles; ``gt_surface_path`` names the GT's surface when ``gt_path`` holds
+    points (e.g. the visible-surface points of a synthetic scene, whose mesh is known).
+    ``distance="points"``: nearest sample only. The returned dict says how it was measured.
     """
+    if distance not in ("surface", "points"):
+        raise ValueError(f"distance must be 'surface' or 'points', not {distance!r}")
     pv, pf = read_geometry(pred_path)
     gv, gf = read_geometry(gt_path)
     pred = sample_mesh(pv, pf, n_samples, seed) if pf is not None else pv
@@ -150,7 +187,21 @@ def score_geometry(
         gt = crop_to_box(gt, *box)
         if len(gt) == 0:
             raise DatasetError(f"{gt_path}: no ground-truth point lies inside the scoring box {box}")
-    out = distance_metrics(pred, gt, threshold)
+    gt_surface = pred_surface = None
+    if distance == "surface":
+        if gt_surface_path is not None:
+            sv, sf = read_geometry(gt_surface_path)
+            if sf is None:
+                raise DatasetError(f"{gt_surface_path}: the ground-truth surface has no triangles")
+            gt_surface = (sv, sf)
+        elif gf is not None:
+            gt_surface = (gv, gf)
+        pred_surface = (pv, pf) if pf is not None else None
+    out = distance_metrics(pred, gt, threshold, pred_surface=pred_surface, gt_surface=gt_surface)
+    out["distance"] = {
+        "accuracy": "to the GT surface" if gt_surface else "to the nearest GT point",
+        "completeness": "to the predicted surface" if pred_surface else "to the nearest predicted point",
+    }
     out["sampling"] = {
         "pred": f"{n_samples} uniform area samples" if pf is not None else "point cloud as is",
         "gt": f"{n_samples} uniform area samples" if gf is not None else "point cloud as is",

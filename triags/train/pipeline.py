@@ -229,7 +229,11 @@ def score_mesh(mesh_path: Path, scene, info: dict) -> dict | None:
     thr = float(gt.get("f1_threshold") or (gt.get("meta") or {}).get("f1_threshold")
                 or 0.02 * float(scene.radius))
     box = gt.get("scoring_box")
-    res = score_geometry(str(mesh_path), str(ref), threshold=thr, box=box, n_samples=100_000)
+    # the visible-surface points say where completeness is measured; accuracy goes to the exact
+    # object surface when the scene has it (see triags.eval.geometry on point-to-point floors)
+    surf = gt.get("mesh") if gt.get("points") else None
+    res = score_geometry(str(mesh_path), str(ref), threshold=thr, box=box, n_samples=100_000,
+                         gt_surface_path=None if surf is None else str(surf))
     res["reference"] = str(ref)
     return res
 
