@@ -221,24 +221,17 @@ def test_neighbour_samples_across_a_depth_edge_are_dropped():
 
 
 def test_fused_consensus_solve_matches_pytorch(scene):
-    """The C++ consensus solve (float32 CPU) equals the PyTorch normal-equation path: consensus
+    """The C++ TGGC (observations and solve, float32 CPU) equals the PyTorch definition: consensus
     points, and the gradients the loss sends to the reference depth and the rendered neighbour."""
-    import triags.losses.triangulation as T
-
     _, D = scene
     outs = []
     for fused in (True, False):
-        orig = T.consensus_point
-        T.consensus_point = lambda *a, _f=fused, _o=orig, **k: _o(*a, fused=_f)
-        try:
-            d_ref = (D[REF] + 0.02 * torch.sin(torch.arange(D[REF].numel()).reshape(D[REF].shape)
-                                                .double() / 50)).float().requires_grad_(True)
-            d_nb = D[4].float().clone().requires_grad_(True)
-            nbd = [d_nb if j == 4 else D[j].float() for j in NBS]
-            loss, info = _run(scene, d_ref, nbd, irls_iters=2)
-            loss.backward()
-        finally:
-            T.consensus_point = orig
+        d_ref = (D[REF] + 0.02 * torch.sin(torch.arange(D[REF].numel()).reshape(D[REF].shape)
+                                            .double() / 50)).float().requires_grad_(True)
+        d_nb = D[4].float().clone().requires_grad_(True)
+        nbd = [d_nb if j == 4 else D[j].float() for j in NBS]
+        loss, info = _run(scene, d_ref, nbd, irls_iters=2, fused=fused)
+        loss.backward()
         outs.append((float(loss.detach()), info["X_star"], info["valid"], d_ref.grad, d_nb.grad))
     (l1, x1, v1, gr1, gn1), (l2, x2, v2, gr2, gn2) = outs
     assert torch.equal(v1, v2) and v1.sum() > 1000
@@ -279,3 +272,52 @@ def test_fused_consensus_point_gradient_in_the_observations():
     ga, gb = ours_O.grad, ref_O.grad
     assert gb.abs().max() > 0
     assert float((ga - gb).abs().max() / gb.abs().max()) < 1e-4
+
+
+def test_fused_observations_match_pytorch_values_gates_and_gradients(scene):
+    """consensus_observations in C++ against its PyTorch definition, on a scene where every gate
+    fires: an occluder in one neighbour, a perturbed reference (so X_j != X_r), pixels near the
+    borders, and neighbour maps of different sizes; gradients to X_r and to the rendered map."""
+    from triags.cameras import backproject_depth
+    from triags.losses.triangulation import consensus_observations
+
+    cams, D = scene
+    ref = cams[REF]
+    nbs = [cams[j] for j in NBS]
+    maps = [D[j].float().clone() for j in NBS]
+    maps[2] = rect_occluder_depth(cams[NBS[2]], D[NBS[2]], [0.0, 0.0, 0.3], 0.2, [0.0, 0.0, 1.0]).float()
+    maps[4] = maps[4][:50, :70].contiguous()  # a smaller map: its own bounds apply
+    g = torch.Generator().manual_seed(5)
+    pix = torch.stack([torch.randint(0, ref.width, (3000,), generator=g),
+                       torch.randint(0, ref.height, (3000,), generator=g)], -1)
+    Dr = D[REF].float()
+    d = (Dr[pix[:, 1], pix[:, 0]] * (1 + 0.03 * torch.randn(3000, generator=g))).clamp_min(0.1)
+    uv = pix.float() + 0.5
+    K, Vm = ref.K.float(), ref.viewmat.float()
+    Ks = torch.stack([c.K.float() for c in nbs])
+    Vs = torch.stack([c.viewmat.float() for c in nbs])
+    C_r = -(Vm[:3, :3].T @ Vm[:3, 3])
+    ray = backproject_depth(torch.ones_like(d), K, Vm, uv) - C_r
+    ray = ray / ray.norm(dim=-1, keepdim=True)
+    wts = torch.randn(3000, len(nbs), 2, generator=g)
+    outs = []
+    for fused in (True, False):
+        dd = d.clone().requires_grad_(True)
+        live = maps[1].clone().requires_grad_(True)
+        ms = [live if j == 1 else m for j, m in enumerate(maps)]
+        X_r = backproject_depth(dd, K, Vm, uv)
+        o, Y, ok = consensus_observations(X_r, ray, uv, K, Vm, Ks, Vs, ms, 0.1, 1.0, fused=fused)
+        (o * wts * ok[..., None]).sum().backward()
+        outs.append((o.detach(), Y, ok, dd.grad, live.grad))
+    (o1, Y1, k1, gd1, gm1), (o2, Y2, k2, gd2, gm2) = outs
+    # every gate is exercised, and the two agree on (almost) all of them: float32 PyTorch and
+    # the double-precision kernel may part on a sample that sits on a threshold
+    assert 0.3 < k2.float().mean() < 0.95
+    assert (k1 != k2).float().mean() < 1e-3
+    both = k1 & k2
+    assert (o1[both] - o2[both]).abs().max() < 2e-3  # pixels; float32 through two projections
+    assert (Y1[both] - Y2[both]).abs().max() < 1e-4 * EXTENT
+    assert torch.isfinite(o1).all() and torch.isfinite(Y1).all()
+    for a, b in ((gd1, gd2), (gm1, gm2)):
+        assert b.abs().sum() > 0
+        assert float((a - b).abs().max() / b.abs().max()) < 2e-3

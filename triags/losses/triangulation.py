@@ -377,6 +377,100 @@ def _sample_depth_many(Dn: torch.Tensor, uv: torch.Tensor, rel: float):
     return z, ok
 
 
+def consensus_observations(X_r, ray, uv, K, Vm, Ks, Vs, maps, rel: float, occ_px: float,
+                           fused: bool | None = None):
+    """Each neighbour's observation of the reference pixels' surface points (TGGC consensus).
+
+    For reference points ``X_r (P, 3)`` on the unit rays ``ray (P, 3)`` through the pixels
+    ``uv (P, 2)`` of the reference view ``(K, Vm)`` and ``k`` neighbours ``Ks (k, 3, 3)``,
+    ``Vs (k, 4, 4)`` with depth maps ``maps`` (k tensors (H_j, W_j); a map that requires grad
+    receives it): the neighbour's own surface point ``X_j`` along its ray through ``X_r`` (depth
+    bilinear in inverse depth from four taps), ``Y_j`` the point of the reference ray nearest to
+    it, and ``o_j = pi_j(Y_j)``. Views are gated out (``ok`` False) off the image, behind a
+    camera, across a depth edge (taps differing by more than ``1 + rel``) or occluded (``X_j``
+    back in the reference more than ``occ_px`` from the pixel).
+
+    Returns ``o (P, k, 2)`` (differentiable in ``X_r`` and the maps), ``Y (P, k, 3)`` (detached)
+    and ``ok (P, k)``; entries of gated-out views are finite and carry no gradient.
+    ``fused`` (default: float32 CPU with the extension) runs ``render/csrc/cpu/tggc_obs.cpp``;
+    otherwise the PyTorch definition below.
+    """
+    if fused is None:
+        from ..render import _ext
+
+        fused = (X_r.device.type == "cpu" and X_r.dtype == torch.float32 and _ext.available()
+                 and all(m.device.type == "cpu" for m in maps))
+    sizes = torch.tensor([[m.shape[1], m.shape[0]] for m in maps], device=X_r.device)
+    if fused:
+        consts = (ray, uv, K, Vm, Ks, Vs, sizes, float(rel), float(occ_px))
+        return _ConsensusObservations.apply(X_r, consts, *maps)
+    dt = X_r.dtype
+    Dn = _stack_maps([m.to(dt) for m in maps])  # (k, H, W), zero-padded
+    C_r = -(Vm[:3, :3].T @ Vm[:3, 3])
+    uv_j, z_j = _project_many(X_r[:, None].expand(-1, len(maps), -1), Ks, Vs)  # (P, k, 2), (P, k)
+    inside = (uv_j >= 0.5).all(-1) & (uv_j <= sizes.to(dt) - 0.5).all(-1)
+    dj, dok = _sample_depth_many(Dn, uv_j, rel)  # no blends across depth edges
+    X_j = _backproject_many(dj, Ks, Vs, uv_j)  # each neighbour's own surface point
+    t = ((X_j - C_r) * ray[:, None]).sum(-1)
+    Y_j = C_r + t[..., None] * ray[:, None]  # nearest points of the reference ray
+    o_j, zy = _project_many(Y_j, Ks, Vs)
+    back, _ = project(X_j, K, Vm)
+    fb = (back - uv[:, None]).norm(dim=-1)
+    ok = inside & (z_j > 0) & dok & (t > 0) & (zy > 0) & (fb < occ_px)
+    return o_j, Y_j.detach(), ok
+
+
+class _ConsensusObservations(torch.autograd.Function):
+    """:func:`consensus_observations` in C++: differentiable in ``X_r`` and the depth maps."""
+
+    @staticmethod
+    def forward(ctx, X_r, consts, *maps):
+        from ..render import _ext
+
+        ray, uv, K, Vm, Ks, Vs, sizes, rel, occ = consts
+        f32 = [t.detach().to(torch.float32).contiguous() for t in (X_r, ray, uv, K, Vm, Ks, Vs)]
+        ms = [m.detach().to(torch.float32).contiguous() for m in maps]  # held: their addresses go to C++
+        sizes = sizes.to(torch.int32).contiguous()
+        ptrs = torch.tensor([m.data_ptr() for m in ms], dtype=torch.int64)
+        Pn, k = f32[0].shape[0], len(ms)
+        o = torch.empty(Pn, k, 2)
+        Y = torch.empty(Pn, k, 3)
+        ok = torch.empty(Pn, k, dtype=torch.uint8)
+        _ext.load().tggc_observations(Pn, k, *(t.data_ptr() for t in f32), ptrs.data_ptr(),
+                                      sizes.data_ptr(), rel, occ, o.data_ptr(), Y.data_ptr(),
+                                      ok.data_ptr(), torch.get_num_threads())
+        ctx.save_for_backward(*f32, sizes, ptrs, *ms)
+        ctx.rel, ctx.occ, ctx.k = rel, occ, k
+        ctx.mark_non_differentiable(Y, ok)
+        return o.to(X_r.dtype), Y.to(X_r.dtype), ok.bool()
+
+    @staticmethod
+    def backward(ctx, g_o, _g_Y, _g_ok):
+        from ..render import _ext
+
+        saved = ctx.saved_tensors
+        f32, sizes, ptrs, ms = saved[:7], saved[7], saved[8], saved[9:]
+        Pn, k = f32[0].shape[0], ctx.k
+        g_o = g_o.to(torch.float32).contiguous()
+        g_X = torch.empty(Pn, 3)
+        g_taps = torch.empty(Pn, k, 4)
+        base = torch.empty(Pn, k, dtype=torch.int64)
+        _ext.load().tggc_observations_backward(Pn, k, *(t.data_ptr() for t in f32), ptrs.data_ptr(),
+                                               sizes.data_ptr(), ctx.rel, ctx.occ, g_o.data_ptr(),
+                                               g_X.data_ptr(), g_taps.data_ptr(), base.data_ptr(),
+                                               torch.get_num_threads())
+        g_maps = []
+        for j, m in enumerate(ms):
+            if not ctx.needs_input_grad[2 + j]:
+                g_maps.append(None)
+                continue
+            W = m.shape[1]
+            idx = base[:, j, None] + torch.tensor([0, 1, W, W + 1])
+            g = torch.zeros(m.numel()).index_add_(0, idx.reshape(-1), g_taps[:, j].reshape(-1))
+            g_maps.append(g.view_as(m))
+        return (g_X, None, *g_maps)
+
+
 def _sample_pixels(D: torch.Tensor, n: int, generator) -> torch.Tensor:
     rows, cols = torch.nonzero(D > 0, as_tuple=True)
     if rows.numel() > n:
@@ -409,6 +503,7 @@ def tggc_loss(
     pixels: torch.Tensor | None = None,
     pixel_weights: torch.Tensor | None = None,
     generator: torch.Generator | None = None,
+    fused: bool | None = None,
 ):
     """Triangulation consistency of the reference depth against ``k`` neighbour views.
 
@@ -426,6 +521,8 @@ def tggc_loss(
             with positive depth.
         pixel_weights: optional (H, W) detached per-pixel weights (released mode uses them like
             the released code's geo weights).
+        fused: run the neighbour observations and the solve in C++ (default: float32 CPU with
+            the extension); False runs the PyTorch definitions.
     Returns:
         ``(loss, info)``: ``cfg.weight * mean rho`` over valid pixels (a zero tensor when none) and a
         dict: ``residual`` (P,) ``||X_r - X*||`` (detached), ``valid`` (P,) bool, ``pixels`` (P, 2),
@@ -467,20 +564,14 @@ def tggc_loss(
     C_r = -(Vm[:3, :3].T @ Vm[:3, 3])
     ray = backproject_depth(torch.ones_like(d), K, Vm, uv) - C_r
     ray = ray / ray.norm(dim=-1, keepdim=True)
-    uv_j, z_j = _project_many(X_r[:, None].expand(-1, len(views), -1), Ks, Vs)  # (P, k, 2), (P, k)
-    inside = (uv_j >= 0.5).all(-1) & (uv_j <= sizes - 0.5).all(-1)
-    ok = inside & (z_j > 0)
     if mode == "consensus":
-        Dn = _stack_maps([_hw(nd).to(dt) for _, nd in views])  # (k, H, W), zero-padded
-        dj, dok = _sample_depth_many(Dn, uv_j, cfg.edge_rel)  # no blends across depth edges
-        X_j = _backproject_many(dj, Ks, Vs, uv_j)  # each neighbour's own surface point
-        t = ((X_j - C_r) * ray[:, None]).sum(-1)
-        Y_j = C_r + t[..., None] * ray[:, None]  # nearest points of the reference ray
-        o_j, zy = _project_many(Y_j, Ks, Vs)
-        back, _ = project(X_j, K, Vm)
-        fb = (back - uv[:, None]).norm(dim=-1)
-        ok = ok & dok & (t > 0) & (zy > 0) & (fb < cfg.occlusion_px)
+        o_j, Y_j, ok = consensus_observations(X_r, ray, uv, K, Vm, Ks, Vs,
+                                              [_hw(nd).to(dt) for _, nd in views],
+                                              cfg.edge_rel, cfg.occlusion_px, fused=fused)
     else:
+        uv_j, z_j = _project_many(X_r[:, None].expand(-1, len(views), -1), Ks, Vs)  # (P, k, 2), (P, k)
+        inside = (uv_j >= 0.5).all(-1) & (uv_j <= sizes - 0.5).all(-1)
+        ok = inside & (z_j > 0)
         o_j, Y_j = uv_j, X_r[:, None].expand(-1, len(views), -1)
     O = torch.cat([uv[:, None], o_j], 1)  # (P, k+1, 2)
     view_valid = ok  # (P, k)
@@ -508,10 +599,10 @@ def tggc_loss(
             O = O.detach()
         if cfg.solver == "normal" and sdt == torch.float64:
             # the closed-form solve, fused in C++ on the CPU (same arithmetic, float64 inside)
-            X_star, h4_ok = consensus_point(O, P_all, w, X0, s)
+            X_star, h4_ok = consensus_point(O, P_all, w, X0, s, fused=fused)
             for _ in range(cfg.irls_iters):
                 w_irls = _irls_weights(cfg, w, X_star.detach(), Y_all, sigma)
-                X_star, h4_ok = consensus_point(O, P_all, w_irls, X0, s)
+                X_star, h4_ok = consensus_point(O, P_all, w_irls, X0, s, fused=fused)
         else:
             Pc = _conditioned_P(P_all, X0, s)
             A = dlt_rows(Pc, O)

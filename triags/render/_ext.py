@@ -25,7 +25,7 @@ _HERE = Path(__file__).resolve().parent
 _CSRC = _HERE / "csrc"
 SOURCES = ["bindings.cpp", "cpu/preprocess.cpp", "cpu/binning.cpp", "cpu/forward.cpp", "cpu/backward.cpp",
            "cpu/sh.cpp", "cpu/ssim.cpp", "cpu/depth_normal.cpp",
-           "cpu/consensus.cpp"]
+           "cpu/consensus.cpp", "cpu/tggc_obs.cpp"]
 HEADERS = ["gaussian_math.h", "cpu/simd.h", "cpu/raster_cpu.h"]
 CFLAGS = ["-O3", "-fopenmp", "-march=native", "-fno-math-errno"]
 _lock = threading.Lock()

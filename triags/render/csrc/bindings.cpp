@@ -143,6 +143,24 @@ static void consensus_solve_backward(int64_t Pn, int V, addr cams, addr O, addr 
                                    P<float>(s), P<float>(g_x), P<float>(g_O), nt);
 }
 
+static void tggc_observations(int64_t Pn, int k, addr Xr, addr ray, addr uv, addr Kref, addr Vref,
+                              addr Ks, addr Vs, addr maps, addr sizes, float rel, float occ,
+                              addr o, addr Y, addr ok, int nt) {
+  triags::tggc_observations(Pn, k, P<float>(Xr), P<float>(ray), P<float>(uv), P<float>(Kref),
+                            P<float>(Vref), P<float>(Ks), P<float>(Vs), P<int64_t>(maps),
+                            P<int>(sizes), rel, occ, P<float>(o), P<float>(Y), P<uint8_t>(ok), nt);
+}
+
+static void tggc_observations_backward(int64_t Pn, int k, addr Xr, addr ray, addr uv, addr Kref,
+                                       addr Vref, addr Ks, addr Vs, addr maps, addr sizes,
+                                       float rel, float occ, addr g_o, addr g_Xr, addr g_taps,
+                                       addr base, int nt) {
+  triags::tggc_observations_backward(Pn, k, P<float>(Xr), P<float>(ray), P<float>(uv),
+                                     P<float>(Kref), P<float>(Vref), P<float>(Ks), P<float>(Vs),
+                                     P<int64_t>(maps), P<int>(sizes), rel, occ, P<float>(g_o),
+                                     P<float>(g_Xr), P<float>(g_taps), P<int64_t>(base), nt);
+}
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   const auto nogil = py::call_guard<py::gil_scoped_release>();
   m.attr("SPLAT_BYTES") = (int)sizeof(triags::Splat);
@@ -163,4 +181,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("depth_normal_backward", &depth_normal_backward, nogil);
   m.def("consensus_solve", &consensus_solve, nogil);
   m.def("consensus_solve_backward", &consensus_solve_backward, nogil);
+  m.def("tggc_observations", &tggc_observations, nogil);
+  m.def("tggc_observations_backward", &tggc_observations_backward, nogil);
 }

@@ -140,4 +140,20 @@ void consensus_solve_backward(int64_t Pn, int V, const float* P, const float* O,
                               const float* X0, const float* s, const float* g_x, float* g_O,
                               int nthreads);
 
+// TGGC neighbour observations (tggc_obs.cpp): for reference points Xr (Pn, 3) on rays ray
+// (Pn, 3) through pixels uv (Pn, 2) of the reference (Kref 3x3, Vref 4x4) and k neighbours
+// (Ks (k, 3, 3), Vs (k, 4, 4), depth maps maps[j] (H_j, W_j) float32 given by address, sizes
+// (k, 2) = (W_j, H_j)): o (Pn, k, 2) observations, Y (Pn, k, 3) points on the reference ray,
+// ok (Pn, k) gate. The backward maps g_o to g_Xr (Pn, 3) and per pair g_taps (Pn, k, 4) at the
+// flat tap index base (Pn, k) (taps base + {0, 1, W, W + 1}).
+void tggc_observations(int64_t Pn, int k, const float* Xr, const float* ray, const float* uv,
+                       const float* Kref, const float* Vref, const float* Ks, const float* Vs,
+                       const int64_t* maps, const int* sizes, float rel, float occ_px, float* o,
+                       float* Y, uint8_t* ok, int nthreads);
+void tggc_observations_backward(int64_t Pn, int k, const float* Xr, const float* ray,
+                                const float* uv, const float* Kref, const float* Vref,
+                                const float* Ks, const float* Vs, const int64_t* maps,
+                                const int* sizes, float rel, float occ_px, const float* g_o,
+                                float* g_Xr, float* g_taps, int64_t* base, int nthreads);
+
 }  // namespace triags
