@@ -193,6 +193,8 @@ def main(argv=None) -> int:
     ap.add_argument("--height", type=int, default=96)
     ap.add_argument("--views", type=int, default=None)
     ap.add_argument("--n-pixels", type=int, default=None, help="TGGC pixels per step (default: TGGCConfig)")
+    ap.add_argument("--overrides", default=None,
+                    help='config overrides for every variant, JSON (e.g. \'{"filter_3d": false}\')')
     ap.add_argument("--out", default="/tmp/triags_ablation")
     ap.add_argument("--md", default="bench/results/ablation.md")
     ap.add_argument("--dump-residuals", action="store_true", help="write TGGC residual maps (PNG + npy)")
@@ -212,6 +214,11 @@ def main(argv=None) -> int:
     extra = {"mesh": {"num_cluster": 50}}
     if args.n_pixels:
         extra["tggc"] = {"n_pixels": args.n_pixels, "cpu_n_pixels": args.n_pixels}
+    if args.overrides:
+        try:
+            extra = _merge(extra, json.loads(args.overrides))
+        except ValueError as e:
+            raise SystemExit(f"ablation: --overrides is not JSON ({e})")
     res_path = root / "results.json"
     results = {}
     if res_path.is_file():  # resume: skip finished runs (of the same step budget only)

@@ -153,8 +153,9 @@ def main() -> int:
                   f"Each run: `run_pipeline(..., iterations={a.iterations}, eval_split=True)` on a "
                   f"{a.width}px synthetic scene, CPU scale otherwise (depth-normal from 40-50% of "
                   "the run per the preset), TSDF at resolution 256 with up to 50 clusters; "
-                  "Chamfer/F1 against the scene's visible-surface GT points inside its scoring "
-                  "box, F1 threshold 2% of the object radius.", ""]
+                  "inside the scene's scoring box, accuracy = distance of mesh samples to the "
+                  "exact GT surface, completeness = distance of the visible-surface GT points to "
+                  "the mesh, F1 threshold 2% of the object radius.", ""]
         lines += _fmt_table(rows) + [""]
         for sname in scenes:
             by = {r["method"]: r["metrics"].get("geometry", {}).get("chamfer") for r in rows

@@ -237,6 +237,11 @@ CPU_SCALE: dict = {
     "checkpoint_interval": 500,
     # fixed voxel sizes of the GPU recipes are far too fine at CPU resolution: derive from scale
     "mesh": {"voxel_size": None, "depth_trunc": None, "resolution": 256},
+    # Mip-Splatting's 3D filter (on in the reference code; the paper is silent) blurs every
+    # Gaussian by 0.45 px in 3D. In CPU-scale runs it pushed surfaces inward: without it Chamfer
+    # fell for every method on every ablation scene (8-27%) at equal or better test PSNR
+    # (bench/RESULTS.md, 2026-12-13). GPU recipes keep the reference's choice.
+    "filter_3d": False,
 }
 
 # map scene.format values to dataset presets for preset="auto"
