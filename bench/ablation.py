@@ -76,6 +76,10 @@ def make_scenes(specs, root: Path, width: int, height: int, views: int | None, n
     return scenes
 
 
+def _geometry(geo: dict) -> dict:
+    return {k: geo.get(k) for k in ("chamfer", "f1", "accuracy", "completeness")}
+
+
 def run_one(scene_path: Path, out: Path, variant: str, steps: int, extra: dict, dump: bool) -> dict:
     from triags.train.pipeline import run_pipeline
 
@@ -88,8 +92,7 @@ def run_one(scene_path: Path, out: Path, variant: str, steps: int, extra: dict, 
                      overrides=ov)
     geo = m.get("geometry") or {}
     return {
-        "chamfer": geo.get("chamfer"), "f1": geo.get("f1"), "accuracy": geo.get("accuracy"),
-        "completeness": geo.get("completeness"), "psnr": (m.get("images") or {}).get("psnr"),
+        **_geometry(geo), "psnr": (m.get("images") or {}).get("psnr"),
         "its_per_s": m["train"]["its_per_s"], "train_s": m["train"]["seconds"],
         "split_s": m["train"].get("step_time_split_s"), "wall_s": round(time.perf_counter() - t, 1),
         "n_gaussians": m["train"]["n_gaussians"], "events": m["train"].get("events"),
@@ -104,8 +107,7 @@ def remesh_one(run_dir: Path) -> dict:
     from triags.train.pipeline import mesh_run
 
     geo = mesh_run(run_dir, device="cpu", progress=False).get("geometry") or {}
-    return {"chamfer": geo.get("chamfer"), "f1": geo.get("f1"), "accuracy": geo.get("accuracy"),
-            "completeness": geo.get("completeness"),
+    return {**_geometry(geo),
             "remeshed": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")}
 
 
@@ -144,8 +146,7 @@ def tsdf_floor(scene_path: Path) -> dict:
     out = scene_path / "gt_depth_tsdf.ply"
     o3d.io.write_triangle_mesh(str(out), mesh)
     geo = score_mesh(out, sc, {"triangles": len(mesh.triangles)}) or {}
-    return {"chamfer": geo.get("chamfer"), "f1": geo.get("f1"), "accuracy": geo.get("accuracy"),
-            "completeness": geo.get("completeness"), "psnr": None, "its_per_s": None,
+    return {**_geometry(geo), "psnr": None, "its_per_s": None,
             "voxel_size": params.voxel_size}
 
 

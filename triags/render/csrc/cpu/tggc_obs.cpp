@@ -127,6 +127,23 @@ inline Pair eval_pair(const View& nb, const float* map, const View& ref, const d
   return p;
 }
 
+inline std::vector<View> load_neighbours(int k, const float* Ks, const float* Vs, const int* sizes) {
+  std::vector<View> nbs(k);
+  for (int j = 0; j < k; ++j) nbs[j] = load_view(Ks + 9 * j, Vs + 16 * j, sizes[2 * j], sizes[2 * j + 1]);
+  return nbs;
+}
+
+// reference point, unit ray and pixel of pixel p, in double
+inline void load_pixel(int64_t p, const float* Xr, const float* ray, const float* uv, double X[3],
+                       double r[3], double uvr[2]) {
+  for (int i = 0; i < 3; ++i) {
+    X[i] = Xr[3 * p + i];
+    r[i] = ray[3 * p + i];
+  }
+  uvr[0] = uv[2 * p];
+  uvr[1] = uv[2 * p + 1];
+}
+
 }  // namespace
 
 void tggc_observations(int64_t Pn, int k, const float* Xr, const float* ray, const float* uv,
@@ -134,13 +151,11 @@ void tggc_observations(int64_t Pn, int k, const float* Xr, const float* ray, con
                        const int64_t* maps, const int* sizes, float rel, float occ_px, float* o,
                        float* Y, uint8_t* ok, int nt) {
   const View ref = load_view(Kref, Vref, 0, 0);
-  std::vector<View> nbs(k);
-  for (int j = 0; j < k; ++j) nbs[j] = load_view(Ks + 9 * j, Vs + 16 * j, sizes[2 * j], sizes[2 * j + 1]);
+  const std::vector<View> nbs = load_neighbours(k, Ks, Vs, sizes);
 #pragma omp parallel for schedule(static) num_threads(nt)
   for (int64_t p = 0; p < Pn; ++p) {
-    const double X[3] = {Xr[3 * p], Xr[3 * p + 1], Xr[3 * p + 2]};
-    const double r[3] = {ray[3 * p], ray[3 * p + 1], ray[3 * p + 2]};
-    const double uvr[2] = {uv[2 * p], uv[2 * p + 1]};
+    double X[3], r[3], uvr[2];
+    load_pixel(p, Xr, ray, uv, X, r, uvr);
     for (int j = 0; j < k; ++j) {
       const Pair q = eval_pair(nbs[j], reinterpret_cast<const float*>(maps[j]), ref, X, r, uvr, rel,
                                occ_px);
@@ -169,13 +184,11 @@ void tggc_observations_backward(int64_t Pn, int k, const float* Xr, const float*
                                 const int* sizes, float rel, float occ_px, const float* g_o,
                                 float* g_Xr, float* g_taps, int64_t* base, int nt) {
   const View ref = load_view(Kref, Vref, 0, 0);
-  std::vector<View> nbs(k);
-  for (int j = 0; j < k; ++j) nbs[j] = load_view(Ks + 9 * j, Vs + 16 * j, sizes[2 * j], sizes[2 * j + 1]);
+  const std::vector<View> nbs = load_neighbours(k, Ks, Vs, sizes);
 #pragma omp parallel for schedule(static) num_threads(nt)
   for (int64_t p = 0; p < Pn; ++p) {
-    const double X[3] = {Xr[3 * p], Xr[3 * p + 1], Xr[3 * p + 2]};
-    const double r[3] = {ray[3 * p], ray[3 * p + 1], ray[3 * p + 2]};
-    const double uvr[2] = {uv[2 * p], uv[2 * p + 1]};
+    double X[3], r[3], uvr[2];
+    load_pixel(p, Xr, ray, uv, X, r, uvr);
     double gX[3] = {0, 0, 0};
     for (int j = 0; j < k; ++j) {
       const View& nb = nbs[j];
