@@ -14,10 +14,14 @@ Variants (``--variants``, comma separated; default all):
 Scenes (``--scenes``): ``dtu:<seed>`` / ``blender:<seed>``; ``--noise-scene dtu:0`` adds a copy
 with 0.5 degree rotation noise on the written poses, trained with ``--noise-variants``.
 
-Example (a small CPU version; the coordinator's full run uses more steps and views)::
+Runs train at ``--width`` x ``--height`` (the CPU scale's ``max_width`` is raised to it). A small
+CPU version, then the run behind ``bench/results/ablation_320.md`` (about 2 h on 2 cores)::
 
     python bench/ablation.py --steps 300 --width 128 --height 96 --views 20 \\
         --scenes dtu:0,dtu:1,dtu:2,blender:0 --out /tmp/ablation --md bench/results/ablation.md
+    python bench/ablation.py --steps 1000 --width 320 --height 240 --views 32 --floor \\
+        --variants 3dgs,radegs,pgsr,triags_k1,triags_k4,triags_k8,triags_k12,triags_l2,triags_detached,literal \\
+        --out /tmp/ablation320 --md bench/results/ablation_320.md
 
 Timings on a shared 2-core machine are noisy; the table says so.
 """
@@ -96,7 +100,7 @@ def run_one(scene_path: Path, out: Path, variant: str, steps: int, extra: dict, 
         "its_per_s": m["train"]["its_per_s"], "train_s": m["train"]["seconds"],
         "split_s": m["train"].get("step_time_split_s"), "wall_s": round(time.perf_counter() - t, 1),
         "n_gaussians": m["train"]["n_gaussians"], "events": m["train"].get("events"),
-        "steps": steps,
+        "steps": steps, "resolution": m.get("resolution"),
     }
 
 
@@ -183,7 +187,25 @@ def write_markdown(results: dict, path: Path, args) -> None:
     path.write_text("\n".join(lines) + "\n" + marker + notes)
 
 
-def main(argv=None) -> int:
+def common_overrides(args) -> dict:
+    """Config overrides every variant trains with (from the command line)."""
+    # The synthetic object has several separate parts: keep every mesh cluster (the dtu preset's
+    # num_cluster=1 keeps only the largest part, and completeness then measures the missing parts,
+    # not the geometry: the results before 2026-12-13 10:35 UTC were scored that way).
+    # Train at the size the table names: without max_width the CPU scale (max_width 256) quietly
+    # halves a 320-wide scene (the "320x240" probe noted before 2026-12-13 15:30 UTC trained at 160x120).
+    extra = {"mesh": {"num_cluster": 50}, "max_width": args.width}
+    if args.n_pixels:
+        extra["tggc"] = {"n_pixels": args.n_pixels, "cpu_n_pixels": args.n_pixels}
+    if args.overrides:
+        try:
+            extra = _merge(extra, json.loads(args.overrides))
+        except ValueError as e:
+            raise SystemExit(f"ablation: --overrides is not JSON ({e})")
+    return extra
+
+
+def parse_args(argv=None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenes", default="dtu:0,dtu:1,dtu:2,blender:0")
     ap.add_argument("--variants", default=",".join(VARIANTS))
@@ -204,22 +226,15 @@ def main(argv=None) -> int:
                          "(training is not repeated; use after a change to the mesher or scoring)")
     ap.add_argument("--floor", action="store_true",
                     help=f"add the '{FLOOR}' row: the exact depth maps through the same TSDF and scoring")
-    args = ap.parse_args(argv)
+    return ap.parse_args(argv)
 
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
     root = Path(args.out)
     specs = [s for s in args.scenes.split(",") if s]
     scenes = make_scenes(specs, root / "scenes", args.width, args.height, args.views, args.noise_scene or None)
-    # The synthetic object has several separate parts: keep every mesh cluster (the dtu preset's
-    # num_cluster=1 keeps only the largest part, and completeness then measures the missing parts,
-    # not the geometry: the results before 2026-12-13 10:35 UTC were scored that way).
-    extra = {"mesh": {"num_cluster": 50}}
-    if args.n_pixels:
-        extra["tggc"] = {"n_pixels": args.n_pixels, "cpu_n_pixels": args.n_pixels}
-    if args.overrides:
-        try:
-            extra = _merge(extra, json.loads(args.overrides))
-        except ValueError as e:
-            raise SystemExit(f"ablation: --overrides is not JSON ({e})")
+    extra = common_overrides(args)
     res_path = root / "results.json"
     results = {}
     if res_path.is_file():  # resume: skip finished runs (of the same step budget only)
