@@ -123,6 +123,7 @@ def tsdf_floor(scene_path: Path) -> dict:
     import open3d as o3d
 
     from triags.data import load_scene
+    from triags.data.synthetic import exact_depth_paths
     from triags.mesh.extract import params_for_scene
     from triags.mesh.tsdf import clean_mesh, crop_to_sphere, fuse
     from triags.train.config import build_config
@@ -130,14 +131,13 @@ def tsdf_floor(scene_path: Path) -> dict:
 
     scene_path = Path(scene_path)
     sc = load_scene(scene_path)
-    meta = json.loads((scene_path / "meta.json").read_text())
-    depth_of = {v["name"]: v["depth"] for v in meta["views"] if v.get("depth")}
+    depth_of = exact_depth_paths(scene_path)
     mcfg = dataclasses.replace(build_config("triags", scene_format=sc.format).mesh, num_cluster=50)
     params = params_for_scene(sc, mcfg)
 
     def frames():
         for cam in sc.train_cameras:
-            d = np.load(scene_path / depth_of[cam.name]).astype(np.float32).copy()
+            d = np.load(depth_of[cam.name]).astype(np.float32).copy()
             d[~np.isfinite(d)] = 0.0
             m = sc.mask(cam) if sc.has_masks() else None
             if m is not None:

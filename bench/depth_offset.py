@@ -21,21 +21,18 @@ import torch
 
 
 def depth_offset(run_dir: Path, every: int = 4) -> dict:
+    from triags.data.synthetic import exact_depth_paths
     from triags.train.pipeline import load_run
 
     cfg, scene, model = load_run(run_dir, "cpu")
-    sp = Path(cfg.scene_path)
-    meta_path = sp / "meta.json"
-    if not meta_path.is_file():
-        raise SystemExit(f"depth_offset: {sp} has no meta.json: not a synthetic scene with exact depth")
-    depth_of = {v["name"]: v["depth"] for v in json.loads(meta_path.read_text())["views"] if v.get("depth")}
+    depth_of = exact_depth_paths(cfg.scene_path)
     err, foot = [], []
     for cam in scene.train_cameras[::every]:
         with torch.no_grad():
             r = model.render(cam, scene.background, backend=cfg.backend, kernel_size=cfg.kernel_size,
                              use_filter_3d=cfg.filter_3d)
         H, W = r.median_depth.shape[:2]
-        gt = np.load(sp / depth_of[cam.name]).astype(np.float64)
+        gt = np.load(depth_of[cam.name]).astype(np.float64)
         if gt.shape != (H, W):  # trained at a downscale: the exact depth at the pixel centres
             f = gt.shape[0] // H
             gt = gt[f // 2::f, f // 2::f][:H, :W]

@@ -12,7 +12,8 @@ from triags.cameras import backproject_depth, project
 from triags.cli import main as cli_main
 from triags.data import load_scene
 from triags.data.dtu import decompose_projection, read_cameras_npz
-from triags.data.synthetic import make_scene
+from triags.data.synthetic import exact_depth_paths, make_scene
+from triags.errors import DatasetError
 
 
 def _meta(root):
@@ -51,8 +52,7 @@ def test_dtu_layout_files_and_both_readers(dtu_scene):
 
 def test_depth_backprojects_onto_gt_mesh_and_agrees_across_views(dtu_scene):
     s = load_scene(dtu_scene)
-    meta = _meta(dtu_scene)
-    depth_of = {v["name"]: dtu_scene / v["depth"] for v in meta["views"]}
+    depth_of = exact_depth_paths(dtu_scene)
     a, b = s.train_cameras[2], s.train_cameras[9]
     Da = torch.from_numpy(np.load(depth_of[a.name])).double()
     mask = s.mask(a)
@@ -224,3 +224,11 @@ def test_synth_cli(tmp_path):
     assert rc == 0 and (out / "transforms_test.json").is_file()
     assert len(json.loads((out / "transforms_train.json").read_text())["frames"]) == 4
     assert cli_main(["synth", str(tmp_path / "bad"), "--width", "2"]) == 2  # clear error, no trace
+
+
+def test_exact_depth_paths_name_every_view_or_say_why_not(dtu_scene, tmp_path):
+    paths = exact_depth_paths(dtu_scene)
+    names = {v["name"] for v in _meta(dtu_scene)["views"]}
+    assert set(paths) == names and all(p.is_file() for p in paths.values())
+    with pytest.raises(DatasetError, match="meta.json"):
+        exact_depth_paths(tmp_path)

@@ -348,6 +348,23 @@ def make_scene(out_dir, layout: str = "dtu", seed: int = 0, width: int = 200, he
     return out
 
 
+def exact_depth_paths(scene_dir) -> dict[str, Path]:
+    """The exact z-depth map (``.npy``, 0 = no surface) of every view of a scene ``make_scene``
+    wrote, by view name. Raises a DatasetError naming the folder when it holds none."""
+    from ..errors import DatasetError
+
+    scene_dir = Path(scene_dir)
+    meta = scene_dir / "meta.json"
+    try:
+        views = json.loads(meta.read_text())["views"]
+    except (OSError, ValueError, KeyError) as e:
+        raise DatasetError(f"{meta}: not a synthetic scene's meta.json ({e})") from None
+    out = {v["name"]: scene_dir / v["depth"] for v in views if v.get("depth")}
+    if not out:
+        raise DatasetError(f"{scene_dir}: this synthetic scene has no exact depth maps")
+    return out
+
+
 def _write_dtu(out: Path, caster: Caster, views: list, sp: list, K, W, H, rng, n_sparse,
                meta) -> None:
     """COLMAP text model with SfM-like sparse points (surface samples seen by >= 2 views, with
