@@ -33,9 +33,9 @@ def depth_offset(run_dir: Path, every: int = 4) -> dict:
                              use_filter_3d=cfg.filter_3d)
         H, W = r.median_depth.shape[:2]
         gt = np.load(depth_of[cam.name]).astype(np.float64)
-        if gt.shape != (H, W):  # trained at a downscale: the exact depth at the pixel centres
-            f = gt.shape[0] // H
-            gt = gt[f // 2::f, f // 2::f][:H, :W]
+        if gt.shape != (H, W):  # exact depth exists only at the pixel centres it was cast at
+            raise SystemExit(f"depth_offset: {run_dir} trained at {W}x{H}, its scene's exact depth "
+                             f"is {gt.shape[1]}x{gt.shape[0]}: compare runs trained at full size")
         keep = np.isfinite(gt) & (gt > 0) & (r.alpha[..., 0].numpy() > 0.5)
         mask = scene.mask(cam)
         if mask is not None:
