@@ -55,7 +55,12 @@ def main(argv=None) -> int:
     ap.add_argument("--every", type=int, default=4, help="use every n-th training view")
     ap.add_argument("--json", type=Path, default=None, help="also write the rows here")
     args = ap.parse_args(argv)
-    rows = [depth_offset(r, args.every) for r in args.runs]
+    from triags.errors import TriagsError
+
+    try:
+        rows = [depth_offset(r, args.every) for r in args.runs]
+    except TriagsError as e:  # a missing run folder or a scene without exact depth: say which
+        raise SystemExit(f"depth_offset: {e}") from None
     print("| run | method | size | median signed error | in footprints | mean abs error |")
     print("|---|---|---|---|---|---|")
     for r in rows:
