@@ -85,7 +85,7 @@ def _geometry(geo: dict) -> dict:
 
 
 def run_one(scene_path: Path, out: Path, variant: str, steps: int, extra: dict, dump: bool) -> dict:
-    from triags.train.pipeline import run_pipeline
+    from triags.app.pipeline import run_pipeline
 
     method, ov = VARIANTS[variant]
     ov = _merge(ov, extra)
@@ -108,7 +108,7 @@ def remesh_one(run_dir: Path) -> dict:
     """Fuse and score a finished run's mesh again from its saved model (no training)."""
     import datetime
 
-    from triags.train.pipeline import mesh_run
+    from triags.app.pipeline import mesh_run
 
     geo = mesh_run(run_dir, device="cpu", progress=False).get("geometry") or {}
     return {**_geometry(geo),
@@ -127,7 +127,7 @@ def tsdf_floor(scene_path: Path) -> dict:
     from triags.mesh.extract import params_for_scene
     from triags.mesh.tsdf import clean_mesh, crop_to_sphere, fuse
     from triags.train.config import build_config
-    from triags.train.pipeline import score_mesh
+    from triags.app.pipeline import score_mesh
 
     scene_path = Path(scene_path)
     sc = load_scene(scene_path)

@@ -22,15 +22,16 @@ import torch
 
 def depth_offset(run_dir: Path, every: int = 4) -> dict:
     from triags.data.synthetic import exact_depth_paths
-    from triags.train.pipeline import load_run
+    from triags.app.pipeline import load_run
+    from triags.render import render_camera
 
     cfg, scene, model = load_run(run_dir, "cpu")
     depth_of = exact_depth_paths(cfg.scene_path)
     err, foot = [], []
     for cam in scene.train_cameras[::every]:
         with torch.no_grad():
-            r = model.render(cam, scene.background, backend=cfg.backend, kernel_size=cfg.kernel_size,
-                             use_filter_3d=cfg.filter_3d)
+            r = render_camera(model.render_inputs(use_filter_3d=cfg.filter_3d), cam,
+                              scene.background, backend=cfg.backend, kernel_size=cfg.kernel_size)
         H, W = r.median_depth.shape[:2]
         gt = np.load(depth_of[cam.name]).astype(np.float64)
         if gt.shape != (H, W):  # exact depth exists only at the pixel centres it was cast at

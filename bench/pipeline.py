@@ -41,7 +41,7 @@ def one_run(scene: str, method: str, out: str, iterations: int, threads: int) ->
     import torch
 
     torch.set_num_threads(threads)
-    from triags.train.pipeline import run_pipeline
+    from triags.app.pipeline import run_pipeline
 
     return run_pipeline(scene, out, method=method, iterations=iterations, eval_split=True,
                         progress=False, overrides={"use_decoupled_appearance": False,

@@ -87,7 +87,7 @@ def cpu_time_1thread(n, W, H, reps=5):
 
 def pair_stats(n, W, H):
     """Per pixel: 16-pixel rows x 16 lanes evaluated, and Gaussians composited (C++ counters)."""
-    from triags.render import cpu as cpu_mod
+    from triags.native import cpu as cpu_mod
 
     means, quats, scales, opac, colors = surface_scene(n)
     vm, K = camera(W, H)
@@ -182,7 +182,7 @@ def main():
     ap.add_argument("--out", help="write the Markdown results here")
     ap.add_argument("--reps", type=int, default=5)
     args = ap.parse_args()
-    from triags.render import _ext
+    from triags import native as _ext
 
     _ext.load()  # build (if needed) outside every timing
     sizes = [(200, 150), (400, 300), (800, 600)]

@@ -3,7 +3,7 @@
 Trains a synthetic DTU-like scene with the ``triags`` preset and, after a warm-up, alternates
 steps with TGGC on and off on the same trainer (so model size, densification state and machine
 load are shared), then compares the median step times. Also reports the forward-only TGGC time
-measured inside the hook. Run on a quiet machine for numbers worth quoting::
+measured inside the multi-view terms. Run on a quiet machine for numbers worth quoting::
 
     python bench/tggc_cost.py --width 128 --height 96 --views 20 --steps 60 --k 12
 """
@@ -50,19 +50,19 @@ def main(argv=None) -> int:
     tr = Trainer(cfg, scene, None, progress=False)
     for _ in range(args.warmup):
         tr.train_step()
-    hook = tr._mv_terms
+    tg, state = tr.mv_terms.tggc, tr.mv_state
     on, off, on_cpu, off_cpu = [], [], [], []
-    fwd0, n0 = hook.timing["tggc_s"], 0
+    fwd0, n0 = state.timing["tggc_s"], 0
     for i in range(args.steps):
-        hook.tg.enabled = i % 2 == 0
+        tg.enabled = i % 2 == 0
         t, c = time.perf_counter(), time.process_time()
         tr.train_step()
-        (on if hook.tg.enabled else off).append(time.perf_counter() - t)
+        (on if tg.enabled else off).append(time.perf_counter() - t)
         # process CPU time is less sensitive than wall time to other jobs on a shared machine
-        (on_cpu if hook.tg.enabled else off_cpu).append(time.process_time() - c)
-        n0 += hook.tg.enabled
-    hook.tg.enabled = True
-    fwd = (hook.timing["tggc_s"] - fwd0) / max(n0, 1)
+        (on_cpu if tg.enabled else off_cpu).append(time.process_time() - c)
+        n0 += tg.enabled
+    tg.enabled = True
+    fwd = (state.timing["tggc_s"] - fwd0) / max(n0, 1)
     m_on, m_off = statistics.median(on), statistics.median(off)
     c_on, c_off = statistics.median(on_cpu), statistics.median(off_cpu)
     res = {
@@ -73,7 +73,7 @@ def main(argv=None) -> int:
         "cpu_s_with_tggc": round(c_on, 4), "cpu_s_without": round(c_off, 4),
         "tggc_added_cpu_frac_of_step": round((c_on - c_off) / c_on, 3),
         "tggc_forward_s": round(fwd, 4), "tggc_forward_frac_of_step": round(fwd / m_on, 3),
-        "cache_views": len(hook.cache), "cache_mb": round(hook.cache.nbytes / 2**20, 2),
+        "cache_views": len(state.cache), "cache_mb": round(state.cache.nbytes / 2**20, 2),
     }
     print(json.dumps(res, indent=1))
     if args.json:

@@ -38,14 +38,17 @@ def main(argv=None) -> int:
     from triags.losses.multiview import forward_backward
     from triags.losses.neighbors import select_neighbors
     from triags.losses.triangulation import TGGCConfig, tggc_loss
-    from triags.train.pipeline import load_run
+    from triags.app.pipeline import load_run
+    from triags.render import render_camera
 
     cfg, scene, model = load_run(args.run_dir, device="cpu")
     cams = list(scene.train_cameras)
     root = Path(cfg.scene_path)
     with torch.no_grad():
-        D = [model.render(c, scene.background, backend=cfg.backend, kernel_size=cfg.kernel_size,
-                          use_filter_3d=cfg.filter_3d).median_depth[..., 0].double() for c in cams]
+        inputs = model.render_inputs(use_filter_3d=cfg.filter_3d)
+        D = [render_camera(inputs, c, scene.background, backend=cfg.backend,
+                           kernel_size=cfg.kernel_size).median_depth[..., 0].double()
+             for c in cams]
     nbs = select_neighbors(cams, scene.extent, k=args.k)
     tcfg = TGGCConfig(k=args.k, n_pixels=10**9)
     sigma = tcfg.sigma_end_rel * scene.extent

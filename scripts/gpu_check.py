@@ -165,7 +165,7 @@ def train(out: Path, steps: int, width: int, height: int, device: str = "cuda") 
     sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
     res = dict(steps=steps, width=width, height=height, device=device)
     try:
-        from triags.train.pipeline import run_pipeline
+        from triags.app.pipeline import run_pipeline
         from triags.data.synthetic import make_scene
     except ImportError as exc:
         res["skipped"] = f"pipeline not available ({exc})"

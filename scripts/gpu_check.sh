@@ -34,7 +34,7 @@ log() { echo "[gpu_check $(( $(date +%s) - START ))s] $*" | tee -a "$OUT/progres
   nvidia-smi -L 2>/dev/null || echo "nvidia-smi: not available"
   "$PY" -c 'import torch, sys; print("python", sys.version.split()[0], "| torch", torch.__version__,
 "| cuda", torch.version.cuda, "| gpu", torch.cuda.get_device_name() if torch.cuda.is_available() else None)'
-  "$PY" -c 'from triags.render import _cuda_build as b; t = b.find_toolchain(); print("nvcc", t.version if t else None, t.nvcc if t else "")'
+  "$PY" -c 'from triags.native import cuda_build as b; t = b.find_toolchain(); print("nvcc", t.version if t else None, t.nvcc if t else "")'
   echo "cpus $(nproc)"
 } > "$OUT/env.txt" 2>&1
 cat "$OUT/env.txt"
@@ -55,7 +55,7 @@ if [ ${#missing[@]} -gt 0 ]; then
   fi
 fi
 # nvcc from wheels when no toolkit is present.
-if ! "$PY" -c 'from triags.render import _cuda_build as b; raise SystemExit(b.find_toolchain() is None)'; then
+if ! "$PY" -c 'from triags.native import cuda_build as b; raise SystemExit(b.find_toolchain() is None)'; then
   if [ -n "${TRIAGS_WHEELS:-}" ]; then
     log "no nvcc: installing nvidia-cuda-nvcc/nvvm/crt from $TRIAGS_WHEELS"
     "$PY" -m pip install -q --no-index --find-links "$TRIAGS_WHEELS" nvidia-cuda-nvcc \
@@ -65,10 +65,10 @@ fi
 
 # --- build (CUDA and CPU extensions in parallel) --------------------------------------------
 log "building extensions"
-( timeout 200 "$PY" -m triags.render.build > "$OUT/build_cpu.txt" 2>&1; echo "exit $?" >> "$OUT/build_cpu.txt" ) &
+( timeout 200 "$PY" -m triags.native.build > "$OUT/build_cpu.txt" 2>&1; echo "exit $?" >> "$OUT/build_cpu.txt" ) &
 cpu_pid=$!
 t0=$(date +%s)
-timeout 300 "$PY" -m triags.render._cuda_build > "$OUT/build_cuda.txt" 2>&1
+timeout 300 "$PY" -m triags.native.cuda_build > "$OUT/build_cuda.txt" 2>&1
 cuda_rc=$?
 wait "$cpu_pid"
 {

@@ -36,5 +36,5 @@ echo "[install] python packages (torch is large the first time: ~5 GB, a few min
 "$PY" -m pip install -q --disable-pip-version-check -e ".[dev,cuda]"
 
 echo "[install] building the C++ CPU kernels (cached after the first build)"
-"$PY" -m triags.render.build
+"$PY" -m triags.native.build
 echo "[install] done. Try: triags demo"

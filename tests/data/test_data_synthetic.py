@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from triags.cameras import backproject_depth, project
-from triags.cli import main as cli_main
+from triags.app.cli import main as cli_main
 from triags.data import load_scene
 from triags.data.dtu import decompose_projection, read_cameras_npz
 from triags.data.synthetic import exact_depth_paths, make_scene

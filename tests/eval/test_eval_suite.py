@@ -7,9 +7,10 @@ import pytest
 
 from eval_fake_train import fake_pipeline
 from eval_scenes import DTU_SCALE, make_dtu, write_mesh
-from triags import cli
+from triags.app import cli
 from triags.errors import DatasetError
-from triags.eval import fixtures, suite
+from triags.app import suite
+from triags.eval import fixtures
 
 
 @pytest.fixture(scope="module")

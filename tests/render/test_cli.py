@@ -2,7 +2,7 @@
 
 import imageio.v3 as iio
 
-from triags.cli import main
+from triags.app.cli import main
 
 
 def test_render_builtin_writes_three_panels(tmp_path, capsys):

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from triags.errors import BackendError
-from triags.render import _cuda_build as cb
+from triags.native import cuda_build as cb
 
 REQUIRED = os.environ.get("TRIAGS_REQUIRE_CUDA_COMPILE") == "1"
 

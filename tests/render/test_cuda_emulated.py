@@ -1,8 +1,8 @@
 """The CUDA kernels' own source, run on the CPU through a host-compiler emulation of CUDA
-(``csrc/cuda/emu``), against the C++ CPU backend: forward within 1e-5, every gradient within
+(``native/csrc/cuda/emu``), against the C++ CPU backend: forward within 1e-5, every gradient within
 1e-4 relative. Catches indexing, barrier and recursion mistakes in ``pack.cu``, ``forward.cu``
-and ``backward.cu`` without a GPU, and exercises the tensor protocol of ``render/cpu.py`` that
-the CUDA backend uses. Binning runs binning.cu's own count/emit/ranges kernels (tiles.cuh) with
+and ``backward.cu`` without a GPU, and exercises the CUDA backend's autograd Function
+(``render/cuda.py``) and wrappers (``native/cuda.py``). Binning runs binning.cu's own count/emit/ranges kernels (tiles.cuh) with
 torch's scan and stable sort standing in for CUB's, and is checked against the CPU's tile lists.
 Tiny scenes: one OS thread per emulated CUDA thread.
 """
@@ -11,7 +11,8 @@ import pytest
 import torch
 
 from triags.errors import BackendError
-from triags.render import available_backends, cpu, rasterize
+from triags.render import available_backends, cuda, rasterize
+from triags.native.cpu import forward_buffers
 from triags.render.projection import TILE, preprocess
 
 from conftest import make_camera, make_scene
@@ -23,9 +24,9 @@ OUTS = ("color", "alpha", "depth", "median_depth", "normal")
 def emu():
     if "cpu" not in available_backends():
         pytest.skip("the C++ CPU extension does not build here")
-    from triags.render import _cuda_build
+    from triags.native import cuda_build
     try:
-        return _EmuExt(_cuda_build.load_emulator())
+        return _EmuExt(cuda_build.load_emulator())
     except BackendError as exc:
         pytest.skip(str(exc))
 
@@ -78,7 +79,7 @@ class _EmuExt:
         m.pack(n, means2d.data_ptr(), conic.data_ptr(), opac.data_ptr(), plane.data_ptr(),
                bounds.data_ptr(), normal.data_ptr(), sp)
         ranges, lst = self._bin_emulated(n, sp, depths, radii, rect, width, height)
-        color, alpha, depth, median, nimg, t_final, nnorm, last, medpos = cpu.forward_buffers(
+        color, alpha, depth, median, nimg, t_final, nnorm, last, medpos = forward_buffers(
             width, height, cp)
         m.forward(sp, colors_p.data_ptr(), cp, bg_p.data_ptr(), ranges.data_ptr(),
                   lst.data_ptr(), width, height, color.data_ptr(), alpha.data_ptr(),
@@ -144,7 +145,7 @@ def _render(emu, inputs, vm, K, W, H, sh_degree):
                        filter_3d=leaves.get("filter_3d"))
         if bg is None:
             bg = torch.zeros(p.colors.shape[1])
-        imgs = list(cpu.composite(p, W, H, bg, tap, ext_load=lambda: emu))
+        imgs = list(cuda.composite(p, W, H, bg, tap, ext=emu))
     g = torch.Generator().manual_seed(123)
     loss = sum((img * torch.randn(img.shape, generator=g)).sum() for img in imgs)
     loss.backward()

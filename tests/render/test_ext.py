@@ -3,7 +3,7 @@
 import pytest
 
 from triags.errors import BackendError
-from triags.render import _ext
+from triags.native import build as _ext
 
 
 def test_missing_compiler_is_named(monkeypatch):

@@ -5,7 +5,7 @@ import json
 import pytest
 
 from triags.errors import ConfigError
-from triags.train.config import TrainConfig, build_config, load_config
+from triags.train.config import TGGCConfig, TrainConfig, build_config, load_config
 
 
 def test_schedule_keeps_the_30k_proportions():
@@ -31,7 +31,14 @@ def test_presets_and_overrides_compose_in_order():
     c = build_config("radegs", "auto", scene_format="blender", device="cpu",
                      overrides={"iterations": 77, "mesh": {"resolution": 99}})
     assert c.preset == "blender" and c.eval_split and c.iterations == 77 and c.mesh.resolution == 99
-    assert build_config("triags", device="cpu").tggc == {"enabled": True}
+    c = build_config("triags", "dtu", device="cpu", overrides={"tggc": {"k": 4}})
+    assert c.tggc == TGGCConfig(enabled=True, k=4) and c.multi_view.enabled
+    assert c.multi_view.num_neighbors == 12 and c.multi_view.ncc_scale == 0.5  # the dtu preset
+    assert not build_config("radegs", device="cpu").tggc.enabled
+    with pytest.raises(ConfigError, match="tggc"):
+        build_config("triags", device="cpu", overrides={"tggc": {"kk": 4}})
+    with pytest.raises(ConfigError, match="multi_view"):
+        build_config("pgsr", device="cpu", overrides={"multi_view": 3})
 
 
 def test_bad_options_raise_config_errors():

@@ -12,9 +12,9 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from triags.cli import main
+from triags.app.cli import main
 from triags.data.synthetic import make_scene
-from triags.train.pipeline import mesh_run, render_run, run_pipeline
+from triags.app.pipeline import mesh_run, render_run, run_pipeline
 
 PIXEL = 0.03  # scene units per pixel on the object at 64x48
 

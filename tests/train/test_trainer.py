@@ -85,12 +85,12 @@ def test_resume_with_multiview_terms_is_bit_for_bit(sphere_scene, tmp_path):
     ref.train()
     # the multi-view terms ran before the step-40 checkpoint, with TGGC's depth cache filled
     assert sum(r["multiview"] > 0 for r in ref.log_rows if r["step"] <= 40) >= 2
-    assert ref._mv_terms.tg.enabled and len(ref._mv_terms.cache) > 1
+    assert ref.mv_terms.tggc.enabled and len(ref.mv_state.cache) > 1
     out = tmp_path / "killed"
     with pytest.raises(Killed):
         KilledAt(_cfg(**kw), sphere_scene, out, progress=False).train()
     resumed = Trainer(_cfg(**kw), sphere_scene, out, progress=False, resume=True)
-    assert resumed.step == 40 and len(resumed._mv_terms.cache) > 1
+    assert resumed.step == 40 and len(resumed.mv_state.cache) > 1
     resumed.train()
     for name, p in ref.model.params.items():
         assert torch.equal(p, resumed.model.params[name]), f"{name} differs after resume"

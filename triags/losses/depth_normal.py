@@ -1,7 +1,7 @@
 """Normals from depth and the RaDe-GS depth-normal consistency loss (spec section 4.4).
 
 The PyTorch functions here are the definition; on float32 CPU tensors the per-pixel errors of
-:func:`depth_normal_loss` run fused in C++ (``render/csrc/cpu/depth_normal.cpp``, analytic
+:func:`depth_normal_loss` run fused in C++ (``native/csrc/losses/depth_normal.cpp``, analytic
 backward) when the extension is available, which is what a CPU training step uses.
 """
 
@@ -64,37 +64,29 @@ class _FusedErrors(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, normal, depths, rays):
-        from ..render import _ext
+        from ..native import cpu as kernels
 
         normal, depths, rays = (t.detach().to(torch.float32).contiguous()
                                 for t in (normal, depths, rays))
-        nm, H, W = depths.shape
-        err = torch.empty(nm, H, W)
-        _ext.load().depth_normal_forward(H, W, nm, normal.data_ptr(), depths.data_ptr(),
-                                         rays.data_ptr(), err.data_ptr(), torch.get_num_threads())
+        err = kernels.depth_normal_forward(normal, depths, rays)
         ctx.save_for_backward(normal, depths, rays)
         return err
 
     @staticmethod
     def backward(ctx, g_err):
-        from ..render import _ext
+        from ..native import cpu as kernels
 
         normal, depths, rays = ctx.saved_tensors
-        nm, H, W = depths.shape
-        g_normal, g_depths = torch.empty_like(normal), torch.empty_like(depths)
-        g_err = g_err.to(torch.float32).contiguous()  # held: a temporary's address would dangle
-        _ext.load().depth_normal_backward(H, W, nm, normal.data_ptr(), depths.data_ptr(),
-                                          rays.data_ptr(), g_err.data_ptr(),
-                                          g_normal.data_ptr(), g_depths.data_ptr(),
-                                          torch.get_num_threads())
+        g_normal, g_depths = kernels.depth_normal_backward(normal, depths, rays,
+                                                           g_err.to(torch.float32))
         return g_normal, g_depths, None
 
 
 def _can_fuse(*ts: torch.Tensor) -> bool:
-    from ..render import _ext
+    from .. import native
 
     return all(t.device.type == "cpu" and t.dtype == torch.float32 for t in ts) \
-        and _ext.available()
+        and native.available()
 
 
 def depth_normal_errors(normal: torch.Tensor, D: torch.Tensor, K: torch.Tensor,

@@ -24,21 +24,35 @@ __all__ = ["MultiViewConfig", "multiview_losses", "forward_backward", "sample_ma
 
 @dataclass
 class MultiViewConfig:
-    """Hyper-parameters of the PGSR multi-view terms and of neighbour selection (spec 4.1, 4.5)."""
+    """PGSR's multi-view terms and the neighbour selection shared with TGGC (``multi_view`` in
+    a run's config)."""
 
     enabled: bool = False
+    """Run the terms (the ``pgsr`` and ``triags`` presets switch them on)."""
     geo_weight: float = 0.03
+    """Weight of the forward-backward reprojection error (PGSR's)."""
     ncc_weight: float = 0.15
-    patch_size: int = 7  # odd; PGSR's multi_view_patch_size 3 -> 7x7
-    pixel_noise_th: float = 1.0  # forward-backward error (px) under which a pixel counts
-    sample_num: int = 102400  # NCC patches per step (PGSR)
-    cpu_sample_num: int = 8192  # ... when training on the CPU
-    ncc_scale: float = 1.0  # PGSR's grey-image scale; the trainer hook uses training resolution
-    ncc_valid_th: float = 0.9  # patches with 1 - ncc^2 >= this are dropped
+    """Weight of the NCC patch term (PGSR's)."""
+    patch_size: int = 7
+    """Side of the NCC patches in pixels, odd (PGSR's multi_view_patch_size 3 gives 7x7)."""
+    pixel_noise_th: float = 1.0
+    """Forward-backward error (px) under which a pixel counts."""
+    sample_num: int = 102400
+    """NCC patches per step (PGSR's)."""
+    cpu_sample_num: int = 8192
+    """NCC patches per step when training on the CPU."""
+    ncc_scale: float = 1.0
+    """PGSR's grey-image scale; the trainer uses the training resolution."""
+    ncc_valid_th: float = 0.9
+    """Patches with ``1 - ncc^2`` at or above this are dropped."""
     num_neighbors: int = 12
+    """Neighbour views kept per view."""
     max_angle_deg: float = 30.0
-    min_dist_rel: float = 0.004  # of the scene extent
+    """Largest angle between two views' axes for them to be neighbours."""
+    min_dist_rel: float = 0.004
+    """Smallest distance between neighbour camera centres, relative to the scene extent."""
     max_dist_rel: float = 0.6
+    """Largest distance between neighbour camera centres, relative to the scene extent."""
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "MultiViewConfig":

@@ -3,7 +3,7 @@
 Images are ``(H, W, C)`` float tensors in [0, 1] (the layout the renderer returns). Everything is
 differentiable; SSIM is a depthwise ``conv2d`` with a separable Gaussian window, as in 3DGS.
 ``ssim_map`` is the definition; the scalar ``ssim`` of a float32 CPU image runs the same
-arithmetic fused in C++ (``render/csrc/cpu/ssim.cpp``, analytic backward) when the extension
+arithmetic fused in C++ (``native/csrc/losses/ssim.cpp``, analytic backward) when the extension
 is available, which is what a CPU training step uses.
 """
 
@@ -89,38 +89,30 @@ class _FusedSSIM(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, img, gt, ystats, g):
-        from ..render import _ext
+        from ..native import cpu as kernels
 
-        ext = _ext.load()
         H, W, C = img.shape
         x, y = (t.detach().to(torch.float32).contiguous() for t in (img, gt))
-        xstats = torch.empty(3 * C, H, W)
-        nt = torch.get_num_threads()
-        total = ext.ssim_forward(H, W, C, x.data_ptr(), y.data_ptr(), ystats.data_ptr(),
-                                 g.data_ptr(), g.numel(), xstats.data_ptr(), nt)
+        total, xstats = kernels.ssim_forward(x, y, ystats, g)
         ctx.save_for_backward(x, y, ystats, xstats, g)
         return img.new_tensor(total / (H * W * C))
 
     @staticmethod
     def backward(ctx, grad):
-        from ..render import _ext
+        from ..native import cpu as kernels
 
         x, y, ystats, xstats, g = ctx.saved_tensors
         H, W, C = x.shape
-        gx = torch.empty_like(x)
-        _ext.load().ssim_backward(H, W, C, x.data_ptr(), y.data_ptr(), ystats.data_ptr(),
-                                  xstats.data_ptr(), g.data_ptr(), g.numel(),
-                                  float(grad) / (H * W * C), gx.data_ptr(),
-                                  torch.get_num_threads())
+        gx = kernels.ssim_backward(x, y, ystats, xstats, g, float(grad) / (H * W * C))
         return gx, None, None, None
 
 
 def _can_fuse(img: torch.Tensor, gt: torch.Tensor, window: int) -> bool:
-    from ..render import _ext
+    from .. import native
 
     return (img.device.type == "cpu" and img.dtype == torch.float32 and gt.dtype == torch.float32
             and img.dim() == 3 and img.shape == gt.shape and not gt.requires_grad
-            and window % 2 == 1 and _ext.available())
+            and window % 2 == 1 and native.available())
 
 
 def ssim(

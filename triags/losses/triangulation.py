@@ -56,31 +56,55 @@ _MODES = ("consensus", "literal", "released")
 
 @dataclass
 class TGGCConfig:
-    """TGGC hyper-parameters. Distances are relative to the scene extent unless named ``_px``."""
+    """The triangulation consensus term (``tggc`` in a run's config). Distances are relative to
+    the scene extent unless named ``_px``."""
 
     enabled: bool = False
-    mode: str = "consensus"  # consensus | literal | released (ablation)
+    """Run the term (the ``triags`` preset switches it on)."""
+    mode: str = "consensus"
+    """``consensus`` (ours), ``literal`` (the paper's, degenerate) or ``released`` (the released
+    code's arithmetic); the last two are ablations."""
     weight: float = 0.1
-    k: int = 12  # neighbours in the consensus (one rendered, the rest from the DepthCache)
-    n_pixels: int = 4096  # reference pixels sampled per step
-    cpu_n_pixels: int = 1024  # ... when training on the CPU (~15% of a 256x192 step at k = 12)
-    sigma_start_rel: float = 0.03  # Geman-McClure scale at the start of the TGGC phase
-    sigma_end_rel: float = 0.003  # ... decayed exponentially to this at the end of the run
-    robust: str = "gm"  # gm | l2 (ablation: rho(r2) = r2 / sigma^2, no saturation)
-    detach_consensus: bool = False  # True: X* is a fixed target; False: gradient also moves X*
-    irls_iters: int = 2  # re-solves with robust per-view weights
-    irls_scale_sigma: float = 0.5  # Cauchy scale of a view's 3D disagreement, in units of sigma
-    occlusion_px: float = 4.0  # forward-backward disagreement (px) above which a view is occluded
-    edge_rel: float = 0.1  # neighbour depth samples whose bilinear taps differ by more are dropped
-    min_views: int = 1  # valid neighbours needed for a pixel to count
-    solver: str = "normal"  # normal (h4 = 1, closed-form 3x3) | eigh (4x4 A^T A) | svd (full A)
+    """Weight of the term."""
+    k: int = 12
+    """Neighbours in the consensus: the rendered one and ``k - 1`` from the depth cache."""
+    n_pixels: int = 4096
+    """Reference pixels sampled per step."""
+    cpu_n_pixels: int = 1024
+    """Reference pixels sampled per step when training on the CPU."""
+    sigma_start_rel: float = 0.03
+    """Geman-McClure scale at the start of the TGGC phase."""
+    sigma_end_rel: float = 0.003
+    """Geman-McClure scale at the end of the run (exponential decay from the start)."""
+    robust: str = "gm"
+    """``gm`` (Geman-McClure) or ``l2`` (ablation: ``r^2 / sigma^2``, no saturation)."""
+    detach_consensus: bool = False
+    """True: the consensus is a fixed target; False: the gradient also moves it."""
+    irls_iters: int = 2
+    """Re-solves of the consensus with robust per-view weights."""
+    irls_scale_sigma: float = 0.5
+    """Cauchy scale of a view's 3D disagreement in the re-solves, in units of sigma."""
+    occlusion_px: float = 4.0
+    """Forward-backward disagreement (px) above which a neighbour counts as occluded."""
+    edge_rel: float = 0.1
+    """Neighbour depth samples whose bilinear taps differ by more than this are dropped."""
+    min_views: int = 1
+    """Valid neighbours a pixel needs to count."""
+    solver: str = "normal"
+    """``normal`` (h4 = 1, closed-form 3x3), ``eigh`` (4x4 normal matrix) or ``svd`` (full A)."""
     solve_dtype: str = "float64"
-    max_residual_rel: float = 0.5  # consensus farther than this from X_r is discarded as broken
-    start_frac: float | None = None  # TGGC starts after this fraction of the run; None: with the
-    # other multi-view terms, at the trainer's regularization_from_iter (paper: 15k of 30k)
-    released_sigma: float = 0.1  # world units, as in the released code (released mode only)
-    dump_dir: str | None = None  # write residual maps (PNG + npy) here, for diagnosis
-    dump_every: int = 100  # steps between dumps
+    """Precision of the PyTorch solve (the fused CPU solve is float32 in a conditioned frame)."""
+    max_residual_rel: float = 0.5
+    """A consensus farther than this from the rendered point is discarded as broken."""
+    start_frac: float | None = None
+    """TGGC starts after this fraction of the run; None: with PGSR's terms, at the trainer's
+    regularisation start (the paper: 15k of 30k steps)."""
+    released_sigma: float = 0.1
+    """Fixed Geman-McClure scale in world units (``released`` mode only)."""
+    dump_dir: str | None = None
+    """Write residual maps (PNG + npy) here, for diagnosis."""
+    dump_every: int = 100
+    """Steps between residual dumps."""
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "TGGCConfig":
@@ -256,36 +280,27 @@ def _solve3(M: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 class _ConsensusSolve(torch.autograd.Function):
     """``x (P, 3)`` and ``ok (P,)`` of the conditioned normal-equation DLT in C++
-    (``render/csrc/cpu/consensus.cpp``), differentiable in the observations ``O`` only (the
+    (``native/csrc/losses/consensus.cpp``), differentiable in the observations ``O`` only (the
     cameras, ``X0``, ``s`` and the weights are constants of the solve). Equal to
     ``_solve3`` on ``dlt_rows(_conditioned_P(P, X0, s), O)`` with ``solve_dlt``'s weights."""
 
     @staticmethod
     def forward(ctx, O, P, w, X0, s):
-        from ..render import _ext
+        from ..native import cpu as kernels
 
         O, P, w, X0, s = (t.detach().to(torch.float32).contiguous() for t in (O, P, w, X0, s))
-        Pn, V = O.shape[:2]
-        x = torch.empty(Pn, 3)
-        ok = torch.empty(Pn, dtype=torch.uint8)
-        _ext.load().consensus_solve(Pn, V, P.data_ptr(), O.data_ptr(), w.data_ptr(), X0.data_ptr(),
-                                    s.data_ptr(), x.data_ptr(), ok.data_ptr(), torch.get_num_threads())
+        x, ok = kernels.consensus_solve(O, P, w, X0, s)
         ctx.save_for_backward(O, P, w, X0, s)
         ctx.mark_non_differentiable(ok)
         return x, ok.bool()
 
     @staticmethod
     def backward(ctx, g_x, _g_ok):
-        from ..render import _ext
+        from ..native import cpu as kernels
 
         O, P, w, X0, s = ctx.saved_tensors
-        Pn, V = O.shape[:2]
-        g_x = g_x.to(torch.float32).contiguous()
-        g_O = torch.empty_like(O)
-        _ext.load().consensus_solve_backward(Pn, V, P.data_ptr(), O.data_ptr(), w.data_ptr(),
-                                             X0.data_ptr(), s.data_ptr(), g_x.data_ptr(),
-                                             g_O.data_ptr(), torch.get_num_threads())
-        return g_O, None, None, None, None
+        return kernels.consensus_solve_backward(O, P, w, X0, s, g_x.to(torch.float32)), \
+            None, None, None, None
 
 
 def consensus_point(O, P, w, X0, s, fused: bool | None = None):
@@ -296,9 +311,9 @@ def consensus_point(O, P, w, X0, s, fused: bool | None = None):
     the extension) runs the C++ solve; otherwise ``solve_dlt(solver="normal")`` in float64.
     """
     if fused is None:
-        from ..render import _ext
+        from .. import native
 
-        fused = O.device.type == "cpu" and O.dtype == torch.float32 and _ext.available()
+        fused = O.device.type == "cpu" and O.dtype == torch.float32 and native.available()
     if fused:
         x, ok = _ConsensusSolve.apply(O, P, w, X0, s)
         x = x.to(O.dtype)
@@ -392,13 +407,13 @@ def consensus_observations(X_r, ray, uv, K, Vm, Ks, Vs, maps, rel: float, occ_px
 
     Returns ``o (P, k, 2)`` (differentiable in ``X_r`` and the maps), ``Y (P, k, 3)`` (detached)
     and ``ok (P, k)``; entries of gated-out views are finite and carry no gradient.
-    ``fused`` (default: float32 CPU with the extension) runs ``render/csrc/cpu/tggc_obs.cpp``;
+    ``fused`` (default: float32 CPU with the extension) runs ``native/csrc/losses/tggc_obs.cpp``;
     otherwise the PyTorch definition below.
     """
     if fused is None:
-        from ..render import _ext
+        from .. import native
 
-        fused = (X_r.device.type == "cpu" and X_r.dtype == torch.float32 and _ext.available()
+        fused = (X_r.device.type == "cpu" and X_r.dtype == torch.float32 and native.available()
                  and all(m.device.type == "cpu" for m in maps))
     sizes = torch.tensor([[m.shape[1], m.shape[0]] for m in maps], device=X_r.device)
     if fused:
@@ -425,42 +440,25 @@ class _ConsensusObservations(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, X_r, consts, *maps):
-        from ..render import _ext
+        from ..native import cpu as kernels
 
-        ray, uv, K, Vm, Ks, Vs, sizes, rel, occ = consts
-        f32 = [t.detach().to(torch.float32).contiguous() for t in (X_r, ray, uv, K, Vm, Ks, Vs)]
-        ms = [m.detach().to(torch.float32).contiguous() for m in maps]  # held: their addresses go to C++
-        sizes = sizes.to(torch.int32).contiguous()
-        ptrs = torch.tensor([m.data_ptr() for m in ms], dtype=torch.int64)
-        Pn, k = f32[0].shape[0], len(ms)
-        o = torch.empty(Pn, k, 2)
-        Y = torch.empty(Pn, k, 3)
-        ok = torch.empty(Pn, k, dtype=torch.uint8)
-        _ext.load().tggc_observations(Pn, k, *(t.data_ptr() for t in f32), ptrs.data_ptr(),
-                                      sizes.data_ptr(), rel, occ, o.data_ptr(), Y.data_ptr(),
-                                      ok.data_ptr(), torch.get_num_threads())
-        ctx.save_for_backward(*f32, sizes, ptrs, *ms)
-        ctx.rel, ctx.occ, ctx.k = rel, occ, k
+        ray, uv, K, Vm, Ks, Vs, _sizes, rel, occ = consts
+        f32 = [t.detach().to(torch.float32) for t in (X_r, ray, uv, K, Vm, Ks, Vs)]
+        ms = [m.detach().to(torch.float32) for m in maps]
+        a = kernels.observation_inputs(*f32, ms, rel, occ)
+        o, Y, ok = kernels.tggc_observations(a)
+        ctx.inputs = a
         ctx.mark_non_differentiable(Y, ok)
         return o.to(X_r.dtype), Y.to(X_r.dtype), ok.bool()
 
     @staticmethod
     def backward(ctx, g_o, _g_Y, _g_ok):
-        from ..render import _ext
+        from ..native import cpu as kernels
 
-        saved = ctx.saved_tensors
-        f32, sizes, ptrs, ms = saved[:7], saved[7], saved[8], saved[9:]
-        Pn, k = f32[0].shape[0], ctx.k
-        g_o = g_o.to(torch.float32).contiguous()
-        g_X = torch.empty(Pn, 3)
-        g_taps = torch.empty(Pn, k, 4)
-        base = torch.empty(Pn, k, dtype=torch.int64)
-        _ext.load().tggc_observations_backward(Pn, k, *(t.data_ptr() for t in f32), ptrs.data_ptr(),
-                                               sizes.data_ptr(), ctx.rel, ctx.occ, g_o.data_ptr(),
-                                               g_X.data_ptr(), g_taps.data_ptr(), base.data_ptr(),
-                                               torch.get_num_threads())
+        a = ctx.inputs
+        g_X, g_taps, base = kernels.tggc_observations_backward(a, g_o.to(torch.float32))
         g_maps = []
-        for j, m in enumerate(ms):
+        for j, m in enumerate(a.maps):
             if not ctx.needs_input_grad[2 + j]:
                 g_maps.append(None)
                 continue

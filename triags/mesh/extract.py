@@ -14,6 +14,7 @@ import numpy as np
 import open3d as o3d
 import torch
 
+from ..render import render_camera
 from .tsdf import TSDFParams, clean_mesh, crop_to_sphere, fuse, fuse_contracted, mesh_bounds
 
 __all__ = ["extract_mesh", "params_for_scene"]
@@ -49,8 +50,8 @@ def extract_mesh(model, scene, mesh_cfg, *, backend: str = "auto", kernel_size: 
         for cam in tqdm(scene.train_cameras, desc="mesh: fuse depth", disable=not progress,
                         unit="view", dynamic_ncols=True):
             with torch.no_grad():
-                r = model.render(cam, bg, backend=backend, kernel_size=kernel_size,
-                                 use_filter_3d=use_filter_3d)
+                r = render_camera(model.render_inputs(use_filter_3d=use_filter_3d), cam, bg,
+                                  backend=backend, kernel_size=kernel_size)
             depth = r.median_depth[..., 0].cpu().numpy().copy()
             keep = r.alpha[..., 0].cpu().numpy() > mesh_cfg.alpha_threshold
             if use_masks:

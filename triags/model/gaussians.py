@@ -157,10 +157,11 @@ class GaussianModel:
     def filtered_opacities(self) -> torch.Tensor:
         return self.opacities * self.filter_coefficient()
 
-    def render_inputs(self, sh_degree: int | None = None) -> dict:
+    def render_inputs(self, sh_degree: int | None = None, use_filter_3d: bool = True) -> dict:
         """Keyword arguments for ``triags.render.rasterize`` (activated parameters).
 
         Only the first ``(d+1)^2`` SH rows are passed, so degree-raising is free.
+        ``use_filter_3d=False`` leaves the Mip-Splatting 3D filter out.
         """
         d = self.active_sh_degree if sh_degree is None else int(sh_degree)
         k = (d + 1) ** 2
@@ -174,23 +175,8 @@ class GaussianModel:
             opacities=self.opacities,
             colors=colors,
             sh_degree=d,
-            filter_3d=self.filter_3d,
+            filter_3d=self.filter_3d if use_filter_3d else None,
         )
-
-    def render(self, cam: Camera, background=None, *, sh_degree: int | None = None,
-               backend: str = "auto", kernel_size: float = 0.0, use_filter_3d: bool = True):
-        """Render one view (``triags.render.rasterize``; a ``RenderResult``)."""
-        from ..render import rasterize
-
-        inputs = self.render_inputs(sh_degree)
-        if not use_filter_3d:
-            inputs["filter_3d"] = None
-        dev = self.device
-        bg = None if background is None else torch.as_tensor(background, dtype=torch.float32,
-                                                              device=dev).reshape(3)
-        return rasterize(**inputs, viewmat=cam.viewmat.to(dev, torch.float32),
-                         K=cam.K.to(dev, torch.float32), width=cam.width, height=cam.height,
-                         background=bg, kernel_size=kernel_size, backend=backend)
 
     def oneup_sh_degree(self) -> None:
         self.active_sh_degree = min(self.active_sh_degree + 1, self.max_sh_degree)

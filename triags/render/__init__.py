@@ -4,18 +4,18 @@ One public function, :func:`rasterize`, several backends:
 
 * ``"reference"``: dense PyTorch (:mod:`triags.render.reference`), float32/float64, autograd. The
   executable definition of the contract; slow, for tests and tiny scenes.
-* ``"cpu"``: C++ kernels (:mod:`triags.render.cpu`, sources in ``csrc/``), float32: per-Gaussian
-  projection with a hand-written backward (camera-pose gradients included), 16x16 tile
-  binning, SIMD front-to-back compositing, back-to-front backward recovering T. Threads =
-  ``torch.get_num_threads()``; results (gradients too) are bit-identical for any thread count.
-  SH evaluation and the 3D filter stay in PyTorch (cheap, elementwise).
-* ``"cuda"``: the same compositing stage in CUDA (``csrc/cuda``, built by
-  :mod:`triags.render._cuda_build` when nvcc is found), float32, CUDA tensors; a clear
-  :class:`~triags.errors.BackendError` without a GPU or nvcc.
+* ``"cpu"``: C++ kernels (:mod:`triags.render.cpu`; sources in ``triags/native/csrc/cpu``),
+  float32: per-Gaussian projection with a hand-written backward (camera-pose gradients
+  included), SH colours, 16x16 tile binning, SIMD front-to-back compositing, back-to-front
+  backward recovering T. Threads = ``torch.get_num_threads()``; results (gradients too) are
+  bit-identical for any thread count. The 3D filter stays in PyTorch (cheap, elementwise).
+* ``"cuda"``: the same compositing stage in CUDA (:mod:`triags.render.cuda`; sources in
+  ``triags/native/csrc/cuda``, built by :mod:`triags.native.cuda_build` when nvcc is found),
+  float32, CUDA tensors; a clear :class:`~triags.errors.BackendError` without a GPU or nvcc.
 * ``"auto"``: CUDA tensors -> ``"cuda"``, otherwise ``"cpu"`` (an error that says how to get the
   extension if it does not build; never a silent fall-back to the slow reference).
 
-Conventions and decisions (the coordinator's, see ``../shared/spec/reference_impl.md`` section 2):
+Conventions and decisions (``docs/method.md`` says where they depart from RaDe-GS):
 
 1. Cameras as :mod:`triags.cameras`: ``viewmat`` world-to-camera (OpenCV axes), ``K`` pixel
    intrinsics with the principal point honoured, skew ``K[0, 1]`` honoured; pixel (i, j) is
@@ -60,7 +60,7 @@ from ..errors import BackendError
 from . import reference
 from .projection import preprocess
 
-__all__ = ["rasterize", "RenderResult", "BackendError", "available_backends"]
+__all__ = ["rasterize", "render_camera", "RenderResult", "BackendError", "available_backends"]
 
 BACKENDS = ("auto", "reference", "cpu", "cuda")
 
@@ -139,13 +139,13 @@ def _validate(means, quats, scales, opacities, colors, viewmat, K, width, height
 
 def available_backends() -> list[str]:
     """Backends that work in this process (``"reference"`` always)."""
-    from . import _ext
+    from .. import native
 
-    out = ["reference"] + (["cpu"] if _ext.available() else [])
+    out = ["reference"] + (["cpu"] if native.available() else [])
     if torch.cuda.is_available():
         try:
-            from . import _cuda_build
-            _cuda_build.load()
+            from ..native import cuda_build
+            cuda_build.load()
             out.append("cuda")
         except BackendError:
             pass
@@ -163,8 +163,8 @@ def _pick_backend(backend: str, device: torch.device) -> str:
                    " (and torch sees no GPU here: torch.cuda.is_available() is False)")
             raise BackendError(f"rasterize: backend 'cuda' needs CUDA tensors, got {device}"
                                f"{why}; use backend='cpu' for CPU tensors")
-        from . import _cuda_build
-        _cuda_build.load()  # builds once; BackendError naming what is missing
+        from ..native import cuda_build
+        cuda_build.load()  # builds once; BackendError naming what is missing
     if backend == "cpu" and device.type != "cpu":
         raise BackendError(f"rasterize: backend 'cpu' needs CPU tensors, got {device}")
     return backend
@@ -215,11 +215,23 @@ def rasterize(means, quats, scales, opacities, colors, viewmat, K, width, height
     if backend == "reference":
         color, alpha, depth, med, normal = reference.composite(p, width, height, bg, grad_tap)
     elif backend == "cuda":
-        from . import _cuda_build, cpu
-        color, alpha, depth, med, normal = cpu.composite(p, width, height, bg, grad_tap,
-                                                         ext_load=_cuda_build.load)
+        from . import cuda
+        color, alpha, depth, med, normal = cuda.composite(p, width, height, bg, grad_tap)
     else:
         from . import cpu
         color, alpha, depth, med, normal = cpu.composite(p, width, height, bg, grad_tap)
     return RenderResult(color, alpha, depth, med, normal, p.radii, p.means2d.detach(),
                         p.depths.detach(), grad_tap, backend)
+
+
+def render_camera(inputs: dict, cam, background=None, *, backend: str = "auto",
+                  kernel_size: float = 0.0) -> RenderResult:
+    """Render Gaussians (``inputs``: :func:`rasterize`'s keyword arguments for them, as
+    ``GaussianModel.render_inputs()`` gives) into a :class:`triags.cameras.Camera`, on the
+    Gaussians' device. ``background`` (3,) or None."""
+    dev = inputs["means"].device
+    bg = None if background is None else torch.as_tensor(background, dtype=torch.float32,
+                                                          device=dev).reshape(3)
+    return rasterize(**inputs, viewmat=cam.viewmat.to(dev, torch.float32),
+                     K=cam.K.to(dev, torch.float32), width=cam.width, height=cam.height,
+                     background=bg, kernel_size=kernel_size, backend=backend)

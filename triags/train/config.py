@@ -1,13 +1,16 @@
 """One typed training config, with method and dataset presets.
 
-Every default is the public TriaGS/RaDe-GS recipe (spec ``reference_impl.md`` §3-4.1) for a
-30k-step run. Step counts are written in that 30k frame; :meth:`TrainConfig.schedule` rescales
-them to the actual ``iterations`` so a 3k-step CPU run keeps the proportions of the full recipe
-(densify from 1/60 of the run until its half, reset opacity every 1/10, ...), except for two
-intervals with a floor in real steps (see :meth:`Schedule.from_config`).
+Every default is the public TriaGS/RaDe-GS recipe for a 30k-step run (``docs/method.md`` lists
+where triags departs from it). Step counts are written in that 30k frame;
+:meth:`TrainConfig.schedule` rescales them to the actual ``iterations`` so a 3k-step CPU run keeps
+the proportions of the full recipe (densify from 1/60 of the run until its half, reset opacity
+every 1/10, ...), except for two intervals with a floor in real steps (see
+:meth:`Schedule.from_config`).
 
 Resolution order, later wins: defaults -> dataset preset -> ``cpu`` scale (when training on CPU
 and not told otherwise) -> method preset -> explicit overrides (CLI flags, ``overrides=`` dict).
+Nested sections (``multi_view``, ``tggc``, ``mesh``) are typed configs of their own; presets and
+overrides give them as dicts of the keys they change.
 """
 
 from __future__ import annotations
@@ -18,10 +21,14 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 from ..errors import ConfigError
+from ..losses.multiview import MultiViewConfig
+from ..losses.triangulation import TGGCConfig
 
 __all__ = [
     "TrainConfig",
     "MeshConfig",
+    "MultiViewConfig",
+    "TGGCConfig",
     "Schedule",
     "METHODS",
     "DATASET_PRESETS",
@@ -35,17 +42,27 @@ REFERENCE_ITERATIONS = 30000
 
 @dataclass
 class MeshConfig:
-    """TSDF fusion settings (spec §6.1). ``None`` means: derive from the scene scale."""
+    """TSDF fusion of the rendered median depths (``mesh`` in a run's config). ``None`` means:
+    derive from the scene scale."""
 
     voxel_size: float | None = None
-    sdf_trunc: float | None = None  # default 5 voxels
-    depth_trunc: float | None = None  # default 2x the focus-sphere radius
-    resolution: int = 512  # voxels across the bounding sphere's diameter when voxel_size is None
-    num_cluster: int = 1  # keep the clusters at least as large as the n-th largest
+    """TSDF voxel in scene units; None: the bounding sphere's diameter / ``resolution``."""
+    sdf_trunc: float | None = None
+    """Truncation distance; None: 5 voxels."""
+    depth_trunc: float | None = None
+    """Depth beyond which pixels are not fused; None: 2x the focus-sphere radius."""
+    resolution: int = 512
+    """Voxels across the bounding sphere's diameter when ``voxel_size`` is None."""
+    num_cluster: int = 1
+    """Keep the connected clusters at least as large as the n-th largest."""
     min_cluster_triangles: int = 50
+    """Clusters with fewer triangles are dropped."""
     color: bool = True
-    unbounded: bool = False  # 360 scenes: no focus-sphere crop, depth trunc from the extent
+    """Fuse vertex colours from the training photos."""
+    unbounded: bool = False
+    """360 scenes: no focus-sphere crop, depth truncation from the extent."""
     alpha_threshold: float = 0.5
+    """Pixels whose rendered opacity is below this are not fused."""
 
 
 @dataclass
@@ -53,74 +70,120 @@ class TrainConfig:
     """Everything a run needs (written to ``OUT/config.json``; enough to rerun it)."""
 
     method: str = "radegs"
+    """Method preset the config was built from (:data:`METHODS`)."""
     preset: str = "auto"
+    """Dataset preset the config was built from (:data:`DATASET_PRESETS`, or ``none``)."""
     iterations: int = 30000
+    """Training steps."""
     seed: int = 0
+    """Seed of every random generator of the run."""
     device: str = "cpu"
+    """``cpu`` or ``cuda``."""
     backend: str = "auto"
+    """Rasterizer backend (``triags.render.rasterize``)."""
 
-    # data (scene_path/scene_format are filled by the pipeline: config.json reruns the run)
     scene_path: str | None = None
+    """The scene folder (filled by the pipeline, so that config.json reruns the run)."""
     scene_format: str | None = None
-    downscale: int | None = None  # None: the dataset preset decides (auto: width <= max_width)
+    """The scene's detected layout (filled by the pipeline)."""
+    downscale: int | None = None
+    """Integer image downscale; None: the dataset preset decides (auto: width <= max_width)."""
     max_width: int = 1600
+    """Widest training image when ``downscale`` is None."""
     eval_split: bool = False
+    """Hold out test views (every 8th; Blender's test split)."""
     white_background: bool | None = None
+    """Background colour; None: the scene's own (white for Blender scenes)."""
 
-    # model
     sh_degree: int = 3
-    sh_increase_interval: int = 1000  # steps (30k frame)
+    """Highest spherical-harmonics degree of the colours."""
+    sh_increase_interval: int = 1000
+    """Steps (30k frame) between rises of the active SH degree."""
     init_opacity: float = 0.1
+    """Opacity of the initial Gaussians."""
     filter_3d: bool = True
+    """Mip-Splatting's 3D filter (the CPU scale turns it off; see docs/method.md)."""
     kernel_size: float = 0.0
-    max_gaussians: int | None = None  # hard cap on densification (CPU budgets)
-    max_init_points: int | None = None  # random subset of the initial points beyond this
+    """2D low-pass added to every projected covariance, in pixels^2."""
+    max_gaussians: int | None = None
+    """Hard cap on densification (CPU budgets)."""
+    max_init_points: int | None = None
+    """Random subset of the initial points beyond this many."""
 
-    # optimiser (spec §4.1)
-    position_lr_init: float = 1.6e-4  # x scene extent
-    position_lr_final: float = 1.6e-6  # x scene extent
+    position_lr_init: float = 1.6e-4
+    """Learning rate of the means at the start, times the scene extent."""
+    position_lr_final: float = 1.6e-6
+    """Learning rate of the means at the end (log-linear decay), times the scene extent."""
     feature_lr: float = 2.5e-3
+    """Learning rate of the SH DC colours."""
     feature_rest_div: float = 20.0
+    """The higher SH rows learn at ``feature_lr`` divided by this."""
     opacity_lr: float = 0.05
+    """Learning rate of the opacity logits."""
     scaling_lr: float = 0.005
+    """Learning rate of the log-scales."""
     rotation_lr: float = 0.001
+    """Learning rate of the quaternions."""
     appearance_embeddings_lr: float = 1e-3
+    """Learning rate of the per-image appearance embeddings (decoupled appearance)."""
     appearance_network_lr: float = 1e-3
+    """Learning rate of the appearance network (decoupled appearance)."""
     adam_eps: float = 1e-15
+    """Adam's epsilon."""
 
-    # densification (spec §3.3; steps in the 30k frame)
     percent_dense: float = 0.001
+    """Gaussians larger than this fraction of the extent are split, smaller ones cloned."""
     densification_interval: int = 100
+    """Steps (30k frame) between densifications."""
     opacity_reset_interval: int = 3000
+    """Steps (30k frame) between opacity resets."""
     densify_from_iter: int = 500
+    """First densification step (30k frame)."""
     densify_until_iter: int = 15000
+    """Last densification step (30k frame)."""
     densify_grad_threshold: float = 2e-4
+    """Mean view-space gradient above which a Gaussian is densified."""
     prune_opacity: float = 0.05
+    """Gaussians below this opacity are pruned."""
     prune_max_screen: float = 20.0
+    """Gaussians larger than this on screen (px) are pruned after the first opacity reset."""
     prune_max_world_frac: float = 0.1
+    """Gaussians larger than this fraction of the extent are pruned after the first reset."""
     filter_3d_interval: int = 100
+    """Steps (30k frame) between recomputations of the 3D filter."""
 
-    # losses (spec §4.3-4.4)
     lambda_dssim: float = 0.2
+    """Weight of D-SSIM in the photometric loss (L1 takes the rest)."""
     lambda_depth_normal: float = 0.05
+    """Weight of RaDe-GS's depth-normal consistency (0 for 3dgs)."""
     depth_normal_median_weight: float = 0.6
+    """Share of the median depth (vs the expected depth) in the depth-normal term."""
     regularization_from_iter: int = 15000
+    """Step (30k frame) from which the geometric terms run."""
     use_decoupled_appearance: bool = False
+    """GOF's per-image appearance model in the L1 term."""
     exposure_compensation: bool = False
-    # PGSR / TriaGS multi-view terms: filled by triags.losses (MultiViewConfig / TGGCConfig as
-    # dicts so the config stays JSON). Empty = off.
-    multi_view: dict = field(default_factory=dict)
-    tggc: dict = field(default_factory=dict)
+    """PGSR's per-image affine exposure model."""
+    multi_view: MultiViewConfig = field(default_factory=MultiViewConfig)
+    """PGSR's multi-view terms (off unless the method preset turns them on)."""
+    tggc: TGGCConfig = field(default_factory=TGGCConfig)
+    """TriaGS's triangulation consensus term (off unless the method preset turns it on)."""
 
-    # robustness / IO
-    checkpoint_interval: int = 1000  # real steps (not rescaled): disk I/O cost is per checkpoint
+    checkpoint_interval: int = 1000
+    """Real steps between checkpoints (not rescaled: disk I/O cost is per checkpoint)."""
     keep_checkpoints: int = 2
-    divergence_factor: float = 10.0  # loss above this x its running mean counts as exploding
+    """Checkpoints kept in ``OUT/checkpoints``."""
+    divergence_factor: float = 10.0
+    """A loss above this times its running mean counts as exploding."""
     max_rollbacks: int = 3
+    """Rollbacks to the last checkpoint allowed before training stops with an error."""
     rollback_lr_factor: float = 0.5
+    """Learning rates are multiplied by this at each rollback."""
     log_interval: int = 10
+    """Steps between rows of ``OUT/log.csv``."""
 
     mesh: MeshConfig = field(default_factory=MeshConfig)
+    """TSDF fusion settings."""
 
     # -- derived ---------------------------------------------------------------------------
     def schedule(self) -> "Schedule":
@@ -137,7 +200,9 @@ class TrainConfig:
     def from_dict(cls, d: dict) -> "TrainConfig":
         d = dict(d)
         mesh = MeshConfig(**_known(MeshConfig, d.pop("mesh", {}) or {}, "mesh"))
-        return cls(mesh=mesh, **_known(cls, d, ""))
+        mv = MultiViewConfig.from_dict(_section(d.pop("multi_view", None), "multi_view"))
+        tg = TGGCConfig.from_dict(_section(d.pop("tggc", None), "tggc"))
+        return cls(mesh=mesh, multi_view=mv, tggc=tg, **_known(cls, d, ""))
 
 
 @dataclass(frozen=True)
@@ -183,8 +248,6 @@ class Schedule:
 METHODS: dict[str, dict] = {
     "3dgs": {"lambda_depth_normal": 0.0},
     "radegs": {"lambda_depth_normal": 0.05},
-    # The multi-view presets carry a marker the losses package expands into its own configs
-    # (triags.losses.multiview.MultiViewConfig / triangulation.TGGCConfig).
     "pgsr": {"lambda_depth_normal": 0.05, "multi_view": {"enabled": True}},
     "triags": {
         "lambda_depth_normal": 0.05,
@@ -193,7 +256,7 @@ METHODS: dict[str, dict] = {
     },
 }
 
-# Dataset presets: the paper's resolutions and schedules (spec §4.1, per-dataset command lines).
+# Dataset presets: the paper's resolutions and schedules (its per-dataset command lines).
 DATASET_PRESETS: dict[str, dict] = {
     "dtu": {
         "downscale": 2,
@@ -240,7 +303,7 @@ CPU_SCALE: dict = {
     # Mip-Splatting's 3D filter (on in the reference code; the paper is silent) blurs every
     # Gaussian by 0.45 px in 3D. In CPU-scale runs it pushed surfaces inward: without it Chamfer
     # fell for every method on every ablation scene (8-27%) at equal or better test PSNR
-    # (bench/RESULTS.md, 2026-12-13). GPU recipes keep the reference's choice.
+    # (docs/method.md). GPU recipes keep the reference's choice.
     "filter_3d": False,
 }
 
@@ -257,6 +320,14 @@ def _known(cls, d: dict, where: str) -> dict:
             f"unknown config key(s){loc}: {', '.join(unknown)}; "
             f"valid keys: {', '.join(sorted(names))}"
         )
+    return d
+
+
+def _section(d, where: str) -> dict:
+    if d is None:
+        return {}
+    if not isinstance(d, dict):
+        raise ConfigError(f"config key {where!r} must be a mapping of its own keys, got {d!r}")
     return d
 
 

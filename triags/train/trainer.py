@@ -1,4 +1,4 @@
-"""The training loop (spec §4.2): one camera per step, photometric + depth-normal losses, Adam,
+"""The training loop: one camera per step, photometric + depth-normal losses, Adam,
 densification on the rescaled schedule, checkpoints, divergence rollback.
 
 Use::
@@ -27,7 +27,9 @@ import torch
 from ..errors import TriagsError
 from ..model.appearance import DecoupledAppearance, ExposureModel
 from ..model.densify import DensifyConfig, DensifyStrategy
+from ..losses.terms import MultiViewState, MultiViewTerms
 from ..model.gaussians import GaussianModel
+from ..render import render_camera
 from .checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
 from .config import TrainConfig
 
@@ -105,6 +107,12 @@ class Trainer:
         if app_params:
             self.app_optimizer = torch.optim.Adam(app_params, betas=(0.9, 0.99), eps=1e-15)
         self.densifier = DensifyStrategy(self._densify_config(), self.extent, generator=self.gen)
+        self.mv_terms = MultiViewTerms(cfg.multi_view, cfg.tggc, self.extent, self.sched.iterations,
+                                       self.sched.regularization_from_iter,
+                                       cpu=self.device.type == "cpu")
+        self._mv_state: MultiViewState | None = None
+        self._view_index = {id(c): i for i, c in enumerate(self.cameras)}
+        self.timing_mv_render = 0.0  # seconds rendering the multi-view terms' neighbour views
 
         self.step = 0
         self.cam_stack: list[int] = []
@@ -208,9 +216,9 @@ class Trainer:
 
     def render(self, cam, sh_degree: int | None = None):
         """Render one view with the current model (a ``triags.render.RenderResult``)."""
-        return self.model.render(cam, self.bg, sh_degree=sh_degree, backend=self.cfg.backend,
-                                 kernel_size=self.cfg.kernel_size,
-                                 use_filter_3d=self.cfg.filter_3d)
+        inputs = self.model.render_inputs(sh_degree, use_filter_3d=self.cfg.filter_3d)
+        return render_camera(inputs, cam, self.bg, backend=self.cfg.backend,
+                             kernel_size=self.cfg.kernel_size)
 
     def _next_camera(self):
         # a shuffled pass over the views, refilled when empty (train.py's viewpoint stack)
@@ -234,7 +242,7 @@ class Trainer:
             l1 = l1_loss(self.exposure(img, cam.uid), gt)
         else:
             l1 = l1_loss(img, gt)
-        s = ssim(img, gt, target_stats=self.gt_ssim_stats(cam, gt))  # on the raw render (§4.3)
+        s = ssim(img, gt, target_stats=self.gt_ssim_stats(cam, gt))  # on the raw render, as the reference does
         loss = (1.0 - c.lambda_dssim) * l1 + c.lambda_dssim * (1.0 - s)
         terms = {"l1": float(l1.detach()), "ssim": float(s.detach()), "depth_normal": 0.0,
                  "multiview": 0.0}
@@ -254,26 +262,29 @@ class Trainer:
         terms["psnr"] = -10.0 * math.log10(max(mse, 1e-12))
         return loss, terms
 
-    # ---- multi-view hook: OWNED BY THE LOSSES ENGINEER (triags.losses) --------------------
-    # PGSR geometric/NCC terms and the TriaGS TGGC term plug in here. Available: self.cfg
-    # (multi_view / tggc dicts from the `pgsr` / `triags` presets), self.render(cam),
-    # self.gt_image(cam), self.cameras, self.gen (seeded torch RNG), self.sched
-    # (regularization_from_iter). Return (weighted loss or None, {name: float} for the log).
-    # Keep the rest of the trainer out of this region.
-    def _multiview_hook(self):
-        if getattr(self, "_mv_terms", None) is None:  # built on first use: neighbours, depth cache
-            from ..losses.hook import MultiViewTerms
-
-            self._mv_terms = MultiViewTerms(
-                self.cfg.multi_view, self.cfg.tggc, self.cameras, self.extent,
-                self.sched.iterations, self.sched.regularization_from_iter, device=self.device,
-                out_dir=self.out_dir, dump_residuals=getattr(self, "dump_residuals", None),
-            )
-        return self._mv_terms
+    # -- multi-view terms (PGSR, TGGC) ------------------------------------------------------
+    @property
+    def mv_state(self) -> MultiViewState:
+        """The multi-view terms' state, built on first use (neighbour lists, depth cache)."""
+        if self._mv_state is None:
+            self._mv_state = self.mv_terms.initialize_state(
+                self.cameras, self.out_dir if self.mv_terms.enabled else None)
+        return self._mv_state
 
     def _multiview_terms(self, step: int, cam, render) -> tuple[torch.Tensor | None, dict]:
-        return self._multiview_hook()(self, step, cam, render)
-    # ---- end of multi-view hook ------------------------------------------------------------
+        terms = self.mv_terms
+        if not terms.enabled:
+            return None, {}
+        state, i = self.mv_state, self._view_index[id(cam)]
+        terms.observe(state, step, i, render)
+        j = terms.pick_neighbor(state, step, i, self.gen)
+        if j is None:
+            return None, {}
+        t0 = time.perf_counter()
+        nb_render = self.render(self.cameras[j])
+        self.timing_mv_render += time.perf_counter() - t0
+        return terms(state, step, self.cameras, i, render, j, nb_render, self.gt_image(cam),
+                     self.gt_image(self.cameras[j]), self.gen)
 
     # -- the loop --------------------------------------------------------------------------
     def train_step(self) -> dict | None:
@@ -411,9 +422,8 @@ class Trainer:
             "events": list(self.events),
             "elapsed": self.elapsed,
             "config": self.cfg.to_dict(),
-            # the multi-view hook's depth cache and pixel sampler (pgsr/triags resume bit-for-bit)
-            "multiview": None if getattr(self, "_mv_terms", None) is None
-            else self._mv_terms.state_dict(),
+            # the multi-view terms' depth cache and pixel sampler (pgsr/triags resume bit-for-bit)
+            "multiview": None if self._mv_state is None else self._mv_state.state_dict(),
         }
 
     def load_state(self, s: dict) -> None:
@@ -441,10 +451,9 @@ class Trainer:
         self.log_rows = [dict(r) for r in s["log_rows"]]
         self.events = list(s.get("events", []))
         self.elapsed = float(s.get("elapsed", 0.0))
+        self._mv_state = None  # rebuilt on first use, then filled from the checkpoint if it has one
         if s.get("multiview") is not None:
-            self._multiview_hook().load_state_dict(s["multiview"])
-        elif getattr(self, "_mv_terms", None) is not None:
-            self._mv_terms = None  # rolled back to before the hook existed: rebuilt on first use
+            self.mv_state.load_state_dict(s["multiview"], self.device)
 
     def checkpoint(self) -> Path | None:
         state = self.state_dict()

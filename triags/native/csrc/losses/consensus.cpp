@@ -7,7 +7,7 @@
 // PyTorch definition: dlt_rows + solve_dlt(solver="normal") on _conditioned_P.
 #include <cmath>
 
-#include "raster_cpu.h"
+#include "losses_cpu.h"
 
 namespace triags {
 namespace {

@@ -1,10 +1,10 @@
-"""Build (once, cached) and load the C++ rasterizer extension.
+"""Build (once, cached) and load the C++ CPU extension: the rasterizer's and the losses' kernels.
 
 The extension is compiled by ``torch.utils.cpp_extension.load`` (ninja, -O3, OpenMP,
 -march=native) into ``$TRIAGS_EXT_DIR`` or ``~/.cache/triags/ext/<key>``. The key hashes the
 sources, the compiler flags, the CPU's instruction-set flags (``-march=native`` code must not run on
 another CPU), torch and Python versions, so a cached build is reused only where it is valid.
-``python -m triags.render.build`` pre-builds it. Anything missing (compiler, Python or torch
+``python -m triags.native.build`` pre-builds it. Anything missing (compiler, Python or torch
 headers, ninja) becomes a :class:`~triags.errors.BackendError` that says what to install.
 """
 
@@ -17,16 +17,17 @@ import shutil
 import sys
 import sysconfig
 import threading
+import time
 from pathlib import Path
 
 from ..errors import BackendError
 
 _HERE = Path(__file__).resolve().parent
 _CSRC = _HERE / "csrc"
-SOURCES = ["bindings.cpp", "cpu/preprocess.cpp", "cpu/binning.cpp", "cpu/forward.cpp", "cpu/backward.cpp",
-           "cpu/sh.cpp", "cpu/ssim.cpp", "cpu/depth_normal.cpp",
-           "cpu/consensus.cpp", "cpu/tggc_obs.cpp"]
-HEADERS = ["gaussian_math.h", "cpu/simd.h", "cpu/raster_cpu.h"]
+SOURCES = ["bindings.cpp", "cpu/preprocess.cpp", "cpu/binning.cpp", "cpu/forward.cpp",
+           "cpu/backward.cpp", "cpu/sh.cpp", "losses/ssim.cpp", "losses/depth_normal.cpp",
+           "losses/consensus.cpp", "losses/tggc_obs.cpp"]
+HEADERS = ["gaussian_math.h", "cpu/simd.h", "cpu/raster_cpu.h", "losses/losses_cpu.h"]
 CFLAGS = ["-O3", "-fopenmp", "-march=native", "-fno-math-errno"]
 _lock = threading.Lock()
 _module = None
@@ -99,7 +100,7 @@ def load(verbose: bool = False):
             return _module
         missing = _missing()
         if missing:
-            _error = BackendError("the C++ rasterizer cannot be built: missing "
+            _error = BackendError("the C++ kernels cannot be built: missing "
                                   + "; ".join(missing) + f" ({INSTALL_HINT})")
             raise _error
         import torch.utils.cpp_extension as ce
@@ -115,7 +116,7 @@ def load(verbose: bool = False):
                 pass
         try:
             _module = ce.load(
-                name="triags_render_cpu",
+                name="triags_native_cpu",
                 sources=[str(_CSRC / s) for s in SOURCES],
                 extra_cflags=CFLAGS,
                 extra_ldflags=["-fopenmp"],
@@ -126,10 +127,15 @@ def load(verbose: bool = False):
         except Exception as e:  # compiler errors, linker errors
             msg = str(e).strip().splitlines()
             tail = "\n".join(msg[-25:])
-            _error = BackendError(f"building the C++ rasterizer in {d} failed ({INSTALL_HINT}); "
+            _error = BackendError(f"building the C++ kernels in {d} failed ({INSTALL_HINT}); "
                                   f"compiler output (last lines):\n{tail}")
             raise _error from None
         return _module
+
+
+def missing() -> list[str]:
+    """What the CPU build needs and this machine lacks (empty when it can build)."""
+    return _missing()
 
 
 def available() -> bool:
@@ -139,3 +145,21 @@ def available() -> bool:
         return True
     except BackendError:
         return False
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m triags.native.build [-v]``: compile the C++ kernels now (the install script
+    runs it). Exits 0 when they are built or cached, 1 with what is missing otherwise."""
+    verbose = "-v" in (argv if argv is not None else sys.argv[1:])
+    t0 = time.time()
+    try:
+        load(verbose=verbose)
+    except BackendError as e:
+        print(f"triags.native.build: {e}", file=sys.stderr)
+        return 1
+    print(f"triags.native.build: C++ kernels ready in {build_dir()} ({time.time() - t0:.1f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

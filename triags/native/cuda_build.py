@@ -1,6 +1,6 @@
 """Find a CUDA toolchain, compile-check the CUDA rasterizer sources, and build/load the extension.
 
-Kept apart from the C++ CPU build (``_ext.py``): nothing here runs unless the CUDA backend is
+Kept apart from the C++ CPU build (``build.py``): nothing here runs unless the CUDA backend is
 asked for, so the CPU build never depends on CUDA being present.
 
 Toolchain search order (first hit wins), see :func:`find_toolchain`:
@@ -307,10 +307,10 @@ def load_emulator(verbose: bool = False):
     emulation of ``csrc/cuda/emu/cuda_emu.h``: the kernels' own source run without a GPU or nvcc,
     for tests on tiny scenes (binning, which uses CUB, is the caller's). Raises BackendError."""
     import torch.utils.cpp_extension as cpp_ext
-    from . import _ext
+    from . import build as _cpu_build
     bdir = build_dir().with_name(build_dir().name + "_emu")
     bdir.mkdir(parents=True, exist_ok=True)
-    missing = getattr(_ext, "_missing", lambda: [])()  # the CPU build's prerequisites
+    missing = _cpu_build.missing()  # the CPU build's prerequisites
     if missing:
         raise BackendError("CUDA emulator: cannot build: missing " + "; ".join(missing))
     try:
@@ -324,7 +324,7 @@ def load_emulator(verbose: bool = False):
 
 
 def main(argv=None) -> int:
-    """``python -m triags.render._cuda_build [--check]``: build+load, or compile-check only."""
+    """``python -m triags.native.cuda_build [--check]``: build+load, or compile-check only."""
     import argparse
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--check", action="store_true",

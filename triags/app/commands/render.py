@@ -2,7 +2,7 @@
 
 Two sources: a trained run (``triags render RUN_DIR [-o OUT]``: its test views, or its training
 views when the scene has no test split, rendered and scored by
-:func:`triags.train.pipeline.render_run`), or ``--builtin OUT.png``, a small built-in Gaussian scene
+:func:`triags.app.pipeline.render_run`), or ``--builtin OUT.png``, a small built-in Gaussian scene
 (a wavy surface with a bump) written as colour | depth | normal side by side.
 """
 
@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..errors import ConfigError
-from .scenes import builtin_camera, builtin_scene
+from triags.errors import ConfigError
+from triags.render.scenes import builtin_camera, builtin_scene
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -50,7 +50,7 @@ def run(args) -> int:
     if args.run is not None:
         if args.builtin:
             raise ConfigError("give either a run folder or --builtin OUT.png, not both")
-        from ..train.pipeline import render_run
+        from triags.app.pipeline import render_run
 
         render_run(args.run, args.out, device=args.device)
         return 0
@@ -60,7 +60,7 @@ def run(args) -> int:
         raise ConfigError("--width, --height and --gaussians must be positive")
     import imageio.v3 as iio
 
-    from . import rasterize
+    from triags.render import rasterize
 
     means, quats, scales, opac, colors = builtin_scene(args.gaussians)
     vm, K = builtin_camera(args.width, args.height)

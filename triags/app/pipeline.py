@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from ..errors import ConfigError, DatasetError
-from .config import TrainConfig, build_config, load_config
+from ..train.config import TrainConfig, build_config, load_config
 
 __all__ = ["run_pipeline", "render_run", "load_run", "prepare_scene"]
 
@@ -90,7 +90,7 @@ def run_pipeline(scene_path, out_dir, *, method: str = "triags", preset: str = "
     ``triags.train.config.CPU_SCALE``); False forces the full recipe.
     Raises TriagsError subclasses for anything the user can fix (bad scene, bad option).
     """
-    from .trainer import Trainer
+    from ..train.trainer import Trainer
 
     t_start = time.perf_counter()
     out = Path(out_dir).expanduser()
@@ -151,7 +151,7 @@ def run_pipeline(scene_path, out_dir, *, method: str = "triags", preset: str = "
     metrics["total_seconds"] = round(time.perf_counter() - t_start, 3)
     (out / "metrics.json").write_text(json.dumps(_jsonable(metrics), indent=2) + "\n")
 
-    from ..report.html import write_report
+    from .report import write_report
 
     write_report(out, metrics=metrics, log_rows=trainer.log_rows, views=views, mesh=mesh_obj,
                  config=cfg.to_dict(), cameras=scene.train_cameras, center=scene.center,
@@ -295,9 +295,11 @@ class _ModelRenderer:
         self.cfg, self.scene, self.model = cfg, scene, model
 
     def render(self, cam):
-        return self.model.render(cam, self.scene.background, backend=self.cfg.backend,
-                                 kernel_size=self.cfg.kernel_size,
-                                 use_filter_3d=self.cfg.filter_3d)
+        from ..render import render_camera
+
+        return render_camera(self.model.render_inputs(use_filter_3d=self.cfg.filter_3d), cam,
+                             self.scene.background, backend=self.cfg.backend,
+                             kernel_size=self.cfg.kernel_size)
 
 
 def render_run(run_dir, out_dir=None, *, device: str | None = None, progress: bool = True) -> dict:

@@ -1,6 +1,6 @@
-"""The ``triags`` command line: one entry point, subcommands defined next to the code they drive.
+"""The ``triags`` command line: one entry point, one module per command in ``commands/``.
 
-Each subcommand lives in a module exposing ``add_arguments(parser)`` and ``run(args) -> int``;
+Each command lives in a module exposing ``add_arguments(parser)`` and ``run(args) -> int``;
 modules are imported only when their command runs, so ``triags --help`` is instant.
 """
 
@@ -11,18 +11,18 @@ import importlib
 import sys
 import traceback
 
-from . import __version__
-from .errors import TriagsError
+from .. import __version__
+from ..errors import TriagsError
 
-# name -> (module, one-line help)
-COMMANDS: dict[str, tuple[str, str]] = {
-    "demo": ("triags.train.demo", "make a synthetic DTU-like scene, train, mesh, score, report"),
-    "train": ("triags.train.cli", "train on a scene folder; writes model, mesh, metrics, report"),
-    "mesh": ("triags.mesh.cli", "fuse a trained model's depth maps into a mesh (TSDF)"),
-    "render": ("triags.render.cli", "render views of a trained model (or a built-in test scene)"),
-    "eval": ("triags.eval.cli", "score a run's mesh and test renders against ground truth"),
-    "synth": ("triags.data.synthetic_cli", "write a synthetic scene with exact ground truth"),
-    "suite": ("triags.eval.suite", "train and score every scene of a benchmark; paper tables"),
+# name -> one-line help; the command's code is triags.app.commands.<name>
+COMMANDS: dict[str, str] = {
+    "demo": "make a synthetic DTU-like scene, train, mesh, score, report",
+    "train": "train on a scene folder; writes model, mesh, metrics, report",
+    "mesh": "fuse a trained model's depth maps into a mesh (TSDF)",
+    "render": "render views of a trained model (or a built-in test scene)",
+    "eval": "score a run's mesh and test renders against ground truth",
+    "synth": "write a synthetic scene with exact ground truth",
+    "suite": "train and score every scene of a benchmark; paper tables",
 }
 
 
@@ -35,7 +35,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"triags {__version__}")
     parser.add_argument("--debug", action="store_true", help="show full tracebacks on errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name, (module, help_text) in COMMANDS.items():
+    for name, help_text in COMMANDS.items():
+        module = f"triags.app.commands.{name}"
         p = sub.add_parser(name, help=help_text, description=help_text)
         p.set_defaults(_module=module)
         p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,

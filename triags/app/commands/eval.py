@@ -23,7 +23,7 @@ import re
 
 import numpy as np
 
-from ..errors import ConfigError, DatasetError
+from triags.errors import ConfigError, DatasetError
 
 PROTOCOLS = ("generic", "dtu", "tnt", "nerf", "mip360")
 
@@ -69,7 +69,7 @@ def _parse_box(text: str):
 
 
 def _images(run_dir: str, lpips: str | None):
-    from .images import score_image_dirs
+    from triags.eval.images import score_image_dirs
 
     rd, gd = (os.path.join(run_dir, "renders", s) for s in ("test", "test_gt"))
     if not (os.path.isdir(rd) and os.path.isdir(gd)):
@@ -91,7 +91,7 @@ def evaluate_run(args) -> dict:
     if args.protocol != "mip360" and not args.gt:
         raise ConfigError(f"--protocol {args.protocol} needs --gt")
     if args.protocol == "generic":
-        from .geometry import read_points, score_geometry
+        from triags.eval.geometry import read_points, score_geometry
 
         box = _parse_box(args.box) if args.box else _scene_box(args.scene)
         thr = args.threshold
@@ -102,7 +102,7 @@ def evaluate_run(args) -> dict:
         out["geometry"] = score_geometry(mesh, args.gt, threshold=thr, box=box,
                                          n_samples=args.samples, distance=args.distance)
     elif args.protocol == "dtu":
-        from .dtu import evaluate_scan
+        from triags.eval.dtu import evaluate_scan
 
         if not args.scene:
             raise ConfigError("--protocol dtu needs --scene (the scan folder with cameras.npz)")
@@ -115,14 +115,14 @@ def evaluate_run(args) -> dict:
         out["dtu"] = evaluate_scan(mesh, scan, args.scene, args.gt,
                                    os.path.join(run_dir, "eval_dtu"), cull=not args.no_cull)
     elif args.protocol == "tnt":
-        from .tnt import evaluate_scene
+        from triags.eval.tnt import evaluate_scene
 
         name = args.scene_name or os.path.basename(os.path.normpath(args.gt))
         r = evaluate_scene(mesh, name, args.gt, os.path.join(run_dir, "eval_tnt"), tau=args.tau)
         out["tnt"] = {k: v for k, v in r.items() if not k.startswith("transform")}
     elif args.protocol == "nerf":
-        from ..data import load_scene
-        from .nerf import evaluate_mesh
+        from triags.data import load_scene
+        from triags.eval.nerf import evaluate_mesh
 
         if not args.scene:
             raise ConfigError("--protocol nerf needs --scene (for its test cameras)")

@@ -25,7 +25,7 @@ Dataset layouts read (``--root``):
 * mip360: ``<scene>/`` folders; ``images_4`` outdoor, ``images_2`` indoor, every 8th image test.
 
 The train step is injectable (``run_suite(train_fn=...)``): by default it is
-``triags.train.pipeline.run_pipeline``.
+``triags.app.pipeline.run_pipeline``.
 """
 
 from __future__ import annotations
@@ -43,11 +43,11 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from ..errors import ConfigError, DatasetError, TriagsError
-from . import published
+from ..eval import published
 
 DATASETS = ("dtu", "tnt", "nerf", "mip360")
 PRESETS = {"dtu": "dtu", "tnt": "tnt", "nerf": "blender", "mip360": "mip360"}
-DEFAULT_TRAIN = "triags.train.pipeline:run_pipeline"
+DEFAULT_TRAIN = "triags.app.pipeline:run_pipeline"
 RESULT_FILE = "suite_result.json"
 
 
@@ -132,7 +132,7 @@ def train_kwargs_for(dataset: str, scene: str, *, iterations=None, downscale=Non
     kw = {"preset": preset or PRESETS[dataset], "iterations": iterations, "downscale": downscale,
           "eval_split": None, "overrides": overrides}
     if dataset == "mip360":
-        from .mip360 import MIP360_SCENES, downscale_for
+        from ..eval.mip360 import MIP360_SCENES, downscale_for
 
         if downscale is None and scene in MIP360_SCENES:
             kw["downscale"] = downscale_for(scene)
@@ -149,7 +149,7 @@ def _resolve(train):
         return getattr(importlib.import_module(mod), fn)
     except (ImportError, AttributeError) as e:
         raise ConfigError(f"train function {train!r} is not available ({e}); the pipeline "
-                          "(triags.train.pipeline.run_pipeline) may not be installed") from e
+                          "(triags.app.pipeline.run_pipeline) may not be installed") from e
 
 
 def _trained(job: Job) -> bool:
@@ -166,7 +166,7 @@ def score(job: Job) -> dict:
     ev = os.path.join(job.run_dir, f"eval_{job.dataset}")
     o = job.score
     if job.dataset == "dtu":
-        from . import dtu
+        from ..eval import dtu
 
         r = dtu.evaluate_scan(mesh, job.gt["scan"], job.scene_dir, job.gt["gt_dir"], ev,
                               cull=o.get("cull", True), density=o.get("density", 0.2),
@@ -175,7 +175,7 @@ def score(job: Job) -> dict:
                 "chamfer": r["overall"], "culling": r["culling"], "units": r["units"],
                 "density": r["params"]["downsample_density"]}
     if job.dataset == "tnt":
-        from . import tnt
+        from ..eval import tnt
 
         r = tnt.evaluate_scene(mesh, job.scene, job.gt["gt_dir"], ev, tau=o.get("tau"),
                                points=o.get("points", "vertices"))
@@ -183,7 +183,7 @@ def score(job: Job) -> dict:
                 "tau": r["tau"], "points": r["points"]}
     if job.dataset == "nerf":
         from ..data import load_scene
-        from . import nerf
+        from ..eval import nerf
 
         cams = load_scene(job.scene_dir).test_cameras
         r = nerf.evaluate_mesh(mesh, job.gt["mesh"], cams, n_points=o.get("n_points", 2_500_000),
@@ -192,7 +192,7 @@ def score(job: Job) -> dict:
         return {"chamfer": r["chamfer"], "chamfer_x1e2": r["chamfer_x1e2"],
                 "accuracy": r["accuracy"], "completeness": r["completeness"],
                 "convention": r["convention"]}
-    from . import mip360
+    from ..eval import mip360
 
     r = mip360.evaluate_run(job.run_dir, lpips=o.get("lpips", "3dgs"))
     return {k: r[k] for k in ("psnr", "ssim", "lpips", "lpips_status", "n_images")}
@@ -452,7 +452,7 @@ def write_tables(dataset: str, rows: list[dict], out: str, method: str = "triags
             csv_rows += [(dataset, s, m, "chamfer_x1e2", v, "paper Table 3")
                          for s, v in zip(published.NERF_SCENES, vals)]
     else:
-        from .mip360 import group_means
+        from ..eval.mip360 import group_means
 
         md.append("Test views = every 8th image; images_4 outdoor, images_2 indoor. LPIPS: VGG, "
                   "3DGS convention ([0,1] input), or n/a when no weights are on disk.")
@@ -499,60 +499,3 @@ def write_tables(dataset: str, rows: list[dict], out: str, method: str = "triags
         w.writerow(["dataset", "scene", "method", "metric", "value", "source"])
         w.writerows(csv_rows)
     return md_path, csv_path
-
-
-# -- CLI ------------------------------------------------------------------------------------------
-def add_arguments(p) -> None:
-    p.add_argument("--dataset", required=True, choices=DATASETS)
-    p.add_argument("--root", required=True, help="folder holding one sub-folder per scene")
-    p.add_argument("-o", "--out", required=True, help="output folder (one run dir per scene)")
-    p.add_argument("--method", default="triags", help="method preset (triags, pgsr, radegs, 3dgs)")
-    p.add_argument("--scenes", nargs="+", help="only these scenes (DTU: 24 or scan24)")
-    p.add_argument("--gt-root", help="ground-truth folder (DTU: Offical_DTU_Dataset; TnT: one "
-                   "sub-folder per scene; NeRF: <scene>/<scene>.ply)")
-    p.add_argument("--iterations", type=int, help="training iterations (default: the preset's)")
-    p.add_argument("--downscale", type=int, help="image downscale (default: the paper's)")
-    p.add_argument("--no-cull", action="store_true",
-                   help="DTU: skip mask culling (the PGSR convention); default culls (2DGS)")
-    p.add_argument("--dtu-density", type=float, default=0.2,
-                   help="DTU sampling/thinning step in mm (the protocol's 0.2; coarser only for "
-                   "quick checks, and it is printed in the table)")
-    p.add_argument("--dtu-dilation", type=int, default=24,
-                   help="DTU mask dilation radius in px (the protocol's 24, at 1600x1200)")
-    p.add_argument("--tau", type=float, help="TnT threshold for scenes without an official tau")
-    p.add_argument("--tnt-points", choices=("vertices", "vertices+centroids"), default="vertices",
-                   help="TnT: mesh to points as the official toolbox / PGSR (vertices) or 2DGS")
-    p.add_argument("--nerf-points", type=int, default=2_500_000)
-    p.add_argument("--nerf-squared", action="store_true", help="NeRF CD with squared distances")
-    p.add_argument("--nerf-combine", choices=("sum", "mean"), default="sum")
-    p.add_argument("--lpips", choices=("3dgs", "lpips", "none"), default="3dgs")
-    p.add_argument("--ablation-k", type=int, nargs="+", help="TnT: also run these k values")
-    p.add_argument("--jobs", type=int, help="scenes in parallel (default: one per visible GPU)")
-    p.add_argument("--ray", metavar="ADDRESS", help="dispatch scenes to Ray ('local', 'auto', "
-                   "or ray://host:port)")
-    p.add_argument("--force", action="store_true", help="retrain and rescore finished scenes")
-    p.add_argument("--rescore", action="store_true", help="rescore without retraining")
-    p.add_argument("--train-fn", default=DEFAULT_TRAIN, help=argparse_suppress())
-
-
-def argparse_suppress():
-    import argparse
-
-    return argparse.SUPPRESS
-
-
-def run(args) -> int:
-    score_opts = {"cull": not args.no_cull, "density": args.dtu_density,
-                  "dilation": args.dtu_dilation, "tau": args.tau,
-                  "points": args.tnt_points, "n_points": args.nerf_points,
-                  "squared": args.nerf_squared, "combine": args.nerf_combine,
-                  "lpips": None if args.lpips == "none" else args.lpips}
-    res = run_suite(args.dataset, args.root, args.out, method=args.method, scenes=args.scenes,
-                    gt_root=args.gt_root, train_fn=args.train_fn, iterations=args.iterations,
-                    downscale=args.downscale, score_opts=score_opts, jobs=args.jobs,
-                    ray_address=args.ray, force=args.force, rescore=args.rescore,
-                    ablation_k=args.ablation_k)
-    with open(res["markdown"]) as f:
-        print(f.read())
-    print(f"tables: {res['markdown']}, {res['csv']}")
-    return 0 if all(r.get("status") == "done" for r in res["rows"]) else 1

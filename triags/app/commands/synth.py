@@ -25,7 +25,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from .synthetic import make_scene
+    from triags.data.synthetic import make_scene
 
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     out = make_scene(args.out, layout=args.layout, seed=args.seed, width=args.width,

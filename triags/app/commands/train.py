@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from .config import DATASET_PRESETS, METHODS
+from triags.train.config import DATASET_PRESETS, METHODS
 
 
 def _kv(text: str):
@@ -60,7 +60,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from .pipeline import run_pipeline
+    from triags.app.pipeline import run_pipeline
 
     ov = dict(args.set)
     if args.seed is not None:

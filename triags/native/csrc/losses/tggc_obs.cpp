@@ -17,7 +17,7 @@
 #include <cmath>
 #include <vector>
 
-#include "raster_cpu.h"
+#include "losses_cpu.h"
 
 namespace triags {
 namespace {

@@ -27,9 +27,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from ..data.synthetic import make_scene
-    from .cli import summary
-    from .pipeline import run_pipeline
+    from triags.data.synthetic import make_scene
+    from triags.app.commands.train import summary
+    from triags.app.pipeline import run_pipeline
 
     root = Path(args.out).expanduser()
     scene_dir = root / "scene"

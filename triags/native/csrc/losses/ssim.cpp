@@ -4,7 +4,7 @@
 // no autograd graph (the backward is three more filtered maps, not fifteen convolutions).
 #include <vector>
 
-#include "raster_cpu.h"
+#include "losses_cpu.h"
 
 namespace triags {
 namespace {

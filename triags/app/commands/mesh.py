@@ -27,7 +27,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from ..train.pipeline import mesh_run
+    from triags.app.pipeline import mesh_run
 
     ov = {k: v for k, v in {
         "voxel_size": args.voxel_size, "sdf_trunc": args.sdf_trunc,

@@ -1,11 +1,13 @@
-// Thin Python layer over the CPU stages. Tensors are allocated, type-checked and made
-// contiguous on the Python side (triags/render/cpu.py), which passes raw data addresses; this
-// keeps the extension free of the torch C++ headers, so it builds in seconds, not minutes.
+// The raw-address binding of every CPU kernel (rasterizer and losses). Nothing calls it but
+// triags/native/cpu.py, which checks each tensor's shape, dtype and device, allocates the
+// outputs and passes data addresses; this keeps the extension free of the torch C++ headers, so
+// it builds in seconds, not minutes.
 #include <pybind11/pybind11.h>
 
 #include <cstdint>
 
 #include "cpu/raster_cpu.h"
+#include "losses/losses_cpu.h"
 
 namespace py = pybind11;
 using addr = std::uintptr_t;

@@ -1,0 +1,112 @@
+import json
+from types import SimpleNamespace
+
+import pytest
+import torch
+
+from loss_scenes import camera_normal, plane_depth, plane_texture, ring_cameras
+from triags.losses.multiview import MultiViewConfig
+from triags.losses.terms import MultiViewTerms
+from triags.losses.triangulation import TGGCConfig
+
+NW = torch.tensor([0.2, -0.1, 1.0], dtype=torch.float64)
+NW = NW / NW.norm()
+
+
+def render(cam, scale=1.0):
+    """The analytic plane (depth scaled by ``scale``), as a render with gradient."""
+    d = (plane_depth(cam, NW, 0.05) * scale).float()[..., None].requires_grad_(True)
+    return SimpleNamespace(median_depth=d, depth=d, normal=camera_normal(cam, NW).float())
+
+
+def image(cam):
+    return plane_texture(cam, NW, 0.05).float()[..., None].expand(-1, -1, 3)
+
+
+def step(terms, state, s, cams, i, r, gen):
+    """One trainer step of the terms: ``(loss, log, neighbour rendered or None)``."""
+    terms.observe(state, s, i, r)
+    j = terms.pick_neighbor(state, s, i, gen)
+    if j is None:
+        return None, {}, None
+    loss, log = terms(state, s, cams, i, r, j, render(cams[j]), image(cams[i]), image(cams[j]),
+                      gen)
+    return loss, log, j
+
+
+def test_terms_run_pgsr_and_tggc_against_one_rendered_neighbour(tmp_path):
+    cams = ring_cameras(n=6, spread_deg=25.0, width=48, height=36, f=48.0)
+    gen = torch.Generator().manual_seed(0)
+    terms = MultiViewTerms(MultiViewConfig(enabled=True),
+                           TGGCConfig(enabled=True, k=4, n_pixels=512,
+                                      dump_dir=str(tmp_path / "res"), dump_every=1),
+                           extent=3.0, iterations=20, start_step=10)
+    state = terms.initialize_state(cams, out_dir=tmp_path)
+    assert (tmp_path / "multi_view.json").is_file()
+    assert all(len(nb) > 0 for nb in state.neighbors)
+    # warm-up: no loss and no neighbour, but every rendered view lands in the depth cache
+    for s, c in enumerate(cams, start=1):
+        loss, log, j = step(terms, state, s, cams, s - 1, render(c), gen)
+        assert loss is None and log == {} and j is None
+    assert len(state.cache) == len(cams)
+    # after the warm-up, with a 2% depth error on the reference view
+    ref = render(cams[2], scale=1.02)
+    loss, log, j = step(terms, state, 11, cams, 2, ref, gen)
+    assert j in state.neighbors[2]
+    assert {"mv_geo", "mv_ncc", "tggc", "tggc_views", "tggc_sigma"} <= set(log)
+    assert log["tggc_valid"] > 100 and log["tggc_views"] > 1.5
+    loss.backward()
+    assert ref.median_depth.grad.abs().sum() > 0
+    meta = [json.loads(x) for x in (tmp_path / "res" / "index.jsonl").read_text().splitlines()]
+    assert meta[-1]["median_residual"] > 0.01  # ~2% of a ~3-unit depth
+    assert len(list((tmp_path / "res").glob("*.png"))) == 1
+
+
+def test_disabled_terms_do_nothing():
+    cams = ring_cameras(n=3, width=16, height=12, f=16.0)
+    terms = MultiViewTerms(MultiViewConfig(), TGGCConfig(), extent=3.0, iterations=10,
+                           start_step=0)
+    state = terms.initialize_state(cams)
+    gen = torch.Generator().manual_seed(0)
+    assert not terms.enabled and state.neighbors == [[], [], []]
+    assert step(terms, state, 5, cams, 0, render(cams[0]), gen) == (None, {}, None)
+    assert len(state.cache) == 0
+
+
+def test_tggc_waits_for_its_own_start_fraction():
+    """``tggc.start_frac`` delays TGGC alone: PGSR's terms run after ``start_step``, TGGC only
+    after ``start_frac * iterations`` (its sigma schedule starts there too)."""
+    cams = ring_cameras(n=6, spread_deg=25.0, width=48, height=36, f=48.0)
+    gen = torch.Generator().manual_seed(0)
+    terms = MultiViewTerms(MultiViewConfig(enabled=True),
+                           TGGCConfig(enabled=True, k=4, n_pixels=256, start_frac=0.8),
+                           extent=3.0, iterations=20, start_step=10)
+    state = terms.initialize_state(cams)
+    for s, c in enumerate(cams, start=1):
+        step(terms, state, s, cams, s - 1, render(c), gen)
+    assert terms.mv_active(11) and not terms.tggc_active(16) and terms.tggc_active(17)
+    _, log, j = step(terms, state, 12, cams, 2, render(cams[2], scale=1.02), gen)
+    assert j is not None and "mv_geo" in log and "tggc" not in log
+    _, log, _ = step(terms, state, 17, cams, 2, render(cams[2], scale=1.02), gen)
+    assert "mv_geo" in log and "tggc" in log
+    # its sigma decays from the TGGC start (step 16): a quarter of the way at step 17
+    assert log["tggc_sigma"] == pytest.approx(3.0 * 0.03 * 0.1 ** 0.25, rel=1e-9)
+    # TGGC alone with a late start: no neighbour is rendered before it
+    late = MultiViewTerms(MultiViewConfig(), TGGCConfig(enabled=True, k=4, start_frac=0.8),
+                          extent=3.0, iterations=20, start_step=10)
+    st = late.initialize_state(cams)
+    assert late.pick_neighbor(st, 12, 2, gen) is None
+    assert late.pick_neighbor(st, 17, 2, gen) is not None
+
+
+def test_config_dicts_reject_unknown_keys():
+    from triags.errors import ConfigError
+
+    assert MultiViewConfig.from_dict({"enabled": True, "num_neighbors": 12, "ncc_scale": 0.5}).enabled
+    assert TGGCConfig.from_dict({"enabled": True, "k": 4}).k == 4
+    with pytest.raises(ConfigError, match="multi_view"):
+        MultiViewConfig.from_dict({"enabeld": True})
+    with pytest.raises(ConfigError, match="tggc"):
+        TGGCConfig.from_dict({"kk": 4})
+    with pytest.raises(ConfigError):
+        TGGCConfig.from_dict({"robust": "huber"})

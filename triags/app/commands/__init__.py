@@ -1,0 +1,1 @@
+"""One module per ``triags`` command, each with ``add_arguments(parser)`` and ``run(args)``."""

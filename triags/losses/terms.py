@@ -1,0 +1,206 @@
+"""The multi-view terms of one training step (PGSR's pairwise terms, TriaGS's TGGC), as
+functions of explicit inputs.
+
+:class:`MultiViewTerms` holds the settings (the two typed configs, the run length and the step
+the terms start after); :class:`MultiViewState` holds what they carry from step to step (the
+neighbour lists, the depth cache of every view's last rendered median depth, the pixel sampler,
+timings). A step of the trainer::
+
+    terms.observe(state, step, i, render)               # the reference render joins the cache
+    j = terms.pick_neighbor(state, step, i, generator)  # None: nothing to do this step
+    if j is not None:
+        nb_render = render(cameras[j])                  # the only extra render, as in PGSR/TriaGS
+        loss, log = terms(state, step, cameras, i, render, j, nb_render, image_i, image_j,
+                          generator)
+
+PGSR's terms run against the rendered neighbour; TGGC triangulates from the ``k`` nearest
+neighbours, the rendered one carrying gradient and the others read from the depth cache.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import torch
+
+from .multiview import MultiViewConfig, multiview_losses, to_gray
+from .neighbors import save_neighbors, select_neighbors
+from .triangulation import DepthCache, TGGCConfig, residual_image, tggc_active, tggc_loss, tggc_sigma
+
+__all__ = ["MultiViewTerms", "MultiViewState"]
+
+log = logging.getLogger("triags.losses")
+
+
+@dataclass
+class MultiViewState:
+    """What the multi-view terms carry between steps; ``state_dict`` is what a checkpoint keeps
+    so that a resumed run continues bit-for-bit."""
+
+    neighbors: list[list[int]]
+    """Per training view, its neighbour views, nearest first."""
+    cache: DepthCache = field(default_factory=DepthCache)
+    """Each view's last rendered median depth (detached)."""
+    sampler: torch.Generator | None = None
+    """CPU generator of the sampled pixels, seeded from the trainer's generator on first use."""
+    timing: dict = field(default_factory=lambda: {"mv_s": 0.0, "tggc_s": 0.0, "steps": 0})
+    """Seconds spent in the PGSR terms and in TGGC, and the steps that ran them."""
+
+    def state_dict(self) -> dict:
+        return {"cache": self.cache.state_dict(),
+                "gen": None if self.sampler is None else self.sampler.get_state()}
+
+    def load_state_dict(self, s: dict, device=None) -> None:
+        self.cache.load_state_dict(s["cache"], device)
+        self.sampler = None
+        if s.get("gen") is not None:
+            self.sampler = torch.Generator()
+            self.sampler.set_state(s["gen"])
+
+
+@dataclass
+class MultiViewTerms:
+    """Settings and per-step evaluation of the multi-view losses (stateless: the state is
+    passed in)."""
+
+    mv: MultiViewConfig
+    """PGSR's geometric and NCC terms, and neighbour selection."""
+    tggc: TGGCConfig
+    """The triangulation consensus term."""
+    extent: float
+    """Scene scale (world units); neighbour distances and TGGC's sigma are relative to it."""
+    iterations: int
+    """Steps in the run (TGGC's sigma schedule spans the steps after its start)."""
+    start_step: int
+    """The terms run strictly after this step (the trainer's rescaled regularisation start);
+    TGGC starts later when ``tggc.start_frac`` says so."""
+    cpu: bool = True
+    """Training on the CPU: the smaller per-step sample counts (``cpu_sample_num``,
+    ``cpu_n_pixels``) apply."""
+
+    @property
+    def enabled(self) -> bool:
+        return bool(self.mv.enabled or self.tggc.enabled)
+
+    def mv_active(self, step: int) -> bool:
+        return bool(self.mv.enabled) and step > self.start_step
+
+    def tggc_active(self, step: int) -> bool:
+        return bool(self.tggc.enabled) and tggc_active(self.tggc, step, self.iterations,
+                                                       self.start_step)
+
+    def active(self, step: int) -> bool:
+        """Whether any term runs at ``step`` (and so a neighbour is rendered)."""
+        return self.mv_active(step) or self.tggc_active(step)
+
+    def initialize_state(self, cameras, out_dir=None) -> MultiViewState:
+        """Neighbour lists for ``cameras`` (written to ``out_dir/multi_view.json`` if given)."""
+        cameras = list(cameras)
+        if not self.enabled:
+            return MultiViewState([[] for _ in cameras])
+        mv = self.mv
+        k = max(mv.num_neighbors, self.tggc.k if self.tggc.enabled else 1)
+        nbs = select_neighbors(cameras, self.extent, k, mv.max_angle_deg, mv.min_dist_rel,
+                               mv.max_dist_rel)
+        if not any(nbs):
+            # e.g. a sparse 360 capture: every pair of views is more than max_angle_deg apart
+            log.warning("multi-view terms are on but no view has a neighbour within %.0f degrees "
+                        "and %.2f x the scene extent: PGSR/TGGC will not run", mv.max_angle_deg,
+                        mv.max_dist_rel)
+        if out_dir is not None:
+            save_neighbors(str(Path(out_dir) / "multi_view.json"), nbs, cameras)
+        return MultiViewState(nbs)
+
+    def observe(self, state: MultiViewState, step: int, view: int, render) -> None:
+        """Cache the reference view's render (TGGC reads it when the view is a neighbour)."""
+        if self.tggc.enabled:
+            state.cache.update(view, render.median_depth, step)
+
+    def pick_neighbor(self, state: MultiViewState, step: int, view: int,
+                      generator: torch.Generator) -> int | None:
+        """The neighbour to render this step, drawn from ``generator``; None when no term runs."""
+        nbs = state.neighbors[view]
+        if not self.active(step) or not nbs:
+            return None
+        return nbs[int(torch.randint(len(nbs), (1,), generator=generator, device=generator.device))]
+
+    def __call__(self, state: MultiViewState, step: int, cameras, view: int, render, nb: int,
+                 nb_render, image: torch.Tensor, nb_image: torch.Tensor,
+                 generator: torch.Generator, dump_dir=None):
+        """``(weighted loss, {name: float})`` of the reference ``view`` (rendered ``render``,
+        photo ``image``) against the rendered neighbour ``nb`` and, for TGGC, the cached ones.
+        ``dump_dir`` overrides ``tggc.dump_dir`` (TGGC residual maps every ``dump_every``)."""
+        cam, nb_cam = cameras[view], cameras[nb]
+        if self.tggc.enabled:
+            state.cache.update(nb, nb_render.median_depth, step)
+        total = render.median_depth.sum() * 0.0
+        terms = {}
+        t1 = time.perf_counter()
+        if self.mv_active(step):
+            mv = self.mv
+            if self.cpu and mv.sample_num > mv.cpu_sample_num:
+                mv = replace(mv, sample_num=mv.cpu_sample_num)
+            geo, ncc, info = multiview_losses(cam, render, nb_cam, nb_render, to_gray(image),
+                                              to_gray(nb_image), mv,
+                                              generator=self._sampler(state, generator))
+            total = total + geo + ncc
+            terms.update(mv_geo=info["geo_raw"], mv_ncc=info["ncc_raw"], mv_valid=info["n_geo"])
+        t2 = time.perf_counter()
+        if self.tggc_active(step):
+            tg = self.tggc
+            nbs = state.neighbors[view]
+            ids = nbs[: tg.k]
+            if nb not in ids:  # the rendered neighbour always takes part (it carries gradient)
+                ids = ids[: tg.k - 1] + [nb]
+            kept, depths = state.cache.gather(ids, live={nb: nb_render.median_depth})
+            sigma = tggc_sigma(tg, step, self.iterations, self.extent, self.start_step)
+            if self.cpu and tg.n_pixels > tg.cpu_n_pixels:
+                tg = replace(tg, n_pixels=tg.cpu_n_pixels)
+            loss, info = tggc_loss(cam, render.median_depth, [cameras[u] for u in kept], depths,
+                                   extent=self.extent, cfg=tg, sigma=sigma,
+                                   generator=self._sampler(state, generator))
+            total = total + loss
+            ages = [state.cache.age(u, step) for u in kept if u != nb]
+            terms.update(tggc=info["raw"], tggc_valid=info["n_valid"], tggc_sigma=sigma,
+                         tggc_views=float(info["n_views"].float().mean()) if info["n_valid"] else 0.0,
+                         tggc_cache_age=float(sum(ages) / len(ages)) if ages else 0.0)
+            dump = dump_dir or tg.dump_dir
+            if dump and step % tg.dump_every == 0 and info["n_valid"]:
+                _dump(Path(dump), step, cam, info)
+        t3 = time.perf_counter()
+        state.timing["mv_s"] += t2 - t1
+        state.timing["tggc_s"] += t3 - t2
+        state.timing["steps"] += 1
+        return total, terms
+
+    @staticmethod
+    def _sampler(state: MultiViewState, generator: torch.Generator) -> torch.Generator:
+        """The CPU generator of the sampled pixels (randperm runs on the CPU)."""
+        if state.sampler is None:
+            seed = int(torch.randint(2**31 - 1, (1,), generator=generator, device=generator.device))
+            state.sampler = torch.Generator().manual_seed(seed)
+        return state.sampler
+
+
+def _dump(folder: Path, step: int, cam, info: dict) -> None:
+    """This step's TGGC residual map: ``.npy`` (world units, NaN = not sampled) and a PNG where
+    grey is 0 and white is >= 3 sigma (black = not sampled), plus a line of ``index.jsonl``."""
+    import numpy as np
+    from PIL import Image
+
+    folder.mkdir(parents=True, exist_ok=True)
+    img = residual_image(info, cam.height, cam.width).numpy()
+    stem = f"tggc_{step:06d}_{Path(cam.name).stem if cam.name else cam.uid}"
+    np.save(folder / f"{stem}.npy", img)
+    vis = np.where(np.isfinite(img), 0.25 + 0.75 * np.clip(img / (3 * info["sigma"]), 0, 1), 0.0)
+    Image.fromarray((vis * 255).astype(np.uint8)).save(folder / f"{stem}.png")
+    res = info["residual"][info["valid"]]
+    meta = {"step": step, "view": cam.name, "sigma": info["sigma"], "n_valid": info["n_valid"],
+            "median_residual": float(res.median()), "p90_residual": float(res.quantile(0.9)),
+            "mean_views": float(info["n_views"].float().mean())}
+    with open(folder / "index.jsonl", "a") as f:
+        f.write(json.dumps(meta) + "\n")

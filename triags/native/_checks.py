@@ -1,0 +1,22 @@
+"""Argument checks shared by the kernel wrappers: a wrong shape, dtype or device is a ValueError
+naming the kernel and the argument, raised before any address reaches C++."""
+
+from __future__ import annotations
+
+import torch
+
+
+def tensor(kernel: str, name: str, t, shape: tuple, dtype: torch.dtype, device: str) -> torch.Tensor:
+    """``t`` made contiguous, after checking it is a tensor of ``dtype`` on ``device`` whose shape
+    matches ``shape`` (``None`` entries match any size). Returns the contiguous tensor, which
+    the caller must keep alive for as long as C++ reads its address."""
+    if not isinstance(t, torch.Tensor):
+        raise ValueError(f"{kernel}: {name} must be a tensor, got {type(t).__name__}")
+    if t.device.type != device:
+        raise ValueError(f"{kernel}: {name} must be on the {device}, got {t.device}")
+    if t.dtype != dtype:
+        raise ValueError(f"{kernel}: {name} must be {dtype}, got {t.dtype}")
+    if len(shape) != t.dim() or any(s is not None and s != d for s, d in zip(shape, t.shape)):
+        want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
+        raise ValueError(f"{kernel}: {name} must have shape {want}, got {tuple(t.shape)}")
+    return t.contiguous()

@@ -1,0 +1,407 @@
+"""Tensor-level wrappers of every CPU kernel: the only code that talks to the compiled module.
+
+Each function takes tensors, checks their shape, dtype (float32, int32 where named) and device
+(CPU), allocates the outputs, passes data addresses to the raw binding (``csrc/bindings.cpp``)
+and returns the outputs. Contiguous copies are held here for the length of the call, so no
+address can dangle. Threads: ``torch.get_num_threads()``. Autograd lives with the callers:
+``triags.render.cpu`` (rasterizer), ``triags.losses`` (SSIM, depth-normal, TGGC).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from . import build
+from ._checks import tensor
+
+F32, I32 = torch.float32, torch.int32
+
+# Set STATS to a dict to have the next composites add their work counters to it: "rows"
+# (16-pixel rows evaluated per Gaussian), "composited" (Gaussian-pixel pairs blended), "pixels".
+STATS: dict | None = None
+
+
+def _lib():
+    return build.load()
+
+
+def _nt() -> int:
+    return torch.get_num_threads()
+
+
+def _f(kernel, name, t, *shape):
+    return tensor(kernel, name, t, shape, F32, "cpu")
+
+
+def _i(kernel, name, t, *shape):
+    return tensor(kernel, name, t, shape, I32, "cpu")
+
+
+# -- rasterizer: projection --------------------------------------------------------------------
+def preprocess(means, quats, scales, opac, viewmat, K, Kinv, width: int, height: int,
+               near: float, far: float, kernel: float):
+    """Project N Gaussians. Returns ``means2d (N, 2), conic (N, 3), opacity (N,), plane (N, 3),
+    bounds (N, 2), normal (N, 3), depths (N,)`` float32 and ``radii (N,), rect (N, 4)`` int32."""
+    k = "native.cpu.preprocess"
+    n = means.shape[0] if isinstance(means, torch.Tensor) else 0
+    means, quats, scales = (_f(k, "means", means, n, 3), _f(k, "quats", quats, n, 4),
+                            _f(k, "scales", scales, n, 3))
+    opac = _f(k, "opacities", opac, n)
+    viewmat, K, Kinv = (_f(k, "viewmat", viewmat, 4, 4), _f(k, "K", K, 3, 3),
+                        _f(k, "Kinv", Kinv, 3, 3))
+    means2d, bounds = torch.empty(n, 2), torch.empty(n, 2)
+    conic, plane, normal = (torch.empty(n, 3) for _ in range(3))
+    opac_out, depths = torch.empty(n), torch.empty(n)
+    radii = torch.empty(n, dtype=I32)
+    rect = torch.empty(n, 4, dtype=I32)
+    _lib().preprocess(n, means.data_ptr(), quats.data_ptr(), scales.data_ptr(), opac.data_ptr(),
+                      viewmat.data_ptr(), K.data_ptr(), Kinv.data_ptr(), int(width), int(height),
+                      float(near), float(far), float(kernel), means2d.data_ptr(),
+                      conic.data_ptr(), opac_out.data_ptr(), plane.data_ptr(), bounds.data_ptr(),
+                      normal.data_ptr(), depths.data_ptr(), radii.data_ptr(), rect.data_ptr())
+    return means2d, conic, opac_out, plane, bounds, normal, depths, radii, rect
+
+
+def preprocess_backward(means, quats, scales, opac, radii, viewmat, K, Kinv, width: int,
+                        height: int, near: float, far: float, kernel: float, grads_in):
+    """Gradients of the projection. ``grads_in (N, 12)``: dL/d(u, v, A, B, C, o, pa, pb, pc, nx,
+    ny, nz). Returns ``g_means (N, 3), g_quats (N, 4), g_scales (N, 3), g_opac (N,),
+    g_viewmat (4, 4)``."""
+    k = "native.cpu.preprocess_backward"
+    n = means.shape[0]
+    means, quats, scales = (_f(k, "means", means, n, 3), _f(k, "quats", quats, n, 4),
+                            _f(k, "scales", scales, n, 3))
+    opac, radii = _f(k, "opacities", opac, n), _i(k, "radii", radii, n)
+    viewmat, K, Kinv = (_f(k, "viewmat", viewmat, 4, 4), _f(k, "K", K, 3, 3),
+                        _f(k, "Kinv", Kinv, 3, 3))
+    grads_in = _f(k, "grads_in", grads_in, n, 12)
+    g_means, g_scales = torch.empty(n, 3), torch.empty(n, 3)
+    g_quats, g_op = torch.empty(n, 4), torch.empty(n)
+    g_vm = torch.empty(4, 4)
+    _lib().preprocess_backward(n, means.data_ptr(), quats.data_ptr(), scales.data_ptr(),
+                               opac.data_ptr(), radii.data_ptr(), viewmat.data_ptr(),
+                               K.data_ptr(), Kinv.data_ptr(), int(width), int(height),
+                               float(near), float(far), float(kernel), grads_in.data_ptr(),
+                               g_means.data_ptr(), g_quats.data_ptr(), g_scales.data_ptr(),
+                               g_op.data_ptr(), g_vm.data_ptr(), _nt())
+    return g_means, g_quats, g_scales, g_op, g_vm
+
+
+def sh_forward(means, coeffs, campos, degree: int):
+    """View-dependent colours ``(N, C)`` of SH ``coeffs (N, K, C)`` seen from ``campos (3,)``."""
+    k = "native.cpu.sh_forward"
+    n = means.shape[0]
+    means = _f(k, "means", means, n, 3)
+    coeffs = _f(k, "coeffs", coeffs, n, None, None)
+    campos = _f(k, "campos", campos, 3)
+    if not 0 <= degree <= 3 or coeffs.shape[1] < (degree + 1) ** 2:
+        raise ValueError(f"{k}: degree {degree} needs (degree + 1)^2 <= {coeffs.shape[1]} "
+                         f"coefficients and degree <= 3")
+    _, K, C = coeffs.shape
+    out = torch.empty(n, C)
+    _lib().sh_forward(n, K, C, int(degree), means.data_ptr(), coeffs.data_ptr(),
+                      campos.data_ptr(), out.data_ptr(), _nt())
+    return out
+
+
+def sh_backward(means, coeffs, campos, degree: int, g_out):
+    """``(g_coeffs (N, K, C), g_means (N, 3))`` of :func:`sh_forward` for ``g_out (N, C)``."""
+    k = "native.cpu.sh_backward"
+    n = means.shape[0]
+    means = _f(k, "means", means, n, 3)
+    coeffs = _f(k, "coeffs", coeffs, n, None, None)
+    campos = _f(k, "campos", campos, 3)
+    _, K, C = coeffs.shape
+    g_out = _f(k, "g_out", g_out, n, C)
+    g_coeffs, g_means = torch.empty(n, K, C), torch.empty(n, 3)
+    _lib().sh_backward(n, K, C, int(degree), means.data_ptr(), coeffs.data_ptr(),
+                       campos.data_ptr(), g_out.data_ptr(), g_coeffs.data_ptr(),
+                       g_means.data_ptr(), _nt())
+    return g_coeffs, g_means
+
+
+# -- rasterizer: binning and compositing -------------------------------------------------------
+@dataclass
+class TileBins:
+    """Packed splat records and the 16x16 tile lists of one view (what the backward re-reads)."""
+
+    splats: torch.Tensor  # uint8 buffer holding the 64-byte aligned records
+    offset: int  # byte offset of the first aligned record in ``splats``
+    n: int  # Gaussians
+    m: int  # visible Gaussians
+    ids: torch.Tensor  # (n,) int32, visible ones sorted by depth first
+    offsets: torch.Tensor  # (ntiles + 1,) int32
+    lst: torch.Tensor  # (pairs,) int32
+    ent: torch.Tensor  # (pairs,) int32
+    gstart: torch.Tensor  # (m + 1,) int32
+    width: int
+    height: int
+
+    @property
+    def address(self) -> int:
+        return self.splats.data_ptr() + self.offset
+
+
+def bin_splats(means2d, conic, opac, plane, bounds, normal, depths, radii, rect, width: int,
+               height: int, tile: int) -> TileBins:
+    """Pack the projected Gaussians into splat records and sort them into tile lists."""
+    k = "native.cpu.bin_splats"
+    lib = _lib()
+    n = means2d.shape[0]
+    means2d, bounds = _f(k, "means2d", means2d, n, 2), _f(k, "bounds", bounds, n, 2)
+    conic, plane = _f(k, "conic", conic, n, 3), _f(k, "plane", plane, n, 3)
+    normal = _f(k, "normal", normal, n, 3)
+    opac, depths = _f(k, "opacity", opac, n), _f(k, "depths", depths, n)
+    radii, rect = _i(k, "radii", radii, n), _i(k, "rect", rect, n, 4)
+    gx, gy = (width + tile - 1) // tile, (height + tile - 1) // tile
+    splats = torch.empty(n * lib.SPLAT_BYTES + 64, dtype=torch.uint8)
+    offset = (splats.data_ptr() + 63) // 64 * 64 - splats.data_ptr()  # 64-byte aligned records
+    lib.pack(n, means2d.data_ptr(), conic.data_ptr(), opac.data_ptr(), plane.data_ptr(),
+             bounds.data_ptr(), normal.data_ptr(), splats.data_ptr() + offset)
+    ids = torch.empty(n, dtype=I32)
+    offsets = torch.empty(gx * gy + 1, dtype=I32)
+    m = lib.sort_and_count(n, depths.data_ptr(), radii.data_ptr(), rect.data_ptr(), width,
+                           height, ids.data_ptr(), offsets.data_ptr())
+    npairs = int(offsets[-1])
+    lst = torch.empty(max(npairs, 1), dtype=I32)
+    ent = torch.empty(max(npairs, 1), dtype=I32)
+    gstart = torch.empty(m + 1, dtype=I32)
+    lib.fill_tiles(m, ids.data_ptr(), rect.data_ptr(), width, height, offsets.data_ptr(),
+                   lst.data_ptr(), ent.data_ptr(), gstart.data_ptr())
+    return TileBins(splats, offset, n, m, ids, offsets, lst, ent, gstart, width, height)
+
+
+def forward_buffers(width: int, height: int, C: int):
+    """The composite's outputs, allocated: colour (H, W, C); alpha, depth, median (H, W, 1);
+    normal (H, W, 3); and what the backward reads per pixel: t_final, nnorm (H*W) float32,
+    last, medpos (H*W) int32."""
+    color = torch.empty(height, width, C)
+    alpha, depth, median = (torch.empty(height, width, 1) for _ in range(3))
+    nimg = torch.empty(height, width, 3)
+    t_final, nnorm = torch.empty(height * width), torch.empty(height * width)
+    last = torch.empty(height * width, dtype=I32)
+    medpos = torch.empty(height * width, dtype=I32)
+    return color, alpha, depth, median, nimg, t_final, nnorm, last, medpos
+
+
+def composite_forward(bins: TileBins, colors, bg):
+    """Front-to-back compositing. Returns ``color, alpha, depth, median, normal`` images and the
+    per-pixel ``t_final, nnorm, last, medpos`` the backward needs (see :func:`forward_buffers`)."""
+    k = "native.cpu.composite_forward"
+    colors = _f(k, "colors", colors, bins.n, None)
+    C = colors.shape[1]
+    bg = _f(k, "background", bg, C)
+    W, H = bins.width, bins.height
+    out = forward_buffers(W, H, C)
+    color, alpha, depth, median, nimg, t_final, nnorm, last, medpos = out
+    stats = torch.zeros(2, dtype=torch.int64) if STATS is not None else None
+    _lib().forward(bins.address, colors.data_ptr(), C, bg.data_ptr(), bins.offsets.data_ptr(),
+                   bins.lst.data_ptr(), W, H, _nt(), color.data_ptr(), alpha.data_ptr(),
+                   depth.data_ptr(), median.data_ptr(), nimg.data_ptr(), t_final.data_ptr(),
+                   nnorm.data_ptr(), last.data_ptr(), medpos.data_ptr(),
+                   stats.data_ptr() if stats is not None else 0)
+    if stats is not None:
+        STATS["rows"] = STATS.get("rows", 0) + int(stats[0])
+        STATS["composited"] = STATS.get("composited", 0) + int(stats[1])
+        STATS["pixels"] = STATS.get("pixels", 0) + W * H
+    return out
+
+
+def grad_fixed() -> int:
+    """Width of the fixed part of the per-Gaussian gradient record (before the colours)."""
+    return int(_lib().GRAD_FIXED)
+
+
+def composite_backward(bins: TileBins, colors, bg, alpha, depth, normal, t_final, nnorm, last,
+                       medpos, g_color, g_alpha, g_depth, g_median, g_normal):
+    """Back-to-front backward of :func:`composite_forward`. Returns the ``(N, GRAD_FIXED + C)``
+    per-Gaussian record: mx, my, abs, A, B, C, o, pa, pb, pc, nx, ny, nz, colours."""
+    k = "native.cpu.composite_backward"
+    lib = _lib()
+    W, H, n = bins.width, bins.height, bins.n
+    colors = _f(k, "colors", colors, n, None)
+    C = colors.shape[1]
+    bg = _f(k, "background", bg, C)
+    alpha, depth = _f(k, "alpha", alpha, H, W, 1), _f(k, "depth", depth, H, W, 1)
+    normal = _f(k, "normal", normal, H, W, 3)
+    t_final, nnorm = _f(k, "t_final", t_final, H * W), _f(k, "nnorm", nnorm, H * W)
+    last, medpos = _i(k, "last", last, H * W), _i(k, "medpos", medpos, H * W)
+    g_color = _f(k, "g_color", g_color, H, W, C)
+    g_alpha, g_depth, g_median = (_f(k, nm, g, H, W, 1) for nm, g in
+                                  (("g_alpha", g_alpha), ("g_depth", g_depth),
+                                   ("g_median", g_median)))
+    g_normal = _f(k, "g_normal", g_normal, H, W, 3)
+    grads = torch.empty(n, lib.GRAD_FIXED + C)
+    lib.backward(n, bins.address, colors.data_ptr(), C, bg.data_ptr(), bins.offsets.data_ptr(),
+                 bins.lst.data_ptr(), bins.ids.data_ptr(), bins.ent.data_ptr(),
+                 bins.gstart.data_ptr(), bins.m, W, H, _nt(), alpha.data_ptr(),
+                 depth.data_ptr(), normal.data_ptr(), t_final.data_ptr(), nnorm.data_ptr(),
+                 last.data_ptr(), medpos.data_ptr(), g_color.data_ptr(), g_alpha.data_ptr(),
+                 g_depth.data_ptr(), g_median.data_ptr(), g_normal.data_ptr(), grads.data_ptr())
+    return grads
+
+
+# -- losses: SSIM --------------------------------------------------------------------------------
+def ssim_target_stats(y, g):
+    """Planar statistics ``(2C, H, W)`` = [mu_y; E[y^2]] of the target ``y (H, W, C)`` under the
+    separable Gaussian window ``g (win,)``."""
+    k = "native.cpu.ssim_target_stats"
+    y = _f(k, "target", y, None, None, None)
+    g = _f(k, "window", g, None)
+    H, W, C = y.shape
+    ystats = torch.empty(2 * C, H, W)
+    _lib().ssim_target_stats(H, W, C, y.data_ptr(), g.data_ptr(), g.numel(), ystats.data_ptr(),
+                             _nt())
+    return ystats
+
+
+def ssim_forward(x, y, ystats, g):
+    """``(sum of the SSIM map, xstats (3C, H, W))`` of ``x`` against ``y`` (both (H, W, C))."""
+    k = "native.cpu.ssim_forward"
+    x = _f(k, "image", x, None, None, None)
+    H, W, C = x.shape
+    y = _f(k, "target", y, H, W, C)
+    ystats = _f(k, "ystats", ystats, 2 * C, H, W)
+    g = _f(k, "window", g, None)
+    xstats = torch.empty(3 * C, H, W)
+    total = _lib().ssim_forward(H, W, C, x.data_ptr(), y.data_ptr(), ystats.data_ptr(),
+                                g.data_ptr(), g.numel(), xstats.data_ptr(), _nt())
+    return total, xstats
+
+
+def ssim_backward(x, y, ystats, xstats, g, grad: float):
+    """``grad * d(sum of the SSIM map)/dx``, shaped like ``x``."""
+    k = "native.cpu.ssim_backward"
+    x = _f(k, "image", x, None, None, None)
+    H, W, C = x.shape
+    y = _f(k, "target", y, H, W, C)
+    ystats = _f(k, "ystats", ystats, 2 * C, H, W)
+    xstats = _f(k, "xstats", xstats, 3 * C, H, W)
+    g = _f(k, "window", g, None)
+    gx = torch.empty_like(x)
+    _lib().ssim_backward(H, W, C, x.data_ptr(), y.data_ptr(), ystats.data_ptr(),
+                         xstats.data_ptr(), g.data_ptr(), g.numel(), float(grad), gx.data_ptr(),
+                         _nt())
+    return gx
+
+
+# -- losses: depth-normal consistency ------------------------------------------------------------
+def depth_normal_forward(normal, depths, rays):
+    """Errors ``(M, H, W)`` = 1 - <normal, n_d(depths[m] * rays)>; ``normal, rays (H, W, 3)``."""
+    k = "native.cpu.depth_normal_forward"
+    depths = _f(k, "depths", depths, None, None, None)
+    nm, H, W = depths.shape
+    normal, rays = _f(k, "normal", normal, H, W, 3), _f(k, "rays", rays, H, W, 3)
+    err = torch.empty(nm, H, W)
+    _lib().depth_normal_forward(H, W, nm, normal.data_ptr(), depths.data_ptr(), rays.data_ptr(),
+                                err.data_ptr(), _nt())
+    return err
+
+
+def depth_normal_backward(normal, depths, rays, g_err):
+    """``(g_normal (H, W, 3), g_depths (M, H, W))`` of :func:`depth_normal_forward`."""
+    k = "native.cpu.depth_normal_backward"
+    depths = _f(k, "depths", depths, None, None, None)
+    nm, H, W = depths.shape
+    normal, rays = _f(k, "normal", normal, H, W, 3), _f(k, "rays", rays, H, W, 3)
+    g_err = _f(k, "g_err", g_err, nm, H, W)
+    g_normal, g_depths = torch.empty_like(normal), torch.empty_like(depths)
+    _lib().depth_normal_backward(H, W, nm, normal.data_ptr(), depths.data_ptr(), rays.data_ptr(),
+                                 g_err.data_ptr(), g_normal.data_ptr(), g_depths.data_ptr(), _nt())
+    return g_normal, g_depths
+
+
+# -- losses: TGGC ----------------------------------------------------------------------------------
+def _consensus_args(k, O, P, w, X0, s):
+    O = _f(k, "observations", O, None, None, 2)
+    Pn, V = O.shape[:2]
+    return (O, _f(k, "cameras", P, V, 3, 4), _f(k, "weights", w, Pn, V),
+            _f(k, "X0", X0, Pn, 3), _f(k, "scale", s, Pn))
+
+
+def consensus_solve(O, P, w, X0, s):
+    """The conditioned normal-equation DLT of observations ``O (Pn, V, 2)`` in cameras
+    ``P (V, 3, 4)`` with view weights ``w (Pn, V)`` and conditioning ``X0 (Pn, 3), s (Pn,)``.
+    Returns ``x (Pn, 3)`` (X* = X0 - s x) and ``ok (Pn,)`` uint8."""
+    O, P, w, X0, s = _consensus_args("native.cpu.consensus_solve", O, P, w, X0, s)
+    Pn, V = O.shape[:2]
+    x = torch.empty(Pn, 3)
+    ok = torch.empty(Pn, dtype=torch.uint8)
+    _lib().consensus_solve(Pn, V, P.data_ptr(), O.data_ptr(), w.data_ptr(), X0.data_ptr(),
+                           s.data_ptr(), x.data_ptr(), ok.data_ptr(), _nt())
+    return x, ok
+
+
+def consensus_solve_backward(O, P, w, X0, s, g_x):
+    """``g_O (Pn, V, 2)`` of :func:`consensus_solve` for ``g_x (Pn, 3)``."""
+    k = "native.cpu.consensus_solve_backward"
+    O, P, w, X0, s = _consensus_args(k, O, P, w, X0, s)
+    Pn, V = O.shape[:2]
+    g_x = _f(k, "g_x", g_x, Pn, 3)
+    g_O = torch.empty_like(O)
+    _lib().consensus_solve_backward(Pn, V, P.data_ptr(), O.data_ptr(), w.data_ptr(),
+                                    X0.data_ptr(), s.data_ptr(), g_x.data_ptr(), g_O.data_ptr(),
+                                    _nt())
+    return g_O
+
+
+@dataclass
+class ObservationInputs:
+    """Checked inputs of the TGGC observation kernels (the backward reuses them as they are)."""
+
+    Xr: torch.Tensor  # (Pn, 3) reference surface points
+    ray: torch.Tensor  # (Pn, 3) their unit rays
+    uv: torch.Tensor  # (Pn, 2) their pixels
+    K: torch.Tensor  # (3, 3) reference intrinsics
+    V: torch.Tensor  # (4, 4) reference world-to-camera
+    Ks: torch.Tensor  # (k, 3, 3) neighbour intrinsics
+    Vs: torch.Tensor  # (k, 4, 4) neighbour world-to-camera
+    maps: tuple  # k depth maps (H_j, W_j)
+    ptrs: torch.Tensor  # (k,) int64 addresses of ``maps``
+    sizes: torch.Tensor  # (k, 2) int32 (W_j, H_j)
+    rel: float
+    occ: float
+
+
+def observation_inputs(Xr, ray, uv, K, V, Ks, Vs, maps, rel: float, occ_px: float):
+    """Check and hold the inputs of :func:`tggc_observations` (see :class:`ObservationInputs`)."""
+    kn = "native.cpu.tggc_observations"
+    Xr = _f(kn, "X_r", Xr, None, 3)
+    Pn, k = Xr.shape[0], len(maps)
+    ms = tuple(_f(kn, f"maps[{j}]", m, None, None) for j, m in enumerate(maps))
+    return ObservationInputs(
+        Xr, _f(kn, "ray", ray, Pn, 3), _f(kn, "uv", uv, Pn, 2), _f(kn, "K", K, 3, 3),
+        _f(kn, "viewmat", V, 4, 4), _f(kn, "Ks", Ks, k, 3, 3), _f(kn, "Vs", Vs, k, 4, 4), ms,
+        torch.tensor([m.data_ptr() for m in ms], dtype=torch.int64),
+        torch.tensor([[m.shape[1], m.shape[0]] for m in ms], dtype=I32).reshape(k, 2),
+        float(rel), float(occ_px))
+
+
+def _obs_args(a: ObservationInputs):
+    return (a.Xr.shape[0], len(a.maps), a.Xr.data_ptr(), a.ray.data_ptr(), a.uv.data_ptr(),
+            a.K.data_ptr(), a.V.data_ptr(), a.Ks.data_ptr(), a.Vs.data_ptr(), a.ptrs.data_ptr(),
+            a.sizes.data_ptr(), a.rel, a.occ)
+
+
+def tggc_observations(a: ObservationInputs):
+    """Each neighbour's observation of each reference point: ``o (Pn, k, 2)``, the nearest
+    points of the reference ray ``Y (Pn, k, 3)`` and the gate ``ok (Pn, k)`` uint8."""
+    Pn, k = a.Xr.shape[0], len(a.maps)
+    o, Y = torch.empty(Pn, k, 2), torch.empty(Pn, k, 3)
+    ok = torch.empty(Pn, k, dtype=torch.uint8)
+    _lib().tggc_observations(*_obs_args(a), o.data_ptr(), Y.data_ptr(), ok.data_ptr(), _nt())
+    return o, Y, ok
+
+
+def tggc_observations_backward(a: ObservationInputs, g_o):
+    """For ``g_o (Pn, k, 2)``: ``g_X (Pn, 3)``, and per pair the gradient of the four bilinear
+    taps ``g_taps (Pn, k, 4)`` at flat indices ``base + {0, 1, W, W + 1}`` (``base (Pn, k)``)."""
+    Pn, k = a.Xr.shape[0], len(a.maps)
+    g_o = _f("native.cpu.tggc_observations_backward", "g_o", g_o, Pn, k, 2)
+    g_X, g_taps = torch.empty(Pn, 3), torch.empty(Pn, k, 4)
+    base = torch.empty(Pn, k, dtype=torch.int64)
+    _lib().tggc_observations_backward(*_obs_args(a), g_o.data_ptr(), g_X.data_ptr(),
+                                      g_taps.data_ptr(), base.data_ptr(), _nt())
+    return g_X, g_taps, base

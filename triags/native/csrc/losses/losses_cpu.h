@@ -1,0 +1,60 @@
+// CPU kernels of the training losses: SSIM, depth-normal consistency, and TGGC's neighbour
+// observations and consensus solve. Raw pointers only, like the rasterizer's stages; the
+// tensor-checking wrappers are triags/native/cpu.py.
+#pragma once
+
+#include <algorithm>
+#include <cmath>
+#include <cstddef>
+#include <cstdint>
+
+namespace triags {
+
+// SSIM, Gaussian window g (length win), zero padding (ssim.cpp). Images (H, W, C); statistics
+// planar: ystats (2C, H, W) = [mu_y; E[y^2]], xstats (3C, H, W) = [mu_x; E[x^2]; E[xy]].
+// ssim_forward returns the SUM of the SSIM map; ssim_backward writes gx = grad * d(sum)/dx.
+void ssim_target_stats(int H, int W, int C, const float* y, const float* g, int win,
+                       float* ystats, int nthreads);
+double ssim_forward(int H, int W, int C, const float* x, const float* y, const float* ystats,
+                    const float* g, int win, float* xstats, int nthreads);
+void ssim_backward(int H, int W, int C, const float* x, const float* y, const float* ystats,
+                   const float* xstats, const float* g, int win, float grad, float* gx,
+                   int nthreads);
+
+
+// Depth-normal consistency errors (depth_normal.cpp): err (nmaps, H, W) = 1 - <normal, n_d> with
+// n_d the normalised cross product of central differences of depths[m] * rays (border: 1).
+// normal and rays (H, W, 3), depths (nmaps, H, W). The backward takes g_err (nmaps, H, W).
+void depth_normal_forward(int H, int W, int nmaps, const float* normal, const float* depths,
+                          const float* rays, float* err, int nthreads);
+void depth_normal_backward(int H, int W, int nmaps, const float* normal, const float* depths,
+                           const float* rays, const float* g_err, float* g_normal,
+                           float* g_depths, int nthreads);
+
+
+// TGGC consensus solve in the conditioned frame (consensus.cpp): P (V, 3, 4), O (Pn, V, 2),
+// w (Pn, V), X0 (Pn, 3), s (Pn) -> x (Pn, 3), ok (Pn); X* = X0 - s x. The backward maps
+// g_x (Pn, 3) to g_O (Pn, V, 2).
+void consensus_solve(int64_t Pn, int V, const float* P, const float* O, const float* w,
+                     const float* X0, const float* s, float* x, uint8_t* ok, int nthreads);
+void consensus_solve_backward(int64_t Pn, int V, const float* P, const float* O, const float* w,
+                              const float* X0, const float* s, const float* g_x, float* g_O,
+                              int nthreads);
+
+// TGGC neighbour observations (tggc_obs.cpp): for reference points Xr (Pn, 3) on rays ray
+// (Pn, 3) through pixels uv (Pn, 2) of the reference (Kref 3x3, Vref 4x4) and k neighbours
+// (Ks (k, 3, 3), Vs (k, 4, 4), depth maps maps[j] (H_j, W_j) float32 given by address, sizes
+// (k, 2) = (W_j, H_j)): o (Pn, k, 2) observations, Y (Pn, k, 3) points on the reference ray,
+// ok (Pn, k) gate. The backward maps g_o to g_Xr (Pn, 3) and per pair g_taps (Pn, k, 4) at the
+// flat tap index base (Pn, k) (taps base + {0, 1, W, W + 1}).
+void tggc_observations(int64_t Pn, int k, const float* Xr, const float* ray, const float* uv,
+                       const float* Kref, const float* Vref, const float* Ks, const float* Vs,
+                       const int64_t* maps, const int* sizes, float rel, float occ_px, float* o,
+                       float* Y, uint8_t* ok, int nthreads);
+void tggc_observations_backward(int64_t Pn, int k, const float* Xr, const float* ray,
+                                const float* uv, const float* Kref, const float* Vref,
+                                const float* Ks, const float* Vs, const int64_t* maps,
+                                const int* sizes, float rel, float occ_px, const float* g_o,
+                                float* g_Xr, float* g_taps, int64_t* base, int nthreads);
+
+}  // namespace triags
