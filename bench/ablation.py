@@ -1,4 +1,4 @@
-"""TGGC ablation on synthetic scenes with exact ground truth (issue 5).
+"""TGGC ablation on synthetic scenes with exact ground truth.
 
 Every variant trains with the same step budget on the same scenes through the full pipeline
 (``triags.train.pipeline.run_pipeline``: train, test renders, TSDF mesh, Chamfer/F1 against the
@@ -191,9 +191,9 @@ def common_overrides(args) -> dict:
     """Config overrides every variant trains with (from the command line)."""
     # The synthetic object has several separate parts: keep every mesh cluster (the dtu preset's
     # num_cluster=1 keeps only the largest part, and completeness then measures the missing parts,
-    # not the geometry: the results before 2026-12-13 10:35 UTC were scored that way).
+    # not the geometry).
     # Train at the size the table names: without max_width the CPU scale (max_width 256) quietly
-    # halves a 320-wide scene (the "320x240" probe noted before 2026-12-13 15:30 UTC trained at 160x120).
+    # halves a 320-wide scene.
     extra = {"mesh": {"num_cluster": 50}, "max_width": args.width}
     if args.n_pixels:
         extra["tggc"] = {"n_pixels": args.n_pixels, "cpu_n_pixels": args.n_pixels}

@@ -121,7 +121,7 @@ FLOP_FWD, FLOP_BWD = 67, 121
 
 
 def taylor_vs_exact(n=20_000, W=200, H=150):
-    """Exact ray-plane depth (ours) against RaDe-GS's first-order ray distance (spec 2.3).
+    """Exact ray-plane depth (ours) against RaDe-GS's first-order ray distance.
 
     Over every Gaussian-pixel pair with alpha >= 1/255 of the benchmark scene: the relative
     difference |z_taylor - z_exact| / z_exact, alpha-weighted quantiles.

@@ -1,4 +1,4 @@
-"""Does the TGGC consensus residual measure real geometric error? (diagnosis for issue 5)
+"""Does the TGGC consensus residual measure real geometric error? (a diagnosis)
 
 For a finished run on a synthetic scene (exact GT depth per view), renders every training view,
 then for each reference view computes, per pixel with depth:

@@ -29,7 +29,7 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-# RaDe-GS: 10 min for 30k DTU iterations at -r 2 (spec, issue 6): 20 ms per whole iteration.
+# RaDe-GS reports 10 min for 30k DTU iterations at -r 2: 20 ms per whole iteration.
 RADEGS_MS_PER_ITER = 10 * 60 * 1000 / 30000
 TARGET_FACTOR = 1.2
 

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from ..errors import ConfigError, DatasetError
-from ..train.config import TrainConfig, build_config, load_config
+from ..train.config import DEFAULT_METHOD, TrainConfig, build_config, load_config
 
 __all__ = ["run_pipeline", "render_run", "load_run", "prepare_scene"]
 
@@ -78,7 +78,7 @@ def _config_for(scene_path, out: Path, method, preset, iterations, downscale, ev
                         overrides=ov)
 
 
-def run_pipeline(scene_path, out_dir, *, method: str = "triags", preset: str = "auto",
+def run_pipeline(scene_path, out_dir, *, method: str = DEFAULT_METHOD, preset: str = "auto",
                  iterations: int | None = None, downscale: int | None = None,
                  eval_split: bool | None = None, device: str | None = None, resume: bool = False,
                  mesh: bool = True, overrides: dict | None = None, progress: bool = True,

@@ -9,8 +9,8 @@ Stage B (``evaluate_points``): regular barycentric lattice sampling at 0.2 mm pl
 shuffle, greedy 0.2 mm radius thinning, the ObsMask / bounding-box / ground-plane rules, accuracy
 and completeness as means of nearest distances below 20 mm, overall = their mean.
 
-All constants are those of ``eval.py`` and ``evaluate_single_scene.py``
-(see ``shared/spec/eval_protocols.md`` section 1). Files read:
+All constants are those of the DTU protocol's ``eval.py`` (as 2DGS and PGSR ship it) and
+2DGS's ``evaluate_single_scene.py`` (the culling). Files read:
 
 * scene folder: ``cameras.npz`` (``world_mat_i``, ``scale_mat_i``), ``mask/*.png``,
   ``image/`` or ``images/`` (only counted: all views are used for culling);

@@ -18,7 +18,7 @@
   with the reason; an untrained backbone is never substituted.
 
   The convention is explicit: ``"3dgs"`` feeds [0, 1] images unchanged, as 3DGS / 2DGS / GOF /
-  RaDe-GS / PGSR do (gaussian-splatting issue #1239); ``"lpips"`` rescales to [-1, 1] first, as
+  RaDe-GS / PGSR do (the 3DGS code calls the VGG LPIPS on [0, 1] images); ``"lpips"`` rescales to [-1, 1] first, as
   the LPIPS authors intend. Numbers from the two are not comparable, so outputs always name it.
 """
 

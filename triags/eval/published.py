@@ -1,5 +1,5 @@
 """The TriaGS paper's published numbers (WACV 2026, Tables 1-4 and the k ablation), transcribed
-from ``shared/paper/000_0539cca7fa9aafca.txt`` so ``triags suite`` can print them beside ours."""
+from the paper so ``triags suite`` can print them beside ours."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Normals from depth and the RaDe-GS depth-normal consistency loss (spec section 4.4).
+"""Normals from depth and the RaDe-GS depth-normal consistency loss.
 
 The PyTorch functions here are the definition; on float32 CPU tensors the per-pixel errors of
 :func:`depth_normal_loss` run fused in C++ (``native/csrc/losses/depth_normal.cpp``, analytic

@@ -1,5 +1,5 @@
 """PGSR's multi-view terms: forward-backward reprojection (geometric) and NCC through the
-plane-induced homography (photometric), spec sections 4.6-4.7.
+plane-induced homography (photometric).
 
 Differences from PGSR, on purpose: every pixel coordinate follows the +0.5 pixel-centre convention of
 :mod:`triags.cameras` (PGSR mixes integer pixels with a half-pixel-offset rasterizer), and the
@@ -167,7 +167,7 @@ def _lncc_sq(ref: torch.Tensor, nb: torch.Tensor) -> torch.Tensor:
 
 
 def ncc_homography_loss(ref_cam, ref_depth, ref_normal, nb_cam, ref_gray, nb_gray, pix, weights, cfg):
-    """NCC of 7x7 patches warped by the plane-induced homography (spec 4.7).
+    """NCC of 7x7 patches warped by the plane-induced homography (PGSR).
 
     Args:
         pix: (P, 2) long (col, row) reference pixels to use; weights: (P,) detached weights.

@@ -1,7 +1,7 @@
 """TriaGS triangulation-guided geometric consistency (TGGC), built so that it carries signal.
 
 The paper (section 4.2-4.3) triangulates observations that are projections of the rendered point
-``X_r`` itself, so ``A [X_r; 1] = 0`` and the consensus equals ``X_r`` identically (spec section 5).
+``X_r`` itself, so ``A [X_r; 1] = 0`` and the consensus equals ``X_r`` identically (docs/method.md).
 Three modes:
 
 * ``consensus`` (default): each neighbour ``j`` contributes an observation that comes from *its own*
@@ -16,7 +16,7 @@ Three modes:
   the degeneracy; the tests assert it).
 * ``released``: ABLATION ONLY, the released code's arithmetic: world-frame DLT, float32 SVD,
   ``h[:3] / |h4|`` (drops the sign, so ``X* = -X_r`` for the pixels where the SVD returns ``h4 < 0``),
-  per-coordinate Geman-McClure with a fixed sigma and the ``1/D`` weights (spec 4.8).
+  per-coordinate Geman-McClure with a fixed sigma and the ``1/D`` weights.
 
 Numerics (consensus): the system is solved in a per-point frame centred on the detached ``X_r`` and
 scaled by its depth (Hartley-style conditioning), where the solution is ``(~0, 1)`` and ``h4`` is far
@@ -653,7 +653,7 @@ def _irls_weights(cfg, w, X_star, Y_all, sigma):
 
 
 def _released(cfg, D, pix, d, X_r, P_all, O, w, n_views, view_valid, sigma, pixel_weights, empty):
-    """The released code's arithmetic (spec 4.8), kept as a labelled ablation."""
+    """The released code's arithmetic, kept as a labelled ablation."""
     A = dlt_rows(P_all[None].expand(len(pix), -1, -1, -1).float(), O.float())
     A = (A * w.float()[..., None, None]).reshape(len(pix), -1, 4)
     _, _, Vh = torch.linalg.svd(A, full_matrices=False)

@@ -1,7 +1,7 @@
 """From a trained model to ``mesh.ply``: render the median depth of every training view, fuse it.
 
 Depth is kept where alpha > ``alpha_threshold`` (0.5) and, when the scene has masks, inside the
-mask (spec §6.1); colour comes from the same render. Bounded by the cameras' focus sphere unless
+mask (as 2DGS / RaDe-GS fuse); colour comes from the same render. Bounded by the cameras' focus sphere unless
 ``MeshConfig.unbounded``.
 """
 

@@ -1,4 +1,4 @@
-"""TSDF fusion of rendered depth maps into a triangle mesh (spec §6.1), with Open3D.
+"""TSDF fusion of rendered depth maps into a triangle mesh (as 2DGS / RaDe-GS do), with Open3D.
 
 Open3D 0.20's legacy ``ScalableTSDFVolume`` returns an empty mesh for input that 0.19 fuses
 (checked here: 30 views of a sphere give 0 triangles), so this module uses the tensor
@@ -85,8 +85,8 @@ def mesh_bounds(cameras: list[Camera], center=None, object_radius: float | None 
 def _o3d_intrinsics(K: torch.Tensor) -> o3c.Tensor:
     # Unchanged on purpose: Open3D's integration projects a voxel to (u, v) and reads the pixel
     # int(u), int(v), so pixel i covers [i, i+1), which is our +0.5-centre convention already.
-    # (Subtracting 0.5 here, as this function did until 2026-12-13, shifted every fused surface
-    # by half a pixel: on exact depth maps it tripled the mesh error.)
+    # Subtracting 0.5 would shift every fused surface by half a pixel (on exact depth maps it
+    # triples the mesh error; tests/mesh holds this).
     k = K.detach().double().cpu().numpy().copy()
     return o3c.Tensor(k, o3c.float64)
 
@@ -187,7 +187,7 @@ def clean_mesh(mesh: o3d.geometry.TriangleMesh, num_cluster: int = 1,
     return mesh
 
 
-# -- unbounded scenes: TSDF in contracted space (2DGS ``--unbounded``, spec §6.1) --------------
+# -- unbounded scenes: TSDF in contracted space (2DGS ``--unbounded``) --------------------------
 def contract(x: np.ndarray) -> np.ndarray:
     """Mip-NeRF 360 contraction of normalised points: identity in the unit ball, the rest of
     space squeezed into the shell 1 < |y| < 2."""

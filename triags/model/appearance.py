@@ -1,8 +1,8 @@
 """Per-image appearance models, used only inside the training L1 (never at test time).
 
-* :class:`DecoupledAppearance` (GOF, spec §4.3): a per-image 64-d embedding and a small CNN that
+* :class:`DecoupledAppearance` (GOF): a per-image 64-d embedding and a small CNN that
   maps a 1/32-scale copy of the render to a full-size multiplicative colour map.
-* :class:`ExposureModel` (PGSR AppModel, spec §4.9): per-image affine exposure ``exp(a) I + b``.
+* :class:`ExposureModel` (PGSR's AppModel): per-image affine exposure ``exp(a) I + b``.
   TriaGS builds it but no loss reads it; here, when enabled, it is applied in the L1 term as PGSR
   does (a deliberate deviation: a flag that does nothing is worse than either choice).
 """

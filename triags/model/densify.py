@@ -1,4 +1,4 @@
-"""Adaptive density control (GOF/RaDe-GS variant, spec §3.3) as a strategy object.
+"""Adaptive density control (the GOF/RaDe-GS variant of 3DGS) as a strategy object.
 
 The trainer calls three methods and nothing else::
 
@@ -95,7 +95,7 @@ class DensifyStrategy:
 
     Args:
         cfg: thresholds and the run's (rescaled) step numbers.
-        extent: the scene's ``cameras_extent`` (spec §3.1), the unit of the world-size rules.
+        extent: the scene's ``cameras_extent`` (1.1x the largest camera distance from their mean), the unit of the world-size rules.
         generator: torch RNG for the sampled clone/split positions (reproducible runs).
     """
 

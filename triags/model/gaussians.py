@@ -1,6 +1,6 @@
 """The Gaussian model: parameters, activations, initialisation, the Mip-Splatting 3D filter.
 
-Parameters are stored raw (spec §3.1) and activated on read:
+Parameters are stored raw, as in 3DGS, and activated on read:
 
 ====================  ===========  =====================================
 name                  shape        activation
@@ -76,7 +76,7 @@ class GaussianModel:
         init_opacity: float = 0.1,
         device="cpu",
     ) -> "GaussianModel":
-        """Initialise from a point cloud (spec §3.1 ``create_from_pcd``).
+        """Initialise from a point cloud (3DGS's ``create_from_pcd``).
 
         Args:
             points: (M, 3) positions; colors: (M, 3) RGB in [0, 1] (grey when None).
@@ -181,7 +181,7 @@ class GaussianModel:
     def oneup_sh_degree(self) -> None:
         self.active_sh_degree = min(self.active_sh_degree + 1, self.max_sh_degree)
 
-    # -- Mip-Splatting 3D filter (spec §3.2) ----------------------------------------------------
+    # -- Mip-Splatting 3D filter ----------------------------------------------------------------
     @torch.no_grad()
     def compute_filter_3d(self, cameras: list[Camera], near: float = 0.2) -> None:
         """Set ``filter_3d`` from the training cameras' sampling rate.

@@ -31,6 +31,14 @@ def _nt() -> int:
     return torch.get_num_threads()
 
 
+def _n(kernel, name, t) -> int:
+    """Leading size of ``t``, after checking it is a tensor (the size the others must match)."""
+    if not isinstance(t, torch.Tensor) or t.dim() == 0:
+        raise ValueError(f"{kernel}: {name} must be a tensor with a leading dimension, got "
+                         f"{type(t).__name__}")
+    return t.shape[0]
+
+
 def _f(kernel, name, t, *shape):
     return tensor(kernel, name, t, shape, F32, "cpu")
 
@@ -45,7 +53,7 @@ def preprocess(means, quats, scales, opac, viewmat, K, Kinv, width: int, height:
     """Project N Gaussians. Returns ``means2d (N, 2), conic (N, 3), opacity (N,), plane (N, 3),
     bounds (N, 2), normal (N, 3), depths (N,)`` float32 and ``radii (N,), rect (N, 4)`` int32."""
     k = "native.cpu.preprocess"
-    n = means.shape[0] if isinstance(means, torch.Tensor) else 0
+    n = _n(k, "means", means)
     means, quats, scales = (_f(k, "means", means, n, 3), _f(k, "quats", quats, n, 4),
                             _f(k, "scales", scales, n, 3))
     opac = _f(k, "opacities", opac, n)
@@ -70,7 +78,7 @@ def preprocess_backward(means, quats, scales, opac, radii, viewmat, K, Kinv, wid
     ny, nz). Returns ``g_means (N, 3), g_quats (N, 4), g_scales (N, 3), g_opac (N,),
     g_viewmat (4, 4)``."""
     k = "native.cpu.preprocess_backward"
-    n = means.shape[0]
+    n = _n(k, "means", means)
     means, quats, scales = (_f(k, "means", means, n, 3), _f(k, "quats", quats, n, 4),
                             _f(k, "scales", scales, n, 3))
     opac, radii = _f(k, "opacities", opac, n), _i(k, "radii", radii, n)
@@ -92,7 +100,7 @@ def preprocess_backward(means, quats, scales, opac, radii, viewmat, K, Kinv, wid
 def sh_forward(means, coeffs, campos, degree: int):
     """View-dependent colours ``(N, C)`` of SH ``coeffs (N, K, C)`` seen from ``campos (3,)``."""
     k = "native.cpu.sh_forward"
-    n = means.shape[0]
+    n = _n(k, "means", means)
     means = _f(k, "means", means, n, 3)
     coeffs = _f(k, "coeffs", coeffs, n, None, None)
     campos = _f(k, "campos", campos, 3)
@@ -109,7 +117,7 @@ def sh_forward(means, coeffs, campos, degree: int):
 def sh_backward(means, coeffs, campos, degree: int, g_out):
     """``(g_coeffs (N, K, C), g_means (N, 3))`` of :func:`sh_forward` for ``g_out (N, C)``."""
     k = "native.cpu.sh_backward"
-    n = means.shape[0]
+    n = _n(k, "means", means)
     means = _f(k, "means", means, n, 3)
     coeffs = _f(k, "coeffs", coeffs, n, None, None)
     campos = _f(k, "campos", campos, 3)
@@ -149,7 +157,7 @@ def bin_splats(means2d, conic, opac, plane, bounds, normal, depths, radii, rect,
     """Pack the projected Gaussians into splat records and sort them into tile lists."""
     k = "native.cpu.bin_splats"
     lib = _lib()
-    n = means2d.shape[0]
+    n = _n(k, "means2d", means2d)
     means2d, bounds = _f(k, "means2d", means2d, n, 2), _f(k, "bounds", bounds, n, 2)
     conic, plane = _f(k, "conic", conic, n, 3), _f(k, "plane", plane, n, 3)
     normal = _f(k, "normal", normal, n, 3)

@@ -21,6 +21,8 @@ def composite_forward(ext, device: str, means2d, conic, opac, plane, bounds, nor
     normal`` images, then ``t_final, nnorm, last, medpos, splats, ranges, list`` for the
     backward."""
     k = "native.cuda.composite_forward"
+    if not isinstance(means2d, torch.Tensor) or not isinstance(colors, torch.Tensor):
+        raise ValueError(f"{k}: means2d and colors must be tensors")
     n = means2d.shape[0]
 
     def f(name, t, *shape):

@@ -140,7 +140,7 @@ def preprocess(means, quats, scales, opacities, colors, viewmat, K, width, heigh
     det0 = a0 * c0 - b0 * b0
     a1, c1 = a0 + kernel_size, c0 + kernel_size
     det1 = a1 * c1 - b0 * b0
-    # 2D low-pass opacity compensation (spec 2.2 step 5); exactly as RaDe-GS, also for k = 0.
+    # 2D low-pass opacity compensation, exactly as RaDe-GS (also for k = 0).
     d0c, d1c = det0.clamp_min(1e-6), det1.clamp_min(1e-6)
     coef = torch.sqrt(d0c / (d1c + 1e-6) + 1e-6)
     coef_ok = (det0 > 1e-6) & (det1 > 1e-6)

@@ -3,7 +3,7 @@
 Every pixel is composited against every Gaussian whose tile rectangle covers the pixel's 16x16
 tile (that restriction is part of the definition, as in RaDe-GS: a Gaussian only reaches pixels of
 the tiles it was binned to). Gaussians are ordered by the camera z of their centres (stable, so
-ties go by index), alpha follows the RaDe-GS rules (spec 2.1/2.5): alpha = min(0.99, o exp(power)),
+ties go by index), alpha follows the RaDe-GS rules: alpha = min(0.99, o exp(power)),
 skipped when power > 0 or alpha < 1/255, and the pixel stops *before* the Gaussian that would take
 T (1 - alpha) below 1e-4. Autograd gives every gradient, float32 and float64 alike.
 

@@ -33,11 +33,15 @@ __all__ = [
     "METHODS",
     "DATASET_PRESETS",
     "CPU_SCALE",
+    "DEFAULT_METHOD",
     "build_config",
     "load_config",
 ]
 
 REFERENCE_ITERATIONS = 30000
+
+# The method a run gets when it names none (the CLI, run_pipeline, build_config, the demo).
+DEFAULT_METHOD = "radegs"
 
 
 @dataclass
@@ -69,7 +73,7 @@ class MeshConfig:
 class TrainConfig:
     """Everything a run needs (written to ``OUT/config.json``; enough to rerun it)."""
 
-    method: str = "radegs"
+    method: str = DEFAULT_METHOD
     """Method preset the config was built from (:data:`METHODS`)."""
     preset: str = "auto"
     """Dataset preset the config was built from (:data:`DATASET_PRESETS`, or ``none``)."""
@@ -353,7 +357,7 @@ def resolve_preset(preset: str, scene_format: str | None) -> str | None:
 
 
 def build_config(
-    method: str = "radegs",
+    method: str = DEFAULT_METHOD,
     preset: str = "auto",
     *,
     scene_format: str | None = None,

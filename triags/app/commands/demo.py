@@ -10,6 +10,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from triags.train.config import DEFAULT_METHOD, METHODS
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.description = ("Make a DTU-like synthetic scene, train on it, mesh it, score the mesh "
@@ -17,7 +19,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                      "everything went.")
     p.add_argument("-o", "--out", default="triags_demo",
                    help="folder for the scene and the run (default ./triags_demo)")
-    p.add_argument("--method", default="radegs", choices=["3dgs", "radegs", "pgsr", "triags"])
+    p.add_argument("--method", default=DEFAULT_METHOD, choices=list(METHODS))
     p.add_argument("--iterations", type=int, default=1500)
     p.add_argument("--width", type=int, default=160, help="image width (height is 3/4 of it)")
     p.add_argument("--views", type=int, default=49)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from triags.train.config import DATASET_PRESETS, METHODS
+from triags.train.config import DATASET_PRESETS, DEFAULT_METHOD, METHODS
 
 
 def _kv(text: str):
@@ -35,10 +35,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "steps, images at most 256 px wide.")
     p.add_argument("scene", help="scene folder (its layout is detected)")
     p.add_argument("-o", "--out", required=True, help="run folder to write (created)")
-    p.add_argument("--method", choices=list(METHODS), default="radegs",
+    p.add_argument("--method", choices=list(METHODS), default=DEFAULT_METHOD,
                    help="3dgs: photometric only; radegs: + depth-normal consistency; "
                         "pgsr: + multi-view geometry/NCC; triags: + triangulation consensus "
-                        "(default: radegs)")
+                        f"(default: {DEFAULT_METHOD})")
     p.add_argument("--preset", choices=["auto", "none", *DATASET_PRESETS], default="auto",
                    help="dataset recipe (resolution, schedule, appearance model); auto picks "
                         "it from the scene's layout")

@@ -1,0 +1,45 @@
+"""The kernel wrappers refuse a wrong shape, dtype or device with a message naming the kernel
+and the argument, before any address reaches C++. (The values are held to the PyTorch
+definitions by the tests of each caller: tests/render, tests/losses.)"""
+
+import pytest
+import torch
+
+from triags import native
+from triags.native import cpu as kernels
+
+pytestmark = pytest.mark.skipif(not native.available(), reason="the C++ extension does not build here")
+
+
+def _depth_normal_inputs(H=6, W=5, M=2):
+    g = torch.Generator().manual_seed(0)
+    normal = torch.nn.functional.normalize(torch.randn(H, W, 3, generator=g), dim=-1)
+    depths = 1.0 + torch.rand(M, H, W, generator=g)
+    rays = torch.cat([torch.rand(H, W, 2, generator=g) - 0.5, torch.ones(H, W, 1)], -1)
+    return normal, depths, rays
+
+
+def test_wrong_shape_dtype_and_device_are_named():
+    normal, depths, rays = _depth_normal_inputs()
+    with pytest.raises(ValueError, match=r"depth_normal_forward: rays must have shape \(6, 5, 3\)"):
+        kernels.depth_normal_forward(normal, depths, rays[:, :4])
+    with pytest.raises(ValueError, match="depth_normal_forward: normal must be torch.float32"):
+        kernels.depth_normal_forward(normal.double(), depths, rays)
+    with pytest.raises(ValueError, match="consensus_solve: weights must have shape"):
+        kernels.consensus_solve(torch.zeros(4, 3, 2), torch.zeros(3, 3, 4), torch.zeros(4, 2),
+                                torch.zeros(4, 3), torch.ones(4))
+    with pytest.raises(ValueError, match="sh_forward: means must be a tensor with a leading dimension"):
+        kernels.sh_forward([[0.0, 0.0, 0.0]], torch.zeros(1, 1, 3), torch.zeros(3), 0)
+    if torch.cuda.is_available():
+        with pytest.raises(ValueError, match="must be on the cpu"):
+            kernels.depth_normal_forward(normal.cuda(), depths, rays)
+
+
+def test_non_contiguous_inputs_give_the_contiguous_result():
+    normal, depths, rays = _depth_normal_inputs()
+    ref = kernels.depth_normal_forward(normal, depths, rays)
+    strided = torch.empty(5, 6, 3).transpose(0, 1)  # (6, 5, 3), not contiguous
+    strided.copy_(rays)
+    assert not strided.is_contiguous()
+    assert torch.equal(kernels.depth_normal_forward(normal, depths, strided), ref)
+    assert ref.shape == (2, 6, 5) and torch.isfinite(ref).all()
