@@ -1,22 +1,16 @@
 """COLMAP reader: binary/text, layouts, split, downscale, undistortion, and every bad input."""
 
-import shutil
-
 import numpy as np
 import pycolmap
 import pytest
 import torch
 from PIL import Image
 
+from tests.helpers.datasets import copy_scene
 from triags.cameras import look_at, project
 from triags.data import load_scene
 from triags.data.colmap import write_colmap_text
 from triags.errors import DatasetError
-
-
-def _copy(src, dst):
-    shutil.copytree(src, dst, ignore=shutil.ignore_patterns("normal", "depth"))
-    return dst
 
 
 def _tiny_colmap(root, camera=("PINHOLE", 16, 12, [14.0, 14.0, 8.2, 5.9]), n=3, size=None,
@@ -37,13 +31,23 @@ def _tiny_colmap(root, camera=("PINHOLE", 16, 12, [14.0, 14.0, 8.2, 5.9]), n=3, 
     return root
 
 
-def test_text_and_binary_models_agree(dtu_scene, tmp_path):
-    root = _copy(dtu_scene, tmp_path / "bin")
+def _to_binary(root, classic=True):
+    """Rewrite ``root/sparse/0`` as a binary model, by default the classic three-file one
+    (pycolmap also writes rigs.bin and frames.bin); returns (model folder, reconstruction)."""
     model = root / "sparse" / "0"
     rec = pycolmap.Reconstruction(str(model))
     for f in model.iterdir():
         f.unlink()
     rec.write_binary(str(model))
+    if classic:
+        for f in ("rigs.bin", "frames.bin"):
+            (model / f).unlink(missing_ok=True)
+    return model, rec
+
+
+def test_text_and_binary_models_agree(dtu_scene, tmp_path):
+    root = copy_scene(dtu_scene, tmp_path / "bin")
+    _to_binary(root, classic=False)
     a, b = load_scene(dtu_scene, format="colmap"), load_scene(root, format="colmap")
     for ca, cb in zip(a.train_cameras, b.train_cameras):
         assert ca.name == cb.name
@@ -199,17 +203,6 @@ def test_incomplete_model(tmp_path):
     (root / "sparse" / "0" / "points3D.txt").unlink()
     with pytest.raises(DatasetError, match=r"incomplete COLMAP model, missing points3D"):
         load_scene(root)
-
-
-def _to_binary(root):
-    model = root / "sparse" / "0"
-    rec = pycolmap.Reconstruction(str(model))
-    for f in model.iterdir():
-        f.unlink()
-    rec.write_binary(str(model))
-    for f in ("rigs.bin", "frames.bin"):  # the classic three-file model
-        (model / f).unlink(missing_ok=True)
-    return model, rec
 
 
 def test_non_finite_pose(tmp_path):

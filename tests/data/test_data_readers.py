@@ -8,13 +8,9 @@ import pytest
 import torch
 from PIL import Image
 
+from tests.helpers.datasets import copy_scene
 from triags.data import detect_format, load_scene
 from triags.errors import DatasetError
-
-
-def _copy(src, dst):
-    shutil.copytree(src, dst, ignore=shutil.ignore_patterns("normal", "depth"))
-    return dst
 
 
 def _same_cameras(a, b, atol=1e-7, names=True):
@@ -27,9 +23,7 @@ def _same_cameras(a, b, atol=1e-7, names=True):
 
 # -- DTU -----------------------------------------------------------------------------------------
 def test_dtu_from_cameras_npz_only(dtu_scene, tmp_path):
-    root = _copy(dtu_scene, tmp_path / "scan24")
-    shutil.rmtree(root / "sparse")
-    (root / "meta.json").unlink()  # a plain IDR/NeuS folder
+    root = copy_scene(dtu_scene, tmp_path / "scan24", drop=("sparse", "meta.json"))  # IDR/NeuS
     assert detect_format(root) == "dtu"
     s = load_scene(root, downscale=2)
     _same_cameras(s.train_cameras, load_scene(dtu_scene, downscale=2).train_cameras)
@@ -41,7 +35,7 @@ def test_dtu_from_cameras_npz_only(dtu_scene, tmp_path):
 
 
 def test_dtu_masks_matched_by_number_and_missing_mask(dtu_scene, tmp_path):
-    root = _copy(dtu_scene, tmp_path / "m")
+    root = copy_scene(dtu_scene, tmp_path / "m")
     ref = load_scene(dtu_scene)
     for p in sorted((root / "mask").iterdir()):
         p.rename(p.with_name(f"{int(p.stem):03d}.png"))  # DTU ships mask/000.png
@@ -55,8 +49,7 @@ def test_dtu_masks_matched_by_number_and_missing_mask(dtu_scene, tmp_path):
 
 
 def test_dtu_npz_count_mismatch(dtu_scene, tmp_path):
-    root = _copy(dtu_scene, tmp_path / "c")
-    shutil.rmtree(root / "sparse")
+    root = copy_scene(dtu_scene, tmp_path / "c", drop=("sparse",))
     (root / "images" / "000015.png").rename(root / "images" / "000099.png")
     shutil.copy(root / "images" / "000099.png", root / "images" / "000100.png")
     with pytest.raises(DatasetError, match=r"cameras\.npz: 16 cameras but 17 images"):
@@ -65,10 +58,7 @@ def test_dtu_npz_count_mismatch(dtu_scene, tmp_path):
 
 # -- Tanks and Temples, Mip-NeRF 360 -------------------------------------------------------------
 def test_tnt_ground_truth_files(dtu_scene, tmp_path):
-    root = _copy(dtu_scene, tmp_path / "Barn")
-    for f in ("cameras.npz", "meta.json"):
-        (root / f).unlink()
-    shutil.rmtree(root / "mask")
+    root = copy_scene(dtu_scene, tmp_path / "Barn", drop=("cameras.npz", "meta.json", "mask"))
     for f in ("Barn_COLMAP_SfM.log", "Barn_trans.txt", "Barn.json", "Barn.ply"):
         (root / f).write_text("x")
     assert detect_format(root) == "tnt"
@@ -82,9 +72,7 @@ def test_tnt_ground_truth_files(dtu_scene, tmp_path):
 
 
 def test_mip360_uses_downsampled_folders(dtu_scene, tmp_path):
-    root = _copy(dtu_scene, tmp_path / "garden")
-    for f in ("cameras.npz", "meta.json"):
-        (root / f).unlink()
+    root = copy_scene(dtu_scene, tmp_path / "garden", drop=("cameras.npz", "meta.json"))
     (root / "images_2").mkdir()
     for p in (root / "images").iterdir():
         # a marker colour so the test can tell which folder was read
@@ -146,7 +134,7 @@ def test_nerfstudio_distortion_and_fisheye(dtu_scene, tmp_path, caplog):
 
 # -- Blender bad input ---------------------------------------------------------------------------
 def test_blender_bad_input(blender_scene, tmp_path):
-    root = _copy(blender_scene, tmp_path / "b")
+    root = copy_scene(blender_scene, tmp_path / "b")
     meta = json.loads((root / "transforms_train.json").read_text())
     assert len(load_scene(root).points) == 100_000  # random init, no points3d.ply
     Image.new("RGBA", (50, 40)).save(root / "train" / "r_3.png")
@@ -166,10 +154,7 @@ def test_blender_bad_input(blender_scene, tmp_path):
 
 
 def test_masks_from_alpha_in_colmap_and_has_masks(dtu_scene, tmp_path):
-    root = _copy(dtu_scene, tmp_path / "rgba")
-    for f in ("cameras.npz", "meta.json"):
-        (root / f).unlink()
-    shutil.rmtree(root / "mask")
+    root = copy_scene(dtu_scene, tmp_path / "rgba", drop=("cameras.npz", "meta.json", "mask"))
     s = load_scene(root)
     assert s.format == "colmap" and not s.has_masks() and s.mask(s.train_cameras[0]) is None
     for p in (root / "images").iterdir():

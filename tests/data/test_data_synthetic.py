@@ -8,8 +8,8 @@ import pycolmap
 import pytest
 import torch
 
-from triags.cameras import backproject_depth, project
 from triags.app.cli import main as cli_main
+from triags.cameras import backproject_depth, project
 from triags.data import load_scene
 from triags.data.dtu import decompose_projection, read_cameras_npz
 from triags.data.synthetic import exact_depth_paths, make_scene

@@ -6,7 +6,7 @@ import pytest
 import scipy.io
 from scipy.spatial import cKDTree
 
-from eval_scenes import DTU_RADIUS, DTU_SCALE, make_dtu, write_mesh
+from tests.helpers.eval_scenes import DTU_RADIUS, DTU_SCALE, make_dtu, write_mesh
 from triags.errors import DatasetError
 from triags.eval import dtu, fixtures
 

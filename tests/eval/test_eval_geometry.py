@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from eval_scenes import write_mesh
+from tests.helpers.eval_scenes import write_mesh
 from triags.errors import DatasetError
 from triags.eval import fixtures, geometry
 

@@ -1,14 +1,15 @@
 import numpy as np
 import pytest
 
-from eval_scenes import ring_cameras, write_mesh
+from tests.helpers.cameras import ring_cameras
+from tests.helpers.eval_scenes import ALL_ROUND, write_mesh
 from triags.errors import DatasetError
 from triags.eval import fixtures, mip360, nerf
 
 
 @pytest.fixture(scope="module")
 def cams():
-    return ring_cameras(n=6, radius=4.0, height=1.5, W=128, H=128, f=160.0)
+    return ring_cameras(n=6, radius=4.0, elev=1.5, width=128, height=128, f=160.0, **ALL_ROUND)
 
 
 def test_ray_hits_lie_on_the_visible_surface(cams):

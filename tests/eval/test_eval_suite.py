@@ -5,11 +5,10 @@ import os
 import numpy as np
 import pytest
 
-from eval_fake_train import fake_pipeline
-from eval_scenes import DTU_SCALE, make_dtu, write_mesh
-from triags.app import cli
+from tests.helpers.eval_scenes import DTU_SCALE, make_dtu, write_mesh
+from tests.helpers.fake_train import fake_pipeline
+from triags.app import cli, suite
 from triags.errors import DatasetError
-from triags.app import suite
 from triags.eval import fixtures
 
 
@@ -90,7 +89,7 @@ def test_unknown_scene_and_bad_root(dtu_root, tmp_path):
 def test_cli_suite_and_eval(dtu_root, tmp_path, capsys):
     out = str(tmp_path / "out")
     rc = cli.main(["suite", "--dataset", "dtu", "--root", dtu_root, "-o", out, "--scenes", "2",
-                   "--train-fn", "eval_fake_train:fake_pipeline"])
+                   "--train-fn", "tests.helpers.fake_train:fake_pipeline"])
     assert rc == 0
     assert "| scan2 |" in capsys.readouterr().out
     # re-score the run directory with the generic metrics against the GT sphere

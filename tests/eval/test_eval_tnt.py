@@ -5,8 +5,16 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from eval_scenes import (TNT_TAU, TNT_TRANS, apply, frame_trajectory, make_tnt, similarity,
-                         write_log, write_recon)
+from tests.helpers.eval_scenes import (
+    TNT_TAU,
+    TNT_TRANS,
+    apply,
+    frame_trajectory,
+    make_tnt,
+    similarity,
+    write_log,
+    write_recon,
+)
 from triags.errors import DatasetError
 from triags.eval import fixtures, tnt
 

@@ -1,12 +1,13 @@
 import pytest
 import torch
 
-from loss_scenes import camera_normal, make_camera, plane_depth
+from tests.helpers.cameras import camera_at
+from tests.helpers.planes import camera_normal, plane_depth
 from triags.losses.depth_normal import depth_normal_loss, depth_to_normal
 
 
 def _plane_view():
-    cam = make_camera((2.0, 1.0, 2.5), width=48, height=40)
+    cam = camera_at((2.0, 1.0, 2.5), width=48, height=40)
     nw = torch.tensor([0.3, -0.2, 1.0], dtype=torch.float64)
     nw = nw / nw.norm()
     return cam, nw, plane_depth(cam, nw, 0.1)

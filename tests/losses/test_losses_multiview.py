@@ -1,7 +1,13 @@
 import torch
 
-from loss_scenes import camera_normal, plane_depth, plane_texture, ring_cameras
-from triags.losses.multiview import MultiViewConfig, multiview_losses, ncc_homography_loss, sample_depth
+from tests.helpers.cameras import ring_cameras
+from tests.helpers.planes import camera_normal, plane_depth, plane_texture
+from triags.losses.multiview import (
+    MultiViewConfig,
+    multiview_losses,
+    ncc_homography_loss,
+    sample_depth,
+)
 
 NW = torch.tensor([0.2, -0.1, 1.0], dtype=torch.float64) / torch.tensor([0.2, -0.1, 1.0]).norm().item()
 OFF = 0.05

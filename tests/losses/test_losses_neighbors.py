@@ -1,6 +1,6 @@
 import pytest
 
-from loss_scenes import ring_cameras
+from tests.helpers.cameras import ring_cameras
 from triags.cameras import Camera
 from triags.errors import ConfigError, DatasetError
 from triags.losses.neighbors import load_neighbors, save_neighbors, select_neighbors

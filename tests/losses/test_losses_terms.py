@@ -4,7 +4,8 @@ from types import SimpleNamespace
 import pytest
 import torch
 
-from loss_scenes import camera_normal, plane_depth, plane_texture, ring_cameras
+from tests.helpers.cameras import ring_cameras
+from tests.helpers.planes import camera_normal, plane_depth, plane_texture
 from triags.losses.multiview import MultiViewConfig
 from triags.losses.terms import MultiViewTerms
 from triags.losses.triangulation import TGGCConfig

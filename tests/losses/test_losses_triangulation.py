@@ -2,10 +2,17 @@ import numpy as np
 import pytest
 import torch
 
-from loss_scenes import plane_depth, rect_occluder_depth, ring_cameras
+from tests.helpers.cameras import ring_cameras
+from tests.helpers.planes import plane_depth, rect_occluder_depth
 from triags.errors import ConfigError
 from triags.losses.triangulation import (
-    DepthCache, TGGCConfig, dlt_rows, solve_dlt, tggc_loss, tggc_sigma, residual_image,
+    DepthCache,
+    TGGCConfig,
+    dlt_rows,
+    residual_image,
+    solve_dlt,
+    tggc_loss,
+    tggc_sigma,
 )
 
 NW = torch.tensor([0.2, -0.1, 1.0], dtype=torch.float64)

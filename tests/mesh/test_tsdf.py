@@ -2,7 +2,9 @@
 
 import numpy as np
 
-from triags.cameras import Camera, look_at
+from tests.helpers.cameras import sphere_cameras
+from tests.helpers.sphere import sphere_hits
+from triags.cameras import Camera
 from triags.mesh.tsdf import clean_mesh, fuse, mesh_bounds
 
 R_SPHERE = 0.5
@@ -11,28 +13,13 @@ W, H, F = 96, 72, 90.0
 
 def _sphere_depth(cam: Camera) -> np.ndarray:
     """Exact z-depth of the origin-centred sphere seen by ``cam`` (0 where the ray misses)."""
-    K, V = cam.K.numpy(), cam.viewmat.numpy()
-    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
-    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
-    dw = rays @ V[:3, :3]  # camera -> world directions (z-normalised rays)
-    c = cam.center.numpy()
-    a = (dw**2).sum(-1)
-    b = 2 * dw @ c
-    disc = b * b - 4 * a * (c @ c - R_SPHERE**2)
-    t = (-b - np.sqrt(np.maximum(disc, 0))) / (2 * a)  # along a z=1 ray, t is the z-depth
-    return np.where(disc > 0, t, 0.0)
+    t, _, hit = sphere_hits(cam, R_SPHERE)
+    return np.where(hit, t, 0.0)
 
 
 def _cameras(n=24, dist=2.0, seed=0):
-    rng = np.random.default_rng(seed)
-    cams = []
-    for i in range(n):
-        e = rng.normal(size=3)
-        e = e / np.linalg.norm(e) * dist
-        # an off-centre principal point: the +0.5 / cx handling must still be exact
-        K = [[F, 0, W / 2 + 3.0], [0, F, H / 2 - 2.0], [0, 0, 1]]
-        cams.append(Camera(K, look_at(e, [0, 0, 0]), W, H, name=f"v{i}", uid=i))
-    return cams
+    # an off-centre principal point: the +0.5 / cx handling must still be exact
+    return sphere_cameras(np.random.default_rng(seed), n, dist, W, H, F, offset=(3.0, -2.0))
 
 
 def test_sphere_mesh_is_on_the_sphere():

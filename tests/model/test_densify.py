@@ -71,14 +71,21 @@ def test_clone_small_split_large_prune_transparent():
     assert s.accum.shape[0] == 7 and s.accum.sum() == 0  # stats reset
 
 
-def test_abs_gradient_quantile_adds_the_same_fraction():
+def _small_opaque(**kw):
+    """Ten small (clone-sized) opaque Gaussians and a strategy that saw each of them once: which
+    rows densify is then up to the gradients a test sets."""
     m, opt = _model_and_adam(n=10)
     with torch.no_grad():
         m.params["log_scales"][:] = np.log(0.001)
         m.params["opacity_logits"][:] = 2.0
-    s = _strategy()
+    s = _strategy(**kw)
     s.reset_stats(10, "cpu")
     s.denom[:] = 1
+    return m, opt, s
+
+
+def test_abs_gradient_quantile_adds_the_same_fraction():
+    m, opt, s = _small_opaque()
     s.accum[0] = 1e-3  # 10% over the threshold
     s.accum_abs[:] = torch.arange(10.0)  # row 9 has the largest abs gradient
     ev = s.densify_and_prune(m, opt, max_screen=None)
@@ -86,13 +93,7 @@ def test_abs_gradient_quantile_adds_the_same_fraction():
 
 
 def test_cap_keeps_the_strongest():
-    m, opt = _model_and_adam(n=10)
-    with torch.no_grad():
-        m.params["log_scales"][:] = np.log(0.001)
-        m.params["opacity_logits"][:] = 2.0
-    s = _strategy(max_gaussians=12)
-    s.reset_stats(10, "cpu")
-    s.denom[:] = 1
+    m, opt, s = _small_opaque(max_gaussians=12)
     s.accum[:] = torch.linspace(1e-3, 2e-3, 10)
     ev = s.densify_and_prune(m, opt, max_screen=None)
     assert ev["cloned"] == 2 and m.num == 12

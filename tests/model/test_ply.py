@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 
 from triags.errors import DatasetError
-from triags.model.ply import (bake_filter_3d, read_gaussian_ply, write_gaussian_ply,
-                              write_viewer_ply)
+from triags.model.ply import bake_filter_3d, read_gaussian_ply, write_gaussian_ply, write_viewer_ply
 
 
 def _gaussians(n=7, degree=3, seed=0):

@@ -3,7 +3,8 @@
 Needs nvcc (``pip install -e ".[cuda]"``); skipped with that hint when it is absent, unless
 ``TRIAGS_REQUIRE_CUDA_COMPILE=1`` (CI sets it), which turns the skip into a failure. Runs in about
 1-2 minutes on 2 cores (three kernel files for two architectures, plus a host-compiler syntax pass
-over the torch bindings). Runtime equivalence on a GPU is ``scripts/gpu_check.sh``.
+over the torch bindings), so those two tests are marked ``slow``. Runtime equivalence on a GPU
+is ``scripts/gpu_check.sh``.
 """
 
 import os
@@ -11,6 +12,7 @@ import os
 import pytest
 import torch
 
+from tests.helpers.gaussians import random_gaussians
 from triags.errors import BackendError
 from triags.native import cuda_build as cb
 
@@ -29,6 +31,7 @@ def toolchain():
     return tc
 
 
+@pytest.mark.slow  # ~20 s: three kernel files for two architectures
 def test_kernels_compile_for_sm80_and_sm90(toolchain, tmp_path):
     objs = cb.compile_objects(tmp_path, archs=("80", "90"), tc=toolchain)
     names = sorted(o.name for o in objs)
@@ -41,6 +44,7 @@ def test_kernels_compile_for_sm80_and_sm90(toolchain, tmp_path):
         assert b"sm_80" in data and b"sm_90" in data, o.name
 
 
+@pytest.mark.slow  # ~20 s: the host compiler over the torch headers
 def test_bindings_pass_host_syntax_check(toolchain):
     cb.syntax_check_bindings(toolchain)  # raises BackendError with the compiler output
 
@@ -67,12 +71,7 @@ def test_cuda_backend_without_gpu_is_a_clear_error():
     from triags.cameras import look_at
     from triags.render import rasterize
 
-    g = torch.Generator().manual_seed(0)
-    means = torch.rand(10, 3, generator=g) - 0.5
-    quats = torch.randn(10, 4, generator=g)
-    scales = 0.05 + 0.1 * torch.rand(10, 3, generator=g)
-    opac = torch.rand(10, generator=g)
-    colors = torch.rand(10, 3, generator=g)
+    means, quats, scales, opac, colors = random_gaussians(10)  # any valid scene
     vm = look_at([0.0, -3.0, 0.5], [0.0, 0.0, 0.0])
     K = torch.tensor([[40.0, 0.0, 16.0], [0.0, 40.0, 12.0], [0.0, 0.0, 1.0]])
     with pytest.raises(BackendError, match="CUDA"):

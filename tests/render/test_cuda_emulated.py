@@ -10,12 +10,15 @@ Tiny scenes: one OS thread per emulated CUDA thread.
 import pytest
 import torch
 
+from tests.helpers.cameras import ring_pose
+from tests.helpers.gaussians import random_gaussians
 from triags.errors import BackendError
-from triags.render import available_backends, cuda, rasterize
 from triags.native.cpu import forward_buffers
+from triags.render import available_backends, cuda, rasterize
 from triags.render.projection import TILE, preprocess
 
-from conftest import make_camera, make_scene
+# building the emulator takes ~10 s, each case 2-6 s (one OS thread per CUDA thread)
+pytestmark = pytest.mark.slow
 
 OUTS = ("color", "alpha", "depth", "median_depth", "normal")
 
@@ -161,8 +164,8 @@ def _render(emu, inputs, vm, K, W, H, sh_degree):
 ])
 def test_emulated_cuda_kernels_match_cpu(emu, seed, n, size, pose, C, sh, extra):
     W, H = size
-    means, quats, scales, opac, colors = make_scene(n=n, seed=seed, C=C, sh_degree=sh)
-    vm, K = make_camera(pose=pose, width=W, height=H, cx_off=2.0 * pose, cy_off=-1.5)
+    means, quats, scales, opac, colors = random_gaussians(n=n, seed=seed, C=C, sh_degree=sh)
+    vm, K = ring_pose(pose=pose, width=W, height=H, cx_off=2.0 * pose, cy_off=-1.5)
     g = torch.Generator().manual_seed(seed)
     nc = C if sh is None else 3
     inputs = dict(means=means, quats=quats, scales=scales, opacities=opac, colors=colors,

@@ -11,9 +11,9 @@ dense enough that tiles hold more than one 256-record batch. Skipped without a G
 import pytest
 import torch
 
+from tests.helpers.cameras import ring_pose
+from tests.helpers.gaussians import random_gaussians
 from triags.render import available_backends, rasterize
-
-from conftest import make_camera, make_scene
 
 pytestmark = pytest.mark.skipif(not torch.cuda.is_available(),
                                 reason="needs a CUDA GPU (scripts/gpu_check.sh runs these)")
@@ -49,9 +49,9 @@ def _run(backend, device, case):
 
 def _case(seed, n, size, pose, cx_off=0.0, cy_off=0.0, C=3, sh_degree=None, bg=False,
           filt=False, scale_hi=0.15):
-    means, quats, scales, opac, colors = make_scene(n=n, seed=seed, C=C, sh_degree=sh_degree,
+    means, quats, scales, opac, colors = random_gaussians(n=n, seed=seed, C=C, sh_degree=sh_degree,
                                                     scale_hi=scale_hi)
-    vm, K = make_camera(pose=pose, width=size[0], height=size[1], cx_off=cx_off, cy_off=cy_off)
+    vm, K = ring_pose(pose=pose, width=size[0], height=size[1], cx_off=cx_off, cy_off=cy_off)
     g = torch.Generator().manual_seed(seed + 7)
     inputs = dict(means=means, quats=quats, scales=scales, opacities=opac, colors=colors,
                   background=torch.rand(C if sh_degree is None else 3, generator=g) if bg

@@ -6,6 +6,7 @@ import math
 import pytest
 import torch
 
+from tests.helpers.gaussians import random_gaussians
 from triags.cameras import look_at, qvec_to_rotmat
 from triags.errors import BackendError
 from triags.render import RenderResult, rasterize
@@ -87,13 +88,9 @@ def test_normal_matches_rade_gs_formula():
 
 
 def _scene(n, seed, dtype=torch.float32):
-    g = torch.Generator().manual_seed(seed)
-    means = (torch.rand(n, 3, generator=g) * 2 - 1) * 0.6
-    quats = torch.randn(n, 4, generator=g)
-    scales = 0.03 + 0.15 * torch.rand(n, 3, generator=g)
-    opac = 0.05 + 0.9 * torch.rand(n, generator=g)
-    colors = torch.rand(n, 3, generator=g)
-    return tuple(t.to(dtype) for t in (means, quats, scales, opac, colors))
+    """Drawn in float32, then cast: the float64 cases keep the values they were tuned with."""
+    g = random_gaussians(n, seed, scale_lo=0.03, scale_hi=0.18, opacity_lo=0.05, opacity_hi=0.95)
+    return tuple(t.to(dtype) for t in g)
 
 
 @pytest.mark.parametrize("backend", ["reference", "cpu"])

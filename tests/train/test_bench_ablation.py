@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
+from triags.app.pipeline import prepare_scene
 from triags.data.synthetic import make_scene
 from triags.train.config import build_config
-from triags.app.pipeline import prepare_scene
 
 BENCH = Path(__file__).resolve().parents[2] / "bench" / "ablation.py"
 

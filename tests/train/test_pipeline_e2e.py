@@ -13,12 +13,13 @@ import open3d as o3d
 import pytest
 
 from triags.app.cli import main
-from triags.data.synthetic import make_scene
 from triags.app.pipeline import mesh_run, render_run, run_pipeline
+from triags.data.synthetic import make_scene
 
 PIXEL = 0.03  # scene units per pixel on the object at 64x48
 
 
+# ~4 s of training for the tests that use it: those are marked slow
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     import torch
@@ -36,6 +37,7 @@ def run(tmp_path_factory):
     torch.set_num_threads(n)
 
 
+@pytest.mark.slow
 def test_run_folder_layout(run):
     _, out, metrics = run
     for f in ("config.json", "point_cloud.ply", "mesh.ply", "metrics.json", "report.html",
@@ -53,6 +55,7 @@ def test_run_folder_layout(run):
     assert "Chamfer" in html
 
 
+@pytest.mark.slow
 def test_mesh_is_close_to_the_ground_truth(run):
     _, _, m = run
     geo = m["geometry"]
@@ -64,6 +67,7 @@ def test_mesh_is_close_to_the_ground_truth(run):
         "render", "losses", "backward", "densify", "optimizer"}
 
 
+@pytest.mark.slow
 def test_bounding_sphere_is_a_much_worse_mesh(run):
     # the yardstick for the bound above: the object's bounding sphere as a "reconstruction"
     from triags.eval.geometry import score_geometry
@@ -79,6 +83,7 @@ def test_bounding_sphere_is_a_much_worse_mesh(run):
     assert ref["chamfer"] > 3 * m["geometry"]["chamfer"]
 
 
+@pytest.mark.slow
 def test_re_mesh_and_re_render_a_finished_run(run, tmp_path):
     _, out, m = run
     info = mesh_run(out, tmp_path / "again.ply", overrides={"num_cluster": 50}, progress=False)

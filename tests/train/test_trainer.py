@@ -27,7 +27,8 @@ class Killed(Exception):
 
 
 class KilledAt(Trainer):
-    """Dies like a killed process at ``kill_step`` (after that step's work is lost)."""
+    """Crashes at the start of step ``kill_step`` (an exception; tests/train/test_faults.py
+    kills real processes)."""
 
     kill_step = 47
 
@@ -52,7 +53,7 @@ def test_training_reduces_the_loss_and_densifies(sphere_scene):
     assert any(r["depth_normal"] > 0 for r in rows) and rows[0]["depth_normal"] == 0
 
 
-def test_resume_after_kill_is_bit_for_bit(sphere_scene, tmp_path):
+def test_resume_after_a_crash_is_bit_for_bit(sphere_scene, tmp_path):
     ref = Trainer(_cfg(), sphere_scene, tmp_path / "ref", progress=False)
     ref.train()
 
@@ -60,9 +61,9 @@ def test_resume_after_kill_is_bit_for_bit(sphere_scene, tmp_path):
     with pytest.raises(Killed):
         KilledAt(_cfg(), sphere_scene, out, progress=False).train()
     steps = [s for s, _ in list_checkpoints(out / "checkpoints")]
-    assert steps == [20, 40]  # keep_checkpoints=2; 47 never got one
+    assert steps == [40, 46]  # keep_checkpoints=2; the crash in step 47 saved the end of 46
     resumed = Trainer(_cfg(), sphere_scene, out, progress=False, resume=True)
-    assert resumed.step == 40
+    assert resumed.step == 46
     resumed.train()
     assert latest_checkpoint(out / "checkpoints").name == f"step_{STEPS:06d}.pt"
     for name, p in ref.model.params.items():
@@ -90,7 +91,7 @@ def test_resume_with_multiview_terms_is_bit_for_bit(sphere_scene, tmp_path):
     with pytest.raises(Killed):
         KilledAt(_cfg(**kw), sphere_scene, out, progress=False).train()
     resumed = Trainer(_cfg(**kw), sphere_scene, out, progress=False, resume=True)
-    assert resumed.step == 40 and len(resumed.mv_state.cache) > 1
+    assert resumed.step == 46 and len(resumed.mv_state.cache) > 1
     resumed.train()
     for name, p in ref.model.params.items():
         assert torch.equal(p, resumed.model.params[name]), f"{name} differs after resume"

@@ -1,4 +1,4 @@
-"""Small analytic scenes for the evaluation tests: spheres, ring cameras, DTU and TnT GT folders.
+"""Small analytic scenes for the evaluation tests: spheres, DTU and TnT GT folders.
 
 Sizes are chosen so that every protocol runs in about a second on 2 cores.
 """
@@ -11,6 +11,7 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial.transform import Rotation
 
+from tests.helpers.cameras import ring_cameras
 from triags.cameras import Camera, look_at
 from triags.eval import fixtures, geometry, tnt
 
@@ -26,21 +27,16 @@ def write_mesh(path: str, V, F) -> str:
     return path
 
 
-def ring_cameras(n=8, radius=2.5, height=1.0, W=160, H=120, f=150.0, target=(0, 0, 0)):
-    cams = []
-    for i in range(n):
-        a = 2 * np.pi * i / n
-        eye = np.array([radius * np.cos(a), radius * np.sin(a), height])
-        K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1.0]])
-        cams.append(Camera(K=K, viewmat=look_at(eye, target), width=W, height=H, name=f"{i:03d}"))
-    return cams
+# ``ring_cameras`` options of the evaluation scenes: views all round the object, a centred
+# principal point and DTU-style image names (000, 001, ...).
+ALL_ROUND = dict(spread_deg=360, offset=(0.0, 0.0), name="{:03d}")
 
 
 def make_dtu(tmp, scan=24, plane_norm=(0, 0, 1, 0.3), gt_seed=1):
     """A sphere scan: ``tmp/scan<id>`` (cameras.npz, masks, images) and ``tmp/Offical_DTU_Dataset``.
     Returns (scene_dir, gt_dir, cameras)."""
     V, F = fixtures.sphere_mesh(DTU_RADIUS, resolution=60)
-    cams = ring_cameras()
+    cams = ring_cameras(8, radius=2.5, elev=1.0, width=160, height=120, f=150.0, **ALL_ROUND)
     scene = os.path.join(tmp, f"scan{scan}")
     gt = os.path.join(tmp, "Offical_DTU_Dataset")
     fixtures.write_dtu_scene(scene, cams, DTU_SCALE, mask_mesh=(V, F))

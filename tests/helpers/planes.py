@@ -1,28 +1,11 @@
-"""Analytic test scenes for the loss tests: cameras around a target and exact z-depth maps."""
+"""Exact images of planes for the loss tests: z-depth, normals and a world-fixed texture, so
+that a loss can be checked against the analytic answer (cameras: ``tests.helpers.cameras``)."""
 
 from __future__ import annotations
 
-import math
-
 import torch
 
-from triags.cameras import Camera, backproject_depth, look_at
-
-
-def make_camera(eye, target=(0.0, 0.0, 0.0), width=64, height=48, f=70.0, uid=0, name=None):
-    K = torch.tensor([[f, 0.0, width / 2 + 0.3], [0.0, f, height / 2 - 0.2], [0.0, 0.0, 1.0]], dtype=torch.float64)
-    return Camera(K=K, viewmat=look_at(eye, target, up=(0.0, 0.0, 1.0)), width=width, height=height,
-                  uid=uid, name=name or f"v{uid}")
-
-
-def ring_cameras(n=9, radius=3.0, elev=2.0, spread_deg=40.0, **kw):
-    """``n`` cameras on an arc facing the origin; neighbouring ones ~``spread/n`` degrees apart."""
-    cams = []
-    for i in range(n):
-        a = math.radians(-spread_deg / 2 + spread_deg * i / max(n - 1, 1))
-        eye = (radius * math.cos(a), radius * math.sin(a), elev)
-        cams.append(make_camera(eye, uid=i, **kw))
-    return cams
+from triags.cameras import backproject_depth
 
 
 def rays(cam, dtype=torch.float64):

@@ -1,12 +1,15 @@
-"""A stand-in for ``triags.train.pipeline.run_pipeline`` (dependency injection in the suite
+"""A stand-in for ``triags.app.pipeline.run_pipeline`` (dependency injection in the suite
 tests): writes a run directory whose mesh is the fixture sphere pushed out by ``0.01 * scan``
-normalised units (0.2 mm per scan id at the fixtures' 20 mm/unit), and counts its calls."""
+normalised units (0.2 mm per scan id at the fixtures' 20 mm/unit), and counts its calls.
+
+The CLI test names it by path, ``--train-fn tests.helpers.fake_train:fake_pipeline``, and the
+suite's worker processes unpickle it by that module path."""
 
 import json
 import os
 import re
 
-from eval_scenes import DTU_RADIUS, write_mesh
+from tests.helpers.eval_scenes import DTU_RADIUS, write_mesh
 from triags.eval import fixtures
 
 
