@@ -34,6 +34,9 @@ import sys
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_paths import work_dir  # noqa: E402
+
 VARIANTS: dict[str, tuple[str, dict]] = {
     "3dgs": ("3dgs", {}),
     "radegs": ("radegs", {}),
@@ -218,7 +221,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--n-pixels", type=int, default=None, help="TGGC pixels per step (default: TGGCConfig)")
     ap.add_argument("--overrides", default=None,
                     help='config overrides for every variant, JSON (e.g. \'{"filter_3d": false}\')')
-    ap.add_argument("--out", default="/tmp/triags_ablation")
+    ap.add_argument("--out", default=work_dir("ablation"))
     ap.add_argument("--md", default="bench/results/ablation.md")
     ap.add_argument("--dump-residuals", action="store_true", help="write TGGC residual maps (PNG + npy)")
     ap.add_argument("--remesh", action="store_true",

@@ -25,6 +25,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+from bench_paths import work_dir  # noqa: E402
 
 
 def _scene(work: Path, layout: str, seed: int, width: int, views: int | None) -> Path:
@@ -108,7 +111,7 @@ def _fmt_table(rows: list[dict]) -> list[str]:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--work", default="/tmp/triags_bench_pipeline")
+    ap.add_argument("--work", default=work_dir("pipeline"))
     ap.add_argument("--iterations", type=int, default=1500)
     ap.add_argument("--width", type=int, default=160)
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 2)

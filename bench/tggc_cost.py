@@ -13,8 +13,12 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+import sys
 import time
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_paths import work_dir  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -27,7 +31,7 @@ def main(argv=None) -> int:
     ap.add_argument("--k", type=int, default=12)
     ap.add_argument("--n-pixels", type=int, default=4096)
     ap.add_argument("--solver", default="normal")
-    ap.add_argument("--out", default="/tmp/triags_tggc_cost")
+    ap.add_argument("--out", default=work_dir("tggc_cost"))
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
 

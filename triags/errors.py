@@ -20,3 +20,12 @@ class ConfigError(TriagsError, ValueError):
 
 class BackendError(TriagsError, RuntimeError):
     """A requested compute backend (C++ CPU kernels, CUDA) is not available or failed to build."""
+
+
+class OutputError(TriagsError, OSError):
+    """An output cannot be written (a file where a folder should be, a read-only disk, a full
+    disk, a writer that reported failure)."""
+
+
+class CheckpointError(TriagsError):
+    """A checkpoint cannot be used (corrupt, foreign, from another scene or configuration)."""

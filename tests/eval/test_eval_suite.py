@@ -79,6 +79,44 @@ def test_one_failing_scene_does_not_stop_the_others(dtu_root, tmp_path):
     assert "simulated crash in scan3" in md and "none (PGSR convention" in md
 
 
+def test_force_retrains_from_scratch(dtu_root, tmp_path):
+    """--force trains again into a cleared run folder (it used to pass resume=True, so a
+    finished run 'retrained' in no time and kept its old files)."""
+    out = str(tmp_path / "out")
+    suite.run_suite("dtu", dtu_root, out, train_fn=fake_pipeline, scenes=["2"])
+    run = os.path.join(out, "scan2")
+    open(os.path.join(run, "stale.txt"), "w").close()
+    res = suite.run_suite("dtu", dtu_root, out, train_fn=fake_pipeline, scenes=["2"], force=True)
+    assert res["rows"][0]["trained"] and res["rows"][0]["status"] == "done"
+    assert json.load(open(os.path.join(run, "metrics.json")))["resume"] is False
+    assert not os.path.exists(os.path.join(run, "stale.txt"))
+    assert _calls(out) == ["scan2", "scan2"]
+
+
+def test_a_killed_scene_is_recorded_and_the_others_go_on(dtu_root, tmp_path):
+    """A scene whose process dies (SIGKILL, as the OOM killer sends) is a 'crashed' row with the
+    signal and its log's last lines; the other scenes run, and the tables say what happened."""
+    flag = os.path.join(dtu_root, "scan2", "KILL")
+    open(flag, "w").close()
+    try:
+        res = suite.run_suite("dtu", dtu_root, str(tmp_path / "out"), train_fn=fake_pipeline,
+                              score_opts={"cull": False}, jobs=1)
+    finally:
+        os.remove(flag)
+    rows = {r["scene"]: r for r in res["rows"]}
+    assert {k: r["status"] for k, r in rows.items()} == {
+        "scan1": "done", "scan2": "crashed", "scan3": "done"}
+    dead = rows["scan2"]
+    assert dead["signal"] == "SIGKILL" and "training scan2 until the kill" in dead["log_tail"]
+    saved = json.load(open(os.path.join(str(tmp_path / "out"), "scan2", suite.RESULT_FILE)))
+    assert saved["status"] == "crashed"
+    md = open(res["markdown"]).read()
+    assert "scan2: the scene's process was killed by SIGKILL" in md and "| scan3 |" in md
+    # the summary on disk was written as the scenes ended
+    summary = json.load(open(os.path.join(str(tmp_path / "out"), "suite.json")))
+    assert len(summary["rows"]) == 3
+
+
 def test_unknown_scene_and_bad_root(dtu_root, tmp_path):
     with pytest.raises(DatasetError, match="scan99"):
         suite.discover("dtu", dtu_root, ["99"])

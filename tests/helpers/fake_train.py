@@ -1,6 +1,8 @@
 """A stand-in for ``triags.app.pipeline.run_pipeline`` (dependency injection in the suite
 tests): writes a run directory whose mesh is the fixture sphere pushed out by ``0.01 * scan``
-normalised units (0.2 mm per scan id at the fixtures' 20 mm/unit), and counts its calls.
+normalised units (0.2 mm per scan id at the fixtures' 20 mm/unit), and counts its calls. A scene
+folder holding a file ``FAIL`` makes it raise, one holding ``KILL`` makes its process die by
+SIGKILL (as the OOM killer does).
 
 The CLI test names it by path, ``--train-fn tests.helpers.fake_train:fake_pipeline``, and the
 suite's worker processes unpickle it by that module path."""
@@ -8,6 +10,7 @@ suite's worker processes unpickle it by that module path."""
 import json
 import os
 import re
+import signal
 
 from tests.helpers.eval_scenes import DTU_RADIUS, write_mesh
 from triags.eval import fixtures
@@ -19,13 +22,16 @@ def fake_pipeline(scene_path, out_dir, *, method="triags", preset="auto", iterat
     name = os.path.basename(os.path.normpath(scene_path))
     if os.path.isfile(os.path.join(scene_path, "FAIL")):
         raise RuntimeError(f"simulated crash in {name}")
+    if os.path.isfile(os.path.join(scene_path, "KILL")):
+        print(f"training {name} until the kill", flush=True)
+        os.kill(os.getpid(), signal.SIGKILL)
     scan = int(re.search(r"\d+", name).group())
     os.makedirs(out_dir, exist_ok=True)
     k = (overrides or {}).get("tggc", {}).get("k", 0)
     V, F = fixtures.sphere_mesh(DTU_RADIUS + 0.01 * scan + 0.001 * k, resolution=60)
     write_mesh(os.path.join(out_dir, "mesh.ply"), V, F)
     metrics = {"scene": name, "method": method, "preset": preset, "device": device,
-               "downscale": downscale, "iterations": iterations}
+               "downscale": downscale, "iterations": iterations, "resume": resume}
     with open(os.path.join(out_dir, "metrics.json"), "w") as f:
         json.dump(metrics, f)
     with open(os.path.join(os.path.dirname(os.path.normpath(out_dir)), "calls.log"), "a") as f:

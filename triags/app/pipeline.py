@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import math
 import resource
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -24,8 +25,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..errors import ConfigError, DatasetError
-from ..train.config import DEFAULT_METHOD, TrainConfig, build_config, load_config
+from ..errors import ConfigError, DatasetError, OutputError
+from ..outputs import atomic_write, ensure_dir, write_json
+from ..train.config import DEFAULT_METHOD, TrainConfig, build_config, load_config, validate
 
 __all__ = ["run_pipeline", "render_run", "load_run", "prepare_scene"]
 
@@ -59,13 +61,108 @@ def prepare_scene(scene_path, cfg: TrainConfig):
     return load_scene(scene_path, downscale=cfg.downscale, **kw)
 
 
+# Keys a resumed run may change: they do not alter what was trained so far.
+RESUME_MAY_CHANGE = {"iterations", "device", "backend", "checkpoint_interval", "keep_checkpoints",
+                     "log_interval", "divergence_factor", "max_rollbacks", "rollback_lr_factor",
+                     "mesh"}
+
+
+def prepare_run_dir(out: Path, *, resume: bool, overwrite: bool) -> None:
+    """Make ``out`` ready for one run: new or empty, or (``resume``) the run folder to go on
+    with, or (``overwrite``) a run folder to clear. Anything else is refused: a run folder
+    holds one run."""
+    if resume and overwrite:
+        raise ConfigError("--resume and --overwrite exclude each other: continue the run in the "
+                          "folder, or replace it")
+    if out.exists() and not out.is_dir():
+        raise OutputError(f"{out}: cannot use it as the run folder: it is a file")
+    entries = sorted(p.name for p in out.iterdir()) if out.is_dir() else []
+    is_run = (out / "config.json").is_file()
+    if entries and resume and not is_run:
+        raise ConfigError(f"{out}: --resume needs a triags run folder, and this one has no "
+                          f"config.json")
+    if entries and not resume:
+        if not overwrite:
+            shown = ", ".join(entries[:4]) + (", ..." if len(entries) > 4 else "")
+            raise ConfigError(f"{out}: the run folder is not empty ({shown}); pass --resume to "
+                              f"continue the run in it, --overwrite to replace it, or give "
+                              f"another -o")
+        if not is_run:
+            raise ConfigError(f"{out}: --overwrite clears only a triags run folder (one with a "
+                              f"config.json), and this is not one; give an empty or new -o")
+        for name in entries:
+            p = out / name
+            shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
+    ensure_dir(out, "run folder")
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def _resume_config(out: Path, scene_path: Path, method, preset, iterations, downscale,
+                   eval_split, overrides, notes: list) -> TrainConfig:
+    """The stored config of the run in ``out`` with what the user asks now applied where a
+    resumed run can take it (:data:`RESUME_MAY_CHANGE`); anything else that differs is refused
+    with the reason. What was applied is appended to ``notes``."""
+    cfg = load_config(out / "config.json")
+    where = out / "config.json"
+    if cfg.scene_path and Path(cfg.scene_path).resolve() != scene_path.resolve():
+        raise ConfigError(f"{where}: this run was trained on {cfg.scene_path}, not on "
+                          f"{scene_path}; a resumed run keeps its scene (use a new -o)")
+    if method is not None and method != cfg.method:
+        raise ConfigError(f"{where}: this run trains method {cfg.method!r}; a resumed run keeps "
+                          f"its method (asked: {method!r}; use a new -o)")
+    if preset not in (None, "auto") and preset != cfg.preset:
+        raise ConfigError(f"{where}: this run uses preset {cfg.preset!r}; a resumed run keeps "
+                          f"its preset (asked: {preset!r})")
+    asked = _flat(dict(overrides or {}))
+    if iterations is not None:
+        asked["iterations"] = int(iterations)
+    if downscale is not None:
+        asked["downscale"] = int(downscale)
+    if eval_split is not None:
+        asked["eval_split"] = bool(eval_split)
+    have = _flat(cfg.to_dict())
+    changes = {}
+    for key, value in asked.items():
+        if key not in have:
+            raise ConfigError(f"unknown config key {key!r}")
+        if have[key] == value:
+            continue
+        if key.split(".")[0] not in RESUME_MAY_CHANGE:
+            raise ConfigError(f"{where}: {key} is {have[key]!r} in this run; a resumed run "
+                              f"cannot change it to {value!r} (it would no longer be the run that "
+                              f"was trained; use a new -o)")
+        changes[key] = value
+    if not changes:
+        return cfg
+    d = cfg.to_dict()
+    for key, value in changes.items():
+        node, *rest = key.split(".")
+        if rest:
+            d[node] = dict(d[node], **{rest[0]: value})
+        else:
+            d[node] = value
+    new = TrainConfig.from_dict(d)
+    validate(new)
+    notes += [f"resume: {key} {have[key]!r} -> {value!r} (applied)" for key, value in changes.items()]
+    return new
+
+
 def _config_for(scene_path, out: Path, method, preset, iterations, downscale, eval_split, device,
-                resume, overrides, cpu_scale=None) -> TrainConfig:
+                resume, overrides, cpu_scale=None, notes=None) -> TrainConfig:
     from ..data import detect_format
 
     if resume and (out / "config.json").is_file():
-        cfg = load_config(out / "config.json")
-        return cfg
+        return _resume_config(out, scene_path, method, preset, iterations, downscale,
+                              eval_split, overrides, [] if notes is None else notes)
     fmt = detect_format(Path(scene_path).expanduser())
     ov = dict(overrides or {})
     if iterations is not None:
@@ -74,18 +171,22 @@ def _config_for(scene_path, out: Path, method, preset, iterations, downscale, ev
         ov["downscale"] = int(downscale)
     if eval_split is not None:
         ov["eval_split"] = bool(eval_split)
-    return build_config(method, preset, scene_format=fmt, device=device, cpu_scale=cpu_scale,
-                        overrides=ov)
+    return build_config(method or DEFAULT_METHOD, preset or "auto", scene_format=fmt,
+                        device=device, cpu_scale=cpu_scale, overrides=ov)
 
 
-def run_pipeline(scene_path, out_dir, *, method: str = DEFAULT_METHOD, preset: str = "auto",
+def run_pipeline(scene_path, out_dir, *, method: str | None = None, preset: str | None = None,
                  iterations: int | None = None, downscale: int | None = None,
                  eval_split: bool | None = None, device: str | None = None, resume: bool = False,
-                 mesh: bool = True, overrides: dict | None = None, progress: bool = True,
-                 cpu_scale: bool | None = None) -> dict:
+                 overwrite: bool = False, mesh: bool = True, overrides: dict | None = None,
+                 progress: bool = True, cpu_scale: bool | None = None) -> dict:
     """Train, render the test views, mesh, score and report. Returns the metrics dict
     (also written to ``OUT/metrics.json``). See the module docstring for the folder layout.
 
+    ``method`` / ``preset``: None means :data:`~triags.train.config.DEFAULT_METHOD` / ``auto``
+    for a new run, and the stored ones on ``resume``. ``out_dir`` must be new or empty unless
+    ``resume`` (continue the run in it; options it cannot take are refused, see
+    :func:`_resume_config`) or ``overwrite`` (clear the run folder first).
     ``cpu_scale``: None applies the reduced CPU recipe when training on the CPU (see
     ``triags.train.config.CPU_SCALE``); False forces the full recipe.
     Raises TriagsError subclasses for anything the user can fix (bad scene, bad option).
@@ -96,21 +197,28 @@ def run_pipeline(scene_path, out_dir, *, method: str = DEFAULT_METHOD, preset: s
     out = Path(out_dir).expanduser()
     scene_path = Path(scene_path).expanduser()
     device = _pick_device(device)
+    prepare_run_dir(out, resume=resume, overwrite=overwrite)
+    notes: list[str] = []
     cfg = _config_for(scene_path, out, method, preset, iterations, downscale, eval_split, device,
-                      resume, overrides, cpu_scale)
+                      resume, overrides, cpu_scale, notes)
     if resume and cfg.device != device and device:
         cfg.device = device
     scene = prepare_scene(scene_path, cfg)
-    out.mkdir(parents=True, exist_ok=True)
-    _write_config(out, cfg, scene_path, scene)
+    cfg.scene_path, cfg.scene_format = str(scene_path.resolve()), scene.format
     c0 = scene.train_cameras[0]
     _say(f"{scene.format} scene {scene_path}: {len(scene.train_cameras)} train / "
          f"{len(scene.test_cameras)} test views at {c0.width}x{c0.height}; method {cfg.method}, "
          f"preset {cfg.preset}, {cfg.iterations} steps on {cfg.device}", progress)
 
     trainer = Trainer(cfg, scene, out, progress=progress, resume=resume)
+    if trainer.step > cfg.iterations:
+        raise ConfigError(f"{out}: the run is at step {trainer.step}; {cfg.iterations} "
+                          f"iterations would end before it")
+    cfg.save(out / "config.json")  # only once the run it describes can go on
+    for note in notes:
+        _say(note, progress)
     if resume and trainer.step:
-        _say(f"resuming at step {trainer.step}", progress)
+        _say(f"resuming at step {trainer.step} ({trainer.resumed_from.name})", progress)
     t0 = time.perf_counter()
     start_step = trainer.step
     trainer.train()
@@ -149,7 +257,7 @@ def run_pipeline(scene_path, out_dir, *, method: str = DEFAULT_METHOD, preset: s
         metrics["geometry"] = score_mesh(out / "mesh.ply", scene, info)
     metrics["memory"] = peak_memory(cfg.device)
     metrics["total_seconds"] = round(time.perf_counter() - t_start, 3)
-    (out / "metrics.json").write_text(json.dumps(_jsonable(metrics), indent=2) + "\n")
+    write_json(out / "metrics.json", _jsonable(metrics), "metrics")
 
     from .report import write_report
 
@@ -161,12 +269,6 @@ def run_pipeline(scene_path, out_dir, *, method: str = DEFAULT_METHOD, preset: s
 
 
 # -- pieces ------------------------------------------------------------------------------------
-def _write_config(out: Path, cfg: TrainConfig, scene_path: Path, scene) -> None:
-    cfg.scene_path = str(scene_path.resolve())
-    cfg.scene_format = scene.format
-    cfg.save(out / "config.json")
-
-
 def _safe(name: str) -> str:
     stem = Path(name).with_suffix("").as_posix() if "." in Path(name).name else name
     return stem.replace("/", "_").replace("\\", "_")
@@ -193,8 +295,10 @@ def render_views(trainer, scene, out: Path, progress: bool = False, max_grid: in
         img = r.color.clamp(0, 1).cpu().numpy()
         gt = scene.image(cam).cpu().numpy()
         name = _safe(cam.name)
-        imageio.imwrite(rdir / f"{name}.png", (img * 255 + 0.5).astype(np.uint8))
-        imageio.imwrite(gdir / f"{name}.png", (np.clip(gt, 0, 1) * 255 + 0.5).astype(np.uint8))
+        for folder, a in ((rdir, img), (gdir, np.clip(gt, 0, 1))):
+            atomic_write(folder / f"{name}.png",
+                         lambda p, a=a: imageio.imwrite(p, (a * 255 + 0.5).astype(np.uint8)),
+                         "rendered view")
         names.append(name)
         if i % step == 0 and len(grid) < max_grid:
             grid.append({"name": name, "gt": gt, "render": img,

@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..outputs import write_text
+
 __all__ = ["write_report", "colorize_depth", "colorize_normal", "colorize_error"]
 
 # a compact perceptual ramp (dark blue -> teal -> yellow), interpolated linearly
@@ -207,5 +209,5 @@ def write_report(out_dir, *, metrics: dict, log_rows: list[dict], views: dict | 
                      + "</pre>")
     parts.append("</body></html>")
     path = out / "report.html"
-    path.write_text("\n".join(parts))
+    write_text(path, "\n".join(parts), "report")
     return path

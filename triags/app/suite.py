@@ -32,18 +32,20 @@ from __future__ import annotations
 
 import csv
 import importlib
+import io
 import json
 import os
 import re
+import shutil
 import time
 import traceback
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
 from ..errors import ConfigError, DatasetError, TriagsError
 from ..eval import published
+from ..outputs import write_json, write_text
 
 DATASETS = ("dtu", "tnt", "nerf", "mip360")
 PRESETS = {"dtu": "dtu", "tnt": "tnt", "nerf": "blender", "mip360": "mip360"}
@@ -198,6 +200,19 @@ def score(job: Job) -> dict:
     return {k: r[k] for k in ("psnr", "ssim", "lpips", "lpips_status", "n_images")}
 
 
+def _fresh_run_dir(job: Job) -> bool:
+    """Make the scene's run folder ready to train; True when a started run in it resumes.
+    ``--force`` retrains from scratch; a folder where training never started (only an earlier
+    attempt's result row or scores) is cleared. The suite owns these folders."""
+    d = job.run_dir
+    started = os.path.isfile(os.path.join(d, "config.json"))
+    if job.force or not started:
+        shutil.rmtree(d, ignore_errors=True)
+        os.makedirs(d, exist_ok=True)
+        return False
+    return True
+
+
 def run_scene(job: Job) -> dict:
     """Train (unless done), score, and record one scene. Never raises for a scene's own failure:
     the error is recorded in its row so the other scenes still run."""
@@ -219,8 +234,9 @@ def run_scene(job: Job) -> dict:
     try:
         if job.force or not _trained(job):
             fn = _resolve(job.train)
-            fn(job.scene_dir, job.run_dir, method=job.method, device=job.device, resume=True,
-               mesh=job.dataset != "mip360", progress=False, **job.train_kwargs)
+            fn(job.scene_dir, job.run_dir, method=job.method, device=job.device,
+               resume=_fresh_run_dir(job), mesh=job.dataset != "mip360", progress=False,
+               **job.train_kwargs)
             row["trained"] = True
             row["train_seconds"] = round(time.time() - t0, 2)
         else:
@@ -235,8 +251,7 @@ def run_scene(job: Job) -> dict:
     except Exception as e:  # a bug or a crash in one scene must not lose the others
         row.update(status="failed", error=f"{type(e).__name__}: {e}",
                    traceback=traceback.format_exc())
-    with open(res_path, "w") as f:
-        json.dump(row, f, indent=2, default=str)
+    write_json(res_path, row, "suite row", default=str)
     return row
 
 
@@ -254,30 +269,89 @@ def _devices(jobs: int | None) -> list[str]:
     return devs[: jobs or len(devs)]
 
 
-def _pool_worker(job: Job, queue) -> dict:
-    dev = queue.get()
+def _child(job: Job, log_path: str, conn) -> None:
+    """A scene in its own process: output to its log, the row back through ``conn``."""
+    import sys
+
+    fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os.dup2(fd, 1)
+    os.dup2(fd, 2)
+    os.close(fd)
+    sys.stdout = open(1, "w", buffering=1, closefd=False)  # whatever the parent had put there
+    sys.stderr = open(2, "w", buffering=1, closefd=False)
+    conn.send(run_scene(job))
+    conn.close()
+
+
+def _tail(path: str, n: int = 20) -> list[str]:
     try:
-        job.device = dev
-        return run_scene(job)
-    finally:
-        queue.put(dev)
+        with open(path, errors="replace") as f:
+            return [ln.rstrip("\n") for ln in f.readlines()[-n:]]
+    except OSError:
+        return []
 
 
-def _run_local(jobs: list[Job], devices: list[str]) -> list[dict]:
-    if len(devices) <= 1:
-        for j in jobs:
-            j.device = devices[0]
-        return [run_scene(j) for j in jobs]
+def _crashed_row(job: Job, exitcode: int, log_path: str) -> dict:
+    """The row of a scene whose process died (a segfault, the OOM killer's SIGKILL, an exit)."""
+    import signal
+
+    row = {"dataset": job.dataset, "scene": job.scene, "method": job.method,
+           "scene_dir": job.scene_dir, "run_dir": job.run_dir, "device": job.device,
+           "status": "crashed", "exitcode": exitcode, "log": log_path,
+           "log_tail": _tail(log_path)}
+    if exitcode < 0:
+        try:
+            row["signal"] = signal.Signals(-exitcode).name
+        except ValueError:
+            row["signal"] = f"signal {-exitcode}"
+        row["error"] = f"the scene's process was killed by {row['signal']}"
+    else:
+        row["error"] = f"the scene's process exited with code {exitcode} before it wrote its row"
+    os.makedirs(job.run_dir, exist_ok=True)
+    write_json(os.path.join(job.run_dir, RESULT_FILE), row, "suite row", default=str)
+    return row
+
+
+def _run_local(jobs: list[Job], devices: list[str], on_done=None) -> list[dict]:
+    """Each scene in its own process, ``len(devices)`` at a time; a scene that crashes is
+    recorded as such and the others go on. ``on_done(i, row)`` runs as each scene ends."""
     import multiprocessing as mp
+    from multiprocessing.connection import wait
 
     # CUDA cannot be forked: spawn for GPU workers; CPU-only workers fork (seconds faster each)
     ctx = mp.get_context("fork" if all(d == "cpu" for d in devices) else "spawn")
-    with ctx.Manager() as manager:
-        q = manager.Queue()
-        for d in devices:
-            q.put(d)
-        with ProcessPoolExecutor(max_workers=len(devices), mp_context=ctx) as ex:
-            return list(ex.map(_pool_worker, jobs, [q] * len(jobs)))
+    rows: list[dict | None] = [None] * len(jobs)
+    pending, free, running = list(range(len(jobs))), list(devices), {}
+    while pending or running:
+        while pending and free:
+            i = pending.pop(0)
+            job = jobs[i]
+            job.device = free.pop(0)
+            log_path = job.run_dir.rstrip(os.sep) + ".log"
+            os.makedirs(os.path.dirname(log_path) or ".", exist_ok=True)
+            recv, send = ctx.Pipe(duplex=False)
+            p = ctx.Process(target=_child, args=(job, log_path, send), name=f"triags-{job.scene}")
+            p.start()
+            send.close()
+            running[p.sentinel] = (i, p, recv, log_path)
+        for sentinel in wait(list(running)):
+            i, p, recv, log_path = running.pop(sentinel)
+            try:
+                row = recv.recv() if recv.poll() else None
+            except EOFError:  # died before it could send its row
+                row = None
+            p.join()
+            recv.close()
+            job = jobs[i]
+            if row is None or p.exitcode != 0:
+                row = _crashed_row(job, p.exitcode, log_path)
+            rows[i] = row
+            free.append(job.device)
+            if on_done is not None:
+                on_done(i, row)
+    return rows
 
 
 def _run_ray(jobs: list[Job], address: str) -> list[dict]:
@@ -343,16 +417,28 @@ def run_suite(
         todo.append(Job(dataset, base.scene, base.scene_dir,
                         os.path.join(out, "ablation_k", f"k{k}"), base.gt, method, train_fn, kw,
                         dict(base.score), force=force, rescore=rescore, ablation_k=int(k)))
-    rows = _run_ray(todo, ray_address) if ray_address else _run_local(todo, _devices(jobs))
-    for j, r in zip(todo, rows):
-        if j.ablation_k is not None:
-            r["ablation_k"] = j.ablation_k
-    md, csv_path = write_tables(dataset, rows, out, method)
-    with open(os.path.join(out, "suite.json"), "w") as f:
-        json.dump({"dataset": dataset, "root": root, "method": method,
-                   "jobs": [asdict(j) | {"train": str(j.train)} for j in todo], "rows": rows},
-                  f, indent=2, default=str)
-    return {"rows": rows, "markdown": md, "csv": csv_path}
+    done: list[dict | None] = [None] * len(todo)
+
+    def record(i: int, row: dict):
+        """Tables and suite.json as each scene ends: a killed suite keeps what finished."""
+        if todo[i].ablation_k is not None:
+            row["ablation_k"] = todo[i].ablation_k
+        done[i] = row
+        rows = [r for r in done if r is not None]
+        paths = write_tables(dataset, rows, out, method)
+        write_json(os.path.join(out, "suite.json"),
+                   {"dataset": dataset, "root": root, "method": method,
+                    "jobs": [asdict(j) | {"train": str(j.train)} for j in todo], "rows": rows},
+                   "suite summary", default=str)
+        return paths
+
+    if ray_address:
+        for i, row in enumerate(_run_ray(todo, ray_address)):
+            record(i, row)
+    else:
+        _run_local(todo, _devices(jobs), on_done=record)
+    md, csv_path = write_tables(dataset, [r for r in done if r is not None], out, method)
+    return {"rows": done, "markdown": md, "csv": csv_path}
 
 
 # -- tables ---------------------------------------------------------------------------------------
@@ -491,11 +577,11 @@ def write_tables(dataset: str, rows: list[dict], out: str, method: str = "triags
     if failed:
         md += ["## Failed scenes", ""] + [f"- {r['scene']}: {r.get('error')}" for r in failed] + [""]
     md_path = os.path.join(out, "results.md")
-    with open(md_path, "w") as f:
-        f.write("\n".join(md))
+    write_text(md_path, "\n".join(md), "results table")
     csv_path = os.path.join(out, "results.csv")
-    with open(csv_path, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["dataset", "scene", "method", "metric", "value", "source"])
-        w.writerows(csv_rows)
+    buf = io.StringIO(newline="")
+    w = csv.writer(buf)
+    w.writerow(["dataset", "scene", "method", "metric", "value", "source"])
+    w.writerows(csv_rows)
+    write_text(csv_path, buf.getvalue(), "results CSV")
     return md_path, csv_path

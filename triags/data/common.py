@@ -100,6 +100,10 @@ def build_scene(
         raise DatasetError(f"{root}: duplicate image names {dup[:5]}")
     train = [v for v, t in zip(views, is_test) if not t]
     test = [v for v, t in zip(views, is_test) if t]
+    if len(train) < 2:
+        log.warning("%s: %d training view(s): Gaussians fitted to one photo reproduce it and "
+                    "say nothing of the shape; a mesh needs many overlapping views", root,
+                    len(train))
     cams_train, cams_test = [], []
     for uid, v in enumerate(train + test):
         cam = Camera(K=torch.as_tensor(v.K, dtype=torch.float64),

@@ -130,6 +130,17 @@ def _from_npz(root, image_dir, mats, mask_for, downscale, eval_split, white_back
         raise DatasetError(f"{root / 'cameras.npz'}: {len(mats)} cameras but {len(files)} images "
                            f"in {image_dir}")
     r = check_downscale(downscale)
+    # cameras.npz holds one calibration, made at one image size: images of another size would be
+    # read with intrinsics that are not theirs
+    sizes = {p.name: image_size(p) for p in files}
+    first = files[0].name
+    odd = [n for n, s in sizes.items() if s != sizes[first]]
+    if odd:
+        raise DatasetError(
+            f"{image_dir}: the images differ in size ({first} is {sizes[first][0]}x"
+            f"{sizes[first][1]}, {odd[0]} is {sizes[odd[0]][0]}x{sizes[odd[0]][1]}; {len(odd)} "
+            f"differ), but {root / 'cameras.npz'} calibrates one size; resize them all to one "
+            f"size first")
     views = []
     for i, p in enumerate(files):
         W, S = mats[i] if i in mats else (None, None)
@@ -137,7 +148,7 @@ def _from_npz(root, image_dir, mats, mask_for, downscale, eval_split, white_back
             raise DatasetError(f"{root / 'cameras.npz'}: no world_mat_{i} for image {p.name}")
         K, V = decompose_projection((W @ S)[:3, :4])
         V = check_pose(V, p.name, root / "cameras.npz")
-        w0, h0 = image_size(p)
+        w0, h0 = sizes[p.name]
         w, h = target_size(w0, h0, r)
         views.append(View(p.name, rescale_K(K, w0, h0, w, h), V, w, h,
                           ViewSource(p, mask_path=mask_for(p.name) if mask_for else None)))

@@ -13,22 +13,43 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from PIL import Image
+from PIL import Image, ImageOps
 
 from ..errors import DatasetError
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".JPG", ".JPEG", ".PNG", ".tif", ".tiff", ".exr", ".bmp")
 
 
-def image_size(path: str | Path) -> tuple[int, int]:
-    """(width, height) of an image file from its header only; DatasetError if unreadable."""
+_EXIF_ORIENTATION = 0x0112
+_TRANSPOSED = (5, 6, 7, 8)  # EXIF orientations that swap width and height
+
+
+def _orientation(im) -> int:
     try:
-        with Image.open(path) as im:
-            return int(im.width), int(im.height)
+        return int(im.getexif().get(_EXIF_ORIENTATION, 1))
+    except Exception:  # a broken EXIF block: the pixels as stored
+        return 1
+
+
+def image_size(path: str | Path) -> tuple[int, int]:
+    """(width, height) of an image as it is meant to be seen (EXIF orientation applied), from
+    its header; a PNG is checked for damage on the way (every chunk's CRC), so a corrupt one is
+    found when the scene loads, not mid-training.
+    DatasetError if unreadable or damaged."""
+    p = Path(path)
+    try:
+        with Image.open(p) as im:
+            w, h = int(im.width), int(im.height)
+            transposed = _orientation(im) in _TRANSPOSED
+            fmt = im.format
+        if fmt == "PNG":  # (JPEGs are not: phones append data after the end marker)
+            with Image.open(p) as im:
+                im.verify()
     except FileNotFoundError:
-        raise DatasetError(f"{path}: image file not found") from None
+        raise DatasetError(f"{p}: image file not found") from None
     except Exception as e:  # PIL raises a zoo of types on broken files
-        raise DatasetError(f"{path}: cannot read image header ({e})") from None
+        raise DatasetError(f"{p}: damaged or unreadable image ({e})") from None
+    return (h, w) if transposed else (w, h)
 
 
 def has_alpha(path: str | Path) -> bool:
@@ -41,12 +62,15 @@ def has_alpha(path: str | Path) -> bool:
 
 
 def read_image(path: str | Path) -> np.ndarray:
-    """Decode an image file to float32 (H, W, C) in [0, 1], C in {1, 3, 4}.
+    """Decode an image file to float32 (H, W, C) in [0, 1], C in {1, 3, 4}, EXIF orientation
+    applied.
 
     8- and 16-bit files are scaled by their integer range; palette and LA images are expanded.
     """
     try:
         with Image.open(path) as im:
+            if _orientation(im) != 1:  # phone photos: rotate as a viewer (and COLMAP) would
+                im = ImageOps.exif_transpose(im)
             if im.mode in ("P", "PA"):
                 im = im.convert("RGBA" if "transparency" in im.info or im.mode == "PA" else "RGB")
             elif im.mode == "LA":

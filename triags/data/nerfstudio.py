@@ -11,6 +11,7 @@ reads nerfstudio's ``images_r/`` copies when they exist.
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +25,8 @@ from .images import image_size
 from .scene import Scene, ViewSource
 
 _DIST = ("k1", "k2", "k3", "k4", "p1", "p2")
+
+log = logging.getLogger("triags.data")
 
 
 def _pycolmap_camera(cid: int, intr: dict, where):
@@ -67,12 +70,15 @@ def load_nerfstudio(root: Path, downscale=1, eval_split=False, white_background=
     glob_intr = {k: meta[k] for k in keys if k in meta}
     cams: dict = {}
     und_cache: dict = {}
-    views, missing = [], []
+    views, missing, outside = [], [], []
+    inside = root.resolve()
     for fr in sorted(frames, key=lambda f: str(f.get("file_path", ""))):
         fp = fr.get("file_path")
         if not isinstance(fp, str) or "transform_matrix" not in fr:
             raise DatasetError(f"{path}: a frame lacks file_path or transform_matrix")
         img = root / fp
+        if not img.resolve().is_relative_to(inside):
+            outside.append(fp)
         scale = 1.0
         if r in (2, 4, 8) and Path(fp).parts[0] == "images" and (root / f"images_{int(r)}").is_dir():
             img, scale = root / f"images_{int(r)}" / Path(*Path(fp).parts[1:]), r
@@ -104,6 +110,9 @@ def load_nerfstudio(root: Path, downscale=1, eval_split=False, white_background=
     if missing:
         shown = ", ".join(missing[:5]) + (" ..." if len(missing) > 5 else "")
         raise DatasetError(f"{path}: {len(missing)} of {len(frames)} images are missing: {shown}")
+    if outside:
+        log.warning("%s: %d frame(s) name images outside the scene folder %s (e.g. %s); they "
+                    "are read from there", path, len(outside), root, outside[0])
     ply = meta.get("ply_file_path")
     if isinstance(ply, str) and (root / ply).is_file():
         xyz, rgb = read_points_ply(root / ply)

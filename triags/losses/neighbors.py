@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from triags.errors import ConfigError, DatasetError
+from triags.outputs import write_json
 
 __all__ = ["select_neighbors", "save_neighbors", "load_neighbors"]
 
@@ -67,8 +68,7 @@ def save_neighbors(path: str, neighbors: list[list[int]], cameras) -> None:
         "by_name": {names[i]: [names[j] for j in nb] for i, nb in enumerate(neighbors)},
     }
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    with open(path, "w") as f:
-        json.dump(data, f, indent=1)
+    write_json(path, data, "neighbour lists", indent=1)
 
 
 def load_neighbors(path: str, cameras) -> list[list[int]]:

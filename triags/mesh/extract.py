@@ -14,6 +14,7 @@ import numpy as np
 import open3d as o3d
 import torch
 
+from ..outputs import atomic_write
 from ..render import render_camera
 from .tsdf import TSDFParams, clean_mesh, crop_to_sphere, fuse, fuse_contracted, mesh_bounds
 
@@ -85,7 +86,7 @@ def extract_mesh(model, scene, mesh_cfg, *, backend: str = "auto", kernel_size: 
         log.warning("TSDF fusion produced an empty mesh (no depth above alpha %.2f inside the "
                     "bounds)", mesh_cfg.alpha_threshold)
     if out_path is not None:
-        o3d.io.write_triangle_mesh(str(out_path), mesh)
+        atomic_write(out_path, lambda p: o3d.io.write_triangle_mesh(str(p), mesh), "mesh")
     return mesh, info
 
 

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DatasetError
+from ..outputs import atomic_write
 
 __all__ = ["write_gaussian_ply", "read_gaussian_ply", "write_viewer_ply", "bake_filter_3d"]
 
@@ -43,7 +44,7 @@ def _np(a, name: str, shape_tail: tuple, n: int | None) -> np.ndarray:
 
 
 def write_gaussian_ply(path, means, log_scales, quats, opacity_logits, sh, extras=None) -> Path:
-    """Write Gaussians to ``path`` (atomically: temp file + os.replace).
+    """Write Gaussians to ``path`` (atomically, see :mod:`triags.outputs`).
 
     Args:
         means: (N, 3); log_scales: (N, 3); quats: (N, 4) (w, x, y, z); opacity_logits: (N,) or
@@ -81,16 +82,9 @@ def write_gaussian_ply(path, means, log_scales, quats, opacity_logits, sh, extra
     rec = np.empty(n, dtype=[(nm, "<f4") for nm in names])
     for i, nm in enumerate(names):
         rec[nm] = data[:, i]
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        PlyData([PlyElement.describe(rec, "vertex")], text=False, byte_order="<").write(str(tmp))
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
+    el = PlyElement.describe(rec, "vertex")
+    return atomic_write(path, lambda p: PlyData([el], text=False, byte_order="<").write(str(p)),
+                        "Gaussian PLY")
 
 
 def read_gaussian_ply(path) -> dict:
@@ -137,7 +131,7 @@ def read_gaussian_ply(path) -> dict:
         sh[:, 1:, :] = col(*rest_names).reshape(n, 3, K - 1).transpose(0, 2, 1)
     known = set(required) | set(rest_names) | {"nx", "ny", "nz"}
     extras = {nm: np.asarray(v[nm], np.float32) for nm in names if nm not in known}
-    return {
+    out = {
         "means": col("x", "y", "z"),
         "log_scales": col("scale_0", "scale_1", "scale_2"),
         "quats": col("rot_0", "rot_1", "rot_2", "rot_3"),
@@ -145,6 +139,12 @@ def read_gaussian_ply(path) -> dict:
         "sh": sh,
         "extras": extras,
     }
+    for key in ("means", "log_scales", "quats", "opacity_logits", "sh"):
+        bad = ~np.isfinite(out[key].reshape(n, -1)).all(1)
+        if bad.any():
+            raise DatasetError(f"{path}: {int(bad.sum())} of {n} Gaussians have non-finite "
+                               f"{key} (NaN or inf; first at vertex {int(np.argmax(bad))})")
+    return out
 
 
 def bake_filter_3d(log_scales, opacity_logits, filter_3d):

@@ -23,7 +23,6 @@ needs (everything the inner per-pixel loop reads), all differentiable by autogra
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch

@@ -1,22 +1,31 @@
-"""Checkpoints: atomic save, latest lookup, pruning of old ones.
+"""Checkpoints: atomic save, safe load, latest lookup with fall-back, pruning of old ones.
 
 A checkpoint is one ``torch.save`` dict (``OUT/checkpoints/step_000123.pt``) holding everything the
 trainer needs to continue bit-for-bit: parameters, Adam moments, densification statistics, the
-camera order still to visit, every RNG state and the log so far. Files are written to a temporary
-name and renamed, so a run killed mid-write never leaves a truncated "latest" checkpoint.
+camera order still to visit, every RNG state and the log so far, as tensors and plain Python
+values only. It is loaded with ``torch.load(weights_only=True)``, which refuses any other object,
+so a file planted in ``checkpoints/`` cannot run code. Files are written under a unique temporary
+name and renamed (:func:`triags.outputs.atomic_write`), so a run killed mid-write never leaves a
+truncated "latest" checkpoint; a damaged one found anyway is skipped for the newest readable one.
 """
 
 from __future__ import annotations
 
-import os
+import logging
+import pickle
 import re
 from pathlib import Path
 
+import numpy as np
 import torch
 
-from ..errors import TriagsError
+from ..errors import CheckpointError
+from ..outputs import atomic_write
 
-__all__ = ["save_checkpoint", "load_checkpoint", "latest_checkpoint", "list_checkpoints"]
+__all__ = ["save_checkpoint", "load_checkpoint", "load_latest", "latest_checkpoint",
+           "list_checkpoints", "plain"]
+
+log = logging.getLogger("triags.train")
 
 _NAME = re.compile(r"^step_(\d+)\.pt$")
 
@@ -39,26 +48,79 @@ def latest_checkpoint(folder: str | Path) -> Path | None:
     return cks[-1][1] if cks else None
 
 
+def plain(x):
+    """``x`` with numpy values turned into tensors and Python scalars, the only kinds
+    ``weights_only`` loading accepts besides containers, strings and None."""
+    if isinstance(x, dict):
+        return {k: plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return type(x)(plain(v) for v in x)
+    if isinstance(x, np.ndarray):
+        return torch.from_numpy(np.ascontiguousarray(x))
+    if isinstance(x, np.generic):
+        return x.item()
+    return x
+
+
 def save_checkpoint(folder: str | Path, step: int, state: dict, keep: int = 2) -> Path:
-    """Write ``state`` as ``folder/step_<step>.pt`` atomically; keep the newest ``keep`` files."""
+    """Write ``state`` as ``folder/step_<step>.pt`` atomically; keep the newest ``keep`` files
+    (0 keeps all)."""
     d = Path(folder)
-    d.mkdir(parents=True, exist_ok=True)
     path = d / f"step_{step:06d}.pt"
-    tmp = d / f".{path.name}.tmp"
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    state = plain(state)
+    atomic_write(path, lambda p: torch.save(state, p), "checkpoint")
     if keep > 0:
         for _, old in list_checkpoints(d)[:-keep]:
             old.unlink(missing_ok=True)
     return path
 
 
+class UnsafeCheckpoint(CheckpointError):
+    """The file holds objects other than tensors and plain data."""
+
+
 def load_checkpoint(path: str | Path) -> dict:
+    """Read one checkpoint. CheckpointError when it is missing, unreadable or not a triags
+    checkpoint; :class:`UnsafeCheckpoint` when it holds anything but tensors and plain data."""
     p = Path(path)
     try:
-        # our own files: they hold numpy RNG state and plain python objects, not only tensors
-        return torch.load(p, map_location="cpu", weights_only=False)
+        state = torch.load(p, map_location="cpu", weights_only=True)
     except FileNotFoundError:
-        raise TriagsError(f"{p}: checkpoint not found") from None
+        raise CheckpointError(f"{p}: checkpoint not found") from None
+    except pickle.UnpicklingError as e:
+        # torch names the refused global ("unsupported GLOBAL posix.system ..."); other
+        # unpickling errors are damage
+        if re.search(r"GLOBAL|Unsupported global", str(e)):
+            raise UnsafeCheckpoint(
+                f"{p}: refusing to load this checkpoint: it holds objects other than tensors "
+                f"and plain data, so it was not written by triags (or was altered). Nothing in "
+                f"it was run. Delete it to resume from an older checkpoint.") from None
+        raise CheckpointError(f"{p}: damaged checkpoint ({e})") from None
     except Exception as e:  # truncated or foreign file
-        raise TriagsError(f"{p}: not a readable triags checkpoint ({type(e).__name__}: {e})") from None
+        raise CheckpointError(f"{p}: not a readable triags checkpoint "
+                              f"({type(e).__name__}: {e})") from None
+    if not isinstance(state, dict) or "step" not in state or "model" not in state:
+        raise CheckpointError(f"{p}: not a triags checkpoint (no step / model entries)")
+    return state
+
+
+def load_latest(folder: str | Path) -> tuple[Path, dict] | None:
+    """The newest readable checkpoint in ``folder`` and its state, or None when there is none.
+    A damaged newer one is skipped with a warning that names it; an unsafe one stops the
+    resume (UnsafeCheckpoint); so does finding checkpoints of which none is readable."""
+    cks = list_checkpoints(folder)
+    errors = []
+    for _, path in reversed(cks):
+        try:
+            state = load_checkpoint(path)
+        except UnsafeCheckpoint:
+            raise
+        except CheckpointError as e:
+            errors.append(str(e))
+            continue
+        for msg in errors:
+            log.warning("%s; resuming from the older %s instead", msg, path.name)
+        return path, state
+    if errors:
+        raise CheckpointError("no readable checkpoint to resume from: " + "; ".join(errors))
+    return None

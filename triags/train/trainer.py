@@ -18,19 +18,21 @@ import csv
 import logging
 import math
 import random
+import signal
+import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from ..errors import TriagsError
+from ..errors import CheckpointError, TriagsError
 from ..model.appearance import DecoupledAppearance, ExposureModel
 from ..model.densify import DensifyConfig, DensifyStrategy
 from ..losses.terms import MultiViewState, MultiViewTerms
 from ..model.gaussians import GaussianModel
 from ..render import render_camera
-from .checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
+from .checkpoint import load_latest, save_checkpoint
 from .config import TrainConfig
 
 __all__ = ["Trainer", "TrainingDiverged", "expon_lr"]
@@ -126,11 +128,37 @@ class Trainer:
         self.timed_steps = 0
         self.elapsed = 0.0
         self._last_good: dict | None = None
+        self.resumed_from: Path | None = None
+        self._stop_signal: int | None = None
+        self._committing = False
         if resume and self.out_dir is not None:
-            ck = latest_checkpoint(self.ckpt_dir)
-            if ck is not None:
-                self.load_state(load_checkpoint(ck))
-                log.info("resumed from %s (step %d)", ck, self.step)
+            found = load_latest(self.ckpt_dir)
+            if found is not None:
+                path, state = found
+                self._check_compatible(path, state)
+                try:
+                    self.load_state(state)
+                except (KeyError, RuntimeError, ValueError, TypeError) as e:
+                    raise CheckpointError(f"{path}: cannot restore this checkpoint into the "
+                                          f"run ({type(e).__name__}: {e})") from None
+                self.resumed_from = path
+                log.info("resumed from %s (step %d)", path, self.step)
+
+    def _check_compatible(self, path: Path, s: dict) -> None:
+        """A checkpoint of another scene or model layout is refused before anything loads."""
+        cfg = s.get("config") or {}
+        mine, theirs = self.cfg.scene_path, cfg.get("scene_path")
+        if mine and theirs and Path(mine).resolve() != Path(theirs).resolve():
+            raise CheckpointError(f"{path}: this checkpoint was trained on {theirs}, not on "
+                                  f"{mine}; use a new run folder for another scene")
+        n = s.get("n_views")
+        if n is not None and int(n) != len(self.cameras):
+            raise CheckpointError(f"{path}: this checkpoint was trained on {n} views, the scene "
+                                  f"now has {len(self.cameras)}; use a new run folder")
+        for key in ("sh_degree", "method"):
+            if key in cfg and cfg[key] != getattr(self.cfg, key):
+                raise CheckpointError(f"{path}: this checkpoint has {key}={cfg[key]!r}, the run "
+                                      f"asks for {getattr(self.cfg, key)!r}")
 
     # -- setup -----------------------------------------------------------------------------
     def _seed_everything(self, seed: int) -> None:
@@ -305,6 +333,7 @@ class Trainer:
             return None
         loss.backward()
         t3 = time.perf_counter()
+        self._committing = True  # from here the step changes the model: no partial-step save
         if step < self.sched.densify_until_iter:
             self.densifier.update_stats(self.model, r, cam.width, cam.height)
         self.densifier.step_post_backward(step, self.model, self.optimizer, self.cameras)
@@ -343,9 +372,12 @@ class Trainer:
             self._last_good = self.state_dict()  # rollback target before the first checkpoint
         bar = tqdm(total=total, initial=self.step, disable=not self.progress, unit="it",
                    dynamic_ncols=True, desc=f"train {self.cfg.method}")
+        restore = self._defer_signals()
         try:
             while self.step < total:
-                terms = self.train_step()
+                if self._stop_signal is not None:
+                    self._stop(bar)
+                terms = self._guarded_step()
                 if terms is None:
                     bar.n = self.step
                     bar.refresh()
@@ -356,11 +388,93 @@ class Trainer:
                                     n=self.model.num, refresh=False)
                 if self.step % self.cfg.checkpoint_interval == 0 and self.step < total:
                     self.checkpoint()
+            if self._stop_signal is not None:
+                self._stop(bar)
         finally:
+            restore()
             bar.close()
         self.checkpoint()
         self.write_log()
         return self.model
+
+    # -- interruptions -------------------------------------------------------------------------
+    def _defer_signals(self):
+        """SIGINT / SIGTERM during training stop it at the end of the current step, after a
+        checkpoint of that step; a second SIGINT stops at once. Returns the undo function."""
+        if threading.current_thread() is not threading.main_thread():
+            return lambda: None
+        old = {}
+
+        def handler(signum, frame):
+            if self._stop_signal is not None and signum == signal.SIGINT:
+                raise KeyboardInterrupt
+            self._stop_signal = signum
+
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                old[sig] = signal.signal(sig, handler)
+            except (ValueError, OSError):  # not settable here
+                pass
+
+        def restore():
+            for sig, h in old.items():
+                signal.signal(sig, h)
+        return restore
+
+    def _stop(self, bar) -> None:
+        signum, self._stop_signal = self._stop_signal, None
+        path = self.checkpoint()
+        where = f"; checkpoint {path}" if path is not None else ""
+        bar.write(f"triags train: {signal.Signals(signum).name} at step {self.step}{where}")
+        if signum == signal.SIGTERM:
+            raise SystemExit(128 + signum)
+        raise KeyboardInterrupt
+
+    def _guarded_step(self) -> dict | None:
+        """One step; if it raises before the model changes, the state is put back to the end of
+        the last step and checkpointed, so the work up to there is kept exactly."""
+        before = self._step_snapshot()
+        self._committing = False
+        try:
+            return self.train_step()
+        except BaseException:
+            if not self._committing and self.out_dir is not None and self.step > 0:
+                self._restore_snapshot(before)
+                try:
+                    path = self.checkpoint()
+                    log.warning("training stopped at step %d; saved %s", self.step + 1, path)
+                except Exception:  # the original error matters more than this one
+                    pass
+            raise
+
+    def _step_snapshot(self) -> dict:
+        return {"cam_stack": list(self.cam_stack), "rng": self._rng_state(),
+                "sh": self.model.active_sh_degree,
+                "mv": None if self._mv_state is None else self._mv_state.state_dict()}
+
+    def _restore_snapshot(self, s: dict) -> None:
+        self.cam_stack = s["cam_stack"]
+        self._set_rng_state(s["rng"])
+        self.model.active_sh_degree = s["sh"]
+        if s["mv"] is not None:
+            self.mv_state.load_state_dict(s["mv"], self.device)
+        self.optimizer.zero_grad(set_to_none=True)
+        if self.app_optimizer is not None:
+            self.app_optimizer.zero_grad(set_to_none=True)
+
+    def _rng_state(self) -> dict:
+        return {"torch": torch.get_rng_state(), "gen": self.gen.get_state(),
+                "numpy": self.rng.bit_generator.state, "np_global": np.random.get_state(),
+                "python": random.getstate()}
+
+    def _set_rng_state(self, r: dict) -> None:
+        torch.set_rng_state(r["torch"])
+        self.gen.set_state(r["gen"])
+        self.rng = np.random.default_rng()
+        self.rng.bit_generator.state = r["numpy"]
+        g = r["np_global"]
+        np.random.set_state((g[0], np.asarray(g[1], dtype=np.uint32), *g[2:]))
+        random.setstate(r["python"])
 
     # -- robustness ----------------------------------------------------------------------------
     def _diverging(self, lv: float) -> bool:
@@ -411,9 +525,8 @@ class Trainer:
             else copy.deepcopy(self.app_optimizer.state_dict()),
             "densifier": self.densifier.state_dict(),
             "cam_stack": list(self.cam_stack),
-            "rng": {"torch": torch.get_rng_state(), "gen": self.gen.get_state(),
-                    "numpy": self.rng.bit_generator.state, "np_global": np.random.get_state(),
-                    "python": random.getstate()},
+            "rng": self._rng_state(),
+            "n_views": len(self.cameras),
             "lr_scale": self.lr_scale,
             "rollbacks": self.rollbacks,
             "loss_ema": self.loss_ema,
@@ -439,12 +552,7 @@ class Trainer:
             self.app_optimizer.load_state_dict(s["app_optimizer"])
         self.densifier.load_state_dict(s["densifier"])
         self.cam_stack = list(s["cam_stack"])
-        torch.set_rng_state(s["rng"]["torch"])
-        self.gen.set_state(s["rng"]["gen"])
-        self.rng = np.random.default_rng()
-        self.rng.bit_generator.state = s["rng"]["numpy"]
-        np.random.set_state(s["rng"]["np_global"])
-        random.setstate(s["rng"]["python"])
+        self._set_rng_state(s["rng"])
         self.lr_scale = float(s["lr_scale"])
         self.rollbacks = int(s["rollbacks"])
         self.loss_ema, self.psnr_ema = s["loss_ema"], s["psnr_ema"]

@@ -49,7 +49,8 @@ def run(args) -> int:
                      overrides={"seed": args.seed, "use_decoupled_appearance": False,
                                 # the object is several separate parts: keep them all
                                 "mesh": {"num_cluster": 50}},
-                     progress=not args.quiet)
+                     # the demo's own folder: each demo run replaces the last one
+                     overwrite=True, progress=not args.quiet)
     print(summary(m, run_dir))
     print(f"  scene with ground truth: {scene_dir} (gt_mesh.ply, gt_points.ply)")
     print(f"  open {run_dir / 'report.html'} in a browser")

@@ -35,20 +35,25 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "steps, images at most 256 px wide.")
     p.add_argument("scene", help="scene folder (its layout is detected)")
     p.add_argument("-o", "--out", required=True, help="run folder to write (created)")
-    p.add_argument("--method", choices=list(METHODS), default=DEFAULT_METHOD,
+    p.add_argument("--method", choices=list(METHODS), default=None,
                    help="3dgs: photometric only; radegs: + depth-normal consistency; "
                         "pgsr: + multi-view geometry/NCC; triags: + triangulation consensus "
-                        f"(default: {DEFAULT_METHOD})")
-    p.add_argument("--preset", choices=["auto", "none", *DATASET_PRESETS], default="auto",
-                   help="dataset recipe (resolution, schedule, appearance model); auto picks "
-                        "it from the scene's layout")
+                        f"(default: {DEFAULT_METHOD}; with --resume, the run's own)")
+    p.add_argument("--preset", choices=["auto", "none", *DATASET_PRESETS], default=None,
+                   help="dataset recipe (resolution, schedule, appearance model); auto (the "
+                        "default) picks it from the scene's layout")
     p.add_argument("--iterations", type=int, default=None, help="training steps")
     p.add_argument("-r", "--resolution", type=int, default=None, dest="downscale",
                    help="downscale images by this integer factor")
     p.add_argument("--eval", action="store_true", default=None, dest="eval_split",
                    help="hold out test views (every 8th; Blender's test split)")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
-    p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoints")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in OUT from its newest checkpoint; --iterations may "
+                        "extend it, options that would change what was trained are refused")
+    p.add_argument("--overwrite", action="store_true",
+                   help="clear OUT first (only a triags run folder); without it a non-empty OUT "
+                        "is refused")
     p.add_argument("--no-mesh", action="store_true", help="skip TSDF meshing at the end")
     p.add_argument("--no-cpu-scale", action="store_true",
                    help="on CPU, use the full recipe instead of the reduced 'cpu' scale")
@@ -68,6 +73,7 @@ def run(args) -> int:
     m = run_pipeline(args.scene, args.out, method=args.method, preset=args.preset,
                      iterations=args.iterations, downscale=args.downscale,
                      eval_split=args.eval_split, device=args.device, resume=args.resume,
+                     overwrite=args.overwrite,
                      mesh=not args.no_mesh, overrides=ov, progress=not args.quiet,
                      cpu_scale=False if args.no_cpu_scale else None)
     print(summary(m, args.out))
