@@ -74,11 +74,21 @@ def make_scenes(specs, root: Path, width: int, height: int, views: int | None, n
         if meta.is_file():  # a cached scene is reused only if it was made at this size
             m = json.loads(meta.read_text())
             if (m.get("width"), m.get("height")) != (width, height):
-                raise SystemExit(f"ablation: {path} holds a {m.get('width')}x{m.get('height')} "
-                                 f"scene, not {width}x{height}: use another --out")
+                raise SystemExit(
+                    f"ablation: {path} holds a {m.get('width')}x{m.get('height')} "
+                    f"scene, not {width}x{height}: use another --out"
+                )
         else:
-            make_scene(path, layout=layout, seed=int(seed), width=width, height=height, n_views=views,
-                       n_gt_points=50_000, pose_noise_deg=0.5 if noisy else 0.0)
+            make_scene(
+                path,
+                layout=layout,
+                seed=int(seed),
+                width=width,
+                height=height,
+                n_views=views,
+                n_gt_points=50_000,
+                pose_noise_deg=0.5 if noisy else 0.0,
+            )
         scenes[name] = path
     return scenes
 
@@ -93,17 +103,25 @@ def run_one(scene_path: Path, out: Path, variant: str, steps: int, extra: dict, 
     method, ov = VARIANTS[variant]
     ov = _merge(ov, extra)
     if dump and method == "triags":
-        ov = _merge(ov, {"tggc": {"dump_dir": str(out / "residuals"), "dump_every": max(steps // 10, 1)}})
+        ov = _merge(
+            ov, {"tggc": {"dump_dir": str(out / "residuals"), "dump_every": max(steps // 10, 1)}}
+        )
     t = time.perf_counter()
-    m = run_pipeline(scene_path, out, method=method, iterations=steps, device="cpu", progress=False,
-                     overrides=ov)
+    m = run_pipeline(
+        scene_path, out, method=method, iterations=steps, device="cpu", progress=False, overrides=ov
+    )
     geo = m.get("geometry") or {}
     return {
-        **_geometry(geo), "psnr": (m.get("images") or {}).get("psnr"),
-        "its_per_s": m["train"]["its_per_s"], "train_s": m["train"]["seconds"],
-        "split_s": m["train"].get("step_time_split_s"), "wall_s": round(time.perf_counter() - t, 1),
-        "n_gaussians": m["train"]["n_gaussians"], "events": m["train"].get("events"),
-        "steps": steps, "resolution": m.get("resolution"),
+        **_geometry(geo),
+        "psnr": (m.get("images") or {}).get("psnr"),
+        "its_per_s": m["train"]["its_per_s"],
+        "train_s": m["train"]["seconds"],
+        "split_s": m["train"].get("step_time_split_s"),
+        "wall_s": round(time.perf_counter() - t, 1),
+        "n_gaussians": m["train"]["n_gaussians"],
+        "events": m["train"].get("events"),
+        "steps": steps,
+        "resolution": m.get("resolution"),
     }
 
 
@@ -114,8 +132,10 @@ def remesh_one(run_dir: Path) -> dict:
     from triags.app.pipeline import mesh_run
 
     geo = mesh_run(run_dir, device="cpu", progress=False).get("geometry") or {}
-    return {**_geometry(geo),
-            "remeshed": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")}
+    return {
+        **_geometry(geo),
+        "remeshed": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+    }
 
 
 def tsdf_floor(scene_path: Path) -> dict:
@@ -125,12 +145,12 @@ def tsdf_floor(scene_path: Path) -> dict:
     import numpy as np
     import open3d as o3d
 
+    from triags.app.pipeline import score_mesh
     from triags.data import load_scene
     from triags.data.synthetic import exact_depth_paths
     from triags.mesh.extract import params_for_scene
     from triags.mesh.tsdf import clean_mesh, crop_to_sphere, fuse
     from triags.train.config import build_config
-    from triags.app.pipeline import score_mesh
 
     scene_path = Path(scene_path)
     sc = load_scene(scene_path)
@@ -153,8 +173,7 @@ def tsdf_floor(scene_path: Path) -> dict:
     out = scene_path / "gt_depth_tsdf.ply"
     o3d.io.write_triangle_mesh(str(out), mesh)
     geo = score_mesh(out, sc, {"triangles": len(mesh.triangles)}) or {}
-    return {**_geometry(geo), "psnr": None, "its_per_s": None,
-            "voxel_size": params.voxel_size}
+    return {**_geometry(geo), "psnr": None, "its_per_s": None, "voxel_size": params.voxel_size}
 
 
 def _fmt(x, nd=4):
@@ -165,16 +184,26 @@ def write_markdown(results: dict, path: Path, args) -> None:
     scenes = sorted({s for s, _ in results})
     variants = [v for v in list(VARIANTS) + [FLOOR] if any(v == vv for _, vv in results)]
     lines = [
-        "# TGGC ablation (small CPU run)", "",
+        "# TGGC ablation (small CPU run)",
+        "",
         f"Steps {args.steps}, images {args.width}x{args.height}, {args.views or 'default'} views per scene, "
-        "CPU, 2 cores (iterations/s are noisy when runs share the machine: see the notes).", "",
+        "CPU, 2 cores (iterations/s are noisy when runs share the machine: see the notes).",
+        "",
     ]
     for metric, nd in (("chamfer", 5), ("f1", 3), ("psnr", 2), ("its_per_s", 2)):
-        lines += [f"## {metric}", "", "| variant | " + " | ".join(scenes) + " | mean DTU-like |",
-                  "|---|" + "---|" * (len(scenes) + 1)]
+        lines += [
+            f"## {metric}",
+            "",
+            "| variant | " + " | ".join(scenes) + " | mean DTU-like |",
+            "|---|" + "---|" * (len(scenes) + 1),
+        ]
         for v in variants:
             vals = [results.get((s, v), {}).get(metric) for s in scenes]
-            dtu = [x for s, x in zip(scenes, vals) if s.startswith("dtu") and "noise" not in s and x is not None]
+            dtu = [
+                x
+                for s, x in zip(scenes, vals)
+                if s.startswith("dtu") and "noise" not in s and x is not None
+            ]
             n_dtu = sum(1 for s in scenes if s.startswith("dtu") and "noise" not in s)
             mean = _fmt(sum(dtu) / len(dtu), nd) if dtu else "-"
             if dtu and len(dtu) < n_dtu:
@@ -209,26 +238,43 @@ def common_overrides(args) -> dict:
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--scenes", default="dtu:0,dtu:1,dtu:2,blender:0")
     ap.add_argument("--variants", default=",".join(VARIANTS))
-    ap.add_argument("--noise-scene", default="dtu:0", help="scene copied with 0.5 deg pose noise ('' = none)")
+    ap.add_argument(
+        "--noise-scene", default="dtu:0", help="scene copied with 0.5 deg pose noise ('' = none)"
+    )
     ap.add_argument("--noise-variants", default="3dgs,pgsr,triags_k12")
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--width", type=int, default=128)
     ap.add_argument("--height", type=int, default=96)
     ap.add_argument("--views", type=int, default=None)
-    ap.add_argument("--n-pixels", type=int, default=None, help="TGGC pixels per step (default: TGGCConfig)")
-    ap.add_argument("--overrides", default=None,
-                    help='config overrides for every variant, JSON (e.g. \'{"filter_3d": false}\')')
+    ap.add_argument(
+        "--n-pixels", type=int, default=None, help="TGGC pixels per step (default: TGGCConfig)"
+    )
+    ap.add_argument(
+        "--overrides",
+        default=None,
+        help="config overrides for every variant, JSON (e.g. '{\"filter_3d\": false}')",
+    )
     ap.add_argument("--out", default=work_dir("ablation"))
     ap.add_argument("--md", default="bench/results/ablation.md")
-    ap.add_argument("--dump-residuals", action="store_true", help="write TGGC residual maps (PNG + npy)")
-    ap.add_argument("--remesh", action="store_true",
-                    help="re-fuse and re-score the finished runs' meshes from their saved models "
-                         "(training is not repeated; use after a change to the mesher or scoring)")
-    ap.add_argument("--floor", action="store_true",
-                    help=f"add the '{FLOOR}' row: the exact depth maps through the same TSDF and scoring")
+    ap.add_argument(
+        "--dump-residuals", action="store_true", help="write TGGC residual maps (PNG + npy)"
+    )
+    ap.add_argument(
+        "--remesh",
+        action="store_true",
+        help="re-fuse and re-score the finished runs' meshes from their saved models "
+        "(training is not repeated; use after a change to the mesher or scoring)",
+    )
+    ap.add_argument(
+        "--floor",
+        action="store_true",
+        help=f"add the '{FLOOR}' row: the exact depth maps through the same TSDF and scoring",
+    )
     return ap.parse_args(argv)
 
 
@@ -236,7 +282,9 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     root = Path(args.out)
     specs = [s for s in args.scenes.split(",") if s]
-    scenes = make_scenes(specs, root / "scenes", args.width, args.height, args.views, args.noise_scene or None)
+    scenes = make_scenes(
+        specs, root / "scenes", args.width, args.height, args.views, args.noise_scene or None
+    )
     extra = common_overrides(args)
     res_path = root / "results.json"
     results = {}
@@ -244,16 +292,23 @@ def main(argv=None) -> int:
         results = {tuple(k.split("|")): v for k, v in json.loads(res_path.read_text()).items()}
         steps = {r.get("steps") for r in results.values() if isinstance(r, dict)}
         if steps - {None, args.steps}:
-            raise SystemExit(f"ablation: {res_path} holds runs of {sorted(s for s in steps if s)} "
-                             f"steps, not {args.steps}: use another --out")
+            raise SystemExit(
+                f"ablation: {res_path} holds runs of {sorted(s for s in steps if s)} "
+                f"steps, not {args.steps}: use another --out"
+            )
     jobs = [(s, v) for s in scenes if "noise" not in s for v in args.variants.split(",") if v]
     if args.noise_scene:
-        jobs += [(s, v) for s in scenes if "noise" in s for v in args.noise_variants.split(",") if v]
+        jobs += [
+            (s, v) for s in scenes if "noise" in s for v in args.noise_variants.split(",") if v
+        ]
     if args.remesh:
         for key in sorted(k for k, r in results.items() if k[1] != FLOOR and "chamfer" in r):
             results[key].update(remesh_one(root / "runs" / key[0] / key[1]))
-            print(f"[ablation] {'/'.join(key)} re-meshed: chamfer {results[key]['chamfer']:.5f}",
-                  file=sys.stderr, flush=True)
+            print(
+                f"[ablation] {'/'.join(key)} re-meshed: chamfer {results[key]['chamfer']:.5f}",
+                file=sys.stderr,
+                flush=True,
+            )
         for key in [k for k in results if k[1] == FLOOR]:
             del results[key]  # the floor is a mesh too: fuse it again below
         res_path.write_text(json.dumps({"|".join(k): r for k, r in results.items()}, indent=1))
@@ -261,14 +316,18 @@ def main(argv=None) -> int:
         for s in scenes:
             if (s, FLOOR) not in results:
                 results[(s, FLOOR)] = tsdf_floor(scenes[s])
-                print(f"[ablation] {s} / {FLOOR}: {results[(s, FLOOR)]}", file=sys.stderr, flush=True)
+                print(
+                    f"[ablation] {s} / {FLOOR}: {results[(s, FLOOR)]}", file=sys.stderr, flush=True
+                )
         res_path.write_text(json.dumps({"|".join(k): r for k, r in results.items()}, indent=1))
     for s, v in jobs:
         if (s, v) in results:
             continue
         print(f"[ablation] {s} / {v} ...", file=sys.stderr, flush=True)
         try:
-            results[(s, v)] = run_one(scenes[s], root / "runs" / s / v, v, args.steps, extra, args.dump_residuals)
+            results[(s, v)] = run_one(
+                scenes[s], root / "runs" / s / v, v, args.steps, extra, args.dump_residuals
+            )
         except Exception as e:  # one failing variant must not lose the others
             results[(s, v)] = {"error": f"{type(e).__name__}: {e}"}
         print(f"[ablation] {s} / {v}: {results[(s, v)]}", file=sys.stderr, flush=True)

@@ -37,8 +37,11 @@ def main() -> int:
     from triags.data import load_scene
     from triags.data.synthetic import make_scene
 
-    res = {"machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
-           "loadavg_before": os.getloadavg()[0]}
+    res = {
+        "machine": platform.processor() or platform.machine(),
+        "cpus": os.cpu_count(),
+        "loadavg_before": os.getloadavg()[0],
+    }
     with tempfile.TemporaryDirectory() as tmp:
         for layout in ("dtu", "blender"):
             times = []

@@ -54,8 +54,9 @@ def run_case(n, W, H, backend="cpu", reps=5):
 
     def fwdbwd():
         r = rasterize(*params, vm, K, W, H, backend=backend)
-        (r.color.sum() + r.depth.sum() + r.normal.sum() + r.alpha.sum()
-         + r.median_depth.sum()).backward()
+        (
+            r.color.sum() + r.depth.sum() + r.normal.sum() + r.alpha.sum() + r.median_depth.sum()
+        ).backward()
         return r
 
     tf = timeit(fwd, reps)
@@ -78,8 +79,9 @@ def cpu_time_1thread(n, W, H, reps=5):
         t0 = time.thread_time()
         r = rasterize(*params, vm, K, W, H, backend="cpu")
         t1 = time.thread_time()
-        (r.color.sum() + r.depth.sum() + r.normal.sum() + r.alpha.sum()
-         + r.median_depth.sum()).backward()
+        (
+            r.color.sum() + r.depth.sum() + r.normal.sum() + r.alpha.sum() + r.median_depth.sum()
+        ).backward()
         t2 = time.thread_time()
         best_f, best_b = min(best_f, t1 - t0), min(best_b, t2 - t0)
     return best_f, best_b
@@ -107,7 +109,7 @@ def peak_gflops(threads: int) -> float:
     a = torch.randn(2048, 2048)
     b = torch.randn(2048, 2048)
     t = timeit(lambda: a @ b, 5)
-    return 2 * 2048 ** 3 / t / 1e9
+    return 2 * 2048**3 / t / 1e9
 
 
 # Floating-point operations per evaluated Gaussian-pixel pair (one SIMD lane of the inner
@@ -131,8 +133,17 @@ def taylor_vs_exact(n=20_000, W=200, H=150):
     means, quats, scales, opac, colors = surface_scene(n)
     vm, K = camera(W, H)
     with torch.no_grad():
-        p = preprocess(means.double(), quats.double(), scales.double(), opac.double(),
-                       colors.double(), vm.double(), K.double(), W, H)
+        p = preprocess(
+            means.double(),
+            quats.double(),
+            scales.double(),
+            opac.double(),
+            colors.double(),
+            vm.double(),
+            K.double(),
+            W,
+            H,
+        )
         vis = torch.nonzero(p.radii > 0)[:, 0]
         Rw, tw = vm.double()[:3, :3], vm.double()[:3, 3]
         t = means.double()[vis] @ Rw.T + tw
@@ -150,8 +161,11 @@ def taylor_vs_exact(n=20_000, W=200, H=150):
         fx, fy, cx, cy = K[0, 0].item(), K[1, 1].item(), K[0, 2].item(), K[1, 2].item()
         gx, gy = p0 * ell / nl / fx, p1 * ell / nl / fy
         rel_all, w_all = [], []
-        uu, vv = torch.meshgrid(torch.arange(W, dtype=torch.float64) + 0.5,
-                                torch.arange(H, dtype=torch.float64) + 0.5, indexing="xy")
+        uu, vv = torch.meshgrid(
+            torch.arange(W, dtype=torch.float64) + 0.5,
+            torch.arange(H, dtype=torch.float64) + 0.5,
+            indexing="xy",
+        )
         for chunk in torch.split(torch.arange(len(vis)), 2000):
             g = vis[chunk]
             dx = uu.reshape(-1, 1) - p.means2d[g, 0]
@@ -160,19 +174,25 @@ def taylor_vs_exact(n=20_000, W=200, H=150):
             power = -0.5 * (A * dx * dx + C * dy * dy) - B * dx * dy
             alpha = (p.opacity[g] * torch.exp(power)).clamp_max(0.99)
             ok = (power <= 0) & (alpha >= 1 / 255)
-            z_ex = 1 / (uu.reshape(-1, 1) * p.plane[g, 0] + vv.reshape(-1, 1) * p.plane[g, 1]
-                        + p.plane[g, 2])
+            z_ex = 1 / (
+                uu.reshape(-1, 1) * p.plane[g, 0]
+                + vv.reshape(-1, 1) * p.plane[g, 1]
+                + p.plane[g, 2]
+            )
             t_ray = ell[chunk] - gx[chunk] * dx - gy[chunk] * dy  # t + g . (mu_pix - pix)
-            ln = torch.sqrt(((uu.reshape(-1, 1) - cx) / fx) ** 2
-                            + ((vv.reshape(-1, 1) - cy) / fy) ** 2 + 1)
+            ln = torch.sqrt(
+                ((uu.reshape(-1, 1) - cx) / fx) ** 2 + ((vv.reshape(-1, 1) - cy) / fy) ** 2 + 1
+            )
             z_tay = t_ray / ln
             rel_all.append(((z_tay - z_ex).abs() / z_ex)[ok])
             w_all.append(alpha[ok])
         rel, w = torch.cat(rel_all), torch.cat(w_all)
         order = torch.argsort(rel)
         cw = torch.cumsum(w[order], 0) / w.sum()
-        q = {k: rel[order][torch.searchsorted(cw, torch.tensor(k, dtype=cw.dtype))].item()
-             for k in (0.5, 0.9, 0.99)}
+        q = {
+            k: rel[order][torch.searchsorted(cw, torch.tensor(k, dtype=cw.dtype))].item()
+            for k in (0.5, 0.9, 0.99)
+        }
     return q, rel.max().item(), len(rel)
 
 
@@ -200,19 +220,25 @@ def main():
     except OSError:
         pass
     now = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
-    out(f"Run {now} on {platform.node()}: {cpu_name}, {torch.get_num_threads()} threads "
+    out(
+        f"Run {now} on {platform.node()}: {cpu_name}, {torch.get_num_threads()} threads "
         f"available, torch {torch.__version__}. Times are medians of {args.reps} runs after a "
-        "warm-up; forward+backward includes the loss backward of all five images.")
+        "warm-up; forward+backward includes the loss backward of all five images."
+    )
     out("")
     peaks = {t: peak_gflops(t) for t in (1, 2)}
-    out(f"Measured float32 peak (2048^3 sgemm): {peaks[1]:.0f} GFLOP/s on 1 thread, "
-        f"{peaks[2]:.0f} GFLOP/s on 2 threads.")
+    out(
+        f"Measured float32 peak (2048^3 sgemm): {peaks[1]:.0f} GFLOP/s on 1 thread, "
+        f"{peaks[2]:.0f} GFLOP/s on 2 threads."
+    )
     out("")
-    out("| Gaussians | image | threads | fwd ms | fwd+bwd ms | evaluated/px | composited/px "
-        "| fwd Mpairs/s | fwd+bwd Mpairs/s | % of peak (fwd, fwd+bwd) |")
+    out(
+        "| Gaussians | image | threads | fwd ms | fwd+bwd ms | evaluated/px | composited/px "
+        "| fwd Mpairs/s | fwd+bwd Mpairs/s | % of peak (fwd, fwd+bwd) |"
+    )
     out("|---|---|---|---|---|---|---|---|---|---|")
     cpu_rows = []
-    for (W, H) in sizes:
+    for W, H in sizes:
         for n in counts:
             ev, comp = pair_stats(n, W, H)
             pairs = ev * W * H
@@ -222,17 +248,23 @@ def main():
                 rf, rb = pairs / tf / 1e6, pairs / tb / 1e6
                 pf = 100 * rf * 1e6 * FLOP_FWD / (peaks[t] * 1e9)
                 pb = 100 * rb * 1e6 * (FLOP_FWD + FLOP_BWD) / (peaks[t] * 1e9)
-                out(f"| {n // 1000}k | {W}x{H} | {t} | {1e3 * tf:.1f} | {1e3 * tb:.1f} | "
-                    f"{ev:.1f} | {comp:.1f} | {rf:.0f} | {rb:.0f} | {pf:.1f}, {pb:.1f} |")
+                out(
+                    f"| {n // 1000}k | {W}x{H} | {t} | {1e3 * tf:.1f} | {1e3 * tb:.1f} | "
+                    f"{ev:.1f} | {comp:.1f} | {rf:.0f} | {rb:.0f} | {pf:.1f}, {pb:.1f} |"
+                )
                 print(lines[-1], flush=True)
             cf, cb = cpu_time_1thread(n, W, H, reps=args.reps)
-            cpu_rows.append(f"| {n // 1000}k | {W}x{H} | {1e3 * cf:.1f} | {1e3 * cb:.1f} | "
-                            f"{pairs / cb / 1e6:.0f} | "
-                            f"{100 * pairs / cb * (FLOP_FWD + FLOP_BWD) / (peaks[1] * 1e9):.1f} |")
+            cpu_rows.append(
+                f"| {n // 1000}k | {W}x{H} | {1e3 * cf:.1f} | {1e3 * cb:.1f} | "
+                f"{pairs / cb / 1e6:.0f} | "
+                f"{100 * pairs / cb * (FLOP_FWD + FLOP_BWD) / (peaks[1] * 1e9):.1f} |"
+            )
             print(cpu_rows[-1], flush=True)
     out("")
-    out("Single-thread CPU time (min over runs, main-thread CPU clock: insensitive to other "
-        "processes):")
+    out(
+        "Single-thread CPU time (min over runs, main-thread CPU clock: insensitive to other "
+        "processes):"
+    )
     out("")
     out("| Gaussians | image | fwd CPU ms | fwd+bwd CPU ms | fwd+bwd Mpairs/s | % of 1-core peak |")
     out("|---|---|---|---|---|---|")
@@ -243,15 +275,19 @@ def main():
     tf_ref, tb_ref = run_case(n, W, H, backend="reference", reps=1)
     tf_cpu, tb_cpu = run_case(n, W, H, reps=args.reps)
     out("")
-    out(f"PyTorch reference, {n // 1000}k Gaussians at {W}x{H}, 2 threads: forward "
+    out(
+        f"PyTorch reference, {n // 1000}k Gaussians at {W}x{H}, 2 threads: forward "
         f"{tf_ref:.2f} s, forward+backward {tb_ref:.2f} s; the C++ backend is "
-        f"{tf_ref / tf_cpu:.0f}x (forward) and {tb_ref / tb_cpu:.0f}x (forward+backward) faster.")
+        f"{tf_ref / tf_cpu:.0f}x (forward) and {tb_ref / tb_cpu:.0f}x (forward+backward) faster."
+    )
     q, mx, npairs = taylor_vs_exact(n, W, H)
     out("")
-    out(f"Exact ray-plane depth vs RaDe-GS's first-order ray distance, {n // 1000}k Gaussians at "
+    out(
+        f"Exact ray-plane depth vs RaDe-GS's first-order ray distance, {n // 1000}k Gaussians at "
         f"{W}x{H}, over the {npairs} pairs with alpha >= 1/255: relative difference "
         f"(alpha-weighted) median {q[0.5]:.1e}, 90% {q[0.9]:.1e}, 99% {q[0.99]:.1e}, "
-        f"max {mx:.1e}.")
+        f"max {mx:.1e}."
+    )
     text = "\n".join(lines) + "\n"
     print(text)
     if args.out:

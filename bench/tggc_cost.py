@@ -43,14 +43,32 @@ def main(argv=None) -> int:
     root = Path(args.out)
     scene_dir = root / f"dtu0_{args.width}x{args.height}_{args.views}"
     if not (scene_dir / "meta.json").is_file():
-        make_scene(scene_dir, layout="dtu", seed=0, width=args.width, height=args.height,
-                   n_views=args.views, n_gt_points=20_000)
+        make_scene(
+            scene_dir,
+            layout="dtu",
+            seed=0,
+            width=args.width,
+            height=args.height,
+            n_views=args.views,
+            n_gt_points=20_000,
+        )
     scene = load_scene(scene_dir)
     total = args.warmup + args.steps
-    cfg = build_config("triags", scene_format=scene.format, device="cpu", overrides={
-        "iterations": 10 * total, "regularization_from_iter": 0,
-        "tggc": {"k": args.k, "n_pixels": args.n_pixels, "cpu_n_pixels": args.n_pixels, "solver": args.solver},
-    })
+    cfg = build_config(
+        "triags",
+        scene_format=scene.format,
+        device="cpu",
+        overrides={
+            "iterations": 10 * total,
+            "regularization_from_iter": 0,
+            "tggc": {
+                "k": args.k,
+                "n_pixels": args.n_pixels,
+                "cpu_n_pixels": args.n_pixels,
+                "solver": args.solver,
+            },
+        },
+    )
     tr = Trainer(cfg, scene, None, progress=False)
     for _ in range(args.warmup):
         tr.train_step()
@@ -70,14 +88,23 @@ def main(argv=None) -> int:
     m_on, m_off = statistics.median(on), statistics.median(off)
     c_on, c_off = statistics.median(on_cpu), statistics.median(off_cpu)
     res = {
-        "image": [args.width, args.height], "views": args.views, "k": args.k, "n_pixels": args.n_pixels,
-        "solver": args.solver, "n_gaussians": tr.model.num,
-        "step_s_with_tggc": round(m_on, 4), "step_s_without": round(m_off, 4),
-        "tggc_added_s": round(m_on - m_off, 4), "tggc_added_frac_of_step": round((m_on - m_off) / m_on, 3),
-        "cpu_s_with_tggc": round(c_on, 4), "cpu_s_without": round(c_off, 4),
+        "image": [args.width, args.height],
+        "views": args.views,
+        "k": args.k,
+        "n_pixels": args.n_pixels,
+        "solver": args.solver,
+        "n_gaussians": tr.model.num,
+        "step_s_with_tggc": round(m_on, 4),
+        "step_s_without": round(m_off, 4),
+        "tggc_added_s": round(m_on - m_off, 4),
+        "tggc_added_frac_of_step": round((m_on - m_off) / m_on, 3),
+        "cpu_s_with_tggc": round(c_on, 4),
+        "cpu_s_without": round(c_off, 4),
         "tggc_added_cpu_frac_of_step": round((c_on - c_off) / c_on, 3),
-        "tggc_forward_s": round(fwd, 4), "tggc_forward_frac_of_step": round(fwd / m_on, 3),
-        "cache_views": len(state.cache), "cache_mb": round(state.cache.nbytes / 2**20, 2),
+        "tggc_forward_s": round(fwd, 4),
+        "tggc_forward_frac_of_step": round(fwd / m_on, 3),
+        "cache_views": len(state.cache),
+        "cache_mb": round(state.cache.nbytes / 2**20, 2),
     }
     print(json.dumps(res, indent=1))
     if args.json:

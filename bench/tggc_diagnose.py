@@ -34,11 +34,11 @@ def main(argv=None) -> int:
 
     from scipy.stats import spearmanr
 
+    from triags.app.pipeline import load_run
     from triags.cameras import backproject_depth
     from triags.losses.multiview import forward_backward
     from triags.losses.neighbors import select_neighbors
     from triags.losses.triangulation import TGGCConfig, tggc_loss
-    from triags.app.pipeline import load_run
     from triags.render import render_camera
 
     cfg, scene, model = load_run(args.run_dir, device="cpu")
@@ -46,9 +46,14 @@ def main(argv=None) -> int:
     root = Path(cfg.scene_path)
     with torch.no_grad():
         inputs = model.render_inputs(use_filter_3d=cfg.filter_3d)
-        D = [render_camera(inputs, c, scene.background, backend=cfg.backend,
-                           kernel_size=cfg.kernel_size).median_depth[..., 0].double()
-             for c in cams]
+        D = [
+            render_camera(
+                inputs, c, scene.background, backend=cfg.backend, kernel_size=cfg.kernel_size
+            )
+            .median_depth[..., 0]
+            .double()
+            for c in cams
+        ]
     nbs = select_neighbors(cams, scene.extent, k=args.k)
     tcfg = TGGCConfig(k=args.k, n_pixels=10**9)
     sigma = tcfg.sigma_end_rel * scene.extent
@@ -58,8 +63,15 @@ def main(argv=None) -> int:
     for i in range(0, len(cams), step)[: args.views]:
         c = cams[i]
         gt = torch.from_numpy(np.load(root / "depth" / f"{Path(c.name).stem}.npy")).double()
-        _, info = tggc_loss(c, D[i], [cams[j] for j in nbs[i]], [D[j] for j in nbs[i]],
-                            extent=scene.extent, cfg=tcfg, sigma=sigma)
+        _, info = tggc_loss(
+            c,
+            D[i],
+            [cams[j] for j in nbs[i]],
+            [D[j] for j in nbs[i]],
+            extent=scene.extent,
+            cfg=tcfg,
+            sigma=sigma,
+        )
         pix, v = info["pixels"], info["valid"]
         g = gt[pix[:, 1], pix[:, 0]]
         d = D[i][pix[:, 1], pix[:, 0]]
@@ -72,12 +84,17 @@ def main(argv=None) -> int:
         ok = v & (g > 0) & fbv[pix[:, 1], pix[:, 0]]
         big = ok & (true_err > sigma)
         row = {
-            "view": c.name, "pixels": int(ok.sum()),
+            "view": c.name,
+            "pixels": int(ok.sum()),
             "median_true_err": float(true_err[ok].median()),
             "median_tggc_residual": float(info["residual"][ok].median()),
             "spearman_tggc_vs_true": float(spearmanr(info["residual"][ok], true_err[ok]).statistic),
             "spearman_pgsr_vs_true": float(spearmanr(fbe[ok], true_err[ok]).statistic),
-            "sign_agreement_where_err_gt_sigma": float((torch.sign(signed[big]) == torch.sign(d - g)[big]).double().mean()) if big.any() else None,
+            "sign_agreement_where_err_gt_sigma": float(
+                (torch.sign(signed[big]) == torch.sign(d - g)[big]).double().mean()
+            )
+            if big.any()
+            else None,
             "mean_views": float(info["n_views"][ok].double().mean()),
         }
         rows.append(row)
@@ -95,7 +112,8 @@ def main(argv=None) -> int:
                 maps.append(m)
             img = (np.concatenate(maps, 1) * 255).astype(np.uint8)
             Image.fromarray(img).resize((img.shape[1] * 3, img.shape[0] * 3), Image.NEAREST).save(
-                out / f"diagnose_{Path(c.name).stem}.png")
+                out / f"diagnose_{Path(c.name).stem}.png"
+            )
     if out is not None:
         (out / "diagnose.json").write_text(json.dumps(rows, indent=1) + "\n")
     return 0

@@ -41,6 +41,7 @@ def surface_scene(n: int, seed: int = 0, sh_degree: int = 3):
     normal axis is 10x thinner. Returns CPU tensors (means, quats, scales, opacities, sh).
     """
     import torch
+
     g = torch.Generator().manual_seed(seed)
     n_sph = n // 2
     d = torch.randn(n_sph, 3, generator=g)
@@ -68,7 +69,9 @@ def surface_scene(n: int, seed: int = 0, sh_degree: int = 3):
 
 def _camera(width: int, height: int):
     import torch
+
     from triags.cameras import look_at
+
     vm = look_at([0.0, -2.6, 1.2], [0.0, 0.0, -0.2]).float()
     f = 1.1 * width  # DTU's field of view (about 49 degrees horizontally)
     K = torch.tensor([[f, 0.0, width / 2 + 1.5], [0.0, f, height / 2 - 1.0], [0.0, 0.0, 1.0]])
@@ -77,6 +80,7 @@ def _camera(width: int, height: int):
 
 def _time_ms(fn, reps: int, warmup: int = 3, cuda: bool = True) -> float:
     import torch
+
     for _ in range(warmup):
         fn()
     if not cuda:  # the CPU dry run: wall clock
@@ -101,6 +105,7 @@ def _time_ms(fn, reps: int, warmup: int = 3, cuda: bool = True) -> float:
 def bench(out: Path, reps: int, dry_run: bool = False) -> dict:
     """The timing table; ``dry_run``: the CPU backend on tiny sizes, to test this script."""
     import torch
+
     from triags.render import rasterize
     from triags.render.projection import preprocess
 
@@ -112,16 +117,22 @@ def bench(out: Path, reps: int, dry_run: bool = False) -> dict:
         cpu = surface_scene(n)
         leaves = [t.to(dev).requires_grad_(True) for t in cpu]
         means, quats, scales, opac, sh = leaves
-        for (W, H) in sizes:
+        for W, H in sizes:
             vm, K = (t.to(dev) for t in _camera(W, H))
 
             def fwd():
-                return rasterize(means, quats, scales, opac, sh, vm, K, W, H, sh_degree=3,
-                                 backend=backend)
+                return rasterize(
+                    means, quats, scales, opac, sh, vm, K, W, H, sh_degree=3, backend=backend
+                )
 
             def loss_of(r):
-                return (r.color.sum() + r.depth.sum() + r.median_depth.sum()
-                        + r.normal.sum() + r.alpha.sum())
+                return (
+                    r.color.sum()
+                    + r.depth.sum()
+                    + r.median_depth.sum()
+                    + r.normal.sum()
+                    + r.alpha.sum()
+                )
 
             def fwd_bwd():
                 for t in leaves:
@@ -132,15 +143,26 @@ def bench(out: Path, reps: int, dry_run: bool = False) -> dict:
                 for t in leaves:
                     t.grad = None
                 p = preprocess(means, quats, scales, opac, sh, vm, K, W, H, sh_degree=3)
-                (p.means2d.sum() + p.conic.sum() + p.opacity.sum() + p.plane.sum()
-                 + p.normal.sum() + p.colors.sum()).backward()
+                (
+                    p.means2d.sum()
+                    + p.conic.sum()
+                    + p.opacity.sum()
+                    + p.plane.sum()
+                    + p.normal.sum()
+                    + p.colors.sum()
+                ).backward()
 
             cuda = not dry_run
             if cuda:
                 torch.cuda.reset_peak_memory_stats()
             r = fwd()
-            row = dict(n=n, width=W, height=H, visible=int((r.radii > 0).sum()),
-                       mean_alpha=float(r.alpha.detach().mean()))
+            row = dict(
+                n=n,
+                width=W,
+                height=H,
+                visible=int((r.radii > 0).sum()),
+                mean_alpha=float(r.alpha.detach().mean()),
+            )
             with torch.no_grad():
                 row["fwd_nograd_ms"] = _time_ms(fwd, reps, cuda=cuda)
             row["fwd_ms"] = _time_ms(fwd, reps, cuda=cuda)
@@ -150,18 +172,18 @@ def bench(out: Path, reps: int, dry_run: bool = False) -> dict:
             rows.append(row)
             print(json.dumps(row), flush=True)
             del r
-        del leaves, means, quats, scales, opac, sh
+        leaves = means = quats = scales = opac = sh = None  # free the GPU copies
         if not dry_run:
             torch.cuda.empty_cache()
     name = "CPU dry run (backend cpu)" if dry_run else torch.cuda.get_device_name()
-    res = dict(device=name, torch=torch.__version__,
-               cuda=torch.version.cuda, reps=reps, rows=rows)
+    res = dict(device=name, torch=torch.__version__, cuda=torch.version.cuda, reps=reps, rows=rows)
     (out / "bench.json").write_text(json.dumps(res, indent=1))
     return res
 
 
 def train(out: Path, steps: int, width: int, height: int, device: str = "cuda") -> dict:
     import torch
+
     sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
     res = dict(steps=steps, width=width, height=height, device=device)
     try:
@@ -173,14 +195,16 @@ def train(out: Path, steps: int, width: int, height: int, device: str = "cuda") 
         return res
     scene_dir = out / "train_scene"
     # Written first so that a run cut by the shell's timeout still leaves a row.
-    (out / "train.json").write_text(json.dumps(dict(res, wall_s=float("nan"),
-                                                    error="did not finish (timeout)")))
+    (out / "train.json").write_text(
+        json.dumps(dict(res, wall_s=float("nan"), error="did not finish (timeout)"))
+    )
     t0 = time.time()
     try:
         make_scene(scene_dir, layout="dtu", seed=0, width=width, height=height)
     except Exception as exc:  # e.g. Open3D missing on the GPU machine
-        res.update(skipped=f"synthetic scene failed ({type(exc).__name__}: {exc})",
-                   wall_s=float("nan"))
+        res.update(
+            skipped=f"synthetic scene failed ({type(exc).__name__}: {exc})", wall_s=float("nan")
+        )
         (out / "train.json").write_text(json.dumps(res, indent=1))
         return res
     res["scene_s"] = time.time() - t0
@@ -188,8 +212,15 @@ def train(out: Path, steps: int, width: int, height: int, device: str = "cuda") 
     t0 = time.time()
     try:
         # downscale=1: the scene is written at the training size (DTU -r 2 is 800x600).
-        metrics = run_pipeline(scene_dir, out / "train_run", method="triags",
-                               iterations=steps, downscale=1, device=device, progress=False)
+        metrics = run_pipeline(
+            scene_dir,
+            out / "train_run",
+            method="triags",
+            iterations=steps,
+            downscale=1,
+            device=device,
+            progress=False,
+        )
         metrics = metrics or {}
         tr = metrics.get("train") or {}
         res["train_s"] = tr.get("seconds")
@@ -201,8 +232,13 @@ def train(out: Path, steps: int, width: int, height: int, device: str = "cuda") 
             if isinstance(v, (int, float)):
                 flat[k] = v
             elif isinstance(v, dict):
-                flat.update({f"{k}.{kk}": vv for kk, vv in v.items()
-                             if isinstance(vv, (int, float)) and not isinstance(vv, bool)})
+                flat.update(
+                    {
+                        f"{k}.{kk}": vv
+                        for kk, vv in v.items()
+                        if isinstance(vv, (int, float)) and not isinstance(vv, bool)
+                    }
+                )
         res["metrics"] = flat
     except Exception as exc:  # a failed run is a result to record, not a crash of the check
         res["error"] = f"{type(exc).__name__}: {exc}"
@@ -233,21 +269,29 @@ def report(out: Path) -> str:
     if b.exists():
         d = json.loads(b.read_text())
         budget = TARGET_FACTOR * RADEGS_MS_PER_ITER
-        lines += [f"## Rasterizer timings ({d['device']}, torch {d['torch']}, CUDA {d['cuda']}, "
-                  f"median of {d['reps']})", "",
-                  "| Gaussians | image | visible | fwd no-grad ms | fwd ms | fwd+bwd ms | "
-                  "of which torch preprocess fwd+bwd ms | peak GiB |",
-                  "|---|---|---|---|---|---|---|---|"]
+        lines += [
+            f"## Rasterizer timings ({d['device']}, torch {d['torch']}, CUDA {d['cuda']}, "
+            f"median of {d['reps']})",
+            "",
+            "| Gaussians | image | visible | fwd no-grad ms | fwd ms | fwd+bwd ms | "
+            "of which torch preprocess fwd+bwd ms | peak GiB |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
         for r in d["rows"]:
-            lines.append(f"| {r['n']:,} | {r['width']}x{r['height']} | {r['visible']:,} | "
-                         f"{r['fwd_nograd_ms']:.2f} | {r['fwd_ms']:.2f} | {r['fwd_bwd_ms']:.2f} | "
-                         f"{r['pre_fwd_bwd_ms']:.2f} | {r['peak_mem_gib']:.2f} |")
+            lines.append(
+                f"| {r['n']:,} | {r['width']}x{r['height']} | {r['visible']:,} | "
+                f"{r['fwd_nograd_ms']:.2f} | {r['fwd_ms']:.2f} | {r['fwd_bwd_ms']:.2f} | "
+                f"{r['pre_fwd_bwd_ms']:.2f} | {r['peak_mem_gib']:.2f} |"
+            )
         big = [r for r in d["rows"] if r["n"] == 1_000_000 and r["width"] == 1600]
         if big:
             ok = big[0]["fwd_bwd_ms"] <= budget
-            lines += ["", f"Target: fwd+bwd at 1M Gaussians, 1600x1200 <= {budget:.1f} ms "
-                      f"(1.2 x RaDe-GS's {RADEGS_MS_PER_ITER:.0f} ms per iteration): "
-                      f"{big[0]['fwd_bwd_ms']:.2f} ms, {'met' if ok else 'NOT met'}."]
+            lines += [
+                "",
+                f"Target: fwd+bwd at 1M Gaussians, 1600x1200 <= {budget:.1f} ms "
+                f"(1.2 x RaDe-GS's {RADEGS_MS_PER_ITER:.0f} ms per iteration): "
+                f"{big[0]['fwd_bwd_ms']:.2f} ms, {'met' if ok else 'NOT met'}.",
+            ]
         lines.append("")
     t = out / "train.json"
     if t.exists():
@@ -258,19 +302,27 @@ def report(out: Path) -> str:
         else:
             nan = float("nan")
             f = lambda k: nan if d.get(k) is None else d[k]  # noqa: E731
-            lines += ["| steps | image | wall s (all) | train s | train ms/step | Gaussians "
-                      "| 30k extrapolated min | status |", "|---|---|---|---|---|---|---|---|",
-                      f"| {d['steps']} | {d['width']}x{d['height']} | {f('wall_s'):.1f} | "
-                      f"{f('train_s'):.1f} | {f('train_ms_per_step'):.1f} | "
-                      f"{d.get('n_gaussians')} | {f('extrapolated_30k_min'):.1f} | "
-                      f"{'error: ' + d['error'] if 'error' in d else 'ok'} |"]
+            lines += [
+                "| steps | image | wall s (all) | train s | train ms/step | Gaussians "
+                "| 30k extrapolated min | status |",
+                "|---|---|---|---|---|---|---|---|",
+                f"| {d['steps']} | {d['width']}x{d['height']} | {f('wall_s'):.1f} | "
+                f"{f('train_s'):.1f} | {f('train_ms_per_step'):.1f} | "
+                f"{d.get('n_gaussians')} | {f('extrapolated_30k_min'):.1f} | "
+                f"{'error: ' + d['error'] if 'error' in d else 'ok'} |",
+            ]
             if d.get("step_time_split_s"):
-                lines += ["", "Step time split (s, whole run): `"
-                          + json.dumps(d["step_time_split_s"]) + "`"]
+                lines += [
+                    "",
+                    "Step time split (s, whole run): `" + json.dumps(d["step_time_split_s"]) + "`",
+                ]
             if "metrics" in d:
                 lines += ["", "Metrics: `" + json.dumps(d["metrics"])[:1500] + "`"]
-            lines += ["", "Target: 30k steps in under 12 minutes on an H100 (the extrapolation "
-                      "is linear in steps; densification makes late steps costlier)."]
+            lines += [
+                "",
+                "Target: 30k steps in under 12 minutes on an H100 (the extrapolation "
+                "is linear in steps; densification makes late steps costlier).",
+            ]
         lines.append("")
     text = "\n".join(lines)
     (out / "gpu_check.md").write_text(text)
@@ -291,7 +343,9 @@ def main(argv=None) -> int:
     if args.phase == "bench":
         bench(args.out, args.reps, dry_run=args.device == "cpu")
     elif args.phase == "train":
-        print(json.dumps(train(args.out, args.steps, args.width, args.height, args.device), indent=1))
+        print(
+            json.dumps(train(args.out, args.steps, args.width, args.height, args.device), indent=1)
+        )
     else:
         print(report(args.out))
     return 0

@@ -64,8 +64,11 @@ def test_quaternion_round_trip():
 def test_rotation_about_z_by_90_degrees():
     c = math.cos(math.pi / 4)
     R = qvec_to_rotmat(torch.tensor([c, 0.0, 0.0, c], dtype=torch.float64))
-    assert torch.allclose(R @ torch.tensor([1.0, 0, 0], dtype=R.dtype),
-                          torch.tensor([0.0, 1, 0], dtype=R.dtype), atol=1e-12)
+    assert torch.allclose(
+        R @ torch.tensor([1.0, 0, 0], dtype=R.dtype),
+        torch.tensor([0.0, 1, 0], dtype=R.dtype),
+        atol=1e-12,
+    )
 
 
 def test_downscale_keeps_pixel_edges_aligned():

@@ -7,7 +7,18 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1] / "triags"
-LIBRARY = {"cameras", "errors", "outputs", "native", "render", "data", "model", "losses", "mesh", "eval"}
+LIBRARY = {
+    "cameras",
+    "errors",
+    "outputs",
+    "native",
+    "render",
+    "data",
+    "model",
+    "losses",
+    "mesh",
+    "eval",
+}
 RANK = {**dict.fromkeys(LIBRARY, 0), "train": 1, "app": 2}
 
 

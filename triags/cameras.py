@@ -154,9 +154,15 @@ def qvec_to_rotmat(q) -> torch.Tensor:
     q = q / q.norm(dim=-1, keepdim=True)
     w, x, y, z = q.unbind(-1)
     rows = [
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+        1 - 2 * (y * y + z * z),
+        2 * (x * y - w * z),
+        2 * (x * z + w * y),
+        2 * (x * y + w * z),
+        1 - 2 * (x * x + z * z),
+        2 * (y * z - w * x),
+        2 * (x * z - w * y),
+        2 * (y * z + w * x),
+        1 - 2 * (x * x + y * y),
     ]
     return torch.stack(rows, dim=-1).reshape(q.shape[:-1] + (3, 3))
 
@@ -166,14 +172,37 @@ def rotmat_to_qvec(R) -> torch.Tensor:
     R = _as_tensor(R).double()
     m = R.cpu().numpy()
     # Shepperd's method via the symmetric 4x4 matrix whose top eigenvector is q (robust everywhere).
-    Kq = np.array(
-        [
-            [m[0, 0] - m[1, 1] - m[2, 2], m[1, 0] + m[0, 1], m[2, 0] + m[0, 2], m[2, 1] - m[1, 2]],
-            [m[1, 0] + m[0, 1], m[1, 1] - m[0, 0] - m[2, 2], m[2, 1] + m[1, 2], m[0, 2] - m[2, 0]],
-            [m[2, 0] + m[0, 2], m[2, 1] + m[1, 2], m[2, 2] - m[0, 0] - m[1, 1], m[1, 0] - m[0, 1]],
-            [m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1], m[0, 0] + m[1, 1] + m[2, 2]],
-        ]
-    ) / 3.0
+    Kq = (
+        np.array(
+            [
+                [
+                    m[0, 0] - m[1, 1] - m[2, 2],
+                    m[1, 0] + m[0, 1],
+                    m[2, 0] + m[0, 2],
+                    m[2, 1] - m[1, 2],
+                ],
+                [
+                    m[1, 0] + m[0, 1],
+                    m[1, 1] - m[0, 0] - m[2, 2],
+                    m[2, 1] + m[1, 2],
+                    m[0, 2] - m[2, 0],
+                ],
+                [
+                    m[2, 0] + m[0, 2],
+                    m[2, 1] + m[1, 2],
+                    m[2, 2] - m[0, 0] - m[1, 1],
+                    m[1, 0] - m[0, 1],
+                ],
+                [
+                    m[2, 1] - m[1, 2],
+                    m[0, 2] - m[2, 0],
+                    m[1, 0] - m[0, 1],
+                    m[0, 0] + m[1, 1] + m[2, 2],
+                ],
+            ]
+        )
+        / 3.0
+    )
     vals, vecs = np.linalg.eigh(Kq)
     x, y, z, w = vecs[:, np.argmax(vals)]
     q = np.array([w, x, y, z])

@@ -13,8 +13,9 @@ from triags.data.colmap import write_colmap_text
 from triags.errors import DatasetError
 
 
-def _tiny_colmap(root, camera=("PINHOLE", 16, 12, [14.0, 14.0, 8.2, 5.9]), n=3, size=None,
-                 points=True):
+def _tiny_colmap(
+    root, camera=("PINHOLE", 16, 12, [14.0, 14.0, 8.2, 5.9]), n=3, size=None, points=True
+):
     """n views of a 16x12 noise image looking at the origin; returns root."""
     root.mkdir(parents=True, exist_ok=True)
     (root / "images").mkdir(exist_ok=True)
@@ -63,8 +64,9 @@ def test_model_in_sparse_root_and_simple_pinhole(tmp_path):
         f.rename(root / "sparse" / f.name)
     (root / "sparse" / "0").rmdir()
     s = load_scene(root)
-    np.testing.assert_allclose(s.train_cameras[0].K.numpy(),
-                               [[14, 0, 7.5], [0, 14, 6.5], [0, 0, 1]])
+    np.testing.assert_allclose(
+        s.train_cameras[0].K.numpy(), [[14, 0, 7.5], [0, 14, 6.5], [0, 0, 1]]
+    )
     assert s.points.shape == (2, 3)
 
 
@@ -108,12 +110,15 @@ def test_image_cache_is_lazy_and_bounded(dtu_scene):
     torch.testing.assert_close(s.image(s.train_cameras[0]), a)
 
 
-@pytest.mark.parametrize("model,params", [
-    ("OPENCV", [70.0, 72.0, 47.3, 35.6, -0.25, 0.06, 0.002, -0.001]),
-    ("SIMPLE_RADIAL", [70.0, 47.3, 35.6, -0.2]),
-    ("RADIAL", [70.0, 47.3, 35.6, -0.2, 0.04]),
-    ("FULL_OPENCV", [70.0, 72.0, 47.3, 35.6, -0.25, 0.06, 0.002, -0.001, 0.01, 0.0, 0.0, 0.0]),
-])
+@pytest.mark.parametrize(
+    "model,params",
+    [
+        ("OPENCV", [70.0, 72.0, 47.3, 35.6, -0.25, 0.06, 0.002, -0.001]),
+        ("SIMPLE_RADIAL", [70.0, 47.3, 35.6, -0.2]),
+        ("RADIAL", [70.0, 47.3, 35.6, -0.2, 0.04]),
+        ("FULL_OPENCV", [70.0, 72.0, 47.3, 35.6, -0.25, 0.06, 0.002, -0.001, 0.01, 0.0, 0.0, 0.0]),
+    ],
+)
 def test_distorted_camera_is_undistorted(tmp_path, caplog, model, params):
     """Dots drawn at the distorted projections of 3D points land, after undistortion, at the
     pinhole projections through the undistorted K."""
@@ -125,11 +130,12 @@ def test_distorted_camera_is_undistorted(tmp_path, caplog, model, params):
     yy, xx = np.mgrid[0:H, 0:W] + 0.5
     img = np.zeros((H, W))
     for u, v in uv_d:
-        img += np.exp(-((xx - u) ** 2 + (yy - v) ** 2) / (2 * 1.2 ** 2))
+        img += np.exp(-((xx - u) ** 2 + (yy - v) ** 2) / (2 * 1.2**2))
     root = tmp_path / "opencv"
     (root / "images").mkdir(parents=True)
     Image.fromarray((np.clip(img, 0, 1) * 255).astype(np.uint8)).convert("RGB").save(
-        root / "images" / "a.png")
+        root / "images" / "a.png"
+    )
     write_colmap_text(root / "sparse" / "0", (model, W, H, params), [("a.png", V)])
     with caplog.at_level("INFO", logger="triags.data"):
         s = load_scene(root)
@@ -138,7 +144,7 @@ def test_distorted_camera_is_undistorted(tmp_path, caplog, model, params):
     out = s.image(c)[..., 0].numpy()
     assert out.shape == (c.height, c.width)
     uv_p, _ = project(torch.from_numpy(grid), c.K, c.viewmat)
-    yy, xx = np.mgrid[0:c.height, 0:c.width] + 0.5
+    yy, xx = np.mgrid[0 : c.height, 0 : c.width] + 0.5
     errs = []
     for u, v in uv_p.numpy():
         win = (np.abs(xx - u) < 3) & (np.abs(yy - v) < 3)
@@ -157,8 +163,9 @@ def test_distorted_camera_is_undistorted(tmp_path, caplog, model, params):
 
 
 def test_fisheye_is_a_clear_error(tmp_path):
-    root = _tiny_colmap(tmp_path / "f", camera=("OPENCV_FISHEYE", 16, 12,
-                                                [14, 14, 8, 6, 0.01, 0.0, 0.0, 0.0]))
+    root = _tiny_colmap(
+        tmp_path / "f", camera=("OPENCV_FISHEYE", 16, 12, [14, 14, 8, 6, 0.01, 0.0, 0.0, 0.0])
+    )
     with pytest.raises(DatasetError, match="fisheye model OPENCV_FISHEYE.*not supported"):
         load_scene(root)
 
@@ -187,8 +194,11 @@ def test_missing_images(tmp_path):
 
 def test_mismatched_image_size(tmp_path):
     root = _tiny_colmap(tmp_path / "z", size=(20, 12))
-    with pytest.raises(DatasetError, match=r"im00\.png: image is 20x12 but the COLMAP camera 1 "
-                                           r"expects 16x12"):
+    with pytest.raises(
+        DatasetError,
+        match=r"im00\.png: image is 20x12 but the COLMAP camera 1 "
+        r"expects 16x12",
+    ):
         load_scene(root)
 
 
@@ -213,10 +223,10 @@ def test_non_finite_pose(tmp_path):
     pos = 8
     pos += 4 + 56 + 4
     pos = data.index(b"\0", pos) + 1
-    n2d = int.from_bytes(data[pos:pos + 8], "little")
+    n2d = int.from_bytes(data[pos : pos + 8], "little")
     pos += 8 + 24 * n2d
-    assert int.from_bytes(data[pos:pos + 4], "little") == 2
-    data[pos + 4 + 32:pos + 4 + 40] = np.float64(np.nan).tobytes()  # tvec x
+    assert int.from_bytes(data[pos : pos + 4], "little") == 2
+    data[pos + 4 + 32 : pos + 4 + 40] = np.float64(np.nan).tobytes()  # tvec x
     (model / "images.bin").write_bytes(bytes(data))
     with pytest.raises(DatasetError, match=r"im01\.png.*non-finite pose"):
         load_scene(root)

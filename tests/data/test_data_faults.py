@@ -37,7 +37,9 @@ def test_a_damaged_png_is_found_when_the_scene_loads(dtu_scene, tmp_path):
     img = sorted((root / "images").iterdir())[3]
     data = bytearray(img.read_bytes())
     mid = len(data) // 2
-    data[mid:mid + 8] = bytes(255 - b for b in data[mid:mid + 8])  # flip bytes in the pixel data
+    data[mid : mid + 8] = bytes(
+        255 - b for b in data[mid : mid + 8]
+    )  # flip bytes in the pixel data
     img.write_bytes(bytes(data))
     with pytest.raises(DatasetError, match=rf"{img.name}: damaged or unreadable image"):
         load_scene(root, format="dtu")
@@ -92,8 +94,11 @@ def test_a_single_view_scene_is_warned_about(dtu_scene, tmp_path, caplog):
 def test_a_ply_with_nan_positions_is_refused_on_read(tmp_path):
     from plyfile import PlyData, PlyElement
 
-    names = (["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2", "opacity"]
-             + [f"scale_{i}" for i in range(3)] + [f"rot_{i}" for i in range(4)])
+    names = (
+        ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2", "opacity"]
+        + [f"scale_{i}" for i in range(3)]
+        + [f"rot_{i}" for i in range(4)]
+    )
     rec = np.zeros(5, dtype=[(n, "<f4") for n in names])
     rec["rot_0"] = 1.0
     rec["x"][2] = np.nan

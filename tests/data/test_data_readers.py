@@ -64,8 +64,12 @@ def test_tnt_ground_truth_files(dtu_scene, tmp_path):
     assert detect_format(root) == "tnt"
     s = load_scene(root, eval_split=True)
     assert s.format == "tnt" and s.gt["tnt_scene"] == "Barn"
-    for key, f in (("tnt_log", "Barn_COLMAP_SfM.log"), ("tnt_trans", "Barn_trans.txt"),
-                   ("tnt_crop_json", "Barn.json"), ("tnt_gt_ply", "Barn.ply")):
+    for key, f in (
+        ("tnt_log", "Barn_COLMAP_SfM.log"),
+        ("tnt_trans", "Barn_trans.txt"),
+        ("tnt_crop_json", "Barn.json"),
+        ("tnt_gt_ply", "Barn.ply"),
+    ):
         assert s.gt[key] == root / f
     (root / "Barn.ply").unlink()
     assert "tnt_gt_ply" not in load_scene(root).gt
@@ -97,9 +101,21 @@ def _to_nerfstudio(src_scene, root, **intr):
         c2w = np.linalg.inv(cam.viewmat.numpy())
         c2w[:3, 1:3] *= -1
         frames.append({"file_path": f"images/{cam.name}", "transform_matrix": c2w.tolist()})
-    meta = {"camera_model": "OPENCV", "fl_x": cam0.fx, "fl_y": cam0.fy, "cx": cam0.cx,
-            "cy": cam0.cy, "w": cam0.width, "h": cam0.height, "k1": 0.0, "k2": 0.0, "p1": 0.0,
-            "p2": 0.0, "frames": frames, **intr}
+    meta = {
+        "camera_model": "OPENCV",
+        "fl_x": cam0.fx,
+        "fl_y": cam0.fy,
+        "cx": cam0.cx,
+        "cy": cam0.cy,
+        "w": cam0.width,
+        "h": cam0.height,
+        "k1": 0.0,
+        "k2": 0.0,
+        "p1": 0.0,
+        "p2": 0.0,
+        "frames": frames,
+        **intr,
+    }
     (root / "transforms.json").write_text(json.dumps(meta))
 
 
@@ -110,11 +126,16 @@ def test_nerfstudio_transforms(dtu_scene, tmp_path):
     _to_nerfstudio(ref, root)
     assert detect_format(root) == "nerfstudio"
     s = load_scene(root, eval_split=True)
-    _same_cameras([c for c in s.cameras], [ref.camera(c.name.removeprefix("images/"))
-                                           for c in s.cameras], atol=1e-9, names=False)
+    _same_cameras(
+        [c for c in s.cameras],
+        [ref.camera(c.name.removeprefix("images/")) for c in s.cameras],
+        atol=1e-9,
+        names=False,
+    )
     assert len(s.test_cameras) == 2 and s.mask(s.train_cameras[0]) is None
-    torch.testing.assert_close(s.image(s.train_cameras[0]),
-                               ref.image(ref.camera(s.train_cameras[0].name[7:])))
+    torch.testing.assert_close(
+        s.image(s.train_cameras[0]), ref.image(ref.camera(s.train_cameras[0].name[7:]))
+    )
 
 
 def test_nerfstudio_distortion_and_fisheye(dtu_scene, tmp_path, caplog):
@@ -182,8 +203,10 @@ def test_nerfstudio_mask_paths_and_bad_frames(dtu_scene, tmp_path):
     (root / "transforms.json").write_text(json.dumps(meta))
     s = load_scene(root)
     assert s.has_masks()
-    torch.testing.assert_close(s.mask(s.train_cameras[3]),
-                               load_scene(dtu_scene).mask(ref.camera(s.train_cameras[3].name[7:])))
+    torch.testing.assert_close(
+        s.mask(s.train_cameras[3]),
+        load_scene(dtu_scene).mask(ref.camera(s.train_cameras[3].name[7:])),
+    )
     meta["frames"][1]["mask_path"] = "masks/nope.png"
     (root / "transforms.json").write_text(json.dumps(meta))
     with pytest.raises(DatasetError, match=r"mask masks/nope\.png .* not found"):

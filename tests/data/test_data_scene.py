@@ -9,8 +9,10 @@ from triags.errors import DatasetError
 
 
 def _scene(eyes, targets, pts):
-    cams = [Camera(K=np.eye(3) * 50, viewmat=look_at(e, t).numpy(), width=10, height=10,
-                   name=str(i)) for i, (e, t) in enumerate(zip(eyes, targets))]
+    cams = [
+        Camera(K=np.eye(3) * 50, viewmat=look_at(e, t).numpy(), width=10, height=10, name=str(i))
+        for i, (e, t) in enumerate(zip(eyes, targets))
+    ]
     return Scene("colmap", "/tmp", cams, [], pts, np.zeros_like(pts), np.zeros(3), {})
 
 

@@ -28,8 +28,16 @@ def _distance_to(mesh_path, pts):
 
 
 def test_dtu_layout_files_and_both_readers(dtu_scene):
-    for f in ("gt_mesh.ply", "gt_points.ply", "gt_scene_mesh.ply", "cameras.npz", "meta.json",
-              "sparse/0/cameras.txt", "sparse/0/images.txt", "sparse/0/points3D.txt"):
+    for f in (
+        "gt_mesh.ply",
+        "gt_points.ply",
+        "gt_scene_mesh.ply",
+        "cameras.npz",
+        "meta.json",
+        "sparse/0/cameras.txt",
+        "sparse/0/images.txt",
+        "sparse/0/points3D.txt",
+    ):
         assert (dtu_scene / f).is_file(), f
     meta = _meta(dtu_scene)
     true = {v["name"]: np.array(v["viewmat_true"]) for v in meta["views"]}
@@ -156,9 +164,19 @@ def test_masks_match_object_depth(dtu_scene):
 
 
 def test_pose_noise_changes_written_poses_only(tmp_path):
-    out = make_scene(tmp_path / "noisy", seed=1, width=40, height=30, n_views=6, supersample=1,
-                     n_sparse_points=100, n_gt_points=1000, pose_noise_deg=1.0,
-                     pose_noise_trans=0.0, write_normals=False)
+    out = make_scene(
+        tmp_path / "noisy",
+        seed=1,
+        width=40,
+        height=30,
+        n_views=6,
+        supersample=1,
+        n_sparse_points=100,
+        n_gt_points=1000,
+        pose_noise_deg=1.0,
+        pose_noise_trans=0.0,
+        write_normals=False,
+    )
     meta = _meta(out)
     s = load_scene(out)
     angles = []
@@ -171,9 +189,19 @@ def test_pose_noise_changes_written_poses_only(tmp_path):
         np.testing.assert_allclose(-Vw[:3, :3].T @ Vw[:3, 3], -Vt[:3, :3].T @ Vt[:3, 3], atol=1e-9)
     assert 0.2 < np.mean(angles) < 3.0
     # translation noise moves the centres by about its std and leaves the rotations alone
-    out = make_scene(tmp_path / "shifted", seed=1, width=40, height=30, n_views=12,
-                     supersample=1, n_sparse_points=100, n_gt_points=1000, pose_noise_deg=0.0,
-                     pose_noise_trans=0.05, write_normals=False)
+    out = make_scene(
+        tmp_path / "shifted",
+        seed=1,
+        width=40,
+        height=30,
+        n_views=12,
+        supersample=1,
+        n_sparse_points=100,
+        n_gt_points=1000,
+        pose_noise_deg=0.0,
+        pose_noise_trans=0.05,
+        write_normals=False,
+    )
     shifts = []
     for v in _meta(out)["views"]:
         Vt, Vw = np.array(v["viewmat_true"]), np.array(v["viewmat_written"])
@@ -183,8 +211,15 @@ def test_pose_noise_changes_written_poses_only(tmp_path):
 
 
 def test_seed_determinism(tmp_path):
-    kw = dict(width=32, height=24, n_views=3, supersample=1, n_sparse_points=50,
-              n_gt_points=500, write_normals=False)
+    kw = dict(
+        width=32,
+        height=24,
+        n_views=3,
+        supersample=1,
+        n_sparse_points=50,
+        n_gt_points=500,
+        write_normals=False,
+    )
     a = make_scene(tmp_path / "a", seed=4, **kw)
     b = make_scene(tmp_path / "b", seed=4, **kw)
     c = make_scene(tmp_path / "c", seed=5, **kw)
@@ -219,8 +254,26 @@ def test_blender_layout(blender_scene):
 
 def test_synth_cli(tmp_path):
     out = tmp_path / "cli"
-    rc = cli_main(["synth", str(out), "--layout", "blender", "--seed", "2", "--width", "24",
-                   "--height", "20", "--views", "4", "--test-views", "2", "--supersample", "1"])
+    rc = cli_main(
+        [
+            "synth",
+            str(out),
+            "--layout",
+            "blender",
+            "--seed",
+            "2",
+            "--width",
+            "24",
+            "--height",
+            "20",
+            "--views",
+            "4",
+            "--test-views",
+            "2",
+            "--supersample",
+            "1",
+        ]
+    )
     assert rc == 0 and (out / "transforms_test.json").is_file()
     assert len(json.loads((out / "transforms_train.json").read_text())["frames"]) == 4
     assert cli_main(["synth", str(tmp_path / "bad"), "--width", "2"]) == 2  # clear error, no trace

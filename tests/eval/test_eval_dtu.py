@@ -57,8 +57,9 @@ def test_radius_reduce_equals_the_sequential_greedy_walk():
 def test_gt_against_itself_is_the_sampling_floor(scan, tmp_path):
     scene, gt, _ = scan
     V, F = fixtures.sphere_mesh(DTU_RADIUS, resolution=60)
-    r = dtu.evaluate_scan(write_mesh(str(tmp_path / "m.ply"), V, F), 24, scene, gt,
-                          str(tmp_path / "out"))
+    r = dtu.evaluate_scan(
+        write_mesh(str(tmp_path / "m.ply"), V, F), 24, scene, gt, str(tmp_path / "out")
+    )
     # the same surface, lattice-sampled and thinned at 0.2 mm with another shuffle: the floor is
     # ~0.07 mm (measured 0.070)
     assert r["mean_d2s"] < 0.1 and r["mean_s2d"] < 0.1
@@ -74,8 +75,14 @@ def test_gt_against_itself_is_the_sampling_floor(scan, tmp_path):
 def test_offset_surface_scores_the_offset(scan, tmp_path, d_mm):
     scene, gt, _ = scan
     V, F = fixtures.sphere_mesh(DTU_RADIUS + d_mm / DTU_SCALE[0, 0], resolution=60)
-    r = dtu.evaluate_scan(write_mesh(str(tmp_path / "m.ply"), V, F), 24, scene, gt,
-                          str(tmp_path / "out"), write_vis=False)
+    r = dtu.evaluate_scan(
+        write_mesh(str(tmp_path / "m.ply"), V, F),
+        24,
+        scene,
+        gt,
+        str(tmp_path / "out"),
+        write_vis=False,
+    )
     # + faceting of the 60-segment UV spheres (<0.3 %) and the 0.07 mm floor in quadrature
     assert r["mean_d2s"] == pytest.approx(d_mm, rel=0.04, abs=0.02)
     assert r["mean_s2d"] == pytest.approx(d_mm, rel=0.04, abs=0.02)
@@ -86,13 +93,14 @@ def test_culling_removes_what_the_masks_exclude_and_pgsr_mode_keeps_it(scan, tmp
     V, F = fixtures.sphere_mesh(DTU_RADIUS, resolution=60)
     # a floater 3 mm above the sphere top: in every view's frame, outside every silhouette
     Vb, Fb = fixtures.sphere_mesh(0.1, center=(0, 0, DTU_RADIUS + 0.25), resolution=20)
-    path = write_mesh(str(tmp_path / "m.ply"), np.concatenate([V, Vb]),
-                      np.concatenate([F, Fb + len(V)]))
+    path = write_mesh(
+        str(tmp_path / "m.ply"), np.concatenate([V, Vb]), np.concatenate([F, Fb + len(V)])
+    )
     # our views are 160x120, a tenth of DTU's 1600x1200: the 24 px disk becomes 3 px
-    culled = dtu.evaluate_scan(path, 24, scene, gt, str(tmp_path / "a"), write_vis=False,
-                               dilation_radius=3)
-    raw = dtu.evaluate_scan(path, 24, scene, gt, str(tmp_path / "b"), cull=False,
-                            write_vis=False)
+    culled = dtu.evaluate_scan(
+        path, 24, scene, gt, str(tmp_path / "a"), write_vis=False, dilation_radius=3
+    )
+    raw = dtu.evaluate_scan(path, 24, scene, gt, str(tmp_path / "b"), cull=False, write_vis=False)
     assert culled["n_vertices_after_cull"] == len(V)
     assert raw["n_vertices_after_cull"] == len(V) + len(Vb)
     assert culled["mean_d2s"] < 0.1

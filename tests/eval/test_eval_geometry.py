@@ -17,7 +17,10 @@ def test_sphere_against_larger_sphere_gives_radius_gap(tmp_path):
     assert r["completeness"] == pytest.approx(0.05, abs=0.001)
     assert r["chamfer"] == pytest.approx(0.05, abs=0.001)
     assert r["f1"] == 1.0
-    assert r["distance"] == {"accuracy": "to the GT surface", "completeness": "to the predicted surface"}
+    assert r["distance"] == {
+        "accuracy": "to the GT surface",
+        "completeness": "to the predicted surface",
+    }
     # point-to-point: the sampling floor (~3e-3 here) adds to the gap
     p = geometry.score_geometry(pred, gt, threshold=0.1, n_samples=40_000, distance="points")
     assert p["chamfer"] == pytest.approx(0.05, abs=0.004) and p["chamfer"] > r["chamfer"] + 5e-4
@@ -49,8 +52,9 @@ def test_surface_distance_self_score_is_zero_and_points_score_uses_the_gt_surfac
     o3d.io.write_point_cloud(pts_path, o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)))
     V2, F2 = fixtures.sphere_mesh(1.02, resolution=60)
     pred = write_mesh(str(tmp_path / "p.ply"), V2, F2)
-    r = geometry.score_geometry(pred, pts_path, threshold=0.1, n_samples=50_000,
-                                gt_surface_path=mesh)
+    r = geometry.score_geometry(
+        pred, pts_path, threshold=0.1, n_samples=50_000, gt_surface_path=mesh
+    )
     assert r["accuracy"] == pytest.approx(0.02, abs=5e-4)
     assert r["completeness"] == pytest.approx(0.02, abs=5e-4)
     with pytest.raises(DatasetError, match="pts.ply: the ground-truth surface has no triangles"):

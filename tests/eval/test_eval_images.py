@@ -27,6 +27,7 @@ def test_psnr_known_value():
 
 def test_ssim_is_the_gaussian_11x11_sigma_1_5_definition():
     img, gt = _pair()
+
     # independent SSIM: Gaussian sigma 1.5 truncated at 3.5 sigma (11 taps), population
     # statistics, C1 = 0.01^2, C2 = 0.03^2, mean over the interior (skimage crops 5 px)
     def filt(a):
@@ -39,8 +40,8 @@ def test_ssim_is_the_gaussian_11x11_sigma_1_5_definition():
         vx = filt(x * x) - mx * mx
         vy = filt(y * y) - my * my
         cxy = filt(x * y) - mx * my
-        C1, C2 = 0.01 ** 2, 0.03 ** 2
-        s = ((2 * mx * my + C1) * (2 * cxy + C2)) / ((mx ** 2 + my ** 2 + C1) * (vx + vy + C2))
+        C1, C2 = 0.01**2, 0.03**2
+        s = ((2 * mx * my + C1) * (2 * cxy + C2)) / ((mx**2 + my**2 + C1) * (vx + vy + C2))
         vals.append(s[5:-5, 5:-5].mean())
     assert images.ssim(img, gt) == pytest.approx(np.mean(vals), abs=1e-6)
     # and it is not scikit-image's default (7x7 uniform window, sample covariance)
@@ -78,10 +79,14 @@ def test_lpips_from_local_weights(tmp_path, monkeypatch):
     net = images.LPIPSVGG()
     wdir = tmp_path / "w"
     wdir.mkdir()
-    torch.save({f"features.{k}": v.half() for k, v in net.features.state_dict().items()},
-               wdir / "vgg16-397923af.pth")
-    torch.save({f"lin{i}.model.1.weight": l.weight.detach().abs() for i, l in enumerate(net.lins)},
-               wdir / "vgg.pth")
+    torch.save(
+        {f"features.{k}": v.half() for k, v in net.features.state_dict().items()},
+        wdir / "vgg16-397923af.pth",
+    )
+    torch.save(
+        {f"lin{i}.model.1.weight": l.weight.detach().abs() for i, l in enumerate(net.lins)},
+        wdir / "vgg.pth",
+    )
     monkeypatch.setenv(images.LPIPS_ENV, str(wdir))
     model, status = images.load_lpips("3dgs")
     assert model is not None and "3dgs" in status

@@ -22,13 +22,16 @@ def test_ray_hits_lie_on_the_visible_surface(cams):
     assert (hits @ c > 0).all()
 
 
-@pytest.mark.parametrize("combine,squared,expect", [("sum", False, 0.1), ("mean", False, 0.05),
-                                                    ("sum", True, 2 * 0.05 ** 2)])
+@pytest.mark.parametrize(
+    "combine,squared,expect",
+    [("sum", False, 0.1), ("mean", False, 0.05), ("sum", True, 2 * 0.05**2)],
+)
 def test_offset_sphere_chamfer_conventions(tmp_path, cams, combine, squared, expect):
     gt = write_mesh(str(tmp_path / "gt.ply"), *fixtures.sphere_mesh(1.0, resolution=80))
     pr = write_mesh(str(tmp_path / "pr.ply"), *fixtures.sphere_mesh(1.05, resolution=80))
-    r = nerf.evaluate_mesh(pr, gt, cams, n_points=20_000, combine=combine, squared=squared,
-                           out_dir=str(tmp_path))
+    r = nerf.evaluate_mesh(
+        pr, gt, cams, n_points=20_000, combine=combine, squared=squared, out_dir=str(tmp_path)
+    )
     assert r["chamfer"] == pytest.approx(expect, rel=0.08)
     assert r["chamfer_x1e2"] == pytest.approx(100 * r["chamfer"])
     assert r["n_gt_points"] == 20_000 and r["n_gt_hits"] > 20_000
@@ -59,8 +62,9 @@ def test_scale_undo(tmp_path, cams):
 
 
 def test_no_hits_is_an_error(tmp_path, cams):
-    gt = write_mesh(str(tmp_path / "gt.ply"),
-                    *fixtures.sphere_mesh(0.1, center=(50, 0, 0), resolution=10))
+    gt = write_mesh(
+        str(tmp_path / "gt.ply"), *fixtures.sphere_mesh(0.1, center=(50, 0, 0), resolution=10)
+    )
     with pytest.raises(DatasetError, match="no test-camera ray"):
         nerf.evaluate_mesh(gt, gt, cams, n_points=100)
 
@@ -74,8 +78,12 @@ def test_mip360_split_and_folders():
     assert mip360.image_folder("kitchen") == "images_2"
     with pytest.raises(DatasetError, match="not a Mip-NeRF 360 scene"):
         mip360.image_folder("lego")
-    g = mip360.group_means({"garden": {"psnr": 25.0, "ssim": 0.8, "lpips": None},
-                            "stump": {"psnr": 27.0, "ssim": 0.7, "lpips": None},
-                            "room": {"psnr": 30.0, "ssim": 0.9, "lpips": 0.2}})
+    g = mip360.group_means(
+        {
+            "garden": {"psnr": 25.0, "ssim": 0.8, "lpips": None},
+            "stump": {"psnr": 27.0, "ssim": 0.7, "lpips": None},
+            "room": {"psnr": 30.0, "ssim": 0.9, "lpips": 0.2},
+        }
+    )
     assert g["outdoor"]["psnr"] == 26.0 and g["outdoor"]["lpips"] is None
     assert g["indoor"]["lpips"] == 0.2 and g["indoor"]["n_scenes"] == 1

@@ -69,8 +69,13 @@ def test_one_failing_scene_does_not_stop_the_others(dtu_root, tmp_path):
     flag = os.path.join(dtu_root, "scan3", "FAIL")
     open(flag, "w").close()
     try:
-        res = suite.run_suite("dtu", dtu_root, str(tmp_path / "out"), train_fn=fake_pipeline,
-                              score_opts={"cull": False})
+        res = suite.run_suite(
+            "dtu",
+            dtu_root,
+            str(tmp_path / "out"),
+            train_fn=fake_pipeline,
+            score_opts={"cull": False},
+        )
     finally:
         os.remove(flag)
     st = {r["scene"]: r["status"] for r in res["rows"]}
@@ -99,13 +104,22 @@ def test_a_killed_scene_is_recorded_and_the_others_go_on(dtu_root, tmp_path):
     flag = os.path.join(dtu_root, "scan2", "KILL")
     open(flag, "w").close()
     try:
-        res = suite.run_suite("dtu", dtu_root, str(tmp_path / "out"), train_fn=fake_pipeline,
-                              score_opts={"cull": False}, jobs=1)
+        res = suite.run_suite(
+            "dtu",
+            dtu_root,
+            str(tmp_path / "out"),
+            train_fn=fake_pipeline,
+            score_opts={"cull": False},
+            jobs=1,
+        )
     finally:
         os.remove(flag)
     rows = {r["scene"]: r for r in res["rows"]}
     assert {k: r["status"] for k, r in rows.items()} == {
-        "scan1": "done", "scan2": "crashed", "scan3": "done"}
+        "scan1": "done",
+        "scan2": "crashed",
+        "scan3": "done",
+    }
     dead = rows["scan2"]
     assert dead["signal"] == "SIGKILL" and "training scan2 until the kill" in dead["log_tail"]
     saved = json.load(open(os.path.join(str(tmp_path / "out"), "scan2", suite.RESULT_FILE)))
@@ -126,24 +140,56 @@ def test_unknown_scene_and_bad_root(dtu_root, tmp_path):
 
 def test_cli_suite_and_eval(dtu_root, tmp_path, capsys):
     out = str(tmp_path / "out")
-    rc = cli.main(["suite", "--dataset", "dtu", "--root", dtu_root, "-o", out, "--scenes", "2",
-                   "--train-fn", "tests.helpers.fake_train:fake_pipeline"])
+    rc = cli.main(
+        [
+            "suite",
+            "--dataset",
+            "dtu",
+            "--root",
+            dtu_root,
+            "-o",
+            out,
+            "--scenes",
+            "2",
+            "--train-fn",
+            "tests.helpers.fake_train:fake_pipeline",
+        ]
+    )
     assert rc == 0
     assert "| scan2 |" in capsys.readouterr().out
     # re-score the run directory with the generic metrics against the GT sphere
     V, F = fixtures.sphere_mesh(0.5, resolution=60)
     gt = write_mesh(str(tmp_path / "gt.ply"), V, F)
-    rc = cli.main(["eval", os.path.join(out, "scan2"), "--gt", gt, "--threshold", "0.05",
-                   "--samples", "20000"])
+    rc = cli.main(
+        [
+            "eval",
+            os.path.join(out, "scan2"),
+            "--gt",
+            gt,
+            "--threshold",
+            "0.05",
+            "--samples",
+            "20000",
+        ]
+    )
     assert rc == 0
     m = json.load(open(os.path.join(out, "scan2", "metrics.json")))
     assert m["preset"] == "dtu"  # the pipeline's keys are kept
     assert m["eval"]["geometry"]["chamfer"] == pytest.approx(0.02, abs=0.004)
     assert m["eval"]["geometry"]["f1"] == pytest.approx(1.0)
     # and with the DTU protocol, in mm
-    rc = cli.main(["eval", os.path.join(out, "scan2"), "--protocol", "dtu", "--gt",
-                   os.path.join(dtu_root, "Offical_DTU_Dataset"), "--scene",
-                   os.path.join(dtu_root, "scan2")])
+    rc = cli.main(
+        [
+            "eval",
+            os.path.join(out, "scan2"),
+            "--protocol",
+            "dtu",
+            "--gt",
+            os.path.join(dtu_root, "Offical_DTU_Dataset"),
+            "--scene",
+            os.path.join(dtu_root, "scan2"),
+        ]
+    )
     assert rc == 0
     m = json.load(open(os.path.join(out, "scan2", "metrics.json")))
     assert m["eval"]["dtu"]["overall"] == pytest.approx(0.02 * DTU_SCALE[0, 0], abs=0.05)
@@ -152,8 +198,15 @@ def test_cli_suite_and_eval(dtu_root, tmp_path, capsys):
 
 
 def test_ablation_k_rows(dtu_root, tmp_path):
-    res = suite.run_suite("dtu", dtu_root, str(tmp_path / "out"), train_fn=fake_pipeline,
-                          scenes=["1"], ablation_k=[1, 12], score_opts={"cull": False})
+    res = suite.run_suite(
+        "dtu",
+        dtu_root,
+        str(tmp_path / "out"),
+        train_fn=fake_pipeline,
+        scenes=["1"],
+        ablation_k=[1, 12],
+        score_opts={"cull": False},
+    )
     ks = sorted(r["ablation_k"] for r in res["rows"] if "ablation_k" in r)
     assert ks == [1, 12]
     md = open(res["markdown"]).read()
@@ -161,19 +214,34 @@ def test_ablation_k_rows(dtu_root, tmp_path):
 
 
 def test_parallel_local_workers(dtu_root, tmp_path):
-    res = suite.run_suite("dtu", dtu_root, str(tmp_path / "out"), train_fn=fake_pipeline,
-                          jobs=2, score_opts={"cull": False})
+    res = suite.run_suite(
+        "dtu",
+        dtu_root,
+        str(tmp_path / "out"),
+        train_fn=fake_pipeline,
+        jobs=2,
+        score_opts={"cull": False},
+    )
     assert [r["status"] for r in res["rows"]] == ["done"] * 3
     assert {r["device"] for r in res["rows"]} == {"cpu"}
 
 
-@pytest.mark.skipif(bool(os.environ.get("TRIAGS_SKIP_RAY")),
-                    reason="TRIAGS_SKIP_RAY set (a local Ray instance takes 8-27 s to start here)")
+@pytest.mark.skipif(
+    bool(os.environ.get("TRIAGS_SKIP_RAY")),
+    reason="TRIAGS_SKIP_RAY set (a local Ray instance takes 8-27 s to start here)",
+)
 def test_ray_backend_local(dtu_root, tmp_path):
     ray = pytest.importorskip("ray")
     try:
-        res = suite.run_suite("dtu", dtu_root, str(tmp_path / "out"), train_fn=fake_pipeline,
-                              scenes=["1", "2"], ray_address="local", score_opts={"cull": False})
+        res = suite.run_suite(
+            "dtu",
+            dtu_root,
+            str(tmp_path / "out"),
+            train_fn=fake_pipeline,
+            scenes=["1", "2"],
+            ray_address="local",
+            score_opts={"cull": False},
+        )
     finally:
         ray.shutdown()
     st = [r["status"] for r in res["rows"]]

@@ -95,8 +95,9 @@ def test_metric_of_an_offset_surface(toy, offset_tau, expect):
 
 def test_mesh_points_modes(tmp_path):
     V, F = fixtures.sphere_mesh(1.0, resolution=10)
-    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.concatenate([V, [[9, 9, 9]]])),
-                                  o3d.utility.Vector3iVector(F))
+    m = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(np.concatenate([V, [[9, 9, 9]]])), o3d.utility.Vector3iVector(F)
+    )
     p = str(tmp_path / "m.ply")
     o3d.io.write_triangle_mesh(p, m)
     assert len(tnt.mesh_to_points(p).points) == len(V)  # the unreferenced vertex is dropped

@@ -15,28 +15,48 @@ import torch
 from triags.cameras import Camera, look_at
 
 
-def ring_pose(pose=0, width=64, height=48, dtype=torch.float32, fx=None, cx_off=0.0,
-              cy_off=0.0, dist=3.0, skew=0.0):
+def ring_pose(
+    pose=0,
+    width=64,
+    height=48,
+    dtype=torch.float32,
+    fx=None,
+    cx_off=0.0,
+    cy_off=0.0,
+    dist=3.0,
+    skew=0.0,
+):
     """``(viewmat, K)`` of view ``pose`` on a rising ring around the origin, with an off-centre
     principal point: each pose sees the scene from another side and height."""
     ang = 0.9 * pose
     eye = [dist * math.sin(ang), -dist * math.cos(ang), 0.6 + 0.3 * pose]
     vm = look_at(eye, [0.05 * pose, 0.0, 0.0]).to(dtype)
     fx = fx or 1.1 * width
-    K = torch.tensor([[fx, skew, width / 2 + cx_off], [0.0, 1.05 * fx, height / 2 + cy_off],
-                      [0.0, 0.0, 1.0]], dtype=dtype)
+    K = torch.tensor(
+        [[fx, skew, width / 2 + cx_off], [0.0, 1.05 * fx, height / 2 + cy_off], [0.0, 0.0, 1.0]],
+        dtype=dtype,
+    )
     return vm, K
 
 
-def camera_at(eye, target=(0.0, 0.0, 0.0), width=64, height=48, f=70.0, uid=0, name=None,
-              offset=(0.3, -0.2)):
+def camera_at(
+    eye, target=(0.0, 0.0, 0.0), width=64, height=48, f=70.0, uid=0, name=None, offset=(0.3, -0.2)
+):
     """A float64 ``Camera`` at ``eye`` looking at ``target`` (z up), focal ``f`` pixels, the
     principal point ``offset`` pixels off the image centre (off-centre by default, so that the
     +0.5 / cx handling is exercised)."""
-    K = torch.tensor([[f, 0.0, width / 2 + offset[0]], [0.0, f, height / 2 + offset[1]],
-                      [0.0, 0.0, 1.0]], dtype=torch.float64)
-    return Camera(K=K, viewmat=look_at(eye, target, up=(0.0, 0.0, 1.0)), width=width,
-                  height=height, uid=uid, name=name or f"v{uid}")
+    K = torch.tensor(
+        [[f, 0.0, width / 2 + offset[0]], [0.0, f, height / 2 + offset[1]], [0.0, 0.0, 1.0]],
+        dtype=torch.float64,
+    )
+    return Camera(
+        K=K,
+        viewmat=look_at(eye, target, up=(0.0, 0.0, 1.0)),
+        width=width,
+        height=height,
+        uid=uid,
+        name=name or f"v{uid}",
+    )
 
 
 def ring_cameras(n=9, radius=3.0, elev=2.0, spread_deg=40.0, name="v{}", **kw):

@@ -21,8 +21,10 @@ DTU_RADIUS = 0.5
 
 
 def write_mesh(path: str, V, F) -> str:
-    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(V, np.float64)),
-                                  o3d.utility.Vector3iVector(np.asarray(F, np.int32)))
+    m = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(np.asarray(V, np.float64)),
+        o3d.utility.Vector3iVector(np.asarray(F, np.int32)),
+    )
     o3d.io.write_triangle_mesh(path, m)
     return path
 
@@ -81,8 +83,9 @@ def make_tnt(tmp, scene="Toy"):
     for i in range(16):
         a = 2 * np.pi * i / 16
         eye = np.array([1.2 * np.cos(a), 1.2 * np.sin(a), 0.3 + 0.1 * np.sin(3 * a)])
-        c2ws.append(fixtures.c2w_of(Camera(K=np.eye(3), viewmat=look_at(eye, [0, 0, 0]),
-                                           width=8, height=8)))
+        c2ws.append(
+            fixtures.c2w_of(Camera(K=np.eye(3), viewmat=look_at(eye, [0, 0, 0]), width=8, height=8))
+        )
     gt_dir = os.path.join(tmp, scene)
     lo = apply(TNT_TRANS, np.zeros((1, 3)))[0] - 0.6
     fixtures.write_tnt_gt(gt_dir, scene, apply(TNT_TRANS, col), c2ws, TNT_TRANS, lo, lo + 1.2)

@@ -16,9 +16,21 @@ from tests.helpers.eval_scenes import DTU_RADIUS, write_mesh
 from triags.eval import fixtures
 
 
-def fake_pipeline(scene_path, out_dir, *, method="triags", preset="auto", iterations=None,
-                  downscale=None, eval_split=None, device=None, resume=False, mesh=True,
-                  overrides=None, progress=True):
+def fake_pipeline(
+    scene_path,
+    out_dir,
+    *,
+    method="triags",
+    preset="auto",
+    iterations=None,
+    downscale=None,
+    eval_split=None,
+    device=None,
+    resume=False,
+    mesh=True,
+    overrides=None,
+    progress=True,
+):
     name = os.path.basename(os.path.normpath(scene_path))
     if os.path.isfile(os.path.join(scene_path, "FAIL")):
         raise RuntimeError(f"simulated crash in {name}")
@@ -30,8 +42,15 @@ def fake_pipeline(scene_path, out_dir, *, method="triags", preset="auto", iterat
     k = (overrides or {}).get("tggc", {}).get("k", 0)
     V, F = fixtures.sphere_mesh(DTU_RADIUS + 0.01 * scan + 0.001 * k, resolution=60)
     write_mesh(os.path.join(out_dir, "mesh.ply"), V, F)
-    metrics = {"scene": name, "method": method, "preset": preset, "device": device,
-               "downscale": downscale, "iterations": iterations, "resume": resume}
+    metrics = {
+        "scene": name,
+        "method": method,
+        "preset": preset,
+        "device": device,
+        "downscale": downscale,
+        "iterations": iterations,
+        "resume": resume,
+    }
     with open(os.path.join(out_dir, "metrics.json"), "w") as f:
         json.dump(metrics, f)
     with open(os.path.join(os.path.dirname(os.path.normpath(out_dir)), "calls.log"), "a") as f:

@@ -23,10 +23,22 @@ STEPS = 40
 def config():
     from triags.train.config import build_config
 
-    return build_config("radegs", "none", device="cpu", overrides={
-        "iterations": STEPS, "checkpoint_interval": 5, "keep_checkpoints": 2, "log_interval": 5,
-        "densification_interval": 15, "densify_from_iter": 200, "opacity_reset_interval": 3000,
-        "regularization_from_iter": 10000, "sh_increase_interval": 500})
+    return build_config(
+        "radegs",
+        "none",
+        device="cpu",
+        overrides={
+            "iterations": STEPS,
+            "checkpoint_interval": 5,
+            "keep_checkpoints": 2,
+            "log_interval": 5,
+            "densification_interval": 15,
+            "densify_from_iter": 200,
+            "opacity_reset_interval": 3000,
+            "regularization_from_iter": 10000,
+            "sh_increase_interval": 500,
+        },
+    )
 
 
 def main(out: str, step: int, mode: str) -> int:

@@ -3,8 +3,18 @@
 import torch
 
 
-def random_gaussians(n=200, seed=0, dtype=torch.float32, sh_degree=None, C=3, spread=0.6,
-                     scale_lo=0.02, scale_hi=0.15, opacity_lo=0.02, opacity_hi=0.99):
+def random_gaussians(
+    n=200,
+    seed=0,
+    dtype=torch.float32,
+    sh_degree=None,
+    C=3,
+    spread=0.6,
+    scale_lo=0.02,
+    scale_hi=0.15,
+    opacity_lo=0.02,
+    opacity_hi=0.99,
+):
     """``n`` Gaussians in the cube of half-side ``spread`` around the origin, drawn in ``dtype``
     from ``seed``: (means, quats, scales, opacities, colors). Colours are ``C`` channels in
     [0, 1), or SH coefficients (n, (sh_degree + 1)**2, 3) when ``sh_degree`` is given."""

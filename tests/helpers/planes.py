@@ -38,7 +38,11 @@ def plane_texture(cam, normal, offset, dtype=torch.float64):
     """Grey image of a smoothly textured plane seen by ``cam`` (texture fixed in world space)."""
     t = plane_depth(cam, normal, offset, dtype)
     X = cam.center.to(dtype) + t[..., None] * rays(cam, dtype)
-    g = 0.5 + 0.25 * torch.sin(7.0 * X[..., 0] + 1.0) * torch.cos(5.0 * X[..., 1]) + 0.2 * torch.sin(11.0 * X[..., 1] + 3.0 * X[..., 0])
+    g = (
+        0.5
+        + 0.25 * torch.sin(7.0 * X[..., 0] + 1.0) * torch.cos(5.0 * X[..., 1])
+        + 0.2 * torch.sin(11.0 * X[..., 1] + 3.0 * X[..., 0])
+    )
     return torch.where(t > 0, g, torch.zeros_like(g))
 
 

@@ -9,7 +9,10 @@ from triags.losses.multiview import (
     sample_depth,
 )
 
-NW = torch.tensor([0.2, -0.1, 1.0], dtype=torch.float64) / torch.tensor([0.2, -0.1, 1.0]).norm().item()
+NW = (
+    torch.tensor([0.2, -0.1, 1.0], dtype=torch.float64)
+    / torch.tensor([0.2, -0.1, 1.0]).norm().item()
+)
 OFF = 0.05
 
 
@@ -35,6 +38,7 @@ def test_sample_depth_exact_on_planes_and_gates_holes():
 
 def plane_depth_at(cam, uv):
     from triags.cameras import backproject_depth
+
     X1 = backproject_depth(torch.ones(len(uv), dtype=torch.float64), cam.K, cam.viewmat, uv)
     C = cam.center
     return (OFF - NW @ C) / ((X1 - C) @ NW)
@@ -51,7 +55,9 @@ def test_geo_loss_zero_for_exact_depth_and_grows_with_error():
     errs = []
     for s in (1.005, 1.01, 1.02):
         d = (D[2] * s).requires_grad_(True)
-        geo_s, _, info_s = multiview_losses(cams[2], {"median_depth": d, "normal": N[2]}, cams[3], nb)
+        geo_s, _, info_s = multiview_losses(
+            cams[2], {"median_depth": d, "normal": N[2]}, cams[3], nb
+        )
         errs.append(info_s["error"][info_s["mask"]].mean().item())
         geo_s.backward()
         assert d.grad.abs().sum() > 0
@@ -87,5 +93,7 @@ def test_ncc_with_a_double_resolution_grey_image():
     Gb = [plane_texture(c, NW, OFF) for c in big]
     pix = torch.tensor([[20, 20], [40, 30], [60, 40]])
     w = torch.ones(3, dtype=torch.float64)
-    loss, n = ncc_homography_loss(cams[1], D[1], N[1], cams[3], Gb[1], Gb[3], pix, w, MultiViewConfig())
+    loss, n = ncc_homography_loss(
+        cams[1], D[1], N[1], cams[3], Gb[1], Gb[3], pix, w, MultiViewConfig()
+    )
     assert n == 3 and float(loss) < 0.01

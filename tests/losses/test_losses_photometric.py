@@ -10,15 +10,25 @@ def _pair(seed=0, H=40, W=52):
     g = torch.Generator().manual_seed(seed)
     a = torch.rand(H, W, 3, generator=g, dtype=torch.float64)
     # a correlated, blurred-and-noisy copy so SSIM is far from both 0 and 1
-    b = (0.7 * a + 0.3 * torch.roll(a, 2, dims=1) + 0.05 * torch.randn(H, W, 3, generator=g, dtype=torch.float64)).clamp(0, 1)
+    b = (
+        0.7 * a
+        + 0.3 * torch.roll(a, 2, dims=1)
+        + 0.05 * torch.randn(H, W, 3, generator=g, dtype=torch.float64)
+    ).clamp(0, 1)
     return a, b
 
 
 def test_ssim_matches_skimage():
     a, b = _pair()
     ref_scalar, ref_map = structural_similarity(
-        a.numpy(), b.numpy(), gaussian_weights=True, sigma=1.5, use_sample_covariance=False,
-        data_range=1, channel_axis=-1, full=True,
+        a.numpy(),
+        b.numpy(),
+        gaussian_weights=True,
+        sigma=1.5,
+        use_sample_covariance=False,
+        data_range=1,
+        channel_axis=-1,
+        full=True,
     )
     ours_map = ssim_map(a, b)
     # interior pixels (window inside the image) do not depend on the padding

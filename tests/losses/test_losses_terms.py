@@ -30,18 +30,20 @@ def step(terms, state, s, cams, i, r, gen):
     j = terms.pick_neighbor(state, s, i, gen)
     if j is None:
         return None, {}, None
-    loss, log = terms(state, s, cams, i, r, j, render(cams[j]), image(cams[i]), image(cams[j]),
-                      gen)
+    loss, log = terms(state, s, cams, i, r, j, render(cams[j]), image(cams[i]), image(cams[j]), gen)
     return loss, log, j
 
 
 def test_terms_run_pgsr_and_tggc_against_one_rendered_neighbour(tmp_path):
     cams = ring_cameras(n=6, spread_deg=25.0, width=48, height=36, f=48.0)
     gen = torch.Generator().manual_seed(0)
-    terms = MultiViewTerms(MultiViewConfig(enabled=True),
-                           TGGCConfig(enabled=True, k=4, n_pixels=512,
-                                      dump_dir=str(tmp_path / "res"), dump_every=1),
-                           extent=3.0, iterations=20, start_step=10)
+    terms = MultiViewTerms(
+        MultiViewConfig(enabled=True),
+        TGGCConfig(enabled=True, k=4, n_pixels=512, dump_dir=str(tmp_path / "res"), dump_every=1),
+        extent=3.0,
+        iterations=20,
+        start_step=10,
+    )
     state = terms.initialize_state(cams, out_dir=tmp_path)
     assert (tmp_path / "multi_view.json").is_file()
     assert all(len(nb) > 0 for nb in state.neighbors)
@@ -65,8 +67,7 @@ def test_terms_run_pgsr_and_tggc_against_one_rendered_neighbour(tmp_path):
 
 def test_disabled_terms_do_nothing():
     cams = ring_cameras(n=3, width=16, height=12, f=16.0)
-    terms = MultiViewTerms(MultiViewConfig(), TGGCConfig(), extent=3.0, iterations=10,
-                           start_step=0)
+    terms = MultiViewTerms(MultiViewConfig(), TGGCConfig(), extent=3.0, iterations=10, start_step=0)
     state = terms.initialize_state(cams)
     gen = torch.Generator().manual_seed(0)
     assert not terms.enabled and state.neighbors == [[], [], []]
@@ -79,9 +80,13 @@ def test_tggc_waits_for_its_own_start_fraction():
     after ``start_frac * iterations`` (its sigma schedule starts there too)."""
     cams = ring_cameras(n=6, spread_deg=25.0, width=48, height=36, f=48.0)
     gen = torch.Generator().manual_seed(0)
-    terms = MultiViewTerms(MultiViewConfig(enabled=True),
-                           TGGCConfig(enabled=True, k=4, n_pixels=256, start_frac=0.8),
-                           extent=3.0, iterations=20, start_step=10)
+    terms = MultiViewTerms(
+        MultiViewConfig(enabled=True),
+        TGGCConfig(enabled=True, k=4, n_pixels=256, start_frac=0.8),
+        extent=3.0,
+        iterations=20,
+        start_step=10,
+    )
     state = terms.initialize_state(cams)
     for s, c in enumerate(cams, start=1):
         step(terms, state, s, cams, s - 1, render(c), gen)
@@ -91,10 +96,15 @@ def test_tggc_waits_for_its_own_start_fraction():
     _, log, _ = step(terms, state, 17, cams, 2, render(cams[2], scale=1.02), gen)
     assert "mv_geo" in log and "tggc" in log
     # its sigma decays from the TGGC start (step 16): a quarter of the way at step 17
-    assert log["tggc_sigma"] == pytest.approx(3.0 * 0.03 * 0.1 ** 0.25, rel=1e-9)
+    assert log["tggc_sigma"] == pytest.approx(3.0 * 0.03 * 0.1**0.25, rel=1e-9)
     # TGGC alone with a late start: no neighbour is rendered before it
-    late = MultiViewTerms(MultiViewConfig(), TGGCConfig(enabled=True, k=4, start_frac=0.8),
-                          extent=3.0, iterations=20, start_step=10)
+    late = MultiViewTerms(
+        MultiViewConfig(),
+        TGGCConfig(enabled=True, k=4, start_frac=0.8),
+        extent=3.0,
+        iterations=20,
+        start_step=10,
+    )
     st = late.initialize_state(cams)
     assert late.pick_neighbor(st, 12, 2, gen) is None
     assert late.pick_neighbor(st, 17, 2, gen) is not None
@@ -103,7 +113,9 @@ def test_tggc_waits_for_its_own_start_fraction():
 def test_config_dicts_reject_unknown_keys():
     from triags.errors import ConfigError
 
-    assert MultiViewConfig.from_dict({"enabled": True, "num_neighbors": 12, "ncc_scale": 0.5}).enabled
+    assert MultiViewConfig.from_dict(
+        {"enabled": True, "num_neighbors": 12, "ncc_scale": 0.5}
+    ).enabled
     assert TGGCConfig.from_dict({"enabled": True, "k": 4}).k == 4
     with pytest.raises(ConfigError, match="multi_view"):
         MultiViewConfig.from_dict({"enabeld": True})

@@ -35,8 +35,16 @@ def _run(scene, ref_depth, nb_depths=None, **kw):
     nb_depths = [D[j] for j in NBS] if nb_depths is None else nb_depths
     cfg = TGGCConfig(**{k: v for k, v in kw.items() if k in TGGCConfig.__dataclass_fields__})
     rest = {k: v for k, v in kw.items() if k not in TGGCConfig.__dataclass_fields__}
-    return tggc_loss(cams[REF], ref_depth, [cams[j] for j in NBS], nb_depths, extent=EXTENT, cfg=cfg,
-                     generator=torch.Generator().manual_seed(0), **rest)
+    return tggc_loss(
+        cams[REF],
+        ref_depth,
+        [cams[j] for j in NBS],
+        nb_depths,
+        extent=EXTENT,
+        cfg=cfg,
+        generator=torch.Generator().manual_seed(0),
+        **rest,
+    )
 
 
 def test_consensus_is_the_rendered_point_when_depths_are_exact(scene):
@@ -61,10 +69,15 @@ def test_perturbed_reference_depth_gives_residual_of_right_sign_and_size(scene, 
     pix = info["pixels"][v]
     # X* sits on the neighbours' surface: X_r - X* is delta along the reference ray (z = 1 ray)
     from triags.cameras import backproject_depth
+
     uv = pix.double() + 0.5
     X_true = backproject_depth(D[REF][pix[:, 1], pix[:, 0]], cams[REF].K, cams[REF].viewmat, uv)
-    ray_len = (backproject_depth(torch.ones(len(uv), dtype=torch.float64), cams[REF].K, cams[REF].viewmat, uv)
-               - cams[REF].center).norm(dim=-1)
+    ray_len = (
+        backproject_depth(
+            torch.ones(len(uv), dtype=torch.float64), cams[REF].K, cams[REF].viewmat, uv
+        )
+        - cams[REF].center
+    ).norm(dim=-1)
     err_true = (info["X_star"][v] - X_true).norm(dim=-1)
     assert err_true.median() < 0.05 * abs(delta)
     ratio = info["residual"][v] / (abs(delta) * ray_len)
@@ -77,7 +90,9 @@ def test_perturbed_reference_depth_gives_residual_of_right_sign_and_size(scene, 
 
 def test_occluded_neighbour_is_gated_out(scene):
     cams, D = scene
-    occ = rect_occluder_depth(cams[1], D[1], center=(0.0, 0.0, 1.0), half=0.5, normal=(0.0, 0.0, 1.0))
+    occ = rect_occluder_depth(
+        cams[1], D[1], center=(0.0, 0.0, 1.0), half=0.5, normal=(0.0, 0.0, 1.0)
+    )
     hit = occ < D[1] - 1e-9
     assert hit.float().mean() > 0.03
     nbd = [occ if j == 1 else D[j] for j in NBS]
@@ -88,8 +103,11 @@ def test_occluded_neighbour_is_gated_out(scene):
     newly = nogate["view_valid"][:, col] & ~info["view_valid"][:, col]
     assert newly.sum() > 20
     from triags.cameras import backproject_depth, project
+
     pix = info["pixels"][newly]
-    X = backproject_depth(D[REF][pix[:, 1], pix[:, 0]], cams[REF].K, cams[REF].viewmat, pix.double() + 0.5)
+    X = backproject_depth(
+        D[REF][pix[:, 1], pix[:, 0]], cams[REF].K, cams[REF].viewmat, pix.double() + 0.5
+    )
     uv, _ = project(X, cams[1].K, cams[1].viewmat)
     ij = uv.floor().long()
     near = torch.zeros(len(ij), dtype=torch.bool)
@@ -114,8 +132,12 @@ def test_batched_solver_matches_float64_reference():
     w = torch.rand(200, 5, generator=g, dtype=torch.float64) + 0.1
     Aw = (A * w.sqrt()[..., None, None]).reshape(200, 10, 4).numpy()
     ref = np.stack([np.linalg.svd(a)[2][-1] for a in Aw])
-    for solver, dt, tol in [("eigh", torch.float64, 1e-9), ("svd", torch.float64, 1e-9),
-                            ("svd", torch.float32, 1e-3), ("eigh", torch.float32, 1e-2)]:
+    for solver, dt, tol in [
+        ("eigh", torch.float64, 1e-9),
+        ("svd", torch.float64, 1e-9),
+        ("svd", torch.float32, 1e-3),
+        ("eigh", torch.float32, 1e-2),
+    ]:
         h = solve_dlt(A.to(dt), w.to(dt), solver, dt).double().numpy()
         cos = np.abs((h * ref).sum(-1)) / np.linalg.norm(h, axis=-1)
         assert np.all(1 - cos < tol), (solver, dt, (1 - cos).max())
@@ -158,7 +180,13 @@ def test_literal_mode_is_degenerate(scene):
     _, D = scene
     for dt, solver in [(torch.float64, "eigh"), (torch.float32, "svd")]:
         d = (D[REF].to(dt) * 1.1 + 0.05).requires_grad_(True)
-        loss, info = _run(scene, d, mode="literal", solver=solver, solve_dtype="float32" if dt == torch.float32 else "float64")
+        loss, info = _run(
+            scene,
+            d,
+            mode="literal",
+            solver=solver,
+            solve_dtype="float32" if dt == torch.float32 else "float64",
+        )
         v = info["valid"]
         assert info["n_valid"] > 0.9 * 4096
         assert info["residual"][v].max() < 1e-5 * EXTENT
@@ -233,8 +261,14 @@ def test_fused_consensus_solve_matches_pytorch(scene):
     _, D = scene
     outs = []
     for fused in (True, False):
-        d_ref = (D[REF] + 0.02 * torch.sin(torch.arange(D[REF].numel()).reshape(D[REF].shape)
-                                            .double() / 50)).float().requires_grad_(True)
+        d_ref = (
+            (
+                D[REF]
+                + 0.02 * torch.sin(torch.arange(D[REF].numel()).reshape(D[REF].shape).double() / 50)
+            )
+            .float()
+            .requires_grad_(True)
+        )
         d_nb = D[4].float().clone().requires_grad_(True)
         nbd = [d_nb if j == 4 else D[j].float() for j in NBS]
         loss, info = _run(scene, d_ref, nbd, irls_iters=2, fused=fused)
@@ -292,11 +326,18 @@ def test_fused_observations_match_pytorch_values_gates_and_gradients(scene):
     ref = cams[REF]
     nbs = [cams[j] for j in NBS]
     maps = [D[j].float().clone() for j in NBS]
-    maps[2] = rect_occluder_depth(cams[NBS[2]], D[NBS[2]], [0.0, 0.0, 0.3], 0.2, [0.0, 0.0, 1.0]).float()
+    maps[2] = rect_occluder_depth(
+        cams[NBS[2]], D[NBS[2]], [0.0, 0.0, 0.3], 0.2, [0.0, 0.0, 1.0]
+    ).float()
     maps[4] = maps[4][:50, :70].contiguous()  # a smaller map: its own bounds apply
     g = torch.Generator().manual_seed(5)
-    pix = torch.stack([torch.randint(0, ref.width, (3000,), generator=g),
-                       torch.randint(0, ref.height, (3000,), generator=g)], -1)
+    pix = torch.stack(
+        [
+            torch.randint(0, ref.width, (3000,), generator=g),
+            torch.randint(0, ref.height, (3000,), generator=g),
+        ],
+        -1,
+    )
     Dr = D[REF].float()
     d = (Dr[pix[:, 1], pix[:, 0]] * (1 + 0.03 * torch.randn(3000, generator=g))).clamp_min(0.1)
     uv = pix.float() + 0.5

@@ -58,13 +58,17 @@ def test_focus_sphere_drops_background_and_cleaning_keeps_largest():
     assert len(r) > 0 and r.max() < R_SPHERE + 3 * params.voxel_size
     # add a small detached blob: cleaning to one cluster removes it
     import open3d as o3d
+
     mesh = clean_mesh(mesh, num_cluster=1)
     blob = o3d.geometry.TriangleMesh.create_sphere(radius=0.05).translate([1.2, 0, 0])
     both = mesh + blob
     assert len(both.triangles) == len(mesh.triangles) + len(blob.triangles)
     cleaned = clean_mesh(both, num_cluster=1)
     assert len(cleaned.triangles) == len(mesh.triangles)
-    assert np.linalg.norm(np.asarray(cleaned.vertices), axis=1).max() < R_SPHERE + 3 * params.voxel_size
+    assert (
+        np.linalg.norm(np.asarray(cleaned.vertices), axis=1).max()
+        < R_SPHERE + 3 * params.voxel_size
+    )
 
 
 def test_empty_depth_gives_empty_mesh():
@@ -84,8 +88,9 @@ def test_contracted_tsdf_finds_the_sphere_and_round_trips_contraction():
     cams = _cameras(n=12)
     # normalised frame: centre 0, unit radius 1, so the sphere (r 0.5) lies inside the
     # uncontracted unit ball and the cameras (at 2) in the contracted shell
-    mesh = fuse_contracted([(c, _sphere_depth(c), None) for c in cams], [0, 0, 0], 1.0,
-                           resolution=64)
+    mesh = fuse_contracted(
+        [(c, _sphere_depth(c), None) for c in cams], [0, 0, 0], 1.0, resolution=64
+    )
     r = np.linalg.norm(np.asarray(mesh.vertices), axis=1)
     vox = 2 * 1.9 / 64  # contracted voxel in world units inside the unit ball
     assert len(mesh.triangles) > 500

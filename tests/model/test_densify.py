@@ -10,8 +10,9 @@ from triags.model.gaussians import GaussianModel, inverse_sigmoid
 def _model_and_adam(n=10, seed=0):
     rng = np.random.default_rng(seed)
     m = GaussianModel.from_points(rng.normal(size=(n, 3)))
-    opt = torch.optim.Adam([{"params": [p], "lr": 1e-3, "name": k} for k, p in m.params.items()],
-                           eps=1e-15)
+    opt = torch.optim.Adam(
+        [{"params": [p], "lr": 1e-3, "name": k} for k, p in m.params.items()], eps=1e-15
+    )
     # one step so Adam has moments, then mark the moments with the row index
     sum(p.sum() for p in m.params.values()).backward()
     opt.step()
@@ -51,7 +52,7 @@ def test_clone_small_split_large_prune_transparent():
     m, opt = _model_and_adam(n=6)
     with torch.no_grad():
         m.params["log_scales"][:3] = np.log(0.001)  # small: <= percent_dense * extent
-        m.params["log_scales"][3:] = np.log(0.1)    # large
+        m.params["log_scales"][3:] = np.log(0.1)  # large
         m.params["opacity_logits"][:] = inverse_sigmoid(torch.tensor(0.5))
         m.params["opacity_logits"][5] = inverse_sigmoid(torch.tensor(0.01))  # to prune
     s = _strategy()
@@ -116,9 +117,15 @@ def test_opacity_reset_caps_filtered_opacity_and_zeroes_moments():
 
 def test_schedule_densifies_then_refreshes_filter():
     m, opt = _model_and_adam(n=5)
-    cfg = DensifyConfig(densify_from_iter=10, densify_until_iter=50, densification_interval=20,
-                        opacity_reset_interval=30, filter_3d_interval=10, iterations=100,
-                        filter_3d=False)
+    cfg = DensifyConfig(
+        densify_from_iter=10,
+        densify_until_iter=50,
+        densification_interval=20,
+        opacity_reset_interval=30,
+        filter_3d_interval=10,
+        iterations=100,
+        filter_3d=False,
+    )
     s = DensifyStrategy(cfg, extent=1.0)
     s.reset_stats(5, "cpu")
     events = [k for k in range(1, 101) if s.step_post_backward(k, m, opt, []) is not None]

@@ -43,8 +43,12 @@ def test_render_inputs_pass_only_the_active_sh_rows():
 def test_filter_3d_uses_nearest_seeing_camera_and_max_focal():
     pts = np.array([[0.0, 0, 0], [0.0, 0, 1.0], [100.0, 0, 0]])  # the last is seen by nobody
     cams = [
-        Camera([[100.0, 0, 32], [0, 100.0, 24], [0, 0, 1]], look_at([0, 0, -2.0], [0, 0, 0]), 64, 48),
-        Camera([[200.0, 0, 32], [0, 200.0, 24], [0, 0, 1]], look_at([0, 0, -4.0], [0, 0, 0]), 64, 48),
+        Camera(
+            [[100.0, 0, 32], [0, 100.0, 24], [0, 0, 1]], look_at([0, 0, -2.0], [0, 0, 0]), 64, 48
+        ),
+        Camera(
+            [[200.0, 0, 32], [0, 200.0, 24], [0, 0, 1]], look_at([0, 0, -4.0], [0, 0, 0]), 64, 48
+        ),
     ]
     m = GaussianModel.from_points(pts)
     m.compute_filter_3d(cams)

@@ -48,9 +48,14 @@ def test_layout_matches_published_3dgs_order(tmp_path):
     assert lines[:3] == ["ply", "format binary_little_endian 1.0", "element vertex 2"]
     props = [ln.split()[-1] for ln in lines if ln.startswith("property")]
     assert all(ln.split()[1] == "float" for ln in lines if ln.startswith("property"))
-    expected = (["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
-                + [f"f_rest_{i}" for i in range(9)] + ["opacity"]
-                + [f"scale_{i}" for i in range(3)] + [f"rot_{i}" for i in range(4)] + ["filter_3D"])
+    expected = (
+        ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
+        + [f"f_rest_{i}" for i in range(9)]
+        + ["opacity"]
+        + [f"scale_{i}" for i in range(3)]
+        + [f"rot_{i}" for i in range(4)]
+        + ["filter_3D"]
+    )
     assert props == expected
     row = np.frombuffer(body, dtype="<f4").reshape(2, len(expected))
     np.testing.assert_array_equal(row[:, 3:6], 0.0)  # normals are zeros
@@ -62,14 +67,21 @@ def test_layout_matches_published_3dgs_order(tmp_path):
 
 def test_reads_a_hand_written_3dgs_file(tmp_path):
     """A file written by hand to the published layout (degree 1, as the 3DGS trainer writes)."""
-    names = (["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
-             + [f"f_rest_{i}" for i in range(9)] + ["opacity", "scale_0", "scale_1", "scale_2",
-                                                     "rot_0", "rot_1", "rot_2", "rot_3"])
-    header = ("ply\nformat binary_little_endian 1.0\nelement vertex 1\n"
-              + "".join(f"property float {n}\n" for n in names) + "end_header\n")
-    vals = ([1.0, 2.0, 3.0, 0, 0, 0, 0.1, 0.2, 0.3]
-            + [10, 11, 12, 20, 21, 22, 30, 31, 32]  # R: k=1..3, then G, then B
-            + [-2.5, -4.0, -5.0, -6.0, 0.9, 0.1, 0.2, 0.3])
+    names = (
+        ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
+        + [f"f_rest_{i}" for i in range(9)]
+        + ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
+    )
+    header = (
+        "ply\nformat binary_little_endian 1.0\nelement vertex 1\n"
+        + "".join(f"property float {n}\n" for n in names)
+        + "end_header\n"
+    )
+    vals = (
+        [1.0, 2.0, 3.0, 0, 0, 0, 0.1, 0.2, 0.3]
+        + [10, 11, 12, 20, 21, 22, 30, 31, 32]  # R: k=1..3, then G, then B
+        + [-2.5, -4.0, -5.0, -6.0, 0.9, 0.1, 0.2, 0.3]
+    )
     p = tmp_path / "hand.ply"
     p.write_bytes(header.encode() + struct.pack("<" + "f" * len(vals), *vals))
     g = read_gaussian_ply(p)
@@ -84,8 +96,10 @@ def test_reads_a_hand_written_3dgs_file(tmp_path):
 
 def test_not_a_gaussian_file_names_missing_property(tmp_path):
     p = tmp_path / "points.ply"
-    p.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\n"
-                  b"property float z\nend_header\n0 0 0\n")
+    p.write_bytes(
+        b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\n"
+        b"property float z\nend_header\n0 0 0\n"
+    )
     with pytest.raises(DatasetError, match=r"points\.ply.*f_dc_0"):
         read_gaussian_ply(p)
     bad = tmp_path / "junk.ply"
@@ -119,8 +133,7 @@ def test_viewer_export_bakes_filter_and_pads_degree(tmp_path):
     np.testing.assert_allclose(np.exp(2 * v["log_scales"]), s2 + f[:, None] ** 2, rtol=1e-5)
     a0 = 1 / (1 + np.exp(-g["opacity_logits"].astype(np.float64)))
     a1 = 1 / (1 + np.exp(-v["opacity_logits"].astype(np.float64)))
-    np.testing.assert_allclose(a1, a0 * np.sqrt(np.prod(s2 / (s2 + f[:, None] ** 2), 1)),
-                               rtol=1e-5)
+    np.testing.assert_allclose(a1, a0 * np.sqrt(np.prod(s2 / (s2 + f[:, None] ** 2), 1)), rtol=1e-5)
     # no filter: unchanged
     ls, op = bake_filter_3d(g["log_scales"], g["opacity_logits"], np.zeros(5))
     np.testing.assert_allclose(ls, g["log_scales"], atol=1e-6)

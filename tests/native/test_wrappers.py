@@ -8,7 +8,9 @@ import torch
 from triags import native
 from triags.native import cpu as kernels
 
-pytestmark = pytest.mark.skipif(not native.available(), reason="the C++ extension does not build here")
+pytestmark = pytest.mark.skipif(
+    not native.available(), reason="the C++ extension does not build here"
+)
 
 
 def _depth_normal_inputs(H=6, W=5, M=2):
@@ -26,9 +28,16 @@ def test_wrong_shape_dtype_and_device_are_named():
     with pytest.raises(ValueError, match="depth_normal_forward: normal must be torch.float32"):
         kernels.depth_normal_forward(normal.double(), depths, rays)
     with pytest.raises(ValueError, match="consensus_solve: weights must have shape"):
-        kernels.consensus_solve(torch.zeros(4, 3, 2), torch.zeros(3, 3, 4), torch.zeros(4, 2),
-                                torch.zeros(4, 3), torch.ones(4))
-    with pytest.raises(ValueError, match="sh_forward: means must be a tensor with a leading dimension"):
+        kernels.consensus_solve(
+            torch.zeros(4, 3, 2),
+            torch.zeros(3, 3, 4),
+            torch.zeros(4, 2),
+            torch.zeros(4, 3),
+            torch.ones(4),
+        )
+    with pytest.raises(
+        ValueError, match="sh_forward: means must be a tensor with a leading dimension"
+    ):
         kernels.sh_forward([[0.0, 0.0, 0.0]], torch.zeros(1, 1, 3), torch.zeros(3), 0)
     if torch.cuda.is_available():
         with pytest.raises(ValueError, match="must be on the cpu"):

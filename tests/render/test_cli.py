@@ -7,8 +7,24 @@ from triags.app.cli import main
 
 def test_render_builtin_writes_three_panels(tmp_path, capsys):
     out = tmp_path / "b.png"
-    assert main(["render", "--builtin", str(out), "--width", "64", "--height", "48",
-                 "--gaussians", "3000", "--backend", "cpu"]) == 0
+    assert (
+        main(
+            [
+                "render",
+                "--builtin",
+                str(out),
+                "--width",
+                "64",
+                "--height",
+                "48",
+                "--gaussians",
+                "3000",
+                "--backend",
+                "cpu",
+            ]
+        )
+        == 0
+    )
     img = iio.imread(out)
     assert img.shape == (48, 192, 3)
     colour, depth, normal = img[:, :64], img[:, 64:128], img[:, 128:]

@@ -13,12 +13,12 @@ OUTS = ("color", "alpha", "depth", "median_depth", "normal")
 
 def _run(backend, args, kw, g_seed=7):
     args = [a.clone().requires_grad_() if i < 6 else a for i, a in enumerate(args)]
-    kw = {k: (v.clone().requires_grad_() if isinstance(v, torch.Tensor) else v)
-          for k, v in kw.items()}
+    kw = {
+        k: (v.clone().requires_grad_() if isinstance(v, torch.Tensor) else v) for k, v in kw.items()
+    }
     r = rasterize(*args, backend=backend, **kw)
     g = torch.Generator().manual_seed(g_seed)
-    loss = sum((torch.randn(getattr(r, o).shape, generator=g) * getattr(r, o)).sum()
-               for o in OUTS)
+    loss = sum((torch.randn(getattr(r, o).shape, generator=g) * getattr(r, o)).sum() for o in OUTS)
     leaves = args[:6] + [v for v in kw.values() if isinstance(v, torch.Tensor)] + [r.grad_tap]
     grads = torch.autograd.grad(loss, leaves)
     return r, grads
@@ -34,17 +34,25 @@ def _compare(args, kw):
         err = (a - b).abs().max().item()
         assert err < 1e-5, (o, err)
     assert ref.alpha.max() > 0.5  # the scene is really in view
-    names = ["means", "quats", "scales", "opacities", "colors", "viewmat"] + \
-        [k for k, v in kw.items() if isinstance(v, torch.Tensor)] + ["grad_tap"]
+    names = (
+        ["means", "quats", "scales", "opacities", "colors", "viewmat"]
+        + [k for k, v in kw.items() if isinstance(v, torch.Tensor)]
+        + ["grad_tap"]
+    )
     for name, a, b in zip(names, g_ref, g_cpu):
         assert a.abs().max() > 0, name
         rel = ((a - b).abs().max() / a.abs().max()).item()
         assert rel < 1e-4, (name, rel)
 
 
-@pytest.mark.parametrize("pose,size,off,skew", [(0, (72, 40), (7.0, -5.0), 0.0),
-                                                (1, (50, 61), (-9.0, 4.0), 3.0),
-                                                (2, (64, 48), (0.0, 11.0), 0.0)])
+@pytest.mark.parametrize(
+    "pose,size,off,skew",
+    [
+        (0, (72, 40), (7.0, -5.0), 0.0),
+        (1, (50, 61), (-9.0, 4.0), 3.0),
+        (2, (64, 48), (0.0, 11.0), 0.0),
+    ],
+)
 def test_cpu_matches_reference_features(scene, camera, pose, size, off, skew):
     W, H = size
     means, quats, scales, opac, colors = scene(300, seed=pose)
@@ -58,8 +66,10 @@ def test_cpu_matches_reference_sh_filters_lowpass(scene, camera):
     means, quats, scales, opac, sh = scene(250, seed=5, sh_degree=3)
     vm, K = camera(3, W, H, cx_off=-4.0, cy_off=3.0)
     f3d = 0.01 + 0.02 * torch.rand(250, generator=torch.Generator().manual_seed(3))
-    _compare([means, quats, scales, opac, sh, vm, K, W, H],
-             {"sh_degree": 3, "filter_3d": f3d, "kernel_size": 0.3})
+    _compare(
+        [means, quats, scales, opac, sh, vm, K, W, H],
+        {"sh_degree": 3, "filter_3d": f3d, "kernel_size": 0.3},
+    )
 
 
 def test_cpu_matches_reference_many_channels(scene, camera):

@@ -24,7 +24,9 @@ def test_sh_colors_match_pytorch(scene, camera, degree):
     torch.testing.assert_close(ours, ref, atol=2e-6, rtol=1e-5)
     w = torch.randn_like(ref)
     g_ours = _grads(ours, w, [means, colors, vm])
-    for g_r, g_o, name in zip(_grads(ref, w, [means, colors, vm]), g_ours, ["means", "sh", "viewmat"]):
+    for g_r, g_o, name in zip(
+        _grads(ref, w, [means, colors, vm]), g_ours, ["means", "sh", "viewmat"]
+    ):
         scale = g_r.abs().max().clamp_min(1e-6)
         assert float((g_o - g_r).abs().max() / scale) < 1e-4, name
     if degree > 0:

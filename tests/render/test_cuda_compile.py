@@ -23,8 +23,10 @@ REQUIRED = os.environ.get("TRIAGS_REQUIRE_CUDA_COMPILE") == "1"
 def toolchain():
     tc = cb.find_toolchain()
     if tc is None:
-        msg = ('no nvcc found; pip install "nvidia-cuda-nvcc==13.2.*" "nvidia-nvvm==13.2.*" '
-               '"nvidia-cuda-crt==13.2.*" (or pip install -e ".[cuda]")')
+        msg = (
+            'no nvcc found; pip install "nvidia-cuda-nvcc==13.2.*" "nvidia-nvvm==13.2.*" '
+            '"nvidia-cuda-crt==13.2.*" (or pip install -e ".[cuda]")'
+        )
         if REQUIRED:
             pytest.fail(msg + " (TRIAGS_REQUIRE_CUDA_COMPILE=1)")
         pytest.skip(msg)
@@ -51,8 +53,10 @@ def test_bindings_pass_host_syntax_check(toolchain):
 
 def test_compile_errors_are_reported_with_the_file(toolchain, tmp_path):
     bad = tmp_path / "broken.cu"
-    bad.write_text('#include "gaussian_math.h"\n'
-                   "__global__ void k(float* x) { x[0] = triags::falloff_power(1.0f); }\n")
+    bad.write_text(
+        '#include "gaussian_math.h"\n'
+        "__global__ void k(float* x) { x[0] = triags::falloff_power(1.0f); }\n"
+    )
     with pytest.raises(BackendError, match=r"broken\.cu") as info:
         cb.compile_objects(tmp_path / "obj", archs=("80",), sources=[bad], tc=toolchain)
     assert "falloff_power" in str(info.value)

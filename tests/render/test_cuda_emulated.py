@@ -28,6 +28,7 @@ def emu():
     if "cpu" not in available_backends():
         pytest.skip("the C++ CPU extension does not build here")
     from triags.native import cuda_build
+
     try:
         return _EmuExt(cuda_build.load_emulator())
     except BackendError as exc:
@@ -68,29 +69,80 @@ class _EmuExt:
         if t.shape[-1] == cp:
             return t.contiguous()
         out = t.new_zeros(*t.shape[:-1], cp)
-        out[..., :t.shape[-1]] = t
+        out[..., : t.shape[-1]] = t
         return out
 
-    def forward(self, means2d, conic, opac, plane, bounds, normal, colors, bg, depths, radii,
-                rect, width, height, nthreads):
+    def forward(
+        self,
+        means2d,
+        conic,
+        opac,
+        plane,
+        bounds,
+        normal,
+        colors,
+        bg,
+        depths,
+        radii,
+        rect,
+        width,
+        height,
+        nthreads,
+    ):
         m = self.m
         n, C = colors.shape
         cp = m.padded_channels(C)
         colors_p, bg_p = self._pad(colors, cp), self._pad(bg, cp)
         splats = torch.empty(n * m.SPLAT_BYTES + 64, dtype=torch.uint8)
         sp = self._aligned(splats)
-        m.pack(n, means2d.data_ptr(), conic.data_ptr(), opac.data_ptr(), plane.data_ptr(),
-               bounds.data_ptr(), normal.data_ptr(), sp)
+        m.pack(
+            n,
+            means2d.data_ptr(),
+            conic.data_ptr(),
+            opac.data_ptr(),
+            plane.data_ptr(),
+            bounds.data_ptr(),
+            normal.data_ptr(),
+            sp,
+        )
         ranges, lst = self._bin_emulated(n, sp, depths, radii, rect, width, height)
         color, alpha, depth, median, nimg, t_final, nnorm, last, medpos = forward_buffers(
-            width, height, cp)
-        m.forward(sp, colors_p.data_ptr(), cp, bg_p.data_ptr(), ranges.data_ptr(),
-                  lst.data_ptr(), width, height, color.data_ptr(), alpha.data_ptr(),
-                  depth.data_ptr(), median.data_ptr(), nimg.data_ptr(), t_final.data_ptr(),
-                  nnorm.data_ptr(), last.data_ptr(), medpos.data_ptr())
+            width, height, cp
+        )
+        m.forward(
+            sp,
+            colors_p.data_ptr(),
+            cp,
+            bg_p.data_ptr(),
+            ranges.data_ptr(),
+            lst.data_ptr(),
+            width,
+            height,
+            color.data_ptr(),
+            alpha.data_ptr(),
+            depth.data_ptr(),
+            median.data_ptr(),
+            nimg.data_ptr(),
+            t_final.data_ptr(),
+            nnorm.data_ptr(),
+            last.data_ptr(),
+            medpos.data_ptr(),
+        )
         color = color[..., :C].contiguous()
-        return [color, alpha, depth, median, nimg, t_final, nnorm, last, medpos, splats, ranges,
-                lst]
+        return [
+            color,
+            alpha,
+            depth,
+            median,
+            nimg,
+            t_final,
+            nnorm,
+            last,
+            medpos,
+            splats,
+            ranges,
+            lst,
+        ]
 
     def _bin_emulated(self, n, sp, depths, radii, rect, width, height):
         """binning.cu's kernels (emulated) around torch's scan and stable sort in CUB's place."""
@@ -102,8 +154,17 @@ class _EmuExt:
         npairs = int(offsets[-1]) if n else 0
         keys = torch.empty(npairs, dtype=torch.int64)
         vals = torch.empty(npairs, dtype=torch.int32)
-        m.emit(n, sp, depths.data_ptr(), radii.data_ptr(), rect.data_ptr(), gx,
-               offsets.data_ptr(), keys.data_ptr(), vals.data_ptr())
+        m.emit(
+            n,
+            sp,
+            depths.data_ptr(),
+            radii.data_ptr(),
+            rect.data_ptr(),
+            gx,
+            offsets.data_ptr(),
+            keys.data_ptr(),
+            vals.data_ptr(),
+        )
         skeys, idx = torch.sort(keys, stable=True)  # tile < 2^31: the keys are positive int64
         lst = vals[idx].contiguous()
         ranges = torch.zeros(gx * gy, 2, dtype=torch.int32)
@@ -111,41 +172,101 @@ class _EmuExt:
         self.bins = (ranges, lst, _bin(depths, radii, rect, width, height))
         return ranges, lst
 
-    def backward(self, splats, colors, bg, ranges, lst, width, height, nthreads, alpha, depth,
-                 nimg, t_final, nnorm, last, medpos, g_color, g_alpha, g_depth, g_median,
-                 g_normal):
+    def backward(
+        self,
+        splats,
+        colors,
+        bg,
+        ranges,
+        lst,
+        width,
+        height,
+        nthreads,
+        alpha,
+        depth,
+        nimg,
+        t_final,
+        nnorm,
+        last,
+        medpos,
+        g_color,
+        g_alpha,
+        g_depth,
+        g_median,
+        g_normal,
+    ):
         m = self.m
         n, C = colors.shape
         cp = m.padded_channels(C)
         colors_p, bg_p, gc = (self._pad(t, cp) for t in (colors, bg, g_color))
         grads = torch.zeros(n, m.GRAD_FIXED + cp)
-        m.backward(self._aligned(splats), colors_p.data_ptr(), cp, bg_p.data_ptr(),
-                   ranges.data_ptr(), lst.data_ptr(), width, height, alpha.data_ptr(),
-                   depth.data_ptr(), nimg.data_ptr(), t_final.data_ptr(), nnorm.data_ptr(),
-                   last.data_ptr(), medpos.data_ptr(), gc.data_ptr(), g_alpha.data_ptr(),
-                   g_depth.data_ptr(), g_median.data_ptr(), g_normal.data_ptr(),
-                   grads.data_ptr())
-        return grads[:, :m.GRAD_FIXED + C].contiguous()
+        m.backward(
+            self._aligned(splats),
+            colors_p.data_ptr(),
+            cp,
+            bg_p.data_ptr(),
+            ranges.data_ptr(),
+            lst.data_ptr(),
+            width,
+            height,
+            alpha.data_ptr(),
+            depth.data_ptr(),
+            nimg.data_ptr(),
+            t_final.data_ptr(),
+            nnorm.data_ptr(),
+            last.data_ptr(),
+            medpos.data_ptr(),
+            gc.data_ptr(),
+            g_alpha.data_ptr(),
+            g_depth.data_ptr(),
+            g_median.data_ptr(),
+            g_normal.data_ptr(),
+            grads.data_ptr(),
+        )
+        return grads[:, : m.GRAD_FIXED + C].contiguous()
 
 
 def _render(emu, inputs, vm, K, W, H, sh_degree):
     """(outputs, grads) of a fixed random weighting of every output; emu=None: the CPU backend."""
-    leaves = {k: v.detach().clone().requires_grad_(True) for k, v in inputs.items()
-              if v is not None}
+    leaves = {
+        k: v.detach().clone().requires_grad_(True) for k, v in inputs.items() if v is not None
+    }
     leaves["viewmat"] = vm.clone().requires_grad_(True)  # pose gradients pass through too
     vm = leaves["viewmat"]
     bg = leaves.get("background")
     if emu is None:
-        r = rasterize(leaves["means"], leaves["quats"], leaves["scales"], leaves["opacities"],
-                      leaves["colors"], vm, K, W, H, sh_degree=sh_degree, background=bg,
-                      filter_3d=leaves.get("filter_3d"), backend="cpu")
+        r = rasterize(
+            leaves["means"],
+            leaves["quats"],
+            leaves["scales"],
+            leaves["opacities"],
+            leaves["colors"],
+            vm,
+            K,
+            W,
+            H,
+            sh_degree=sh_degree,
+            background=bg,
+            filter_3d=leaves.get("filter_3d"),
+            backend="cpu",
+        )
         imgs, tap = [getattr(r, k) for k in OUTS], r.grad_tap
     else:
         n = leaves["means"].shape[0]
         tap = torch.zeros(n, 3, requires_grad=True)
-        p = preprocess(leaves["means"], leaves["quats"], leaves["scales"], leaves["opacities"],
-                       leaves["colors"], vm, K, W, H, sh_degree=sh_degree,
-                       filter_3d=leaves.get("filter_3d"))
+        p = preprocess(
+            leaves["means"],
+            leaves["quats"],
+            leaves["scales"],
+            leaves["opacities"],
+            leaves["colors"],
+            vm,
+            K,
+            W,
+            H,
+            sh_degree=sh_degree,
+            filter_3d=leaves.get("filter_3d"),
+        )
         if bg is None:
             bg = torch.zeros(p.colors.shape[1])
         imgs = list(cuda.composite(p, W, H, bg, tap, ext=emu))
@@ -157,20 +278,29 @@ def _render(emu, inputs, vm, K, W, H, sh_degree):
     return [img.detach() for img in imgs], grads
 
 
-@pytest.mark.parametrize("seed,n,size,pose,C,sh,extra", [
-    (0, 150, (40, 24), 0, 3, None, False),
-    (1, 150, (24, 40), 1, 5, None, True),   # padded channels, background, 3D filter
-    (2, 600, (32, 32), 2, 3, 1, True),     # SH colours, > 256 records per tile
-])
+@pytest.mark.parametrize(
+    "seed,n,size,pose,C,sh,extra",
+    [
+        (0, 150, (40, 24), 0, 3, None, False),
+        (1, 150, (24, 40), 1, 5, None, True),  # padded channels, background, 3D filter
+        (2, 600, (32, 32), 2, 3, 1, True),  # SH colours, > 256 records per tile
+    ],
+)
 def test_emulated_cuda_kernels_match_cpu(emu, seed, n, size, pose, C, sh, extra):
     W, H = size
     means, quats, scales, opac, colors = random_gaussians(n=n, seed=seed, C=C, sh_degree=sh)
     vm, K = ring_pose(pose=pose, width=W, height=H, cx_off=2.0 * pose, cy_off=-1.5)
     g = torch.Generator().manual_seed(seed)
     nc = C if sh is None else 3
-    inputs = dict(means=means, quats=quats, scales=scales, opacities=opac, colors=colors,
-                  background=torch.rand(nc, generator=g) if extra else None,
-                  filter_3d=0.01 + 0.02 * torch.rand(n, generator=g) if extra else None)
+    inputs = dict(
+        means=means,
+        quats=quats,
+        scales=scales,
+        opacities=opac,
+        colors=colors,
+        background=torch.rand(nc, generator=g) if extra else None,
+        filter_3d=0.01 + 0.02 * torch.rand(n, generator=g) if extra else None,
+    )
     out_e, g_e = _render(emu, inputs, vm, K, W, H, sh)
     out_c, g_c = _render(None, inputs, vm, K, W, H, sh)
     # The CUDA binning's tile lists are the full-rectangle lists (the CPU's) minus the pairs
@@ -178,8 +308,8 @@ def test_emulated_cuda_kernels_match_cpu(emu, seed, n, size, pose, C, sh, extra)
     (ranges, lst), (fr, fl) = emu.bins[:2], emu.bins[2]
     assert 0 < len(lst) <= len(fl)
     for t in range(ranges.shape[0]):
-        sub = lst[ranges[t, 0]:ranges[t, 1]].tolist()
-        full = iter(fl[fr[t, 0]:fr[t, 1]].tolist())
+        sub = lst[ranges[t, 0] : ranges[t, 1]].tolist()
+        full = iter(fl[fr[t, 0] : fr[t, 1]].tolist())
         assert all(g in full for g in sub), f"tile {t}: not an ordered subsequence"
     assert out_c[1].max() > 0.5
     for name, a, b in zip(OUTS, out_e, out_c):

@@ -15,8 +15,9 @@ from tests.helpers.cameras import ring_pose
 from tests.helpers.gaussians import random_gaussians
 from triags.render import available_backends, rasterize
 
-pytestmark = pytest.mark.skipif(not torch.cuda.is_available(),
-                                reason="needs a CUDA GPU (scripts/gpu_check.sh runs these)")
+pytestmark = pytest.mark.skipif(
+    not torch.cuda.is_available(), reason="needs a CUDA GPU (scripts/gpu_check.sh runs these)"
+)
 
 OUTS = ("color", "alpha", "depth", "median_depth", "normal")
 INPUTS = ("means", "quats", "scales", "opacities", "colors", "background", "filter_3d")
@@ -25,14 +26,28 @@ INPUTS = ("means", "quats", "scales", "opacities", "colors", "background", "filt
 def _run(backend, device, case):
     """Render, backprop a fixed random weighting of every output; outputs and grads on CPU."""
     g = torch.Generator().manual_seed(case["seed"] + 100)
-    leaves = {k: v.detach().clone().to(device).requires_grad_(True)
-              for k, v in case["inputs"].items() if v is not None}
+    leaves = {
+        k: v.detach().clone().to(device).requires_grad_(True)
+        for k, v in case["inputs"].items()
+        if v is not None
+    }
     W, H = case["size"]
     leaves["viewmat"] = case["vm"].clone().to(device).requires_grad_(True)  # pose gradients
-    r = rasterize(leaves["means"], leaves["quats"], leaves["scales"], leaves["opacities"],
-                  leaves["colors"], leaves["viewmat"], case["K"].to(device), W, H,
-                  sh_degree=case.get("sh_degree"), background=leaves.get("background"),
-                  filter_3d=leaves.get("filter_3d"), backend=backend)
+    r = rasterize(
+        leaves["means"],
+        leaves["quats"],
+        leaves["scales"],
+        leaves["opacities"],
+        leaves["colors"],
+        leaves["viewmat"],
+        case["K"].to(device),
+        W,
+        H,
+        sh_degree=case.get("sh_degree"),
+        background=leaves.get("background"),
+        filter_3d=leaves.get("filter_3d"),
+        backend=backend,
+    )
     loss = 0.0
     outs = {}
     for name in OUTS:
@@ -47,25 +62,42 @@ def _run(backend, device, case):
     return r.backend, outs, grads
 
 
-def _case(seed, n, size, pose, cx_off=0.0, cy_off=0.0, C=3, sh_degree=None, bg=False,
-          filt=False, scale_hi=0.15):
-    means, quats, scales, opac, colors = random_gaussians(n=n, seed=seed, C=C, sh_degree=sh_degree,
-                                                    scale_hi=scale_hi)
+def _case(
+    seed,
+    n,
+    size,
+    pose,
+    cx_off=0.0,
+    cy_off=0.0,
+    C=3,
+    sh_degree=None,
+    bg=False,
+    filt=False,
+    scale_hi=0.15,
+):
+    means, quats, scales, opac, colors = random_gaussians(
+        n=n, seed=seed, C=C, sh_degree=sh_degree, scale_hi=scale_hi
+    )
     vm, K = ring_pose(pose=pose, width=size[0], height=size[1], cx_off=cx_off, cy_off=cy_off)
     g = torch.Generator().manual_seed(seed + 7)
-    inputs = dict(means=means, quats=quats, scales=scales, opacities=opac, colors=colors,
-                  background=torch.rand(C if sh_degree is None else 3, generator=g) if bg
-                  else None,
-                  filter_3d=0.01 + 0.02 * torch.rand(n, generator=g) if filt else None)
+    inputs = dict(
+        means=means,
+        quats=quats,
+        scales=scales,
+        opacities=opac,
+        colors=colors,
+        background=torch.rand(C if sh_degree is None else 3, generator=g) if bg else None,
+        filter_3d=0.01 + 0.02 * torch.rand(n, generator=g) if filt else None,
+    )
     return dict(seed=seed, inputs=inputs, vm=vm, K=K, size=size, sh_degree=sh_degree)
 
 
 CASES = {
     "rgb": lambda: _case(0, 300, (64, 48), 0),
-    "sh2_offcentre": lambda: _case(1, 300, (80, 40), 1, cx_off=5.0, cy_off=-3.0, sh_degree=2,
-                                   bg=True),
-    "c5_padded_filter": lambda: _case(2, 400, (50, 70), 2, cx_off=-4.0, C=5, bg=True,
-                                      filt=True),
+    "sh2_offcentre": lambda: _case(
+        1, 300, (80, 40), 1, cx_off=5.0, cy_off=-3.0, sh_degree=2, bg=True
+    ),
+    "c5_padded_filter": lambda: _case(2, 400, (50, 70), 2, cx_off=-4.0, C=5, bg=True, filt=True),
     "c1": lambda: _case(3, 200, (40, 32), 3, C=1, bg=True),
     "dense_multibatch": lambda: _case(4, 4000, (96, 72), 0, scale_hi=0.08),
 }
@@ -118,8 +150,18 @@ def test_auto_picks_cuda_for_cuda_tensors_and_nothing_in_view_is_background():
     inp = {k: (v.cuda() if v is not None else None) for k, v in case["inputs"].items()}
     vm = case["vm"].clone()
     vm[:3, 3] += torch.tensor([0.0, 0.0, -100.0])  # everything behind the camera
-    r = rasterize(inp["means"], inp["quats"], inp["scales"], inp["opacities"], inp["colors"],
-                  vm.cuda(), case["K"].cuda(), 48, 32, background=inp["background"])
+    r = rasterize(
+        inp["means"],
+        inp["quats"],
+        inp["scales"],
+        inp["opacities"],
+        inp["colors"],
+        vm.cuda(),
+        case["K"].cuda(),
+        48,
+        32,
+        background=inp["background"],
+    )
     assert r.backend == "cuda"
     assert (r.radii == 0).all()
     assert torch.allclose(r.color, inp["background"].expand(32, 48, 3))

@@ -27,8 +27,9 @@ def _disk_setup(dtype):
     return means, q, scales, opac, colors, vm, K
 
 
-@pytest.mark.parametrize("backend,dtype", [("reference", F64), ("reference", torch.float32),
-                                           ("cpu", torch.float32)])
+@pytest.mark.parametrize(
+    "backend,dtype", [("reference", F64), ("reference", torch.float32), ("cpu", torch.float32)]
+)
 def test_flat_disk_depth_is_ray_plane_intersection(backend, dtype):
     means, q, scales, opac, colors, vm, K = _disk_setup(dtype)
     W, H = 64, 56
@@ -68,20 +69,29 @@ def test_normal_matches_rade_gs_formula():
     Rw, tw = vm[:3, :3], vm[:3, 3]
     for i in range(30):
         t = Rw @ means[i] + tw
-        Rq = quat_to_rotmat(quats[i:i + 1])[0]
+        Rq = quat_to_rotmat(quats[i : i + 1])[0]
         cov_c = Rw @ Rq @ torch.diag(scales[i] ** 2) @ Rq.T @ Rw.T
         u, v = t[0] / t[2], t[1] / t[2]
         rc = torch.stack([u, v, torch.ones_like(u)])
         m = torch.linalg.solve(cov_c, rc)
         m = m / m.norm()
-        Nm = torch.stack([torch.stack([v * v + 1, -u * v, -u]), torch.stack([-u * v, u * u + 1, -v]),
-                          torch.zeros(3, dtype=F64)])
+        Nm = torch.stack(
+            [
+                torch.stack([v * v + 1, -u * v, -u]),
+                torch.stack([-u * v, u * u + 1, -v]),
+                torch.zeros(3, dtype=F64),
+            ]
+        )
         pv = Nm @ m / (m @ rc)
         l, nl = t.norm(), rc @ rc
         n_ray = torch.stack([-pv[0] * l / nl, -pv[1] * l / nl, -torch.ones((), dtype=F64)])
-        J = torch.stack([torch.stack([1 / t[2], torch.zeros((), dtype=F64), -t[0] / t[2] ** 2]),
-                         torch.stack([torch.zeros((), dtype=F64), 1 / t[2], -t[1] / t[2] ** 2]),
-                         t / l])
+        J = torch.stack(
+            [
+                torch.stack([1 / t[2], torch.zeros((), dtype=F64), -t[0] / t[2] ** 2]),
+                torch.stack([torch.zeros((), dtype=F64), 1 / t[2], -t[1] / t[2] ** 2]),
+                t / l,
+            ]
+        )
         n = J.T @ n_ray
         n = n / n.norm()
         assert torch.allclose(n, p.normal[i], atol=1e-9)
@@ -108,7 +118,7 @@ def test_opaque_front_gives_its_median_depth(backend):
     assert abs(c.item() - 2.0) < 1e-5
     # The expected depth mixes in the back disk (front alpha is capped at 0.99).
     # Pixel (20, 20) sits 0.5 px off both centres; sigmas are 0.4*40/2 and 0.8*40/3 px.
-    a1 = 0.99 * math.exp(-0.25 / 8.0 ** 2)
+    a1 = 0.99 * math.exp(-0.25 / 8.0**2)
     a2 = 0.9 * math.exp(-0.25 / (0.8 * 40 / 3) ** 2)
     exp_d = (a1 * 2 + (1 - a1) * a2 * 3) / (a1 + (1 - a1) * a2)
     assert abs(r.depth[20, 20, 0].item() - exp_d) < 1e-4
@@ -127,16 +137,18 @@ def test_nothing_in_view_gives_background(backend):
     vm_behind = torch.eye(4)
     vm_behind[2, 3] = -2.0  # camera z of every Gaussian in [-2.6, -1.4]
     for v in (vm_away, vm_behind):
-        r = rasterize(means, quats, scales, opac, colors, v, K, 40, 30, background=bg,
-                      backend=backend)
+        r = rasterize(
+            means, quats, scales, opac, colors, v, K, 40, 30, background=bg, backend=backend
+        )
         assert torch.equal(r.color, bg.expand(30, 40, 3))
         assert torch.count_nonzero(r.alpha) == 0
         assert torch.count_nonzero(r.depth) == 0 and torch.count_nonzero(r.normal) == 0
         assert torch.count_nonzero(r.median_depth) == 0
-    assert (rasterize(means, quats, scales, opac, colors, vm_away, K, 40, 30,
-                      backend=backend).radii == 0).all()
-    r = rasterize(means, quats, scales, opac, colors, vm, K, 40, 30, background=bg,
-                  backend=backend)
+    assert (
+        rasterize(means, quats, scales, opac, colors, vm_away, K, 40, 30, backend=backend).radii
+        == 0
+    ).all()
+    r = rasterize(means, quats, scales, opac, colors, vm, K, 40, 30, background=bg, backend=backend)
     assert (r.radii > 0).sum() > 10 and r.alpha.max() > 0.5
 
 
@@ -145,19 +157,35 @@ def test_behind_camera_and_past_far_plane_contribute_nothing(backend):
     means, quats, scales, opac, colors = _scene(40, 2)
     vm = look_at([0, -3, 0], [0, 0, 0]).float()
     K = torch.tensor([[50.0, 0, 22], [0, 50.0, 14], [0, 0, 1]])
-    base = rasterize(means, quats, scales, opac, colors, vm, K, 40, 30, far_plane=5.0,
-                     backend=backend)
+    base = rasterize(
+        means, quats, scales, opac, colors, vm, K, 40, 30, far_plane=5.0, backend=backend
+    )
     # Extra Gaussians: behind the camera (mirror of the scene) and past the far plane.
     eye = torch.tensor([0.0, -3.0, 0.0])
     behind = 2 * eye - means
     far = means + torch.tensor([0.0, 4.0, 0.0])  # camera z ~ 7 > 5
     cat = lambda *t: torch.cat(t)  # noqa: E731
-    r = rasterize(cat(means, behind, far), cat(quats, quats, quats),
-                  cat(scales, scales * 3, scales * 3), cat(opac, opac, opac),
-                  cat(colors, colors, colors), vm, K, 40, 30, far_plane=5.0, backend=backend)
+    r = rasterize(
+        cat(means, behind, far),
+        cat(quats, quats, quats),
+        cat(scales, scales * 3, scales * 3),
+        cat(opac, opac, opac),
+        cat(colors, colors, colors),
+        vm,
+        K,
+        40,
+        30,
+        far_plane=5.0,
+        backend=backend,
+    )
     assert (r.radii[40:] == 0).all()
-    for a, b in ((r.color, base.color), (r.alpha, base.alpha), (r.depth, base.depth),
-                 (r.median_depth, base.median_depth), (r.normal, base.normal)):
+    for a, b in (
+        (r.color, base.color),
+        (r.alpha, base.alpha),
+        (r.depth, base.depth),
+        (r.median_depth, base.median_depth),
+        (r.normal, base.normal),
+    ):
         assert torch.equal(a, b)
 
 
@@ -180,8 +208,21 @@ def test_reference_gradients_match_finite_differences(seed):
     bg = torch.tensor([0.3, 0.1, 0.7], dtype=F64)
 
     def loss(means, quats, scales, opac, colors, vm, f3d, bg):
-        r = rasterize(means, quats, scales, opac, colors, vm, K, W, H, filter_3d=f3d,
-                      background=bg, kernel_size=0.1, backend="reference")
+        r = rasterize(
+            means,
+            quats,
+            scales,
+            opac,
+            colors,
+            vm,
+            K,
+            W,
+            H,
+            filter_3d=f3d,
+            background=bg,
+            kernel_size=0.1,
+            backend="reference",
+        )
         outs = (r.color, r.alpha, r.depth, r.median_depth, r.normal)
         return sum((w * o).sum() for w, o in zip(wts, outs))
 
@@ -210,8 +251,9 @@ def test_median_gradient_reaches_only_its_gaussian_plane():
     opac = torch.tensor([0.9, 0.9], dtype=F64, requires_grad=True)
     colors = torch.rand(2, 3, dtype=F64)
     K = torch.tensor([[30.0, 0, 15], [0, 30.0, 15], [0, 0, 1]], dtype=F64)
-    r = rasterize(means, quats, scales, opac, colors, torch.eye(4, dtype=F64), K, 30, 30,
-                  backend="reference")
+    r = rasterize(
+        means, quats, scales, opac, colors, torch.eye(4, dtype=F64), K, 30, 30, backend="reference"
+    )
     r.median_depth[15, 15, 0].backward()
     assert opac.grad is None or opac.grad.abs().max() == 0  # no opacity gradient
     assert means.grad[1].abs().max() == 0  # the back Gaussian does not define it
@@ -254,8 +296,9 @@ def test_bad_shapes_and_backends():
     with pytest.raises(ValueError, match="quats"):
         rasterize(means, quats[:, :3], scales, opac, colors, vm, K, 40, 30)
     with pytest.raises(ValueError, match="sh_degree"):
-        rasterize(means, quats, scales, opac, colors[:, None].expand(5, 4, 3), vm, K, 40, 30,
-                  sh_degree=2)
+        rasterize(
+            means, quats, scales, opac, colors[:, None].expand(5, 4, 3), vm, K, 40, 30, sh_degree=2
+        )
     with pytest.raises(ValueError, match="background"):
         rasterize(means, quats, scales, opac, colors, vm, K, 40, 30, background=torch.zeros(4))
     with pytest.raises(BackendError, match="CUDA"):

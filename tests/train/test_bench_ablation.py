@@ -25,8 +25,17 @@ def ablation():
 @pytest.fixture(scope="module")
 def wide_scene(tmp_path_factory):
     # wider than CPU_SCALE's max_width (256): the case that used to be halved silently
-    return make_scene(tmp_path_factory.mktemp("wide") / "dtu0", layout="dtu", seed=0, width=320,
-                      height=240, n_views=3, n_test=1, n_gt_points=2000, n_sparse_points=200)
+    return make_scene(
+        tmp_path_factory.mktemp("wide") / "dtu0",
+        layout="dtu",
+        seed=0,
+        width=320,
+        height=240,
+        n_views=3,
+        n_test=1,
+        n_gt_points=2000,
+        n_sparse_points=200,
+    )
 
 
 def _trained_width(scene_path, overrides) -> int:
@@ -43,7 +52,9 @@ def test_ablation_trains_at_the_requested_width(ablation, wide_scene):
 
 
 def test_ablation_overrides_merge_and_reject_bad_json(ablation):
-    args = ablation.parse_args(["--width", "200", "--overrides", '{"filter_3d": true, "mesh": {"resolution": 128}}'])
+    args = ablation.parse_args(
+        ["--width", "200", "--overrides", '{"filter_3d": true, "mesh": {"resolution": 128}}']
+    )
     extra = ablation.common_overrides(args)
     assert extra["max_width"] == 200 and extra["filter_3d"] is True
     assert extra["mesh"] == {"num_cluster": 50, "resolution": 128}

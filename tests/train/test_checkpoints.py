@@ -44,7 +44,9 @@ def test_a_damaged_newest_checkpoint_falls_back_to_the_older_one(sphere_scene, t
     with caplog.at_level("WARNING", logger="triags.train"):
         tr = Trainer(_cfg(), sphere_scene, out, progress=False, resume=True)
     assert tr.step == 40 and tr.resumed_from == p40
-    assert "step_000060.pt" in caplog.text and "resuming from the older step_000040.pt" in caplog.text
+    assert (
+        "step_000060.pt" in caplog.text and "resuming from the older step_000040.pt" in caplog.text
+    )
     p40.write_bytes(b"not a checkpoint")
     with pytest.raises(CheckpointError, match="no readable checkpoint to resume from"):
         Trainer(_cfg(), sphere_scene, out, progress=False, resume=True)

@@ -19,8 +19,13 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def _child(out, step, mode):
-    return subprocess.run([sys.executable, "-m", "tests.helpers.fault_child", str(out), str(step),
-                           mode], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "tests.helpers.fault_child", str(out), str(step), mode],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
 
 
 @pytest.fixture(scope="module")

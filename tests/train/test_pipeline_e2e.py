@@ -27,12 +27,26 @@ def run(tmp_path_factory):
     n = torch.get_num_threads()
     torch.set_num_threads(1)  # see conftest: faster on a shared 2-core machine
     root = tmp_path_factory.mktemp("e2e")
-    scene = make_scene(root / "scene", layout="dtu", seed=0, width=64, height=48, n_views=16,
-                       n_gt_points=20000, n_sparse_points=2000)
+    scene = make_scene(
+        root / "scene",
+        layout="dtu",
+        seed=0,
+        width=64,
+        height=48,
+        n_views=16,
+        n_gt_points=20000,
+        n_sparse_points=2000,
+    )
     out = root / "run"
-    metrics = run_pipeline(scene, out, method="radegs", iterations=200, eval_split=True,
-                           progress=False, overrides={"use_decoupled_appearance": False,
-                                                      "mesh": {"num_cluster": 50}})
+    metrics = run_pipeline(
+        scene,
+        out,
+        method="radegs",
+        iterations=200,
+        eval_split=True,
+        progress=False,
+        overrides={"use_decoupled_appearance": False, "mesh": {"num_cluster": 50}},
+    )
     yield scene, out, metrics
     torch.set_num_threads(n)
 
@@ -40,14 +54,21 @@ def run(tmp_path_factory):
 @pytest.mark.slow
 def test_run_folder_layout(run):
     _, out, metrics = run
-    for f in ("config.json", "point_cloud.ply", "mesh.ply", "metrics.json", "report.html",
-              "log.csv"):
+    for f in (
+        "config.json",
+        "point_cloud.ply",
+        "mesh.ply",
+        "metrics.json",
+        "report.html",
+        "log.csv",
+    ):
         assert (out / f).is_file(), f
     assert list((out / "checkpoints").glob("step_*.pt"))
     names = sorted(p.name for p in (out / "renders" / "test").glob("*.png"))
     assert names and names == sorted(p.name for p in (out / "renders" / "test_gt").glob("*.png"))
     assert json.loads((out / "metrics.json").read_text())["geometry"]["chamfer"] == pytest.approx(
-        metrics["geometry"]["chamfer"])
+        metrics["geometry"]["chamfer"]
+    )
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["method"] == "radegs" and cfg["iterations"] == 200 and cfg["scene_path"]
     html = (out / "report.html").read_text()
@@ -64,7 +85,12 @@ def test_mesh_is_close_to_the_ground_truth(run):
     assert m["mesh"]["triangles"] > 1000
     assert m["images"]["split"] == "test" and m["images"]["psnr"] > 17
     assert m["train"]["n_gaussians"] > 0 and set(m["train"]["step_time_split_s"]) == {
-        "render", "losses", "backward", "densify", "optimizer"}
+        "render",
+        "losses",
+        "backward",
+        "densify",
+        "optimizer",
+    }
 
 
 @pytest.mark.slow
@@ -78,8 +104,13 @@ def test_bounding_sphere_is_a_much_worse_mesh(run):
     sph.translate(meta["object_sphere"]["center"])
     o3d.io.write_triangle_mesh(str(out / "sphere.ply"), sph)
     box = tuple(np.asarray(b) for b in meta["scoring_box"])
-    ref = score_geometry(str(out / "sphere.ply"), str(scene / "gt_points.ply"),
-                         threshold=0.014, box=box, n_samples=20000)
+    ref = score_geometry(
+        str(out / "sphere.ply"),
+        str(scene / "gt_points.ply"),
+        threshold=0.014,
+        box=box,
+        n_samples=20000,
+    )
     assert ref["chamfer"] > 3 * m["geometry"]["chamfer"]
 
 

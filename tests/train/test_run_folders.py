@@ -24,8 +24,16 @@ def finished(tmp_path_factory):
     n = torch.get_num_threads()
     torch.set_num_threads(1)
     root = tmp_path_factory.mktemp("runs")
-    scene = make_scene(root / "scene", layout="dtu", seed=1, width=48, height=36, n_views=8,
-                       n_gt_points=5000, n_sparse_points=500)
+    scene = make_scene(
+        root / "scene",
+        layout="dtu",
+        seed=1,
+        width=48,
+        height=36,
+        n_views=8,
+        n_gt_points=5000,
+        n_sparse_points=500,
+    )
     out = root / "run"
     run_pipeline(scene, out, method="radegs", iterations=12, progress=False, overrides=FAST)
     yield scene, out
@@ -69,8 +77,11 @@ def test_resume_applies_what_it_can_and_refuses_the_rest(finished, tmp_path, cap
     out = _copy(run, tmp_path)
     with pytest.raises(ConfigError, match="keeps its method"):
         run_pipeline(scene, out, method="3dgs", resume=True, progress=False)
-    with pytest.raises(ConfigError, match=r"lambda_dssim is 0\.2 in this run; a resumed run "
-                                          r"cannot change it to 0\.5"):
+    with pytest.raises(
+        ConfigError,
+        match=r"lambda_dssim is 0\.2 in this run; a resumed run "
+        r"cannot change it to 0\.5",
+    ):
         run_pipeline(scene, out, resume=True, progress=False, overrides={"lambda_dssim": 0.5})
     other = tmp_path / "other_scene"
     shutil.copytree(scene, other)
@@ -79,8 +90,9 @@ def test_resume_applies_what_it_can_and_refuses_the_rest(finished, tmp_path, cap
     with pytest.raises(ConfigError, match="would end before it"):
         run_pipeline(scene, out, iterations=6, resume=True, progress=False)
     assert json.loads((out / "config.json").read_text())["iterations"] == 12  # left as it was
-    m = run_pipeline(scene, out, iterations=16, resume=True, progress=True,
-                     overrides={"checkpoint_interval": 3})
+    m = run_pipeline(
+        scene, out, iterations=16, resume=True, progress=True, overrides={"checkpoint_interval": 3}
+    )
     err = capsys.readouterr().err
     assert "resume: iterations 12 -> 16 (applied)" in err and "resuming at step 12" in err
     assert m["iterations"] == 16 and m["method"] == "radegs"

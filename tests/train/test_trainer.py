@@ -13,9 +13,16 @@ STEPS = 60
 
 
 def _cfg(method="radegs", **kw):
-    ov = {"iterations": STEPS, "checkpoint_interval": 20, "log_interval": 5,
-          "densification_interval": 15, "densify_from_iter": 200, "opacity_reset_interval": 3000,
-          "regularization_from_iter": 10000, "sh_increase_interval": 500}
+    ov = {
+        "iterations": STEPS,
+        "checkpoint_interval": 20,
+        "log_interval": 5,
+        "densification_interval": 15,
+        "densify_from_iter": 200,
+        "opacity_reset_interval": 3000,
+        "regularization_from_iter": 10000,
+        "sh_increase_interval": 500,
+    }
     # with these 30k-frame values and 60 steps: densify every 15 steps from step 1 to 30,
     # depth-normal from step 20, SH degree up every 10 steps
     ov.update(kw)
@@ -80,8 +87,11 @@ def test_resume_after_a_crash_is_bit_for_bit(sphere_scene, tmp_path):
 def test_resume_with_multiview_terms_is_bit_for_bit(sphere_scene, tmp_path):
     """pgsr/triags carry more state than the model: the depth cache of the k neighbours and the
     pixel sampler. Both are in the checkpoint, so a killed triags run resumes bit-for-bit."""
-    kw = dict(method="triags", regularization_from_iter=5000,
-              tggc={"start_frac": 0.25, "n_pixels": 256, "cpu_n_pixels": 256})
+    kw = dict(
+        method="triags",
+        regularization_from_iter=5000,
+        tggc={"start_frac": 0.25, "n_pixels": 256, "cpu_n_pixels": 256},
+    )
     ref = Trainer(_cfg(**kw), sphere_scene, tmp_path / "ref", progress=False)
     ref.train()
     # the multi-view terms ran before the step-40 checkpoint, with TGGC's depth cache filled
@@ -116,7 +126,11 @@ def test_nan_loss_rolls_back_with_lower_learning_rate(sphere_scene, tmp_path):
     tr.nan_steps = {33}
     tr.train()
     assert tr.step == STEPS
-    assert len(tr.events) == 1 and "step 33" in tr.events[0] and "rolled back to step 20" in tr.events[0]
+    assert (
+        len(tr.events) == 1
+        and "step 33" in tr.events[0]
+        and "rolled back to step 20" in tr.events[0]
+    )
     assert tr.lr_scale == 0.5
     assert all(torch.isfinite(p).all() for p in tr.model.params.values())
     assert math.isfinite(tr.log_rows[-1]["loss"])

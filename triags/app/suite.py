@@ -79,8 +79,10 @@ def _pick(names: list[str], wanted, canon) -> list[str]:
     want = {canon(str(w)) for w in wanted}
     missing = want - {canon(n) for n in names}
     if missing:
-        raise DatasetError(f"scenes not found under the root: {', '.join(sorted(missing))} "
-                           f"(found: {', '.join(names) or 'none'})")
+        raise DatasetError(
+            f"scenes not found under the root: {', '.join(sorted(missing))} "
+            f"(found: {', '.join(names) or 'none'})"
+        )
     return [n for n in names if canon(n) in want]
 
 
@@ -97,42 +99,71 @@ def discover(dataset: str, root: str, scenes=None, gt_root: str | None = None) -
         names = _pick(names, scenes, lambda s: "scan" + s.lower().removeprefix("scan"))
         gt_dir = gt_root or os.path.join(root, "Offical_DTU_Dataset")
         for n in names:
-            out.append({"scene": n, "scene_dir": os.path.join(root, n),
-                        "gt": {"gt_dir": gt_dir, "scan": int(n[4:])}})
+            out.append(
+                {
+                    "scene": n,
+                    "scene_dir": os.path.join(root, n),
+                    "gt": {"gt_dir": gt_dir, "scan": int(n[4:])},
+                }
+            )
     elif dataset == "tnt":
-        names = [d for d in dirs if os.path.isdir(os.path.join(root, d, "sparse"))
-                 or os.path.isfile(os.path.join(root, d, f"{d}_COLMAP_SfM.log"))]
+        names = [
+            d
+            for d in dirs
+            if os.path.isdir(os.path.join(root, d, "sparse"))
+            or os.path.isfile(os.path.join(root, d, f"{d}_COLMAP_SfM.log"))
+        ]
         names = _pick(names, scenes, str)
         for n in names:
-            out.append({"scene": n, "scene_dir": os.path.join(root, n),
-                        "gt": {"gt_dir": os.path.join(gt_root, n) if gt_root
-                               else os.path.join(root, n)}})
+            out.append(
+                {
+                    "scene": n,
+                    "scene_dir": os.path.join(root, n),
+                    "gt": {
+                        "gt_dir": os.path.join(gt_root, n) if gt_root else os.path.join(root, n)
+                    },
+                }
+            )
     elif dataset == "nerf":
         names = [d for d in dirs if os.path.isfile(os.path.join(root, d, "transforms_test.json"))]
         names = _pick(names, scenes, str)
         for n in names:
-            cands = ([os.path.join(gt_root, n, f"{n}{e}") for e in (".ply", ".obj")]
-                     if gt_root else []) + [os.path.join(root, n, "gt_mesh.ply")]
+            cands = (
+                [os.path.join(gt_root, n, f"{n}{e}") for e in (".ply", ".obj")] if gt_root else []
+            ) + [os.path.join(root, n, "gt_mesh.ply")]
             mesh = next((c for c in cands if os.path.isfile(c)), cands[0])
             out.append({"scene": n, "scene_dir": os.path.join(root, n), "gt": {"mesh": mesh}})
     else:
-        names = [d for d in dirs if any(os.path.isdir(os.path.join(root, d, s))
-                                        for s in ("images", "images_2", "images_4", "sparse"))]
+        names = [
+            d
+            for d in dirs
+            if any(
+                os.path.isdir(os.path.join(root, d, s))
+                for s in ("images", "images_2", "images_4", "sparse")
+            )
+        ]
         names = _pick(names, scenes, str)
         for n in names:
             out.append({"scene": n, "scene_dir": os.path.join(root, n), "gt": {}})
     if not out:
-        raise DatasetError(f"{root}: no {dataset} scenes found (see `triags suite --help` for the "
-                           "expected layout)")
+        raise DatasetError(
+            f"{root}: no {dataset} scenes found (see `triags suite --help` for the expected layout)"
+        )
     return out
 
 
-def train_kwargs_for(dataset: str, scene: str, *, iterations=None, downscale=None,
-                     overrides=None, preset=None) -> dict:
+def train_kwargs_for(
+    dataset: str, scene: str, *, iterations=None, downscale=None, overrides=None, preset=None
+) -> dict:
     """The paper's settings for one scene as ``run_pipeline`` keywords (presets in
     ``triags.train.config``; Mip-NeRF 360 picks images_4 / images_2 per scene)."""
-    kw = {"preset": preset or PRESETS[dataset], "iterations": iterations, "downscale": downscale,
-          "eval_split": None, "overrides": overrides}
+    kw = {
+        "preset": preset or PRESETS[dataset],
+        "iterations": iterations,
+        "downscale": downscale,
+        "eval_split": None,
+        "overrides": overrides,
+    }
     if dataset == "mip360":
         from ..eval.mip360 import MIP360_SCENES, downscale_for
 
@@ -150,8 +181,10 @@ def _resolve(train):
     try:
         return getattr(importlib.import_module(mod), fn)
     except (ImportError, AttributeError) as e:
-        raise ConfigError(f"train function {train!r} is not available ({e}); the pipeline "
-                          "(triags.app.pipeline.run_pipeline) may not be installed") from e
+        raise ConfigError(
+            f"train function {train!r} is not available ({e}); the pipeline "
+            "(triags.app.pipeline.run_pipeline) may not be installed"
+        ) from e
 
 
 def _trained(job: Job) -> bool:
@@ -170,30 +203,64 @@ def score(job: Job) -> dict:
     if job.dataset == "dtu":
         from ..eval import dtu
 
-        r = dtu.evaluate_scan(mesh, job.gt["scan"], job.scene_dir, job.gt["gt_dir"], ev,
-                              cull=o.get("cull", True), density=o.get("density", 0.2),
-                              dilation_radius=o.get("dilation", 24))
-        return {"accuracy": r["mean_d2s"], "completeness": r["mean_s2d"],
-                "chamfer": r["overall"], "culling": r["culling"], "units": r["units"],
-                "density": r["params"]["downsample_density"]}
+        r = dtu.evaluate_scan(
+            mesh,
+            job.gt["scan"],
+            job.scene_dir,
+            job.gt["gt_dir"],
+            ev,
+            cull=o.get("cull", True),
+            density=o.get("density", 0.2),
+            dilation_radius=o.get("dilation", 24),
+        )
+        return {
+            "accuracy": r["mean_d2s"],
+            "completeness": r["mean_s2d"],
+            "chamfer": r["overall"],
+            "culling": r["culling"],
+            "units": r["units"],
+            "density": r["params"]["downsample_density"],
+        }
     if job.dataset == "tnt":
         from ..eval import tnt
 
-        r = tnt.evaluate_scene(mesh, job.scene, job.gt["gt_dir"], ev, tau=o.get("tau"),
-                               points=o.get("points", "vertices"))
-        return {"precision": r["precision"], "recall": r["recall"], "f1": r["fscore"],
-                "tau": r["tau"], "points": r["points"]}
+        r = tnt.evaluate_scene(
+            mesh,
+            job.scene,
+            job.gt["gt_dir"],
+            ev,
+            tau=o.get("tau"),
+            points=o.get("points", "vertices"),
+        )
+        return {
+            "precision": r["precision"],
+            "recall": r["recall"],
+            "f1": r["fscore"],
+            "tau": r["tau"],
+            "points": r["points"],
+        }
     if job.dataset == "nerf":
         from ..data import load_scene
         from ..eval import nerf
 
         cams = load_scene(job.scene_dir).test_cameras
-        r = nerf.evaluate_mesh(mesh, job.gt["mesh"], cams, n_points=o.get("n_points", 2_500_000),
-                               squared=o.get("squared", False), combine=o.get("combine", "sum"),
-                               stride=o.get("stride", 1), out_dir=ev)
-        return {"chamfer": r["chamfer"], "chamfer_x1e2": r["chamfer_x1e2"],
-                "accuracy": r["accuracy"], "completeness": r["completeness"],
-                "convention": r["convention"]}
+        r = nerf.evaluate_mesh(
+            mesh,
+            job.gt["mesh"],
+            cams,
+            n_points=o.get("n_points", 2_500_000),
+            squared=o.get("squared", False),
+            combine=o.get("combine", "sum"),
+            stride=o.get("stride", 1),
+            out_dir=ev,
+        )
+        return {
+            "chamfer": r["chamfer"],
+            "chamfer_x1e2": r["chamfer_x1e2"],
+            "accuracy": r["accuracy"],
+            "completeness": r["completeness"],
+            "convention": r["convention"],
+        }
     from ..eval import mip360
 
     r = mip360.evaluate_run(job.run_dir, lpips=o.get("lpips", "3dgs"))
@@ -228,15 +295,28 @@ def run_scene(job: Job) -> dict:
         prev["skipped"] = True
         return prev
     os.makedirs(job.run_dir, exist_ok=True)
-    row = {"dataset": job.dataset, "scene": job.scene, "method": job.method,
-           "scene_dir": job.scene_dir, "run_dir": job.run_dir, "device": job.device}
+    row = {
+        "dataset": job.dataset,
+        "scene": job.scene,
+        "method": job.method,
+        "scene_dir": job.scene_dir,
+        "run_dir": job.run_dir,
+        "device": job.device,
+    }
     t0 = time.time()
     try:
         if job.force or not _trained(job):
             fn = _resolve(job.train)
-            fn(job.scene_dir, job.run_dir, method=job.method, device=job.device,
-               resume=_fresh_run_dir(job), mesh=job.dataset != "mip360", progress=False,
-               **job.train_kwargs)
+            fn(
+                job.scene_dir,
+                job.run_dir,
+                method=job.method,
+                device=job.device,
+                resume=_fresh_run_dir(job),
+                mesh=job.dataset != "mip360",
+                progress=False,
+                **job.train_kwargs,
+            )
             row["trained"] = True
             row["train_seconds"] = round(time.time() - t0, 2)
         else:
@@ -249,8 +329,9 @@ def run_scene(job: Job) -> dict:
     except TriagsError as e:
         row.update(status="failed", error=f"{type(e).__name__}: {e}")
     except Exception as e:  # a bug or a crash in one scene must not lose the others
-        row.update(status="failed", error=f"{type(e).__name__}: {e}",
-                   traceback=traceback.format_exc())
+        row.update(
+            status="failed", error=f"{type(e).__name__}: {e}", traceback=traceback.format_exc()
+        )
     write_json(res_path, row, "suite row", default=str)
     return row
 
@@ -297,10 +378,18 @@ def _crashed_row(job: Job, exitcode: int, log_path: str) -> dict:
     """The row of a scene whose process died (a segfault, the OOM killer's SIGKILL, an exit)."""
     import signal
 
-    row = {"dataset": job.dataset, "scene": job.scene, "method": job.method,
-           "scene_dir": job.scene_dir, "run_dir": job.run_dir, "device": job.device,
-           "status": "crashed", "exitcode": exitcode, "log": log_path,
-           "log_tail": _tail(log_path)}
+    row = {
+        "dataset": job.dataset,
+        "scene": job.scene,
+        "method": job.method,
+        "scene_dir": job.scene_dir,
+        "run_dir": job.run_dir,
+        "device": job.device,
+        "status": "crashed",
+        "exitcode": exitcode,
+        "log": log_path,
+        "log_tail": _tail(log_path),
+    }
     if exitcode < 0:
         try:
             row["signal"] = signal.Signals(-exitcode).name
@@ -366,8 +455,13 @@ def _run_ray(jobs: list[Job], address: str) -> list[dict]:
         import sys
 
         kw["runtime_env"] = {"env_vars": {"PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}}
-    ray.init(address=None if address == "local" else address, ignore_reinit_error=True,
-             include_dashboard=False, log_to_driver=False, **kw)
+    ray.init(
+        address=None if address == "local" else address,
+        ignore_reinit_error=True,
+        include_dashboard=False,
+        log_to_driver=False,
+        **kw,
+    )
     gpus = 1 if ray.cluster_resources().get("GPU", 0) > 0 else 0
     task = ray.remote(num_gpus=gpus, num_cpus=1)(run_scene)
     for j in jobs:
@@ -404,19 +498,50 @@ def run_suite(
     os.makedirs(out, exist_ok=True)
     todo = []
     for s in found:
-        kw = train_kwargs_for(dataset, s["scene"], iterations=iterations, downscale=downscale,
-                              overrides=overrides, preset=preset)
-        todo.append(Job(dataset, s["scene"], s["scene_dir"], os.path.join(out, s["scene"]),
-                        s["gt"], method, train_fn, kw, dict(score_opts or {}), force=force,
-                        rescore=rescore))
+        kw = train_kwargs_for(
+            dataset,
+            s["scene"],
+            iterations=iterations,
+            downscale=downscale,
+            overrides=overrides,
+            preset=preset,
+        )
+        todo.append(
+            Job(
+                dataset,
+                s["scene"],
+                s["scene_dir"],
+                os.path.join(out, s["scene"]),
+                s["gt"],
+                method,
+                train_fn,
+                kw,
+                dict(score_opts or {}),
+                force=force,
+                rescore=rescore,
+            )
+        )
     for k in ablation_k or []:
         base = todo[0]
         ov = json.loads(json.dumps(overrides or {}))
         ov.setdefault("tggc", {})["k"] = int(k)
         kw = dict(base.train_kwargs, overrides=ov)
-        todo.append(Job(dataset, base.scene, base.scene_dir,
-                        os.path.join(out, "ablation_k", f"k{k}"), base.gt, method, train_fn, kw,
-                        dict(base.score), force=force, rescore=rescore, ablation_k=int(k)))
+        todo.append(
+            Job(
+                dataset,
+                base.scene,
+                base.scene_dir,
+                os.path.join(out, "ablation_k", f"k{k}"),
+                base.gt,
+                method,
+                train_fn,
+                kw,
+                dict(base.score),
+                force=force,
+                rescore=rescore,
+                ablation_k=int(k),
+            )
+        )
     done: list[dict | None] = [None] * len(todo)
 
     def record(i: int, row: dict):
@@ -426,10 +551,18 @@ def run_suite(
         done[i] = row
         rows = [r for r in done if r is not None]
         paths = write_tables(dataset, rows, out, method)
-        write_json(os.path.join(out, "suite.json"),
-                   {"dataset": dataset, "root": root, "method": method,
-                    "jobs": [asdict(j) | {"train": str(j.train)} for j in todo], "rows": rows},
-                   "suite summary", default=str)
+        write_json(
+            os.path.join(out, "suite.json"),
+            {
+                "dataset": dataset,
+                "root": root,
+                "method": method,
+                "jobs": [asdict(j) | {"train": str(j.train)} for j in todo],
+                "rows": rows,
+            },
+            "suite summary",
+            default=str,
+        )
         return paths
 
     if ray_address:
@@ -461,107 +594,202 @@ def write_tables(dataset: str, rows: list[dict], out: str, method: str = "triags
     for r in rows:
         for k, v in (r.get("scores") or {}).items():
             if isinstance(v, (int, float)) and v is not None:
-                csv_rows.append((dataset, r["scene"], method + (f" k={r['ablation_k']}"
-                                 if "ablation_k" in r else ""), k, v, "this run"))
+                csv_rows.append(
+                    (
+                        dataset,
+                        r["scene"],
+                        method + (f" k={r['ablation_k']}" if "ablation_k" in r else ""),
+                        k,
+                        v,
+                        "this run",
+                    )
+                )
     md = [f"# triags suite: {dataset}", ""]
     per_scene_hdr, per_scene = [], []
     if dataset == "dtu":
         culling = sorted({r["scores"]["culling"] for r in done})
         dens = sorted({r["scores"]["density"] for r in done})
-        md.append(f"Chamfer distance (mm, DTU world frame), lower is better. Culling: "
-                  f"{'; '.join(culling) or 'n/a'}. Sampling/thinning density: "
-                  f"{', '.join(map(str, dens)) or 'n/a'} mm.")
+        md.append(
+            f"Chamfer distance (mm, DTU world frame), lower is better. Culling: "
+            f"{'; '.join(culling) or 'n/a'}. Sampling/thinning density: "
+            f"{', '.join(map(str, dens)) or 'n/a'} mm."
+        )
         per_scene_hdr = ["scene", "accuracy", "completeness", "chamfer", "status"]
         for r in main:
             s = r.get("scores") or {}
-            per_scene.append([r["scene"], _f(s.get("accuracy"), 3), _f(s.get("completeness"), 3),
-                              _f(s.get("chamfer"), 3), r.get("status")])
+            per_scene.append(
+                [
+                    r["scene"],
+                    _f(s.get("accuracy"), 3),
+                    _f(s.get("completeness"), 3),
+                    _f(s.get("chamfer"), 3),
+                    r.get("status"),
+                ]
+            )
         if len(done) > 1:
-            per_scene.append([f"mean ({len(done)} scenes)",
-                              *[_f(np.mean([r["scores"][k] for r in done]), 3)
-                                for k in ("accuracy", "completeness", "chamfer")], ""])
+            per_scene.append(
+                [
+                    f"mean ({len(done)} scenes)",
+                    *[
+                        _f(np.mean([r["scores"][k] for r in done]), 3)
+                        for k in ("accuracy", "completeness", "chamfer")
+                    ],
+                    "",
+                ]
+            )
         by = {r["scene"]: r["scores"]["chamfer"] for r in done}
         cols = [f"scan{s}" for s in published.DTU_SCANS]
         ours_vals = [by.get(c) for c in cols]
         have = [v for v in ours_vals if v is not None]
-        paper = [[m, *[_f(v) for v in vals], _f(published.DTU_MEAN[m]), published.DTU_TIME[m]]
-                 for m, vals in published.DTU_CD.items()]
-        paper.append([ours, *[_f(v) for v in ours_vals],
-                      _f(np.mean(have)) if len(have) == 15 else
-                      (f"{_f(np.mean(have))} ({len(have)}/15)" if have else "–"), ""])
+        paper = [
+            [m, *[_f(v) for v in vals], _f(published.DTU_MEAN[m]), published.DTU_TIME[m]]
+            for m, vals in published.DTU_CD.items()
+        ]
+        paper.append(
+            [
+                ours,
+                *[_f(v) for v in ours_vals],
+                _f(np.mean(have))
+                if len(have) == 15
+                else (f"{_f(np.mean(have))} ({len(have)}/15)" if have else "–"),
+                "",
+            ]
+        )
         paper_hdr = ["Method", *map(str, published.DTU_SCANS), "Mean", "Time"]
         if not have:
-            md.append("\nNone of this run's scenes is one of the 15 benchmark scans, so our row "
-                      "in the paper's table is empty.")
+            md.append(
+                "\nNone of this run's scenes is one of the 15 benchmark scans, so our row "
+                "in the paper's table is empty."
+            )
         for m, vals in published.DTU_CD.items():
-            csv_rows += [(dataset, f"scan{s}", m, "chamfer", v, "paper Table 1")
-                         for s, v in zip(published.DTU_SCANS, vals)]
+            csv_rows += [
+                (dataset, f"scan{s}", m, "chamfer", v, "paper Table 1")
+                for s, v in zip(published.DTU_SCANS, vals)
+            ]
     elif dataset == "tnt":
         md.append("F1 at the per-scene tau (official training-set protocol), higher is better.")
         per_scene_hdr = ["scene", "tau", "precision", "recall", "F1", "status"]
         for r in main:
             s = r.get("scores") or {}
-            per_scene.append([r["scene"], s.get("tau", "–"), _f(s.get("precision"), 3),
-                              _f(s.get("recall"), 3), _f(s.get("f1"), 3), r.get("status")])
+            per_scene.append(
+                [
+                    r["scene"],
+                    s.get("tau", "–"),
+                    _f(s.get("precision"), 3),
+                    _f(s.get("recall"), 3),
+                    _f(s.get("f1"), 3),
+                    r.get("status"),
+                ]
+            )
         by = {r["scene"]: r["scores"]["f1"] for r in done}
         ours_vals = [by.get(s) for s in published.TNT_SCENES]
         have = [v for v in ours_vals if v is not None]
-        paper = [[m, *[_f(v) for v in vals], _f(published.TNT_MEAN[m]), published.TNT_TIME[m]]
-                 for m, vals in published.TNT_F1.items()]
-        paper.append([ours, *[_f(v) for v in ours_vals],
-                      _f(np.mean(have)) + ("" if len(have) == 6 else f" ({len(have)}/6)")
-                      if have else "–", ""])
+        paper = [
+            [m, *[_f(v) for v in vals], _f(published.TNT_MEAN[m]), published.TNT_TIME[m]]
+            for m, vals in published.TNT_F1.items()
+        ]
+        paper.append(
+            [
+                ours,
+                *[_f(v) for v in ours_vals],
+                _f(np.mean(have)) + ("" if len(have) == 6 else f" ({len(have)}/6)")
+                if have
+                else "–",
+                "",
+            ]
+        )
         paper_hdr = ["Method", *published.TNT_SCENES, "Mean", "Time"]
         for m, vals in published.TNT_F1.items():
-            csv_rows += [(dataset, s, m, "f1", v, "paper Table 2")
-                         for s, v in zip(published.TNT_SCENES, vals)]
+            csv_rows += [
+                (dataset, s, m, "f1", v, "paper Table 2")
+                for s, v in zip(published.TNT_SCENES, vals)
+            ]
     elif dataset == "nerf":
         conv = done[0]["scores"]["convention"] if done else {}
-        md.append("Chamfer distance x1e-2 (scene units), lower is better. Convention: "
-                  f"{conv.get('protocol', 'n/a')}; {conv.get('distance', '')}; "
-                  f"{conv.get('combine', '')}; {conv.get('n_points', '')} points.")
+        md.append(
+            "Chamfer distance x1e-2 (scene units), lower is better. Convention: "
+            f"{conv.get('protocol', 'n/a')}; {conv.get('distance', '')}; "
+            f"{conv.get('combine', '')}; {conv.get('n_points', '')} points."
+        )
         per_scene_hdr = ["scene", "accuracy", "completeness", "CD x1e-2", "status"]
         for r in main:
             s = r.get("scores") or {}
-            per_scene.append([r["scene"], _f(s.get("accuracy"), 4), _f(s.get("completeness"), 4),
-                              _f(s.get("chamfer_x1e2")), r.get("status")])
+            per_scene.append(
+                [
+                    r["scene"],
+                    _f(s.get("accuracy"), 4),
+                    _f(s.get("completeness"), 4),
+                    _f(s.get("chamfer_x1e2")),
+                    r.get("status"),
+                ]
+            )
         by = {r["scene"]: r["scores"]["chamfer_x1e2"] for r in done}
         ours_vals = [by.get(s) for s in published.NERF_SCENES]
         have = [v for v in ours_vals if v is not None]
-        paper = [[m, *[_f(v) for v in vals], _f(published.NERF_MEAN[m])]
-                 for m, vals in published.NERF_CD.items()]
-        paper.append([ours, *[_f(v) for v in ours_vals],
-                      _f(np.mean(have)) + ("" if len(have) == 8 else f" ({len(have)}/8)")
-                      if have else "–"])
+        paper = [
+            [m, *[_f(v) for v in vals], _f(published.NERF_MEAN[m])]
+            for m, vals in published.NERF_CD.items()
+        ]
+        paper.append(
+            [
+                ours,
+                *[_f(v) for v in ours_vals],
+                _f(np.mean(have)) + ("" if len(have) == 8 else f" ({len(have)}/8)")
+                if have
+                else "–",
+            ]
+        )
         paper_hdr = ["Method", *published.NERF_SCENES, "AVG"]
         for m, vals in published.NERF_CD.items():
-            csv_rows += [(dataset, s, m, "chamfer_x1e2", v, "paper Table 3")
-                         for s, v in zip(published.NERF_SCENES, vals)]
+            csv_rows += [
+                (dataset, s, m, "chamfer_x1e2", v, "paper Table 3")
+                for s, v in zip(published.NERF_SCENES, vals)
+            ]
     else:
         from ..eval.mip360 import group_means
 
-        md.append("Test views = every 8th image; images_4 outdoor, images_2 indoor. LPIPS: VGG, "
-                  "3DGS convention ([0,1] input), or n/a when no weights are on disk.")
+        md.append(
+            "Test views = every 8th image; images_4 outdoor, images_2 indoor. LPIPS: VGG, "
+            "3DGS convention ([0,1] input), or n/a when no weights are on disk."
+        )
         per_scene_hdr = ["scene", "PSNR", "SSIM", "LPIPS", "status"]
         for r in main:
             s = r.get("scores") or {}
-            per_scene.append([r["scene"], _f(s.get("psnr")), _f(s.get("ssim"), 3),
-                              _f(s.get("lpips"), 3) if s.get("lpips") is not None
-                              else ("n/a" if s else "–"), r.get("status")])
+            per_scene.append(
+                [
+                    r["scene"],
+                    _f(s.get("psnr")),
+                    _f(s.get("ssim"), 3),
+                    _f(s.get("lpips"), 3) if s.get("lpips") is not None else ("n/a" if s else "–"),
+                    r.get("status"),
+                ]
+            )
         g = group_means({r["scene"]: r["scores"] for r in done})
-        paper = [[m, *[_f(v, 3 if i % 3 else 2) for i, v in enumerate(o + i_)]]
-                 for m, (o, i_) in published.MIP360.items()]
+        paper = [
+            [m, *[_f(v, 3 if i % 3 else 2) for i, v in enumerate(o + i_)]]
+            for m, (o, i_) in published.MIP360.items()
+        ]
 
         def grp(name):
             x = g.get(name)
             if not x:
                 return ["–"] * 3
-            return [_f(x["psnr"]), _f(x["ssim"], 3), _f(x["lpips"], 3) if x["lpips"] is not None
-                    else "n/a"]
+            return [
+                _f(x["psnr"]),
+                _f(x["ssim"], 3),
+                _f(x["lpips"], 3) if x["lpips"] is not None else "n/a",
+            ]
 
         paper.append([ours, *grp("outdoor"), *grp("indoor")])
-        paper_hdr = ["Method", "out PSNR", "out SSIM", "out LPIPS", "in PSNR", "in SSIM",
-                     "in LPIPS"]
+        paper_hdr = [
+            "Method",
+            "out PSNR",
+            "out SSIM",
+            "out LPIPS",
+            "in PSNR",
+            "in SSIM",
+            "in LPIPS",
+        ]
     md += ["", "## This run, per scene", "", _md_table(per_scene_hdr, per_scene), ""]
     md += ["## Beside the paper", "", _md_table(paper_hdr, paper), ""]
     abl = [r for r in rows if "ablation_k" in r]
@@ -570,12 +798,21 @@ def write_tables(dataset: str, rows: list[dict], out: str, method: str = "triags
         tab = []
         for r in sorted(abl, key=lambda r: r["ablation_k"]):
             p = published.ABLATION_K.get(r["ablation_k"], (None, None, None))
-            tab.append([f"k={r['ablation_k']}", _f((r.get("scores") or {}).get("f1"), 3),
-                        _f(p[0]), _f(p[1]), _f(p[2], 1)])
+            tab.append(
+                [
+                    f"k={r['ablation_k']}",
+                    _f((r.get("scores") or {}).get("f1"), 3),
+                    _f(p[0]),
+                    _f(p[1]),
+                    _f(p[2], 1),
+                ]
+            )
         md += ["## Ablation on k (TGGC neighbours)", "", _md_table(hdr, tab), ""]
     failed = [r for r in rows if r.get("status") != "done"]
     if failed:
-        md += ["## Failed scenes", ""] + [f"- {r['scene']}: {r.get('error')}" for r in failed] + [""]
+        md += (
+            ["## Failed scenes", ""] + [f"- {r['scene']}: {r.get('error')}" for r in failed] + [""]
+        )
     md_path = os.path.join(out, "results.md")
     write_text(md_path, "\n".join(md), "results table")
     csv_path = os.path.join(out, "results.csv")

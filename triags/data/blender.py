@@ -17,8 +17,18 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DatasetError
-from .common import (View, background_color, build_scene, check_downscale, check_pose,
-                     random_points, read_points_ply, rescale_K, synthetic_gt, target_size)
+from .common import (
+    View,
+    background_color,
+    build_scene,
+    check_downscale,
+    check_pose,
+    random_points,
+    read_points_ply,
+    rescale_K,
+    synthetic_gt,
+    target_size,
+)
 from .images import image_size
 from .scene import Scene, ViewSource
 
@@ -80,28 +90,50 @@ def _split_views(root: Path, split: str, r: float, sizes: dict) -> list[View]:
         if not img.is_file():
             missing.append(fp)
             continue
-        name = Path(fp.removeprefix("./")).with_suffix("").as_posix() \
-            if Path(fp).suffix.lower() in (".png", ".jpg", ".jpeg") else fp.removeprefix("./")
+        name = (
+            Path(fp.removeprefix("./")).with_suffix("").as_posix()
+            if Path(fp).suffix.lower() in (".png", ".jpg", ".jpeg")
+            else fp.removeprefix("./")
+        )
         w0, h0 = image_size(img)
         if sizes.setdefault("size", (w0, h0)) != (w0, h0):
-            raise DatasetError(f"{img}: image is {w0}x{h0} but the scene's images are "
-                               f"{sizes['size'][0]}x{sizes['size'][1]} (mismatched image sizes)")
-        fx = float(meta["fl_x"]) if "fl_x" in meta else 0.5 * w0 / np.tan(0.5 * float(meta["camera_angle_x"]))
+            raise DatasetError(
+                f"{img}: image is {w0}x{h0} but the scene's images are "
+                f"{sizes['size'][0]}x{sizes['size'][1]} (mismatched image sizes)"
+            )
+        fx = (
+            float(meta["fl_x"])
+            if "fl_x" in meta
+            else 0.5 * w0 / np.tan(0.5 * float(meta["camera_angle_x"]))
+        )
         fy = float(meta.get("fl_y", fx))
-        K = np.array([[fx, 0, float(meta.get("cx", w0 / 2))], [0, fy, float(meta.get("cy", h0 / 2))],
-                      [0, 0, 1.0]])
+        K = np.array(
+            [
+                [fx, 0, float(meta.get("cx", w0 / 2))],
+                [0, fy, float(meta.get("cy", h0 / 2))],
+                [0, 0, 1.0],
+            ]
+        )
         V = c2w_opengl_to_viewmat(fr["transform_matrix"], name, path)
         w, h = target_size(w0, h0, r)
-        views.append(View(name, rescale_K(K, w0, h0, w, h), V, w, h,
-                          ViewSource(img, alpha_mask=True), split=split))
+        views.append(
+            View(
+                name,
+                rescale_K(K, w0, h0, w, h),
+                V,
+                w,
+                h,
+                ViewSource(img, alpha_mask=True),
+                split=split,
+            )
+        )
     if missing:
         shown = ", ".join(missing[:5]) + (" ..." if len(missing) > 5 else "")
         raise DatasetError(f"{path}: {len(missing)} of {len(frames)} images are missing: {shown}")
     return views
 
 
-def load_blender(root: Path, downscale=1, eval_split=False, white_background=None,
-                 **kw) -> Scene:
+def load_blender(root: Path, downscale=1, eval_split=False, white_background=None, **kw) -> Scene:
     root = Path(root)
     if not (root / "transforms_train.json").is_file():
         raise DatasetError(f"{root}: no transforms_train.json (not a Blender/NeRF-Synthetic scene)")
@@ -118,5 +150,6 @@ def load_blender(root: Path, downscale=1, eval_split=False, white_background=Non
     else:
         xyz, rgb = random_points(100_000, -1.3, 1.3, seed=0)
     extra = {"center": np.zeros(3), "radius": 1.5, **synthetic_gt(root), **kw}
-    return build_scene("blender", root, views, is_test, xyz, rgb,
-                       background_color(white_background, True), **extra)
+    return build_scene(
+        "blender", root, views, is_test, xyz, rgb, background_color(white_background, True), **extra
+    )

@@ -17,9 +17,20 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DatasetError
-from .common import (View, build_scene, background_color, check_downscale, check_pose,
-                     find_image, llff_split, missing_error, random_points, rescale_K,
-                     synthetic_gt, target_size)
+from .common import (
+    View,
+    background_color,
+    build_scene,
+    check_downscale,
+    check_pose,
+    find_image,
+    llff_split,
+    missing_error,
+    random_points,
+    rescale_K,
+    synthetic_gt,
+    target_size,
+)
 from .images import Undistorter, image_size
 from .scene import Scene, ViewSource
 
@@ -29,8 +40,26 @@ PINHOLE_MODELS = ("SIMPLE_PINHOLE", "PINHOLE")
 UNDISTORT_MODELS = ("SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV")
 MODEL_FILES = ("cameras", "images", "points3D")
 # COLMAP model id -> number of parameters (the binary cameras.bin needs it to walk records)
-_NUM_PARAMS = {0: 3, 1: 4, 2: 4, 3: 5, 4: 8, 5: 8, 6: 12, 7: 5, 8: 4, 9: 5, 10: 12, 11: 16,
-               12: 5, 13: 8, 14: 5, 15: 8, 16: 6, 17: 6}
+_NUM_PARAMS = {
+    0: 3,
+    1: 4,
+    2: 4,
+    3: 5,
+    4: 8,
+    5: 8,
+    6: 12,
+    7: 5,
+    8: 4,
+    9: 5,
+    10: 12,
+    11: 16,
+    12: 5,
+    13: 8,
+    14: 5,
+    15: 8,
+    16: 6,
+    17: 6,
+}
 
 
 def has_model(d: Path) -> bool:
@@ -44,8 +73,10 @@ def find_model_dir(root: Path) -> Path:
         if has_model(d):
             return d
     if (root / "sparse").is_dir():
-        raise DatasetError(f"{root / 'sparse'}: holds no COLMAP model (expected cameras, images "
-                           f"and points3D as .bin or .txt, in sparse/0/ or sparse/)")
+        raise DatasetError(
+            f"{root / 'sparse'}: holds no COLMAP model (expected cameras, images "
+            f"and points3D as .bin or .txt, in sparse/0/ or sparse/)"
+        )
     raise DatasetError(f"{root}: no COLMAP model (no sparse/0/ or sparse/ folder)")
 
 
@@ -54,14 +85,22 @@ def read_model(model_dir: Path):
     import pycolmap
 
     model_dir = Path(model_dir)
-    kinds = [ext for ext in (".bin", ".txt")
-             if all((model_dir / f"{f}{ext}").is_file() for f in MODEL_FILES)]
+    kinds = [
+        ext
+        for ext in (".bin", ".txt")
+        if all((model_dir / f"{f}{ext}").is_file() for f in MODEL_FILES)
+    ]
     if not kinds:
         present = sorted(p.name for p in model_dir.iterdir()) if model_dir.is_dir() else []
-        missing = [f"{f}.bin/.txt" for f in MODEL_FILES
-                   if not any((model_dir / f"{f}{e}").is_file() for e in (".bin", ".txt"))]
-        raise DatasetError(f"{model_dir}: incomplete COLMAP model, missing {', '.join(missing)} "
-                           f"(found: {', '.join(present) or 'nothing'})")
+        missing = [
+            f"{f}.bin/.txt"
+            for f in MODEL_FILES
+            if not any((model_dir / f"{f}{e}").is_file() for e in (".bin", ".txt"))
+        ]
+        raise DatasetError(
+            f"{model_dir}: incomplete COLMAP model, missing {', '.join(missing)} "
+            f"(found: {', '.join(present) or 'nothing'})"
+        )
     errors = []
     for ext in kinds:
         rec = pycolmap.Reconstruction()
@@ -79,8 +118,11 @@ def read_model(model_dir: Path):
             else:
                 rec.read_text(str(model_dir))
             if errors:
-                log.warning("%s: binary model unreadable (%s); read the text model instead",
-                            model_dir, errors[0])
+                log.warning(
+                    "%s: binary model unreadable (%s); read the text model instead",
+                    model_dir,
+                    errors[0],
+                )
             return rec
         except DatasetError as e:
             errors.append(str(e))
@@ -100,8 +142,10 @@ class _Reader:
 
     def _fail(self, what: str, index):
         where = what if index is None else f"{what} {index}"
-        raise DatasetError(f"{self.path}: truncated or corrupt binary file (ends inside {where}, "
-                           f"at byte {self.pos} of {len(self.buf)})")
+        raise DatasetError(
+            f"{self.path}: truncated or corrupt binary file (ends inside {where}, "
+            f"at byte {self.pos} of {len(self.buf)})"
+        )
 
     def take(self, fmt: str, what: str, index=None):
         n = struct.calcsize(fmt)
@@ -118,8 +162,10 @@ class _Reader:
 
     def done(self):
         if self.pos != len(self.buf):
-            raise DatasetError(f"{self.path}: corrupt binary file ({len(self.buf) - self.pos} "
-                               f"unexpected bytes after the last record)")
+            raise DatasetError(
+                f"{self.path}: corrupt binary file ({len(self.buf) - self.pos} "
+                f"unexpected bytes after the last record)"
+            )
 
 
 def validate_binary(model_dir: Path) -> None:
@@ -130,8 +176,9 @@ def validate_binary(model_dir: Path) -> None:
     for i in range(n):
         _, model, w, h = r.take("<iiQQ", "camera record", i)
         if model not in _NUM_PARAMS:
-            raise DatasetError(f"{r.path}: corrupt binary file (camera record {i} has unknown "
-                               f"model id {model})")
+            raise DatasetError(
+                f"{r.path}: corrupt binary file (camera record {i} has unknown model id {model})"
+            )
         r.skip(8 * _NUM_PARAMS[model], "camera record", i)
     r.done()
     r = _Reader(model_dir / "images.bin")
@@ -140,8 +187,10 @@ def validate_binary(model_dir: Path) -> None:
         r.skip(4 + 7 * 8 + 4, "image record", i)
         end = r.buf.find(b"\0", r.pos)
         if end < 0:
-            raise DatasetError(f"{r.path}: truncated or corrupt binary file (image record {i} has "
-                               f"no terminated name)")
+            raise DatasetError(
+                f"{r.path}: truncated or corrupt binary file (image record {i} has "
+                f"no terminated name)"
+            )
         r.pos = end + 1
         (n2d,) = r.take("<Q", "image record", i)
         r.skip(24 * n2d, "the 2D points of image record", i)
@@ -164,8 +213,10 @@ def _binary_sizes_match(model_dir: Path, rec) -> bool:
     cams = 8 + sum(24 + 8 * len(c.params) for c in rec.cameras.values())
     ims = 8 + sum(73 + len(im.name.encode()) + 24 * len(im.points2D) for im in rec.images.values())
     pts = 8 + 51 * rec.num_points3D() + 8 * rec.compute_num_observations()
-    return all((model_dir / f).stat().st_size == n for f, n in
-               (("cameras.bin", cams), ("images.bin", ims), ("points3D.bin", pts)))
+    return all(
+        (model_dir / f).stat().st_size == n
+        for f, n in (("cameras.bin", cams), ("images.bin", ims), ("points3D.bin", pts))
+    )
 
 
 def _cam_from_world(im) -> np.ndarray:
@@ -187,18 +238,32 @@ def colmap_intrinsics(cam, where, undistort_cache: dict):
         if key not in undistort_cache:
             dst = pycolmap.undistort_camera(pycolmap.UndistortCameraOptions(), cam)
             undistort_cache[key] = Undistorter(cam, dst)
-            log.info("%s: camera %d (%s) undistorted to PINHOLE %dx%d", where, cam.camera_id,
-                     model, dst.width, dst.height)
+            log.info(
+                "%s: camera %d (%s) undistorted to PINHOLE %dx%d",
+                where,
+                cam.camera_id,
+                model,
+                dst.width,
+                dst.height,
+            )
         u = undistort_cache[key]
         return np.asarray(u.dst.calibration_matrix(), np.float64), u.dst.width, u.dst.height, u
     kind = "fisheye " if "FISHEYE" in model or model in ("FOV", "EUCM") else ""
-    raise DatasetError(f"{where}: camera {cam.camera_id} uses the {kind}model {model}, which is "
-                       f"not supported (supported: {', '.join(PINHOLE_MODELS + UNDISTORT_MODELS)}; "
-                       f"run COLMAP's image_undistorter first)")
+    raise DatasetError(
+        f"{where}: camera {cam.camera_id} uses the {kind}model {model}, which is "
+        f"not supported (supported: {', '.join(PINHOLE_MODELS + UNDISTORT_MODELS)}; "
+        f"run COLMAP's image_undistorter first)"
+    )
 
 
-def colmap_views(rec, model_dir: Path, images_dir: Path, downscale: float = 1.0,
-                 mask_for=None, file_scale: float = 1.0) -> list[View]:
+def colmap_views(
+    rec,
+    model_dir: Path,
+    images_dir: Path,
+    downscale: float = 1.0,
+    mask_for=None,
+    file_scale: float = 1.0,
+) -> list[View]:
     """Name-sorted views of a reconstruction.
 
     Args:
@@ -211,8 +276,9 @@ def colmap_views(rec, model_dir: Path, images_dir: Path, downscale: float = 1.0,
     images = sorted(rec.images.values(), key=lambda im: im.name)
     unposed = [im.name for im in images if not getattr(im, "has_pose", True)]
     if unposed:
-        log.warning("%s: skipping %d images without a pose (e.g. %s)", model_dir, len(unposed),
-                    unposed[0])
+        log.warning(
+            "%s: skipping %d images without a pose (e.g. %s)", model_dir, len(unposed), unposed[0]
+        )
         images = [im for im in images if getattr(im, "has_pose", True)]
     if not images:
         raise DatasetError(f"{model_dir}: the COLMAP model has no images")
@@ -228,9 +294,13 @@ def colmap_views(rec, model_dir: Path, images_dir: Path, downscale: float = 1.0,
         path = find_image(images_dir, im.name)
         fw, fh = image_size(path)
         ew, eh = cam.width / file_scale, cam.height / file_scale
-        if abs(fw - ew) > (0 if file_scale == 1 else 1) or abs(fh - eh) > (0 if file_scale == 1 else 1):
-            raise DatasetError(f"{path}: image is {fw}x{fh} but the COLMAP camera {cam.camera_id} "
-                               f"expects {round(ew)}x{round(eh)}")
+        if abs(fw - ew) > (0 if file_scale == 1 else 1) or abs(fh - eh) > (
+            0 if file_scale == 1 else 1
+        ):
+            raise DatasetError(
+                f"{path}: image is {fw}x{fh} but the COLMAP camera {cam.camera_id} "
+                f"expects {round(ew)}x{round(eh)}"
+            )
         if (fw, fh) != (cam.width, cam.height):
             cam = _rescaled(cam, fw, fh)
         K, w0, h0, und = colmap_intrinsics(cam, model_dir, cache)
@@ -239,16 +309,29 @@ def colmap_views(rec, model_dir: Path, images_dir: Path, downscale: float = 1.0,
         V = check_pose(_cam_from_world(im), im.name, model_dir)
         mask = mask_for(im.name) if mask_for else None
         # RGBA files (NeRF-Synthetic run through COLMAP) give their alpha as the mask
-        views.append(View(im.name, K, V, w, h, ViewSource(path, mask_path=mask,
-                                                          alpha_mask=mask is None, undistort=und)))
+        views.append(
+            View(
+                im.name,
+                K,
+                V,
+                w,
+                h,
+                ViewSource(path, mask_path=mask, alpha_mask=mask is None, undistort=und),
+            )
+        )
     return views
 
 
 def _rescaled(cam, w: int, h: int):
     import pycolmap
 
-    c = pycolmap.Camera(model=cam.model, width=cam.width, height=cam.height,
-                        params=np.array(cam.params), camera_id=cam.camera_id)
+    c = pycolmap.Camera(
+        model=cam.model,
+        width=cam.width,
+        height=cam.height,
+        params=np.array(cam.params),
+        camera_id=cam.camera_id,
+    )
     c.rescale(w, h)
     return c
 
@@ -273,9 +356,17 @@ def fallback_points(views: list[View], n: int = 100_000, seed: int = 0):
     return random_points(n, lo - pad, hi + pad, seed)
 
 
-def load_colmap(root: Path, downscale=1, eval_split=False, white_background=None,
-                images: str = "images", fmt: str = "colmap", mask_for=None, file_scale=1.0,
-                **scene_kw) -> Scene:
+def load_colmap(
+    root: Path,
+    downscale=1,
+    eval_split=False,
+    white_background=None,
+    images: str = "images",
+    fmt: str = "colmap",
+    mask_for=None,
+    file_scale=1.0,
+    **scene_kw,
+) -> Scene:
     """A COLMAP scene folder: ``images/`` + ``sparse/0/`` (or ``sparse/``)."""
     root = Path(root)
     if not root.is_dir():
@@ -283,21 +374,33 @@ def load_colmap(root: Path, downscale=1, eval_split=False, white_background=None
     r = check_downscale(downscale)
     model_dir = find_model_dir(root)
     rec = read_model(model_dir)
-    views = colmap_views(rec, model_dir, root / images, r, mask_for=mask_for,
-                         file_scale=file_scale)
+    views = colmap_views(rec, model_dir, root / images, r, mask_for=mask_for, file_scale=file_scale)
     xyz, rgb = colmap_points(rec, model_dir)
     if len(xyz) == 0:
         log.warning("%s: the model has no 3D points; starting from random points", model_dir)
         xyz, rgb = fallback_points(views)
     kw = {**synthetic_gt(root), **scene_kw}
-    return build_scene(fmt, root, views, llff_split(len(views), eval_split), xyz, rgb,
-                       background_color(white_background, False), **kw)
+    return build_scene(
+        fmt,
+        root,
+        views,
+        llff_split(len(views), eval_split),
+        xyz,
+        rgb,
+        background_color(white_background, False),
+        **kw,
+    )
 
 
-def write_colmap_text(model_dir: Path, camera: tuple, views: list[tuple],
-                      points: np.ndarray | None = None, colors: np.ndarray | None = None,
-                      tracks: list[list[tuple[int, np.ndarray]]] | None = None,
-                      errors: np.ndarray | None = None) -> None:
+def write_colmap_text(
+    model_dir: Path,
+    camera: tuple,
+    views: list[tuple],
+    points: np.ndarray | None = None,
+    colors: np.ndarray | None = None,
+    tracks: list[list[tuple[int, np.ndarray]]] | None = None,
+    errors: np.ndarray | None = None,
+) -> None:
     """Write a classic three-file COLMAP text model (one shared camera).
 
     Args:
@@ -312,8 +415,10 @@ def write_colmap_text(model_dir: Path, camera: tuple, views: list[tuple],
     model_dir.mkdir(parents=True, exist_ok=True)
     model, w, h, params = camera
     with open(model_dir / "cameras.txt", "w") as fh:
-        fh.write("# Camera list with one line of data per camera:\n"
-                 "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n")
+        fh.write(
+            "# Camera list with one line of data per camera:\n"
+            "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n"
+        )
         fh.write(f"1 {model} {w} {h} " + " ".join(f"{p:.10g}" for p in params) + "\n")
     obs: list[list[tuple[float, float, int]]] = [[] for _ in views]
     if points is not None and tracks is not None:
@@ -321,9 +426,11 @@ def write_colmap_text(model_dir: Path, camera: tuple, views: list[tuple],
             for vi, xy in track:
                 obs[vi].append((float(xy[0]), float(xy[1]), pid + 1))
     with open(model_dir / "images.txt", "w") as fh:
-        fh.write("# Image list with two lines of data per image:\n"
-                 "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME\n"
-                 "#   POINTS2D[] as (X, Y, POINT3D_ID)\n")
+        fh.write(
+            "# Image list with two lines of data per image:\n"
+            "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME\n"
+            "#   POINTS2D[] as (X, Y, POINT3D_ID)\n"
+        )
         for i, (name, V) in enumerate(views):
             V = np.asarray(V, np.float64)
             q = rotmat_to_qvec(V[:3, :3]).numpy()
@@ -336,14 +443,20 @@ def write_colmap_text(model_dir: Path, camera: tuple, views: list[tuple],
         for k, (_, _, pid) in enumerate(lst):
             index[(vi, pid)] = k
     with open(model_dir / "points3D.txt", "w") as fh:
-        fh.write("# 3D point list with one line of data per point:\n"
-                 "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)\n")
+        fh.write(
+            "# 3D point list with one line of data per point:\n"
+            "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)\n"
+        )
         if points is None:
             return
         cols = np.zeros_like(points) if colors is None else colors
         errs = np.full(len(points), 0.5) if errors is None else errors
         for pid, (p, c, e) in enumerate(zip(points, cols, errs)):
             rgb = np.clip(np.round(np.asarray(c) * 255), 0, 255).astype(int)
-            tr = " ".join(f"{vi + 1} {index[(vi, pid + 1)]}" for vi, _ in (tracks[pid] if tracks else []))
-            fh.write(f"{pid + 1} {p[0]:.8g} {p[1]:.8g} {p[2]:.8g} {rgb[0]} {rgb[1]} {rgb[2]} "
-                     f"{e:.4g} {tr}\n")
+            tr = " ".join(
+                f"{vi + 1} {index[(vi, pid + 1)]}" for vi, _ in (tracks[pid] if tracks else [])
+            )
+            fh.write(
+                f"{pid + 1} {p[0]:.8g} {p[1]:.8g} {p[2]:.8g} {rgb[0]} {rgb[1]} {rgb[2]} "
+                f"{e:.4g} {tr}\n"
+            )

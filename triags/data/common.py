@@ -47,8 +47,10 @@ def check_pose(viewmat: np.ndarray, name: str, where) -> np.ndarray:
         raise DatasetError(f"{where}: view {name!r} has a non-finite pose (NaN or inf)")
     R = V[:3, :3]
     if np.abs(R @ R.T - np.eye(3)).max() > 1e-4 or np.linalg.det(R) < 0:
-        raise DatasetError(f"{where}: view {name!r} has a rotation that is not orthonormal (det "
-                           f"{np.linalg.det(R):.4f})")
+        raise DatasetError(
+            f"{where}: view {name!r} has a rotation that is not orthonormal (det "
+            f"{np.linalg.det(R):.4f})"
+        )
     return V
 
 
@@ -101,20 +103,36 @@ def build_scene(
     train = [v for v, t in zip(views, is_test) if not t]
     test = [v for v, t in zip(views, is_test) if t]
     if len(train) < 2:
-        log.warning("%s: %d training view(s): Gaussians fitted to one photo reproduce it and "
-                    "say nothing of the shape; a mesh needs many overlapping views", root,
-                    len(train))
+        log.warning(
+            "%s: %d training view(s): Gaussians fitted to one photo reproduce it and "
+            "say nothing of the shape; a mesh needs many overlapping views",
+            root,
+            len(train),
+        )
     cams_train, cams_test = [], []
     for uid, v in enumerate(train + test):
-        cam = Camera(K=torch.as_tensor(v.K, dtype=torch.float64),
-                     viewmat=torch.as_tensor(v.viewmat, dtype=torch.float64),
-                     width=v.width, height=v.height, name=v.name, uid=uid,
-                     image_path=str(v.source.image_path),
-                     mask_path=str(v.source.mask_path) if v.source.mask_path else None)
+        cam = Camera(
+            K=torch.as_tensor(v.K, dtype=torch.float64),
+            viewmat=torch.as_tensor(v.viewmat, dtype=torch.float64),
+            width=v.width,
+            height=v.height,
+            name=v.name,
+            uid=uid,
+            image_path=str(v.source.image_path),
+            mask_path=str(v.source.mask_path) if v.source.mask_path else None,
+        )
         (cams_train if uid < len(train) else cams_test).append(cam)
-    return Scene(format=fmt, root=root, train_cameras=cams_train, test_cameras=cams_test,
-                 points=points, point_colors=colors, background=background,
-                 sources={v.name: v.source for v in views}, **kw)
+    return Scene(
+        format=fmt,
+        root=root,
+        train_cameras=cams_train,
+        test_cameras=cams_test,
+        points=points,
+        point_colors=colors,
+        background=background,
+        sources={v.name: v.source for v in views},
+        **kw,
+    )
 
 
 def background_color(white_background, default_white: bool) -> np.ndarray:
@@ -143,8 +161,9 @@ def read_points_ply(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return xyz, rgb
 
 
-def write_points_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray | None = None,
-                     normals: np.ndarray | None = None) -> None:
+def write_points_ply(
+    path: Path, xyz: np.ndarray, rgb: np.ndarray | None = None, normals: np.ndarray | None = None
+) -> None:
     """Binary PLY point cloud: float xyz, optional float normals, uchar rgb (rgb in [0, 1])."""
     from plyfile import PlyData, PlyElement
 
@@ -168,7 +187,10 @@ def write_points_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray | None = None,
 def random_points(n: int, lo, hi, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """``n`` uniform points in the box [lo, hi] with uniform random colours (seeded)."""
     rng = np.random.default_rng(seed)
-    lo, hi = np.broadcast_to(np.asarray(lo, np.float64), 3), np.broadcast_to(np.asarray(hi, np.float64), 3)
+    lo, hi = (
+        np.broadcast_to(np.asarray(lo, np.float64), 3),
+        np.broadcast_to(np.asarray(hi, np.float64), 3),
+    )
     xyz = (lo + rng.random((n, 3)) * (hi - lo)).astype(np.float32)
     return xyz, rng.random((n, 3)).astype(np.float32)
 
@@ -184,8 +206,10 @@ def find_image(folder: Path, name: str) -> Path | None:
 
 def missing_error(where, folder: Path, missing: list[str], total: int) -> DatasetError:
     shown = ", ".join(missing[:5]) + (" ..." if len(missing) > 5 else "")
-    return DatasetError(f"{where}: {len(missing)} of {total} images named in the model are missing "
-                        f"from {folder}: {shown}")
+    return DatasetError(
+        f"{where}: {len(missing)} of {total} images named in the model are missing "
+        f"from {folder}: {shown}"
+    )
 
 
 def synthetic_gt(root: Path) -> dict:
@@ -203,9 +227,16 @@ def synthetic_gt(root: Path) -> dict:
     if not isinstance(meta, dict) or meta.get("generator") != "triags.data.synthetic":
         return {}
     files = meta.get("files", {})
-    gt = {"meta": meta, "scoring_box": tuple(np.asarray(b, np.float64) for b in meta["scoring_box"])}
-    for key, rel in (("mesh", files.get("gt_mesh")), ("points", files.get("gt_points")),
-                     ("depth_dir", files.get("depth_dir")), ("scene_mesh", files.get("gt_scene_mesh"))):
+    gt = {
+        "meta": meta,
+        "scoring_box": tuple(np.asarray(b, np.float64) for b in meta["scoring_box"]),
+    }
+    for key, rel in (
+        ("mesh", files.get("gt_mesh")),
+        ("points", files.get("gt_points")),
+        ("depth_dir", files.get("depth_dir")),
+        ("scene_mesh", files.get("gt_scene_mesh")),
+    ):
         if rel and (Path(root) / rel).exists():
             gt[key] = Path(root) / rel
     if meta.get("scale_mat") is not None:

@@ -18,9 +18,19 @@ import scipy.linalg
 
 from ..errors import DatasetError
 from .colmap import has_model, load_colmap
-from .common import (View, background_color, build_scene, check_downscale, check_pose,
-                     llff_split, random_points, read_points_ply, rescale_K, synthetic_gt,
-                     target_size)
+from .common import (
+    View,
+    background_color,
+    build_scene,
+    check_downscale,
+    check_pose,
+    llff_split,
+    random_points,
+    read_points_ply,
+    rescale_K,
+    synthetic_gt,
+    target_size,
+)
 from .images import IMAGE_EXTS, image_size
 from .scene import Scene, ViewSource
 
@@ -39,7 +49,11 @@ def read_cameras_npz(path: Path) -> dict[int, tuple[np.ndarray, np.ndarray]]:
             continue
         i = int(m.group(1))
         W = np.asarray(data[k], np.float64)
-        S = np.asarray(data[f"scale_mat_{i}"], np.float64) if f"scale_mat_{i}" in keys else np.eye(4)
+        S = (
+            np.asarray(data[f"scale_mat_{i}"], np.float64)
+            if f"scale_mat_{i}" in keys
+            else np.eye(4)
+        )
         if W.shape == (3, 4):
             W = np.vstack([W, [0, 0, 0, 1]])
         if W.shape != (4, 4) or S.shape != (4, 4):
@@ -88,8 +102,7 @@ def _mask_lookup(mask_dir: Path):
     return find
 
 
-def load_dtu(root: Path, downscale=1, eval_split=False, white_background=None,
-             **kw) -> Scene:
+def load_dtu(root: Path, downscale=1, eval_split=False, white_background=None, **kw) -> Scene:
     root = Path(root)
     if not root.is_dir():
         raise DatasetError(f"{root}: scene folder not found")
@@ -108,16 +121,33 @@ def load_dtu(root: Path, downscale=1, eval_split=False, white_background=None,
     if scan:
         gt["dtu_scan"] = int(scan.group(1))
     extra.setdefault("center", np.zeros(3))  # the normalised frame centres the object ...
-    extra.setdefault("radius", 1.0)          # ... in the unit sphere
+    extra.setdefault("radius", 1.0)  # ... in the unit sphere
     if any(has_model(d) for d in (root / "sparse" / "0", root / "sparse")):
-        scene = load_colmap(root, downscale, eval_split, white_background, images=images,
-                            fmt="dtu", mask_for=mask_for, **{**extra, **kw})
+        scene = load_colmap(
+            root,
+            downscale,
+            eval_split,
+            white_background,
+            images=images,
+            fmt="dtu",
+            mask_for=mask_for,
+            **{**extra, **kw},
+        )
         scene.gt.update(gt)
         return scene
     if mats is None:
         raise DatasetError(f"{root}: DTU folder needs a COLMAP sparse/ model or cameras.npz")
-    return _from_npz(root, root / images, mats, mask_for, downscale, eval_split,
-                     white_background, gt, {**extra, **kw})
+    return _from_npz(
+        root,
+        root / images,
+        mats,
+        mask_for,
+        downscale,
+        eval_split,
+        white_background,
+        gt,
+        {**extra, **kw},
+    )
 
 
 def _from_npz(root, image_dir, mats, mask_for, downscale, eval_split, white_background, gt, extra):
@@ -127,8 +157,9 @@ def _from_npz(root, image_dir, mats, mask_for, downscale, eval_split, white_back
     if not files:
         raise DatasetError(f"{image_dir}: no images")
     if len(files) != len(mats):
-        raise DatasetError(f"{root / 'cameras.npz'}: {len(mats)} cameras but {len(files)} images "
-                           f"in {image_dir}")
+        raise DatasetError(
+            f"{root / 'cameras.npz'}: {len(mats)} cameras but {len(files)} images in {image_dir}"
+        )
     r = check_downscale(downscale)
     # cameras.npz holds one calibration, made at one image size: images of another size would be
     # read with intrinsics that are not theirs
@@ -140,7 +171,8 @@ def _from_npz(root, image_dir, mats, mask_for, downscale, eval_split, white_back
             f"{image_dir}: the images differ in size ({first} is {sizes[first][0]}x"
             f"{sizes[first][1]}, {odd[0]} is {sizes[odd[0]][0]}x{sizes[odd[0]][1]}; {len(odd)} "
             f"differ), but {root / 'cameras.npz'} calibrates one size; resize them all to one "
-            f"size first")
+            f"size first"
+        )
     views = []
     for i, p in enumerate(files):
         W, S = mats[i] if i in mats else (None, None)
@@ -150,11 +182,28 @@ def _from_npz(root, image_dir, mats, mask_for, downscale, eval_split, white_back
         V = check_pose(V, p.name, root / "cameras.npz")
         w0, h0 = sizes[p.name]
         w, h = target_size(w0, h0, r)
-        views.append(View(p.name, rescale_K(K, w0, h0, w, h), V, w, h,
-                          ViewSource(p, mask_path=mask_for(p.name) if mask_for else None)))
+        views.append(
+            View(
+                p.name,
+                rescale_K(K, w0, h0, w, h),
+                V,
+                w,
+                h,
+                ViewSource(p, mask_path=mask_for(p.name) if mask_for else None),
+            )
+        )
     if (root / "points3d.ply").is_file():
         xyz, rgb = read_points_ply(root / "points3d.ply")
     else:  # random init inside the unit sphere's cube, where the object is
         xyz, rgb = random_points(100_000, -1.0, 1.0)
-    return build_scene("dtu", root, views, llff_split(len(views), eval_split), xyz, rgb,
-                       background_color(white_background, False), gt=gt, **extra)
+    return build_scene(
+        "dtu",
+        root,
+        views,
+        llff_split(len(views), eval_split),
+        xyz,
+        rgb,
+        background_color(white_background, False),
+        gt=gt,
+        **extra,
+    )

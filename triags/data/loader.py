@@ -52,11 +52,18 @@ def detect_format(root: Path) -> str:
     raise DatasetError(
         f"{root}: cannot tell the scene layout (expected a COLMAP sparse/ model, "
         f"transforms_train.json (Blender), transforms.json (nerfstudio) or cameras.npz (DTU); "
-        f"found: {found})")
+        f"found: {found})"
+    )
 
 
-def load_scene(path, format: str = "auto", downscale=1, eval_split: bool = False,
-               white_background: bool | None = None, **kw) -> Scene:
+def load_scene(
+    path,
+    format: str = "auto",
+    downscale=1,
+    eval_split: bool = False,
+    white_background: bool | None = None,
+    **kw,
+) -> Scene:
     """Read a scene folder into a ``Scene``.
 
     Args:
@@ -77,7 +84,8 @@ def load_scene(path, format: str = "auto", downscale=1, eval_split: bool = False
         raise DatasetError(f"{root}: scene folder not found")
     module, func = _READERS[fmt]
     reader = getattr(importlib.import_module(module), func)
-    scene = reader(root, downscale=downscale, eval_split=eval_split,
-                   white_background=white_background, **kw)
+    scene = reader(
+        root, downscale=downscale, eval_split=eval_split, white_background=white_background, **kw
+    )
     log.info("%r", scene)
     return scene

@@ -20,6 +20,14 @@ def load_mip360(root: Path, downscale=1, eval_split=False, white_background=None
     r = check_downscale(downscale)
     if r in (2, 4, 8) and (root / f"images_{int(r)}").is_dir() and "images" not in kw:
         log.info("%s: using the pre-downsampled images_%d/", root, int(r))
-        return load_colmap(root, r, eval_split, white_background, images=f"images_{int(r)}",
-                           fmt="mip360", file_scale=r, **kw)
+        return load_colmap(
+            root,
+            r,
+            eval_split,
+            white_background,
+            images=f"images_{int(r)}",
+            fmt="mip360",
+            file_scale=r,
+            **kw,
+        )
     return load_colmap(root, r, eval_split, white_background, fmt="mip360", **kw)

@@ -116,11 +116,18 @@ class Scene:
         if len(vms) >= 2:
             p = focus_point(vms).numpy()
             z = (vms[:, 2, :3].numpy() @ p) + vms[:, 2, 3].numpy()  # depth in each view
-            if (np.all(np.isfinite(p)) and np.all(p > lo - pad) and np.all(p < hi + pad)
-                    and np.mean(z > 0.05 * max(pad, 1e-9)) > 0.8):
+            if (
+                np.all(np.isfinite(p))
+                and np.all(p > lo - pad)
+                and np.all(p < hi + pad)
+                and np.mean(z > 0.05 * max(pad, 1e-9)) > 0.8
+            ):
                 return p
-        return np.median(self.points, axis=0).astype(np.float64) if len(self.points) >= 10 \
+        return (
+            np.median(self.points, axis=0).astype(np.float64)
+            if len(self.points) >= 10
             else cams.mean(0)
+        )
 
     def _default_radius(self) -> float:
         # Robust radius of the initial points about the centre, capped by the camera distance so a
@@ -173,7 +180,9 @@ class Scene:
             mask = m
         rgb = resize(np.ascontiguousarray(rgb, dtype=np.float32), cam.width, cam.height)
         if mask is not None:
-            mask = resize(np.ascontiguousarray(mask, dtype=np.float32), cam.width, cam.height)[..., 0]
+            mask = resize(np.ascontiguousarray(mask, dtype=np.float32), cam.width, cam.height)[
+                ..., 0
+            ]
         return rgb, mask
 
     def image(self, cam: Camera) -> torch.Tensor:

@@ -43,11 +43,15 @@ log = logging.getLogger("triags.data")
 LAYOUTS = ("dtu", "blender")
 GROUND_Z = -0.5
 # normalised frame -> "millimetres" (DTU-like sizes: the unit sphere becomes ~300 mm)
-SCALE_MAT = np.array([[300.0, 0, 0, 12.5], [0, 300.0, 0, -31.0], [0, 0, 300.0, 612.0], [0, 0, 0, 1]])
+SCALE_MAT = np.array(
+    [[300.0, 0, 0, 12.5], [0, 300.0, 0, -31.0], [0, 0, 300.0, 612.0], [0, 0, 0, 1]]
+)
 
 
 # -- view layouts -----------------------------------------------------------------------------
-def dtu_poses(n_views: int, rng, distance: float = 2.7, target=(0.0, 0.0, -0.2)) -> list[np.ndarray]:
+def dtu_poses(
+    n_views: int, rng, distance: float = 2.7, target=(0.0, 0.0, -0.2)
+) -> list[np.ndarray]:
     """World-to-camera poses on a frontal cap: rows of elevation 18..62 deg, azimuth +-65 deg
     around -y, with a little seeded jitter (DTU's 49 views are a similar 7-row fan)."""
     rows = max(1, int(round(np.sqrt(n_views))))
@@ -60,18 +64,21 @@ def dtu_poses(n_views: int, rng, distance: float = 2.7, target=(0.0, 0.0, -0.2))
             az = np.deg2rad(-65 + 130 * (k + 0.5) / n) + rng.uniform(-0.03, 0.03)
             e = elev + rng.uniform(-0.02, 0.02)
             eye = np.array(target) + distance * np.array(
-                [np.sin(az) * np.cos(e), -np.cos(az) * np.cos(e), np.sin(e)])
+                [np.sin(az) * np.cos(e), -np.cos(az) * np.cos(e), np.sin(e)]
+            )
             poses.append(look_at(eye, target).numpy())
     return poses
 
 
-def sphere_poses(n: int, rng, radius: float, elev_range=(-25.0, 75.0), offset=0.0) -> list[np.ndarray]:
+def sphere_poses(
+    n: int, rng, radius: float, elev_range=(-25.0, 75.0), offset=0.0
+) -> list[np.ndarray]:
     """Fibonacci-spiral poses over an elevation band, all looking at the origin."""
     i = np.arange(n) + 0.5
     lo, hi = np.sin(np.deg2rad(elev_range[0])), np.sin(np.deg2rad(elev_range[1]))
     s = lo + (hi - lo) * i / n
     az = i * np.pi * (3 - np.sqrt(5)) + offset + rng.uniform(0, 2 * np.pi)
-    c = np.sqrt(1 - s ** 2)
+    c = np.sqrt(1 - s**2)
     eyes = radius * np.stack([c * np.cos(az), c * np.sin(az), s], axis=1)
     return [look_at(e, np.zeros(3)).numpy() for e in eyes]
 
@@ -79,8 +86,9 @@ def sphere_poses(n: int, rng, radius: float, elev_range=(-25.0, 75.0), offset=0.
 def ring_poses(n: int, radius: float, elev_deg: float, az0: float = 0.0) -> list[np.ndarray]:
     az = az0 + 2 * np.pi * np.arange(n) / n
     e = np.deg2rad(elev_deg)
-    eyes = radius * np.stack([np.cos(az) * np.cos(e), np.sin(az) * np.cos(e),
-                              np.full(n, np.sin(e))], axis=1)
+    eyes = radius * np.stack(
+        [np.cos(az) * np.cos(e), np.sin(az) * np.cos(e), np.full(n, np.sin(e))], axis=1
+    )
     return [look_at(x, np.zeros(3)).numpy() for x in eyes]
 
 
@@ -153,9 +161,16 @@ def render_view(caster: Caster, K: np.ndarray, V: np.ndarray, W: int, H: int, ss
             cov[edge] = obj2[..., 0].mean(1)
     depth = np.where(hit, t, 0.0).reshape(H, W)
     normal = np.where(hit[:, None], n, 0.0).reshape(H, W, 3)
-    return dict(rgb=rgb.reshape(H, W, 3), rgb_fg=fg.reshape(H, W, 3), coverage=cov.reshape(H, W),
-                depth=depth, normal=normal, hit_points=pts[hit], hit_ids=gid[hit],
-                hit_normals=n[hit])
+    return dict(
+        rgb=rgb.reshape(H, W, 3),
+        rgb_fg=fg.reshape(H, W, 3),
+        coverage=cov.reshape(H, W),
+        depth=depth,
+        normal=normal,
+        hit_points=pts[hit],
+        hit_ids=gid[hit],
+        hit_normals=n[hit],
+    )
 
 
 def _edge_pixels(gid: np.ndarray, depth: np.ndarray) -> np.ndarray:
@@ -167,7 +182,7 @@ def _edge_pixels(gid: np.ndarray, depth: np.ndarray) -> np.ndarray:
     edge = np.zeros((H, W), bool)
     for dy in (0, 1, 2):
         for dx in (0, 1, 2):
-            gn, dn = g[dy:dy + H, dx:dx + W], d[dy:dy + H, dx:dx + W]
+            gn, dn = g[dy : dy + H, dx : dx + W], d[dy : dy + H, dx : dx + W]
             with np.errstate(invalid="ignore"):
                 jump = np.abs(dn - depth) > 0.02 * np.minimum(dn, depth)
             edge |= (gn != gid) | jump
@@ -182,7 +197,9 @@ def _bounding_sphere(parts) -> tuple[np.ndarray, float]:
 
 def _save_png(path: Path, arr: np.ndarray) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    Image.fromarray(np.clip(np.round(arr * 255), 0, 255).astype(np.uint8)).save(path, compress_level=1)
+    Image.fromarray(np.clip(np.round(arr * 255), 0, 255).astype(np.uint8)).save(
+        path, compress_level=1
+    )
 
 
 def _visible_tracks(pts: np.ndarray, Ks, Vs, depths, W, H, min_views=2, rtol=0.01):
@@ -209,11 +226,22 @@ def _atomic_json(path: Path, obj) -> None:
     os.replace(tmp, path)
 
 
-def make_scene(out_dir, layout: str = "dtu", seed: int = 0, width: int = 200, height: int = 150,
-               n_views: int | None = None, n_test: int | None = None, supersample: int = 2,
-               n_sparse_points: int = 4000, n_gt_points: int = 200_000,
-               principal_offset=(1.5, -1.0), pose_noise_deg: float = 0.0,
-               pose_noise_trans: float = 0.0, write_normals: bool = True) -> Path:
+def make_scene(
+    out_dir,
+    layout: str = "dtu",
+    seed: int = 0,
+    width: int = 200,
+    height: int = 150,
+    n_views: int | None = None,
+    n_test: int | None = None,
+    supersample: int = 2,
+    n_sparse_points: int = 4000,
+    n_gt_points: int = 200_000,
+    principal_offset=(1.5, -1.0),
+    pose_noise_deg: float = 0.0,
+    pose_noise_trans: float = 0.0,
+    write_normals: bool = True,
+) -> Path:
     """Write a synthetic scene with exact ground truth to ``out_dir``; returns its Path.
 
     Args:
@@ -256,9 +284,11 @@ def make_scene(out_dir, layout: str = "dtu", seed: int = 0, width: int = 200, he
         n_views = 100 if n_views is None else int(n_views)
         n_test = max(8, n_views // 4) if n_test is None else int(n_test)
         radius = 4.03
-        poses = {"train": sphere_poses(n_views, rng, radius),
-                 "val": ring_poses(min(8, n_test), radius, 15.0, az0=0.3),
-                 "test": ring_poses(n_test, radius, 30.0)}
+        poses = {
+            "train": sphere_poses(n_views, rng, radius),
+            "val": ring_poses(min(8, n_test), radius, 15.0, az0=0.3),
+            "test": ring_poses(n_test, radius, 30.0),
+        }
         f = 0.5 * width / np.tan(0.5 * 0.6911112070083618)
         bg = np.zeros(3)
     caster = Caster(parts)
@@ -279,8 +309,15 @@ def make_scene(out_dir, layout: str = "dtu", seed: int = 0, width: int = 200, he
             name = f"{i:06d}.png" if layout == "dtu" else f"{split}/r_{i}"
             r = render_view(caster, K, V, width, height, supersample, bg)
             written = perturb(V, noise_rng, pose_noise_deg, pose_noise_trans)
-            views.append({"name": name, "split": split, "true": V, "written": written,
-                          "depth": r["depth"].astype(np.float32) if layout == "dtu" else None})
+            views.append(
+                {
+                    "name": name,
+                    "split": split,
+                    "true": V,
+                    "written": written,
+                    "depth": r["depth"].astype(np.float32) if layout == "dtu" else None,
+                }
+            )
             if layout == "dtu":
                 _save_png(out / "images" / name, r["rgb"])
                 _save_png(out / "mask" / name, (r["coverage"] > 0.5).astype(np.float32))
@@ -301,10 +338,16 @@ def make_scene(out_dir, layout: str = "dtu", seed: int = 0, width: int = 200, he
             if write_normals:
                 (out / "normal" / stem).parent.mkdir(parents=True, exist_ok=True)
                 np.save(out / "normal" / f"{stem}.npy", r["normal"].astype(np.float16))
-            meta_views.append({"name": name, "split": split, "viewmat_true": V.tolist(),
-                               "viewmat_written": written.tolist(),
-                               "depth": f"depth/{stem}.npy",
-                               "normal": f"normal/{stem}.npy" if write_normals else None})
+            meta_views.append(
+                {
+                    "name": name,
+                    "split": split,
+                    "viewmat_true": V.tolist(),
+                    "viewmat_written": written.tolist(),
+                    "depth": f"depth/{stem}.npy",
+                    "normal": f"normal/{stem}.npy" if write_normals else None,
+                }
+            )
     # -- ground truth geometry
     obj_mesh = caster.object_mesh()
     o3d.io.write_triangle_mesh(str(out / "gt_mesh.ply"), obj_mesh)
@@ -326,15 +369,22 @@ def make_scene(out_dir, layout: str = "dtu", seed: int = 0, width: int = 200, he
         box[0][2] = GROUND_Z + 0.01
     sphere_c, sphere_r = _bounding_sphere(parts)
     meta = {
-        "generator": "triags.data.synthetic", "layout": layout, "seed": seed,
-        "width": width, "height": height, "K": K.tolist(), "supersample": supersample,
-        "pose_noise_deg": pose_noise_deg, "pose_noise_trans": pose_noise_trans,
+        "generator": "triags.data.synthetic",
+        "layout": layout,
+        "seed": seed,
+        "width": width,
+        "height": height,
+        "K": K.tolist(),
+        "supersample": supersample,
+        "pose_noise_deg": pose_noise_deg,
+        "pose_noise_trans": pose_noise_trans,
         "scoring_box": [box[0].tolist(), box[1].tolist()],
         "object_bbox": [lo.tolist(), hi.tolist()],
         "object_sphere": {"center": sphere_c.tolist(), "radius": sphere_r},
         "parts": [p.name for p in parts],
         "ground_plane": [0.0, 0.0, 1.0, -GROUND_Z] if layout == "dtu" else None,
-        "background": bg.tolist(), "views": meta_views,
+        "background": bg.tolist(),
+        "views": meta_views,
         "files": {"gt_mesh": "gt_mesh.ply", "gt_points": "gt_points.ply", "depth_dir": "depth"},
     }
     if layout == "dtu":
@@ -343,8 +393,16 @@ def make_scene(out_dir, layout: str = "dtu", seed: int = 0, width: int = 200, he
         _write_blender(out, views, K, width)
     meta["seconds"] = round(time.perf_counter() - t0, 3)
     _atomic_json(out / "meta.json", meta)
-    log.info("synthetic %s scene (seed %d, %d views, %dx%d) written to %s in %.1f s", layout,
-             seed, len(views), width, height, out, meta["seconds"])
+    log.info(
+        "synthetic %s scene (seed %d, %d views, %dx%d) written to %s in %.1f s",
+        layout,
+        seed,
+        len(views),
+        width,
+        height,
+        out,
+        meta["seconds"],
+    )
     return out
 
 
@@ -365,8 +423,9 @@ def exact_depth_paths(scene_dir) -> dict[str, Path]:
     return out
 
 
-def _write_dtu(out: Path, caster: Caster, views: list, sp: list, K, W, H, rng, n_sparse,
-               meta) -> None:
+def _write_dtu(
+    out: Path, caster: Caster, views: list, sp: list, K, W, H, rng, n_sparse, meta
+) -> None:
     """COLMAP text model with SfM-like sparse points (surface samples seen by >= 2 views, with
     their true 2D observations), IDR cameras.npz, and the DTU entries of the metadata."""
     names = [v["name"] for v in views]
@@ -374,14 +433,22 @@ def _write_dtu(out: Path, caster: Caster, views: list, sp: list, K, W, H, rng, n
     alli = np.concatenate([c[1] for c in sp])
     alln = np.concatenate([c[2] for c in sp])
     cand = rng.choice(len(allp), min(len(allp), 2 * n_sparse), replace=False)
-    keep, tracks = _visible_tracks(allp[cand], [K] * len(names), [v["true"] for v in views],
-                                   [v["depth"] for v in views], W, H)
+    keep, tracks = _visible_tracks(
+        allp[cand], [K] * len(names), [v["true"] for v in views], [v["depth"] for v in views], W, H
+    )
     keep, tracks = keep[:n_sparse], tracks[:n_sparse]
     pts = allp[cand][keep]
     cols = caster.color(pts, alli[cand][keep], alln[cand][keep], np.zeros(3))
     written = [(v["name"], v["written"]) for v in views]
-    write_colmap_text(out / "sparse" / "0", ("PINHOLE", W, H, [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]),
-                      written, pts, cols, tracks, errors=np.full(len(pts), 0.3))
+    write_colmap_text(
+        out / "sparse" / "0",
+        ("PINHOLE", W, H, [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]),
+        written,
+        pts,
+        cols,
+        tracks,
+        errors=np.full(len(pts), 0.3),
+    )
     # IDR cameras.npz: world_mat maps "mm" world points to pixels; P_norm = world_mat @ scale_mat
     K4 = np.eye(4)
     K4[:3, :3] = K
@@ -393,9 +460,19 @@ def _write_dtu(out: Path, caster: Caster, views: list, sp: list, K, W, H, rng, n
     np.savez(out / "cameras.npz", **npz)
     lo, hi = np.array(meta["scoring_box"][0]), np.array(meta["scoring_box"][1])
     meta["scale_mat"] = S.tolist()
-    meta["scoring_box_mm"] = [(lo * S[0, 0] + S[:3, 3]).tolist(), (hi * S[0, 0] + S[:3, 3]).tolist()]
-    meta["files"].update({"gt_scene_mesh": "gt_scene_mesh.ply", "cameras_npz": "cameras.npz",
-                          "colmap": "sparse/0", "images": "images", "masks": "mask"})
+    meta["scoring_box_mm"] = [
+        (lo * S[0, 0] + S[:3, 3]).tolist(),
+        (hi * S[0, 0] + S[:3, 3]).tolist(),
+    ]
+    meta["files"].update(
+        {
+            "gt_scene_mesh": "gt_scene_mesh.ply",
+            "cameras_npz": "cameras.npz",
+            "colmap": "sparse/0",
+            "images": "images",
+            "masks": "mask",
+        }
+    )
     meta["n_sparse_points"] = int(len(pts))
 
 
@@ -405,7 +482,8 @@ def _write_blender(out: Path, views: list, K, W) -> None:
     for v in views:
         c2w = np.linalg.inv(v["written"])
         c2w[:3, 1:3] *= -1  # OpenCV -> OpenGL/Blender camera axes
-        frames[v["split"]].append({"file_path": f"./{v['name']}", "rotation": 0.0,
-                                   "transform_matrix": c2w.tolist()})
+        frames[v["split"]].append(
+            {"file_path": f"./{v['name']}", "rotation": 0.0, "transform_matrix": c2w.tolist()}
+        )
     for split, fr in frames.items():
         _atomic_json(out / f"transforms_{split}.json", {"camera_angle_x": angle_x, "frames": fr})

@@ -53,7 +53,7 @@ def _texture(rng: np.random.Generator, freqs=(5.0, 11.0, 23.0, 47.0), per=3):
         d = rng.normal(size=(3, per))
         d /= np.linalg.norm(d, axis=0, keepdims=True)
         dirs.append(d * f * rng.uniform(0.8, 1.25, size=per))
-        amps.append(np.full(per, f ** -0.5))
+        amps.append(np.full(per, f**-0.5))
     dirs = np.concatenate(dirs, axis=1)
     amps = np.concatenate(amps)
     return dirs, rng.uniform(0, 2 * np.pi, size=dirs.shape[1]), amps / amps.sum()
@@ -62,7 +62,9 @@ def _texture(rng: np.random.Generator, freqs=(5.0, 11.0, 23.0, 47.0), per=3):
 def _hsv_color(rng: np.random.Generator) -> np.ndarray:
     import colorsys
 
-    return np.array(colorsys.hsv_to_rgb(rng.uniform(), rng.uniform(0.35, 0.75), rng.uniform(0.7, 0.95)))
+    return np.array(
+        colorsys.hsv_to_rgb(rng.uniform(), rng.uniform(0.35, 0.75), rng.uniform(0.7, 0.95))
+    )
 
 
 def _part(rng, name, m, checker, is_object=True) -> Part:
@@ -108,7 +110,9 @@ def make_object(rng: np.random.Generator, ground_z: float = -0.5) -> list[Part]:
     v = (v - dims / 2) @ _rot_z(rng.uniform(0, np.pi)).T
     parts.append(_part(rng, "box", (_place(v, angles[1], ring, ground_z, sink), f), 0.07))
     # thin plate: 1.2 cm thick in a ~1.6-unit scene, i.e. about a pixel or two at 200x150
-    dims = np.array([0.30, 0.012, 0.20]) * np.array([rng.uniform(0.9, 1.1), 1.0, rng.uniform(0.9, 1.1)])
+    dims = np.array([0.30, 0.012, 0.20]) * np.array(
+        [rng.uniform(0.9, 1.1), 1.0, rng.uniform(0.9, 1.1)]
+    )
     v, f = _o3d_arrays(o3d.geometry.TriangleMesh.create_box(*dims))
     v = (v - dims / 2) @ _rot_z(angles[2] + np.pi / 2 + rng.uniform(-0.4, 0.4)).T
     parts.append(_part(rng, "plate", (_place(v, angles[2], ring, ground_z, sink), f), 0.05))
@@ -207,7 +211,9 @@ class Caster:
             vs.append(p.vertices)
             fs.append(p.faces + off)
             off += len(p.vertices)
-        m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.concatenate(vs)),
-                                      o3d.utility.Vector3iVector(np.concatenate(fs)))
+        m = o3d.geometry.TriangleMesh(
+            o3d.utility.Vector3dVector(np.concatenate(vs)),
+            o3d.utility.Vector3iVector(np.concatenate(fs)),
+        )
         m.compute_vertex_normals()
         return m

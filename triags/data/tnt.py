@@ -27,8 +27,12 @@ def scene_name(root: Path) -> str:
 
 def tnt_gt_files(root: Path) -> dict:
     name = scene_name(root)
-    files = {"tnt_log": f"{name}_COLMAP_SfM.log", "tnt_trans": f"{name}_trans.txt",
-             "tnt_crop_json": f"{name}.json", "tnt_gt_ply": f"{name}.ply"}
+    files = {
+        "tnt_log": f"{name}_COLMAP_SfM.log",
+        "tnt_trans": f"{name}_trans.txt",
+        "tnt_crop_json": f"{name}.json",
+        "tnt_gt_ply": f"{name}.ply",
+    }
     gt = {k: root / v for k, v in files.items() if (root / v).is_file()}
     gt["tnt_scene"] = name
     return gt

@@ -108,14 +108,19 @@ def load_cameras_npz(path: str, n_views: int | None = None):
         data = np.load(path)
     except Exception as e:
         raise DatasetError(f"{path}: not a readable .npz file ({e})") from e
-    ids = sorted(int(k[len("world_mat_"):]) for k in data.files
-                 if k.startswith("world_mat_") and not k.startswith("world_mat_inv"))
+    ids = sorted(
+        int(k[len("world_mat_") :])
+        for k in data.files
+        if k.startswith("world_mat_") and not k.startswith("world_mat_inv")
+    )
     if not ids:
         raise DatasetError(f"{path}: no world_mat_<i> entries")
     if n_views is not None:
         if n_views > len(ids):
-            raise DatasetError(f"{path}: {n_views} views need world_mat_0..{n_views - 1}, "
-                               f"but only {len(ids)} are present")
+            raise DatasetError(
+                f"{path}: {n_views} views need world_mat_0..{n_views - 1}, "
+                f"but only {len(ids)} are present"
+            )
         ids = ids[:n_views]
     Ks, Vs = [], []
     for i in ids:
@@ -130,8 +135,10 @@ def load_cameras_npz(path: str, n_views: int | None = None):
 
 def _list_images(scene_dir: str) -> list[str]:
     for sub in ("image", "images"):
-        files = sorted(glob.glob(os.path.join(scene_dir, sub, "*.png")) +
-                       glob.glob(os.path.join(scene_dir, sub, "*.jpg")))
+        files = sorted(
+            glob.glob(os.path.join(scene_dir, sub, "*.png"))
+            + glob.glob(os.path.join(scene_dir, sub, "*.jpg"))
+        )
         if files:
             return files
     return []
@@ -144,8 +151,10 @@ def load_masks(scene_dir: str, n_views: int) -> list[np.ndarray]:
 
     files = sorted(glob.glob(os.path.join(scene_dir, "mask", "*.png")))
     if len(files) < n_views:
-        raise DatasetError(f"{scene_dir}/mask: {len(files)} mask PNGs for {n_views} views; "
-                           "mask culling needs one mask per view (or run without culling)")
+        raise DatasetError(
+            f"{scene_dir}/mask: {len(files)} mask PNGs for {n_views} views; "
+            "mask culling needs one mask per view (or run without culling)"
+        )
     out = []
     for f in files[:n_views]:
         a = iio.imread(f)
@@ -188,7 +197,14 @@ def cull_mesh(vertices, faces, Ks, viewmats, masks, dilation_radius: int = 24):
         # nearest sample with align_corners=True: index = round(u); zeros padding elsewhere
         iu = np.rint(u)
         iv = np.rint(v)
-        ok = (iu >= 0) & (iu <= W - 1) & (iv >= 0) & (iv <= H - 1) & np.isfinite(iu) & np.isfinite(iv)
+        ok = (
+            (iu >= 0)
+            & (iu <= W - 1)
+            & (iv >= 0)
+            & (iv <= H - 1)
+            & np.isfinite(iu)
+            & np.isfinite(iv)
+        )
         val = np.zeros(len(V))
         val[ok] = dm[iv[ok].astype(np.int64), iu[ok].astype(np.int64)]
         keep &= (val + (~inside)) > 0
@@ -370,7 +386,10 @@ def evaluate_points(
         "n_stl_above": int(len(idx_above)),
         "frac_d2s_outliers": float(np.mean(d2s >= max_dist)) if len(d2s) else 0.0,
         "frac_s2d_outliers": float(np.mean(s2d >= max_dist)) if len(s2d) else 0.0,
-        "d2s": d2s, "d2s_index": idx_obs, "s2d": s2d, "s2d_index": idx_above,
+        "d2s": d2s,
+        "d2s_index": idx_obs,
+        "s2d": s2d,
+        "s2d_index": idx_above,
     }
 
 
@@ -443,21 +462,40 @@ def evaluate_scan(
     stl = read_points(paths["stl"])
     r = evaluate_points(data, stl, obs, bb, res, plane, patch=patch, max_dist=max_dist)
     if write_vis:
-        _write_vis(os.path.join(out_dir, f"vis_{scan:03d}_d2s.ply"), data, r["d2s_index"],
-                   r["d2s"], visualize_threshold, max_dist)
-        _write_vis(os.path.join(out_dir, f"vis_{scan:03d}_s2d.ply"), stl, r["s2d_index"],
-                   r["s2d"], visualize_threshold, max_dist)
+        _write_vis(
+            os.path.join(out_dir, f"vis_{scan:03d}_d2s.ply"),
+            data,
+            r["d2s_index"],
+            r["d2s"],
+            visualize_threshold,
+            max_dist,
+        )
+        _write_vis(
+            os.path.join(out_dir, f"vis_{scan:03d}_s2d.ply"),
+            stl,
+            r["s2d_index"],
+            r["s2d"],
+            visualize_threshold,
+            max_dist,
+        )
     out = {k: v for k, v in r.items() if not isinstance(v, np.ndarray)}
-    out.update({
-        "scan": int(scan),
-        "units": "mm (DTU world frame, via scale_mat)",
-        "culling": culling,
-        "n_vertices_after_cull": int(len(V)),
-        "n_faces_after_cull": int(len(F)),
-        "n_dense_samples": int(len(dense)),
-        "params": {"downsample_density": density, "patch_size": patch, "max_dist": max_dist,
-                   "visualize_threshold": visualize_threshold, "seed": seed},
-    })
+    out.update(
+        {
+            "scan": int(scan),
+            "units": "mm (DTU world frame, via scale_mat)",
+            "culling": culling,
+            "n_vertices_after_cull": int(len(V)),
+            "n_faces_after_cull": int(len(F)),
+            "n_dense_samples": int(len(dense)),
+            "params": {
+                "downsample_density": density,
+                "patch_size": patch,
+                "max_dist": max_dist,
+                "visualize_threshold": visualize_threshold,
+                "seed": seed,
+            },
+        }
+    )
     with open(os.path.join(out_dir, "results.json"), "w") as f:
         json.dump(out, f, indent=2)
     return out

@@ -58,8 +58,13 @@ def render_mask(vertices, faces, cam: Camera) -> np.ndarray:
     return np.isfinite(t).reshape(cam.height, cam.width)
 
 
-def write_dtu_scene(scene_dir: str, cameras: list[Camera], scale_mat: np.ndarray,
-                    mask_mesh=None, write_images: bool = True) -> None:
+def write_dtu_scene(
+    scene_dir: str,
+    cameras: list[Camera],
+    scale_mat: np.ndarray,
+    mask_mesh=None,
+    write_images: bool = True,
+) -> None:
     """An IDR-style scan folder: ``cameras.npz`` and (from ``mask_mesh``) ``mask/%03d.png``.
 
     ``cameras`` live in the normalised frame; ``scale_mat`` (diag(s, s, s, 1) + translation c)
@@ -89,14 +94,18 @@ def write_dtu_scene(scene_dir: str, cameras: list[Camera], scale_mat: np.ndarray
         os.makedirs(os.path.join(scene_dir, "mask"), exist_ok=True)
         for i, cam in enumerate(cameras):
             m = render_mask(*mask_mesh, cam)
-            iio.imwrite(os.path.join(scene_dir, "mask", f"{i:03d}.png"),
-                        np.repeat((m * 255).astype(np.uint8)[..., None], 3, axis=-1))
+            iio.imwrite(
+                os.path.join(scene_dir, "mask", f"{i:03d}.png"),
+                np.repeat((m * 255).astype(np.uint8)[..., None], 3, axis=-1),
+            )
     has_images = any(os.path.isdir(os.path.join(scene_dir, d)) for d in ("image", "images"))
     if write_images and not has_images:
         os.makedirs(os.path.join(scene_dir, "image"), exist_ok=True)
         for i, cam in enumerate(cameras):
-            iio.imwrite(os.path.join(scene_dir, "image", f"{i:03d}.png"),
-                        np.zeros((cam.height, cam.width, 3), np.uint8))
+            iio.imwrite(
+                os.path.join(scene_dir, "image", f"{i:03d}.png"),
+                np.zeros((cam.height, cam.width, 3), np.uint8),
+            )
 
 
 def plane_to_mm(plane_norm, scale_mat: np.ndarray) -> np.ndarray:
@@ -185,16 +194,28 @@ def write_tnt_gt(
     """
     os.makedirs(gt_dir, exist_ok=True)
     p = tnt_gt_paths(gt_dir, scene)
-    o3d.io.write_point_cloud(p["ply"], o3d.geometry.PointCloud(
-        o3d.utility.Vector3dVector(np.asarray(gt_points, np.float64))))
+    o3d.io.write_point_cloud(
+        p["ply"],
+        o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(gt_points, np.float64))),
+    )
     write_trajectory(p["log"], ref_c2ws)
     np.savetxt(p["trans"], np.asarray(trans, np.float64))
     lo, hi = np.asarray(crop_min, float), np.asarray(crop_max, float)
     poly = [[lo[0], lo[1], 0.0], [hi[0], lo[1], 0.0], [hi[0], hi[1], 0.0], [lo[0], hi[1], 0.0]]
     with open(p["crop"], "w") as f:
-        json.dump({"class_name": "SelectionPolygonVolume", "orthogonal_axis": "Z",
-                   "axis_min": float(lo[2]), "axis_max": float(hi[2]),
-                   "bounding_polygon": poly, "version_major": 1, "version_minor": 0}, f, indent=1)
+        json.dump(
+            {
+                "class_name": "SelectionPolygonVolume",
+                "orthogonal_axis": "Z",
+                "axis_min": float(lo[2]),
+                "axis_max": float(hi[2]),
+                "bounding_polygon": poly,
+                "version_major": 1,
+                "version_minor": 0,
+            },
+            f,
+            indent=1,
+        )
     return p
 
 

@@ -63,7 +63,9 @@ def read_points(path: str) -> np.ndarray:
     return read_geometry(path)[0]
 
 
-def sample_mesh(vertices: np.ndarray, faces: np.ndarray | None, n: int, seed: int = 0) -> np.ndarray:
+def sample_mesh(
+    vertices: np.ndarray, faces: np.ndarray | None, n: int, seed: int = 0
+) -> np.ndarray:
     """``n`` points uniformly distributed over a mesh's area, (n, 3) float64.
 
     Area-weighted triangle choice plus uniform barycentrics (the square-root trick), seeded so
@@ -104,8 +106,10 @@ def surface_distances(points: np.ndarray, vertices: np.ndarray, faces: np.ndarra
     if faces is None or len(faces) == 0:
         return np.full(len(points), np.inf)
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(vertices, np.float32)),
-                        o3d.core.Tensor(np.ascontiguousarray(faces, np.uint32)))
+    scene.add_triangles(
+        o3d.core.Tensor(np.ascontiguousarray(vertices, np.float32)),
+        o3d.core.Tensor(np.ascontiguousarray(faces, np.uint32)),
+    )
     q = o3d.core.Tensor(np.ascontiguousarray(points, np.float32))
     return scene.compute_distance(q).numpy().astype(np.float64)
 
@@ -118,8 +122,14 @@ def crop_to_box(points: np.ndarray, box_min, box_max) -> np.ndarray:
     return points[keep]
 
 
-def distance_metrics(pred: np.ndarray, gt: np.ndarray, threshold: float, *,
-                     pred_surface: tuple | None = None, gt_surface: tuple | None = None) -> dict:
+def distance_metrics(
+    pred: np.ndarray,
+    gt: np.ndarray,
+    threshold: float,
+    *,
+    pred_surface: tuple | None = None,
+    gt_surface: tuple | None = None,
+) -> dict:
     """Accuracy, completeness, Chamfer and precision / recall / F1 between two point sets.
 
     Args:
@@ -186,7 +196,9 @@ def score_geometry(
         pred = crop_to_box(pred, *box)
         gt = crop_to_box(gt, *box)
         if len(gt) == 0:
-            raise DatasetError(f"{gt_path}: no ground-truth point lies inside the scoring box {box}")
+            raise DatasetError(
+                f"{gt_path}: no ground-truth point lies inside the scoring box {box}"
+            )
     gt_surface = pred_surface = None
     if distance == "surface":
         if gt_surface_path is not None:
@@ -200,7 +212,9 @@ def score_geometry(
     out = distance_metrics(pred, gt, threshold, pred_surface=pred_surface, gt_surface=gt_surface)
     out["distance"] = {
         "accuracy": "to the GT surface" if gt_surface else "to the nearest GT point",
-        "completeness": "to the predicted surface" if pred_surface else "to the nearest predicted point",
+        "completeness": "to the predicted surface"
+        if pred_surface
+        else "to the nearest predicted point",
     }
     out["sampling"] = {
         "pred": f"{n_samples} uniform area samples" if pf is not None else "point cloud as is",

@@ -44,9 +44,25 @@ __all__ = [
 ]
 
 LPIPS_ENV = "TRIAGS_LPIPS_WEIGHTS"
-_VGG_CONVS = [(3, 64), (64, 64), "M", (64, 128), (128, 128), "M", (128, 256), (256, 256),
-              (256, 256), "M", (256, 512), (512, 512), (512, 512), "M", (512, 512), (512, 512),
-              (512, 512)]
+_VGG_CONVS = [
+    (3, 64),
+    (64, 64),
+    "M",
+    (64, 128),
+    (128, 128),
+    "M",
+    (128, 256),
+    (256, 256),
+    (256, 256),
+    "M",
+    (256, 512),
+    (512, 512),
+    (512, 512),
+    "M",
+    (512, 512),
+    (512, 512),
+    (512, 512),
+]
 _LPIPS_TAPS = (3, 8, 15, 22, 29)  # torchvision feature indices of relu1_2 ... relu5_3
 _LPIPS_CHANNELS = (64, 128, 256, 512, 512)
 
@@ -61,8 +77,13 @@ def ssim(img: np.ndarray, gt: np.ndarray) -> float:
     """SSIM of two (H, W, C) float images in [0, 1] with the 3DGS window (11x11, sigma 1.5)."""
     return float(
         structural_similarity(
-            np.asarray(img, np.float64), np.asarray(gt, np.float64), gaussian_weights=True,
-            sigma=1.5, use_sample_covariance=False, data_range=1.0, channel_axis=-1,
+            np.asarray(img, np.float64),
+            np.asarray(gt, np.float64),
+            gaussian_weights=True,
+            sigma=1.5,
+            use_sample_covariance=False,
+            data_range=1.0,
+            channel_axis=-1,
         )
     )
 
@@ -107,8 +128,9 @@ def find_lpips_weights() -> tuple[str | None, str | None, str]:
     except (ImportError, ValueError):
         heads = None
     looked.append("the lpips package (weights/v0.1/vgg.pth): " + ("found" if heads else "absent"))
-    hub = os.path.join(os.environ.get("TORCH_HOME", os.path.expanduser("~/.cache/torch")),
-                       "hub", "checkpoints")
+    hub = os.path.join(
+        os.environ.get("TORCH_HOME", os.path.expanduser("~/.cache/torch")), "hub", "checkpoints"
+    )
     bb = sorted(glob.glob(os.path.join(hub, "vgg16*.pth")))
     looked.append(f"{hub}/vgg16*.pth: " + ("found" if bb else "absent"))
     if heads and bb:
@@ -164,7 +186,7 @@ class LPIPSVGG(torch.nn.Module):
 
     def load_weights(self, backbone: dict, heads: dict) -> None:
         """Load a torchvision VGG-16 state dict and LPIPS linear-head state dict (strict)."""
-        feats = {k[len("features."):]: v for k, v in backbone.items() if k.startswith("features.")}
+        feats = {k[len("features.") :]: v for k, v in backbone.items() if k.startswith("features.")}
         self.features.load_state_dict(feats, strict=True)
         lin = {}
         for k, v in heads.items():
@@ -181,8 +203,10 @@ def load_lpips(convention: str = "3dgs", device: str = "cpu"):
         return None, reason
     try:
         model = LPIPSVGG(convention)
-        model.load_weights(torch.load(bb, map_location="cpu", weights_only=True),
-                           torch.load(heads, map_location="cpu", weights_only=True))
+        model.load_weights(
+            torch.load(bb, map_location="cpu", weights_only=True),
+            torch.load(heads, map_location="cpu", weights_only=True),
+        )
     except Exception as e:  # a wrong or truncated file: say which, never fall back silently
         return None, f"could not load LPIPS weights ({bb}, {heads}): {e}"
     return model.eval().to(device), f"vgg, convention {convention}, weights {bb} + {heads}"
@@ -215,8 +239,9 @@ def score_image_dirs(
             raise DatasetError(f"{g}: ground-truth image for render {r} is missing")
         img, gt = read_image(r), read_image(g)
         if img.shape != gt.shape:
-            raise DatasetError(f"{r}: size {img.shape[:2]} differs from its ground truth {g} "
-                               f"{gt.shape[:2]}")
+            raise DatasetError(
+                f"{r}: size {img.shape[:2]} differs from its ground truth {g} {gt.shape[:2]}"
+            )
         row = {"psnr": psnr(img, gt), "ssim": ssim(img, gt), "lpips": None}
         if model is not None:
             to_t = lambda a: torch.from_numpy(a).float().permute(2, 0, 1)[None].to(device)  # noqa

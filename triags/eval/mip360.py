@@ -15,8 +15,16 @@ import numpy as np
 from ..errors import DatasetError
 from .images import score_image_dirs
 
-__all__ = ["OUTDOOR", "INDOOR", "MIP360_SCENES", "image_folder", "downscale_for", "llff_split",
-           "evaluate_run", "group_means"]
+__all__ = [
+    "OUTDOOR",
+    "INDOOR",
+    "MIP360_SCENES",
+    "image_folder",
+    "downscale_for",
+    "llff_split",
+    "evaluate_run",
+    "group_means",
+]
 
 OUTDOOR = ("bicycle", "flowers", "garden", "stump", "treehill")
 INDOOR = ("room", "counter", "kitchen", "bonsai")

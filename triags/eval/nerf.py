@@ -56,8 +56,16 @@ def ray_hits(vertices, faces, cameras, stride: int = 1) -> np.ndarray:
     return np.concatenate(hits, axis=0) if hits else np.zeros((0, 3))
 
 
-def visible_points(vertices, faces, cameras, n_points: int, *, replace: bool = False,
-                   seed: int = 0, stride: int = 1) -> tuple[np.ndarray, int]:
+def visible_points(
+    vertices,
+    faces,
+    cameras,
+    n_points: int,
+    *,
+    replace: bool = False,
+    seed: int = 0,
+    stride: int = 1,
+) -> tuple[np.ndarray, int]:
     """``n_points`` drawn from the ray hits (``np.random.choice`` semantics; without replacement
     and fewer hits than asked, all hits are used). Returns (points, number of hits)."""
     hits = ray_hits(vertices, faces, cameras, stride)
@@ -70,8 +78,9 @@ def visible_points(vertices, faces, cameras, n_points: int, *, replace: bool = F
     return hits, len(hits)
 
 
-def chamfer(pred: np.ndarray, gt: np.ndarray, *, squared: bool = False,
-            combine: str = "sum") -> dict:
+def chamfer(
+    pred: np.ndarray, gt: np.ndarray, *, squared: bool = False, combine: str = "sum"
+) -> dict:
     """Bidirectional Chamfer from nearest neighbours (cKDTree).
 
     Returns ``accuracy`` (mean pred->GT), ``completeness`` (mean GT->pred) and ``chamfer``
@@ -82,7 +91,7 @@ def chamfer(pred: np.ndarray, gt: np.ndarray, *, squared: bool = False,
     d1 = nn_distances(pred, gt)
     d2 = nn_distances(gt, pred)
     if squared:
-        d1, d2 = d1 ** 2, d2 ** 2
+        d1, d2 = d1**2, d2**2
     acc = float(d1.mean()) if len(d1) else float("inf")
     comp = float(d2.mean()) if len(d2) else float("inf")
     cd = acc + comp if combine == "sum" else 0.5 * (acc + comp)
@@ -127,10 +136,12 @@ def evaluate_mesh(
             raise DatasetError(f"{path}: the NeRF-Synthetic protocol needs a triangle mesh")
     pv = (pv - np.asarray(offset, np.float64)) / float(scale)
     if sampling == "visible":
-        gt_pts, n_gt_hits = visible_points(gv, gf, cameras, n_points, replace=replace, seed=seed,
-                                           stride=stride)
-        pr_pts, n_pr_hits = visible_points(pv, pf, cameras, n_points, replace=replace,
-                                           seed=seed + 1, stride=stride)
+        gt_pts, n_gt_hits = visible_points(
+            gv, gf, cameras, n_points, replace=replace, seed=seed, stride=stride
+        )
+        pr_pts, n_pr_hits = visible_points(
+            pv, pf, cameras, n_points, replace=replace, seed=seed + 1, stride=stride
+        )
     elif sampling == "uniform":
         gt_pts = sample_mesh(gv, gf, n_points, seed)
         pr_pts = sample_mesh(pv, pf, n_points, seed + 1) if len(pf) else np.zeros((0, 3))
@@ -138,28 +149,37 @@ def evaluate_mesh(
     else:
         raise ValueError(f"sampling must be 'visible' or 'uniform', got {sampling!r}")
     if len(gt_pts) == 0:
-        raise DatasetError(f"{gt_mesh_path}: no test-camera ray hits the GT mesh "
-                           "(wrong frame or cameras?)")
+        raise DatasetError(
+            f"{gt_mesh_path}: no test-camera ray hits the GT mesh (wrong frame or cameras?)"
+        )
     if len(pr_pts) == 0:
         res = {"accuracy": float("inf"), "completeness": float("inf"), "chamfer": float("inf")}
     else:
         res = chamfer(pr_pts, gt_pts, squared=squared, combine=combine)
     res["chamfer_x1e2"] = 100.0 * res["chamfer"]
-    res.update({
-        "n_gt_hits": int(n_gt_hits), "n_pred_hits": int(n_pr_hits),
-        "n_gt_points": int(len(gt_pts)), "n_pred_points": int(len(pr_pts)),
-        "convention": {
-            "protocol": "NeRF2Mesh visible surface (test-camera ray hits on both meshes)"
-            if sampling == "visible" else "uniform area samples on both whole meshes",
-            "distance": "squared L2" if squared else "L2 (Euclidean)",
-            "combine": "sum of the two directional means" if combine == "sum"
-            else "mean of the two directional means",
-            "n_points": n_points, "replace": replace, "stride": stride,
-            "pred_to_gt": f"(x - {list(map(float, np.broadcast_to(offset, 3)))}) / {scale}",
-            "units": "scene (Blender) units; chamfer_x1e2 = 100 x chamfer",
-            "n_cameras": len(cameras),
-        },
-    })
+    res.update(
+        {
+            "n_gt_hits": int(n_gt_hits),
+            "n_pred_hits": int(n_pr_hits),
+            "n_gt_points": int(len(gt_pts)),
+            "n_pred_points": int(len(pr_pts)),
+            "convention": {
+                "protocol": "NeRF2Mesh visible surface (test-camera ray hits on both meshes)"
+                if sampling == "visible"
+                else "uniform area samples on both whole meshes",
+                "distance": "squared L2" if squared else "L2 (Euclidean)",
+                "combine": "sum of the two directional means"
+                if combine == "sum"
+                else "mean of the two directional means",
+                "n_points": n_points,
+                "replace": replace,
+                "stride": stride,
+                "pred_to_gt": f"(x - {list(map(float, np.broadcast_to(offset, 3)))}) / {scale}",
+                "units": "scene (Blender) units; chamfer_x1e2 = 100 x chamfer",
+                "n_cameras": len(cameras),
+            },
+        }
+    )
     if out_dir:
         os.makedirs(out_dir, exist_ok=True)
         with open(os.path.join(out_dir, "nerf_cd.json"), "w") as f:

@@ -42,8 +42,15 @@ __all__ = [
     "evaluate_scene",
 ]
 
-TNT_TAU = {"Barn": 0.01, "Caterpillar": 0.005, "Church": 0.025, "Courthouse": 0.025,
-           "Ignatius": 0.003, "Meetingroom": 0.01, "Truck": 0.005}
+TNT_TAU = {
+    "Barn": 0.01,
+    "Caterpillar": 0.005,
+    "Church": 0.025,
+    "Courthouse": 0.025,
+    "Ignatius": 0.003,
+    "Meetingroom": 0.01,
+    "Truck": 0.005,
+}
 TNT_SCENES = ("Barn", "Caterpillar", "Courthouse", "Ignatius", "Meetingroom", "Truck")
 MAX_POINT_NUMBER = 4_000_000
 PLOT_STRETCH = 5
@@ -109,15 +116,18 @@ def read_crop_volume(path: str):
 
 def _centres(c2ws) -> o3d.geometry.PointCloud:
     return o3d.geometry.PointCloud(
-        o3d.utility.Vector3dVector(np.array([np.asarray(m)[:3, 3] for m in c2ws])))
+        o3d.utility.Vector3dVector(np.array([np.asarray(m)[:3, 3] for m in c2ws]))
+    )
 
 
 def trajectory_alignment(traj_est, traj_ref, gt_trans, seed: int | None = 0) -> np.ndarray:
     """Coarse similarity (4, 4) from the estimated trajectory's frame to the GT frame: RANSAC on
     index-to-index camera-centre correspondences (reference centres mapped by ``gt_trans``)."""
     if len(traj_est) != len(traj_ref):
-        raise DatasetError(f"the estimated trajectory has {len(traj_est)} poses, the reference "
-                           f"{len(traj_ref)}; the protocol pairs them index to index")
+        raise DatasetError(
+            f"the estimated trajectory has {len(traj_est)} poses, the reference "
+            f"{len(traj_ref)}; the protocol pairs them index to index"
+        )
     if len(traj_est) < 6:
         raise DatasetError(f"{len(traj_est)} cameras; RANSAC alignment needs at least 6")
     if seed is not None:
@@ -127,8 +137,15 @@ def trajectory_alignment(traj_est, traj_ref, gt_trans, seed: int | None = 0) -> 
     dst.transform(gt_trans)
     corres = o3d.utility.Vector2iVector(np.stack([np.arange(len(traj_est))] * 2, axis=1))
     reg = _reg.registration_ransac_based_on_correspondence(
-        src, dst, corres, 0.2, _reg.TransformationEstimationPointToPoint(True), 6, [],
-        _reg.RANSACConvergenceCriteria(100000, 1.0))
+        src,
+        dst,
+        corres,
+        0.2,
+        _reg.TransformationEstimationPointToPoint(True),
+        6,
+        [],
+        _reg.RANSACConvergenceCriteria(100000, 1.0),
+    )
     return np.asarray(reg.transformation)
 
 
@@ -150,9 +167,14 @@ def _icp(source, target, vol, init, method, voxel, threshold, iters=20):
     # The toolbox calls ICPConvergenceCriteria(1e-6, max_itr) positionally, which Open3D reads as
     # relative_fitness=1e-6, relative_rmse=max_itr (20, i.e. no rmse test) and the default
     # max_iteration=30. We reproduce what that call does, not what it appears to say.
-    reg = _reg.registration_icp(s, t, threshold, np.eye(4),
-                                _reg.TransformationEstimationPointToPoint(True),
-                                _reg.ICPConvergenceCriteria(1e-6, float(iters)))
+    reg = _reg.registration_icp(
+        s,
+        t,
+        threshold,
+        np.eye(4),
+        _reg.TransformationEstimationPointToPoint(True),
+        _reg.ICPConvergenceCriteria(1e-6, float(iters)),
+    )
     return np.asarray(reg.transformation) @ init
 
 
@@ -165,8 +187,9 @@ def refine_alignment(recon, gt, vol, init: np.ndarray, tau: float) -> list[np.nd
     return [r2, r3, r4]
 
 
-def evaluate_histogram(recon, gt, trans, vol, tau: float, out_dir: str | None = None,
-                       scene: str = "scene") -> dict:
+def evaluate_histogram(
+    recon, gt, trans, vol, tau: float, out_dir: str | None = None, scene: str = "scene"
+) -> dict:
     """``EvaluateHisto``: precision, recall, F-score at ``tau`` after transform, crop and voxel
     downsampling at tau/2, plus the cumulative distance histograms."""
     s = copy.deepcopy(recon)
@@ -185,10 +208,21 @@ def evaluate_histogram(recon, gt, trans, vol, tau: float, out_dir: str | None = 
     else:
         precision = recall = f = 0.0
         cum_s = cum_t = np.zeros(len(bins) - 1)
-    out = {"precision": precision, "recall": recall, "fscore": f, "tau": tau,
-           "n_recon": int(len(d1)), "n_gt": int(len(d2)),
-           "edges": bins[1:], "cum_precision": cum_s, "cum_recall": cum_t,
-           "d_recon": d1, "d_gt": d2, "recon_down": s, "gt_down": t}
+    out = {
+        "precision": precision,
+        "recall": recall,
+        "fscore": f,
+        "tau": tau,
+        "n_recon": int(len(d1)),
+        "n_gt": int(len(d2)),
+        "edges": bins[1:],
+        "cum_precision": cum_s,
+        "cum_recall": cum_t,
+        "d_recon": d1,
+        "d_gt": d2,
+        "recon_down": s,
+        "gt_down": t,
+    }
     if out_dir:
         _write_outputs(out, out_dir, scene)
     return out
@@ -206,10 +240,14 @@ def _colour_by_distance(pcd, d, tau):
 
 def _write_outputs(r: dict, out_dir: str, scene: str) -> None:
     os.makedirs(out_dir, exist_ok=True)
-    o3d.io.write_point_cloud(os.path.join(out_dir, f"{scene}.precision.ply"),
-                             _colour_by_distance(r["recon_down"], r["d_recon"], r["tau"]))
-    o3d.io.write_point_cloud(os.path.join(out_dir, f"{scene}.recall.ply"),
-                             _colour_by_distance(r["gt_down"], r["d_gt"], r["tau"]))
+    o3d.io.write_point_cloud(
+        os.path.join(out_dir, f"{scene}.precision.ply"),
+        _colour_by_distance(r["recon_down"], r["d_recon"], r["tau"]),
+    )
+    o3d.io.write_point_cloud(
+        os.path.join(out_dir, f"{scene}.recall.ply"),
+        _colour_by_distance(r["gt_down"], r["d_gt"], r["tau"]),
+    )
     with open(os.path.join(out_dir, f"{scene}.histogram.csv"), "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["distance", "cum_precision", "cum_recall"])
@@ -310,10 +348,17 @@ def evaluate_scene(
     passes = refine_alignment(recon, gt, vol, coarse, tau)
     r = evaluate_histogram(recon, gt, passes[-1], vol, tau, out_dir, scene)
     out = {
-        "scene": scene, "tau": tau, "precision": r["precision"], "recall": r["recall"],
-        "fscore": r["fscore"], "n_recon": r["n_recon"], "n_gt": r["n_gt"],
-        "points": points, "plot": r.get("plot"),
-        "transform_coarse": coarse.tolist(), "transform_final": passes[-1].tolist(),
+        "scene": scene,
+        "tau": tau,
+        "precision": r["precision"],
+        "recall": r["recall"],
+        "fscore": r["fscore"],
+        "n_recon": r["n_recon"],
+        "n_gt": r["n_gt"],
+        "points": points,
+        "plot": r.get("plot"),
+        "transform_coarse": coarse.tolist(),
+        "transform_final": passes[-1].tolist(),
         "protocol": "TnT official training-set (trajectory RANSAC + 3x ICP, crop, voxel tau/2)",
     }
     os.makedirs(out_dir, exist_ok=True)

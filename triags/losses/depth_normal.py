@@ -66,8 +66,9 @@ class _FusedErrors(torch.autograd.Function):
     def forward(ctx, normal, depths, rays):
         from ..native import cpu as kernels
 
-        normal, depths, rays = (t.detach().to(torch.float32).contiguous()
-                                for t in (normal, depths, rays))
+        normal, depths, rays = (
+            t.detach().to(torch.float32).contiguous() for t in (normal, depths, rays)
+        )
         err = kernels.depth_normal_forward(normal, depths, rays)
         ctx.save_for_backward(normal, depths, rays)
         return err
@@ -77,20 +78,23 @@ class _FusedErrors(torch.autograd.Function):
         from ..native import cpu as kernels
 
         normal, depths, rays = ctx.saved_tensors
-        g_normal, g_depths = kernels.depth_normal_backward(normal, depths, rays,
-                                                           g_err.to(torch.float32))
+        g_normal, g_depths = kernels.depth_normal_backward(
+            normal, depths, rays, g_err.to(torch.float32)
+        )
         return g_normal, g_depths, None
 
 
 def _can_fuse(*ts: torch.Tensor) -> bool:
     from .. import native
 
-    return all(t.device.type == "cpu" and t.dtype == torch.float32 for t in ts) \
-        and native.available()
+    return (
+        all(t.device.type == "cpu" and t.dtype == torch.float32 for t in ts) and native.available()
+    )
 
 
-def depth_normal_errors(normal: torch.Tensor, D: torch.Tensor, K: torch.Tensor,
-                        fused: bool | None = None) -> torch.Tensor:
+def depth_normal_errors(
+    normal: torch.Tensor, D: torch.Tensor, K: torch.Tensor, fused: bool | None = None
+) -> torch.Tensor:
     """``(M, H, W)`` per-pixel errors ``1 - <normal, n_d(D[m])>`` for depth maps ``D (M, H, W)``."""
     rays = _camera_rays(K, D.shape[1], D.shape[2], D)
     if fused is None:

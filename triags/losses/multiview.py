@@ -19,7 +19,15 @@ import torch.nn.functional as F
 
 from triags.cameras import backproject_depth, pixel_centers, project
 
-__all__ = ["MultiViewConfig", "multiview_losses", "forward_backward", "sample_map", "sample_depth", "get_map", "to_gray"]
+__all__ = [
+    "MultiViewConfig",
+    "multiview_losses",
+    "forward_backward",
+    "sample_map",
+    "sample_depth",
+    "get_map",
+    "to_gray",
+]
 
 
 @dataclass
@@ -66,7 +74,9 @@ def _from_dict(cls, d: dict, where: str):
     names = {f.name for f in fields(cls)}
     bad = sorted(set(d) - names)
     if bad:
-        raise ConfigError(f"unknown {where} key(s): {', '.join(bad)}; valid: {', '.join(sorted(names))}")
+        raise ConfigError(
+            f"unknown {where} key(s): {', '.join(bad)}; valid: {', '.join(sorted(names))}"
+        )
     return cls(**d)
 
 
@@ -111,11 +121,15 @@ def sample_depth(depth: torch.Tensor, uv: torch.Tensor):
     silhouette edges) or ``uv`` is outside the pixel-centre hull.
     """
     pos = depth > 0
-    inv = torch.where(pos, 1.0 / torch.where(pos, depth, torch.ones_like(depth)), torch.zeros_like(depth))
+    inv = torch.where(
+        pos, 1.0 / torch.where(pos, depth, torch.ones_like(depth)), torch.zeros_like(depth)
+    )
     s_inv = sample_map(inv, uv, padding="border")
     full = sample_map(pos.to(depth.dtype), uv, padding="zeros")
     ok = (full > 1.0 - 1e-6) & (s_inv > 0)
-    z = torch.where(ok, 1.0 / torch.where(ok, s_inv, torch.ones_like(s_inv)), torch.zeros_like(s_inv))
+    z = torch.where(
+        ok, 1.0 / torch.where(ok, s_inv, torch.ones_like(s_inv)), torch.zeros_like(s_inv)
+    )
     return z, ok
 
 
@@ -147,7 +161,13 @@ def forward_backward(ref_cam, ref_depth, nb_cam, nb_depth, min_depth: float = 1e
     X = backproject_depth(D, K, V, uv)  # (H, W, 3) world
     uv_n, z = project(X, Kn, Vn)
     zn, ok = sample_depth(Dn, uv_n)
-    valid = (D > min_depth) & (z > min_depth) & _in_image(uv_n, nb_cam.width, nb_cam.height) & ok & (zn > min_depth)
+    valid = (
+        (D > min_depth)
+        & (z > min_depth)
+        & _in_image(uv_n, nb_cam.width, nb_cam.height)
+        & ok
+        & (zn > min_depth)
+    )
     Xn = backproject_depth(zn, Kn, Vn, uv_n)  # the neighbour's surface point on the same ray
     uv_back, _ = project(Xn, K, V)
     err = (uv_back - uv).norm(dim=-1)
@@ -166,7 +186,9 @@ def _lncc_sq(ref: torch.Tensor, nb: torch.Tensor) -> torch.Tensor:
     return (1.0 - cc).clamp(0.0, 2.0)
 
 
-def ncc_homography_loss(ref_cam, ref_depth, ref_normal, nb_cam, ref_gray, nb_gray, pix, weights, cfg):
+def ncc_homography_loss(
+    ref_cam, ref_depth, ref_normal, nb_cam, ref_gray, nb_gray, pix, weights, cfg
+):
     """NCC of 7x7 patches warped by the plane-induced homography (PGSR).
 
     Args:
@@ -190,7 +212,9 @@ def ncc_homography_loss(ref_cam, ref_depth, ref_normal, nb_cam, ref_gray, nb_gra
     dist = (d * (n * ray).sum(-1).abs()).clamp_min(1e-8)
     R_rel = Vn[:3, :3] @ V[:3, :3].T
     t_rel = Vn[:3, 3] - R_rel @ V[:3, 3]
-    Hm = Kn @ (R_rel[None] - t_rel[None, :, None] * (n / dist[:, None])[:, None, :]) @ Kinv  # (P,3,3)
+    Hm = (
+        Kn @ (R_rel[None] - t_rel[None, :, None] * (n / dist[:, None])[:, None, :]) @ Kinv
+    )  # (P,3,3)
     r = cfg.patch_size // 2
     o = torch.arange(-r, r + 1, dtype=D.dtype, device=D.device)
     oy, ox = torch.meshgrid(o, o, indexing="ij")
@@ -246,7 +270,9 @@ def multiview_losses(
     if ref_gray is not None and nb_gray is not None and cfg.ncc_weight > 0:
         rows, cols = torch.nonzero(mask, as_tuple=True)
         if rows.numel() > cfg.sample_num:
-            sel = torch.randperm(rows.numel(), generator=generator, device="cpu")[: cfg.sample_num].to(rows.device)
+            sel = torch.randperm(rows.numel(), generator=generator, device="cpu")[
+                : cfg.sample_num
+            ].to(rows.device)
             rows, cols = rows[sel], cols[sel]
         pix = torch.stack([cols, rows], -1)
         normal = get_map(ref_maps, "normal")

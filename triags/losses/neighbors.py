@@ -54,7 +54,9 @@ def select_neighbors(
     out = []
     for i in range(len(cameras)):
         order = np.lexsort((angle[i], dist[i]))  # by distance, then angle
-        keep = [int(j) for j in order if j != i and angle[i, j] < max_angle_deg and lo < dist[i, j] < hi]
+        keep = [
+            int(j) for j in order if j != i and angle[i, j] < max_angle_deg and lo < dist[i, j] < hi
+        ]
         out.append(keep[:k])
     return out
 
@@ -83,7 +85,9 @@ def load_neighbors(path: str, cameras) -> list[list[int]]:
         raise DatasetError(f"{path}: not a triags neighbour file ({e})") from None
     want = [c.name or str(i) for i, c in enumerate(cameras)]
     if names != want:
-        raise DatasetError(f"{path}: neighbour lists were computed for different views ({len(names)} vs {len(want)})")
+        raise DatasetError(
+            f"{path}: neighbour lists were computed for different views ({len(names)} vs {len(want)})"
+        )
     if any(not (0 <= j < len(want)) for nb in nbs for j in nb):
         raise DatasetError(f"{path}: neighbour index out of range")
     return [list(map(int, nb)) for nb in nbs]

@@ -53,7 +53,10 @@ def ssim_target_stats(gt: torch.Tensor, window: int = 11, sigma: float = 1.5):
 
 
 def ssim_map(
-    img: torch.Tensor, gt: torch.Tensor, window: int = 11, sigma: float = 1.5,
+    img: torch.Tensor,
+    gt: torch.Tensor,
+    window: int = 11,
+    sigma: float = 1.5,
     target_stats: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> torch.Tensor:
     """Per-pixel, per-channel SSIM ``(H, W, C)``.
@@ -63,7 +66,9 @@ def ssim_map(
     scikit-image's ``structural_similarity(gaussian_weights=True, use_sample_covariance=False)``.
     """
     if img.shape != gt.shape or img.dim() != 3:
-        raise ValueError(f"ssim: images must both be (H, W, C), got {tuple(img.shape)} and {tuple(gt.shape)}")
+        raise ValueError(
+            f"ssim: images must both be (H, W, C), got {tuple(img.shape)} and {tuple(gt.shape)}"
+        )
     g = _gauss_1d(window, float(sigma)).to(device=img.device, dtype=img.dtype)
     x = img.permute(2, 0, 1)
     y = gt.permute(2, 0, 1)
@@ -110,14 +115,26 @@ class _FusedSSIM(torch.autograd.Function):
 def _can_fuse(img: torch.Tensor, gt: torch.Tensor, window: int) -> bool:
     from .. import native
 
-    return (img.device.type == "cpu" and img.dtype == torch.float32 and gt.dtype == torch.float32
-            and img.dim() == 3 and img.shape == gt.shape and not gt.requires_grad
-            and window % 2 == 1 and native.available())
+    return (
+        img.device.type == "cpu"
+        and img.dtype == torch.float32
+        and gt.dtype == torch.float32
+        and img.dim() == 3
+        and img.shape == gt.shape
+        and not gt.requires_grad
+        and window % 2 == 1
+        and native.available()
+    )
 
 
 def ssim(
-    img: torch.Tensor, gt: torch.Tensor, window: int = 11, sigma: float = 1.5, crop_border: bool = False,
-    target_stats: tuple[torch.Tensor, torch.Tensor] | None = None, fused: bool | None = None,
+    img: torch.Tensor,
+    gt: torch.Tensor,
+    window: int = 11,
+    sigma: float = 1.5,
+    crop_border: bool = False,
+    target_stats: tuple[torch.Tensor, torch.Tensor] | None = None,
+    fused: bool | None = None,
 ) -> torch.Tensor:
     """Mean SSIM (scalar).
 
@@ -140,6 +157,8 @@ def ssim(
     return m.mean()
 
 
-def photometric_loss(img: torch.Tensor, gt: torch.Tensor, lambda_dssim: float = 0.2) -> torch.Tensor:
+def photometric_loss(
+    img: torch.Tensor, gt: torch.Tensor, lambda_dssim: float = 0.2
+) -> torch.Tensor:
     """The 3DGS image loss ``(1 - lambda) L1 + lambda (1 - SSIM)`` (scalar)."""
     return (1.0 - lambda_dssim) * l1(img, gt) + lambda_dssim * (1.0 - ssim(img, gt))

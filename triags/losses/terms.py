@@ -29,7 +29,14 @@ import torch
 
 from .multiview import MultiViewConfig, multiview_losses, to_gray
 from .neighbors import save_neighbors, select_neighbors
-from .triangulation import DepthCache, TGGCConfig, residual_image, tggc_active, tggc_loss, tggc_sigma
+from .triangulation import (
+    DepthCache,
+    TGGCConfig,
+    residual_image,
+    tggc_active,
+    tggc_loss,
+    tggc_sigma,
+)
 
 __all__ = ["MultiViewTerms", "MultiViewState"]
 
@@ -51,8 +58,10 @@ class MultiViewState:
     """Seconds spent in the PGSR terms and in TGGC, and the steps that ran them."""
 
     def state_dict(self) -> dict:
-        return {"cache": self.cache.state_dict(),
-                "gen": None if self.sampler is None else self.sampler.get_state()}
+        return {
+            "cache": self.cache.state_dict(),
+            "gen": None if self.sampler is None else self.sampler.get_state(),
+        }
 
     def load_state_dict(self, s: dict, device=None) -> None:
         self.cache.load_state_dict(s["cache"], device)
@@ -90,8 +99,9 @@ class MultiViewTerms:
         return bool(self.mv.enabled) and step > self.start_step
 
     def tggc_active(self, step: int) -> bool:
-        return bool(self.tggc.enabled) and tggc_active(self.tggc, step, self.iterations,
-                                                       self.start_step)
+        return bool(self.tggc.enabled) and tggc_active(
+            self.tggc, step, self.iterations, self.start_step
+        )
 
     def active(self, step: int) -> bool:
         """Whether any term runs at ``step`` (and so a neighbour is rendered)."""
@@ -104,13 +114,17 @@ class MultiViewTerms:
             return MultiViewState([[] for _ in cameras])
         mv = self.mv
         k = max(mv.num_neighbors, self.tggc.k if self.tggc.enabled else 1)
-        nbs = select_neighbors(cameras, self.extent, k, mv.max_angle_deg, mv.min_dist_rel,
-                               mv.max_dist_rel)
+        nbs = select_neighbors(
+            cameras, self.extent, k, mv.max_angle_deg, mv.min_dist_rel, mv.max_dist_rel
+        )
         if not any(nbs):
             # e.g. a sparse 360 capture: every pair of views is more than max_angle_deg apart
-            log.warning("multi-view terms are on but no view has a neighbour within %.0f degrees "
-                        "and %.2f x the scene extent: PGSR/TGGC will not run", mv.max_angle_deg,
-                        mv.max_dist_rel)
+            log.warning(
+                "multi-view terms are on but no view has a neighbour within %.0f degrees "
+                "and %.2f x the scene extent: PGSR/TGGC will not run",
+                mv.max_angle_deg,
+                mv.max_dist_rel,
+            )
         if out_dir is not None:
             save_neighbors(str(Path(out_dir) / "multi_view.json"), nbs, cameras)
         return MultiViewState(nbs)
@@ -120,17 +134,29 @@ class MultiViewTerms:
         if self.tggc.enabled:
             state.cache.update(view, render.median_depth, step)
 
-    def pick_neighbor(self, state: MultiViewState, step: int, view: int,
-                      generator: torch.Generator) -> int | None:
+    def pick_neighbor(
+        self, state: MultiViewState, step: int, view: int, generator: torch.Generator
+    ) -> int | None:
         """The neighbour to render this step, drawn from ``generator``; None when no term runs."""
         nbs = state.neighbors[view]
         if not self.active(step) or not nbs:
             return None
         return nbs[int(torch.randint(len(nbs), (1,), generator=generator, device=generator.device))]
 
-    def __call__(self, state: MultiViewState, step: int, cameras, view: int, render, nb: int,
-                 nb_render, image: torch.Tensor, nb_image: torch.Tensor,
-                 generator: torch.Generator, dump_dir=None):
+    def __call__(
+        self,
+        state: MultiViewState,
+        step: int,
+        cameras,
+        view: int,
+        render,
+        nb: int,
+        nb_render,
+        image: torch.Tensor,
+        nb_image: torch.Tensor,
+        generator: torch.Generator,
+        dump_dir=None,
+    ):
         """``(weighted loss, {name: float})`` of the reference ``view`` (rendered ``render``,
         photo ``image``) against the rendered neighbour ``nb`` and, for TGGC, the cached ones.
         ``dump_dir`` overrides ``tggc.dump_dir`` (TGGC residual maps every ``dump_every``)."""
@@ -144,9 +170,16 @@ class MultiViewTerms:
             mv = self.mv
             if self.cpu and mv.sample_num > mv.cpu_sample_num:
                 mv = replace(mv, sample_num=mv.cpu_sample_num)
-            geo, ncc, info = multiview_losses(cam, render, nb_cam, nb_render, to_gray(image),
-                                              to_gray(nb_image), mv,
-                                              generator=self._sampler(state, generator))
+            geo, ncc, info = multiview_losses(
+                cam,
+                render,
+                nb_cam,
+                nb_render,
+                to_gray(image),
+                to_gray(nb_image),
+                mv,
+                generator=self._sampler(state, generator),
+            )
             total = total + geo + ncc
             terms.update(mv_geo=info["geo_raw"], mv_ncc=info["ncc_raw"], mv_valid=info["n_geo"])
         t2 = time.perf_counter()
@@ -160,14 +193,25 @@ class MultiViewTerms:
             sigma = tggc_sigma(tg, step, self.iterations, self.extent, self.start_step)
             if self.cpu and tg.n_pixels > tg.cpu_n_pixels:
                 tg = replace(tg, n_pixels=tg.cpu_n_pixels)
-            loss, info = tggc_loss(cam, render.median_depth, [cameras[u] for u in kept], depths,
-                                   extent=self.extent, cfg=tg, sigma=sigma,
-                                   generator=self._sampler(state, generator))
+            loss, info = tggc_loss(
+                cam,
+                render.median_depth,
+                [cameras[u] for u in kept],
+                depths,
+                extent=self.extent,
+                cfg=tg,
+                sigma=sigma,
+                generator=self._sampler(state, generator),
+            )
             total = total + loss
             ages = [state.cache.age(u, step) for u in kept if u != nb]
-            terms.update(tggc=info["raw"], tggc_valid=info["n_valid"], tggc_sigma=sigma,
-                         tggc_views=float(info["n_views"].float().mean()) if info["n_valid"] else 0.0,
-                         tggc_cache_age=float(sum(ages) / len(ages)) if ages else 0.0)
+            terms.update(
+                tggc=info["raw"],
+                tggc_valid=info["n_valid"],
+                tggc_sigma=sigma,
+                tggc_views=float(info["n_views"].float().mean()) if info["n_valid"] else 0.0,
+                tggc_cache_age=float(sum(ages) / len(ages)) if ages else 0.0,
+            )
             dump = dump_dir or tg.dump_dir
             if dump and step % tg.dump_every == 0 and info["n_valid"]:
                 _dump(Path(dump), step, cam, info)
@@ -199,8 +243,14 @@ def _dump(folder: Path, step: int, cam, info: dict) -> None:
     vis = np.where(np.isfinite(img), 0.25 + 0.75 * np.clip(img / (3 * info["sigma"]), 0, 1), 0.0)
     Image.fromarray((vis * 255).astype(np.uint8)).save(folder / f"{stem}.png")
     res = info["residual"][info["valid"]]
-    meta = {"step": step, "view": cam.name, "sigma": info["sigma"], "n_valid": info["n_valid"],
-            "median_residual": float(res.median()), "p90_residual": float(res.quantile(0.9)),
-            "mean_views": float(info["n_views"].float().mean())}
+    meta = {
+        "step": step,
+        "view": cam.name,
+        "sigma": info["sigma"],
+        "n_valid": info["n_valid"],
+        "median_residual": float(res.median()),
+        "p90_residual": float(res.quantile(0.9)),
+        "mean_views": float(info["n_views"].float().mean()),
+    }
     with open(folder / "index.jsonl", "a") as f:
         f.write(json.dumps(meta) + "\n")

@@ -119,9 +119,13 @@ class TGGCConfig:
         if self.solver not in ("normal", "eigh", "svd"):
             raise ConfigError(f"tggc.solver must be normal, eigh or svd, got {self.solver!r}")
         if self.solve_dtype not in ("float32", "float64"):
-            raise ConfigError(f"tggc.solve_dtype must be float32 or float64, got {self.solve_dtype!r}")
+            raise ConfigError(
+                f"tggc.solve_dtype must be float32 or float64, got {self.solve_dtype!r}"
+            )
         if self.k < 1 or self.n_pixels < 1:
-            raise ConfigError(f"tggc.k and tggc.n_pixels must be >= 1, got {self.k}, {self.n_pixels}")
+            raise ConfigError(
+                f"tggc.k and tggc.n_pixels must be >= 1, got {self.k}, {self.n_pixels}"
+            )
         if not (0 < self.sigma_end_rel <= self.sigma_start_rel):
             raise ConfigError(
                 f"tggc sigma must satisfy 0 < end <= start, got {self.sigma_start_rel}, {self.sigma_end_rel}"
@@ -135,7 +139,9 @@ def _start(cfg: TGGCConfig, total_steps: int, start_step: int | None) -> float:
     return 0.5 * total_steps if start_step is None else start_step
 
 
-def tggc_active(cfg: TGGCConfig, step: int, total_steps: int, start_step: int | None = None) -> bool:
+def tggc_active(
+    cfg: TGGCConfig, step: int, total_steps: int, start_step: int | None = None
+) -> bool:
     """Whether TGGC runs at ``step`` (1-based): strictly after the warm-up.
 
     The warm-up ends at ``cfg.start_frac * total_steps`` when set, else at ``start_step`` (the
@@ -144,8 +150,9 @@ def tggc_active(cfg: TGGCConfig, step: int, total_steps: int, start_step: int | 
     return step > _start(cfg, total_steps, start_step)
 
 
-def tggc_sigma(cfg: TGGCConfig, step: int, total_steps: int, extent: float,
-               start_step: int | None = None) -> float:
+def tggc_sigma(
+    cfg: TGGCConfig, step: int, total_steps: int, extent: float, start_step: int | None = None
+) -> float:
     """Geman-McClure sigma in world units: exponential decay from start to end over the TGGC phase."""
     t0 = _start(cfg, total_steps, start_step)
     f = min(max((step - t0) / max(total_steps - t0, 1.0), 0.0), 1.0)
@@ -192,7 +199,9 @@ class DepthCache:
         return {"depth": dict(self._depth), "step": dict(self._step)}
 
     def load_state_dict(self, s: dict, device=None) -> None:
-        self._depth = {int(k): v.to(device) if device is not None else v for k, v in s["depth"].items()}
+        self._depth = {
+            int(k): v.to(device) if device is not None else v for k, v in s["depth"].items()
+        }
         self._step = {int(k): int(v) for k, v in s["step"].items()}
 
     def gather(self, uids, live: dict | None = None):
@@ -225,8 +234,12 @@ def dlt_rows(P: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
     return A / A.flatten(-2).norm(dim=-1).clamp_min(1e-30)[..., None, None]
 
 
-def solve_dlt(A: torch.Tensor, view_weights: torch.Tensor | None = None, solver: str = "eigh",
-              dtype: torch.dtype = torch.float64) -> torch.Tensor:
+def solve_dlt(
+    A: torch.Tensor,
+    view_weights: torch.Tensor | None = None,
+    solver: str = "eigh",
+    dtype: torch.dtype = torch.float64,
+) -> torch.Tensor:
     """Unit null vectors ``(P, 4)`` of ``A (P, V, 2, 4)`` in the least-squares sense.
 
     ``view_weights (P, V)`` scale each view's squared residual. ``eigh`` takes the eigenvector of the
@@ -299,8 +312,13 @@ class _ConsensusSolve(torch.autograd.Function):
         from ..native import cpu as kernels
 
         O, P, w, X0, s = ctx.saved_tensors
-        return kernels.consensus_solve_backward(O, P, w, X0, s, g_x.to(torch.float32)), \
-            None, None, None, None
+        return (
+            kernels.consensus_solve_backward(O, P, w, X0, s, g_x.to(torch.float32)),
+            None,
+            None,
+            None,
+            None,
+        )
 
 
 def consensus_point(O, P, w, X0, s, fused: bool | None = None):
@@ -346,8 +364,13 @@ def _project_many(X: torch.Tensor, Ks: torch.Tensor, Vs: torch.Tensor):
 
 def _backproject_many(depth: torch.Tensor, Ks: torch.Tensor, Vs: torch.Tensor, uv: torch.Tensor):
     """World points from z-depths ``(P, k)`` at pixels ``uv (P, k, 2)`` of views ``k``: (P, k, 3)."""
-    fx, fy, cx, cy, sk = (Ks[None, :, 0, 0], Ks[None, :, 1, 1], Ks[None, :, 0, 2], Ks[None, :, 1, 2],
-                          Ks[None, :, 0, 1])
+    fx, fy, cx, cy, sk = (
+        Ks[None, :, 0, 0],
+        Ks[None, :, 1, 1],
+        Ks[None, :, 0, 2],
+        Ks[None, :, 1, 2],
+        Ks[None, :, 0, 1],
+    )
     y = (uv[..., 1] - cy) / fy
     x = (uv[..., 0] - cx - sk * y) / fx
     Xc = torch.stack([x, y, torch.ones_like(x)], -1) * depth[..., None]
@@ -388,12 +411,15 @@ def _sample_depth_many(Dn: torch.Tensor, uv: torch.Tensor, rel: float):
     inv = 1.0 / torch.where(ok[..., None], taps, torch.ones_like(taps))
     wts = torch.stack([(1 - ax) * (1 - ay), ax * (1 - ay), (1 - ax) * ay, ax * ay], -1)
     s_inv = (wts * inv).sum(-1)
-    z = torch.where(ok, 1.0 / torch.where(ok, s_inv, torch.ones_like(s_inv)), torch.zeros_like(s_inv))
+    z = torch.where(
+        ok, 1.0 / torch.where(ok, s_inv, torch.ones_like(s_inv)), torch.zeros_like(s_inv)
+    )
     return z, ok
 
 
-def consensus_observations(X_r, ray, uv, K, Vm, Ks, Vs, maps, rel: float, occ_px: float,
-                           fused: bool | None = None):
+def consensus_observations(
+    X_r, ray, uv, K, Vm, Ks, Vs, maps, rel: float, occ_px: float, fused: bool | None = None
+):
     """Each neighbour's observation of the reference pixels' surface points (TGGC consensus).
 
     For reference points ``X_r (P, 3)`` on the unit rays ``ray (P, 3)`` through the pixels
@@ -413,8 +439,12 @@ def consensus_observations(X_r, ray, uv, K, Vm, Ks, Vs, maps, rel: float, occ_px
     if fused is None:
         from .. import native
 
-        fused = (X_r.device.type == "cpu" and X_r.dtype == torch.float32 and native.available()
-                 and all(m.device.type == "cpu" for m in maps))
+        fused = (
+            X_r.device.type == "cpu"
+            and X_r.dtype == torch.float32
+            and native.available()
+            and all(m.device.type == "cpu" for m in maps)
+        )
     sizes = torch.tensor([[m.shape[1], m.shape[0]] for m in maps], device=X_r.device)
     if fused:
         consts = (ray, uv, K, Vm, Ks, Vs, sizes, float(rel), float(occ_px))
@@ -544,12 +574,19 @@ def tggc_loss(
     if sigma is None:
         sigma = cfg.released_sigma if mode == "released" else cfg.sigma_start_rel * extent
 
-    views = [(c, nd) for c, nd in zip(nb_cams, nb_depths) if (nd is not None or mode != "consensus")]
+    views = [
+        (c, nd) for c, nd in zip(nb_cams, nb_depths) if (nd is not None or mode != "consensus")
+    ]
     zero = D.sum() * 0.0
     empty = {
-        "residual": torch.zeros(len(pix), dtype=dt), "valid": torch.zeros(len(pix), dtype=torch.bool),
-        "pixels": pix, "n_views": torch.zeros(len(pix), dtype=torch.long), "sigma": sigma,
-        "raw": 0.0, "n_valid": 0, "flipped_frac": 0.0,
+        "residual": torch.zeros(len(pix), dtype=dt),
+        "valid": torch.zeros(len(pix), dtype=torch.bool),
+        "pixels": pix,
+        "n_views": torch.zeros(len(pix), dtype=torch.long),
+        "sigma": sigma,
+        "raw": 0.0,
+        "n_valid": 0,
+        "flipped_frac": 0.0,
     }
     if len(views) == 0 or len(pix) == 0:
         return zero, empty
@@ -563,11 +600,23 @@ def tggc_loss(
     ray = backproject_depth(torch.ones_like(d), K, Vm, uv) - C_r
     ray = ray / ray.norm(dim=-1, keepdim=True)
     if mode == "consensus":
-        o_j, Y_j, ok = consensus_observations(X_r, ray, uv, K, Vm, Ks, Vs,
-                                              [_hw(nd).to(dt) for _, nd in views],
-                                              cfg.edge_rel, cfg.occlusion_px, fused=fused)
+        o_j, Y_j, ok = consensus_observations(
+            X_r,
+            ray,
+            uv,
+            K,
+            Vm,
+            Ks,
+            Vs,
+            [_hw(nd).to(dt) for _, nd in views],
+            cfg.edge_rel,
+            cfg.occlusion_px,
+            fused=fused,
+        )
     else:
-        uv_j, z_j = _project_many(X_r[:, None].expand(-1, len(views), -1), Ks, Vs)  # (P, k, 2), (P, k)
+        uv_j, z_j = _project_many(
+            X_r[:, None].expand(-1, len(views), -1), Ks, Vs
+        )  # (P, k, 2), (P, k)
         inside = (uv_j >= 0.5).all(-1) & (uv_j <= sizes - 0.5).all(-1)
         ok = inside & (z_j > 0)
         o_j, Y_j = uv_j, X_r[:, None].expand(-1, len(views), -1)
@@ -583,12 +632,16 @@ def tggc_loss(
         if not keep.any():
             return zero, empty
         uv, d, X_r, O, view_valid, Y_all = (t[keep] for t in (uv, d, X_r, O, view_valid, Y_all))
-    O = torch.where(torch.cat([torch.ones_like(view_valid[:, :1]), view_valid], 1)[..., None], O, uv[:, None])
+    O = torch.where(
+        torch.cat([torch.ones_like(view_valid[:, :1]), view_valid], 1)[..., None], O, uv[:, None]
+    )
     w = torch.cat([torch.ones_like(d[:, None]), view_valid.to(dt)], 1).detach()
     sdt = torch.float64 if cfg.solve_dtype == "float64" else torch.float32
 
     if mode == "released":
-        return _released(cfg, D, pix, d, X_r, P_all, O, w, n_views, view_valid, sigma, pixel_weights, empty)
+        return _released(
+            cfg, D, pix, d, X_r, P_all, O, w, n_views, view_valid, sigma, pixel_weights, empty
+        )
 
     if mode == "consensus":
         X0 = X_r.detach()
@@ -606,11 +659,15 @@ def tggc_loss(
             A = dlt_rows(Pc, O)
             h = solve_dlt(A, w, cfg.solver, sdt)
             for _ in range(cfg.irls_iters):
-                Xs = X0 + s[:, None] * h[:, :3] / h[:, 3:].where(h[:, 3:].abs() > 1e-12, torch.full_like(h[:, 3:], 1e-12))
+                Xs = X0 + s[:, None] * h[:, :3] / h[:, 3:].where(
+                    h[:, 3:].abs() > 1e-12, torch.full_like(h[:, 3:], 1e-12)
+                )
                 h = solve_dlt(A, _irls_weights(cfg, w, Xs.detach(), Y_all, sigma), cfg.solver, sdt)
             h4 = h[:, 3]
             h4_ok = h4.abs() > 1e-6
-            X_star = X0 + s[:, None] * h[:, :3] / torch.where(h4_ok, h4, torch.ones_like(h4))[:, None]
+            X_star = (
+                X0 + s[:, None] * h[:, :3] / torch.where(h4_ok, h4, torch.ones_like(h4))[:, None]
+            )
     else:  # literal: the paper, world frame, signed dehomogenisation
         A = dlt_rows(P_all[None].expand(len(O), -1, -1, -1), O)
         h = solve_dlt(A, w, "svd" if cfg.solver == "normal" else cfg.solver, sdt)  # the paper's SVD
@@ -634,9 +691,16 @@ def tggc_loss(
     xs_full = torch.zeros(len(pix), 3, dtype=dt, device=dev)
     xs_full[keep] = X_star.detach()
     info = {
-        "residual": res_full, "valid": valid_full, "pixels": pix,
-        "n_views": n_views, "view_valid": empty["view_valid"], "X_star": xs_full,
-        "sigma": sigma, "raw": float(raw.detach()), "n_valid": int(valid.sum()), "flipped_frac": 0.0,
+        "residual": res_full,
+        "valid": valid_full,
+        "pixels": pix,
+        "n_views": n_views,
+        "view_valid": empty["view_valid"],
+        "X_star": xs_full,
+        "sigma": sigma,
+        "raw": float(raw.detach()),
+        "n_valid": int(valid.sum()),
+        "flipped_frac": 0.0,
     }
     return cfg.weight * raw, info
 
@@ -671,8 +735,13 @@ def _released(cfg, D, pix, d, X_r, P_all, O, w, n_views, view_valid, sigma, pixe
     raw = (wt * rho)[valid].mean() if valid.any() else D.sum() * 0.0
     info = dict(empty)
     info.update(
-        residual=e.detach().norm(dim=-1), valid=valid, n_views=n_views, view_valid=view_valid,
-        X_star=X_star.detach(), raw=float(raw.detach()), n_valid=int(valid.sum()),
+        residual=e.detach().norm(dim=-1),
+        valid=valid,
+        n_views=n_views,
+        view_valid=view_valid,
+        X_star=X_star.detach(),
+        raw=float(raw.detach()),
+        n_valid=int(valid.sum()),
         flipped_frac=float((h4[:, 0] < 0)[valid].float().mean()) if valid.any() else 0.0,
     )
     return cfg.weight * raw, info

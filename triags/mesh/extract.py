@@ -26,16 +26,29 @@ log = logging.getLogger("triags.mesh")
 def params_for_scene(scene, mesh_cfg) -> TSDFParams:
     """TSDF settings from a ``MeshConfig`` and the scene's scale (focus point, object radius)."""
     return mesh_bounds(
-        scene.train_cameras, center=scene.center, object_radius=scene.radius,
-        voxel_size=mesh_cfg.voxel_size, sdf_trunc=mesh_cfg.sdf_trunc,
-        depth_trunc=mesh_cfg.depth_trunc, resolution=mesh_cfg.resolution,
-        unbounded=mesh_cfg.unbounded, extent=scene.extent,
+        scene.train_cameras,
+        center=scene.center,
+        object_radius=scene.radius,
+        voxel_size=mesh_cfg.voxel_size,
+        sdf_trunc=mesh_cfg.sdf_trunc,
+        depth_trunc=mesh_cfg.depth_trunc,
+        resolution=mesh_cfg.resolution,
+        unbounded=mesh_cfg.unbounded,
+        extent=scene.extent,
     )
 
 
-def extract_mesh(model, scene, mesh_cfg, *, backend: str = "auto", kernel_size: float = 0.0,
-                 use_filter_3d: bool = True, progress: bool = False,
-                 out_path: str | Path | None = None):
+def extract_mesh(
+    model,
+    scene,
+    mesh_cfg,
+    *,
+    backend: str = "auto",
+    kernel_size: float = 0.0,
+    use_filter_3d: bool = True,
+    progress: bool = False,
+    out_path: str | Path | None = None,
+):
     """Fuse the model's median depth over ``scene.train_cameras``.
 
     Returns ``(mesh, info)``: a legacy Open3D ``TriangleMesh`` and a dict with the fusion
@@ -48,11 +61,21 @@ def extract_mesh(model, scene, mesh_cfg, *, backend: str = "auto", kernel_size: 
     use_masks = scene.has_masks() if hasattr(scene, "has_masks") else False
 
     def frames():
-        for cam in tqdm(scene.train_cameras, desc="mesh: fuse depth", disable=not progress,
-                        unit="view", dynamic_ncols=True):
+        for cam in tqdm(
+            scene.train_cameras,
+            desc="mesh: fuse depth",
+            disable=not progress,
+            unit="view",
+            dynamic_ncols=True,
+        ):
             with torch.no_grad():
-                r = render_camera(model.render_inputs(use_filter_3d=use_filter_3d), cam, bg,
-                                  backend=backend, kernel_size=kernel_size)
+                r = render_camera(
+                    model.render_inputs(use_filter_3d=use_filter_3d),
+                    cam,
+                    bg,
+                    backend=backend,
+                    kernel_size=kernel_size,
+                )
             depth = r.median_depth[..., 0].cpu().numpy().copy()
             keep = r.alpha[..., 0].cpu().numpy() > mesh_cfg.alpha_threshold
             if use_masks:
@@ -65,15 +88,17 @@ def extract_mesh(model, scene, mesh_cfg, *, backend: str = "auto", kernel_size: 
 
     if params.unbounded:
         # 360 scenes: dense TSDF over the contracted cube (no colour, no sphere crop)
-        mesh = fuse_contracted(frames(), params.center, params.radius,
-                               resolution=min(mesh_cfg.resolution, 192))
+        mesh = fuse_contracted(
+            frames(), params.center, params.radius, resolution=min(mesh_cfg.resolution, 192)
+        )
     else:
         mesh = fuse(frames(), params, color=mesh_cfg.color)
     n_raw = len(mesh.triangles)
     if params.center is not None and not params.unbounded:
         crop_to_sphere(mesh, params.center, params.radius)
-    mesh = clean_mesh(mesh, num_cluster=mesh_cfg.num_cluster,
-                      min_triangles=mesh_cfg.min_cluster_triangles)
+    mesh = clean_mesh(
+        mesh, num_cluster=mesh_cfg.num_cluster, min_triangles=mesh_cfg.min_cluster_triangles
+    )
     info = {
         "tsdf": params.to_dict(),
         "views": len(scene.train_cameras),
@@ -83,8 +108,10 @@ def extract_mesh(model, scene, mesh_cfg, *, backend: str = "auto", kernel_size: 
         "vertices": int(len(mesh.vertices)),
     }
     if len(mesh.triangles) == 0:
-        log.warning("TSDF fusion produced an empty mesh (no depth above alpha %.2f inside the "
-                    "bounds)", mesh_cfg.alpha_threshold)
+        log.warning(
+            "TSDF fusion produced an empty mesh (no depth above alpha %.2f inside the bounds)",
+            mesh_cfg.alpha_threshold,
+        )
     if out_path is not None:
         atomic_write(out_path, lambda p: o3d.io.write_triangle_mesh(str(p), mesh), "mesh")
     return mesh, info

@@ -11,8 +11,15 @@ from ..cameras import look_at
 __all__ = ["snapshot", "snapshots"]
 
 
-def snapshot(mesh: o3d.geometry.TriangleMesh, eye, target, up=(0.0, 0.0, 1.0),
-             width: int = 320, height: int = 240, fov_deg: float = 40.0) -> np.ndarray:
+def snapshot(
+    mesh: o3d.geometry.TriangleMesh,
+    eye,
+    target,
+    up=(0.0, 0.0, 1.0),
+    width: int = 320,
+    height: int = 240,
+    fov_deg: float = 40.0,
+) -> np.ndarray:
     """(H, W, 3) uint8: headlight Lambert shading (vertex colours when the mesh has them)."""
     img = np.full((height, width, 3), 255, np.uint8)
     if len(mesh.triangles) == 0:
@@ -47,8 +54,16 @@ def snapshot(mesh: o3d.geometry.TriangleMesh, eye, target, up=(0.0, 0.0, 1.0),
     return img
 
 
-def snapshots(mesh, center, radius: float, n: int = 4, elevation_deg: float = 30.0,
-              up=(0.0, 0.0, 1.0), width: int = 320, height: int = 240) -> list[np.ndarray]:
+def snapshots(
+    mesh,
+    center,
+    radius: float,
+    n: int = 4,
+    elevation_deg: float = 30.0,
+    up=(0.0, 0.0, 1.0),
+    width: int = 320,
+    height: int = 240,
+) -> list[np.ndarray]:
     """``n`` views on a ring around ``center`` at 2.8 ``radius``, looking at it."""
     c = np.asarray(center, np.float64).reshape(3)
     up = np.asarray(up, np.float64)

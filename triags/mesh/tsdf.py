@@ -23,8 +23,16 @@ import torch
 
 from ..cameras import Camera, backproject_depth, camera_center
 
-__all__ = ["TSDFParams", "mesh_bounds", "fuse", "clean_mesh", "crop_to_sphere", "contract",
-           "uncontract", "fuse_contracted"]
+__all__ = [
+    "TSDFParams",
+    "mesh_bounds",
+    "fuse",
+    "clean_mesh",
+    "crop_to_sphere",
+    "contract",
+    "uncontract",
+    "fuse_contracted",
+]
 
 
 @dataclass
@@ -49,9 +57,18 @@ class TSDFParams:
         }
 
 
-def mesh_bounds(cameras: list[Camera], center=None, object_radius: float | None = None,
-                *, voxel_size=None, sdf_trunc=None, depth_trunc=None, resolution: int = 512,
-                unbounded: bool = False, extent: float | None = None) -> TSDFParams:
+def mesh_bounds(
+    cameras: list[Camera],
+    center=None,
+    object_radius: float | None = None,
+    *,
+    voxel_size=None,
+    sdf_trunc=None,
+    depth_trunc=None,
+    resolution: int = 512,
+    unbounded: bool = False,
+    extent: float | None = None,
+) -> TSDFParams:
     """Fusion settings from the scene scale unless given.
 
     Bounded (object scenes, 2DGS rule): the sphere about the focus point ``center`` whose radius
@@ -97,8 +114,12 @@ def _as_np(x) -> np.ndarray:
     return np.asarray(x)
 
 
-def fuse(frames: Iterable[tuple[Camera, object, object]], params: TSDFParams,
-         color: bool = True, block_resolution: int = 8) -> o3d.geometry.TriangleMesh:
+def fuse(
+    frames: Iterable[tuple[Camera, object, object]],
+    params: TSDFParams,
+    color: bool = True,
+    block_resolution: int = 8,
+) -> o3d.geometry.TriangleMesh:
     """Integrate ``(camera, depth (H, W) z-depth with 0 = empty, colour (H, W, 3) or None)``.
 
     Depth samples whose back-projection leaves the focus sphere are dropped (bounded mode), so
@@ -113,8 +134,9 @@ def fuse(frames: Iterable[tuple[Camera, object, object]], params: TSDFParams,
         d = _as_np(depth).astype(np.float32).reshape(cam.height, cam.width)
         d = np.where(np.isfinite(d) & (d > 0) & (d < params.depth_trunc), d, 0.0).astype(np.float32)
         if params.center is not None and not params.unbounded:
-            pts = backproject_depth(torch.from_numpy(d).double(), cam.K.double().cpu(),
-                                    cam.viewmat.double().cpu()).numpy()
+            pts = backproject_depth(
+                torch.from_numpy(d).double(), cam.K.double().cpu(), cam.viewmat.double().cpu()
+            ).numpy()
             outside = np.linalg.norm(pts - params.center, axis=-1) > params.radius
             d[outside] = 0.0
         if not (d > 0).any():
@@ -126,22 +148,44 @@ def fuse(frames: Iterable[tuple[Camera, object, object]], params: TSDFParams,
         dimg = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(d[..., None])))
         trunc_mult = params.sdf_trunc / params.voxel_size
         coords = vbg.compute_unique_block_coordinates(
-            dimg, K, E, depth_scale=1.0, depth_max=params.depth_trunc,
-            trunc_voxel_multiplier=trunc_mult)
+            dimg,
+            K,
+            E,
+            depth_scale=1.0,
+            depth_max=params.depth_trunc,
+            trunc_voxel_multiplier=trunc_mult,
+        )
         if use_color:
             c = np.clip(_as_np(rgb if rgb is not None else np.zeros(d.shape + (3,))), 0, 1)
             cimg = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(c.astype(np.float32))))
-            vbg.integrate(coords, dimg, cimg, K, K, E, depth_scale=1.0,
-                          depth_max=params.depth_trunc, trunc_voxel_multiplier=trunc_mult)
+            vbg.integrate(
+                coords,
+                dimg,
+                cimg,
+                K,
+                K,
+                E,
+                depth_scale=1.0,
+                depth_max=params.depth_trunc,
+                trunc_voxel_multiplier=trunc_mult,
+            )
         else:
-            vbg.integrate(coords, dimg, K, E, depth_scale=1.0, depth_max=params.depth_trunc,
-                          trunc_voxel_multiplier=trunc_mult)
+            vbg.integrate(
+                coords,
+                dimg,
+                K,
+                E,
+                depth_scale=1.0,
+                depth_max=params.depth_trunc,
+                trunc_voxel_multiplier=trunc_mult,
+            )
     if vbg is None:
         return o3d.geometry.TriangleMesh()
     mesh = vbg.extract_triangle_mesh(weight_threshold=1.0).to_legacy()
     if use_color and mesh.has_vertex_colors():
         mesh.vertex_colors = o3d.utility.Vector3dVector(
-            np.clip(np.asarray(mesh.vertex_colors), 0.0, 1.0))
+            np.clip(np.asarray(mesh.vertex_colors), 0.0, 1.0)
+        )
     return mesh
 
 
@@ -152,9 +196,14 @@ def _grid(attrs, dtypes, chans, params: TSDFParams, block_res: int, depth: np.nd
     r = params.radius if params.radius else params.depth_trunc / 4
     est = int(4 * np.pi * r * r / (side * side) * 4) + 1000
     return o3d.t.geometry.VoxelBlockGrid(
-        attr_names=attrs, attr_dtypes=dtypes, attr_channels=chans,
-        voxel_size=float(params.voxel_size), block_resolution=block_res,
-        block_count=int(min(max(est, 2000), 400_000)), device=o3c.Device("CPU:0"))
+        attr_names=attrs,
+        attr_dtypes=dtypes,
+        attr_channels=chans,
+        voxel_size=float(params.voxel_size),
+        block_resolution=block_res,
+        block_count=int(min(max(est, 2000), 400_000)),
+        device=o3c.Device("CPU:0"),
+    )
 
 
 def crop_to_sphere(mesh: o3d.geometry.TriangleMesh, center, radius: float):
@@ -168,8 +217,9 @@ def crop_to_sphere(mesh: o3d.geometry.TriangleMesh, center, radius: float):
     return mesh
 
 
-def clean_mesh(mesh: o3d.geometry.TriangleMesh, num_cluster: int = 1,
-               min_triangles: int = 50) -> o3d.geometry.TriangleMesh:
+def clean_mesh(
+    mesh: o3d.geometry.TriangleMesh, num_cluster: int = 1, min_triangles: int = 50
+) -> o3d.geometry.TriangleMesh:
     """Keep connected clusters at least as large as the ``num_cluster``-th largest (2DGS rule;
     threshold floored at ``min_triangles`` when ``num_cluster > 1``), then tidy."""
     if len(mesh.triangles) == 0:
@@ -200,9 +250,15 @@ def uncontract(y: np.ndarray) -> np.ndarray:
     return np.where(n <= 1, y, y / np.maximum(n, 1e-12) / np.maximum(2 - n, 1e-6))
 
 
-def fuse_contracted(frames: Iterable[tuple[Camera, object, object]], center, radius: float,
-                    resolution: int = 128, trunc_voxels: float = 5.0, bound: float = 1.9,
-                    min_weight: int = 2):
+def fuse_contracted(
+    frames: Iterable[tuple[Camera, object, object]],
+    center,
+    radius: float,
+    resolution: int = 128,
+    trunc_voxels: float = 5.0,
+    bound: float = 1.9,
+    min_weight: int = 2,
+):
     """TSDF of ``(camera, depth, _)`` frames on a dense grid over the contracted cube
     ``[-bound, bound]^3`` (world = center + radius * uncontract(grid)); marching cubes; vertices
     mapped back to the world. The truncation grows as 1/(2 - |y|) outside the unit ball, so far
@@ -254,7 +310,7 @@ def fuse_contracted(frames: Iterable[tuple[Camera, object, object]], center, rad
     for dx in (0, 1):
         for dy in (0, 1):
             for dz in (0, 1):
-                c &= seen[dx:N - 1 + dx, dy:N - 1 + dy, dz:N - 1 + dz]
+                c &= seen[dx : N - 1 + dx, dy : N - 1 + dy, dz : N - 1 + dz]
     cube[:-1, :-1, :-1] = c
     if not cube.any():
         return mesh

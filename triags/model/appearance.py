@@ -63,7 +63,7 @@ def _crop32(img: torch.Tensor) -> torch.Tensor:
     H, W = img.shape[:2]
     h, w = H // 32 * 32, W // 32 * 32
     top, left = (H - h) // 2, (W - w) // 2
-    return img[top: top + h, left: left + w]
+    return img[top : top + h, left : left + w]
 
 
 class ExposureModel(nn.Module):

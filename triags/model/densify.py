@@ -64,8 +64,13 @@ def extend_params(model: GaussianModel, optimizer, new: dict[str, torch.Tensor])
         add = new[name].detach().to(old.dtype)
         p = nn.Parameter(torch.cat([old.detach(), add], dim=0))
         if name in groups:
-            _swap(optimizer, groups[name], old, p,
-                  lambda s, a=add: torch.cat([s, torch.zeros_like(a)], dim=0))
+            _swap(
+                optimizer,
+                groups[name],
+                old,
+                p,
+                lambda s, a=add: torch.cat([s, torch.zeros_like(a)], dim=0),
+            )
         model.params[name] = p
 
 
@@ -134,7 +139,9 @@ class DensifyStrategy:
         torch.maximum(self.max_radii, radii.to(self.max_radii.dtype), out=self.max_radii)
 
     # schedule -----------------------------------------------------------------------------
-    def step_post_backward(self, step: int, model: GaussianModel, optimizer, cameras) -> dict | None:
+    def step_post_backward(
+        self, step: int, model: GaussianModel, optimizer, cameras
+    ) -> dict | None:
         """Run whatever the schedule asks at this (1-based) step; returns the event, if any."""
         c = self.cfg
         event = None
@@ -184,9 +191,13 @@ class DensifyStrategy:
         if n_clone:
             extend_params(model, optimizer, self._sampled(model, clone, 1, shrink=1.0))
         if n_split:
-            split_full = torch.cat([split, torch.zeros(n_clone, dtype=torch.bool, device=split.device)])
+            split_full = torch.cat(
+                [split, torch.zeros(n_clone, dtype=torch.bool, device=split.device)]
+            )
             extend_params(model, optimizer, self._sampled(model, split_full, 2, shrink=1.6))
-            keep = torch.cat([~split_full, torch.ones(2 * n_split, dtype=torch.bool, device=split.device)])
+            keep = torch.cat(
+                [~split_full, torch.ones(2 * n_split, dtype=torch.bool, device=split.device)]
+            )
             keep_params(model, optimizer, keep)
 
         # prune (raw opacity, without the 3D filter)
@@ -194,7 +205,9 @@ class DensifyStrategy:
         if max_screen is not None:
             # rows are now [survivors of the first n0 | clones | split children]; new rows have
             # no screen-size history yet
-            radii = torch.cat([self.max_radii[~split], self.max_radii.new_zeros(n_clone + 2 * n_split)])
+            radii = torch.cat(
+                [self.max_radii[~split], self.max_radii.new_zeros(n_clone + 2 * n_split)]
+            )
             prune |= radii > max_screen
             prune |= model.scales.max(dim=1).values > c.max_world_frac * self.extent
         n_prune = int(prune.sum())
@@ -205,8 +218,13 @@ class DensifyStrategy:
             keep_params(model, optimizer, ~prune)
         model.filter_3d = torch.zeros(model.num, device=model.device)
         self.reset_stats(model.num, model.device)
-        return {"before": n0, "cloned": n_clone, "split": n_split, "pruned": n_prune,
-                "after": model.num}
+        return {
+            "before": n0,
+            "cloned": n_clone,
+            "split": n_split,
+            "pruned": n_prune,
+            "after": model.num,
+        }
 
     def _cap(self, sel, g, ga, n0):
         """Keep at most ``max_gaussians - N`` selections (each adds one net Gaussian)."""
@@ -229,8 +247,11 @@ class DensifyStrategy:
         """``copies`` new Gaussians per selected one at mu + R N(0, s), scales s / shrink."""
         p = {k: v.detach()[mask] for k, v in model.params.items()}
         s = torch.exp(p["log_scales"]).repeat(copies, 1)
-        noise = torch.randn(s.shape, generator=self.gen, device=s.device) if self.gen is not None \
+        noise = (
+            torch.randn(s.shape, generator=self.gen, device=s.device)
+            if self.gen is not None
             else torch.randn_like(s)
+        )
         R = qvec_to_rotmat(p["quats"].double()).float().repeat(copies, 1, 1)
         out = {k: v.repeat((copies,) + (1,) * (v.dim() - 1)) for k, v in p.items()}
         out["means"] = out["means"] + (R @ (noise * s)[..., None])[..., 0]
@@ -250,8 +271,13 @@ class DensifyStrategy:
     # checkpoint ---------------------------------------------------------------------------
     def state_dict(self) -> dict:
         t = lambda x: None if x is None else x.clone()  # noqa: E731
-        return {"accum": t(self.accum), "accum_abs": t(self.accum_abs), "denom": t(self.denom),
-                "max_radii": t(self.max_radii), "history": list(self.history)}
+        return {
+            "accum": t(self.accum),
+            "accum_abs": t(self.accum_abs),
+            "denom": t(self.denom),
+            "max_radii": t(self.max_radii),
+            "history": list(self.history),
+        }
 
     def load_state_dict(self, s: dict) -> None:
         self.accum, self.accum_abs = s["accum"], s["accum_abs"]

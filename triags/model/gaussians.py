@@ -88,7 +88,9 @@ class GaussianModel:
         if len(pts) == 0:
             raise ValueError("GaussianModel.from_points: the point cloud is empty")
         cols = (
-            np.full_like(pts, 0.5) if colors is None else np.asarray(colors, np.float64).reshape(-1, 3)
+            np.full_like(pts, 0.5)
+            if colors is None
+            else np.asarray(colors, np.float64).reshape(-1, 3)
         )
         if cols.max(initial=0.0) > 1.0:  # 0-255 colours
             cols = cols / 255.0
@@ -165,8 +167,10 @@ class GaussianModel:
         """
         d = self.active_sh_degree if sh_degree is None else int(sh_degree)
         k = (d + 1) ** 2
-        colors = self.params["sh_dc"] if k == 1 else torch.cat(
-            [self.params["sh_dc"], self.params["sh_rest"][:, : k - 1]], dim=1
+        colors = (
+            self.params["sh_dc"]
+            if k == 1
+            else torch.cat([self.params["sh_dc"], self.params["sh_rest"][:, : k - 1]], dim=1)
         )
         return dict(
             means=self.means,
@@ -205,9 +209,7 @@ class GaussianModel:
             v = K[1, 1] * xc[:, 1] / zs + K[1, 2]
             W, H = cam.width, cam.height
             ok = (
-                (z > near)
-                & (u >= -0.15 * W) & (u <= 1.15 * W)
-                & (v >= -0.15 * H) & (v <= 1.15 * H)
+                (z > near) & (u >= -0.15 * W) & (u <= 1.15 * W) & (v >= -0.15 * H) & (v <= 1.15 * H)
             )
             dist = torch.where(ok, torch.minimum(dist, z), dist)
             focal = max(focal, cam.fx)

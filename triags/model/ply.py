@@ -19,7 +19,6 @@ One binary little-endian ``vertex`` element of float32 properties, in this order
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
@@ -38,8 +37,9 @@ def _np(a, name: str, shape_tail: tuple, n: int | None) -> np.ndarray:
     a = np.asarray(a, dtype=np.float32)
     if a.shape[1:] != shape_tail or (n is not None and a.shape[0] != n):
         want = ("N",) + shape_tail
-        raise ValueError(f"write_gaussian_ply: {name} must have shape {want} with N = {n}, "
-                         f"got {a.shape}")
+        raise ValueError(
+            f"write_gaussian_ply: {name} must have shape {want} with N = {n}, got {a.shape}"
+        )
     return a
 
 
@@ -57,24 +57,50 @@ def write_gaussian_ply(path, means, log_scales, quats, opacity_logits, sh, extra
     n = len(means)
     log_scales = _np(log_scales, "log_scales", (3,), n)
     quats = _np(quats, "quats", (4,), n)
-    opacity = _np(opacity_logits, "opacity_logits", (), n) if np.ndim(opacity_logits) == 1 \
+    opacity = (
+        _np(opacity_logits, "opacity_logits", (), n)
+        if np.ndim(opacity_logits) == 1
         else _np(opacity_logits, "opacity_logits", (1,), n)[:, 0]
+    )
     sh = np.asarray(sh.detach().cpu().numpy() if hasattr(sh, "detach") else sh, np.float32)
     if sh.ndim != 3 or sh.shape[0] != n or sh.shape[2] != 3:
-        raise ValueError(f"write_gaussian_ply: sh must have shape (N, K, 3) with N = {n}, got {sh.shape}")
+        raise ValueError(
+            f"write_gaussian_ply: sh must have shape (N, K, 3) with N = {n}, got {sh.shape}"
+        )
     K = sh.shape[1]
     if int(round(np.sqrt(K))) ** 2 != K:
         raise ValueError(f"write_gaussian_ply: sh has K = {K} coefficients, not (degree + 1)^2")
     rest = sh[:, 1:, :].transpose(0, 2, 1).reshape(n, -1)  # (N, 3 * (K - 1)), channel-major
-    cols = [means, np.zeros((n, 3), np.float32), sh[:, 0, :], rest, opacity[:, None],
-            log_scales, quats]
-    names = (_BASE + [f"f_dc_{i}" for i in range(3)] + [f"f_rest_{i}" for i in range(rest.shape[1])]
-             + ["opacity"] + [f"scale_{i}" for i in range(3)] + [f"rot_{i}" for i in range(4)])
+    cols = [
+        means,
+        np.zeros((n, 3), np.float32),
+        sh[:, 0, :],
+        rest,
+        opacity[:, None],
+        log_scales,
+        quats,
+    ]
+    names = (
+        _BASE
+        + [f"f_dc_{i}" for i in range(3)]
+        + [f"f_rest_{i}" for i in range(rest.shape[1])]
+        + ["opacity"]
+        + [f"scale_{i}" for i in range(3)]
+        + [f"rot_{i}" for i in range(4)]
+    )
     for name, arr in (extras or {}).items():
         if name in names:
             raise ValueError(f"write_gaussian_ply: extra {name!r} clashes with a 3DGS property")
-        cols.append(_np(np.reshape(np.asarray(arr.detach().cpu() if hasattr(arr, "detach") else arr),
-                                   (-1,)), name, (), n)[:, None])
+        cols.append(
+            _np(
+                np.reshape(
+                    np.asarray(arr.detach().cpu() if hasattr(arr, "detach") else arr), (-1,)
+                ),
+                name,
+                (),
+                n,
+            )[:, None]
+        )
         names.append(name)
     data = np.concatenate(cols, axis=1)
     if not np.all(np.isfinite(data)):
@@ -83,8 +109,9 @@ def write_gaussian_ply(path, means, log_scales, quats, opacity_logits, sh, extra
     for i, nm in enumerate(names):
         rec[nm] = data[:, i]
     el = PlyElement.describe(rec, "vertex")
-    return atomic_write(path, lambda p: PlyData([el], text=False, byte_order="<").write(str(p)),
-                        "Gaussian PLY")
+    return atomic_write(
+        path, lambda p: PlyData([el], text=False, byte_order="<").write(str(p)), "Gaussian PLY"
+    )
 
 
 def read_gaussian_ply(path) -> dict:
@@ -107,13 +134,17 @@ def read_gaussian_ply(path) -> dict:
         raise DatasetError(f"{path}: PLY has no 'vertex' element, not a 3DGS Gaussian file")
     v = ply["vertex"].data
     names = v.dtype.names
-    required = (["x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity"]
-                + [f"scale_{i}" for i in range(3)] + [f"rot_{i}" for i in range(4)])
+    required = (
+        ["x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity"]
+        + [f"scale_{i}" for i in range(3)]
+        + [f"rot_{i}" for i in range(4)]
+    )
     for nm in required:
         if nm not in names:
             raise DatasetError(f"{path}: not a 3DGS Gaussian PLY (missing vertex property {nm!r})")
-    rest_names = sorted((nm for nm in names if nm.startswith("f_rest_")),
-                        key=lambda s: int(s.split("_")[-1]))
+    rest_names = sorted(
+        (nm for nm in names if nm.startswith("f_rest_")), key=lambda s: int(s.split("_")[-1])
+    )
     n_rest = len(rest_names)
     if n_rest % 3 or int(round(np.sqrt(n_rest // 3 + 1))) ** 2 != n_rest // 3 + 1:
         raise DatasetError(f"{path}: {n_rest} f_rest properties do not make a whole SH degree")
@@ -142,8 +173,10 @@ def read_gaussian_ply(path) -> dict:
     for key in ("means", "log_scales", "quats", "opacity_logits", "sh"):
         bad = ~np.isfinite(out[key].reshape(n, -1)).all(1)
         if bad.any():
-            raise DatasetError(f"{path}: {int(bad.sum())} of {n} Gaussians have non-finite "
-                               f"{key} (NaN or inf; first at vertex {int(np.argmax(bad))})")
+            raise DatasetError(
+                f"{path}: {int(bad.sum())} of {n} Gaussians have non-finite "
+                f"{key} (NaN or inf; first at vertex {int(np.argmax(bad))})"
+            )
     return out
 
 
@@ -164,10 +197,12 @@ def bake_filter_3d(log_scales, opacity_logits, filter_3d):
     return new_ls.astype(np.float32), np.log(op / (1 - op)).astype(np.float32)
 
 
-def write_viewer_ply(path, means, log_scales, quats, opacity_logits, sh, filter_3d=None,
-                     degree: int = 3) -> Path:
+def write_viewer_ply(
+    path, means, log_scales, quats, opacity_logits, sh, filter_3d=None, degree: int = 3
+) -> Path:
     """A PLY for fixed-layout viewers (SIBR): exactly the 3DGS properties at SH ``degree``
     (zero-padded or truncated), the 3D filter baked in, no extras."""
+
     def np32(a):
         return np.asarray(a.detach().cpu().numpy() if hasattr(a, "detach") else a, np.float32)
 

@@ -6,7 +6,9 @@ from __future__ import annotations
 import torch
 
 
-def tensor(kernel: str, name: str, t, shape: tuple, dtype: torch.dtype, device: str) -> torch.Tensor:
+def tensor(
+    kernel: str, name: str, t, shape: tuple, dtype: torch.dtype, device: str
+) -> torch.Tensor:
     """``t`` made contiguous, after checking it is a tensor of ``dtype`` on ``device`` whose shape
     matches ``shape`` (``None`` entries match any size). Returns the contiguous tensor, which
     the caller must keep alive for as long as C++ reads its address."""

@@ -24,17 +24,28 @@ from ..errors import BackendError
 
 _HERE = Path(__file__).resolve().parent
 _CSRC = _HERE / "csrc"
-SOURCES = ["bindings.cpp", "cpu/preprocess.cpp", "cpu/binning.cpp", "cpu/forward.cpp",
-           "cpu/backward.cpp", "cpu/sh.cpp", "losses/ssim.cpp", "losses/depth_normal.cpp",
-           "losses/consensus.cpp", "losses/tggc_obs.cpp"]
+SOURCES = [
+    "bindings.cpp",
+    "cpu/preprocess.cpp",
+    "cpu/binning.cpp",
+    "cpu/forward.cpp",
+    "cpu/backward.cpp",
+    "cpu/sh.cpp",
+    "losses/ssim.cpp",
+    "losses/depth_normal.cpp",
+    "losses/consensus.cpp",
+    "losses/tggc_obs.cpp",
+]
 HEADERS = ["gaussian_math.h", "cpu/simd.h", "cpu/raster_cpu.h", "losses/losses_cpu.h"]
 CFLAGS = ["-O3", "-fopenmp", "-march=native", "-fno-math-errno"]
 _lock = threading.Lock()
 _module = None
 _error: BackendError | None = None
 
-INSTALL_HINT = ("on Debian/Ubuntu: `apt-get install -y g++ python3-dev` and `pip install ninja`; "
-                "or use backend='reference' for tiny scenes")
+INSTALL_HINT = (
+    "on Debian/Ubuntu: `apt-get install -y g++ python3-dev` and `pip install ninja`; "
+    "or use backend='reference' for tiny scenes"
+)
 
 
 def _cpu_flags() -> str:
@@ -100,8 +111,11 @@ def load(verbose: bool = False):
             return _module
         missing = _missing()
         if missing:
-            _error = BackendError("the C++ kernels cannot be built: missing "
-                                  + "; ".join(missing) + f" ({INSTALL_HINT})")
+            _error = BackendError(
+                "the C++ kernels cannot be built: missing "
+                + "; ".join(missing)
+                + f" ({INSTALL_HINT})"
+            )
             raise _error
         import torch.utils.cpp_extension as ce
 
@@ -127,8 +141,10 @@ def load(verbose: bool = False):
         except Exception as e:  # compiler errors, linker errors
             msg = str(e).strip().splitlines()
             tail = "\n".join(msg[-25:])
-            _error = BackendError(f"building the C++ kernels in {d} failed ({INSTALL_HINT}); "
-                                  f"compiler output (last lines):\n{tail}")
+            _error = BackendError(
+                f"building the C++ kernels in {d} failed ({INSTALL_HINT}); "
+                f"compiler output (last lines):\n{tail}"
+            )
             raise _error from None
         return _module
 

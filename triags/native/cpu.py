@@ -34,8 +34,9 @@ def _nt() -> int:
 def _n(kernel, name, t) -> int:
     """Leading size of ``t``, after checking it is a tensor (the size the others must match)."""
     if not isinstance(t, torch.Tensor) or t.dim() == 0:
-        raise ValueError(f"{kernel}: {name} must be a tensor with a leading dimension, got "
-                         f"{type(t).__name__}")
+        raise ValueError(
+            f"{kernel}: {name} must be a tensor with a leading dimension, got {type(t).__name__}"
+        )
     return t.shape[0]
 
 
@@ -48,52 +49,126 @@ def _i(kernel, name, t, *shape):
 
 
 # -- rasterizer: projection --------------------------------------------------------------------
-def preprocess(means, quats, scales, opac, viewmat, K, Kinv, width: int, height: int,
-               near: float, far: float, kernel: float):
+def preprocess(
+    means,
+    quats,
+    scales,
+    opac,
+    viewmat,
+    K,
+    Kinv,
+    width: int,
+    height: int,
+    near: float,
+    far: float,
+    kernel: float,
+):
     """Project N Gaussians. Returns ``means2d (N, 2), conic (N, 3), opacity (N,), plane (N, 3),
     bounds (N, 2), normal (N, 3), depths (N,)`` float32 and ``radii (N,), rect (N, 4)`` int32."""
     k = "native.cpu.preprocess"
     n = _n(k, "means", means)
-    means, quats, scales = (_f(k, "means", means, n, 3), _f(k, "quats", quats, n, 4),
-                            _f(k, "scales", scales, n, 3))
+    means, quats, scales = (
+        _f(k, "means", means, n, 3),
+        _f(k, "quats", quats, n, 4),
+        _f(k, "scales", scales, n, 3),
+    )
     opac = _f(k, "opacities", opac, n)
-    viewmat, K, Kinv = (_f(k, "viewmat", viewmat, 4, 4), _f(k, "K", K, 3, 3),
-                        _f(k, "Kinv", Kinv, 3, 3))
+    viewmat, K, Kinv = (
+        _f(k, "viewmat", viewmat, 4, 4),
+        _f(k, "K", K, 3, 3),
+        _f(k, "Kinv", Kinv, 3, 3),
+    )
     means2d, bounds = torch.empty(n, 2), torch.empty(n, 2)
     conic, plane, normal = (torch.empty(n, 3) for _ in range(3))
     opac_out, depths = torch.empty(n), torch.empty(n)
     radii = torch.empty(n, dtype=I32)
     rect = torch.empty(n, 4, dtype=I32)
-    _lib().preprocess(n, means.data_ptr(), quats.data_ptr(), scales.data_ptr(), opac.data_ptr(),
-                      viewmat.data_ptr(), K.data_ptr(), Kinv.data_ptr(), int(width), int(height),
-                      float(near), float(far), float(kernel), means2d.data_ptr(),
-                      conic.data_ptr(), opac_out.data_ptr(), plane.data_ptr(), bounds.data_ptr(),
-                      normal.data_ptr(), depths.data_ptr(), radii.data_ptr(), rect.data_ptr())
+    _lib().preprocess(
+        n,
+        means.data_ptr(),
+        quats.data_ptr(),
+        scales.data_ptr(),
+        opac.data_ptr(),
+        viewmat.data_ptr(),
+        K.data_ptr(),
+        Kinv.data_ptr(),
+        int(width),
+        int(height),
+        float(near),
+        float(far),
+        float(kernel),
+        means2d.data_ptr(),
+        conic.data_ptr(),
+        opac_out.data_ptr(),
+        plane.data_ptr(),
+        bounds.data_ptr(),
+        normal.data_ptr(),
+        depths.data_ptr(),
+        radii.data_ptr(),
+        rect.data_ptr(),
+    )
     return means2d, conic, opac_out, plane, bounds, normal, depths, radii, rect
 
 
-def preprocess_backward(means, quats, scales, opac, radii, viewmat, K, Kinv, width: int,
-                        height: int, near: float, far: float, kernel: float, grads_in):
+def preprocess_backward(
+    means,
+    quats,
+    scales,
+    opac,
+    radii,
+    viewmat,
+    K,
+    Kinv,
+    width: int,
+    height: int,
+    near: float,
+    far: float,
+    kernel: float,
+    grads_in,
+):
     """Gradients of the projection. ``grads_in (N, 12)``: dL/d(u, v, A, B, C, o, pa, pb, pc, nx,
     ny, nz). Returns ``g_means (N, 3), g_quats (N, 4), g_scales (N, 3), g_opac (N,),
     g_viewmat (4, 4)``."""
     k = "native.cpu.preprocess_backward"
     n = _n(k, "means", means)
-    means, quats, scales = (_f(k, "means", means, n, 3), _f(k, "quats", quats, n, 4),
-                            _f(k, "scales", scales, n, 3))
+    means, quats, scales = (
+        _f(k, "means", means, n, 3),
+        _f(k, "quats", quats, n, 4),
+        _f(k, "scales", scales, n, 3),
+    )
     opac, radii = _f(k, "opacities", opac, n), _i(k, "radii", radii, n)
-    viewmat, K, Kinv = (_f(k, "viewmat", viewmat, 4, 4), _f(k, "K", K, 3, 3),
-                        _f(k, "Kinv", Kinv, 3, 3))
+    viewmat, K, Kinv = (
+        _f(k, "viewmat", viewmat, 4, 4),
+        _f(k, "K", K, 3, 3),
+        _f(k, "Kinv", Kinv, 3, 3),
+    )
     grads_in = _f(k, "grads_in", grads_in, n, 12)
     g_means, g_scales = torch.empty(n, 3), torch.empty(n, 3)
     g_quats, g_op = torch.empty(n, 4), torch.empty(n)
     g_vm = torch.empty(4, 4)
-    _lib().preprocess_backward(n, means.data_ptr(), quats.data_ptr(), scales.data_ptr(),
-                               opac.data_ptr(), radii.data_ptr(), viewmat.data_ptr(),
-                               K.data_ptr(), Kinv.data_ptr(), int(width), int(height),
-                               float(near), float(far), float(kernel), grads_in.data_ptr(),
-                               g_means.data_ptr(), g_quats.data_ptr(), g_scales.data_ptr(),
-                               g_op.data_ptr(), g_vm.data_ptr(), _nt())
+    _lib().preprocess_backward(
+        n,
+        means.data_ptr(),
+        quats.data_ptr(),
+        scales.data_ptr(),
+        opac.data_ptr(),
+        radii.data_ptr(),
+        viewmat.data_ptr(),
+        K.data_ptr(),
+        Kinv.data_ptr(),
+        int(width),
+        int(height),
+        float(near),
+        float(far),
+        float(kernel),
+        grads_in.data_ptr(),
+        g_means.data_ptr(),
+        g_quats.data_ptr(),
+        g_scales.data_ptr(),
+        g_op.data_ptr(),
+        g_vm.data_ptr(),
+        _nt(),
+    )
     return g_means, g_quats, g_scales, g_op, g_vm
 
 
@@ -105,12 +180,23 @@ def sh_forward(means, coeffs, campos, degree: int):
     coeffs = _f(k, "coeffs", coeffs, n, None, None)
     campos = _f(k, "campos", campos, 3)
     if not 0 <= degree <= 3 or coeffs.shape[1] < (degree + 1) ** 2:
-        raise ValueError(f"{k}: degree {degree} needs (degree + 1)^2 <= {coeffs.shape[1]} "
-                         f"coefficients and degree <= 3")
+        raise ValueError(
+            f"{k}: degree {degree} needs (degree + 1)^2 <= {coeffs.shape[1]} "
+            f"coefficients and degree <= 3"
+        )
     _, K, C = coeffs.shape
     out = torch.empty(n, C)
-    _lib().sh_forward(n, K, C, int(degree), means.data_ptr(), coeffs.data_ptr(),
-                      campos.data_ptr(), out.data_ptr(), _nt())
+    _lib().sh_forward(
+        n,
+        K,
+        C,
+        int(degree),
+        means.data_ptr(),
+        coeffs.data_ptr(),
+        campos.data_ptr(),
+        out.data_ptr(),
+        _nt(),
+    )
     return out
 
 
@@ -124,9 +210,19 @@ def sh_backward(means, coeffs, campos, degree: int, g_out):
     _, K, C = coeffs.shape
     g_out = _f(k, "g_out", g_out, n, C)
     g_coeffs, g_means = torch.empty(n, K, C), torch.empty(n, 3)
-    _lib().sh_backward(n, K, C, int(degree), means.data_ptr(), coeffs.data_ptr(),
-                       campos.data_ptr(), g_out.data_ptr(), g_coeffs.data_ptr(),
-                       g_means.data_ptr(), _nt())
+    _lib().sh_backward(
+        n,
+        K,
+        C,
+        int(degree),
+        means.data_ptr(),
+        coeffs.data_ptr(),
+        campos.data_ptr(),
+        g_out.data_ptr(),
+        g_coeffs.data_ptr(),
+        g_means.data_ptr(),
+        _nt(),
+    )
     return g_coeffs, g_means
 
 
@@ -152,8 +248,20 @@ class TileBins:
         return self.splats.data_ptr() + self.offset
 
 
-def bin_splats(means2d, conic, opac, plane, bounds, normal, depths, radii, rect, width: int,
-               height: int, tile: int) -> TileBins:
+def bin_splats(
+    means2d,
+    conic,
+    opac,
+    plane,
+    bounds,
+    normal,
+    depths,
+    radii,
+    rect,
+    width: int,
+    height: int,
+    tile: int,
+) -> TileBins:
     """Pack the projected Gaussians into splat records and sort them into tile lists."""
     k = "native.cpu.bin_splats"
     lib = _lib()
@@ -166,18 +274,43 @@ def bin_splats(means2d, conic, opac, plane, bounds, normal, depths, radii, rect,
     gx, gy = (width + tile - 1) // tile, (height + tile - 1) // tile
     splats = torch.empty(n * lib.SPLAT_BYTES + 64, dtype=torch.uint8)
     offset = (splats.data_ptr() + 63) // 64 * 64 - splats.data_ptr()  # 64-byte aligned records
-    lib.pack(n, means2d.data_ptr(), conic.data_ptr(), opac.data_ptr(), plane.data_ptr(),
-             bounds.data_ptr(), normal.data_ptr(), splats.data_ptr() + offset)
+    lib.pack(
+        n,
+        means2d.data_ptr(),
+        conic.data_ptr(),
+        opac.data_ptr(),
+        plane.data_ptr(),
+        bounds.data_ptr(),
+        normal.data_ptr(),
+        splats.data_ptr() + offset,
+    )
     ids = torch.empty(n, dtype=I32)
     offsets = torch.empty(gx * gy + 1, dtype=I32)
-    m = lib.sort_and_count(n, depths.data_ptr(), radii.data_ptr(), rect.data_ptr(), width,
-                           height, ids.data_ptr(), offsets.data_ptr())
+    m = lib.sort_and_count(
+        n,
+        depths.data_ptr(),
+        radii.data_ptr(),
+        rect.data_ptr(),
+        width,
+        height,
+        ids.data_ptr(),
+        offsets.data_ptr(),
+    )
     npairs = int(offsets[-1])
     lst = torch.empty(max(npairs, 1), dtype=I32)
     ent = torch.empty(max(npairs, 1), dtype=I32)
     gstart = torch.empty(m + 1, dtype=I32)
-    lib.fill_tiles(m, ids.data_ptr(), rect.data_ptr(), width, height, offsets.data_ptr(),
-                   lst.data_ptr(), ent.data_ptr(), gstart.data_ptr())
+    lib.fill_tiles(
+        m,
+        ids.data_ptr(),
+        rect.data_ptr(),
+        width,
+        height,
+        offsets.data_ptr(),
+        lst.data_ptr(),
+        ent.data_ptr(),
+        gstart.data_ptr(),
+    )
     return TileBins(splats, offset, n, m, ids, offsets, lst, ent, gstart, width, height)
 
 
@@ -205,11 +338,27 @@ def composite_forward(bins: TileBins, colors, bg):
     out = forward_buffers(W, H, C)
     color, alpha, depth, median, nimg, t_final, nnorm, last, medpos = out
     stats = torch.zeros(2, dtype=torch.int64) if STATS is not None else None
-    _lib().forward(bins.address, colors.data_ptr(), C, bg.data_ptr(), bins.offsets.data_ptr(),
-                   bins.lst.data_ptr(), W, H, _nt(), color.data_ptr(), alpha.data_ptr(),
-                   depth.data_ptr(), median.data_ptr(), nimg.data_ptr(), t_final.data_ptr(),
-                   nnorm.data_ptr(), last.data_ptr(), medpos.data_ptr(),
-                   stats.data_ptr() if stats is not None else 0)
+    _lib().forward(
+        bins.address,
+        colors.data_ptr(),
+        C,
+        bg.data_ptr(),
+        bins.offsets.data_ptr(),
+        bins.lst.data_ptr(),
+        W,
+        H,
+        _nt(),
+        color.data_ptr(),
+        alpha.data_ptr(),
+        depth.data_ptr(),
+        median.data_ptr(),
+        nimg.data_ptr(),
+        t_final.data_ptr(),
+        nnorm.data_ptr(),
+        last.data_ptr(),
+        medpos.data_ptr(),
+        stats.data_ptr() if stats is not None else 0,
+    )
     if stats is not None:
         STATS["rows"] = STATS.get("rows", 0) + int(stats[0])
         STATS["composited"] = STATS.get("composited", 0) + int(stats[1])
@@ -222,8 +371,23 @@ def grad_fixed() -> int:
     return int(_lib().GRAD_FIXED)
 
 
-def composite_backward(bins: TileBins, colors, bg, alpha, depth, normal, t_final, nnorm, last,
-                       medpos, g_color, g_alpha, g_depth, g_median, g_normal):
+def composite_backward(
+    bins: TileBins,
+    colors,
+    bg,
+    alpha,
+    depth,
+    normal,
+    t_final,
+    nnorm,
+    last,
+    medpos,
+    g_color,
+    g_alpha,
+    g_depth,
+    g_median,
+    g_normal,
+):
     """Back-to-front backward of :func:`composite_forward`. Returns the ``(N, GRAD_FIXED + C)``
     per-Gaussian record: mx, my, abs, A, B, C, o, pa, pb, pc, nx, ny, nz, colours."""
     k = "native.cpu.composite_backward"
@@ -237,17 +401,41 @@ def composite_backward(bins: TileBins, colors, bg, alpha, depth, normal, t_final
     t_final, nnorm = _f(k, "t_final", t_final, H * W), _f(k, "nnorm", nnorm, H * W)
     last, medpos = _i(k, "last", last, H * W), _i(k, "medpos", medpos, H * W)
     g_color = _f(k, "g_color", g_color, H, W, C)
-    g_alpha, g_depth, g_median = (_f(k, nm, g, H, W, 1) for nm, g in
-                                  (("g_alpha", g_alpha), ("g_depth", g_depth),
-                                   ("g_median", g_median)))
+    g_alpha, g_depth, g_median = (
+        _f(k, nm, g, H, W, 1)
+        for nm, g in (("g_alpha", g_alpha), ("g_depth", g_depth), ("g_median", g_median))
+    )
     g_normal = _f(k, "g_normal", g_normal, H, W, 3)
     grads = torch.empty(n, lib.GRAD_FIXED + C)
-    lib.backward(n, bins.address, colors.data_ptr(), C, bg.data_ptr(), bins.offsets.data_ptr(),
-                 bins.lst.data_ptr(), bins.ids.data_ptr(), bins.ent.data_ptr(),
-                 bins.gstart.data_ptr(), bins.m, W, H, _nt(), alpha.data_ptr(),
-                 depth.data_ptr(), normal.data_ptr(), t_final.data_ptr(), nnorm.data_ptr(),
-                 last.data_ptr(), medpos.data_ptr(), g_color.data_ptr(), g_alpha.data_ptr(),
-                 g_depth.data_ptr(), g_median.data_ptr(), g_normal.data_ptr(), grads.data_ptr())
+    lib.backward(
+        n,
+        bins.address,
+        colors.data_ptr(),
+        C,
+        bg.data_ptr(),
+        bins.offsets.data_ptr(),
+        bins.lst.data_ptr(),
+        bins.ids.data_ptr(),
+        bins.ent.data_ptr(),
+        bins.gstart.data_ptr(),
+        bins.m,
+        W,
+        H,
+        _nt(),
+        alpha.data_ptr(),
+        depth.data_ptr(),
+        normal.data_ptr(),
+        t_final.data_ptr(),
+        nnorm.data_ptr(),
+        last.data_ptr(),
+        medpos.data_ptr(),
+        g_color.data_ptr(),
+        g_alpha.data_ptr(),
+        g_depth.data_ptr(),
+        g_median.data_ptr(),
+        g_normal.data_ptr(),
+        grads.data_ptr(),
+    )
     return grads
 
 
@@ -260,8 +448,9 @@ def ssim_target_stats(y, g):
     g = _f(k, "window", g, None)
     H, W, C = y.shape
     ystats = torch.empty(2 * C, H, W)
-    _lib().ssim_target_stats(H, W, C, y.data_ptr(), g.data_ptr(), g.numel(), ystats.data_ptr(),
-                             _nt())
+    _lib().ssim_target_stats(
+        H, W, C, y.data_ptr(), g.data_ptr(), g.numel(), ystats.data_ptr(), _nt()
+    )
     return ystats
 
 
@@ -274,8 +463,18 @@ def ssim_forward(x, y, ystats, g):
     ystats = _f(k, "ystats", ystats, 2 * C, H, W)
     g = _f(k, "window", g, None)
     xstats = torch.empty(3 * C, H, W)
-    total = _lib().ssim_forward(H, W, C, x.data_ptr(), y.data_ptr(), ystats.data_ptr(),
-                                g.data_ptr(), g.numel(), xstats.data_ptr(), _nt())
+    total = _lib().ssim_forward(
+        H,
+        W,
+        C,
+        x.data_ptr(),
+        y.data_ptr(),
+        ystats.data_ptr(),
+        g.data_ptr(),
+        g.numel(),
+        xstats.data_ptr(),
+        _nt(),
+    )
     return total, xstats
 
 
@@ -289,9 +488,20 @@ def ssim_backward(x, y, ystats, xstats, g, grad: float):
     xstats = _f(k, "xstats", xstats, 3 * C, H, W)
     g = _f(k, "window", g, None)
     gx = torch.empty_like(x)
-    _lib().ssim_backward(H, W, C, x.data_ptr(), y.data_ptr(), ystats.data_ptr(),
-                         xstats.data_ptr(), g.data_ptr(), g.numel(), float(grad), gx.data_ptr(),
-                         _nt())
+    _lib().ssim_backward(
+        H,
+        W,
+        C,
+        x.data_ptr(),
+        y.data_ptr(),
+        ystats.data_ptr(),
+        xstats.data_ptr(),
+        g.data_ptr(),
+        g.numel(),
+        float(grad),
+        gx.data_ptr(),
+        _nt(),
+    )
     return gx
 
 
@@ -303,8 +513,9 @@ def depth_normal_forward(normal, depths, rays):
     nm, H, W = depths.shape
     normal, rays = _f(k, "normal", normal, H, W, 3), _f(k, "rays", rays, H, W, 3)
     err = torch.empty(nm, H, W)
-    _lib().depth_normal_forward(H, W, nm, normal.data_ptr(), depths.data_ptr(), rays.data_ptr(),
-                                err.data_ptr(), _nt())
+    _lib().depth_normal_forward(
+        H, W, nm, normal.data_ptr(), depths.data_ptr(), rays.data_ptr(), err.data_ptr(), _nt()
+    )
     return err
 
 
@@ -316,8 +527,18 @@ def depth_normal_backward(normal, depths, rays, g_err):
     normal, rays = _f(k, "normal", normal, H, W, 3), _f(k, "rays", rays, H, W, 3)
     g_err = _f(k, "g_err", g_err, nm, H, W)
     g_normal, g_depths = torch.empty_like(normal), torch.empty_like(depths)
-    _lib().depth_normal_backward(H, W, nm, normal.data_ptr(), depths.data_ptr(), rays.data_ptr(),
-                                 g_err.data_ptr(), g_normal.data_ptr(), g_depths.data_ptr(), _nt())
+    _lib().depth_normal_backward(
+        H,
+        W,
+        nm,
+        normal.data_ptr(),
+        depths.data_ptr(),
+        rays.data_ptr(),
+        g_err.data_ptr(),
+        g_normal.data_ptr(),
+        g_depths.data_ptr(),
+        _nt(),
+    )
     return g_normal, g_depths
 
 
@@ -325,8 +546,13 @@ def depth_normal_backward(normal, depths, rays, g_err):
 def _consensus_args(k, O, P, w, X0, s):
     O = _f(k, "observations", O, None, None, 2)
     Pn, V = O.shape[:2]
-    return (O, _f(k, "cameras", P, V, 3, 4), _f(k, "weights", w, Pn, V),
-            _f(k, "X0", X0, Pn, 3), _f(k, "scale", s, Pn))
+    return (
+        O,
+        _f(k, "cameras", P, V, 3, 4),
+        _f(k, "weights", w, Pn, V),
+        _f(k, "X0", X0, Pn, 3),
+        _f(k, "scale", s, Pn),
+    )
 
 
 def consensus_solve(O, P, w, X0, s):
@@ -337,8 +563,18 @@ def consensus_solve(O, P, w, X0, s):
     Pn, V = O.shape[:2]
     x = torch.empty(Pn, 3)
     ok = torch.empty(Pn, dtype=torch.uint8)
-    _lib().consensus_solve(Pn, V, P.data_ptr(), O.data_ptr(), w.data_ptr(), X0.data_ptr(),
-                           s.data_ptr(), x.data_ptr(), ok.data_ptr(), _nt())
+    _lib().consensus_solve(
+        Pn,
+        V,
+        P.data_ptr(),
+        O.data_ptr(),
+        w.data_ptr(),
+        X0.data_ptr(),
+        s.data_ptr(),
+        x.data_ptr(),
+        ok.data_ptr(),
+        _nt(),
+    )
     return x, ok
 
 
@@ -349,9 +585,18 @@ def consensus_solve_backward(O, P, w, X0, s, g_x):
     Pn, V = O.shape[:2]
     g_x = _f(k, "g_x", g_x, Pn, 3)
     g_O = torch.empty_like(O)
-    _lib().consensus_solve_backward(Pn, V, P.data_ptr(), O.data_ptr(), w.data_ptr(),
-                                    X0.data_ptr(), s.data_ptr(), g_x.data_ptr(), g_O.data_ptr(),
-                                    _nt())
+    _lib().consensus_solve_backward(
+        Pn,
+        V,
+        P.data_ptr(),
+        O.data_ptr(),
+        w.data_ptr(),
+        X0.data_ptr(),
+        s.data_ptr(),
+        g_x.data_ptr(),
+        g_O.data_ptr(),
+        _nt(),
+    )
     return g_O
 
 
@@ -380,17 +625,37 @@ def observation_inputs(Xr, ray, uv, K, V, Ks, Vs, maps, rel: float, occ_px: floa
     Pn, k = Xr.shape[0], len(maps)
     ms = tuple(_f(kn, f"maps[{j}]", m, None, None) for j, m in enumerate(maps))
     return ObservationInputs(
-        Xr, _f(kn, "ray", ray, Pn, 3), _f(kn, "uv", uv, Pn, 2), _f(kn, "K", K, 3, 3),
-        _f(kn, "viewmat", V, 4, 4), _f(kn, "Ks", Ks, k, 3, 3), _f(kn, "Vs", Vs, k, 4, 4), ms,
+        Xr,
+        _f(kn, "ray", ray, Pn, 3),
+        _f(kn, "uv", uv, Pn, 2),
+        _f(kn, "K", K, 3, 3),
+        _f(kn, "viewmat", V, 4, 4),
+        _f(kn, "Ks", Ks, k, 3, 3),
+        _f(kn, "Vs", Vs, k, 4, 4),
+        ms,
         torch.tensor([m.data_ptr() for m in ms], dtype=torch.int64),
         torch.tensor([[m.shape[1], m.shape[0]] for m in ms], dtype=I32).reshape(k, 2),
-        float(rel), float(occ_px))
+        float(rel),
+        float(occ_px),
+    )
 
 
 def _obs_args(a: ObservationInputs):
-    return (a.Xr.shape[0], len(a.maps), a.Xr.data_ptr(), a.ray.data_ptr(), a.uv.data_ptr(),
-            a.K.data_ptr(), a.V.data_ptr(), a.Ks.data_ptr(), a.Vs.data_ptr(), a.ptrs.data_ptr(),
-            a.sizes.data_ptr(), a.rel, a.occ)
+    return (
+        a.Xr.shape[0],
+        len(a.maps),
+        a.Xr.data_ptr(),
+        a.ray.data_ptr(),
+        a.uv.data_ptr(),
+        a.K.data_ptr(),
+        a.V.data_ptr(),
+        a.Ks.data_ptr(),
+        a.Vs.data_ptr(),
+        a.ptrs.data_ptr(),
+        a.sizes.data_ptr(),
+        a.rel,
+        a.occ,
+    )
 
 
 def tggc_observations(a: ObservationInputs):
@@ -410,6 +675,7 @@ def tggc_observations_backward(a: ObservationInputs, g_o):
     g_o = _f("native.cpu.tggc_observations_backward", "g_o", g_o, Pn, k, 2)
     g_X, g_taps = torch.empty(Pn, 3), torch.empty(Pn, k, 4)
     base = torch.empty(Pn, k, dtype=torch.int64)
-    _lib().tggc_observations_backward(*_obs_args(a), g_o.data_ptr(), g_X.data_ptr(),
-                                      g_taps.data_ptr(), base.data_ptr(), _nt())
+    _lib().tggc_observations_backward(
+        *_obs_args(a), g_o.data_ptr(), g_X.data_ptr(), g_taps.data_ptr(), base.data_ptr(), _nt()
+    )
     return g_X, g_taps, base

@@ -37,9 +37,11 @@ EXT_NAME = "triags_cuda"
 # Flags shared by the compile check and the real build, so the check compiles what ships.
 # No --use_fast_math: IEEE division/sqrt keep the GPU within float rounding of the CPU kernels.
 NVCC_FLAGS = ["-std=c++20", "-O3", "-lineinfo", "--expt-relaxed-constexpr"]
-INSTALL_HINT = ('install a CUDA toolkit whose major version matches torch.version.cuda, or '
-                'pip install "triags[cuda]" (PyPI nvcc: nvidia-cuda-nvcc, nvidia-nvvm and '
-                'nvidia-cuda-crt of the same version), or set CUDA_HOME to a folder with bin/nvcc')
+INSTALL_HINT = (
+    "install a CUDA toolkit whose major version matches torch.version.cuda, or "
+    'pip install "triags[cuda]" (PyPI nvcc: nvidia-cuda-nvcc, nvidia-nvvm and '
+    "nvidia-cuda-crt of the same version), or set CUDA_HOME to a folder with bin/nvcc"
+)
 
 
 @dataclass(frozen=True)
@@ -49,14 +51,15 @@ class Toolchain:
     home: Path
     nvcc: Path
     include_dirs: tuple[Path, ...]  # CUDA runtime + CCCL (cub/thrust) headers
-    lib_dirs: tuple[Path, ...]      # where libcudart.so* lives
-    version: str                    # "13.2"
+    lib_dirs: tuple[Path, ...]  # where libcudart.so* lives
+    version: str  # "13.2"
 
 
 def _nvcc_version(nvcc: Path) -> str | None:
     try:
-        out = subprocess.run([str(nvcc), "--version"], capture_output=True, text=True,
-                             timeout=60).stdout
+        out = subprocess.run(
+            [str(nvcc), "--version"], capture_output=True, text=True, timeout=60
+        ).stdout
     except (OSError, subprocess.SubprocessError):
         return None
     m = re.search(r"release (\d+\.\d+)", out)
@@ -137,17 +140,24 @@ def require_toolchain(check_torch: bool = True) -> Toolchain:
     """Like :func:`find_toolchain` but raises :class:`BackendError` saying how to get one."""
     tc = find_toolchain()
     if tc is None:
-        raise BackendError(f"CUDA backend: no nvcc found (looked in TRIAGS_CUDA_HOME, CUDA_HOME, "
-                           f"PATH and pip's nvidia/* wheels); {INSTALL_HINT}")
+        raise BackendError(
+            f"CUDA backend: no nvcc found (looked in TRIAGS_CUDA_HOME, CUDA_HOME, "
+            f"PATH and pip's nvidia/* wheels); {INSTALL_HINT}"
+        )
     if check_torch:
         import torch
+
         if not torch.version.cuda:
-            raise BackendError(f"CUDA backend: this torch ({torch.__version__}) is a CPU-only "
-                               f"build; install a CUDA build of torch")
+            raise BackendError(
+                f"CUDA backend: this torch ({torch.__version__}) is a CPU-only "
+                f"build; install a CUDA build of torch"
+            )
         if tc.version.split(".")[0] != torch.version.cuda.split(".")[0]:
-            raise BackendError(f"CUDA backend: nvcc {tc.version} at {tc.nvcc} does not match "
-                               f"torch's CUDA {torch.version.cuda} (major versions must agree); "
-                               f"{INSTALL_HINT}")
+            raise BackendError(
+                f"CUDA backend: nvcc {tc.version} at {tc.nvcc} does not match "
+                f"torch's CUDA {torch.version.cuda} (major versions must agree); "
+                f"{INSTALL_HINT}"
+            )
     return tc
 
 
@@ -168,12 +178,15 @@ def _run(cmd: list[str], what: str) -> None:
     res = subprocess.run(cmd, capture_output=True, text=True)
     if res.returncode != 0:
         msg = (res.stderr or res.stdout).strip()
-        raise BackendError(f"CUDA backend: compiling {what} failed (exit {res.returncode}):\n"
-                           f"{' '.join(cmd)}\n{msg[-6000:]}")
+        raise BackendError(
+            f"CUDA backend: compiling {what} failed (exit {res.returncode}):\n"
+            f"{' '.join(cmd)}\n{msg[-6000:]}"
+        )
 
 
-def compile_objects(out_dir: Path, archs=("80", "90"), sources=None, jobs: int = 2,
-                    tc: Toolchain | None = None) -> list[Path]:
+def compile_objects(
+    out_dir: Path, archs=("80", "90"), sources=None, jobs: int = 2, tc: Toolchain | None = None
+) -> list[Path]:
     """nvcc ``-c`` every kernel source for the given SM architectures (no linking, no GPU).
 
     Returns the object files; raises :class:`BackendError` with nvcc's message on the first
@@ -192,9 +205,22 @@ def compile_objects(out_dir: Path, archs=("80", "90"), sources=None, jobs: int =
 
     def one(src: Path) -> Path:
         obj = out_dir / (src.stem + ".o")
-        cmd = ([str(tc.nvcc), "-c", str(src), "-o", str(obj), "--compiler-options", "-fPIC",
-                "-Werror", "all-warnings"]
-               + NVCC_FLAGS + incs + gencode_flags(archs))
+        cmd = (
+            [
+                str(tc.nvcc),
+                "-c",
+                str(src),
+                "-o",
+                str(obj),
+                "--compiler-options",
+                "-fPIC",
+                "-Werror",
+                "all-warnings",
+            ]
+            + NVCC_FLAGS
+            + incs
+            + gencode_flags(archs)
+        )
         _run(cmd, src.name)
         return obj
 
@@ -206,13 +232,23 @@ def syntax_check_bindings(tc: Toolchain | None = None) -> None:
     """Host-compiler ``-fsyntax-only`` pass over ``csrc/cuda/bindings.cpp`` with torch's and
     CUDA's headers: catches type errors in the torch-facing layer without building it."""
     from torch.utils.cpp_extension import include_paths
+
     tc = tc or require_toolchain(check_torch=False)
     cxx = os.environ.get("CXX", "c++")
     incs = [f"-I{CSRC}", f"-I{CUDA_DIR}"]
     for d in list(include_paths()) + [sysconfig.get_paths()["include"]] + list(tc.include_dirs):
         incs += ["-isystem", str(d)]
-    cmd = [cxx, "-fsyntax-only", "-std=c++20", "-Wall", "-Werror", "-DTORCH_EXTENSION_NAME=" +
-           EXT_NAME, "-DTORCH_API_INCLUDE_EXTENSION_H", *incs, str(CUDA_DIR / "bindings.cpp")]
+    cmd = [
+        cxx,
+        "-fsyntax-only",
+        "-std=c++20",
+        "-Wall",
+        "-Werror",
+        "-DTORCH_EXTENSION_NAME=" + EXT_NAME,
+        "-DTORCH_API_INCLUDE_EXTENSION_H",
+        *incs,
+        str(CUDA_DIR / "bindings.cpp"),
+    ]
     _run(cmd, "bindings.cpp")
 
 
@@ -254,8 +290,11 @@ def build_dir() -> Path:
     torch, Python and :func:`source_hash`."""
     root = Path(os.environ.get("TRIAGS_CACHE", Path.home() / ".cache" / "triags"))
     import torch
-    tag = (f"{EXT_NAME}_torch{torch.__version__}_py{sys.version_info[0]}{sys.version_info[1]}"
-           f"_{source_hash()}")
+
+    tag = (
+        f"{EXT_NAME}_torch{torch.__version__}_py{sys.version_info[0]}{sys.version_info[1]}"
+        f"_{source_hash()}"
+    )
     return root / re.sub(r"[^A-Za-z0-9_.]", "_", tag)
 
 
@@ -280,11 +319,15 @@ def load(verbose: bool = False):
 
 def _build(verbose: bool):
     import torch
+
     tc = require_toolchain(check_torch=True)
     if not torch.cuda.is_available() and not os.environ.get("TORCH_CUDA_ARCH_LIST"):
-        raise BackendError("CUDA backend: torch sees no GPU (torch.cuda.is_available() is "
-                           "False); set TORCH_CUDA_ARCH_LIST to build without one")
+        raise BackendError(
+            "CUDA backend: torch sees no GPU (torch.cuda.is_available() is "
+            "False); set TORCH_CUDA_ARCH_LIST to build without one"
+        )
     import torch.utils.cpp_extension as cpp_ext
+
     # cpp_extension reads CUDA_HOME once at import; point it at the toolchain found here.
     os.environ["CUDA_HOME"] = str(tc.home)
     cpp_ext.CUDA_HOME = str(tc.home)
@@ -294,12 +337,20 @@ def _build(verbose: bool):
     incs = [str(CSRC), str(CUDA_DIR)] + [str(d) for d in tc.include_dirs]
     try:
         return cpp_ext.load(
-            name=EXT_NAME, sources=sources, extra_include_paths=incs,
-            extra_cflags=["-O3"], extra_cuda_cflags=NVCC_FLAGS,
-            extra_ldflags=_cudart_shim(tc, bdir), build_directory=str(bdir), verbose=verbose)
+            name=EXT_NAME,
+            sources=sources,
+            extra_include_paths=incs,
+            extra_cflags=["-O3"],
+            extra_cuda_cflags=NVCC_FLAGS,
+            extra_ldflags=_cudart_shim(tc, bdir),
+            build_directory=str(bdir),
+            verbose=verbose,
+        )
     except Exception as exc:  # the build log is the useful part; keep it
-        raise BackendError(f"CUDA backend: building the extension in {bdir} with nvcc "
-                           f"{tc.version} ({tc.nvcc}) failed: {exc}") from exc
+        raise BackendError(
+            f"CUDA backend: building the extension in {bdir} with nvcc "
+            f"{tc.version} ({tc.nvcc}) failed: {exc}"
+        ) from exc
 
 
 def load_emulator(verbose: bool = False):
@@ -307,18 +358,24 @@ def load_emulator(verbose: bool = False):
     emulation of ``csrc/cuda/emu/cuda_emu.h``: the kernels' own source run without a GPU or nvcc,
     for tests on tiny scenes (binning, which uses CUB, is the caller's). Raises BackendError."""
     import torch.utils.cpp_extension as cpp_ext
+
     from . import build as _cpu_build
+
     bdir = build_dir().with_name(build_dir().name + "_emu")
     bdir.mkdir(parents=True, exist_ok=True)
     missing = _cpu_build.missing()  # the CPU build's prerequisites
     if missing:
         raise BackendError("CUDA emulator: cannot build: missing " + "; ".join(missing))
     try:
-        return cpp_ext.load(name=EXT_NAME + "_emu", sources=[str(CUDA_DIR / "emu" / "emu_ext.cpp")],
-                            extra_include_paths=[str(CSRC), str(CUDA_DIR)],
-                            extra_cflags=["-O2", "-DTRIAGS_CUDA_EMU=1", "-pthread"],
-                            extra_ldflags=["-pthread"], build_directory=str(bdir),
-                            verbose=verbose)
+        return cpp_ext.load(
+            name=EXT_NAME + "_emu",
+            sources=[str(CUDA_DIR / "emu" / "emu_ext.cpp")],
+            extra_include_paths=[str(CSRC), str(CUDA_DIR)],
+            extra_cflags=["-O2", "-DTRIAGS_CUDA_EMU=1", "-pthread"],
+            extra_ldflags=["-pthread"],
+            build_directory=str(bdir),
+            verbose=verbose,
+        )
     except Exception as exc:
         raise BackendError(f"CUDA emulator: building in {bdir} failed: {exc}") from exc
 
@@ -326,9 +383,13 @@ def load_emulator(verbose: bool = False):
 def main(argv=None) -> int:
     """``python -m triags.native.cuda_build [--check]``: build+load, or compile-check only."""
     import argparse
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--check", action="store_true",
-                    help="nvcc -c for sm_80 and sm_90 plus a bindings syntax check; no GPU")
+    ap.add_argument(
+        "--check",
+        action="store_true",
+        help="nvcc -c for sm_80 and sm_90 plus a bindings syntax check; no GPU",
+    )
     ap.add_argument("--out", default="build/cuda_check", help="object folder for --check")
     args = ap.parse_args(argv)
     try:

@@ -69,14 +69,14 @@ BACKENDS = ("auto", "reference", "cpu", "cuda")
 class RenderResult:
     """Images are (H, W, .) in the input dtype (float32 for the C++ backends)."""
 
-    color: torch.Tensor          # (H, W, C)
-    alpha: torch.Tensor          # (H, W, 1)
-    depth: torch.Tensor          # (H, W, 1) alpha-normalised expected z-depth
-    median_depth: torch.Tensor   # (H, W, 1)
-    normal: torch.Tensor         # (H, W, 3) camera space, facing the camera, unit (0 if none)
-    radii: torch.Tensor          # (N,) int32, 0 = culled
-    means2d: torch.Tensor        # (N, 2) projected centres in pixels (detached)
-    depths: torch.Tensor         # (N,) camera z of the centres (detached)
+    color: torch.Tensor  # (H, W, C)
+    alpha: torch.Tensor  # (H, W, 1)
+    depth: torch.Tensor  # (H, W, 1) alpha-normalised expected z-depth
+    median_depth: torch.Tensor  # (H, W, 1)
+    normal: torch.Tensor  # (H, W, 3) camera space, facing the camera, unit (0 if none)
+    radii: torch.Tensor  # (N,) int32, 0 = culled
+    means2d: torch.Tensor  # (N, 2) projected centres in pixels (detached)
+    depths: torch.Tensor  # (N,) camera z of the centres (detached)
     grad_tap: torch.Tensor | None = None  # (N, 3) zero leaf; .grad = (du, dv, abs) after backward
     backend: str = ""
 
@@ -95,8 +95,23 @@ def _check(name, t, shape):
         raise ValueError(f"rasterize: {name} contains NaN or infinite values")
 
 
-def _validate(means, quats, scales, opacities, colors, viewmat, K, width, height, sh_degree,
-              background, filter_3d, near_plane, far_plane, kernel_size):
+def _validate(
+    means,
+    quats,
+    scales,
+    opacities,
+    colors,
+    viewmat,
+    K,
+    width,
+    height,
+    sh_degree,
+    background,
+    filter_3d,
+    near_plane,
+    far_plane,
+    kernel_size,
+):
     _check("means", means, (None, 3))
     N = means.shape[0]
     _check("quats", quats, (N, 4))
@@ -110,8 +125,10 @@ def _validate(means, quats, scales, opacities, colors, viewmat, K, width, height
     else:
         _check("colors", colors, (N, None, 3))
         if not 0 <= int(sh_degree) <= 3 or (int(sh_degree) + 1) ** 2 > colors.shape[1]:
-            raise ValueError(f"rasterize: sh_degree={sh_degree} needs (d+1)^2 <= "
-                             f"{colors.shape[1]} SH coefficients and d in 0..3")
+            raise ValueError(
+                f"rasterize: sh_degree={sh_degree} needs (d+1)^2 <= "
+                f"{colors.shape[1]} SH coefficients and d in 0..3"
+            )
         C = 3
     _check("viewmat", viewmat, (4, 4))
     _check("K", K, (3, 3))
@@ -127,13 +144,17 @@ def _validate(means, quats, scales, opacities, colors, viewmat, K, width, height
         _check("filter_3d", filter_3d, (N,))
     if (scales <= 0).any():
         raise ValueError("rasterize: scales must be positive (linear, not log)")
-    for name, val in (("near_plane", near_plane), ("far_plane", far_plane),
-                      ("kernel_size", kernel_size)):
+    for name, val in (
+        ("near_plane", near_plane),
+        ("far_plane", far_plane),
+        ("kernel_size", kernel_size),
+    ):
         if not torch.isfinite(torch.as_tensor(float(val))):
             raise ValueError(f"rasterize: {name} must be finite, got {val}")
     if not 0 < near_plane < far_plane:
-        raise ValueError(f"rasterize: need 0 < near_plane < far_plane, got {near_plane}, "
-                         f"{far_plane}")
+        raise ValueError(
+            f"rasterize: need 0 < near_plane < far_plane, got {near_plane}, {far_plane}"
+        )
     return opacities, filter_3d, C
 
 
@@ -145,6 +166,7 @@ def available_backends() -> list[str]:
     if torch.cuda.is_available():
         try:
             from ..native import cuda_build
+
             cuda_build.load()
             out.append("cuda")
         except BackendError:
@@ -159,20 +181,42 @@ def _pick_backend(backend: str, device: torch.device) -> str:
         backend = "cuda" if device.type == "cuda" else "cpu"
     if backend == "cuda":
         if device.type != "cuda":
-            why = ("" if torch.cuda.is_available() else
-                   " (and torch sees no GPU here: torch.cuda.is_available() is False)")
-            raise BackendError(f"rasterize: backend 'cuda' needs CUDA tensors, got {device}"
-                               f"{why}; use backend='cpu' for CPU tensors")
+            why = (
+                ""
+                if torch.cuda.is_available()
+                else " (and torch sees no GPU here: torch.cuda.is_available() is False)"
+            )
+            raise BackendError(
+                f"rasterize: backend 'cuda' needs CUDA tensors, got {device}"
+                f"{why}; use backend='cpu' for CPU tensors"
+            )
         from ..native import cuda_build
+
         cuda_build.load()  # builds once; BackendError naming what is missing
     if backend == "cpu" and device.type != "cpu":
         raise BackendError(f"rasterize: backend 'cpu' needs CPU tensors, got {device}")
     return backend
 
 
-def rasterize(means, quats, scales, opacities, colors, viewmat, K, width, height, *,
-              sh_degree=None, background=None, near_plane=0.01, far_plane=1e10,
-              filter_3d=None, kernel_size=0.0, backend="auto") -> RenderResult:
+def rasterize(
+    means,
+    quats,
+    scales,
+    opacities,
+    colors,
+    viewmat,
+    K,
+    width,
+    height,
+    *,
+    sh_degree=None,
+    background=None,
+    near_plane=0.01,
+    far_plane=1e10,
+    filter_3d=None,
+    kernel_size=0.0,
+    backend="auto",
+) -> RenderResult:
     """Render N Gaussians into one pinhole view.
 
     Args:
@@ -187,51 +231,101 @@ def rasterize(means, quats, scales, opacities, colors, viewmat, K, width, height
         ValueError for NaN/inf or badly shaped inputs (naming the argument); BackendError.
     """
     width, height = int(width), int(height)
-    opacities, filter_3d, C = _validate(means, quats, scales, opacities, colors, viewmat, K,
-                                        width, height, sh_degree, background, filter_3d,
-                                        near_plane, far_plane, kernel_size)
+    opacities, filter_3d, C = _validate(
+        means,
+        quats,
+        scales,
+        opacities,
+        colors,
+        viewmat,
+        K,
+        width,
+        height,
+        sh_degree,
+        background,
+        filter_3d,
+        near_plane,
+        far_plane,
+        kernel_size,
+    )
     backend = _pick_backend(backend, means.device)
     dt = means.dtype if backend == "reference" else torch.float32
     cast = lambda t: None if t is None else t.to(dt)  # noqa: E731
     means, quats, scales, opacities, colors, viewmat, K, filter_3d = map(
-        cast, (means, quats, scales, opacities, colors, viewmat, K, filter_3d))
+        cast, (means, quats, scales, opacities, colors, viewmat, K, filter_3d)
+    )
     bg = torch.zeros(C, dtype=dt, device=means.device) if background is None else cast(background)
 
     inputs = (means, quats, scales, opacities, colors, viewmat, K, filter_3d, bg)
-    wants_grad = torch.is_grad_enabled() and any(
-        t is not None and t.requires_grad for t in inputs)
+    wants_grad = torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in inputs)
     grad_tap = None
     if wants_grad:
-        grad_tap = torch.zeros(means.shape[0], 3, dtype=dt, device=means.device,
-                               requires_grad=True)
+        grad_tap = torch.zeros(means.shape[0], 3, dtype=dt, device=means.device, requires_grad=True)
 
     project = preprocess
     if backend == "cpu":
         from . import cpu
+
         project = cpu.preprocess
-    p = project(means, quats, scales, opacities, colors, viewmat, K, width, height,
-                sh_degree=sh_degree, near_plane=near_plane, far_plane=far_plane,
-                filter_3d=filter_3d, kernel_size=kernel_size)
+    p = project(
+        means,
+        quats,
+        scales,
+        opacities,
+        colors,
+        viewmat,
+        K,
+        width,
+        height,
+        sh_degree=sh_degree,
+        near_plane=near_plane,
+        far_plane=far_plane,
+        filter_3d=filter_3d,
+        kernel_size=kernel_size,
+    )
     if backend == "reference":
         color, alpha, depth, med, normal = reference.composite(p, width, height, bg, grad_tap)
     elif backend == "cuda":
         from . import cuda
+
         color, alpha, depth, med, normal = cuda.composite(p, width, height, bg, grad_tap)
     else:
         from . import cpu
+
         color, alpha, depth, med, normal = cpu.composite(p, width, height, bg, grad_tap)
-    return RenderResult(color, alpha, depth, med, normal, p.radii, p.means2d.detach(),
-                        p.depths.detach(), grad_tap, backend)
+    return RenderResult(
+        color,
+        alpha,
+        depth,
+        med,
+        normal,
+        p.radii,
+        p.means2d.detach(),
+        p.depths.detach(),
+        grad_tap,
+        backend,
+    )
 
 
-def render_camera(inputs: dict, cam, background=None, *, backend: str = "auto",
-                  kernel_size: float = 0.0) -> RenderResult:
+def render_camera(
+    inputs: dict, cam, background=None, *, backend: str = "auto", kernel_size: float = 0.0
+) -> RenderResult:
     """Render Gaussians (``inputs``: :func:`rasterize`'s keyword arguments for them, as
     ``GaussianModel.render_inputs()`` gives) into a :class:`triags.cameras.Camera`, on the
     Gaussians' device. ``background`` (3,) or None."""
     dev = inputs["means"].device
-    bg = None if background is None else torch.as_tensor(background, dtype=torch.float32,
-                                                          device=dev).reshape(3)
-    return rasterize(**inputs, viewmat=cam.viewmat.to(dev, torch.float32),
-                     K=cam.K.to(dev, torch.float32), width=cam.width, height=cam.height,
-                     background=bg, kernel_size=kernel_size, backend=backend)
+    bg = (
+        None
+        if background is None
+        else torch.as_tensor(background, dtype=torch.float32, device=dev).reshape(3)
+    )
+    return rasterize(
+        **inputs,
+        viewmat=cam.viewmat.to(dev, torch.float32),
+        K=cam.K.to(dev, torch.float32),
+        width=cam.width,
+        height=cam.height,
+        background=bg,
+        kernel_size=kernel_size,
+        backend=backend,
+    )

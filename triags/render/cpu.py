@@ -28,9 +28,9 @@ class _Preprocess(torch.autograd.Function):
     def forward(ctx, means, quats, scales, opac, viewmat, K, width, height, near, far, kernel):
         means, quats, scales, opac, viewmat, K = map(_c, (means, quats, scales, opac, viewmat, K))
         Kinv = _c(torch.linalg.inv(K))
-        (means2d, conic, opac_out, plane, bounds, normal, depths, radii,
-         rect) = kernels.preprocess(means, quats, scales, opac, viewmat, K, Kinv, width, height,
-                                    near, far, kernel)
+        (means2d, conic, opac_out, plane, bounds, normal, depths, radii, rect) = kernels.preprocess(
+            means, quats, scales, opac, viewmat, K, Kinv, width, height, near, far, kernel
+        )
         ctx.save_for_backward(means, quats, scales, opac, radii, viewmat, K, Kinv)
         ctx.cam = (width, height, float(near), float(far), float(kernel))
         ctx.mark_non_differentiable(bounds, depths, radii, rect)
@@ -40,13 +40,20 @@ class _Preprocess(torch.autograd.Function):
     def backward(ctx, g_means2d, g_conic, g_opac, g_plane, g_normal, *_):
         means, quats, scales, opac, radii, viewmat, K, Kinv = ctx.saved_tensors
         n = means.shape[0]
-        parts = [g_means2d, g_conic, g_opac[:, None] if g_opac is not None else None, g_plane,
-                 g_normal]
+        parts = [
+            g_means2d,
+            g_conic,
+            g_opac[:, None] if g_opac is not None else None,
+            g_plane,
+            g_normal,
+        ]
         widths = (2, 3, 1, 3, 3)
-        gin = torch.cat([torch.zeros(n, w) if g is None else g.float() for g, w in
-                         zip(parts, widths)], 1)
+        gin = torch.cat(
+            [torch.zeros(n, w) if g is None else g.float() for g, w in zip(parts, widths)], 1
+        )
         g_means, g_quats, g_scales, g_op, g_vm = kernels.preprocess_backward(
-            means, quats, scales, opac, radii, viewmat, K, Kinv, *ctx.cam, gin)
+            means, quats, scales, opac, radii, viewmat, K, Kinv, *ctx.cam, gin
+        )
         return g_means, g_quats, g_scales, g_op, g_vm, None, None, None, None, None, None
 
 
@@ -68,24 +75,53 @@ class _ShColors(torch.autograd.Function):
         # the camera centre moves every direction at once: its gradient is minus their sum
         return g_means, g_coeffs, -g_means.sum(0), None
 
+
 def sh_colors(means, colors, viewmat, sh_degree):
     """:func:`triags.render.projection.view_colors` with the SH evaluation in C++."""
-    if sh_degree is None or colors.dim() != 3 or colors.shape[1] < (sh_degree + 1) ** 2 \
-            or sh_degree > 3:
+    if (
+        sh_degree is None
+        or colors.dim() != 3
+        or colors.shape[1] < (sh_degree + 1) ** 2
+        or sh_degree > 3
+    ):
         return view_colors(means, colors, viewmat, sh_degree)
     Rw, tw = viewmat[:3, :3], viewmat[:3, 3]
     campos = -(Rw.T @ tw)  # autograd carries its gradient on to the pose
     return _ShColors.apply(means, colors, campos, int(sh_degree))
 
 
-def preprocess(means, quats, scales, opacities, colors, viewmat, K, width, height, *,
-               sh_degree=None, near_plane=0.01, far_plane=1e10, filter_3d=None,
-               kernel_size=0.0) -> Projected:
+def preprocess(
+    means,
+    quats,
+    scales,
+    opacities,
+    colors,
+    viewmat,
+    K,
+    width,
+    height,
+    *,
+    sh_degree=None,
+    near_plane=0.01,
+    far_plane=1e10,
+    filter_3d=None,
+    kernel_size=0.0,
+) -> Projected:
     """:func:`triags.render.projection.preprocess` with the projection in C++ (float32)."""
     scales, opacities = apply_filter_3d(scales, opacities, filter_3d)
-    (means2d, conic, opac, plane, normal, bounds, depths, radii,
-     rect) = _Preprocess.apply(means, quats, scales, opacities, viewmat, K, width, height,
-                               near_plane, far_plane, kernel_size)
+    (means2d, conic, opac, plane, normal, bounds, depths, radii, rect) = _Preprocess.apply(
+        means,
+        quats,
+        scales,
+        opacities,
+        viewmat,
+        K,
+        width,
+        height,
+        near_plane,
+        far_plane,
+        kernel_size,
+    )
     rgb = sh_colors(means, colors, viewmat, sh_degree)
     return Projected(means2d, conic, opac, plane, bounds, normal, rgb, depths, radii, rect)
 
@@ -95,14 +131,41 @@ class _Composite(torch.autograd.Function):
     back-to-front backward into every projected quantity and the colours."""
 
     @staticmethod
-    def forward(ctx, means2d, tap_abs, conic, opac, plane, normal, colors, bg, bounds, depths,
-                radii, rect, width, height):
+    def forward(
+        ctx,
+        means2d,
+        tap_abs,
+        conic,
+        opac,
+        plane,
+        normal,
+        colors,
+        bg,
+        bounds,
+        depths,
+        radii,
+        rect,
+        width,
+        height,
+    ):
         colors, bg = _c(colors), _c(bg)
-        bins = kernels.bin_splats(_c(means2d), _c(conic), _c(opac), _c(plane), _c(bounds),
-                                  _c(normal), _c(depths), _c(radii, torch.int32),
-                                  _c(rect, torch.int32), width, height, TILE)
-        (color, alpha, depth, median, nimg, t_final, nnorm, last,
-         medpos) = kernels.composite_forward(bins, colors, bg)
+        bins = kernels.bin_splats(
+            _c(means2d),
+            _c(conic),
+            _c(opac),
+            _c(plane),
+            _c(bounds),
+            _c(normal),
+            _c(depths),
+            _c(radii, torch.int32),
+            _c(rect, torch.int32),
+            width,
+            height,
+            TILE,
+        )
+        (color, alpha, depth, median, nimg, t_final, nnorm, last, medpos) = (
+            kernels.composite_forward(bins, colors, bg)
+        )
         ctx.save_for_backward(colors, bg, alpha, depth, nimg, t_final, nnorm, last, medpos)
         ctx.bins = bins
         return color, alpha, depth, median, nimg
@@ -122,9 +185,23 @@ class _Composite(torch.autograd.Function):
         g_bg = None
         if ctx.needs_input_grad[7]:
             g_bg = (t_final.view(H, W, 1) * g_color).sum((0, 1))
-        grads = kernels.composite_backward(bins, colors, bg, alpha, depth, nimg, t_final, nnorm,
-                                           last, medpos, g_color, g_alpha, g_depth, g_median,
-                                           g_normal)
+        grads = kernels.composite_backward(
+            bins,
+            colors,
+            bg,
+            alpha,
+            depth,
+            nimg,
+            t_final,
+            nnorm,
+            last,
+            medpos,
+            g_color,
+            g_alpha,
+            g_depth,
+            g_median,
+            g_normal,
+        )
         return split_grads(grads, g_bg)
 
 
@@ -133,16 +210,45 @@ KGRAD = 13  # fixed part of the per-Gaussian gradient record (csrc/cpu/raster_cp
 
 def split_grads(grads, g_bg):
     """The per-Gaussian gradient record as the composite Functions' input gradients."""
-    return (grads[:, 0:2], grads[:, 2], grads[:, 3:6], grads[:, 6], grads[:, 7:10],
-            grads[:, 10:13], grads[:, KGRAD:], g_bg, None, None, None, None, None, None)
+    return (
+        grads[:, 0:2],
+        grads[:, 2],
+        grads[:, 3:6],
+        grads[:, 6],
+        grads[:, 7:10],
+        grads[:, 10:13],
+        grads[:, KGRAD:],
+        g_bg,
+        None,
+        None,
+        None,
+        None,
+        None,
+        None,
+    )
 
 
-def composite(p: Projected, width: int, height: int, background: torch.Tensor,
-              grad_tap: torch.Tensor | None):
+def composite(
+    p: Projected, width: int, height: int, background: torch.Tensor, grad_tap: torch.Tensor | None
+):
     """Same contract as :func:`triags.render.reference.composite`, in C++."""
     means2d, tap_abs = tap_inputs(p, grad_tap)
-    return _Composite.apply(means2d, tap_abs, p.conic, p.opacity, p.plane, p.normal, p.colors,
-                            background, p.invz_bounds, p.depths, p.radii, p.rect, width, height)
+    return _Composite.apply(
+        means2d,
+        tap_abs,
+        p.conic,
+        p.opacity,
+        p.plane,
+        p.normal,
+        p.colors,
+        background,
+        p.invz_bounds,
+        p.depths,
+        p.radii,
+        p.rect,
+        width,
+        height,
+    )
 
 
 def tap_inputs(p: Projected, grad_tap: torch.Tensor | None):

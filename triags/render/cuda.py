@@ -16,11 +16,42 @@ class _CudaComposite(torch.autograd.Function):
     emulation in tests)."""
 
     @staticmethod
-    def forward(ctx, means2d, tap_abs, conic, opac, plane, normal, colors, bg, bounds, depths,
-                radii, rect, width, height, ext):
+    def forward(
+        ctx,
+        means2d,
+        tap_abs,
+        conic,
+        opac,
+        plane,
+        normal,
+        colors,
+        bg,
+        bounds,
+        depths,
+        radii,
+        rect,
+        width,
+        height,
+        ext,
+    ):
         dev = means2d.device.type
-        outs = kernels.composite_forward(ext, dev, means2d, conic, opac, plane, bounds, normal,
-                                         colors, bg, depths, radii, rect, width, height)
+        outs = kernels.composite_forward(
+            ext,
+            dev,
+            means2d,
+            conic,
+            opac,
+            plane,
+            bounds,
+            normal,
+            colors,
+            bg,
+            depths,
+            radii,
+            rect,
+            width,
+            height,
+        )
         color, alpha, depth, median, nimg = outs[:5]
         ctx.save_for_backward(colors, bg, alpha, depth, nimg, *outs[5:])
         ctx.meta = (width, height, ext, dev)
@@ -42,13 +73,31 @@ class _CudaComposite(torch.autograd.Function):
         if ctx.needs_input_grad[7]:
             t_final = saved[3]
             g_bg = (t_final.view(height, width, 1) * g_color).sum((0, 1))
-        grads = kernels.composite_backward(ext, dev, saved, colors, bg, width, height, g_color,
-                                           g_alpha, g_depth, g_median, g_normal)
+        grads = kernels.composite_backward(
+            ext,
+            dev,
+            saved,
+            colors,
+            bg,
+            width,
+            height,
+            g_color,
+            g_alpha,
+            g_depth,
+            g_median,
+            g_normal,
+        )
         return split_grads(grads, g_bg) + (None,)
 
 
-def composite(p: Projected, width: int, height: int, background: torch.Tensor,
-              grad_tap: torch.Tensor | None, ext=None):
+def composite(
+    p: Projected,
+    width: int,
+    height: int,
+    background: torch.Tensor,
+    grad_tap: torch.Tensor | None,
+    ext=None,
+):
     """Same contract as :func:`triags.render.reference.composite`, on the GPU (``ext``
     defaults to the CUDA build)."""
     if ext is None:
@@ -56,6 +105,20 @@ def composite(p: Projected, width: int, height: int, background: torch.Tensor,
 
         ext = cuda_build.load()
     means2d, tap_abs = tap_inputs(p, grad_tap)
-    return _CudaComposite.apply(means2d, tap_abs, p.conic, p.opacity, p.plane, p.normal,
-                                p.colors, background, p.invz_bounds, p.depths, p.radii, p.rect,
-                                width, height, ext)
+    return _CudaComposite.apply(
+        means2d,
+        tap_abs,
+        p.conic,
+        p.opacity,
+        p.plane,
+        p.normal,
+        p.colors,
+        background,
+        p.invz_bounds,
+        p.depths,
+        p.radii,
+        p.rect,
+        width,
+        height,
+        ext,
+    )

@@ -30,10 +30,22 @@ import torch
 TILE = 16
 SH_C0 = 0.28209479177387814
 SH_C1 = 0.4886025119029199
-SH_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792,
-         0.5462742152960396)
-SH_C3 = (-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154,
-         -0.4570457994644658, 1.445305721320277, -0.5900435899266435)
+SH_C2 = (
+    1.0925484305920792,
+    -1.0925484305920792,
+    0.31539156525252005,
+    -1.0925484305920792,
+    0.5462742152960396,
+)
+SH_C3 = (
+    -0.5900435899266435,
+    2.890611442640554,
+    -0.4570457994644658,
+    0.3731763325901154,
+    -0.4570457994644658,
+    1.445305721320277,
+    -0.5900435899266435,
+)
 
 
 @dataclass
@@ -54,11 +66,20 @@ def quat_to_rotmat(q: torch.Tensor) -> torch.Tensor:
     """(N, 4) wxyz (normalised here) -> (N, 3, 3)."""
     q = q / q.norm(dim=-1, keepdim=True)
     w, x, y, z = q.unbind(-1)
-    return torch.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ], dim=-1).reshape(-1, 3, 3)
+    return torch.stack(
+        [
+            1 - 2 * (y * y + z * z),
+            2 * (x * y - w * z),
+            2 * (x * z + w * y),
+            2 * (x * y + w * z),
+            1 - 2 * (x * x + z * z),
+            2 * (y * z - w * x),
+            2 * (x * z - w * y),
+            2 * (y * z + w * x),
+            1 - 2 * (x * x + y * y),
+        ],
+        dim=-1,
+    ).reshape(-1, 3, 3)
 
 
 def eval_sh(sh: torch.Tensor, dirs: torch.Tensor, degree: int) -> torch.Tensor:
@@ -71,16 +92,26 @@ def eval_sh(sh: torch.Tensor, dirs: torch.Tensor, degree: int) -> torch.Tensor:
     if degree < 2:
         return res
     xx, yy, zz, xy, yz, xz = x * x, y * y, z * z, x * y, y * z, x * z
-    res = (res + SH_C2[0] * xy * sh[:, 4] + SH_C2[1] * yz * sh[:, 5]
-           + SH_C2[2] * (2 * zz - xx - yy) * sh[:, 6] + SH_C2[3] * xz * sh[:, 7]
-           + SH_C2[4] * (xx - yy) * sh[:, 8])
+    res = (
+        res
+        + SH_C2[0] * xy * sh[:, 4]
+        + SH_C2[1] * yz * sh[:, 5]
+        + SH_C2[2] * (2 * zz - xx - yy) * sh[:, 6]
+        + SH_C2[3] * xz * sh[:, 7]
+        + SH_C2[4] * (xx - yy) * sh[:, 8]
+    )
     if degree < 3:
         return res
-    return (res + SH_C3[0] * y * (3 * xx - yy) * sh[:, 9] + SH_C3[1] * xy * z * sh[:, 10]
-            + SH_C3[2] * y * (4 * zz - xx - yy) * sh[:, 11]
-            + SH_C3[3] * z * (2 * zz - 3 * xx - 3 * yy) * sh[:, 12]
-            + SH_C3[4] * x * (4 * zz - xx - yy) * sh[:, 13]
-            + SH_C3[5] * z * (xx - yy) * sh[:, 14] + SH_C3[6] * x * (xx - 3 * yy) * sh[:, 15])
+    return (
+        res
+        + SH_C3[0] * y * (3 * xx - yy) * sh[:, 9]
+        + SH_C3[1] * xy * z * sh[:, 10]
+        + SH_C3[2] * y * (4 * zz - xx - yy) * sh[:, 11]
+        + SH_C3[3] * z * (2 * zz - 3 * xx - 3 * yy) * sh[:, 12]
+        + SH_C3[4] * x * (4 * zz - xx - yy) * sh[:, 13]
+        + SH_C3[5] * z * (xx - yy) * sh[:, 14]
+        + SH_C3[6] * x * (xx - 3 * yy) * sh[:, 15]
+    )
 
 
 def apply_filter_3d(scales, opacities, filter_3d):
@@ -103,9 +134,23 @@ def view_colors(means, colors, viewmat, sh_degree):
     return torch.clamp_min(eval_sh(colors, dirs, sh_degree) + 0.5, 0.0)
 
 
-def preprocess(means, quats, scales, opacities, colors, viewmat, K, width, height, *,
-               sh_degree=None, near_plane=0.01, far_plane=1e10, filter_3d=None,
-               kernel_size=0.0) -> Projected:
+def preprocess(
+    means,
+    quats,
+    scales,
+    opacities,
+    colors,
+    viewmat,
+    K,
+    width,
+    height,
+    *,
+    sh_degree=None,
+    near_plane=0.01,
+    far_plane=1e10,
+    filter_3d=None,
+    kernel_size=0.0,
+) -> Projected:
     """Project every Gaussian (inputs validated by the caller; all in one dtype)."""
     scales, opacities = apply_filter_3d(scales, opacities, filter_3d)
 
@@ -126,10 +171,17 @@ def preprocess(means, quats, scales, opacities, colors, viewmat, K, width, heigh
     txz = torch.minimum(torch.maximum(x / zs, -lxn), lxp)
     tyz = torch.minimum(torch.maximum(y / zs, -lyn), lyp)
     zero = torch.zeros_like(zs)
-    J = torch.stack([
-        fx / zs, skew / zs, -(fx * txz + skew * tyz) / zs,
-        zero, fy / zs, -fy * tyz / zs,
-    ], dim=-1).reshape(-1, 2, 3)
+    J = torch.stack(
+        [
+            fx / zs,
+            skew / zs,
+            -(fx * txz + skew * tyz) / zs,
+            zero,
+            fy / zs,
+            -fy * tyz / zs,
+        ],
+        dim=-1,
+    ).reshape(-1, 2, 3)
 
     Rq = quat_to_rotmat(quats)
     M = Rw @ Rq  # (N, 3, 3): camera-from-Gaussian-local rotation
@@ -171,12 +223,15 @@ def preprocess(means, quats, scales, opacities, colors, viewmat, K, width, heigh
         gx = (width + TILE - 1) // TILE
         gy = (height + TILE - 1) // TILE
         px, py = u - 0.5, v - 0.5  # pixel-index coordinates, as the kernels bin
-        rect = torch.stack([
-            torch.floor((px - radius) / TILE).clamp(0, gx),
-            torch.floor((py - radius) / TILE).clamp(0, gy),
-            torch.floor((px + radius + TILE - 1) / TILE).clamp(0, gx),
-            torch.floor((py + radius + TILE - 1) / TILE).clamp(0, gy),
-        ], dim=-1)
+        rect = torch.stack(
+            [
+                torch.floor((px - radius) / TILE).clamp(0, gx),
+                torch.floor((py - radius) / TILE).clamp(0, gy),
+                torch.floor((px + radius + TILE - 1) / TILE).clamp(0, gx),
+                torch.floor((py + radius + TILE - 1) / TILE).clamp(0, gy),
+            ],
+            dim=-1,
+        )
         rect = torch.nan_to_num(rect, nan=0.0).long()
         area = (rect[:, 2] - rect[:, 0]) * (rect[:, 3] - rect[:, 1])
         visible = (z > near_plane) & (z <= far_plane) & (det1 > 0) & coef_ok & (area > 0)
@@ -184,5 +239,6 @@ def preprocess(means, quats, scales, opacities, colors, viewmat, K, width, heigh
         rect = torch.where(visible[:, None], rect, torch.zeros_like(rect))
 
     rgb = view_colors(means, colors, viewmat, sh_degree)
-    return Projected(torch.stack([u, v], -1), conic, opac, plane, invz_bounds, normal, rgb, z,
-                     radii, rect)
+    return Projected(
+        torch.stack([u, v], -1), conic, opac, plane, invz_bounds, normal, rgb, z, radii, rect
+    )

@@ -37,8 +37,7 @@ class _AbsTap(torch.autograd.Function):
         return gdx, gdy, (gdx.abs() + gdy.abs()).sum(0)
 
 
-def _composite_chunk(uv, tile_ok, means2d, tap_abs, conic, opac, plane, bounds, normal, colors,
-                     bg):
+def _composite_chunk(uv, tile_ok, means2d, tap_abs, conic, opac, plane, bounds, normal, colors, bg):
     """Composite pixels ``uv`` (P, 2) against G depth-sorted Gaussians; tile_ok (P, G) bool.
 
     Returns per pixel: color (P, C), alpha (P,), depth_sum (P,), normal_sum (P, 3),
@@ -77,8 +76,9 @@ def _composite_chunk(uv, tile_ok, means2d, tap_abs, conic, opac, plane, bounds, 
     return color, acc, depth_sum, normal_sum, med
 
 
-def composite(p: Projected, width: int, height: int, background: torch.Tensor,
-              grad_tap: torch.Tensor | None):
+def composite(
+    p: Projected, width: int, height: int, background: torch.Tensor, grad_tap: torch.Tensor | None
+):
     """Dense compositing of projected Gaussians into (H, W, .) images.
 
     Returns color (H, W, C), alpha (H, W, 1), depth (H, W, 1), median_depth (H, W, 1),
@@ -93,8 +93,16 @@ def composite(p: Projected, width: int, height: int, background: torch.Tensor,
     if grad_tap is not None:
         means2d = means2d + grad_tap[order, :2]
         tap_abs = grad_tap[order, 2]
-    args = [means2d, tap_abs, p.conic[order], p.opacity[order], p.plane[order],
-            p.invz_bounds[order], p.normal[order], p.colors[order]]
+    args = [
+        means2d,
+        tap_abs,
+        p.conic[order],
+        p.opacity[order],
+        p.plane[order],
+        p.invz_bounds[order],
+        p.normal[order],
+        p.colors[order],
+    ]
     rect = p.rect[order]
     need_grad = torch.is_grad_enabled() and any(a.requires_grad for a in args)
 
@@ -109,15 +117,21 @@ def composite(p: Projected, width: int, height: int, background: torch.Tensor,
         uv = torch.stack([uu.reshape(-1), vv.reshape(-1)], -1)
         npx = uv.shape[0]
         if len(sel) == 0:
-            rows.append((background.expand(npx, C).clone(), uv.new_zeros(npx), uv.new_zeros(npx),
-                         uv.new_zeros(npx, 3), uv.new_zeros(npx)))
+            rows.append(
+                (
+                    background.expand(npx, C).clone(),
+                    uv.new_zeros(npx),
+                    uv.new_zeros(npx),
+                    uv.new_zeros(npx, 3),
+                    uv.new_zeros(npx),
+                )
+            )
             continue
         tx = (torch.arange(width, device=dev) // TILE).repeat(y1 - y0)
         tile_ok = (rect[sel, 0][None] <= tx[:, None]) & (rect[sel, 2][None] > tx[:, None])
         sub = [a[sel] for a in args]
         if need_grad:
-            out = checkpoint(_composite_chunk, uv, tile_ok, *sub, background,
-                             use_reentrant=False)
+            out = checkpoint(_composite_chunk, uv, tile_ok, *sub, background, use_reentrant=False)
         else:
             out = _composite_chunk(uv, tile_ok, *sub, background)
         rows.append(out)
@@ -126,8 +140,9 @@ def composite(p: Projected, width: int, height: int, background: torch.Tensor,
     dsum = torch.cat([r[2] for r in rows]).reshape(height, width, 1)
     nsum = torch.cat([r[3] for r in rows]).reshape(height, width, 3)
     med = torch.cat([r[4] for r in rows]).reshape(height, width, 1)
-    depth = torch.where(acc > 0, dsum / torch.where(acc > 0, acc, torch.ones_like(acc)),
-                        torch.zeros_like(acc))
+    depth = torch.where(
+        acc > 0, dsum / torch.where(acc > 0, acc, torch.ones_like(acc)), torch.zeros_like(acc)
+    )
     nn = torch.sqrt(torch.clamp_min((nsum * nsum).sum(-1, keepdim=True), 1e-24))
     normal = nsum / nn
     return color, acc, depth, med, normal

@@ -22,8 +22,14 @@ import torch
 from ..errors import CheckpointError
 from ..outputs import atomic_write
 
-__all__ = ["save_checkpoint", "load_checkpoint", "load_latest", "latest_checkpoint",
-           "list_checkpoints", "plain"]
+__all__ = [
+    "save_checkpoint",
+    "load_checkpoint",
+    "load_latest",
+    "latest_checkpoint",
+    "list_checkpoints",
+    "plain",
+]
 
 log = logging.getLogger("triags.train")
 
@@ -94,11 +100,13 @@ def load_checkpoint(path: str | Path) -> dict:
             raise UnsafeCheckpoint(
                 f"{p}: refusing to load this checkpoint: it holds objects other than tensors "
                 f"and plain data, so it was not written by triags (or was altered). Nothing in "
-                f"it was run. Delete it to resume from an older checkpoint.") from None
+                f"it was run. Delete it to resume from an older checkpoint."
+            ) from None
         raise CheckpointError(f"{p}: damaged checkpoint ({e})") from None
     except Exception as e:  # truncated or foreign file
-        raise CheckpointError(f"{p}: not a readable triags checkpoint "
-                              f"({type(e).__name__}: {e})") from None
+        raise CheckpointError(
+            f"{p}: not a readable triags checkpoint ({type(e).__name__}: {e})"
+        ) from None
     if not isinstance(state, dict) or "step" not in state or "model" not in state:
         raise CheckpointError(f"{p}: not a triags checkpoint (no step / model entries)")
     return state

@@ -21,9 +21,9 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 from ..errors import ConfigError
-from ..outputs import write_json
 from ..losses.multiview import MultiViewConfig
 from ..losses.triangulation import TGGCConfig
+from ..outputs import write_json
 
 __all__ = [
     "TrainConfig",
@@ -404,13 +404,21 @@ def validate(cfg: TrainConfig) -> None:
         raise ConfigError(f"sh_degree must be in 0..3, got {cfg.sh_degree}")
     if cfg.max_gaussians is not None and cfg.max_gaussians < 1:
         raise ConfigError(f"max_gaussians must be positive, got {cfg.max_gaussians}")
-    for name in ("checkpoint_interval", "log_interval", "densification_interval",
-                 "opacity_reset_interval", "sh_increase_interval", "filter_3d_interval"):
+    for name in (
+        "checkpoint_interval",
+        "log_interval",
+        "densification_interval",
+        "opacity_reset_interval",
+        "sh_increase_interval",
+        "filter_3d_interval",
+    ):
         v = getattr(cfg, name)
         if not isinstance(v, int) or isinstance(v, bool) or v < 1:
             raise ConfigError(f"{name} must be a whole number >= 1, got {v!r}")
     if not isinstance(cfg.keep_checkpoints, int) or cfg.keep_checkpoints < 0:
-        raise ConfigError(f"keep_checkpoints must be >= 0 (0 keeps all), got {cfg.keep_checkpoints!r}")
+        raise ConfigError(
+            f"keep_checkpoints must be >= 0 (0 keeps all), got {cfg.keep_checkpoints!r}"
+        )
 
 
 def load_config(path: str | Path) -> TrainConfig:

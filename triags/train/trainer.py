@@ -27,9 +27,9 @@ import numpy as np
 import torch
 
 from ..errors import CheckpointError, TriagsError
+from ..losses.terms import MultiViewState, MultiViewTerms
 from ..model.appearance import DecoupledAppearance, ExposureModel
 from ..model.densify import DensifyConfig, DensifyStrategy
-from ..losses.terms import MultiViewState, MultiViewTerms
 from ..model.gaussians import GaussianModel
 from ..render import render_camera
 from .checkpoint import load_latest, save_checkpoint
@@ -40,8 +40,19 @@ __all__ = ["Trainer", "TrainingDiverged", "expon_lr"]
 log = logging.getLogger("triags.train")
 
 PHASES = ("render", "losses", "backward", "densify", "optimizer")
-LOG_FIELDS = ("step", "loss", "l1", "ssim", "depth_normal", "multiview", "psnr", "n_gaussians",
-              "lr_means", "sh_degree", "elapsed_s")
+LOG_FIELDS = (
+    "step",
+    "loss",
+    "l1",
+    "ssim",
+    "depth_normal",
+    "multiview",
+    "psnr",
+    "n_gaussians",
+    "lr_means",
+    "sh_degree",
+    "elapsed_s",
+)
 
 
 class TrainingDiverged(TriagsError):
@@ -65,8 +76,9 @@ class Trainer:
         resume: continue from the newest checkpoint in ``out_dir/checkpoints`` if there is one.
     """
 
-    def __init__(self, cfg: TrainConfig, scene, out_dir=None, progress: bool = True,
-                 resume: bool = False):
+    def __init__(
+        self, cfg: TrainConfig, scene, out_dir=None, progress: bool = True, resume: bool = False
+    ):
         self.cfg = cfg
         self.sched = cfg.schedule()
         self.scene = scene
@@ -86,7 +98,10 @@ class Trainer:
             keep = np.sort(self.rng.choice(len(pts), cfg.max_init_points, replace=False))
             pts, cols = pts[keep], cols[keep]
         self.model = GaussianModel.from_points(
-            pts, cols, sh_degree=cfg.sh_degree, init_opacity=cfg.init_opacity,
+            pts,
+            cols,
+            sh_degree=cfg.sh_degree,
+            init_opacity=cfg.init_opacity,
             device=self.device,
         )
         if cfg.filter_3d:
@@ -97,21 +112,37 @@ class Trainer:
         if cfg.use_decoupled_appearance:
             self.appearance = DecoupledAppearance(len(self.cameras)).to(self.device)
             app_params += [
-                {"params": self.appearance.embeddings.parameters(),
-                 "lr": cfg.appearance_embeddings_lr, "name": "app_embeddings"},
-                {"params": [p for n, p in self.appearance.named_parameters()
-                            if not n.startswith("embeddings")],
-                 "lr": cfg.appearance_network_lr, "name": "app_network"},
+                {
+                    "params": self.appearance.embeddings.parameters(),
+                    "lr": cfg.appearance_embeddings_lr,
+                    "name": "app_embeddings",
+                },
+                {
+                    "params": [
+                        p
+                        for n, p in self.appearance.named_parameters()
+                        if not n.startswith("embeddings")
+                    ],
+                    "lr": cfg.appearance_network_lr,
+                    "name": "app_network",
+                },
             ]
         if cfg.exposure_compensation:
             self.exposure = ExposureModel(len(self.cameras)).to(self.device)
-            app_params.append({"params": self.exposure.parameters(), "lr": 1e-3, "name": "exposure"})
+            app_params.append(
+                {"params": self.exposure.parameters(), "lr": 1e-3, "name": "exposure"}
+            )
         if app_params:
             self.app_optimizer = torch.optim.Adam(app_params, betas=(0.9, 0.99), eps=1e-15)
         self.densifier = DensifyStrategy(self._densify_config(), self.extent, generator=self.gen)
-        self.mv_terms = MultiViewTerms(cfg.multi_view, cfg.tggc, self.extent, self.sched.iterations,
-                                       self.sched.regularization_from_iter,
-                                       cpu=self.device.type == "cpu")
+        self.mv_terms = MultiViewTerms(
+            cfg.multi_view,
+            cfg.tggc,
+            self.extent,
+            self.sched.iterations,
+            self.sched.regularization_from_iter,
+            cpu=self.device.type == "cpu",
+        )
         self._mv_state: MultiViewState | None = None
         self._view_index = {id(c): i for i, c in enumerate(self.cameras)}
         self.timing_mv_render = 0.0  # seconds rendering the multi-view terms' neighbour views
@@ -139,8 +170,10 @@ class Trainer:
                 try:
                     self.load_state(state)
                 except (KeyError, RuntimeError, ValueError, TypeError) as e:
-                    raise CheckpointError(f"{path}: cannot restore this checkpoint into the "
-                                          f"run ({type(e).__name__}: {e})") from None
+                    raise CheckpointError(
+                        f"{path}: cannot restore this checkpoint into the "
+                        f"run ({type(e).__name__}: {e})"
+                    ) from None
                 self.resumed_from = path
                 log.info("resumed from %s (step %d)", path, self.step)
 
@@ -149,16 +182,22 @@ class Trainer:
         cfg = s.get("config") or {}
         mine, theirs = self.cfg.scene_path, cfg.get("scene_path")
         if mine and theirs and Path(mine).resolve() != Path(theirs).resolve():
-            raise CheckpointError(f"{path}: this checkpoint was trained on {theirs}, not on "
-                                  f"{mine}; use a new run folder for another scene")
+            raise CheckpointError(
+                f"{path}: this checkpoint was trained on {theirs}, not on "
+                f"{mine}; use a new run folder for another scene"
+            )
         n = s.get("n_views")
         if n is not None and int(n) != len(self.cameras):
-            raise CheckpointError(f"{path}: this checkpoint was trained on {n} views, the scene "
-                                  f"now has {len(self.cameras)}; use a new run folder")
+            raise CheckpointError(
+                f"{path}: this checkpoint was trained on {n} views, the scene "
+                f"now has {len(self.cameras)}; use a new run folder"
+            )
         for key in ("sh_degree", "method"):
             if key in cfg and cfg[key] != getattr(self.cfg, key):
-                raise CheckpointError(f"{path}: this checkpoint has {key}={cfg[key]!r}, the run "
-                                      f"asks for {getattr(self.cfg, key)!r}")
+                raise CheckpointError(
+                    f"{path}: this checkpoint has {key}={cfg[key]!r}, the run "
+                    f"asks for {getattr(self.cfg, key)!r}"
+                )
 
     # -- setup -----------------------------------------------------------------------------
     def _seed_everything(self, seed: int) -> None:
@@ -171,14 +210,19 @@ class Trainer:
     def _densify_config(self) -> DensifyConfig:
         s, c = self.sched, self.cfg
         return DensifyConfig(
-            densify_from_iter=s.densify_from_iter, densify_until_iter=s.densify_until_iter,
+            densify_from_iter=s.densify_from_iter,
+            densify_until_iter=s.densify_until_iter,
             densification_interval=s.densification_interval,
             opacity_reset_interval=s.opacity_reset_interval,
-            filter_3d_interval=s.filter_3d_interval, iterations=s.iterations,
-            grad_threshold=c.densify_grad_threshold, percent_dense=c.percent_dense,
-            prune_opacity=c.prune_opacity, max_screen=c.prune_max_screen,
+            filter_3d_interval=s.filter_3d_interval,
+            iterations=s.iterations,
+            grad_threshold=c.densify_grad_threshold,
+            percent_dense=c.percent_dense,
+            prune_opacity=c.prune_opacity,
+            max_screen=c.prune_max_screen,
             max_world_frac=c.prune_max_world_frac,
-            white_background=bool(self.bg.min() > 0.99), filter_3d=c.filter_3d,
+            white_background=bool(self.bg.min() > 0.99),
+            filter_3d=c.filter_3d,
             max_gaussians=c.max_gaussians,
         )
 
@@ -194,8 +238,10 @@ class Trainer:
         }
 
     def _make_optimizer(self) -> torch.optim.Adam:
-        groups = [{"params": [self.model.params[n]], "lr": lr, "name": n}
-                  for n, lr in self._base_lrs().items()]
+        groups = [
+            {"params": [self.model.params[n]], "lr": lr, "name": n}
+            for n, lr in self._base_lrs().items()
+        ]
         try:
             # the fused kernel is ~4x faster than the foreach one on CPU at 20k Gaussians
             return torch.optim.Adam(groups, lr=0.0, eps=self.cfg.adam_eps, fused=True)
@@ -208,8 +254,12 @@ class Trainer:
 
     def _set_lrs(self, step: int) -> float:
         base = self._base_lrs()
-        lr_xyz = expon_lr(step, self.cfg.position_lr_init * self.extent,
-                          self.cfg.position_lr_final * self.extent, self.sched.iterations)
+        lr_xyz = expon_lr(
+            step,
+            self.cfg.position_lr_init * self.extent,
+            self.cfg.position_lr_final * self.extent,
+            self.sched.iterations,
+        )
         for g in self.optimizer.param_groups:
             g["lr"] = (lr_xyz if g["name"] == "means" else base[g["name"]]) * self.lr_scale
         return lr_xyz * self.lr_scale
@@ -219,8 +269,10 @@ class Trainer:
         """(viewmat (4,4), K (3,3)) float32 on the training device, cached per view."""
         key = id(cam)
         if key not in self._cam_cache:
-            self._cam_cache[key] = (cam.viewmat.to(self.device, torch.float32),
-                                    cam.K.to(self.device, torch.float32))
+            self._cam_cache[key] = (
+                cam.viewmat.to(self.device, torch.float32),
+                cam.K.to(self.device, torch.float32),
+            )
         return self._cam_cache[key]
 
     def gt_image(self, cam) -> torch.Tensor:
@@ -245,8 +297,9 @@ class Trainer:
     def render(self, cam, sh_degree: int | None = None):
         """Render one view with the current model (a ``triags.render.RenderResult``)."""
         inputs = self.model.render_inputs(sh_degree, use_filter_3d=self.cfg.filter_3d)
-        return render_camera(inputs, cam, self.bg, backend=self.cfg.backend,
-                             kernel_size=self.cfg.kernel_size)
+        return render_camera(
+            inputs, cam, self.bg, backend=self.cfg.backend, kernel_size=self.cfg.kernel_size
+        )
 
     def _next_camera(self):
         # a shuffled pass over the views, refilled when empty (train.py's viewpoint stack)
@@ -270,14 +323,21 @@ class Trainer:
             l1 = l1_loss(self.exposure(img, cam.uid), gt)
         else:
             l1 = l1_loss(img, gt)
-        s = ssim(img, gt, target_stats=self.gt_ssim_stats(cam, gt))  # on the raw render, as the reference does
+        s = ssim(
+            img, gt, target_stats=self.gt_ssim_stats(cam, gt)
+        )  # on the raw render, as the reference does
         loss = (1.0 - c.lambda_dssim) * l1 + c.lambda_dssim * (1.0 - s)
-        terms = {"l1": float(l1.detach()), "ssim": float(s.detach()), "depth_normal": 0.0,
-                 "multiview": 0.0}
+        terms = {
+            "l1": float(l1.detach()),
+            "ssim": float(s.detach()),
+            "depth_normal": 0.0,
+            "multiview": 0.0,
+        }
         if c.lambda_depth_normal > 0 and step >= self.sched.regularization_from_iter:
             _, K = self.cam_tensors(cam)
-            dn = depth_normal_loss(r.normal, r.depth, r.median_depth, K,
-                                   median_weight=c.depth_normal_median_weight)
+            dn = depth_normal_loss(
+                r.normal, r.depth, r.median_depth, K, median_weight=c.depth_normal_median_weight
+            )
             loss = loss + c.lambda_depth_normal * dn
             terms["depth_normal"] = float(dn.detach())
         mv, mv_terms = self._multiview_terms(step, cam, r)
@@ -296,7 +356,8 @@ class Trainer:
         """The multi-view terms' state, built on first use (neighbour lists, depth cache)."""
         if self._mv_state is None:
             self._mv_state = self.mv_terms.initialize_state(
-                self.cameras, self.out_dir if self.mv_terms.enabled else None)
+                self.cameras, self.out_dir if self.mv_terms.enabled else None
+            )
         return self._mv_state
 
     def _multiview_terms(self, step: int, cam, render) -> tuple[torch.Tensor | None, dict]:
@@ -311,8 +372,18 @@ class Trainer:
         t0 = time.perf_counter()
         nb_render = self.render(self.cameras[j])
         self.timing_mv_render += time.perf_counter() - t0
-        return terms(state, step, self.cameras, i, render, j, nb_render, self.gt_image(cam),
-                     self.gt_image(self.cameras[j]), self.gen)
+        return terms(
+            state,
+            step,
+            self.cameras,
+            i,
+            render,
+            j,
+            nb_render,
+            self.gt_image(cam),
+            self.gt_image(self.cameras[j]),
+            self.gen,
+        )
 
     # -- the loop --------------------------------------------------------------------------
     def train_step(self) -> dict | None:
@@ -355,8 +426,14 @@ class Trainer:
         a = 0.9 if self.loss_ema is not None else 0.0
         self.loss_ema = a * (self.loss_ema or 0.0) + (1 - a) * lv
         self.psnr_ema = a * (self.psnr_ema or 0.0) + (1 - a) * terms["psnr"]
-        terms.update(step=step, loss=lv, n_gaussians=self.model.num, lr_means=lr_xyz,
-                     sh_degree=self.model.active_sh_degree, elapsed_s=self.elapsed)
+        terms.update(
+            step=step,
+            loss=lv,
+            n_gaussians=self.model.num,
+            lr_means=lr_xyz,
+            sh_degree=self.model.active_sh_degree,
+            elapsed_s=self.elapsed,
+        )
         if step % self.cfg.log_interval == 0 or step == self.sched.iterations or step == 1:
             self.log_rows.append({k: terms.get(k, 0.0) for k in LOG_FIELDS})
         return terms
@@ -370,8 +447,14 @@ class Trainer:
             self.out_dir.mkdir(parents=True, exist_ok=True)
         if self._last_good is None:
             self._last_good = self.state_dict()  # rollback target before the first checkpoint
-        bar = tqdm(total=total, initial=self.step, disable=not self.progress, unit="it",
-                   dynamic_ncols=True, desc=f"train {self.cfg.method}")
+        bar = tqdm(
+            total=total,
+            initial=self.step,
+            disable=not self.progress,
+            unit="it",
+            dynamic_ncols=True,
+            desc=f"train {self.cfg.method}",
+        )
         restore = self._defer_signals()
         try:
             while self.step < total:
@@ -384,8 +467,12 @@ class Trainer:
                     continue
                 bar.update(1)
                 if self.step % 10 == 0 or self.step == total:
-                    bar.set_postfix(loss=f"{self.loss_ema:.4f}", psnr=f"{self.psnr_ema:.2f}",
-                                    n=self.model.num, refresh=False)
+                    bar.set_postfix(
+                        loss=f"{self.loss_ema:.4f}",
+                        psnr=f"{self.psnr_ema:.2f}",
+                        n=self.model.num,
+                        refresh=False,
+                    )
                 if self.step % self.cfg.checkpoint_interval == 0 and self.step < total:
                     self.checkpoint()
             if self._stop_signal is not None:
@@ -419,6 +506,7 @@ class Trainer:
         def restore():
             for sig, h in old.items():
                 signal.signal(sig, h)
+
         return restore
 
     def _stop(self, bar) -> None:
@@ -448,9 +536,12 @@ class Trainer:
             raise
 
     def _step_snapshot(self) -> dict:
-        return {"cam_stack": list(self.cam_stack), "rng": self._rng_state(),
-                "sh": self.model.active_sh_degree,
-                "mv": None if self._mv_state is None else self._mv_state.state_dict()}
+        return {
+            "cam_stack": list(self.cam_stack),
+            "rng": self._rng_state(),
+            "sh": self.model.active_sh_degree,
+            "mv": None if self._mv_state is None else self._mv_state.state_dict(),
+        }
 
     def _restore_snapshot(self, s: dict) -> None:
         self.cam_stack = s["cam_stack"]
@@ -463,9 +554,13 @@ class Trainer:
             self.app_optimizer.zero_grad(set_to_none=True)
 
     def _rng_state(self) -> dict:
-        return {"torch": torch.get_rng_state(), "gen": self.gen.get_state(),
-                "numpy": self.rng.bit_generator.state, "np_global": np.random.get_state(),
-                "python": random.getstate()}
+        return {
+            "torch": torch.get_rng_state(),
+            "gen": self.gen.get_state(),
+            "numpy": self.rng.bit_generator.state,
+            "np_global": np.random.get_state(),
+            "python": random.getstate(),
+        }
 
     def _set_rng_state(self, r: dict) -> None:
         torch.set_rng_state(r["torch"])
@@ -488,7 +583,11 @@ class Trainer:
 
     def _rollback(self, step: int, lv: float) -> None:
         self.rollbacks += 1
-        what = "NaN/inf" if not math.isfinite(lv) else f"exploding ({lv:.3g} vs mean {self.loss_ema:.3g})"
+        what = (
+            "NaN/inf"
+            if not math.isfinite(lv)
+            else f"exploding ({lv:.3g} vs mean {self.loss_ema:.3g})"
+        )
         if self.rollbacks > self.cfg.max_rollbacks:
             raise TrainingDiverged(
                 f"training diverged at step {step}: loss {what}, still after "
@@ -502,12 +601,15 @@ class Trainer:
         # a different camera order from here on, or the same view would diverge the same way
         self.rng = np.random.default_rng(self.cfg.seed + 1000 * rollbacks)
         self.cam_stack = []
-        msg = (f"step {step}: loss {what}; rolled back to step {self.step} with learning "
-               f"rates x{self.lr_scale:g}")
+        msg = (
+            f"step {step}: loss {what}; rolled back to step {self.step} with learning "
+            f"rates x{self.lr_scale:g}"
+        )
         self.events.append(msg)
         log.warning(msg)
         try:
             from tqdm import tqdm
+
             tqdm.write(f"triags train: {msg}")
         except ImportError:  # pragma: no cover
             pass
@@ -519,9 +621,14 @@ class Trainer:
             "model": self.model.state_dict(),
             # deep copies: optimiser state dicts alias the live moments, updated in place
             "optimizer": copy.deepcopy(self.optimizer.state_dict()),
-            "appearance": None if self.appearance is None else copy.deepcopy(self.appearance.state_dict()),
-            "exposure": None if self.exposure is None else copy.deepcopy(self.exposure.state_dict()),
-            "app_optimizer": None if self.app_optimizer is None
+            "appearance": None
+            if self.appearance is None
+            else copy.deepcopy(self.appearance.state_dict()),
+            "exposure": None
+            if self.exposure is None
+            else copy.deepcopy(self.exposure.state_dict()),
+            "app_optimizer": None
+            if self.app_optimizer is None
             else copy.deepcopy(self.app_optimizer.state_dict()),
             "densifier": self.densifier.state_dict(),
             "cam_stack": list(self.cam_stack),

@@ -30,16 +30,22 @@ PROTOCOLS = ("generic", "dtu", "tnt", "nerf", "mip360")
 
 def add_arguments(p) -> None:
     p.add_argument("run_dir", metavar="OUT", help="a run directory written by `triags train`")
-    p.add_argument("--gt", help="ground truth: mesh / points (generic, nerf) or GT folder (dtu, tnt)")
+    p.add_argument(
+        "--gt", help="ground truth: mesh / points (generic, nerf) or GT folder (dtu, tnt)"
+    )
     p.add_argument("--protocol", choices=PROTOCOLS, default="generic")
     p.add_argument("--scene", help="the scene folder (scoring box, cameras, masks)")
     p.add_argument("--mesh", help="mesh to score (default OUT/mesh.ply)")
     p.add_argument("--threshold", type=float, help="generic: F1 distance threshold")
     p.add_argument("--box", help="generic: crop box 'x0,y0,z0,x1,y1,z1' (default: the scene's)")
     p.add_argument("--samples", type=int, default=200_000, help="generic: points per mesh")
-    p.add_argument("--distance", choices=["surface", "points"], default="surface",
-                   help="generic: measure to the other side's triangles (exact) or to its "
-                        "nearest sample (point-to-point, has a sampling floor)")
+    p.add_argument(
+        "--distance",
+        choices=["surface", "points"],
+        default="surface",
+        help="generic: measure to the other side's triangles (exact) or to its "
+        "nearest sample (point-to-point, has a sampling floor)",
+    )
     p.add_argument("--scan", type=int, help="dtu: scan id")
     p.add_argument("--no-cull", action="store_true", help="dtu: skip mask culling (PGSR)")
     p.add_argument("--scene-name", help="tnt: scene name (names the GT files)")
@@ -99,8 +105,9 @@ def evaluate_run(args) -> dict:
             g = read_points(args.gt)
             thr = 0.01 * float(np.linalg.norm(g.max(0) - g.min(0)))
             out["threshold_rule"] = "1% of the GT bounding-box diagonal"
-        out["geometry"] = score_geometry(mesh, args.gt, threshold=thr, box=box,
-                                         n_samples=args.samples, distance=args.distance)
+        out["geometry"] = score_geometry(
+            mesh, args.gt, threshold=thr, box=box, n_samples=args.samples, distance=args.distance
+        )
     elif args.protocol == "dtu":
         from triags.eval.dtu import evaluate_scan
 
@@ -112,8 +119,14 @@ def evaluate_run(args) -> dict:
             if not m:
                 raise ConfigError(f"{args.scene}: cannot tell the scan id; pass --scan")
             scan = int(m.group(1))
-        out["dtu"] = evaluate_scan(mesh, scan, args.scene, args.gt,
-                                   os.path.join(run_dir, "eval_dtu"), cull=not args.no_cull)
+        out["dtu"] = evaluate_scan(
+            mesh,
+            scan,
+            args.scene,
+            args.gt,
+            os.path.join(run_dir, "eval_dtu"),
+            cull=not args.no_cull,
+        )
     elif args.protocol == "tnt":
         from triags.eval.tnt import evaluate_scene
 
@@ -126,8 +139,12 @@ def evaluate_run(args) -> dict:
 
         if not args.scene:
             raise ConfigError("--protocol nerf needs --scene (for its test cameras)")
-        out["nerf"] = evaluate_mesh(mesh, args.gt, load_scene(args.scene).test_cameras,
-                                    out_dir=os.path.join(run_dir, "eval_nerf"))
+        out["nerf"] = evaluate_mesh(
+            mesh,
+            args.gt,
+            load_scene(args.scene).test_cameras,
+            out_dir=os.path.join(run_dir, "eval_nerf"),
+        )
     img = _images(run_dir, lpips)
     if img is not None:
         out["images"] = img

@@ -21,8 +21,12 @@ from triags.render.scenes import builtin_camera, builtin_scene
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("run", nargs="?", help="a trained run folder (from `triags train`)")
     p.add_argument("-o", "--out", help="where renders/ goes for a run (default: the run folder)")
-    p.add_argument("--device", default=None, choices=["cpu", "cuda"],
-                   help="device for a run (default: the one it was trained on, if present)")
+    p.add_argument(
+        "--device",
+        default=None,
+        choices=["cpu", "cuda"],
+        help="device for a run (default: the one it was trained on, if present)",
+    )
     p.add_argument("--builtin", metavar="OUT.png", help="render the built-in test scene here")
     p.add_argument("--width", type=int, default=400)
     p.add_argument("--height", type=int, default=300)
@@ -65,12 +69,25 @@ def run(args) -> int:
     means, quats, scales, opac, colors = builtin_scene(args.gaussians)
     vm, K = builtin_camera(args.width, args.height)
     with torch.no_grad():
-        res = rasterize(means, quats, scales, opac, colors, vm, K, args.width, args.height,
-                        background=torch.ones(3), backend=args.backend)
+        res = rasterize(
+            means,
+            quats,
+            scales,
+            opac,
+            colors,
+            vm,
+            K,
+            args.width,
+            args.height,
+            background=torch.ones(3),
+            backend=args.backend,
+        )
     out = Path(args.builtin)
     if out.parent and not out.parent.exists():
         raise ConfigError(f"output folder {out.parent} does not exist")
     iio.imwrite(out, panel(res))
-    print(f"wrote {out} ({res.backend} backend, {(res.radii > 0).sum().item()} of "
-          f"{args.gaussians} Gaussians visible; colour | depth | normal)")
+    print(
+        f"wrote {out} ({res.backend} backend, {(res.radii > 0).sum().item()} of "
+        f"{args.gaussians} Gaussians visible; colour | depth | normal)"
+    )
     return 0

@@ -8,29 +8,53 @@ import logging
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("out", help="output scene folder (created)")
-    p.add_argument("--layout", choices=("dtu", "blender"), default="dtu",
-                   help="dtu: frontal views over a ground plane (COLMAP + DTU files); "
-                        "blender: 360 views on transparent background (NeRF-Synthetic JSON)")
+    p.add_argument(
+        "--layout",
+        choices=("dtu", "blender"),
+        default="dtu",
+        help="dtu: frontal views over a ground plane (COLMAP + DTU files); "
+        "blender: 360 views on transparent background (NeRF-Synthetic JSON)",
+    )
     p.add_argument("--seed", type=int, default=0, help="object, texture and camera seed")
     p.add_argument("--width", type=int, default=200)
     p.add_argument("--height", type=int, default=150)
-    p.add_argument("--views", type=int, default=None,
-                   help="number of (training) views (default 49 dtu, 100 blender)")
+    p.add_argument(
+        "--views",
+        type=int,
+        default=None,
+        help="number of (training) views (default 49 dtu, 100 blender)",
+    )
     p.add_argument("--test-views", type=int, default=None, help="blender test views")
     p.add_argument("--supersample", type=int, default=2, help="rays per pixel edge (anti-aliasing)")
-    p.add_argument("--pose-noise-deg", type=float, default=0.0,
-                   help="std of the rotation noise put on the written poses (degrees)")
-    p.add_argument("--pose-noise-trans", type=float, default=0.0,
-                   help="std of the camera-centre noise on the written poses (scene units)")
+    p.add_argument(
+        "--pose-noise-deg",
+        type=float,
+        default=0.0,
+        help="std of the rotation noise put on the written poses (degrees)",
+    )
+    p.add_argument(
+        "--pose-noise-trans",
+        type=float,
+        default=0.0,
+        help="std of the camera-centre noise on the written poses (scene units)",
+    )
 
 
 def run(args) -> int:
     from triags.data.synthetic import make_scene
 
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    out = make_scene(args.out, layout=args.layout, seed=args.seed, width=args.width,
-                     height=args.height, n_views=args.views, n_test=args.test_views,
-                     supersample=args.supersample, pose_noise_deg=args.pose_noise_deg,
-                     pose_noise_trans=args.pose_noise_trans)
+    out = make_scene(
+        args.out,
+        layout=args.layout,
+        seed=args.seed,
+        width=args.width,
+        height=args.height,
+        n_views=args.views,
+        n_test=args.test_views,
+        supersample=args.supersample,
+        pose_noise_deg=args.pose_noise_deg,
+        pose_noise_trans=args.pose_noise_trans,
+    )
     print(out)
     return 0
