@@ -10,8 +10,16 @@ from triags.train.config import TGGCConfig, TrainConfig, build_config, load_conf
 
 def test_schedule_keeps_the_30k_proportions():
     full = build_config("radegs", "none", device="cuda").schedule()
-    assert (full.densify_from_iter, full.densify_until_iter, full.opacity_reset_interval) == (500, 15000, 3000)
-    assert (full.densification_interval, full.sh_increase_interval, full.regularization_from_iter) == (100, 1000, 15000)
+    assert (full.densify_from_iter, full.densify_until_iter, full.opacity_reset_interval) == (
+        500,
+        15000,
+        3000,
+    )
+    assert (
+        full.densification_interval,
+        full.sh_increase_interval,
+        full.regularization_from_iter,
+    ) == (100, 1000, 15000)
     s = build_config("radegs", "none", device="cpu").schedule()  # cpu scale: 3000 steps
     assert s.iterations == 3000
     assert s.densify_until_iter == 1500 and s.densify_from_iter == 50
@@ -28,8 +36,13 @@ def test_presets_and_overrides_compose_in_order():
     c = build_config("radegs", "dtu", device="cpu")
     assert c.iterations == 3000 and c.downscale is None and c.max_width == 256
     assert c.mesh.voxel_size is None  # the GPU recipe's 0.002 is too fine at CPU resolution
-    c = build_config("radegs", "auto", scene_format="blender", device="cpu",
-                     overrides={"iterations": 77, "mesh": {"resolution": 99}})
+    c = build_config(
+        "radegs",
+        "auto",
+        scene_format="blender",
+        device="cpu",
+        overrides={"iterations": 77, "mesh": {"resolution": 99}},
+    )
     assert c.preset == "blender" and c.eval_split and c.iterations == 77 and c.mesh.resolution == 99
     c = build_config("triags", "dtu", device="cpu", overrides={"tggc": {"k": 4}})
     assert c.tggc == TGGCConfig(enabled=True, k=4) and c.multi_view.enabled
@@ -61,3 +74,38 @@ def test_config_json_round_trip(tmp_path):
     with pytest.raises(ConfigError, match="no config.json"):
         load_config(tmp_path / "missing.json")
     assert TrainConfig.from_dict(TrainConfig().to_dict()) == TrainConfig()
+
+
+def test_thread_count_from_the_environment(monkeypatch):
+    import torch
+
+    from triags.train.threads import configure_threads
+
+    n = torch.get_num_threads()
+    try:
+        monkeypatch.setenv("TRIAGS_THREADS", "1")
+        assert configure_threads() == 1 == torch.get_num_threads()
+        monkeypatch.setenv("TRIAGS_THREADS", "two")
+        with pytest.raises(ConfigError, match="TRIAGS_THREADS must be a whole number"):
+            configure_threads()
+    finally:
+        torch.set_num_threads(n)
+
+
+def test_importing_triags_asks_openmp_threads_to_sleep():
+    """Set before torch loads (a fresh interpreter); an explicit setting wins."""
+    import os
+    import subprocess
+    import sys
+
+    code = "import triags, os; print(os.environ['OMP_WAIT_POLICY'])"
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert out.stdout.strip() == "PASSIVE"
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        env={**env, "OMP_WAIT_POLICY": "ACTIVE"},
+        capture_output=True,
+        text=True,
+    )
+    assert out.stdout.strip() == "ACTIVE"

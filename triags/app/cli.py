@@ -39,8 +39,12 @@ def build_parser() -> argparse.ArgumentParser:
         module = f"triags.app.commands.{name}"
         p = sub.add_parser(name, help=help_text, description=help_text)
         p.set_defaults(_module=module)
-        p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
-                       help="show full tracebacks on errors")
+        p.add_argument(
+            "--debug",
+            action="store_true",
+            default=argparse.SUPPRESS,
+            help="show full tracebacks on errors",
+        )
         try:
             importlib.import_module(module).add_arguments(p)
         except ModuleNotFoundError as e:
@@ -60,6 +64,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"triags {args.command}: not available in this build", file=sys.stderr)
         return 2
     try:
+        from ..train.threads import configure_threads
+
+        configure_threads()  # TRIAGS_THREADS
         return int(importlib.import_module(args._module).run(args) or 0)
     except TriagsError as e:
         if args.debug:

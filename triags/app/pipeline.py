@@ -14,7 +14,6 @@ Run folder layout (fixed; the suite runner and ``triags eval`` read it)::
 
 from __future__ import annotations
 
-import json
 import math
 import resource
 import shutil
@@ -28,6 +27,7 @@ import torch
 from ..errors import ConfigError, DatasetError, OutputError
 from ..outputs import atomic_write, ensure_dir, write_json
 from ..train.config import DEFAULT_METHOD, TrainConfig, build_config, load_config, validate
+from ..train.threads import configure_threads
 
 __all__ = ["run_pipeline", "render_run", "load_run", "prepare_scene"]
 
@@ -62,9 +62,18 @@ def prepare_scene(scene_path, cfg: TrainConfig):
 
 
 # Keys a resumed run may change: they do not alter what was trained so far.
-RESUME_MAY_CHANGE = {"iterations", "device", "backend", "checkpoint_interval", "keep_checkpoints",
-                     "log_interval", "divergence_factor", "max_rollbacks", "rollback_lr_factor",
-                     "mesh"}
+RESUME_MAY_CHANGE = {
+    "iterations",
+    "device",
+    "backend",
+    "checkpoint_interval",
+    "keep_checkpoints",
+    "log_interval",
+    "divergence_factor",
+    "max_rollbacks",
+    "rollback_lr_factor",
+    "mesh",
+}
 
 
 def prepare_run_dir(out: Path, *, resume: bool, overwrite: bool) -> None:
@@ -72,24 +81,31 @@ def prepare_run_dir(out: Path, *, resume: bool, overwrite: bool) -> None:
     with, or (``overwrite``) a run folder to clear. Anything else is refused: a run folder
     holds one run."""
     if resume and overwrite:
-        raise ConfigError("--resume and --overwrite exclude each other: continue the run in the "
-                          "folder, or replace it")
+        raise ConfigError(
+            "--resume and --overwrite exclude each other: continue the run in the "
+            "folder, or replace it"
+        )
     if out.exists() and not out.is_dir():
         raise OutputError(f"{out}: cannot use it as the run folder: it is a file")
     entries = sorted(p.name for p in out.iterdir()) if out.is_dir() else []
     is_run = (out / "config.json").is_file()
     if entries and resume and not is_run:
-        raise ConfigError(f"{out}: --resume needs a triags run folder, and this one has no "
-                          f"config.json")
+        raise ConfigError(
+            f"{out}: --resume needs a triags run folder, and this one has no config.json"
+        )
     if entries and not resume:
         if not overwrite:
             shown = ", ".join(entries[:4]) + (", ..." if len(entries) > 4 else "")
-            raise ConfigError(f"{out}: the run folder is not empty ({shown}); pass --resume to "
-                              f"continue the run in it, --overwrite to replace it, or give "
-                              f"another -o")
+            raise ConfigError(
+                f"{out}: the run folder is not empty ({shown}); pass --resume to "
+                f"continue the run in it, --overwrite to replace it, or give "
+                f"another -o"
+            )
         if not is_run:
-            raise ConfigError(f"{out}: --overwrite clears only a triags run folder (one with a "
-                              f"config.json), and this is not one; give an empty or new -o")
+            raise ConfigError(
+                f"{out}: --overwrite clears only a triags run folder (one with a "
+                f"config.json), and this is not one; give an empty or new -o"
+            )
         for name in entries:
             p = out / name
             shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
@@ -106,22 +122,37 @@ def _flat(d: dict, prefix: str = "") -> dict:
     return out
 
 
-def _resume_config(out: Path, scene_path: Path, method, preset, iterations, downscale,
-                   eval_split, overrides, notes: list) -> TrainConfig:
+def _resume_config(
+    out: Path,
+    scene_path: Path,
+    method,
+    preset,
+    iterations,
+    downscale,
+    eval_split,
+    overrides,
+    notes: list,
+) -> TrainConfig:
     """The stored config of the run in ``out`` with what the user asks now applied where a
     resumed run can take it (:data:`RESUME_MAY_CHANGE`); anything else that differs is refused
     with the reason. What was applied is appended to ``notes``."""
     cfg = load_config(out / "config.json")
     where = out / "config.json"
     if cfg.scene_path and Path(cfg.scene_path).resolve() != scene_path.resolve():
-        raise ConfigError(f"{where}: this run was trained on {cfg.scene_path}, not on "
-                          f"{scene_path}; a resumed run keeps its scene (use a new -o)")
+        raise ConfigError(
+            f"{where}: this run was trained on {cfg.scene_path}, not on "
+            f"{scene_path}; a resumed run keeps its scene (use a new -o)"
+        )
     if method is not None and method != cfg.method:
-        raise ConfigError(f"{where}: this run trains method {cfg.method!r}; a resumed run keeps "
-                          f"its method (asked: {method!r}; use a new -o)")
+        raise ConfigError(
+            f"{where}: this run trains method {cfg.method!r}; a resumed run keeps "
+            f"its method (asked: {method!r}; use a new -o)"
+        )
     if preset not in (None, "auto") and preset != cfg.preset:
-        raise ConfigError(f"{where}: this run uses preset {cfg.preset!r}; a resumed run keeps "
-                          f"its preset (asked: {preset!r})")
+        raise ConfigError(
+            f"{where}: this run uses preset {cfg.preset!r}; a resumed run keeps "
+            f"its preset (asked: {preset!r})"
+        )
     asked = _flat(dict(overrides or {}))
     if iterations is not None:
         asked["iterations"] = int(iterations)
@@ -137,9 +168,11 @@ def _resume_config(out: Path, scene_path: Path, method, preset, iterations, down
         if have[key] == value:
             continue
         if key.split(".")[0] not in RESUME_MAY_CHANGE:
-            raise ConfigError(f"{where}: {key} is {have[key]!r} in this run; a resumed run "
-                              f"cannot change it to {value!r} (it would no longer be the run that "
-                              f"was trained; use a new -o)")
+            raise ConfigError(
+                f"{where}: {key} is {have[key]!r} in this run; a resumed run "
+                f"cannot change it to {value!r} (it would no longer be the run that "
+                f"was trained; use a new -o)"
+            )
         changes[key] = value
     if not changes:
         return cfg
@@ -152,17 +185,40 @@ def _resume_config(out: Path, scene_path: Path, method, preset, iterations, down
             d[node] = value
     new = TrainConfig.from_dict(d)
     validate(new)
-    notes += [f"resume: {key} {have[key]!r} -> {value!r} (applied)" for key, value in changes.items()]
+    notes += [
+        f"resume: {key} {have[key]!r} -> {value!r} (applied)" for key, value in changes.items()
+    ]
     return new
 
 
-def _config_for(scene_path, out: Path, method, preset, iterations, downscale, eval_split, device,
-                resume, overrides, cpu_scale=None, notes=None) -> TrainConfig:
+def _config_for(
+    scene_path,
+    out: Path,
+    method,
+    preset,
+    iterations,
+    downscale,
+    eval_split,
+    device,
+    resume,
+    overrides,
+    cpu_scale=None,
+    notes=None,
+) -> TrainConfig:
     from ..data import detect_format
 
     if resume and (out / "config.json").is_file():
-        return _resume_config(out, scene_path, method, preset, iterations, downscale,
-                              eval_split, overrides, [] if notes is None else notes)
+        return _resume_config(
+            out,
+            scene_path,
+            method,
+            preset,
+            iterations,
+            downscale,
+            eval_split,
+            overrides,
+            [] if notes is None else notes,
+        )
     fmt = detect_format(Path(scene_path).expanduser())
     ov = dict(overrides or {})
     if iterations is not None:
@@ -171,15 +227,33 @@ def _config_for(scene_path, out: Path, method, preset, iterations, downscale, ev
         ov["downscale"] = int(downscale)
     if eval_split is not None:
         ov["eval_split"] = bool(eval_split)
-    return build_config(method or DEFAULT_METHOD, preset or "auto", scene_format=fmt,
-                        device=device, cpu_scale=cpu_scale, overrides=ov)
+    return build_config(
+        method or DEFAULT_METHOD,
+        preset or "auto",
+        scene_format=fmt,
+        device=device,
+        cpu_scale=cpu_scale,
+        overrides=ov,
+    )
 
 
-def run_pipeline(scene_path, out_dir, *, method: str | None = None, preset: str | None = None,
-                 iterations: int | None = None, downscale: int | None = None,
-                 eval_split: bool | None = None, device: str | None = None, resume: bool = False,
-                 overwrite: bool = False, mesh: bool = True, overrides: dict | None = None,
-                 progress: bool = True, cpu_scale: bool | None = None) -> dict:
+def run_pipeline(
+    scene_path,
+    out_dir,
+    *,
+    method: str | None = None,
+    preset: str | None = None,
+    iterations: int | None = None,
+    downscale: int | None = None,
+    eval_split: bool | None = None,
+    device: str | None = None,
+    resume: bool = False,
+    overwrite: bool = False,
+    mesh: bool = True,
+    overrides: dict | None = None,
+    progress: bool = True,
+    cpu_scale: bool | None = None,
+) -> dict:
     """Train, render the test views, mesh, score and report. Returns the metrics dict
     (also written to ``OUT/metrics.json``). See the module docstring for the folder layout.
 
@@ -194,26 +268,44 @@ def run_pipeline(scene_path, out_dir, *, method: str | None = None, preset: str 
     from ..train.trainer import Trainer
 
     t_start = time.perf_counter()
+    configure_threads()  # TRIAGS_THREADS
     out = Path(out_dir).expanduser()
     scene_path = Path(scene_path).expanduser()
     device = _pick_device(device)
     prepare_run_dir(out, resume=resume, overwrite=overwrite)
     notes: list[str] = []
-    cfg = _config_for(scene_path, out, method, preset, iterations, downscale, eval_split, device,
-                      resume, overrides, cpu_scale, notes)
+    cfg = _config_for(
+        scene_path,
+        out,
+        method,
+        preset,
+        iterations,
+        downscale,
+        eval_split,
+        device,
+        resume,
+        overrides,
+        cpu_scale,
+        notes,
+    )
     if resume and cfg.device != device and device:
         cfg.device = device
     scene = prepare_scene(scene_path, cfg)
     cfg.scene_path, cfg.scene_format = str(scene_path.resolve()), scene.format
     c0 = scene.train_cameras[0]
-    _say(f"{scene.format} scene {scene_path}: {len(scene.train_cameras)} train / "
-         f"{len(scene.test_cameras)} test views at {c0.width}x{c0.height}; method {cfg.method}, "
-         f"preset {cfg.preset}, {cfg.iterations} steps on {cfg.device}", progress)
+    _say(
+        f"{scene.format} scene {scene_path}: {len(scene.train_cameras)} train / "
+        f"{len(scene.test_cameras)} test views at {c0.width}x{c0.height}; method {cfg.method}, "
+        f"preset {cfg.preset}, {cfg.iterations} steps on {cfg.device}",
+        progress,
+    )
 
     trainer = Trainer(cfg, scene, out, progress=progress, resume=resume)
     if trainer.step > cfg.iterations:
-        raise ConfigError(f"{out}: the run is at step {trainer.step}; {cfg.iterations} "
-                          f"iterations would end before it")
+        raise ConfigError(
+            f"{out}: the run is at step {trainer.step}; {cfg.iterations} "
+            f"iterations would end before it"
+        )
     cfg.save(out / "config.json")  # only once the run it describes can go on
     for note in notes:
         _say(note, progress)
@@ -227,9 +319,14 @@ def run_pipeline(scene_path, out_dir, *, method: str | None = None, preset: str 
     model.save_ply(out / "point_cloud.ply")
 
     metrics: dict = {
-        "scene": str(scene_path), "format": scene.format, "method": cfg.method,
-        "preset": cfg.preset, "device": cfg.device, "iterations": cfg.iterations,
-        "resolution": [c0.width, c0.height], "downscale": cfg.downscale,
+        "scene": str(scene_path),
+        "format": scene.format,
+        "method": cfg.method,
+        "preset": cfg.preset,
+        "device": cfg.device,
+        "iterations": cfg.iterations,
+        "resolution": [c0.width, c0.height],
+        "downscale": cfg.downscale,
         "train": {
             "seconds": round(trainer.elapsed, 3),
             "wall_seconds_this_session": round(train_s, 3),
@@ -249,9 +346,16 @@ def run_pipeline(scene_path, out_dir, *, method: str | None = None, preset: str 
 
         _say("fusing depth maps into a mesh (TSDF)", progress)
         t = time.perf_counter()
-        mesh_obj, info = extract_mesh(model, scene, cfg.mesh, backend=cfg.backend,
-                                      kernel_size=cfg.kernel_size, use_filter_3d=cfg.filter_3d,
-                                      progress=progress, out_path=out / "mesh.ply")
+        mesh_obj, info = extract_mesh(
+            model,
+            scene,
+            cfg.mesh,
+            backend=cfg.backend,
+            kernel_size=cfg.kernel_size,
+            use_filter_3d=cfg.filter_3d,
+            progress=progress,
+            out_path=out / "mesh.ply",
+        )
         info["seconds"] = round(time.perf_counter() - t, 3)
         metrics["mesh"] = info
         metrics["geometry"] = score_mesh(out / "mesh.ply", scene, info)
@@ -261,9 +365,17 @@ def run_pipeline(scene_path, out_dir, *, method: str | None = None, preset: str 
 
     from .report import write_report
 
-    write_report(out, metrics=metrics, log_rows=trainer.log_rows, views=views, mesh=mesh_obj,
-                 config=cfg.to_dict(), cameras=scene.train_cameras, center=scene.center,
-                 radius=scene.radius)
+    write_report(
+        out,
+        metrics=metrics,
+        log_rows=trainer.log_rows,
+        views=views,
+        mesh=mesh_obj,
+        config=cfg.to_dict(),
+        cameras=scene.train_cameras,
+        center=scene.center,
+        radius=scene.radius,
+    )
     _say(f"done in {metrics['total_seconds']:.0f} s: {out}/report.html", progress)
     return metrics
 
@@ -282,8 +394,11 @@ def render_views(trainer, scene, out: Path, progress: bool = False, max_grid: in
     import imageio.v2 as imageio
 
     split = "test" if scene.test_cameras else "train"
-    cams = list(scene.test_cameras) if scene.test_cameras else \
-        list(scene.train_cameras)[:: max(1, len(scene.train_cameras) // max_grid)][:max_grid]
+    cams = (
+        list(scene.test_cameras)
+        if scene.test_cameras
+        else list(scene.train_cameras)[:: max(1, len(scene.train_cameras) // max_grid)][:max_grid]
+    )
     rdir, gdir = out / "renders" / "test", out / "renders" / "test_gt"
     rdir.mkdir(parents=True, exist_ok=True)
     gdir.mkdir(parents=True, exist_ok=True)
@@ -296,23 +411,32 @@ def render_views(trainer, scene, out: Path, progress: bool = False, max_grid: in
         gt = scene.image(cam).cpu().numpy()
         name = _safe(cam.name)
         for folder, a in ((rdir, img), (gdir, np.clip(gt, 0, 1))):
-            atomic_write(folder / f"{name}.png",
-                         lambda p, a=a: imageio.imwrite(p, (a * 255 + 0.5).astype(np.uint8)),
-                         "rendered view")
+            atomic_write(
+                folder / f"{name}.png",
+                lambda p, a=a: imageio.imwrite(p, (a * 255 + 0.5).astype(np.uint8)),
+                "rendered view",
+            )
         names.append(name)
         if i % step == 0 and len(grid) < max_grid:
-            grid.append({"name": name, "gt": gt, "render": img,
-                         "depth": r.median_depth[..., 0].cpu().numpy(),
-                         "alpha": r.alpha[..., 0].cpu().numpy(),
-                         "normal": r.normal.cpu().numpy()})
+            grid.append(
+                {
+                    "name": name,
+                    "gt": gt,
+                    "render": img,
+                    "depth": r.median_depth[..., 0].cpu().numpy(),
+                    "alpha": r.alpha[..., 0].cpu().numpy(),
+                    "normal": r.normal.cpu().numpy(),
+                }
+            )
     return {"split": split, "names": names, "grid": grid}
 
 
 def _score_images(out: Path, views: dict, device: str) -> dict:
     from ..eval.images import score_image_dirs
 
-    res = score_image_dirs(str(out / "renders" / "test"), str(out / "renders" / "test_gt"),
-                           lpips="3dgs", device="cpu")
+    res = score_image_dirs(
+        str(out / "renders" / "test"), str(out / "renders" / "test_gt"), lpips="3dgs", device="cpu"
+    )
     res["split"] = views["split"]
     if views["split"] == "train":
         res["note"] = "no test split in this scene (use --eval): scored on training views"
@@ -330,14 +454,23 @@ def score_mesh(mesh_path: Path, scene, info: dict) -> dict | None:
     from ..eval.geometry import score_geometry
 
     # F1 threshold: the scene's own if it names one, else 1% of the object's diameter
-    thr = float(gt.get("f1_threshold") or (gt.get("meta") or {}).get("f1_threshold")
-                or 0.02 * float(scene.radius))
+    thr = float(
+        gt.get("f1_threshold")
+        or (gt.get("meta") or {}).get("f1_threshold")
+        or 0.02 * float(scene.radius)
+    )
     box = gt.get("scoring_box")
     # the visible-surface points say where completeness is measured; accuracy goes to the exact
     # object surface when the scene has it (see triags.eval.geometry on point-to-point floors)
     surf = gt.get("mesh") if gt.get("points") else None
-    res = score_geometry(str(mesh_path), str(ref), threshold=thr, box=box, n_samples=100_000,
-                         gt_surface_path=None if surf is None else str(surf))
+    res = score_geometry(
+        str(mesh_path),
+        str(ref),
+        threshold=thr,
+        box=box,
+        n_samples=100_000,
+        gt_surface_path=None if surf is None else str(surf),
+    )
     res["reference"] = str(ref)
     return res
 
@@ -377,8 +510,10 @@ def load_run(run_dir, device: str | None = None):
     cfg = load_config(run / "config.json")
     scene_path = cfg.scene_path
     if not scene_path or not Path(scene_path).exists():
-        raise DatasetError(f"{run / 'config.json'}: the scene it was trained on ({scene_path}) "
-                           f"is not there any more")
+        raise DatasetError(
+            f"{run / 'config.json'}: the scene it was trained on ({scene_path}) "
+            f"is not there any more"
+        )
     if device:
         cfg.device = _pick_device(device)
     ply = run / "point_cloud.ply"
@@ -386,8 +521,12 @@ def load_run(run_dir, device: str | None = None):
         raise DatasetError(f"{ply}: no trained model here (did training finish?)")
     from ..data import load_scene
 
-    scene = load_scene(scene_path, downscale=cfg.downscale or 1, eval_split=cfg.eval_split,
-                       white_background=cfg.white_background)
+    scene = load_scene(
+        scene_path,
+        downscale=cfg.downscale or 1,
+        eval_split=cfg.eval_split,
+        white_background=cfg.white_background,
+    )
     model = GaussianModel.load_ply(ply, device=cfg.device)
     return cfg, scene, model
 
@@ -401,9 +540,13 @@ class _ModelRenderer:
     def render(self, cam):
         from ..render import render_camera
 
-        return render_camera(self.model.render_inputs(use_filter_3d=self.cfg.filter_3d), cam,
-                             self.scene.background, backend=self.cfg.backend,
-                             kernel_size=self.cfg.kernel_size)
+        return render_camera(
+            self.model.render_inputs(use_filter_3d=self.cfg.filter_3d),
+            cam,
+            self.scene.background,
+            backend=self.cfg.backend,
+            kernel_size=self.cfg.kernel_size,
+        )
 
 
 def render_run(run_dir, out_dir=None, *, device: str | None = None, progress: bool = True) -> dict:
@@ -415,13 +558,22 @@ def render_run(run_dir, out_dir=None, *, device: str | None = None, progress: bo
     out = Path(out_dir or run_dir)
     views = render_views(_ModelRenderer(cfg, scene, model), scene, out, progress)
     res = _score_images(out, views, cfg.device)
-    _say(f"rendered {len(views['names'])} {views['split']} views to {out / 'renders'}: PSNR "
-         f"{res['psnr']:.2f} dB, SSIM {res['ssim']:.4f}", progress)
+    _say(
+        f"rendered {len(views['names'])} {views['split']} views to {out / 'renders'}: PSNR "
+        f"{res['psnr']:.2f} dB, SSIM {res['ssim']:.4f}",
+        progress,
+    )
     return res
 
 
-def mesh_run(run_dir, out_path=None, *, device: str | None = None, overrides: dict | None = None,
-             progress: bool = True) -> dict:
+def mesh_run(
+    run_dir,
+    out_path=None,
+    *,
+    device: str | None = None,
+    overrides: dict | None = None,
+    progress: bool = True,
+) -> dict:
     """Fuse a trained run's depth maps into a mesh (``triags mesh RUN_DIR``)."""
     import dataclasses
 
@@ -430,9 +582,16 @@ def mesh_run(run_dir, out_path=None, *, device: str | None = None, overrides: di
     cfg, scene, model = load_run(run_dir, device)
     mcfg = dataclasses.replace(cfg.mesh, **(overrides or {}))
     out_path = Path(out_path or Path(run_dir) / "mesh.ply")
-    _, info = extract_mesh(model, scene, mcfg, backend=cfg.backend, kernel_size=cfg.kernel_size,
-                           use_filter_3d=cfg.filter_3d, progress=progress, out_path=out_path)
+    _, info = extract_mesh(
+        model,
+        scene,
+        mcfg,
+        backend=cfg.backend,
+        kernel_size=cfg.kernel_size,
+        use_filter_3d=cfg.filter_3d,
+        progress=progress,
+        out_path=out_path,
+    )
     info["path"] = str(out_path)
     info["geometry"] = score_mesh(out_path, scene, info)
     return info
-
