@@ -24,6 +24,7 @@ import re
 import numpy as np
 
 from triags.errors import ConfigError, DatasetError
+from triags.outputs import write_json
 
 PROTOCOLS = ("generic", "dtu", "tnt", "nerf", "mip360")
 
@@ -81,8 +82,7 @@ def _images(run_dir: str, lpips: str | None):
     if not (os.path.isdir(rd) and os.path.isdir(gd)):
         return None
     r = score_image_dirs(rd, gd, lpips=lpips)
-    with open(os.path.join(run_dir, "per_view.json"), "w") as f:
-        json.dump(r["per_view"], f, indent=2)
+    write_json(os.path.join(run_dir, "per_view.json"), r["per_view"], "per-view scores")
     return {k: v for k, v in r.items() if k != "per_view"}
 
 
@@ -162,7 +162,6 @@ def run(args) -> int:
         except json.JSONDecodeError as e:
             raise DatasetError(f"{path}: not valid JSON ({e}); move it away to re-score") from e
     metrics["eval"] = result
-    with open(path, "w") as f:
-        json.dump(metrics, f, indent=2, default=float)
+    write_json(path, metrics, "metrics", default=float)
     print(json.dumps(result, indent=2, default=float))
     return 0

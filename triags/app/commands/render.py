@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from triags.errors import ConfigError
+from triags.outputs import atomic_write
 from triags.render.scenes import builtin_camera, builtin_scene
 
 
@@ -85,7 +86,7 @@ def run(args) -> int:
     out = Path(args.builtin)
     if out.parent and not out.parent.exists():
         raise ConfigError(f"output folder {out.parent} does not exist")
-    iio.imwrite(out, panel(res))
+    atomic_write(out, lambda p: iio.imwrite(p, panel(res)), "render")
     print(
         f"wrote {out} ({res.backend} backend, {(res.radii > 0).sum().item()} of "
         f"{args.gaussians} Gaussians visible; colour | depth | normal)"
