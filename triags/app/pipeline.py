@@ -208,6 +208,11 @@ def _config_for(
     from ..data import detect_format
 
     if resume and (out / "config.json").is_file():
+        if cpu_scale is not None:
+            raise ConfigError(
+                f"{out / 'config.json'}: a resumed run keeps its recipe; --no-cpu-scale applies "
+                f"to new runs only"
+            )
         return _resume_config(
             out,
             scene_path,

@@ -14,6 +14,26 @@
 Every kernel is held to a PyTorch definition (beside its caller) by the tests.
 """
 
-from .build import available, build_dir, load
-
 __all__ = ["available", "build_dir", "load"]
+
+
+# Thin forwards rather than re-exports, so that ``python -m triags.native.build`` runs a module
+# the package has not imported yet.
+def load(verbose: bool = False):
+    """The compiled CPU module, built on first use (:func:`triags.native.build.load`)."""
+    from . import build
+
+    return build.load(verbose)
+
+
+def available() -> bool:
+    """Whether the CPU extension loads here (:func:`triags.native.build.available`)."""
+    from . import build
+
+    return build.available()
+
+
+def build_dir():
+    from . import build
+
+    return build.build_dir()
