@@ -14,6 +14,7 @@ Run folder layout (fixed; the suite runner and ``triags eval`` read it)::
 
 from __future__ import annotations
 
+import json
 import math
 import resource
 import shutil
@@ -322,6 +323,9 @@ def run_pipeline(
     train_s = time.perf_counter() - t0
     model = trainer.model
     model.save_ply(out / "point_cloud.ply")
+    cameras = trainer.refined_cameras()
+    if trainer.poses is not None:
+        save_refined_cameras(out / "cameras_refined.json", scene.train_cameras, cameras)
 
     metrics: dict = {
         "scene": str(scene_path),
@@ -360,6 +364,7 @@ def run_pipeline(
             use_filter_3d=cfg.filter_3d,
             progress=progress,
             out_path=out / "mesh.ply",
+            cameras=cameras,
         )
         info["seconds"] = round(time.perf_counter() - t, 3)
         metrics["mesh"] = info
@@ -383,6 +388,46 @@ def run_pipeline(
     )
     _say(f"done in {metrics['total_seconds']:.0f} s: {out}/report.html", progress)
     return metrics
+
+
+# -- refined cameras ---------------------------------------------------------------------------
+def save_refined_cameras(path: Path, initial, refined) -> None:
+    """``cameras_refined.json``: per training view its intrinsics and the world-to-camera pose
+    as given and as refined (OpenCV axes, as triags.cameras)."""
+    write_json(
+        path,
+        {
+            "convention": "world-to-camera 4x4, OpenCV axes, pixel centres at +0.5",
+            "views": [
+                {
+                    "name": a.name,
+                    "K": a.K.tolist(),
+                    "viewmat_initial": a.viewmat.tolist(),
+                    "viewmat_refined": b.viewmat.tolist(),
+                }
+                for a, b in zip(initial, refined)
+            ],
+        },
+        "refined cameras",
+    )
+
+
+def load_refined_cameras(path: Path, cameras):
+    """The training cameras with the poses of ``cameras_refined.json`` (None without one)."""
+    import dataclasses
+
+    if not path.is_file():
+        return None
+    try:
+        views = {v["name"]: v for v in json.loads(path.read_text())["views"]}
+        return [
+            dataclasses.replace(
+                c, viewmat=torch.tensor(views[c.name]["viewmat_refined"], dtype=torch.float64)
+            )
+            for c in cameras
+        ]
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+        raise DatasetError(f"{path}: not a readable refined-camera file ({e})") from None
 
 
 # -- pieces ------------------------------------------------------------------------------------
@@ -596,6 +641,7 @@ def mesh_run(
         use_filter_3d=cfg.filter_3d,
         progress=progress,
         out_path=out_path,
+        cameras=load_refined_cameras(Path(run_dir) / "cameras_refined.json", scene.train_cameras),
     )
     info["path"] = str(out_path)
     info["geometry"] = score_mesh(out_path, scene, info)

@@ -48,8 +48,10 @@ def extract_mesh(
     use_filter_3d: bool = True,
     progress: bool = False,
     out_path: str | Path | None = None,
+    cameras=None,
 ):
-    """Fuse the model's median depth over ``scene.train_cameras``.
+    """Fuse the model's median depth over ``scene.train_cameras`` (or ``cameras``: the same
+    views with refined poses).
 
     Returns ``(mesh, info)``: a legacy Open3D ``TriangleMesh`` and a dict with the fusion
     parameters, vertex/triangle counts and the number of views used. Writes ``out_path`` if given.
@@ -57,12 +59,13 @@ def extract_mesh(
     from tqdm import tqdm
 
     params = params_for_scene(scene, mesh_cfg)
+    cams = list(scene.train_cameras if cameras is None else cameras)
     bg = scene.background
     use_masks = scene.has_masks() if hasattr(scene, "has_masks") else False
 
     def frames():
         for cam in tqdm(
-            scene.train_cameras,
+            cams,
             desc="mesh: fuse depth",
             disable=not progress,
             unit="view",
@@ -101,7 +104,7 @@ def extract_mesh(
     )
     info = {
         "tsdf": params.to_dict(),
-        "views": len(scene.train_cameras),
+        "views": len(cams),
         "masks": bool(use_masks),
         "triangles_raw": int(n_raw),
         "triangles": int(len(mesh.triangles)),

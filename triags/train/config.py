@@ -174,6 +174,15 @@ class TrainConfig:
     tggc: TGGCConfig = field(default_factory=TGGCConfig)
     """TriaGS's triangulation consensus term (off unless the method preset turns it on)."""
 
+    pose_opt: bool = False
+    """Correct the training cameras' poses while training (triags.model.poses)."""
+    pose_lr: float = 1e-3
+    """Adam learning rate of the pose increments (radians; translations in scene extents)."""
+    pose_from_frac: float = 0.1
+    """The poses start moving after this fraction of the run (the Gaussians first take shape)."""
+    pose_fixed_view: int | None = 0
+    """The training view whose pose stays fixed (the gauge); None: none."""
+
     checkpoint_interval: int = 1000
     """Real steps between checkpoints (not rescaled: disk I/O cost is per checkpoint)."""
     keep_checkpoints: int = 2

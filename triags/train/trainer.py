@@ -31,6 +31,7 @@ from ..losses.terms import MultiViewState, MultiViewTerms
 from ..model.appearance import DecoupledAppearance, ExposureModel
 from ..model.densify import DensifyConfig, DensifyStrategy
 from ..model.gaussians import GaussianModel
+from ..model.poses import PoseCorrections
 from ..render import render_camera
 from .checkpoint import load_latest, save_checkpoint
 from .config import TrainConfig
@@ -90,7 +91,6 @@ class Trainer:
         self.cameras = list(scene.train_cameras)
         self.extent = float(scene.extent)
         self.bg = scene.background.to(self.device, torch.float32)
-        self._cam_cache: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
         self._ssim_cache: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}  # gt_ssim_stats
 
         pts, cols = scene.points, scene.point_colors
@@ -134,6 +134,13 @@ class Trainer:
             )
         if app_params:
             self.app_optimizer = torch.optim.Adam(app_params, betas=(0.9, 0.99), eps=1e-15)
+        self.poses = self.pose_optimizer = None
+        if cfg.pose_opt:
+            self.poses = PoseCorrections(
+                len(self.cameras), cfg.pose_fixed_view, trans_scale=self.extent
+            ).to(self.device)
+            self.pose_optimizer = torch.optim.Adam(self.poses.parameters(), lr=cfg.pose_lr)
+        self._pose_from = int(round(cfg.pose_from_frac * self.sched.iterations))
         self.densifier = DensifyStrategy(self._densify_config(), self.extent, generator=self.gen)
         self.mv_terms = MultiViewTerms(
             cfg.multi_view,
@@ -144,7 +151,7 @@ class Trainer:
             cpu=self.device.type == "cpu",
         )
         self._mv_state: MultiViewState | None = None
-        self._view_index = {id(c): i for i, c in enumerate(self.cameras)}
+        self._view_index = {c.uid: i for i, c in enumerate(self.cameras)}
         self.timing_mv_render = 0.0  # seconds rendering the multi-view terms' neighbour views
 
         self.step = 0
@@ -265,16 +272,6 @@ class Trainer:
         return lr_xyz * self.lr_scale
 
     # -- per-view data -------------------------------------------------------------------------
-    def cam_tensors(self, cam) -> tuple[torch.Tensor, torch.Tensor]:
-        """(viewmat (4,4), K (3,3)) float32 on the training device, cached per view."""
-        key = id(cam)
-        if key not in self._cam_cache:
-            self._cam_cache[key] = (
-                cam.viewmat.to(self.device, torch.float32),
-                cam.K.to(self.device, torch.float32),
-            )
-        return self._cam_cache[key]
-
     def gt_image(self, cam) -> torch.Tensor:
         """(H, W, 3) training image on the device (the scene's LRU cache bounds host memory)."""
         return self.scene.image(cam).to(self.device, torch.float32)
@@ -334,7 +331,7 @@ class Trainer:
             "multiview": 0.0,
         }
         if c.lambda_depth_normal > 0 and step >= self.sched.regularization_from_iter:
-            _, K = self.cam_tensors(cam)
+            K = cam.K.to(self.device, torch.float32)
             dn = depth_normal_loss(
                 r.normal, r.depth, r.median_depth, K, median_weight=c.depth_normal_median_weight
             )
@@ -364,26 +361,37 @@ class Trainer:
         terms = self.mv_terms
         if not terms.enabled:
             return None, {}
-        state, i = self.mv_state, self._view_index[id(cam)]
+        state, i = self.mv_state, self._view_index[cam.uid]
         terms.observe(state, step, i, render)
         j = terms.pick_neighbor(state, step, i, self.gen)
         if j is None:
             return None, {}
+        cams = _PosedViews(self, step)
         t0 = time.perf_counter()
-        nb_render = self.render(self.cameras[j])
+        nb_render = self.render(cams[j])
         self.timing_mv_render += time.perf_counter() - t0
         return terms(
             state,
             step,
-            self.cameras,
+            cams,
             i,
             render,
             j,
             nb_render,
             self.gt_image(cam),
-            self.gt_image(self.cameras[j]),
+            self.gt_image(cams[j]),
             self.gen,
         )
+
+    def _posed(self, cam, step: int):
+        """``cam`` with its pose correction once the poses move (the same camera otherwise)."""
+        if self.poses is None or step <= self._pose_from:
+            return cam
+        return self.poses.camera(cam, self._view_index[cam.uid])
+
+    def refined_cameras(self) -> list:
+        """The training cameras with the learned pose corrections (detached)."""
+        return list(self.cameras) if self.poses is None else self.poses.corrected(self.cameras)
 
     # -- the loop --------------------------------------------------------------------------
     def train_step(self) -> dict | None:
@@ -393,7 +401,7 @@ class Trainer:
         lr_xyz = self._set_lrs(step)
         if step % self.sched.sh_increase_interval == 0:
             self.model.oneup_sh_degree()
-        cam = self._next_camera()
+        cam = self._posed(self._next_camera(), step)
         r = self.render(cam)
         t1 = time.perf_counter()
         loss, terms = self._losses(step, cam, r)
@@ -413,9 +421,13 @@ class Trainer:
             self.optimizer.step()
             if self.app_optimizer is not None:
                 self.app_optimizer.step()
+            if self.pose_optimizer is not None and step > self._pose_from:
+                self.pose_optimizer.step()
         self.optimizer.zero_grad(set_to_none=True)
         if self.app_optimizer is not None:
             self.app_optimizer.zero_grad(set_to_none=True)
+        if self.pose_optimizer is not None:
+            self.pose_optimizer.zero_grad(set_to_none=True)
         t5 = time.perf_counter()
 
         for k, dt in zip(PHASES, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4)):
@@ -644,6 +656,12 @@ class Trainer:
             "config": self.cfg.to_dict(),
             # the multi-view terms' depth cache and pixel sampler (pgsr/triags resume bit-for-bit)
             "multiview": None if self._mv_state is None else self._mv_state.state_dict(),
+            "poses": None
+            if self.poses is None
+            else {
+                "delta": self.poses.delta.detach().clone(),
+                "optimizer": copy.deepcopy(self.pose_optimizer.state_dict()),
+            },
         }
 
     def load_state(self, s: dict) -> None:
@@ -666,6 +684,10 @@ class Trainer:
         self.log_rows = [dict(r) for r in s["log_rows"]]
         self.events = list(s.get("events", []))
         self.elapsed = float(s.get("elapsed", 0.0))
+        if self.poses is not None and s.get("poses"):
+            with torch.no_grad():
+                self.poses.delta.copy_(s["poses"]["delta"])
+            self.pose_optimizer.load_state_dict(s["poses"]["optimizer"])
         self._mv_state = None  # rebuilt on first use, then filled from the checkpoint if it has one
         if s.get("multiview") is not None:
             self.mv_state.load_state_dict(s["multiview"], self.device)
@@ -692,3 +714,20 @@ class Trainer:
         """Mean seconds per step in each phase."""
         n = max(self.timed_steps, 1)
         return {k: v / n for k, v in self.timing.items()}
+
+
+class _PosedViews:
+    """The training cameras as the multi-view terms see them this step: corrected where the
+    poses move, built on access (a step reads the reference, the rendered neighbour and TGGC's
+    cached ones)."""
+
+    def __init__(self, trainer: Trainer, step: int):
+        self.trainer, self.step, self._done = trainer, step, {}
+
+    def __getitem__(self, k: int):
+        if k not in self._done:
+            self._done[k] = self.trainer._posed(self.trainer.cameras[k], self.step)
+        return self._done[k]
+
+    def __len__(self) -> int:
+        return len(self.trainer.cameras)

@@ -75,6 +75,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "extend it, options that would change what was trained are refused",
     )
     p.add_argument(
+        "--pose-opt",
+        choices=["on", "off"],
+        default=None,
+        help="correct the cameras' poses while training (default off; the refined poses go to "
+        "OUT/cameras_refined.json and into the mesh)",
+    )
+    p.add_argument(
         "--overwrite",
         action="store_true",
         help="clear OUT first (only a triags run folder); without it a non-empty OUT is refused",
@@ -102,6 +109,8 @@ def run(args) -> int:
     from triags.app.pipeline import run_pipeline
 
     ov = dict(args.set)
+    if args.pose_opt is not None:
+        ov["pose_opt"] = args.pose_opt == "on"
     if args.seed is not None:
         ov["seed"] = args.seed
     m = run_pipeline(
