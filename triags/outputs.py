@@ -44,6 +44,10 @@ def atomic_write(path, write: Callable[[Path], object], what: str = "file") -> P
     parent = ensure_dir(path.parent, f"folder of the {what}")
     fd, name = tempfile.mkstemp(dir=parent, prefix=f".{path.name}.", suffix=f".tmp{path.suffix}")
     os.close(fd)
+    # mkstemp makes the file private (0600); outputs get the mode any new file would
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(name, 0o666 & ~umask)
     tmp = Path(name)
     try:
         ok = write(tmp)

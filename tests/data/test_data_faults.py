@@ -46,16 +46,18 @@ def test_a_damaged_png_is_found_when_the_scene_loads(dtu_scene, tmp_path):
 
 
 @pytest.mark.parametrize("suffix", [".jpg", ".png"])
-def test_exif_orientation_is_honoured(tmp_path, suffix):
-    """A phone photo stored landscape with 'rotate 90 degrees' (orientation 6) is portrait."""
+def test_exif_orientation_is_honoured_where_asked(tmp_path, suffix):
+    """A phone photo stored landscape with 'rotate 90 degrees' (orientation 6) is portrait when
+    oriented; calibrated scenes read the stored pixels, as COLMAP calibrates them."""
     a = np.zeros((20, 30, 3), np.uint8)
     a[:, :10] = 255  # the stored image's left third is white
     exif = Image.Exif()
     exif[0x0112] = 6
     p = tmp_path / f"phone{suffix}"
     Image.fromarray(a).save(p, exif=exif)
-    assert image_size(p) == (20, 30)
-    img = read_image(p)
+    assert image_size(p) == (30, 20) and read_image(p).shape == (20, 30, 3)
+    assert image_size(p, orient=True) == (20, 30)
+    img = read_image(p, orient=True)
     assert img.shape == (30, 20, 3)
     # orientation 6: the stored left edge becomes the top
     assert img[:8].mean() > 0.9 and img[-8:].mean() < 0.1

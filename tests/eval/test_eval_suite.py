@@ -8,7 +8,7 @@ import pytest
 from tests.helpers.eval_scenes import DTU_SCALE, make_dtu, write_mesh
 from tests.helpers.fake_train import fake_pipeline
 from triags.app import cli, suite
-from triags.errors import DatasetError
+from triags.errors import ConfigError, DatasetError
 from triags.eval import fixtures
 
 
@@ -129,6 +129,35 @@ def test_a_killed_scene_is_recorded_and_the_others_go_on(dtu_root, tmp_path):
     # the summary on disk was written as the scenes ended
     summary = json.load(open(os.path.join(str(tmp_path / "out"), "suite.json")))
     assert len(summary["rows"]) == 3
+
+
+def test_a_scene_row_larger_than_a_pipe_comes_back(dtu_root, tmp_path):
+    flag = os.path.join(dtu_root, "scan1", "BIGFAIL")
+    open(flag, "w").close()
+    try:
+        res = suite.run_suite(
+            "dtu", dtu_root, str(tmp_path / "out"), train_fn=fake_pipeline, scenes=["1"]
+        )
+    finally:
+        os.remove(flag)
+    assert res["rows"][0]["status"] == "failed" and len(res["rows"][0]["error"]) > 300_000
+
+
+def test_the_suite_clears_only_folders_it_made(dtu_root, tmp_path):
+    """-o on the dataset itself is refused; a folder in the way that the suite did not make is
+    an error for that scene, never deleted."""
+    with pytest.raises(ConfigError, match="overlaps its scene folder|is the dataset root"):
+        suite.run_suite("dtu", dtu_root, dtu_root, train_fn=fake_pipeline)
+    out = tmp_path / "out"
+    (out / "scan1").mkdir(parents=True)
+    (out / "scan1" / "mine.txt").write_text("keep")
+    res = suite.run_suite("dtu", dtu_root, str(out), train_fn=fake_pipeline, scenes=["1", "2"])
+    rows = {r["scene"]: r for r in res["rows"]}
+    assert (
+        rows["scan1"]["status"] == "failed" and "not made by triags suite" in rows["scan1"]["error"]
+    )
+    assert (out / "scan1" / "mine.txt").read_text() == "keep"
+    assert rows["scan2"]["status"] == "done"
 
 
 def test_unknown_scene_and_bad_root(dtu_root, tmp_path):

@@ -34,6 +34,8 @@ def fake_pipeline(
     name = os.path.basename(os.path.normpath(scene_path))
     if os.path.isfile(os.path.join(scene_path, "FAIL")):
         raise RuntimeError(f"simulated crash in {name}")
+    if os.path.isfile(os.path.join(scene_path, "BIGFAIL")):  # a row larger than a pipe buffer
+        raise RuntimeError("x" * 300_000)
     if os.path.isfile(os.path.join(scene_path, "KILL")):
         print(f"training {name} until the kill", flush=True)
         os.kill(os.getpid(), signal.SIGKILL)

@@ -21,10 +21,13 @@ STEPS = 40
 
 
 def config():
+    """triags with everything that carries state across steps inside the 40 steps: SH degree
+    rises every 10 steps, densification at step 15, PGSR's terms and TGGC (depth cache, pixel
+    sampler) from step 17."""
     from triags.train.config import build_config
 
     return build_config(
-        "radegs",
+        "triags",
         "none",
         device="cpu",
         overrides={
@@ -35,8 +38,9 @@ def config():
             "densification_interval": 15,
             "densify_from_iter": 200,
             "opacity_reset_interval": 3000,
-            "regularization_from_iter": 10000,
-            "sh_increase_interval": 500,
+            "regularization_from_iter": 12000,
+            "sh_increase_interval": 7500,
+            "tggc": {"n_pixels": 256, "cpu_n_pixels": 256},
         },
     )
 

@@ -47,6 +47,11 @@ def test_a_damaged_newest_checkpoint_falls_back_to_the_older_one(sphere_scene, t
     assert (
         "step_000060.pt" in caplog.text and "resuming from the older step_000040.pt" in caplog.text
     )
+    # set aside, so that keep_checkpoints pruning cannot count it as the newest
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == [
+        "step_000040.pt",
+        "step_000060.pt.damaged",
+    ]
     p40.write_bytes(b"not a checkpoint")
     with pytest.raises(CheckpointError, match="no readable checkpoint to resume from"):
         Trainer(_cfg(), sphere_scene, out, progress=False, resume=True)

@@ -57,6 +57,22 @@ def test_a_fresh_run_into_a_used_folder_is_refused(finished, tmp_path):
     assert [p.name for p in (out / "checkpoints").iterdir()] == ["step_000012.pt"]
 
 
+def test_overwrite_deletes_nothing_when_the_new_run_cannot_start(finished, tmp_path):
+    scene, run = finished
+    out = _copy(run, tmp_path)
+    with pytest.raises(Exception, match="not found|no scene"):
+        run_pipeline(tmp_path / "typo", out, overwrite=True, progress=False)
+    assert (out / "mesh.ply").is_file() and (out / "config.json").is_file()
+
+
+def test_outputs_are_readable_by_others(finished):
+    _, run = finished
+    umask = os.umask(0)
+    os.umask(umask)
+    for name in ("mesh.ply", "metrics.json", "report.html", "config.json", "log.csv"):
+        assert (run / name).stat().st_mode & 0o777 == 0o666 & ~umask, name
+
+
 def test_overwrite_clears_only_a_run_folder(tmp_path):
     other = tmp_path / "notes"
     other.mkdir()

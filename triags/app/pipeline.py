@@ -77,10 +77,16 @@ RESUME_MAY_CHANGE = {
 }
 
 
-def prepare_run_dir(out: Path, *, resume: bool, overwrite: bool) -> None:
-    """Make ``out`` ready for one run: new or empty, or (``resume``) the run folder to go on
-    with, or (``overwrite``) a run folder to clear. Anything else is refused: a run folder
-    holds one run."""
+# The empty file triags suite leaves in the run folders it made (it may clear only those); a
+# folder holding nothing else counts as empty here.
+SUITE_MARKER = ".triags_suite_run"
+
+
+def prepare_run_dir(out: Path, *, resume: bool, overwrite: bool, scene_path=None) -> list[str]:
+    """Check that ``out`` can take one run: new or empty, or (``resume``) the run folder to go
+    on with, or (``overwrite``) a run folder to clear. Anything else is refused: a run folder
+    holds one run. Returns the entries ``overwrite`` will clear (:func:`clear_run_dir`, once
+    the new run's config and scene have loaded); nothing is deleted here."""
     if resume and overwrite:
         raise ConfigError(
             "--resume and --overwrite exclude each other: continue the run in the "
@@ -88,8 +94,22 @@ def prepare_run_dir(out: Path, *, resume: bool, overwrite: bool) -> None:
         )
     if out.exists() and not out.is_dir():
         raise OutputError(f"{out}: cannot use it as the run folder: it is a file")
-    entries = sorted(p.name for p in out.iterdir()) if out.is_dir() else []
-    is_run = (out / "config.json").is_file()
+    entries = (
+        sorted(p.name for p in out.iterdir() if p.name != SUITE_MARKER) if out.is_dir() else []
+    )
+    is_run = False
+    if (out / "config.json").is_file():
+        try:
+            load_config(out / "config.json")
+            is_run = True
+        except ConfigError:
+            pass
+    if scene_path is not None and out.is_dir():
+        sp, op = Path(scene_path).resolve(), out.resolve()
+        if sp == op or op in sp.parents:
+            raise ConfigError(
+                f"{out}: the scene {scene_path} is inside the run folder; give another -o"
+            )
     if entries and resume and not is_run:
         raise ConfigError(
             f"{out}: --resume needs a triags run folder, and this one has no config.json"
@@ -104,12 +124,22 @@ def prepare_run_dir(out: Path, *, resume: bool, overwrite: bool) -> None:
             )
         if not is_run:
             raise ConfigError(
-                f"{out}: --overwrite clears only a triags run folder (one with a "
+                f"{out}: --overwrite clears only a triags run folder (one with a readable "
                 f"config.json), and this is not one; give an empty or new -o"
             )
-        for name in entries:
-            p = out / name
-            shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
+        return entries
+    return []
+
+
+def clear_run_dir(out: Path, entries: list[str]) -> None:
+    """Delete ``entries`` of ``out`` (links themselves, never what they point to) and make sure
+    the folder exists and is writable."""
+    for name in entries:
+        p = out / name
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        else:
+            p.unlink(missing_ok=True)
     ensure_dir(out, "run folder")
 
 
@@ -189,6 +219,11 @@ def _resume_config(
     notes += [
         f"resume: {key} {have[key]!r} -> {value!r} (applied)" for key, value in changes.items()
     ]
+    if "iterations" in changes:
+        notes.append(
+            "resume: the schedule (densification, opacity resets, learning-rate decay, the "
+            "geometric terms' start) is rescaled to the new length from here on"
+        )
     return new
 
 
@@ -278,7 +313,7 @@ def run_pipeline(
     out = Path(out_dir).expanduser()
     scene_path = Path(scene_path).expanduser()
     device = _pick_device(device)
-    prepare_run_dir(out, resume=resume, overwrite=overwrite)
+    to_clear = prepare_run_dir(out, resume=resume, overwrite=overwrite, scene_path=scene_path)
     notes: list[str] = []
     cfg = _config_for(
         scene_path,
@@ -297,6 +332,7 @@ def run_pipeline(
     if resume and cfg.device != device and device:
         cfg.device = device
     scene = prepare_scene(scene_path, cfg)
+    clear_run_dir(out, to_clear)  # only now: a bad scene or option must not cost the old run
     cfg.scene_path, cfg.scene_format = str(scene_path.resolve()), scene.format
     c0 = scene.train_cameras[0]
     _say(

@@ -46,6 +46,7 @@ import numpy as np
 from ..errors import ConfigError, DatasetError, TriagsError
 from ..eval import published
 from ..outputs import write_json, write_text
+from .pipeline import SUITE_MARKER
 
 DATASETS = ("dtu", "tnt", "nerf", "mip360")
 PRESETS = {"dtu": "dtu", "tnt": "tnt", "nerf": "blender", "mip360": "mip360"}
@@ -267,17 +268,43 @@ def score(job: Job) -> dict:
     return {k: r[k] for k in ("psnr", "ssim", "lpips", "lpips_status", "n_images")}
 
 
+MARKER = SUITE_MARKER  # in every run folder the suite made: the ones it may clear
+
+
 def _fresh_run_dir(job: Job) -> bool:
     """Make the scene's run folder ready to train; True when a started run in it resumes.
     ``--force`` retrains from scratch; a folder where training never started (only an earlier
-    attempt's result row or scores) is cleared. The suite owns these folders."""
+    attempt's result row or scores) is cleared. Only folders the suite made (its marker) are
+    ever cleared; anything else in the way is an error."""
     d = job.run_dir
     started = os.path.isfile(os.path.join(d, "config.json"))
     if job.force or not started:
-        shutil.rmtree(d, ignore_errors=True)
+        if os.path.isdir(d) and os.listdir(d):
+            if not os.path.isfile(os.path.join(d, MARKER)):
+                raise ConfigError(
+                    f"{d}: this folder was not made by triags suite; it will not "
+                    f"clear it to train {job.scene} (choose another -o)"
+                )
+            shutil.rmtree(d)
         os.makedirs(d, exist_ok=True)
+        open(os.path.join(d, MARKER), "w").close()
         return False
     return True
+
+
+def _check_out(out: str, root: str, found: list[dict]) -> None:
+    """Refuse an output folder that would put run folders on or inside the dataset."""
+    o = os.path.realpath(out)
+    for s in found:
+        sd = os.path.realpath(s["scene_dir"])
+        rd = os.path.realpath(os.path.join(out, s["scene"]))
+        if rd == sd or rd.startswith(sd + os.sep) or sd.startswith(rd + os.sep):
+            raise ConfigError(
+                f"-o {out}: the run folder of {s['scene']} would be {rd}, which "
+                f"overlaps its scene folder {sd}; write the results elsewhere"
+            )
+    if o == os.path.realpath(root):
+        raise ConfigError(f"-o {out} is the dataset root; write the results elsewhere")
 
 
 def run_scene(job: Job) -> dict:
@@ -424,22 +451,38 @@ def _run_local(jobs: list[Job], devices: list[str], on_done=None) -> list[dict]:
             p = ctx.Process(target=_child, args=(job, log_path, send), name=f"triags-{job.scene}")
             p.start()
             send.close()
-            running[p.sentinel] = (i, p, recv, log_path)
-        for sentinel in wait(list(running)):
-            i, p, recv, log_path = running.pop(sentinel)
-            try:
-                row = recv.recv() if recv.poll() else None
-            except EOFError:  # died before it could send its row
-                row = None
-            p.join()
-            recv.close()
-            job = jobs[i]
-            if row is None or p.exitcode != 0:
-                row = _crashed_row(job, p.exitcode, log_path)
-            rows[i] = row
+            running[p.sentinel] = {"i": i, "p": p, "recv": recv, "log": log_path, "row": None}
+        # read rows as they come (a large one would block its sender until read), reap on exit
+        conns = {r["recv"]: s for s, r in running.items() if r["recv"] is not None}
+        for ready in wait(list(running) + list(conns)):
+            if ready in conns:
+                if conns[ready] not in running:  # its process was reaped just before
+                    continue
+                r = running[conns[ready]]
+                try:
+                    r["row"] = ready.recv()
+                except EOFError:  # died before it could send its row
+                    pass
+                ready.close()
+                r["recv"] = None
+                continue
+            r = running.pop(ready)
+            if r["recv"] is not None:  # exited with a row still in the pipe
+                try:
+                    r["row"] = r["recv"].recv() if r["recv"].poll() else None
+                except EOFError:
+                    pass
+                r["recv"].close()
+            r["p"].join()
+            job, row, code = jobs[r["i"]], r["row"], r["p"].exitcode
+            if row is None:
+                row = _crashed_row(job, code, r["log"])
+            elif code != 0:  # the row was sent, then the process died in its teardown
+                row["exitcode"] = code
+            rows[r["i"]] = row
             free.append(job.device)
             if on_done is not None:
-                on_done(i, row)
+                on_done(r["i"], row)
     return rows
 
 
@@ -466,7 +509,16 @@ def _run_ray(jobs: list[Job], address: str) -> list[dict]:
     task = ray.remote(num_gpus=gpus, num_cpus=1)(run_scene)
     for j in jobs:
         j.device = "cuda" if gpus else "cpu"  # Ray sets CUDA_VISIBLE_DEVICES per task
-    return ray.get([task.remote(j) for j in jobs])
+    refs = [task.remote(j) for j in jobs]
+    rows = []
+    for j, ref in zip(jobs, refs):  # one lost worker costs its scene, not the suite
+        try:
+            rows.append(ray.get(ref))
+        except Exception as e:  # ray's worker-died / task errors
+            row = _crashed_row(j, -1, j.run_dir.rstrip(os.sep) + ".log")
+            row["error"] = f"the Ray task of this scene failed: {type(e).__name__}: {e}"
+            rows.append(row)
+    return rows
 
 
 def run_suite(
@@ -495,6 +547,7 @@ def run_suite(
     ``overrides={"tggc": {"k": k}}`` (the paper's Table 5 uses Truck).
     """
     found = discover(dataset, root, scenes, gt_root)
+    _check_out(out, root, found)
     os.makedirs(out, exist_ok=True)
     todo = []
     for s in found:

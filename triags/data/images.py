@@ -31,16 +31,20 @@ def _orientation(im) -> int:
         return 1
 
 
-def image_size(path: str | Path) -> tuple[int, int]:
-    """(width, height) of an image as it is meant to be seen (EXIF orientation applied), from
-    its header; a PNG is checked for damage on the way (every chunk's CRC), so a corrupt one is
-    found when the scene loads, not mid-training.
-    DatasetError if unreadable or damaged."""
+def image_size(path: str | Path, orient: bool = False) -> tuple[int, int]:
+    """(width, height) of an image from its header; a PNG is checked for damage on the way
+    (every chunk's CRC), so a corrupt one is found when the scene loads, not mid-training.
+    DatasetError if unreadable or damaged.
+
+    ``orient``: the size as the EXIF orientation shows it. Off for calibrated scenes: COLMAP
+    (and the tools that write COLMAP, nerfstudio and DTU data) calibrate the stored pixels and
+    ignore the tag, so honouring it there would pair the pixels with the wrong intrinsics.
+    Photos that get their calibration from triags are made upright before SfM sees them."""
     p = Path(path)
     try:
         with Image.open(p) as im:
             w, h = int(im.width), int(im.height)
-            transposed = _orientation(im) in _TRANSPOSED
+            transposed = orient and _orientation(im) in _TRANSPOSED
             fmt = im.format
         if fmt == "PNG":  # (JPEGs are not: phones append data after the end marker)
             with Image.open(p) as im:
@@ -61,15 +65,15 @@ def has_alpha(path: str | Path) -> bool:
         return False
 
 
-def read_image(path: str | Path) -> np.ndarray:
-    """Decode an image file to float32 (H, W, C) in [0, 1], C in {1, 3, 4}, EXIF orientation
-    applied.
+def read_image(path: str | Path, orient: bool = False) -> np.ndarray:
+    """Decode an image file to float32 (H, W, C) in [0, 1], C in {1, 3, 4}; ``orient`` applies
+    the EXIF orientation (see :func:`image_size` for when).
 
     8- and 16-bit files are scaled by their integer range; palette and LA images are expanded.
     """
     try:
         with Image.open(path) as im:
-            if _orientation(im) != 1:  # phone photos: rotate as a viewer (and COLMAP) would
+            if orient and _orientation(im) != 1:  # as a photo viewer shows it
                 im = ImageOps.exif_transpose(im)
             if im.mode in ("P", "PA"):
                 im = im.convert("RGBA" if "transparency" in im.info or im.mode == "PA" else "RGB")

@@ -279,7 +279,12 @@ class DensifyStrategy:
             "history": list(self.history),
         }
 
-    def load_state_dict(self, s: dict) -> None:
-        self.accum, self.accum_abs = s["accum"], s["accum_abs"]
-        self.denom, self.max_radii = s["denom"], s["max_radii"]
+    def load_state_dict(self, s: dict, device=None) -> None:
+        """``device``: where the statistics go (checkpoints load on the CPU)."""
+
+        def to(t):
+            return t if t is None or device is None else t.to(device)
+
+        self.accum, self.accum_abs = to(s["accum"]), to(s["accum_abs"])
+        self.denom, self.max_radii = to(s["denom"]), to(s["max_radii"])
         self.history = list(s.get("history", []))

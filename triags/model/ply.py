@@ -171,7 +171,7 @@ def read_gaussian_ply(path) -> dict:
         "extras": extras,
     }
     for key in ("means", "log_scales", "quats", "opacity_logits", "sh"):
-        bad = ~np.isfinite(out[key].reshape(n, -1)).all(1)
+        bad = ~np.isfinite(out[key].reshape(n, -1) if n else out[key].reshape(0, 1)).all(1)
         if bad.any():
             raise DatasetError(
                 f"{path}: {int(bad.sum())} of {n} Gaussians have non-finite "

@@ -61,8 +61,9 @@ def plain(x):
         return {k: plain(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
         return type(x)(plain(v) for v in x)
-    if isinstance(x, np.ndarray):
-        return torch.from_numpy(np.ascontiguousarray(x))
+    if isinstance(x, np.ndarray):  # (int64: older torch has no uint32 tensors)
+        a = x.astype(np.int64) if x.dtype == np.uint32 else x
+        return torch.from_numpy(np.ascontiguousarray(a))
     if isinstance(x, np.generic):
         return x.item()
     return x
@@ -124,11 +125,21 @@ def load_latest(folder: str | Path) -> tuple[Path, dict] | None:
         except UnsafeCheckpoint:
             raise
         except CheckpointError as e:
-            errors.append(str(e))
+            errors.append((str(e), path))
             continue
-        for msg in errors:
-            log.warning("%s; resuming from the older %s instead", msg, path.name)
+        for msg, bad in errors:
+            # set aside, so that pruning by step number cannot delete good ones in its favour
+            kept = bad.with_name(bad.name + ".damaged")
+            bad.replace(kept)
+            log.warning(
+                "%s; resuming from the older %s instead (the damaged file is now %s)",
+                msg,
+                path.name,
+                kept.name,
+            )
         return path, state
     if errors:
-        raise CheckpointError("no readable checkpoint to resume from: " + "; ".join(errors))
+        raise CheckpointError(
+            "no readable checkpoint to resume from: " + "; ".join(m for m, _ in errors)
+        )
     return None

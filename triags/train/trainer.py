@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import copy
 import csv
+import io
 import logging
 import math
 import random
@@ -32,6 +33,7 @@ from ..model.appearance import DecoupledAppearance, ExposureModel
 from ..model.densify import DensifyConfig, DensifyStrategy
 from ..model.gaussians import GaussianModel
 from ..model.poses import PoseCorrections
+from ..outputs import write_text
 from ..render import render_camera
 from .checkpoint import load_latest, save_checkpoint
 from .config import TrainConfig
@@ -517,7 +519,8 @@ class Trainer:
 
         def restore():
             for sig, h in old.items():
-                signal.signal(sig, h)
+                # None: a handler installed outside Python, which cannot be put back; default
+                signal.signal(sig, h if h is not None else signal.SIG_DFL)
 
         return restore
 
@@ -608,6 +611,7 @@ class Trainer:
             )
         target = self._last_good or self.state_dict()
         rollbacks, scale = self.rollbacks, self.lr_scale * self.cfg.rollback_lr_factor
+        self._committing = True  # a failure inside the reload leaves no state worth saving
         self.load_state(target)
         self.rollbacks, self.lr_scale = rollbacks, scale
         # a different camera order from here on, or the same view would diverge the same way
@@ -675,7 +679,7 @@ class Trainer:
             self.exposure.load_state_dict(s["exposure"])
         if self.app_optimizer is not None and s.get("app_optimizer"):
             self.app_optimizer.load_state_dict(s["app_optimizer"])
-        self.densifier.load_state_dict(s["densifier"])
+        self.densifier.load_state_dict(s["densifier"], self.device)
         self.cam_stack = list(s["cam_stack"])
         self._set_rng_state(s["rng"])
         self.lr_scale = float(s["lr_scale"])
@@ -703,12 +707,11 @@ class Trainer:
     def write_log(self) -> Path | None:
         if self.out_dir is None:
             return None
-        path = self.out_dir / "log.csv"
-        with open(path, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=LOG_FIELDS)
-            w.writeheader()
-            w.writerows(self.log_rows)
-        return path
+        buf = io.StringIO(newline="")
+        w = csv.DictWriter(buf, fieldnames=LOG_FIELDS)
+        w.writeheader()
+        w.writerows(self.log_rows)
+        return write_text(self.out_dir / "log.csv", buf.getvalue(), "training log")
 
     def timing_split(self) -> dict[str, float]:
         """Mean seconds per step in each phase."""
