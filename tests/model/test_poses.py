@@ -11,10 +11,10 @@ import torch
 from tests.helpers.cameras import ring_pose
 from tests.helpers.gaussians import random_gaussians
 from tests.helpers.sphere import SphereScene
+from tests.train.test_trainer import _cfg as _train_cfg
 from triags.model.poses import PoseCorrections, se3_exp
 from triags.render import rasterize
 from triags.train.checkpoint import list_checkpoints
-from triags.train.config import build_config
 from triags.train.trainer import Trainer
 
 
@@ -84,20 +84,8 @@ def test_the_fixed_view_never_moves():
 
 
 def _cfg(**kw):
-    ov = {
-        "iterations": 60,
-        "checkpoint_interval": 20,
-        "log_interval": 5,
-        "densification_interval": 15,
-        "densify_from_iter": 200,
-        "opacity_reset_interval": 3000,
-        "regularization_from_iter": 10000,
-        "sh_increase_interval": 500,
-        "pose_opt": True,
-        "pose_from_frac": 0.2,
-    }
-    ov.update(kw)
-    return build_config("radegs", "none", device="cpu", overrides=ov)
+    """The trainer tests' schedule, with the poses moving from a fifth of the run."""
+    return _train_cfg(**{"pose_opt": True, "pose_from_frac": 0.2, **kw})
 
 
 class _CrashAt47(Trainer):

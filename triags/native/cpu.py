@@ -454,14 +454,21 @@ def ssim_target_stats(y, g):
     return ystats
 
 
-def ssim_forward(x, y, ystats, g):
-    """``(sum of the SSIM map, xstats (3C, H, W))`` of ``x`` against ``y`` (both (H, W, C))."""
-    k = "native.cpu.ssim_forward"
+def _ssim_args(k, x, y, ystats, g):
     x = _f(k, "image", x, None, None, None)
     H, W, C = x.shape
-    y = _f(k, "target", y, H, W, C)
-    ystats = _f(k, "ystats", ystats, 2 * C, H, W)
-    g = _f(k, "window", g, None)
+    return (
+        x,
+        _f(k, "target", y, H, W, C),
+        _f(k, "ystats", ystats, 2 * C, H, W),
+        _f(k, "window", g, None),
+    )
+
+
+def ssim_forward(x, y, ystats, g):
+    """``(sum of the SSIM map, xstats (3C, H, W))`` of ``x`` against ``y`` (both (H, W, C))."""
+    x, y, ystats, g = _ssim_args("native.cpu.ssim_forward", x, y, ystats, g)
+    H, W, C = x.shape
     xstats = torch.empty(3 * C, H, W)
     total = _lib().ssim_forward(
         H,
@@ -481,12 +488,9 @@ def ssim_forward(x, y, ystats, g):
 def ssim_backward(x, y, ystats, xstats, g, grad: float):
     """``grad * d(sum of the SSIM map)/dx``, shaped like ``x``."""
     k = "native.cpu.ssim_backward"
-    x = _f(k, "image", x, None, None, None)
+    x, y, ystats, g = _ssim_args(k, x, y, ystats, g)
     H, W, C = x.shape
-    y = _f(k, "target", y, H, W, C)
-    ystats = _f(k, "ystats", ystats, 2 * C, H, W)
     xstats = _f(k, "xstats", xstats, 3 * C, H, W)
-    g = _f(k, "window", g, None)
     gx = torch.empty_like(x)
     _lib().ssim_backward(
         H,
@@ -506,12 +510,17 @@ def ssim_backward(x, y, ystats, xstats, g, grad: float):
 
 
 # -- losses: depth-normal consistency ------------------------------------------------------------
+def _depth_normal_args(k, normal, depths, rays):
+    depths = _f(k, "depths", depths, None, None, None)
+    _, H, W = depths.shape
+    return _f(k, "normal", normal, H, W, 3), depths, _f(k, "rays", rays, H, W, 3)
+
+
 def depth_normal_forward(normal, depths, rays):
     """Errors ``(M, H, W)`` = 1 - <normal, n_d(depths[m] * rays)>; ``normal, rays (H, W, 3)``."""
     k = "native.cpu.depth_normal_forward"
-    depths = _f(k, "depths", depths, None, None, None)
+    normal, depths, rays = _depth_normal_args(k, normal, depths, rays)
     nm, H, W = depths.shape
-    normal, rays = _f(k, "normal", normal, H, W, 3), _f(k, "rays", rays, H, W, 3)
     err = torch.empty(nm, H, W)
     _lib().depth_normal_forward(
         H, W, nm, normal.data_ptr(), depths.data_ptr(), rays.data_ptr(), err.data_ptr(), _nt()
@@ -522,9 +531,8 @@ def depth_normal_forward(normal, depths, rays):
 def depth_normal_backward(normal, depths, rays, g_err):
     """``(g_normal (H, W, 3), g_depths (M, H, W))`` of :func:`depth_normal_forward`."""
     k = "native.cpu.depth_normal_backward"
-    depths = _f(k, "depths", depths, None, None, None)
+    normal, depths, rays = _depth_normal_args(k, normal, depths, rays)
     nm, H, W = depths.shape
-    normal, rays = _f(k, "normal", normal, H, W, 3), _f(k, "rays", rays, H, W, 3)
     g_err = _f(k, "g_err", g_err, nm, H, W)
     g_normal, g_depths = torch.empty_like(normal), torch.empty_like(depths)
     _lib().depth_normal_backward(

@@ -174,17 +174,10 @@ class _Composite(torch.autograd.Function):
     def backward(ctx, g_color, g_alpha, g_depth, g_median, g_normal):
         colors, bg, alpha, depth, nimg, t_final, nnorm, last, medpos = ctx.saved_tensors
         bins = ctx.bins
-        H, W, C = bins.height, bins.width, colors.shape[1]
-
-        def z(g, *shape):
-            return torch.zeros(shape) if g is None else _c(g)
-
-        g_color = z(g_color, H, W, C)
-        g_alpha, g_depth, g_median = (z(g, H, W, 1) for g in (g_alpha, g_depth, g_median))
-        g_normal = z(g_normal, H, W, 3)
-        g_bg = None
-        if ctx.needs_input_grad[7]:
-            g_bg = (t_final.view(H, W, 1) * g_color).sum((0, 1))
+        g_color, g_alpha, g_depth, g_median, g_normal = image_grads(
+            (g_color, g_alpha, g_depth, g_median, g_normal), bins.height, bins.width, colors
+        )
+        g_bg = background_grad(ctx, t_final, g_color)
         grads = kernels.composite_backward(
             bins,
             colors,
@@ -206,6 +199,25 @@ class _Composite(torch.autograd.Function):
 
 
 KGRAD = 13  # fixed part of the per-Gaussian gradient record (csrc/cpu/raster_cpu.h)
+
+
+def image_grads(grads, height: int, width: int, colors):
+    """The five output images' gradients (colour, alpha, depth, median, normal) as float32
+    tensors, zeros for the outputs autograd left out."""
+    shapes = ((colors.shape[1],), (1,), (1,), (1,), (3,))
+    return tuple(
+        torch.zeros(height, width, *c, device=colors.device) if g is None else _c(g)
+        for g, c in zip(grads, shapes)
+    )
+
+
+def background_grad(ctx, t_final, g_color):
+    """dL/d(background) = sum over pixels of T_final * dL/d(colour), when it is asked for
+    (the background is input 7 of both composite Functions)."""
+    if not ctx.needs_input_grad[7]:
+        return None
+    H, W = g_color.shape[:2]
+    return (t_final.view(H, W, 1) * g_color).sum((0, 1))
 
 
 def split_grads(grads, g_bg):

@@ -7,7 +7,7 @@ from __future__ import annotations
 import torch
 
 from ..native import cuda as kernels
-from .cpu import split_grads, tap_inputs
+from .cpu import background_grad, image_grads, split_grads, tap_inputs
 from .projection import Projected
 
 
@@ -61,18 +61,10 @@ class _CudaComposite(torch.autograd.Function):
     def backward(ctx, g_color, g_alpha, g_depth, g_median, g_normal):
         colors, bg, *saved = ctx.saved_tensors
         width, height, ext, dev = ctx.meta
-        C = colors.shape[1]
-
-        def z(g, *shape):
-            return torch.zeros(shape, device=colors.device) if g is None else g
-
-        g_color = z(g_color, height, width, C)
-        g_alpha, g_depth, g_median = (z(g, height, width, 1) for g in (g_alpha, g_depth, g_median))
-        g_normal = z(g_normal, height, width, 3)
-        g_bg = None
-        if ctx.needs_input_grad[7]:
-            t_final = saved[3]
-            g_bg = (t_final.view(height, width, 1) * g_color).sum((0, 1))
+        g_color, g_alpha, g_depth, g_median, g_normal = image_grads(
+            (g_color, g_alpha, g_depth, g_median, g_normal), height, width, colors
+        )
+        g_bg = background_grad(ctx, saved[3], g_color)  # saved[3]: t_final
         grads = kernels.composite_backward(
             ext,
             dev,
