@@ -20,6 +20,7 @@ import logging
 import math
 import random
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -528,7 +529,10 @@ class Trainer:
         signum, self._stop_signal = self._stop_signal, None
         path = self.checkpoint()
         where = f"; checkpoint {path}" if path is not None else ""
-        bar.write(f"triags train: {signal.Signals(signum).name} at step {self.step}{where}")
+        bar.write(
+            f"triags train: {signal.Signals(signum).name} at step {self.step}{where}",
+            file=sys.stderr,
+        )
         if signum == signal.SIGTERM:
             raise SystemExit(128 + signum)
         raise KeyboardInterrupt
@@ -626,7 +630,7 @@ class Trainer:
         try:
             from tqdm import tqdm
 
-            tqdm.write(f"triags train: {msg}")
+            tqdm.write(f"triags train: {msg}", file=sys.stderr)
         except ImportError:  # pragma: no cover
             pass
 
