@@ -80,6 +80,42 @@ def find_model_dir(root: Path) -> Path:
     raise DatasetError(f"{root}: no COLMAP model (no sparse/0/ or sparse/ folder)")
 
 
+MASK_DIRS = ("masks", "mask")
+
+
+def find_masks(root: Path, file_scale: float = 1.0):
+    """The mask lookup of a COLMAP scene folder, ``(name -> Path, mask_scale)``, or None
+    without a mask folder.
+
+    The folder is ``masks/`` (else ``mask/``) beside ``images/``; for pre-downsampled images
+    (``file_scale`` r > 1, Mip-NeRF 360's ``images_r/``) ``masks_r/`` or ``mask_r/`` first, else
+    the full-size ``masks/`` with ``mask_scale`` r (resized when decoded). A mask matches its image by
+    name: ``masks/<name>`` (the same file name), ``masks/<name>.png`` (COLMAP's own
+    ``image.jpg.png``) or ``masks/<stem>.png``, below the image's subfolders, then by the
+    image's file name alone. Every image needs its mask once the folder exists: a missing one is
+    a DatasetError naming the image (never a silent full mask).
+    """
+    root = Path(root)
+    dirs = [(f"{d}_{int(file_scale)}", 1.0) for d in MASK_DIRS] if file_scale != 1 else []
+    dirs += [(d, float(file_scale)) for d in MASK_DIRS]
+    mask_dir, scale = next(((root / d, s) for d, s in dirs if (root / d).is_dir()), (None, 1.0))
+    if mask_dir is None:
+        return None
+
+    def find(name: str) -> Path:
+        rel = Path(name)
+        for base in dict.fromkeys((rel, Path(rel.name))):
+            for cand in (base, base.with_name(base.name + ".png"), base.with_suffix(".png")):
+                if (mask_dir / cand).is_file():
+                    return mask_dir / cand
+        raise DatasetError(
+            f"{mask_dir}: no mask for image {name} (looked for {rel.name}, {rel.name}.png and "
+            f"{rel.stem}.png); with a {mask_dir.name}/ folder every image needs its mask"
+        )
+
+    return find, scale
+
+
 def read_model(model_dir: Path):
     """A ``pycolmap.Reconstruction`` from a model folder; binary preferred, text as fallback."""
     import pycolmap
@@ -263,6 +299,7 @@ def colmap_views(
     downscale: float = 1.0,
     mask_for=None,
     file_scale: float = 1.0,
+    skip_missing: bool = False,
 ) -> list[View]:
     """Name-sorted views of a reconstruction.
 
@@ -272,6 +309,8 @@ def colmap_views(
         mask_for: optional callable name -> mask Path | None.
         file_scale: the files in ``images_dir`` are the model's size / file_scale (Mip-NeRF 360's
             pre-downsampled ``images_4``); sizes within 1 px of that are accepted.
+        skip_missing: images of the model without a file in ``images_dir`` are skipped with a
+            warning instead of being an error (none present is still an error).
     """
     images = sorted(rec.images.values(), key=lambda im: im.name)
     unposed = [im.name for im in images if not getattr(im, "has_pose", True)]
@@ -286,7 +325,20 @@ def colmap_views(
         raise DatasetError(f"{images_dir}: image folder not found")
     missing = [im.name for im in images if find_image(images_dir, im.name) is None]
     if missing:
-        raise missing_error(model_dir, images_dir, missing, len(images))
+        if not skip_missing or len(missing) == len(images):
+            raise missing_error(model_dir, images_dir, missing, len(images))
+        log.warning(
+            "%s: skipped %d of %d images of the model missing from %s (%s); training on the "
+            "other %d",
+            model_dir,
+            len(missing),
+            len(images),
+            images_dir,
+            ", ".join(missing[:5]) + (" ..." if len(missing) > 5 else ""),
+            len(images) - len(missing),
+        )
+        gone = set(missing)
+        images = [im for im in images if im.name not in gone]
     cache: dict = {}
     views = []
     for im in images:
@@ -365,21 +417,46 @@ def load_colmap(
     fmt: str = "colmap",
     mask_for=None,
     file_scale=1.0,
+    skip_missing: bool = False,
+    invert_masks: bool = False,
     **scene_kw,
 ) -> Scene:
-    """A COLMAP scene folder: ``images/`` + ``sparse/0/`` (or ``sparse/``)."""
+    """A COLMAP scene folder: ``images/`` + ``sparse/0/`` (or ``sparse/``).
+
+    Masks: a ``masks/`` (or ``mask/``) folder is found by itself (:func:`find_masks`; white or
+    any non-zero value = the object) unless the caller passes its own ``mask_for``;
+    ``invert_masks`` flips mask files whose white is the background. Without one, RGBA images
+    give their alpha as the mask.
+
+    ``skip_missing``: images of the model missing from the image folder are skipped with a
+    warning (how many of how many) instead of being an error.
+    """
     root = Path(root)
     if not root.is_dir():
         raise DatasetError(f"{root}: scene folder not found")
     r = check_downscale(downscale)
     model_dir = find_model_dir(root)
     rec = read_model(model_dir)
-    views = colmap_views(rec, model_dir, root / images, r, mask_for=mask_for, file_scale=file_scale)
+    found = find_masks(root, file_scale) if mask_for is None else None
+    if found is not None:
+        mask_for, mask_scale = found
+    views = colmap_views(
+        rec,
+        model_dir,
+        root / images,
+        r,
+        mask_for=mask_for,
+        file_scale=file_scale,
+        skip_missing=skip_missing,
+    )
+    if found is not None:  # COLMAP's convention: any non-zero mask value is the object
+        for v in views:
+            v.source.mask_nonzero, v.source.mask_scale = True, mask_scale
     xyz, rgb = colmap_points(rec, model_dir)
     if len(xyz) == 0:
         log.warning("%s: the model has no 3D points; starting from random points", model_dir)
         xyz, rgb = fallback_points(views)
-    kw = {**synthetic_gt(root), **scene_kw}
+    kw = {**synthetic_gt(root), **scene_kw, "invert_masks": invert_masks}
     return build_scene(
         fmt,
         root,

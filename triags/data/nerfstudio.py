@@ -7,6 +7,14 @@ fisheye and equirectangular models are "not supported" errors. ``transform_matri
 camera-to-world in OpenGL axes, as in Blender files. Optional ``mask_path`` per frame and
 ``ply_file_path`` (initial points). Split: every 8th view with ``eval_split``. ``downscale`` r
 reads nerfstudio's ``images_r/`` copies when they exist.
+
+Captures as published do not always match their files: instant-ngp's fox writes intrinsics for
+1080x1920 next to 540x960 images. Intrinsics written for another size with the same aspect ratio
+(one uniform scale maps their ``w h`` to the file's size within half a pixel) are rescaled to the
+file (focal lengths and principal point, per axis; distortion coefficients act on normalised
+coordinates and stay), before the undistortion is built; any other size is an error naming the
+file. Frames whose image is missing are an error unless ``skip_missing=True``, which trains on the
+present ones and logs how many were skipped.
 """
 
 from __future__ import annotations
@@ -78,9 +86,69 @@ def _pycolmap_camera(cid: int, intr: dict, where):
     )
 
 
+def _same_aspect(fw: int, fh: int, w: int, h: int) -> bool:
+    """Whether one uniform scale s maps (w, h) to within half a pixel of (fw, fh) on both axes
+    (a resize of a w x h image by s, each side rounded)."""
+    lo = max((fw - 0.5) / w, (fh - 0.5) / h)
+    hi = min((fw + 0.5) / w, (fh + 0.5) / h)
+    return lo <= hi * (1 + 1e-12)
+
+
+def _fit_to_file(cam, img: Path, size, scale: float, full: Path, path: Path):
+    """The frame's pycolmap camera at the size of its image file ``img``.
+
+    ``size`` is the file's (width, height). ``scale`` 1: ``img`` is the frame's own file; a size
+    other than the intrinsics' ``w h`` is rescaled to when the aspect ratio agrees (within half a
+    pixel), else DatasetError. ``scale`` r > 1: ``img`` is an ``images_r/`` copy, expected within
+    1 px of the intrinsics' size / r, or of the size of ``full`` (the ``images/`` file) / r when
+    the intrinsics were written for another size than that file.
+    """
+    fw, fh = size
+    w, h = cam.width, cam.height
+
+    def check_aspect(f: Path, iw: int, ih: int):
+        if not _same_aspect(iw, ih, w, h):
+            raise DatasetError(
+                f"{f}: image is {iw}x{ih} but {path.name} has intrinsics written for {w}x{h}, "
+                f"a different aspect ratio ({iw / ih:.4f} vs {w / h:.4f}); they cannot be "
+                f"rescaled to this image (wrong file, or a crop)"
+            )
+
+    if scale == 1:
+        if (fw, fh) != (w, h):
+            check_aspect(img, fw, fh)
+    else:
+        bw, bh = w, h
+        near = lambda a, b: abs(fw - a / scale) <= 1 and abs(fh - b / scale) <= 1  # noqa: E731
+        if not near(bw, bh) and full.is_file():
+            bw, bh = image_size(full)
+            if (bw, bh) != (w, h):
+                check_aspect(full, bw, bh)
+        if not near(bw, bh):
+            raise DatasetError(
+                f"{img}: image is {fw}x{fh} but {path.name} says "
+                f"{round(bw / scale)}x{round(bh / scale)} ({bw}x{bh} / {scale:g})"
+            )
+    if (fw, fh) == (w, h):
+        return cam
+    from .colmap import _rescaled
+
+    return _rescaled(cam, fw, fh)
+
+
 def load_nerfstudio(
-    root: Path, downscale=1, eval_split=False, white_background=None, **kw
+    root: Path,
+    downscale=1,
+    eval_split=False,
+    white_background=None,
+    skip_missing: bool = False,
+    **kw,
 ) -> Scene:
+    """A nerfstudio / instant-ngp scene folder (``transforms.json``).
+
+    ``skip_missing``: frames whose image file does not exist are skipped with a warning (how
+    many of how many) instead of being an error; none present is still an error.
+    """
     root = Path(root)
     path = root / "transforms.json"
     meta = read_json(path)
@@ -116,16 +184,9 @@ def load_nerfstudio(
         if key not in cams:
             cams[key] = _pycolmap_camera(len(cams) + 1, intr, path)
         cam = cams[key]
-        fw, fh = image_size(img)
-        ew, eh = cam.width / scale, cam.height / scale
-        if abs(fw - ew) > (0 if scale == 1 else 1) or abs(fh - eh) > (0 if scale == 1 else 1):
-            raise DatasetError(
-                f"{img}: image is {fw}x{fh} but {path.name} says {round(ew)}x{round(eh)}"
-            )
-        if (fw, fh) != (cam.width, cam.height):
-            from .colmap import _rescaled
-
-            cam = _rescaled(cam, fw, fh)
+        # the camera at the file's size: the undistortion is built from it (und_cache is keyed
+        # by camera id and size), and K, w0, h0 are those of the file's undistorted pixels
+        cam = _fit_to_file(cam, img, image_size(img), scale, root / fp, path)
         K, w0, h0, und = colmap_intrinsics(cam, path, und_cache)
         w, h = target_size(w0 * scale, h0 * scale, r)
         V = c2w_opengl_to_viewmat(fr["transform_matrix"], fp, path)
@@ -144,7 +205,23 @@ def load_nerfstudio(
         )
     if missing:
         shown = ", ".join(missing[:5]) + (" ..." if len(missing) > 5 else "")
-        raise DatasetError(f"{path}: {len(missing)} of {len(frames)} images are missing: {shown}")
+        if not skip_missing:
+            raise DatasetError(
+                f"{path}: {len(missing)} of {len(frames)} images are missing: {shown} "
+                f"(skip_missing=True, or --skip-missing, trains on the others)"
+            )
+        if not views:
+            raise DatasetError(
+                f"{path}: all {len(frames)} images are missing ({shown}); nothing to train on"
+            )
+        log.warning(
+            "%s: skipped %d of %d frames whose images are missing (%s); training on the other %d",
+            path,
+            len(missing),
+            len(frames),
+            shown,
+            len(views),
+        )
     if outside:
         log.warning(
             "%s: %d frame(s) name images outside the scene folder %s (e.g. %s); they "

@@ -31,15 +31,22 @@ class ViewSource:
 
     Attributes:
         image_path: file holding the image (at any size; resized to the camera's).
-        mask_path: separate foreground mask file (DTU ``mask/``), or None.
+        mask_path: separate foreground mask file (DTU ``mask/``, COLMAP ``masks/``), or None.
         alpha_mask: take the mask from the image's alpha channel (Blender, RGBA captures).
         undistort: pycolmap undistortion applied at file resolution before resizing, or None.
+        mask_nonzero: the mask file is binary by COLMAP's convention: any non-zero value is the
+            object (otherwise values above 0.5 are, after resizing).
+        mask_scale: the mask file may be this many times the image file's size (within this
+            many pixels: a full-size ``masks/`` beside Mip-NeRF 360's ``images_4/``); it is
+            resized to the image file's size first.
     """
 
     image_path: Path
     mask_path: Path | None = None
     alpha_mask: bool = False
     undistort: Undistorter | None = None
+    mask_nonzero: bool = False
+    mask_scale: float = 1.0
 
 
 @dataclass
@@ -55,6 +62,8 @@ class Scene:
         center: (3,) focus of the scene; radius: bounding-sphere radius of the object of interest.
         gt: ground truth found next to the data (paths, scale_mat, scoring box, metadata).
         sources: view name -> ViewSource.
+        invert_masks: mask files mark the background (white = background): flip them. Alpha
+            masks are never flipped.
     """
 
     format: str
@@ -69,6 +78,7 @@ class Scene:
     radius: float | None = None
     gt: dict = field(default_factory=dict)
     cache_bytes: int = 2 << 30
+    invert_masks: bool = False
 
     def __post_init__(self):
         self.root = Path(self.root)
@@ -156,6 +166,7 @@ class Scene:
         """(H, W, 3) composited image and (H, W) float mask or None, at the camera's size."""
         src = self._source(cam)
         arr = read_image(src.image_path)
+        file_hw = arr.shape[:2]
         if src.undistort is not None:
             arr = src.undistort(arr)
         if arr.shape[2] == 1:
@@ -169,7 +180,16 @@ class Scene:
         else:
             rgb = arr[..., :3]
         if src.mask_path is not None:
-            m = read_image(src.mask_path)[..., :1]
+            m = read_image(src.mask_path)
+            if src.mask_nonzero:
+                m = (m[..., : min(m.shape[2], 3)].max(axis=2, keepdims=True) > 0).astype(np.float32)
+            else:
+                m = m[..., :1]
+            if self.invert_masks:
+                m = 1.0 - m
+            s, (fh, fw) = src.mask_scale, file_hw
+            if s != 1 and abs(m.shape[1] - fw * s) <= s and abs(m.shape[0] - fh * s) <= s:
+                m = resize(np.ascontiguousarray(m, dtype=np.float32), fw, fh)
             if src.undistort is not None:
                 m = src.undistort(m, nearest=True)
             if m.shape[:2] != rgb.shape[:2]:

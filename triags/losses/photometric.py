@@ -5,6 +5,10 @@ differentiable; SSIM is a depthwise ``conv2d`` with a separable Gaussian window,
 ``ssim_map`` is the definition; the scalar ``ssim`` of a float32 CPU image runs the same
 arithmetic fused in C++ (``native/csrc/losses/ssim.cpp``, analytic backward) when the extension
 is available, which is what a CPU training step uses.
+
+``masked_l1`` / ``masked_ssim`` leave out the pixels outside a ``(H, W)`` bool mask (the
+``ignore`` mask mode): those pixels of the render are replaced by the target's, so they carry
+no gradient and add no error, and the means are taken over the pixels inside the mask.
 """
 
 from __future__ import annotations
@@ -14,7 +18,15 @@ import functools
 import torch
 import torch.nn.functional as F
 
-__all__ = ["l1", "ssim", "ssim_map", "ssim_target_stats", "photometric_loss"]
+__all__ = [
+    "l1",
+    "ssim",
+    "ssim_map",
+    "ssim_target_stats",
+    "masked_l1",
+    "masked_ssim",
+    "photometric_loss",
+]
 
 _C1 = 0.01**2
 _C2 = 0.03**2
@@ -157,8 +169,49 @@ def ssim(
     return m.mean()
 
 
-def photometric_loss(
-    img: torch.Tensor, gt: torch.Tensor, lambda_dssim: float = 0.2
+def masked_l1(img: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    """Mean absolute error over the pixels where ``mask`` ((H, W) bool) is True (all channels);
+    :func:`l1` when ``mask`` is None; 0 for an empty mask. Pixels outside get zero gradient."""
+    if mask is None:
+        return l1(img, gt)
+    w = mask[..., None].to(img.dtype)
+    n = (w.sum() * img.shape[-1]).clamp_min(1.0)
+    return ((img - gt).abs() * w).sum() / n
+
+
+def masked_ssim(
+    img: torch.Tensor,
+    gt: torch.Tensor,
+    mask: torch.Tensor | None,
+    window: int = 11,
+    sigma: float = 1.5,
+    target_stats: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> torch.Tensor:
-    """The 3DGS image loss ``(1 - lambda) L1 + lambda (1 - SSIM)`` (scalar)."""
-    return (1.0 - lambda_dssim) * l1(img, gt) + lambda_dssim * (1.0 - ssim(img, gt))
+    """SSIM with the pixels outside ``mask`` ((H, W) bool) left out; :func:`ssim` when None.
+
+    The render's masked-out pixels are replaced by the target's (no gradient reaches them, and
+    a window lying wholly outside the mask compares equal images: SSIM exactly 1), then the
+    dissimilarity of the whole map is renormalised to the masked-in area:
+    ``1 - sum_p (1 - s_p) / n_in``. Windows straddling the mask edge still see the error of
+    the pixels inside. It stays defined (1) for an empty mask, and the same target statistics
+    (:func:`ssim_target_stats` of ``gt``) serve, so the fused C++ path still applies.
+    """
+    if mask is None:
+        return ssim(img, gt, window, sigma, target_stats=target_stats)
+    x = torch.where(mask[..., None], img, gt.detach())
+    s = ssim(x, gt, window, sigma, target_stats=target_stats)
+    frac = mask.sum().to(s.dtype).clamp_min(1.0) / mask.numel()
+    return 1.0 - (1.0 - s) / frac
+
+
+def photometric_loss(
+    img: torch.Tensor,
+    gt: torch.Tensor,
+    lambda_dssim: float = 0.2,
+    mask: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """The 3DGS image loss ``(1 - lambda) L1 + lambda (1 - SSIM)`` (scalar); ``mask``: only the
+    pixels where it is True count (:func:`masked_l1`, :func:`masked_ssim`)."""
+    return (1.0 - lambda_dssim) * masked_l1(img, gt, mask) + lambda_dssim * (
+        1.0 - masked_ssim(img, gt, mask)
+    )

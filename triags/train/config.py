@@ -35,6 +35,8 @@ __all__ = [
     "DATASET_PRESETS",
     "CPU_SCALE",
     "DEFAULT_METHOD",
+    "MASK_MODES",
+    "resolve_mask_mode",
     "build_config",
     "load_config",
 ]
@@ -43,6 +45,11 @@ REFERENCE_ITERATIONS = 30000
 
 # The method a run gets when it names none (the CLI, run_pipeline, build_config, the demo).
 DEFAULT_METHOD = "radegs"
+
+# TrainConfig.mask_mode values (docs/method.md, "Masks")
+MASK_MODES = ("auto", "background", "ignore", "mesh", "off")
+# layouts whose separate mask files select "background" under auto (COLMAP's masks/ folder)
+_COLMAP_FORMATS = ("colmap", "tnt", "mip360")
 
 
 @dataclass
@@ -68,6 +75,13 @@ class MeshConfig:
     """360 scenes: no focus-sphere crop, depth truncation from the extent."""
     alpha_threshold: float = 0.5
     """Pixels whose rendered opacity is below this are not fused."""
+    carve: bool = True
+    """With masks: drop vertices outside the masks' visual hull (``triags.mesh.carve``)."""
+    carve_margin: float = 2.0
+    """Pixels the masks are dilated by before carving (training resolution)."""
+    crop: str | list[float] | None = None
+    """Crop box for fusion and the mesh: None (the focus sphere), "auto" (the SfM points most
+    cameras look at, ``triags.mesh.crop``) or [x0, y0, z0, x1, y1, z1] in scene units."""
 
 
 @dataclass
@@ -99,6 +113,18 @@ class TrainConfig:
     """Hold out test views (every 8th; Blender's test split)."""
     white_background: bool | None = None
     """Background colour; None: the scene's own (white for Blender scenes)."""
+    mask_mode: str = "auto"
+    """What foreground masks do (:data:`MASK_MODES`): ``background`` (masked-out pixels of the
+    training image become the background colour: the object alone is reconstructed),
+    ``ignore`` (they are left out of L1/SSIM), ``mesh`` (train on the full image; masks only
+    bound the TSDF fusion: DTU's 2DGS/PGSR convention), ``off`` (not used at all); ``auto``:
+    ``background`` for COLMAP scenes with a ``masks/`` folder, else ``mesh`` (DTU; RGBA images
+    are composited on the background already)."""
+    invert_masks: bool = False
+    """The scene's mask files are white on the background: flip them."""
+    skip_missing: bool = False
+    """Train on the images present when the scene names some that are missing (nerfstudio
+    frames, COLMAP model images; a warning says how many); False: a missing image is an error."""
 
     sh_degree: int = 3
     """Highest spherical-harmonics degree of the colours."""
@@ -404,7 +430,40 @@ def build_config(
     return cfg
 
 
+def resolve_mask_mode(cfg: TrainConfig, scene) -> str:
+    """The mask mode a run uses on ``scene``: ``cfg.mask_mode``, with ``auto`` made concrete.
+
+    ``auto``: ``mesh`` for the dtu preset or format (train on the full image, as 2DGS/PGSR do on
+    DTU); ``background`` for a COLMAP-layout scene whose masks come from mask files (its
+    ``masks/`` folder); ``mesh`` otherwise: RGBA images are composited on the background when
+    decoded, which already trains their outside to transparency, and nerfstudio masks keep their
+    fusion-only use.
+    """
+    mode = cfg.mask_mode
+    if mode not in MASK_MODES:
+        raise ConfigError(f"unknown mask_mode {mode!r}; choose one of {', '.join(MASK_MODES)}")
+    if mode != "auto":
+        return mode
+    fmt = getattr(scene, "format", None)
+    if cfg.preset == "dtu" or fmt == "dtu":
+        return "mesh"
+    sources = getattr(scene, "sources", None) or {}
+    files = any(getattr(s, "mask_path", None) is not None for s in sources.values())
+    return "background" if files and fmt in _COLMAP_FORMATS else "mesh"
+
+
 def validate(cfg: TrainConfig) -> None:
+    from ..mesh.crop import parse_crop
+
+    cfg.mesh.crop = parse_crop(cfg.mesh.crop)
+    if cfg.mask_mode not in MASK_MODES:
+        raise ConfigError(
+            f"unknown mask_mode {cfg.mask_mode!r}; choose one of {', '.join(MASK_MODES)}"
+        )
+    if not isinstance(cfg.invert_masks, bool):
+        raise ConfigError(f"invert_masks must be true or false, got {cfg.invert_masks!r}")
+    if cfg.mesh.carve_margin < 0:
+        raise ConfigError(f"mesh.carve_margin must be >= 0 pixels, got {cfg.mesh.carve_margin}")
     if cfg.iterations < 1:
         raise ConfigError(f"iterations must be >= 1, got {cfg.iterations}")
     if cfg.downscale is not None and cfg.downscale < 1:

@@ -37,7 +37,7 @@ from ..model.poses import PoseCorrections
 from ..outputs import write_text
 from ..render import render_camera
 from .checkpoint import load_latest, save_checkpoint
-from .config import TrainConfig
+from .config import TrainConfig, resolve_mask_mode
 
 __all__ = ["Trainer", "TrainingDiverged", "expon_lr"]
 
@@ -95,6 +95,14 @@ class Trainer:
         self.extent = float(scene.extent)
         self.bg = scene.background.to(self.device, torch.float32)
         self._ssim_cache: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}  # gt_ssim_stats
+        self.mask_mode = resolve_mask_mode(cfg, scene)  # what the masks do to the loss
+        if self.mask_mode in ("background", "ignore"):
+            if not (hasattr(scene, "has_masks") and scene.has_masks()):
+                log.warning(
+                    "mask_mode %s: the scene has no masks; training on full images", self.mask_mode
+                )
+            else:
+                log.info("mask_mode %s (asked: %s)", self.mask_mode, cfg.mask_mode)
 
         pts, cols = scene.points, scene.point_colors
         if cfg.max_init_points and len(pts) > cfg.max_init_points:
@@ -276,8 +284,22 @@ class Trainer:
 
     # -- per-view data -------------------------------------------------------------------------
     def gt_image(self, cam) -> torch.Tensor:
-        """(H, W, 3) training image on the device (the scene's LRU cache bounds host memory)."""
-        return self.scene.image(cam).to(self.device, torch.float32)
+        """(H, W, 3) training image on the device (the scene's LRU cache bounds host memory).
+
+        ``mask_mode`` background: the pixels outside the view's mask are the background colour
+        (a new tensor: the scene's cached image is never changed)."""
+        img = self.scene.image(cam).to(self.device, torch.float32)
+        if self.mask_mode == "background":
+            m = self.view_mask(cam)
+            if m is not None:
+                img = torch.where(m[..., None], img, self.bg)
+        return img
+
+    def view_mask(self, cam) -> torch.Tensor | None:
+        """(H, W) bool foreground mask of a view on the device, or None (no masks)."""
+        get = getattr(self.scene, "mask", None)
+        m = get(cam) if get is not None else None
+        return None if m is None else m.to(self.device)
 
     # SSIM statistics of the ground truth never change: keep them per view while they are small
     # (6 floats a pixel; 256x192 x 49 views = 58 MB), recompute beyond this budget.
@@ -310,21 +332,29 @@ class Trainer:
     # -- losses ----------------------------------------------------------------------------
     def _losses(self, step: int, cam, r) -> tuple[torch.Tensor, dict]:
         from ..losses.depth_normal import depth_normal_loss
-        from ..losses.photometric import l1 as l1_loss
-        from ..losses.photometric import ssim
+        from ..losses.photometric import masked_l1, masked_ssim
 
         c = self.cfg
         gt = self.gt_image(cam)
         img = r.color
+        # mask_mode ignore: the pixels outside the mask take the target's values (no gradient,
+        # no error) and the means run over the pixels inside; None: every pixel counts
+        mask = self.view_mask(cam) if self.mask_mode == "ignore" else None
+        if mask is not None:
+            img = torch.where(mask[..., None], img, gt)
         if self.appearance is not None:
-            l1 = self.appearance.l1(img, gt, cam.uid)
+            l1 = (
+                self.appearance.l1(img, gt, cam.uid)
+                if mask is None
+                else self._appearance_l1_masked(img, gt, cam.uid, mask)
+            )
         elif self.exposure is not None and step > self.sched.sh_increase_interval:
             # PGSR switches exposure on after 1000 of 30k steps: the SH interval, rescaled
-            l1 = l1_loss(self.exposure(img, cam.uid), gt)
+            l1 = masked_l1(self.exposure(img, cam.uid), gt, mask)
         else:
-            l1 = l1_loss(img, gt)
-        s = ssim(
-            img, gt, target_stats=self.gt_ssim_stats(cam, gt)
+            l1 = masked_l1(img, gt, mask)
+        s = masked_ssim(
+            img, gt, mask, target_stats=self.gt_ssim_stats(cam, gt)
         )  # on the raw render, as the reference does
         loss = (1.0 - c.lambda_dssim) * l1 + c.lambda_dssim * (1.0 - s)
         terms = {
@@ -346,9 +376,21 @@ class Trainer:
             terms["multiview"] = float(mv.detach())
             terms.update(mv_terms)
         with torch.no_grad():
-            mse = torch.mean((img.detach().clamp(0, 1) - gt) ** 2).item()
+            err = (img.detach().clamp(0, 1) - gt) ** 2
+            mse = err.mean().item() if mask is None else masked_l1(err, 0.0 * err, mask).item()
         terms["psnr"] = -10.0 * math.log10(max(mse, 1e-12))
         return loss, terms
+
+    def _appearance_l1_masked(self, img, gt, uid: int, mask) -> torch.Tensor:
+        """``DecoupledAppearance.l1`` over the pixels inside ``mask`` only (``img`` already
+        holds the target outside it, so the network's input carries no masked-out render)."""
+        from ..losses.photometric import masked_l1
+        from ..model.appearance import _crop32
+
+        crop = _crop32(img)
+        if crop.shape[0] < 32 or crop.shape[1] < 32:  # too small for the network: plain L1
+            return masked_l1(img, gt, mask)
+        return masked_l1(self.appearance(img, uid) * crop, _crop32(gt), _crop32(mask))
 
     # -- multi-view terms (PGSR, TGGC) ------------------------------------------------------
     @property
