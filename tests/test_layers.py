@@ -18,6 +18,7 @@ LIBRARY = {
     "losses",
     "mesh",
     "eval",
+    "capture",
 }
 RANK = {**dict.fromkeys(LIBRARY, 0), "train": 1, "app": 2}
 

@@ -27,5 +27,10 @@ class OutputError(TriagsError, OSError):
     disk, a writer that reported failure)."""
 
 
+class CaptureError(TriagsError):
+    """Photos or a video cannot be turned into a posed scene (unreadable input, too few images,
+    structure from motion registering too few of them)."""
+
+
 class CheckpointError(TriagsError):
     """A checkpoint cannot be used (corrupt, foreign, from another scene or configuration)."""

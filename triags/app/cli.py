@@ -16,9 +16,12 @@ from ..errors import TriagsError
 
 # name -> one-line help; the command's code is triags.app.commands.<name>
 COMMANDS: dict[str, str] = {
+    "run": "photos, a video or a scene folder in; a mesh, metrics and a report out",
+    "process": "photos or a video -> a posed COLMAP scene (structure from motion, pycolmap)",
     "demo": "make a synthetic DTU-like scene, train, mesh, score, report",
     "train": "train on a scene folder; writes model, mesh, metrics, report",
     "mesh": "fuse a trained model's depth maps into a mesh (TSDF)",
+    "export": "a run's mesh as OBJ/GLB (textured from the photos) or PLY, its Gaussians as .splat",
     "render": "render views of a trained model (or a built-in test scene)",
     "eval": "score a run's mesh and test renders against ground truth",
     "synth": "write a synthetic scene with exact ground truth",

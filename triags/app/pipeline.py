@@ -48,11 +48,29 @@ def _pick_device(device: str | None) -> str:
     return str(device)
 
 
+def _reader_options(scene_path, cfg: TrainConfig) -> dict:
+    """The config's reader options (``skip_missing``) for the scene's reader, only where that
+    reader takes them (its signature names them): other readers are not handed them."""
+    if not cfg.skip_missing:
+        return {}
+    import importlib
+    import inspect
+
+    from ..data.loader import _READERS, detect_format
+
+    module, func = _READERS[detect_format(Path(scene_path).expanduser())]
+    reader = getattr(importlib.import_module(module), func)
+    return {"skip_missing": True} if "skip_missing" in inspect.signature(reader).parameters else {}
+
+
 def prepare_scene(scene_path, cfg: TrainConfig):
     """Load the scene at the config's resolution; fills ``cfg.downscale`` when it was None."""
     from ..data import load_scene
 
     kw = dict(eval_split=cfg.eval_split, white_background=cfg.white_background)
+    kw.update(_reader_options(scene_path, cfg))
+    if cfg.invert_masks:  # every reader takes it (a Scene option)
+        kw["invert_masks"] = True
     if cfg.downscale is None:
         probe = load_scene(scene_path, downscale=1, **kw)
         w = probe.train_cameras[0].width
@@ -391,6 +409,7 @@ def run_pipeline(
 
         _say("fusing depth maps into a mesh (TSDF)", progress)
         t = time.perf_counter()
+        crop = run_crop(out, cfg.mesh.crop, scene)
         mesh_obj, info = extract_mesh(
             model,
             scene,
@@ -401,6 +420,8 @@ def run_pipeline(
             progress=progress,
             out_path=out / "mesh.ply",
             cameras=cameras,
+            masks=cfg.mask_mode != "off",
+            crop=crop,
         )
         info["seconds"] = round(time.perf_counter() - t, 3)
         metrics["mesh"] = info
@@ -427,6 +448,25 @@ def run_pipeline(
 
 
 # -- refined cameras ---------------------------------------------------------------------------
+def run_crop(run_dir: Path, value, scene, *, reuse: bool = False, write: bool = True):
+    """The crop box of a run: resolved from the config value (None, "auto", 6 numbers) and
+    written to ``crop.json``; with ``reuse``, the box already in ``crop.json`` (what the run was
+    meshed with, or what a viewer saved there) wins."""
+    from ..mesh.crop import CropBox, resolve_crop
+
+    path = Path(run_dir) / "crop.json"
+    if reuse and path.is_file():
+        try:
+            d = json.loads(path.read_text())
+            return CropBox(d["min"], d["max"], source=d.get("source", "explicit"))
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise ConfigError(f"{path}: not a crop box ({e}); delete it or give --crop") from None
+    box = resolve_crop(value, scene)
+    if box is not None and write:
+        write_json(path, box.to_dict(), "crop box")
+    return box
+
+
 def save_refined_cameras(path: Path, initial, refined) -> None:
     """``cameras_refined.json``: per training view its intrinsics and the world-to-camera pose
     as given and as refined (OpenCV axes, as triags.cameras)."""
@@ -494,7 +534,9 @@ def render_views(trainer, scene, out: Path, progress: bool = False, max_grid: in
         with torch.no_grad():
             r = trainer.render(cam)
         img = r.color.clamp(0, 1).cpu().numpy()
-        gt = scene.image(cam).cpu().numpy()
+        # the target the run trained for (mask_mode background: the object on the background)
+        gt_of = getattr(trainer, "gt_image", None) or scene.image
+        gt = gt_of(cam).cpu().numpy()
         name = _safe(cam.name)
         for folder, a in ((rdir, img), (gdir, np.clip(gt, 0, 1))):
             atomic_write(
@@ -612,6 +654,8 @@ def load_run(run_dir, device: str | None = None):
         downscale=cfg.downscale or 1,
         eval_split=cfg.eval_split,
         white_background=cfg.white_background,
+        **_reader_options(scene_path, cfg),
+        **({"invert_masks": True} if cfg.invert_masks else {}),
     )
     model = GaussianModel.load_ply(ply, device=cfg.device)
     return cfg, scene, model
@@ -668,6 +712,10 @@ def mesh_run(
     cfg, scene, model = load_run(run_dir, device)
     mcfg = dataclasses.replace(cfg.mesh, **(overrides or {}))
     out_path = Path(out_path or Path(run_dir) / "mesh.ply")
+    # an explicit --crop (or "auto") replaces the run's box; otherwise the run's own crop.json
+    crop = run_crop(
+        Path(run_dir), mcfg.crop, scene, reuse="crop" not in (overrides or {}), write=False
+    )
     _, info = extract_mesh(
         model,
         scene,
@@ -678,6 +726,8 @@ def mesh_run(
         progress=progress,
         out_path=out_path,
         cameras=load_refined_cameras(Path(run_dir) / "cameras_refined.json", scene.train_cameras),
+        masks=cfg.mask_mode != "off",
+        crop=crop,
     )
     info["path"] = str(out_path)
     info["geometry"] = score_mesh(out_path, scene, info)

@@ -2,12 +2,14 @@
 
 Depth is kept where alpha > ``alpha_threshold`` (0.5) and, when the scene has masks, inside the
 mask (as 2DGS / RaDe-GS fuse); colour comes from the same render. Bounded by the cameras' focus sphere unless
-``MeshConfig.unbounded``.
+``MeshConfig.unbounded``. With masks, vertices outside the masks' visual hull are then carved
+away (``carve.py``, ``MeshConfig.carve``): a zero depth does not carve in a TSDF.
 """
 
 from __future__ import annotations
 
 import logging
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -23,15 +25,26 @@ __all__ = ["extract_mesh", "params_for_scene"]
 log = logging.getLogger("triags.mesh")
 
 
-def params_for_scene(scene, mesh_cfg) -> TSDFParams:
-    """TSDF settings from a ``MeshConfig`` and the scene's scale (focus point, object radius)."""
+def params_for_scene(scene, mesh_cfg, crop=None) -> TSDFParams:
+    """TSDF settings from a ``MeshConfig`` and the scene's scale (focus point, object radius);
+    with a ``CropBox`` the box's centre and enclosing sphere take the place of the scene's, and
+    depth is truncated at the box's farthest corner from any camera."""
+    depth_trunc = mesh_cfg.depth_trunc
+    if crop is not None and depth_trunc is None:
+        corners = np.array(
+            [[(crop.lo, crop.hi)[(i >> k) & 1][k] for k in range(3)] for i in range(8)]
+        )
+        from ..cameras import camera_center
+
+        cams = camera_center(torch.stack([c.viewmat.double().cpu() for c in scene.train_cameras]))
+        depth_trunc = float(np.linalg.norm(cams.numpy()[:, None] - corners[None], axis=-1).max())
     return mesh_bounds(
         scene.train_cameras,
-        center=scene.center,
-        object_radius=scene.radius,
+        center=scene.center if crop is None else crop.center,
+        object_radius=scene.radius if crop is None else crop.radius,
         voxel_size=mesh_cfg.voxel_size,
         sdf_trunc=mesh_cfg.sdf_trunc,
-        depth_trunc=mesh_cfg.depth_trunc,
+        depth_trunc=depth_trunc,
         resolution=mesh_cfg.resolution,
         unbounded=mesh_cfg.unbounded,
         extent=scene.extent,
@@ -49,19 +62,27 @@ def extract_mesh(
     progress: bool = False,
     out_path: str | Path | None = None,
     cameras=None,
+    masks: bool | None = None,
+    crop=None,
 ):
     """Fuse the model's median depth over ``scene.train_cameras`` (or ``cameras``: the same
-    views with refined poses).
+    views with refined poses). ``masks``: use the scene's masks, when it has any, to bound the
+    fusion and carve (True or None); False: never (``mask_mode`` off).
 
     Returns ``(mesh, info)``: a legacy Open3D ``TriangleMesh`` and a dict with the fusion
     parameters, vertex/triangle counts and the number of views used. Writes ``out_path`` if given.
+    ``crop``: a ``CropBox``: depth whose point falls outside it is not fused, and the mesh is
+    cut to it (instead of the focus sphere).
     """
     from tqdm import tqdm
 
-    params = params_for_scene(scene, mesh_cfg)
+    if crop is not None and mesh_cfg.unbounded:
+        log.info("crop box given: fusing the box, not the contracted unbounded scene")
+        mesh_cfg = replace(mesh_cfg, unbounded=False)
+    params = params_for_scene(scene, mesh_cfg, crop)
     cams = list(scene.train_cameras if cameras is None else cameras)
     bg = scene.background
-    use_masks = scene.has_masks() if hasattr(scene, "has_masks") else False
+    use_masks = scene.has_masks() if hasattr(scene, "has_masks") and masks is not False else False
 
     def frames():
         for cam in tqdm(
@@ -85,6 +106,8 @@ def extract_mesh(
                 m = scene.mask(cam)
                 if m is not None:
                     keep &= m.cpu().numpy().astype(bool)
+            if crop is not None:
+                keep &= _inside_box(cam, depth, crop)
             depth[~keep] = 0.0
             rgb = r.color.clamp(0, 1).cpu().numpy() if mesh_cfg.color else None
             yield cam, depth, rgb
@@ -97,8 +120,16 @@ def extract_mesh(
     else:
         mesh = fuse(frames(), params, color=mesh_cfg.color)
     n_raw = len(mesh.triangles)
-    if params.center is not None and not params.unbounded:
+    if crop is not None:
+        mesh = mesh.crop(o3d.geometry.AxisAlignedBoundingBox(crop.lo, crop.hi))
+    elif params.center is not None and not params.unbounded:
         crop_to_sphere(mesh, params.center, params.radius)
+    carved = 0
+    if use_masks and getattr(mesh_cfg, "carve", True):
+        from .carve import carve_mesh
+
+        margin = getattr(mesh_cfg, "carve_margin", 2.0)
+        carved = carve_mesh(mesh, cams, [scene.mask(c) for c in cams], margin=margin)
     mesh = clean_mesh(
         mesh, num_cluster=mesh_cfg.num_cluster, min_triangles=mesh_cfg.min_cluster_triangles
     )
@@ -106,6 +137,8 @@ def extract_mesh(
         "tsdf": params.to_dict(),
         "views": len(cams),
         "masks": bool(use_masks),
+        "crop": None if crop is None else crop.to_dict(),
+        "carved_vertices": carved,
         "triangles_raw": int(n_raw),
         "triangles": int(len(mesh.triangles)),
         "vertices": int(len(mesh.vertices)),
@@ -118,6 +151,15 @@ def extract_mesh(
     if out_path is not None:
         atomic_write(out_path, lambda p: o3d.io.write_triangle_mesh(str(p), mesh), "mesh")
     return mesh, info
+
+
+def _inside_box(cam, depth: np.ndarray, crop) -> np.ndarray:
+    """(H, W) bool: the pixel's depth point lies in the crop box."""
+    from ..cameras import backproject_depth
+
+    d = torch.from_numpy(depth).double()
+    pts = backproject_depth(d, cam.K.double().cpu(), cam.viewmat.double().cpu())
+    return crop.contains(pts.reshape(-1, 3).numpy()).reshape(depth.shape)
 
 
 def mesh_extent(mesh) -> tuple[np.ndarray, float]:

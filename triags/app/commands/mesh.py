@@ -36,6 +36,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         help="keep clusters as large as the n-th largest (1 = the largest only)",
     )
+    p.add_argument(
+        "--crop",
+        default=None,
+        help="box to mesh: 'auto', 'x0,y0,z0,x1,y1,z1' or 'none'; default: the run's own "
+        "(RUN_DIR/crop.json, e.g. as saved by 'triags view')",
+    )
     p.add_argument("--unbounded", action="store_true", help="360 scenes: no focus-sphere crop")
     p.add_argument("--no-color", action="store_true", help="fuse geometry only")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default=None)
@@ -56,6 +62,10 @@ def run(args) -> int:
         }.items()
         if v is not None
     }
+    if args.crop is not None:
+        from triags.mesh.crop import parse_crop
+
+        ov["crop"] = parse_crop(args.crop)
     if args.unbounded:
         ov["unbounded"] = True
     if args.no_color:

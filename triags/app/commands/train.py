@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from triags.train.config import DATASET_PRESETS, DEFAULT_METHOD, METHODS
+from triags.train.config import DATASET_PRESETS, DEFAULT_METHOD, MASK_MODES, METHODS
 
 
 def _kv(text: str):
@@ -36,6 +36,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("scene", help="scene folder (its layout is detected)")
     p.add_argument("-o", "--out", required=True, help="run folder to write (created)")
+    add_train_arguments(p)
+
+
+def add_train_arguments(p: argparse.ArgumentParser, crop_default: str | None = None) -> None:
+    """The training flags, shared by ``train`` and ``run``."""
+    p.add_argument(
+        "--crop",
+        default=crop_default,
+        help="box the mesh is made of: 'auto' (around the SfM points most cameras look at), "
+        "'x0,y0,z0,x1,y1,z1' in scene units, or 'none' (the cameras' focus sphere)"
+        + (f"; default {crop_default}" if crop_default else ""),
+    )
     p.add_argument(
         "--method",
         choices=list(METHODS),
@@ -66,6 +78,30 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         dest="eval_split",
         help="hold out test views (every 8th; Blender's test split)",
+    )
+    p.add_argument(
+        "--skip-missing",
+        action="store_true",
+        help="train on the images present when the scene names some that are missing "
+        "(nerfstudio transforms.json frames, COLMAP model images); default: an error",
+    )
+    p.add_argument(
+        "--mask-mode",
+        choices=list(MASK_MODES),
+        default=None,
+        help="what the scene's masks (a COLMAP masks/ or mask/ folder, DTU mask/, RGBA alpha) "
+        "do: background = the pixels outside become the background colour, so only the "
+        "object is reconstructed; ignore = they are left out of the photometric loss; mesh = "
+        "train on the full images, masks only bound the mesh fusion (DTU convention); off = "
+        "masks unused; auto (default) = background for COLMAP scenes with a masks/ folder, "
+        "else mesh. With masks the mesh is carved to their visual hull (--set mesh="
+        "'{\"carve\": false}' keeps everything)",
+    )
+    p.add_argument(
+        "--invert-masks",
+        action="store_true",
+        default=None,
+        help="the mask files are white on the background (and black on the object): flip them",
     )
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
     p.add_argument(
@@ -105,17 +141,40 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
-def run(args) -> int:
-    from triags.app.pipeline import run_pipeline
-
+def train_overrides(args) -> dict:
+    """Config overrides from the training flags (absent flags: a resumed run keeps its own)."""
     ov = dict(args.set)
+    if args.crop is not None:
+        from triags.mesh.crop import parse_crop
+
+        mesh_ov = dict(ov.get("mesh") or {})
+        mesh_ov["crop"] = parse_crop(args.crop)
+        ov["mesh"] = mesh_ov
     if args.pose_opt is not None:
         ov["pose_opt"] = args.pose_opt == "on"
     if args.seed is not None:
         ov["seed"] = args.seed
-    m = run_pipeline(
-        args.scene,
-        args.out,
+    if args.mask_mode is not None:
+        ov["mask_mode"] = args.mask_mode
+    if args.invert_masks:  # absent: a resumed run keeps its own
+        ov["invert_masks"] = True
+    if args.skip_missing:  # absent: a resumed run keeps its own
+        ov["skip_missing"] = True
+    return ov
+
+
+def run(args) -> int:
+    m = train_scene(args, args.scene, args.out)
+    print(summary(m, args.out))
+    return 0
+
+
+def train_scene(args, scene, out) -> dict:
+    from triags.app.pipeline import run_pipeline
+
+    return run_pipeline(
+        scene,
+        out,
         method=args.method,
         preset=args.preset,
         iterations=args.iterations,
@@ -125,12 +184,10 @@ def run(args) -> int:
         resume=args.resume,
         overwrite=args.overwrite,
         mesh=not args.no_mesh,
-        overrides=ov,
+        overrides=train_overrides(args),
         progress=not args.quiet,
         cpu_scale=False if args.no_cpu_scale else None,
     )
-    print(summary(m, args.out))
-    return 0
 
 
 def summary(m: dict, out) -> str:
