@@ -180,6 +180,9 @@ class Trainer:
         self.resumed_from: Path | None = None
         self._stop_signal: int | None = None
         self._committing = False
+        # optional hook, called as on_step(trainer, step) after every completed step of train()
+        # (the live viewer; it throttles itself)
+        self.on_step = None
         if resume and self.out_dir is not None:
             found = load_latest(self.ckpt_dir)
             if found is not None:
@@ -523,6 +526,8 @@ class Trainer:
                     bar.refresh()
                     continue
                 bar.update(1)
+                if self.on_step is not None:
+                    self.on_step(self, self.step)
                 if self.step % 10 == 0 or self.step == total:
                     bar.set_postfix(
                         loss=f"{self.loss_ema:.4f}",
