@@ -100,7 +100,6 @@ def _views(run_dir: Path):
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.cm as cm
     import torch
 
     from triags.app.pipeline import load_run
@@ -118,7 +117,7 @@ def _views(run_dir: Path):
     ok = alpha > 0.5
     lo, hi = np.percentile(depth[ok], [2, 98]) if ok.any() else (0.0, 1.0)
     dn = np.clip((depth - lo) / max(hi - lo, 1e-9), 0, 1)
-    dimg = cm.get_cmap("turbo")(1 - dn)[..., :3].astype(np.float32)
+    dimg = matplotlib.colormaps["turbo"](1 - dn)[..., :3].astype(np.float32)
     dimg[~ok] = 1.0
     nrm = r.normal.numpy()
     nimg = (0.5 - 0.5 * nrm).astype(np.float32)  # camera-facing normals, OpenCV axes
@@ -127,7 +126,7 @@ def _views(run_dir: Path):
     return cam.name, [photo, color, dimg, nimg, shaded]
 
 
-def _figure(rows: dict, path: Path, columns: list[str], pick: list[int]) -> None:
+def _figure(rows: dict, path: Path, columns: list[str], pick: list[int], dpi: int = 110) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -135,10 +134,8 @@ def _figure(rows: dict, path: Path, columns: list[str], pick: list[int]) -> None
 
     n = len(rows)
     h, w = next(iter(rows.values()))[1][0].shape[:2]
-    scale = 2.2 / max(h, w) * max(h, w) / h
-    fig, axes = plt.subplots(
-        n, len(pick), figsize=(len(pick) * 2.2 * w / h * scale * h / max(h, w) + 0.6, n * 2.2 + 0.4)
-    )
+    cw = 2.4  # inches per image column
+    fig, axes = plt.subplots(n, len(pick), figsize=(len(pick) * cw + 0.3, n * cw * h / w + 0.4))
     axes = np.atleast_2d(axes)
     for i, (method, (name, imgs)) in enumerate(rows.items()):
         for j, k in enumerate(pick):
@@ -151,7 +148,7 @@ def _figure(rows: dict, path: Path, columns: list[str], pick: list[int]) -> None
             if j == 0:
                 ax.set_ylabel(method, fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=dpi)
     plt.close(fig)
 
 
@@ -224,7 +221,7 @@ def main() -> int:
                 "run": str(run_dir),
                 "psnr": im.get("psnr"),
                 "ssim": im.get("ssim"),
-                "test_views": im.get("n") or im.get("count"),
+                "test_views": im.get("n_images"),
                 "train_s": tr.get("seconds"),
                 "s_per_step": (tr.get("seconds") or 0) / max(1, a.iterations),
                 "mesh_s": mesh.get("seconds"),
@@ -255,7 +252,7 @@ def main() -> int:
             rows[m] = _views(Path(rec["methods"][m]["run"]))
         cols = ["photo", "render", "depth", "normals", "mesh (shaded)"]
         _figure(rows, work / f"real_{scene}.png", cols, [0, 1, 2, 3, 4])
-        _figure(rows, results / f"real_{scene}_geometry.png", cols, [2, 3, 4])
+        _figure(rows, results / f"real_{scene}_geometry.png", cols, [2, 3, 4], dpi=60)
         rec["picture_view"] = next(iter(rows.values()))[0]
         record["scenes"][scene] = rec
         out_json.write_text(json.dumps(record, indent=2) + "\n")

@@ -3,7 +3,10 @@
 The renders' exact cameras are the reference: SfM must register every view and recover the
 rotations to within 0.3 degrees (median, after a similarity alignment of the camera centres),
 and a mesh trained on the recovered poses must score within 1.3x of one trained on the exact
-ones. The synthetic camera has its principal point at the image centre here, as phone cameras
+ones from the same SfM points (so the two runs differ in the poses alone: seeded with the
+generator's own points instead, the exact-pose run scores ~1.9x better, because SIFT finds
+most of its points on the ground and few on the object; that is the seeding question of
+unseeded surfaces, not a pose error). The synthetic camera has its principal point at the image centre here, as phone cameras
 nearly do: COLMAP keeps the principal point fixed at the centre, so an off-centre one (the
 generator's default, for testing the +0.5 convention) would cost a constant rotation bias.
 """
@@ -68,15 +71,27 @@ def test_second_run_resumes_from_the_database(synthetic):
     assert again.seconds["prepare"] < 0.5 * max(res.seconds["prepare"], 1.0)
 
 
+def _exact_pose_scene(gt, out, points, colors):
+    """The renders with their exact cameras and the given (SfM's, aligned) points: the run on
+    exact poses differs from the run on recovered poses in the poses alone."""
+    import pycolmap
+
+    shutil.copytree(gt / "images", out / "images")
+    rec = pycolmap.Reconstruction(gt / "sparse" / "0")
+    rec.delete_all_points2D_and_points3D()
+    for p, c in zip(points, colors):
+        rec.add_point3D(p, pycolmap.Track(), (np.asarray(c) * 255).astype(np.uint8))
+    (out / "sparse" / "0").mkdir(parents=True)
+    rec.write(out / "sparse" / "0")
+    return out
+
+
 def test_mesh_on_recovered_poses_close_to_exact_poses(synthetic, tmp_path):
     import open3d as o3d
 
     from triags.app.pipeline import run_pipeline, score_mesh
 
     root, gt, res = synthetic
-    kw = dict(method="radegs", iterations=600, progress=False, overrides={"seed": 0})
-    exact = run_pipeline(gt, tmp_path / "exact", **kw)
-    run_pipeline(res.scene, tmp_path / "sfm", **kw)
     gt_scene, est_scene = load_scene(gt), load_scene(res.scene)
     g, e = _viewmats(gt_scene), _viewmats(est_scene)
     names = sorted(set(g) & set(e))
@@ -84,6 +99,12 @@ def test_mesh_on_recovered_poses_close_to_exact_poses(synthetic, tmp_path):
     s, R, t = umeyama(
         np.stack([centre(e[n]) for n in names]), np.stack([centre(g[n]) for n in names])
     )
+    exact_dir = _exact_pose_scene(
+        gt, tmp_path / "exact_scene", s * est_scene.points @ R.T + t, est_scene.point_colors
+    )
+    kw = dict(method="radegs", preset="none", iterations=600, progress=False)
+    exact = run_pipeline(exact_dir, tmp_path / "exact", overrides={"seed": 0}, **kw)
+    run_pipeline(res.scene, tmp_path / "sfm", overrides={"seed": 0}, **kw)
     mesh = o3d.io.read_triangle_mesh(str(tmp_path / "sfm" / "mesh.ply"))
     v = np.asarray(mesh.vertices)
     mesh.vertices = o3d.utility.Vector3dVector(s * v @ R.T + t)
@@ -91,6 +112,7 @@ def test_mesh_on_recovered_poses_close_to_exact_poses(synthetic, tmp_path):
     o3d.io.write_triangle_mesh(str(aligned), mesh)
     sfm = score_mesh(aligned, gt_scene, {"triangles": len(mesh.triangles)})
     ref = exact["geometry"]["chamfer"]
+    print(f"Chamfer on SfM poses {sfm['chamfer']:.5f}, exact poses {ref:.5f}")
     assert sfm["chamfer"] <= 1.3 * ref, (sfm["chamfer"], ref)
 
 
@@ -137,3 +159,34 @@ def test_cli_failure_is_a_message_and_exit_code(tmp_path, capsys):
     err = capsys.readouterr().err
     assert code == 2
     assert "structure from motion failed" in err and "Traceback" not in err
+
+
+def test_masks_go_through_undistortion_into_the_scene(synthetic, tmp_path):
+    root, gt, _ = synthetic
+    res = process(root / "photos", tmp_path / "scene", masks=gt / "mask")
+    scene = load_scene(res.scene)
+    assert scene.has_masks()
+    for cam in scene.train_cameras[:5]:
+        m = scene.mask(cam).numpy()
+        want = np.asarray(Image.open(gt / "mask" / f"{cam.name.rsplit('.', 1)[0]}.png"))
+        want = want[..., 0] if want.ndim == 3 else want
+        h, w = m.shape  # the undistorted image may lose a border column/row
+        agree = (m == (want[:h, :w] > 127)).mean()
+        assert agree > 0.98, (cam.name, agree)
+
+
+def test_run_command_from_photos(synthetic, tmp_path, capsys):
+    from triags.app.cli import main
+
+    root, _, _ = synthetic
+    out = tmp_path / "out"
+    shutil.copytree(root / "scene", out / "scene")  # the SfM database: run resumes it
+    code = main(["run", str(root / "photos"), "-o", str(out), "--iterations", "60", "--quiet"])
+    assert code == 0
+    text = capsys.readouterr()
+    assert "49 of 49 images registered" in text.err
+    assert (out / "run" / "mesh.ply").is_file() and (out / "run" / "crop.json").is_file()
+    import json
+
+    crop = json.loads((out / "run" / "crop.json").read_text())
+    assert crop["source"] == "auto"

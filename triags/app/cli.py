@@ -25,6 +25,7 @@ COMMANDS: dict[str, str] = {
     "render": "render views of a trained model (or a built-in test scene)",
     "eval": "score a run's mesh and test renders against ground truth",
     "synth": "write a synthetic scene with exact ground truth",
+    "view": "look at a run or a .ply in the browser: mesh, Gaussians, cameras, crop box",
     "suite": "train and score every scene of a benchmark; paper tables",
 }
 

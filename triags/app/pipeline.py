@@ -312,6 +312,7 @@ def run_pipeline(
     overrides: dict | None = None,
     progress: bool = True,
     cpu_scale: bool | None = None,
+    on_step=None,
 ) -> dict:
     """Train, render the test views, mesh, score and report. Returns the metrics dict
     (also written to ``OUT/metrics.json``). See the module docstring for the folder layout.
@@ -322,6 +323,8 @@ def run_pipeline(
     :func:`_resume_config`) or ``overwrite`` (clear the run folder first).
     ``cpu_scale``: None applies the reduced CPU recipe when training on the CPU (see
     ``triags.train.config.CPU_SCALE``); False forces the full recipe.
+    ``on_step``: called as ``on_step(trainer, step)`` after every training step (the live
+    viewer of ``--view``, :class:`triags.app.viewer.LiveView`).
     Raises TriagsError subclasses for anything the user can fix (bad scene, bad option).
     """
     from ..train.trainer import Trainer
@@ -361,6 +364,7 @@ def run_pipeline(
     )
 
     trainer = Trainer(cfg, scene, out, progress=progress, resume=resume)
+    trainer.on_step = on_step
     if trainer.step > cfg.iterations:
         raise ConfigError(
             f"{out}: the run is at step {trainer.step}; {cfg.iterations} "

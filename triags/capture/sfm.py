@@ -121,8 +121,8 @@ class SfMStats:
 def _quiet_colmap(verbose: bool) -> None:
     import pycolmap
 
-    try:  # glog: INFO lines are COLMAP's own progress log; keep warnings and errors
-        pycolmap.logging.minloglevel = 0 if verbose else 2
+    try:  # glog: COLMAP's own log; its errors come back as CaptureError messages here
+        pycolmap.logging.minloglevel = 0 if verbose else 3
     except Exception:
         pass
 

@@ -53,8 +53,11 @@ def add_train_arguments(p: argparse.ArgumentParser, crop_default: str | None = N
         choices=list(METHODS),
         default=None,
         help="3dgs: photometric only; radegs: + depth-normal consistency; "
-        "pgsr: + multi-view geometry/NCC; triags: + triangulation consensus "
-        f"(default: {DEFAULT_METHOD}; with --resume, the run's own)",
+        "pgsr: + multi-view geometry/NCC; triags: + triangulation consensus. "
+        f"Default {DEFAULT_METHOD} (with --resume, the run's own): measured on a CPU, pgsr and "
+        "triags take ~1.7x its time per step; they beat it on triags' own synthetic scenes "
+        "(-38%% Chamfer) but not beyond noise on independently built ones, so radegs gives "
+        "the best mesh per minute today (bench/RESULTS.md)",
     )
     p.add_argument(
         "--preset",
@@ -139,6 +142,18 @@ def add_train_arguments(p: argparse.ArgumentParser, crop_default: str | None = N
         "--set mesh='{\"resolution\": 384}' (repeatable)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--view",
+        action="store_true",
+        help="watch it train in the browser (viser, http://127.0.0.1:PORT): the Gaussians and "
+        "the loss, redrawn every ~1.5 s, then the finished run; Ctrl-C closes it at the end",
+    )
+    p.add_argument(
+        "--view-port",
+        type=int,
+        default=8080,
+        help="port of --view (default 8080, or the next free)",
+    )
 
 
 def train_overrides(args) -> dict:
@@ -169,9 +184,11 @@ def run(args) -> int:
     return 0
 
 
-def train_scene(args, scene, out) -> dict:
+def train_scene(args, scene, out, on_step=None) -> dict:
     from triags.app.pipeline import run_pipeline
 
+    if getattr(args, "view", False) and on_step is None:
+        return _train_with_view(args, scene, out)
     return run_pipeline(
         scene,
         out,
@@ -187,7 +204,29 @@ def train_scene(args, scene, out) -> dict:
         overrides=train_overrides(args),
         progress=not args.quiet,
         cpu_scale=False if args.no_cpu_scale else None,
+        on_step=on_step,
     )
+
+
+def _train_with_view(args, scene, out) -> dict:
+    """``--view``: train with the live viewer as the step hook, then show the finished run
+    until Ctrl-C."""
+    from triags.app.viewer import LiveView, ViewerServer
+
+    viewer = ViewerServer(port=args.view_port)
+    try:
+        print(f"live view: {viewer.url}", flush=True)
+        live = LiveView(viewer)
+        m = train_scene(args, scene, out, on_step=live)
+        try:
+            live.finish(out)
+        except Exception as e:  # the run is written; a viewer failure must not hide that
+            print(f"live view: cannot show the finished run ({e})", flush=True)
+        print(f"live view: the finished run is at {viewer.url} (Ctrl-C to stop)", flush=True)
+        viewer.wait()
+        return m
+    finally:
+        viewer.stop()
 
 
 def summary(m: dict, out) -> str:
