@@ -111,7 +111,7 @@ def test_mesh_on_recovered_poses_close_to_exact_poses(synthetic, tmp_path):
     aligned = tmp_path / "sfm_aligned.ply"
     o3d.io.write_triangle_mesh(str(aligned), mesh)
     sfm = score_mesh(aligned, gt_scene, {"triangles": len(mesh.triangles)})
-    ref = exact["geometry"]["chamfer"]
+    ref = score_mesh(tmp_path / "exact" / "mesh.ply", gt_scene, exact["mesh"])["chamfer"]
     print(f"Chamfer on SfM poses {sfm['chamfer']:.5f}, exact poses {ref:.5f}")
     assert sfm["chamfer"] <= 1.3 * ref, (sfm["chamfer"], ref)
 
