@@ -52,6 +52,7 @@ def main() -> int:
     ap.add_argument("--run", default=None)
     ap.add_argument("--iterations", type=int, default=1500)
     ap.add_argument("--texture", type=int, default=1024)
+    ap.add_argument("--views", type=int, default=3, help="photos blended per texel")
     ap.add_argument("--work", default=work_dir("export"))
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "export.json"))
     a = ap.parse_args()
@@ -75,8 +76,14 @@ def main() -> int:
     }
 
     t = time.perf_counter()
-    info = export_run(run, "obj", texture=a.texture, out=work / "tex" / "mesh.obj", quiet=True)
-    res["texture"] = {"size": a.texture, "seconds": round(time.perf_counter() - t, 2)}
+    info = export_run(
+        run, "obj", texture=a.texture, views=a.views, out=work / "tex" / "mesh.obj", quiet=True
+    )
+    res["texture"] = {
+        "size": a.texture,
+        "views_blended": a.views,
+        "seconds": round(time.perf_counter() - t, 2),
+    }
     tm = trimesh.load(work / "tex" / "mesh.obj", force="mesh", process=False)
     V, F = np.asarray(tm.vertices), np.asarray(tm.faces)
     uv = np.asarray(tm.visual.uv)
