@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from triags.capture.photos import find_mask_file, list_photos, prepare_photos
+from triags.capture.photos import list_photos, prepare_photos
+from triags.data.colmap import find_mask_file
 from triags.errors import CaptureError
 
 

@@ -21,10 +21,11 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageOps
 
+from ..data.colmap import find_mask_file
 from ..errors import CaptureError
 from ..outputs import atomic_write, ensure_dir, write_json
 
-__all__ = ["PHOTO_EXTS", "Prepared", "list_photos", "prepare_photos", "find_mask_file"]
+__all__ = ["PHOTO_EXTS", "Prepared", "list_photos", "prepare_photos"]
 
 log = logging.getLogger("triags.capture")
 
@@ -67,21 +68,6 @@ def list_photos(folder: Path) -> list[Path]:
     if not folder.is_dir():
         raise CaptureError(f"{folder}: not a folder of photos")
     return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in PHOTO_EXTS)
-
-
-def find_mask_file(masks: Path, name: str) -> Path | None:
-    """A photo's mask in ``masks``: the same file name, the same stem with any image
-    extension, or COLMAP's ``<name>.png``."""
-    for cand in (masks / name, masks / f"{name}.png"):
-        if cand.is_file():
-            return cand
-    stem = Path(name).stem
-    for ext in PHOTO_EXTS:
-        for e in (ext, ext.upper()):
-            cand = masks / f"{stem}{e}"
-            if cand.is_file():
-                return cand
-    return None
 
 
 def _fingerprint(src: Path, max_size: int, mask: Path | None, invert: bool) -> dict:

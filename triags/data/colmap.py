@@ -83,6 +83,18 @@ def find_model_dir(root: Path) -> Path:
 MASK_DIRS = ("masks", "mask")
 
 
+def find_mask_file(mask_dir: Path, name: str) -> Path | None:
+    """An image's mask in ``mask_dir``, or None: ``<name>`` (the same file name),
+    ``<name>.png`` (COLMAP's ``image.jpg.png``) or ``<stem>.png``, below the image's subfolders,
+    then by the image's file name alone. The one naming rule for masks (scenes and captures)."""
+    rel = Path(name)
+    for base in dict.fromkeys((rel, Path(rel.name))):
+        for cand in (base, base.with_name(base.name + ".png"), base.with_suffix(".png")):
+            if (Path(mask_dir) / cand).is_file():
+                return Path(mask_dir) / cand
+    return None
+
+
 def find_masks(root: Path, file_scale: float = 1.0):
     """The mask lookup of a COLMAP scene folder, ``(name -> Path, mask_scale)``, or None
     without a mask folder.
@@ -104,10 +116,9 @@ def find_masks(root: Path, file_scale: float = 1.0):
 
     def find(name: str) -> Path:
         rel = Path(name)
-        for base in dict.fromkeys((rel, Path(rel.name))):
-            for cand in (base, base.with_name(base.name + ".png"), base.with_suffix(".png")):
-                if (mask_dir / cand).is_file():
-                    return mask_dir / cand
+        hit = find_mask_file(mask_dir, name)
+        if hit is not None:
+            return hit
         raise DatasetError(
             f"{mask_dir}: no mask for image {name} (looked for {rel.name}, {rel.name}.png and "
             f"{rel.stem}.png); with a {mask_dir.name}/ folder every image needs its mask"
