@@ -11,7 +11,6 @@ import os
 import re
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -43,6 +42,7 @@ if CHROMIUM is None:  # pragma: no cover - depends on the machine
         allow_module_level=True,
     )
 
+from tests.helpers.ports import free_port, port_is_free  # noqa: E402
 from tests.helpers.tiny_run import colored_sphere, make_tiny_run  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -181,28 +181,6 @@ def test_report_without_webgl_shows_a_note(playwright, tmp_path):
 
 
 # -- triags view -----------------------------------------------------------------------------
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _port_is_free(port: int) -> bool:
-    """Nothing listens on ``port`` and a new server can bind it (with SO_REUSEADDR, as servers
-    do: the closed connections' TIME_WAIT entries do not count)."""
-    with socket.socket() as c:
-        c.settimeout(2)
-        if c.connect_ex(("127.0.0.1", port)) == 0:
-            return False
-    with socket.socket() as s:
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
-
-
 def _wait_for(fn, timeout: float, what: str):
     t0 = time.time()
     while time.time() - t0 < timeout:
@@ -285,7 +263,7 @@ class _Command:
 @pytest.mark.slow
 def test_triags_view_serves_a_page_that_renders_the_run(browser, tmp_path, shots):
     run = make_tiny_run(tmp_path)
-    cmd = _Command(["view", run, "--port", _free_port()])
+    cmd = _Command(["view", run, "--port", free_port()])
     try:
         base = cmd.wait_for(r"triags view: (http://127\.0\.0\.1:\d+)", 120)
         port = int(base.rsplit(":", 1)[1])
@@ -317,7 +295,7 @@ def test_triags_view_serves_a_page_that_renders_the_run(browser, tmp_path, shots
         rc = cmd.interrupt(30)
     assert rc == 0, cmd.text
     assert "triags view: stopped" in cmd.text
-    _wait_for(lambda: _port_is_free(port), 10, f"port {port} to be free")
+    _wait_for(lambda: port_is_free(port), 10, f"port {port} to be free")
 
 
 @pytest.mark.slow
@@ -336,7 +314,7 @@ def test_train_view_shows_the_model_while_it_trains(browser, tmp_path, shots):
     )
     out = tmp_path / "run"
     args = ["train", scene, "-o", out, "--method", "3dgs", "--iterations", "400", "--quiet"]
-    cmd = _Command(args + ["--view", "--view-port", _free_port()], env={"TRIAGS_THREADS": "1"})
+    cmd = _Command(args + ["--view", "--view-port", free_port()], env={"TRIAGS_THREADS": "1"})
     step = re.compile(r"step (\d+) / 400")
     try:
         base = cmd.wait_for(r"live view: (http://127\.0\.0\.1:\d+)", 120)
@@ -367,4 +345,4 @@ def test_train_view_shows_the_model_while_it_trains(browser, tmp_path, shots):
         rc = cmd.interrupt(60)
     assert rc == 0, cmd.text
     assert (out / "mesh.ply").is_file() and "run folder:" in cmd.text
-    _wait_for(lambda: _port_is_free(port), 10, f"port {port} to be free")
+    _wait_for(lambda: port_is_free(port), 10, f"port {port} to be free")

@@ -2,13 +2,13 @@
 server, the crop box round trip to ``triags mesh``, the live hook and its throttle."""
 
 import json
-import socket
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
 
+from tests.helpers.ports import port_is_free
 from tests.helpers.tiny_run import MAGENTA, colored_sphere, make_tiny_run
 from triags.app import viewer
 from triags.cameras import Camera, look_at, project, qvec_to_rotmat
@@ -78,22 +78,6 @@ def test_load_a_run_folder(tiny_run):
     assert c.crop_source.startswith("crop.json") and np.all(c.crop[1] > c.crop[0])
 
 
-def _port_is_free(port: int) -> bool:
-    """Nothing listens on ``port`` and a new server can bind it (with SO_REUSEADDR, as servers
-    do: the closed connections' TIME_WAIT entries do not count)."""
-    with socket.socket() as c:
-        c.settimeout(2)
-        if c.connect_ex(("127.0.0.1", port)) == 0:
-            return False
-    with socket.socket() as s:
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
-
-
 def test_scene_on_a_server_and_the_crop_box_round_trip(tiny_run):
     pytest.importorskip("viser")
     from triags.app.pipeline import load_run, run_crop
@@ -124,7 +108,7 @@ def test_scene_on_a_server_and_the_crop_box_round_trip(tiny_run):
     finally:
         port = vs.port
         vs.stop()
-    assert _port_is_free(port)
+    assert port_is_free(port)
 
 
 def _fake_trainer(n, scene):
