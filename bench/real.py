@@ -65,7 +65,7 @@ def _shade(mesh_path: Path, cam) -> np.ndarray:
     """(H, W, 3) Lambertian shading of the mesh seen from ``cam`` (light at the camera)."""
     import open3d as o3d
 
-    from triags.cameras import pixel_centers
+    from triags.cameras import pixel_rays
 
     mesh = o3d.io.read_triangle_mesh(str(mesh_path))
     H, W = cam.height, cam.width
@@ -74,16 +74,9 @@ def _shade(mesh_path: Path, cam) -> np.ndarray:
         return out
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
-    K = cam.K.double().numpy()
-    V = cam.viewmat.double().numpy()
-    uv = pixel_centers(W, H).double().numpy().reshape(-1, 2)
-    d = np.stack(
-        [(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(uv))], -1
-    )
-    R, t = V[:3, :3], V[:3, 3]
-    origin = -R.T @ t
-    dirs = d @ R  # camera -> world (R^T d)
+    dirs = pixel_rays(cam).numpy().reshape(-1, 3)
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    origin = cam.center.double().numpy()
     rays = np.concatenate([np.broadcast_to(origin, dirs.shape), dirs], 1).astype(np.float32)
     hit = scene.cast_rays(o3d.core.Tensor(rays))
     n = hit["primitive_normals"].numpy()

@@ -249,6 +249,14 @@ def pixel_centers(width: int, height: int, dtype=torch.float32, device=None) -> 
     return torch.stack([uu, vv], dim=-1)
 
 
+def pixel_rays(cam, dtype=torch.float64) -> torch.Tensor:
+    """(H, W, 3) world directions of the rays through ``cam``'s pixel centres, scaled to unit
+    camera z (a ray parameter is then the z-depth); they start at ``cam.center``."""
+    K, V = cam.K.to(dtype).cpu(), cam.viewmat.to(dtype).cpu()
+    ones = torch.ones(cam.height, cam.width, dtype=dtype)
+    return backproject_depth(ones, K, V) - cam.center.to(dtype).cpu()
+
+
 def project(points: torch.Tensor, K: torch.Tensor, viewmat: torch.Tensor):
     """Project world points ``(..., 3)``.
 

@@ -5,14 +5,12 @@ from __future__ import annotations
 
 import torch
 
-from triags.cameras import backproject_depth
+from triags.cameras import pixel_rays
 
 
 def rays(cam, dtype=torch.float64):
     """(H, W, 3) world ray directions with unit camera-z (so the ray parameter is z-depth)."""
-    K, V = cam.K.to(dtype), cam.viewmat.to(dtype)
-    ones = torch.ones(cam.height, cam.width, dtype=dtype)
-    return backproject_depth(ones, K, V) - cam.center.to(dtype)
+    return pixel_rays(cam, dtype)
 
 
 def plane_depth(cam, normal, offset, dtype=torch.float64):

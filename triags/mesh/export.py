@@ -287,15 +287,10 @@ def _raycaster(vertices, faces):
 def _camera_rays(cam) -> np.ndarray:
     """(H, W, 6) float32 rays through the pixel centres (+0.5): origin, direction with unit
     camera z (so the hit distance is the z-depth)."""
-    import torch
+    from ..cameras import pixel_rays
 
-    from ..cameras import backproject_depth
-
-    K, V = cam.K.double().cpu(), cam.viewmat.double().cpu()
-    ones = torch.ones(cam.height, cam.width, dtype=torch.float64)
-    c = cam.center.double().cpu()
-    d = (backproject_depth(ones, K, V) - c).numpy()
-    o = np.broadcast_to(c.numpy(), d.shape)
+    d = pixel_rays(cam).numpy()
+    o = np.broadcast_to(cam.center.double().cpu().numpy(), d.shape)
     return np.concatenate([o, d], -1).astype(np.float32)
 
 
