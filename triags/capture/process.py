@@ -111,8 +111,11 @@ def process(
         progress=progress,
     )
     seconds["prepare"] = time.perf_counter() - t
-    for f, why in prepared.skipped:
-        log.warning("%s: not used (%s)", f, why)
+    if len(prepared.names) < 3:
+        raise CaptureError(
+            f"{inp}: {len(prepared.names)} usable image(s) of {len(photos)}; structure from "
+            "motion needs at least 3 (ideally 20+ overlapping photos)"
+        )
     rec, stats = run_sfm(
         prepared.folder,
         prepared.names,

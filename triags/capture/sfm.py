@@ -131,11 +131,11 @@ class _DbProgress:
     """A tqdm bar fed by counting rows of a table in COLMAP's database while a stage runs
     (pycolmap's extraction and matching calls take no callback)."""
 
-    def __init__(self, db: Path, table: str, total, desc: str, enabled: bool):
+    def __init__(self, db: Path, table: str, total, desc: str, enabled: bool, unit: str):
         from tqdm import tqdm
 
         self.db, self.table = db, table
-        self.bar = tqdm(total=total, desc=desc, unit="", disable=not enabled, dynamic_ncols=True)
+        self.bar = tqdm(total=total, desc=desc, unit=unit, disable=not enabled, dynamic_ncols=True)
         self.start = self._count()
         self._stop = threading.Event()
         self._t = threading.Thread(target=self._poll, daemon=True) if enabled else None
@@ -198,7 +198,7 @@ def _extract(db: Path, images_dir: Path, names, opts: SfMOptions, sizes_equal: b
     ex = pycolmap.FeatureExtractionOptions()
     ex.num_threads = opts.threads
     ex.sift.max_num_features = opts.max_features
-    with _DbProgress(db, "keypoints", len(names), "process: SIFT features", progress):
+    with _DbProgress(db, "keypoints", len(names), "process: SIFT features", progress, "image"):
         pycolmap.extract_features(
             db,
             images_dir,
@@ -219,14 +219,14 @@ def _match(db: Path, n: int, matcher: str, opts: SfMOptions, progress):
     verify.ransac.random_seed = opts.seed
     if matcher == "exhaustive":
         total = n * (n - 1) // 2
-        with _DbProgress(db, "matches", total, "process: match (exhaustive)", progress):
+        with _DbProgress(db, "matches", total, "process: match (exhaustive)", progress, "pair"):
             pycolmap.match_exhaustive(
                 db, matching_options=mo, verification_options=verify, device=pycolmap.Device.cpu
             )
     else:
         po = pycolmap.SequentialPairingOptions()
         po.overlap = opts.overlap
-        with _DbProgress(db, "matches", None, "process: match (sequential)", progress):
+        with _DbProgress(db, "matches", None, "process: match (sequential)", progress, "pair"):
             pycolmap.match_sequential(
                 db,
                 matching_options=mo,

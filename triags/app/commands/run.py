@@ -55,6 +55,17 @@ def run(args) -> int:
         report(res, out=sys.stderr)
         scene, run_dir = res.scene, out / "run"
     else:
+        if inp.is_dir() and not any(
+            (inp / f).exists()
+            for f in ("sparse", "transforms.json", "transforms_train.json", "cameras.npz")
+        ):
+            from triags.errors import CaptureError
+
+            raise CaptureError(
+                f"{inp}: no photos (.jpg .png .tif .bmp .webp) and not a scene folder (COLMAP "
+                "sparse/, transforms.json, cameras.npz); give a folder of photos, a video or a "
+                "scene"
+            )
         if args.masks is not None:
             from triags.errors import ConfigError
 
