@@ -3,12 +3,20 @@
     python bench/export.py                       # trains a synthetic DTU-like run first
     python bench/export.py --run RUN_DIR         # an existing run on a scene with ground truth
 
-1. Texture: the run's mesh is exported as a textured OBJ (``--texture``, default 1024), reopened
-   with trimesh and ray-cast from every training camera (texture sampled bilinearly); its PSNR
-   against the photo is compared with the Gaussian render's PSNR on the same pixels (those the
-   mesh covers). Target: the textured mesh within 2 dB of the Gaussians.
+1. Texture: the run's mesh is exported as a textured OBJ (``--texture``, default 1024; the bake,
+   then the least-squares fit to the photos), reopened with trimesh and ray-cast from every
+   training camera (texture sampled bilinearly); its PSNR against the photo is compared with
+   the Gaussian render's PSNR on the same pixels. Two pixel sets: every pixel the mesh covers,
+   and its interior (the pixel and its 8 neighbours on the mesh, no depth edge among them):
+   a silhouette pixel's photo colour mixes the object with what lies behind it, which a
+   carved object mesh does not hold, so only the interior measures the texture. Beside it the
+   bake alone (``--no-fit``) and held-out views: the texture made from 6 of every 7 views,
+   scored on the 7th. Target: the textured mesh within 2 dB of the Gaussians.
 2. Decimation: the mesh decimated to 10% of its faces (and 25%, 50%) is scored against the
    scene's ground truth like the run's own mesh. Target: Chamfer within 10% of the full mesh's.
+
+The run's mesh keeps every connected part (``mesh.num_cluster`` 50): the DTU preset keeps only
+the largest, which drops whole objects of this multi-object scene.
 
 Writes ``bench/results/export.json``.
 """
@@ -39,9 +47,16 @@ def _train(work: Path, iterations: int) -> Path:
     scene = work / "scene"
     if not (scene / "meta.json").exists():
         make_scene(scene, width=200, height=150, seed=0)
-    run = work / "run"
+    run = work / "run_all_parts"
     if not (run / "metrics.json").exists():
-        run_pipeline(scene, run, method="radegs", iterations=iterations, overwrite=True)
+        run_pipeline(
+            scene,
+            run,
+            method="radegs",
+            iterations=iterations,
+            overwrite=True,
+            overrides={"mesh": {"num_cluster": 50}},
+        )
     return run
 
 
@@ -75,6 +90,40 @@ def main() -> int:
         "command": "python bench/export.py " + " ".join(sys.argv[1:]),
     }
 
+    from triags.mesh import export as ex
+    from triags.mesh.texture import _interior, fit_texture
+
+    cams = list(scene.train_cameras)
+    gs, interior = {}, {}
+
+    def psnrs(V, F, uv, texture, views, rc) -> dict:
+        """PSNR of the textured render and of the Gaussians, on covered and interior pixels."""
+        acc = np.zeros((2, 3))
+        for i in views:
+            cam = cams[i]
+            photo = scene.image(cam).numpy()
+            out, ok = render_textured(V, F, uv, texture, cam)
+            if i not in gs:
+                with torch.no_grad():
+                    r = render_camera(
+                        model.render_inputs(use_filter_3d=cfg.filter_3d), cam, scene.background
+                    )
+                gs[i] = r.color.clamp(0, 1).numpy()
+                interior[i] = _interior(ex.mesh_depth(rc, cam), 0.05)
+            for row, m in enumerate((ok, ok & interior[i])):
+                acc[row] += [
+                    ((out[m] - photo[m]) ** 2).sum(),
+                    ((gs[i][m] - photo[m]) ** 2).sum(),
+                    3 * m.sum(),
+                ]
+        p = 10 * np.log10(acc[:, 2:3] / np.maximum(acc[:, :2], 1e-12))
+        return {
+            "covered": {"textured": round(p[0, 0], 3), "gaussians": round(p[0, 1], 3)},
+            "interior": {"textured": round(p[1, 0], 3), "gaussians": round(p[1, 1], 3)},
+            "interior_share": round(acc[1, 2] / acc[0, 2], 4),
+        }
+
+    # the file a user gets: exported, written, reopened
     t = time.perf_counter()
     info = export_run(
         run, "obj", texture=a.texture, views=a.views, out=work / "tex" / "mesh.obj", quiet=True
@@ -83,43 +132,54 @@ def main() -> int:
         "size": a.texture,
         "views_blended": a.views,
         "seconds": round(time.perf_counter() - t, 2),
+        "seen_fraction": info.get("seen_fraction"),
+        "faces": info.get("faces"),
+        "fit": info.get("fit"),
     }
     tm = trimesh.load(work / "tex" / "mesh.obj", force="mesh", process=False)
-    V, F = np.asarray(tm.vertices), np.asarray(tm.faces)
-    uv = np.asarray(tm.visual.uv)
-    img = (
-        tm.visual.material.baseColorTexture
-        if hasattr(tm.visual.material, "baseColorTexture")
-        else None
-    )
-    img = img if img is not None else tm.visual.material.image
+    V, F, uv = np.asarray(tm.vertices), np.asarray(tm.faces), np.asarray(tm.visual.uv)
+    mat = tm.visual.material
+    img = getattr(mat, "baseColorTexture", None) or mat.image
     texture = np.asarray(img.convert("RGB"), np.float32) / 255.0
-    tex_err, gs_err, px = 0.0, 0.0, 0
-    per_view = []
-    for cam in scene.train_cameras:
-        photo = scene.image(cam).numpy()
-        out, ok = render_textured(V, F, uv, texture, cam)
-        with torch.no_grad():
-            r = render_camera(
-                model.render_inputs(use_filter_3d=cfg.filter_3d), cam, scene.background
-            )
-        gs = r.color.clamp(0, 1).numpy()
-        e_t = float(((out[ok] - photo[ok]) ** 2).sum())
-        e_g = float(((gs[ok] - photo[ok]) ** 2).sum())
-        n = int(ok.sum()) * 3
-        tex_err, gs_err, px = tex_err + e_t, gs_err + e_g, px + n
-        per_view.append((10 * np.log10(n / max(e_t, 1e-12)), 10 * np.log10(n / max(e_g, 1e-12))))
-    psnr_t = 10 * np.log10(px / max(tex_err, 1e-12))
-    psnr_g = 10 * np.log10(px / max(gs_err, 1e-12))
-    res["texture"].update(
-        psnr_textured_mesh=round(float(psnr_t), 3),
-        psnr_gaussians=round(float(psnr_g), 3),
-        gap_db=round(float(psnr_g - psnr_t), 3),
-        views=len(per_view),
-        seen_fraction=info.get("seen_fraction"),
-        faces=info.get("faces"),
-    )
-    print(f"texture: textured mesh {psnr_t:.2f} dB vs Gaussians {psnr_g:.2f} dB (same pixels)")
+    rc = ex._raycaster(V, F)
+    allv = list(range(len(cams)))
+    res["texture"]["exported"] = psnrs(V, F, uv, texture, allv, rc)
+
+    # the same atlas in memory: bake alone vs fitted, on all views and on held-out ones
+    mesh = ex.load_mesh(run / "mesh.ply")
+    normals = ex.vertex_normals(mesh.vertices, mesh.faces)
+    V, F, uv, vmap = ex.uv_atlas(mesh.vertices, mesh.faces, size=a.texture)
+    rc = ex._raycaster(V, F)
+    gs.clear()
+    interior.clear()
+    held = allv[::7]
+    kept = [i for i in allv if i not in held]
+    for name, views in (("all views", allv), ("held out", kept)):
+        sub = [cams[i] for i in views]
+        baked = ex.bake_texture(
+            V, F, uv, sub, scene.image, a.texture, normals=normals[vmap], views=a.views
+        ).texture
+        fitted = fit_texture(V, F, uv, sub, scene.image, baked).texture
+        score_on = allv if name == "all views" else held
+        res["texture"][name] = {
+            "scored_views": len(score_on),
+            "baked": psnrs(V, F, uv, baked, score_on, rc),
+            "fitted": psnrs(V, F, uv, fitted, score_on, rc),
+        }
+    e = res["texture"]["exported"]
+    for px in ("covered", "interior"):
+        g = e[px]["gaussians"] - e[px]["textured"]
+        print(
+            f"texture, {px} pixels: textured mesh {e[px]['textured']:.2f} dB vs Gaussians "
+            f"{e[px]['gaussians']:.2f} dB (gap {g:.2f} dB)"
+        )
+    for name in ("all views", "held out"):
+        r = res["texture"][name]
+        print(
+            f"  {name}: interior baked {r['baked']['interior']['textured']:.2f} -> fitted "
+            f"{r['fitted']['interior']['textured']:.2f} dB; covered "
+            f"{r['baked']['covered']['textured']:.2f} -> {r['fitted']['covered']['textured']:.2f}"
+        )
 
     full = score_mesh(run / "mesh.ply", scene, {"triangles": 1})
     n0 = info.get("faces")

@@ -76,6 +76,22 @@ def test_textured_export_reopens_with_the_face_budget(run, tmp_path, fmt, capsys
     assert t.visual.material is not None
     img = t.visual.material.baseColorTexture if fmt == "glb" else t.visual.material.image
     assert img.size == (128, 128)
+    # the fit to the photos ran and lowered the error (measured 0.0356 -> 0.0275 on this mesh
+    # decimated to 1500 faces, whose geometry the decimation moved)
+    line = [s for s in said.splitlines() if "texture fitted" in s][0]
+    before, after = (float(x) for x in line.split("RMS error ")[1].split(" -> "))
+    assert after < 0.85 * before, line
+
+
+def test_no_fit_keeps_the_baked_texture(run, tmp_path, capsys):
+    args = ["export", str(run), "--format", "obj", "--texture", "64", "--quiet"]
+    assert main(args + ["-o", str(tmp_path / "a.obj"), "--no-fit"]) == 0
+    assert "texture fitted" not in capsys.readouterr().out
+    assert main(args + ["-o", str(tmp_path / "b.obj")]) == 0
+    assert "texture fitted" in capsys.readouterr().out
+    a, b = (trimesh.load(tmp_path / n, process=False, force="mesh") for n in ("a.obj", "b.obj"))
+    ta, tb = (np.asarray(m.visual.material.image.convert("RGB"), float) for m in (a, b))
+    assert np.abs(ta - tb).max() > 5  # 8-bit levels: the fit changed texels
 
 
 def test_default_paths_vertex_colours_and_ply(run, capsys):

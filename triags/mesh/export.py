@@ -11,6 +11,7 @@ The pieces, each usable on its own:
   the views that see it (depth test against the mesh's own depth map in each view), weights
   ``cos^2`` of the angle between the surface normal and the view ray, the best few views
   blended, the charts dilated into the gutter; texels no view sees take the vertex colour.
+  :func:`triags.mesh.texture.fit_texture` then refines it by least squares against the photos.
 * writers: :func:`write_obj`, :func:`write_glb`, :func:`write_ply` (trimesh), :func:`write_splat`
   (numpy), each output written atomically (:mod:`triags.outputs`).
 

@@ -57,6 +57,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="photographs blended per texel (default 3)",
     )
     p.add_argument(
+        "--no-fit",
+        dest="fit",
+        action="store_false",
+        help="keep the baked texture as blended from the photographs, without the "
+        "least-squares fit that makes the textured mesh reproduce them (faster, softer)",
+    )
+    p.add_argument(
         "-o",
         "--out",
         default=None,
@@ -165,10 +172,12 @@ def export_run(
     texture: int | None = None,
     out=None,
     views: int = 3,
+    fit: bool = True,
     quiet: bool = False,
 ) -> dict:
     """Export a finished run (see the module docstring). Returns what was written: ``path``,
-    ``files``, ``format`` and, for meshes, ``faces``, ``texture`` and ``seen_fraction``."""
+    ``files``, ``format`` and, for meshes, ``faces``, ``texture``, ``seen_fraction`` and (the
+    texture fitted, ``fit``, :mod:`triags.mesh.texture`) the fit's RMS error before and after."""
     from triags.errors import DatasetError
     from triags.mesh import export as ex
 
@@ -249,7 +258,18 @@ def export_run(
         views=views,
         progress=not quiet,
     )
-    m = ex.textured_mesh(V, F, uv, baked.texture, normals=normals[vmap])
+    tex = baked.texture
+    if fit:
+        from triags.mesh.texture import fit_texture
+
+        fitted = fit_texture(V, F, uv, cams, scene.image, tex, progress=not quiet)
+        tex = fitted.texture
+        info["fit"] = {
+            "pixels": fitted.pixels,
+            "rms_before": fitted.rms_before,
+            "rms_after": fitted.rms_after,
+        }
+    m = ex.textured_mesh(V, F, uv, tex, normals=normals[vmap])
     extras = {"run": run.resolve().name, "views": len(cams)}
     files = ex.write_obj(path, m) if fmt == "obj" else [ex.write_glb(path, m, extras=extras)]
     info.update(files=[str(f) for f in files], seen_fraction=baked.seen_fraction)
@@ -264,6 +284,7 @@ def run(args) -> int:
         texture=args.texture,
         out=args.out,
         views=args.views,
+        fit=args.fit,
         quiet=args.quiet,
     )
     if info["format"] == "splat":
@@ -274,6 +295,12 @@ def run(args) -> int:
         s = info["texture"]
         line += f", {s}x{s} texture, {info['seen_fraction']:.0%} of it from the photos"
     print(line + ")")
+    if "fit" in info:
+        f = info["fit"]
+        print(
+            f"  texture fitted to {f['pixels']} photo pixels: RMS error "
+            f"{f['rms_before']:.4f} -> {f['rms_after']:.4f}"
+        )
     for f in info["files"][:-1]:
         print(f"  with {f}")
     return 0
