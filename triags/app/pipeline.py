@@ -9,6 +9,9 @@ Run folder layout (fixed; the suite runner and ``triags eval`` read it)::
     OUT/report.html            self-contained report
     OUT/checkpoints/           step_<n>.pt
     OUT/renders/test/<name>.png, OUT/renders/test_gt/<name>.png
+    OUT/cameras_refined.json   refined training poses (pose_opt)
+    OUT/cameras_test_fitted.json  test poses fitted to the frozen model (pose_opt; the test
+                               renders and scores use them, renders/test_given_poses the given)
     OUT/log.csv                training curves
 """
 
@@ -92,6 +95,8 @@ RESUME_MAY_CHANGE = {
     "max_rollbacks",
     "rollback_lr_factor",
     "mesh",
+    "test_pose_fit",
+    "test_pose_fit_steps",
 }
 
 
@@ -405,8 +410,9 @@ def run_pipeline(
             "densification": trainer.densifier.history[-1] if trainer.densifier.history else None,
         },
     }
-    views = render_views(trainer, scene, out, progress)
-    metrics["images"] = _score_images(out, views, cfg.device)
+    views, metrics["images"] = evaluate_views(
+        trainer, scene, cfg, out, cameras if trainer.poses is not None else None, progress
+    )
     mesh_obj = None
     if mesh:
         from ..mesh.extract import extract_mesh
@@ -516,8 +522,18 @@ def _safe(name: str) -> str:
     return stem.replace("/", "_").replace("\\", "_")
 
 
-def render_views(trainer, scene, out: Path, progress: bool = False, max_grid: int = 4) -> dict:
-    """Render the test split (or, without one, a few train views) to ``OUT/renders``.
+def render_views(
+    trainer,
+    scene,
+    out: Path,
+    progress: bool = False,
+    max_grid: int = 4,
+    cameras=None,
+    folder: str = "test",
+) -> dict:
+    """Render the test split (or, without one, a few train views) to ``OUT/renders/<folder>``
+    (the targets to ``OUT/renders/test_gt``); ``cameras``: the test cameras to render instead
+    of the scene's (the fitted ones, same order).
 
     Returns ``{"split": "test"|"train", "names": [...], "grid": [per-view dict of arrays]}``.
     """
@@ -525,11 +541,11 @@ def render_views(trainer, scene, out: Path, progress: bool = False, max_grid: in
 
     split = "test" if scene.test_cameras else "train"
     cams = (
-        list(scene.test_cameras)
+        list(cameras or scene.test_cameras)
         if scene.test_cameras
         else list(scene.train_cameras)[:: max(1, len(scene.train_cameras) // max_grid)][:max_grid]
     )
-    rdir, gdir = out / "renders" / "test", out / "renders" / "test_gt"
+    rdir, gdir = out / "renders" / folder, out / "renders" / "test_gt"
     rdir.mkdir(parents=True, exist_ok=True)
     gdir.mkdir(parents=True, exist_ok=True)
     names, grid = [], []
@@ -563,16 +579,161 @@ def render_views(trainer, scene, out: Path, progress: bool = False, max_grid: in
     return {"split": split, "names": names, "grid": grid}
 
 
-def _score_images(out: Path, views: dict, device: str) -> dict:
+def _score_images(out: Path, views: dict, device: str, folder: str = "test") -> dict:
     from ..eval.images import score_image_dirs
 
     res = score_image_dirs(
-        str(out / "renders" / "test"), str(out / "renders" / "test_gt"), lpips="3dgs", device="cpu"
+        str(out / "renders" / folder), str(out / "renders" / "test_gt"), lpips="3dgs", device="cpu"
     )
     res["split"] = views["split"]
     if views["split"] == "train":
         res["note"] = "no test split in this scene (use --eval): scored on training views"
     return res
+
+
+def evaluate_views(
+    renderer, scene, cfg, out: Path, refined, progress: bool = False, reuse_fit: bool = False
+):
+    """Render and score the test views: ``(views, image metrics)``.
+
+    ``refined``: the refined training cameras when the run corrected its poses (else None).
+    Then, with a test split and ``cfg.test_pose_fit``, the test poses are first fitted against
+    the frozen model (:mod:`triags.eval.pose_fit`), written to ``OUT/cameras_test_fitted.json``
+    and the headline scores are taken at them; the renders at the given poses go to
+    ``renders/test_given_poses`` and their scores to ``images.test_poses``. ``reuse_fit``: a
+    ``cameras_test_fitted.json`` already in ``out`` for the same views is used as it is (the
+    model it was fitted to must be the one rendered)."""
+    fitted = info = None
+    if refined is not None and scene.test_cameras and cfg.test_pose_fit:
+        fitted, info = fit_test_cameras(renderer, scene, cfg, out, refined, progress, reuse_fit)
+    views = render_views(renderer, scene, out, progress, cameras=fitted)
+    res = _score_images(out, views, cfg.device)
+    if fitted is not None:
+        render_views(renderer, scene, out, progress, folder="test_given_poses")
+        given = _score_images(out, views, cfg.device, folder="test_given_poses")
+        info.update(
+            psnr_given=given["psnr"],
+            ssim_given=given["ssim"],
+            lpips_given=given["lpips"],
+            psnr_fitted=res["psnr"],
+            ssim_fitted=res["ssim"],
+            lpips_fitted=res["lpips"],
+        )
+        res["test_poses"] = info
+        _say(
+            f"test PSNR {given['psnr']:.2f} dB at the given poses, {res['psnr']:.2f} dB at "
+            f"the fitted ones",
+            progress,
+        )
+    return views, res
+
+
+def fit_test_cameras(
+    renderer, scene, cfg, out: Path, refined, progress: bool = False, reuse: bool = False
+):
+    """The test cameras fitted against ``renderer``'s frozen model (``renderer.model``,
+    ``renderer.bg``) after the frame mapping from the training cameras to ``refined``, and a
+    summary for the metrics; ``OUT/cameras_test_fitted.json`` is written (or, with ``reuse``,
+    read when it holds the same views)."""
+    from ..eval.pose_fit import fit_test_poses, frozen_renderer
+
+    path = out / "cameras_test_fitted.json"
+    reused = load_fitted_test_cameras(path, scene.test_cameras) if reuse else None
+    if reused is not None:
+        cams, info = reused
+        return cams, {**info, "reused": True}
+    gt_of = getattr(renderer, "gt_image", None) or scene.image
+    model = renderer.model
+    dev = model.means.device
+    render = frozen_renderer(
+        model.render_inputs(use_filter_3d=cfg.filter_3d),
+        renderer.bg,
+        backend=cfg.backend,
+        kernel_size=cfg.kernel_size,
+    )
+    n = len(scene.test_cameras)
+    _say(f"fitting the {n} test poses against the frozen model (refined training poses)", progress)
+    fit = fit_test_poses(
+        render,
+        scene.test_cameras,
+        [gt_of(c).to(dev, torch.float32) for c in scene.test_cameras],
+        trans_scale=float(scene.extent),
+        train_initial=scene.train_cameras,
+        train_refined=refined,
+        steps=cfg.test_pose_fit_steps,
+        lambda_dssim=cfg.lambda_dssim,
+    )
+    per_view = [
+        {
+            "name": a.name,
+            "K": a.K.tolist(),
+            "viewmat_given": a.viewmat.tolist(),
+            "viewmat_mapped": m.viewmat.tolist(),
+            "viewmat_fitted": b.viewmat.tolist(),
+            "loss_given": lg,
+            "loss_mapped": lm,
+            "loss_fitted": lf,
+            "seconds": round(t, 3),
+        }
+        for a, m, b, lg, lm, lf, t in zip(
+            scene.test_cameras,
+            fit.mapped,
+            fit.cameras,
+            fit.loss_given,
+            fit.loss_mapped,
+            fit.loss_fitted,
+            fit.seconds,
+        )
+    ]
+    sim = None
+    if fit.similarity is not None:
+        s, R, t = fit.similarity
+        sim = {"scale": float(s), "R": np.asarray(R).tolist(), "t": np.asarray(t).tolist()}
+    info = {
+        "fitted": True,
+        "file": path.name,
+        "steps_per_level": cfg.test_pose_fit_steps,
+        "seconds_per_view": round(float(np.mean(fit.seconds)), 3),
+        "loss_given": float(np.mean(fit.loss_given)),
+        "loss_mapped": float(np.mean(fit.loss_mapped)),
+        "loss_fitted": float(np.mean(fit.loss_fitted)),
+    }
+    write_json(
+        path,
+        {
+            "convention": "world-to-camera 4x4, OpenCV axes, pixel centres at +0.5",
+            "protocol": "test poses fitted to their photos against the frozen model "
+            "(triags.eval.pose_fit); viewmat_mapped: the given pose carried into the "
+            "refined frame by the training cameras' similarity, the fit's start",
+            "frame_similarity": sim,
+            "summary": info,
+            "views": per_view,
+        },
+        "fitted test cameras",
+    )
+    return fit.cameras, info
+
+
+def load_fitted_test_cameras(path: Path, cameras):
+    """``(test cameras with the fitted poses of cameras_test_fitted.json, its summary)``, or
+    None without a file that names every one of ``cameras`` with the same given pose."""
+    import dataclasses
+
+    if not path.is_file():
+        return None
+    try:
+        d = json.loads(path.read_text())
+        views = {v["name"]: v for v in d["views"]}
+        out = []
+        for c in cameras:
+            v = views[c.name]
+            if not np.allclose(np.array(v["viewmat_given"]), c.viewmat.double().numpy()):
+                return None
+            V = torch.tensor(v["viewmat_fitted"], dtype=torch.float64)
+            out.append(dataclasses.replace(c, viewmat=V))
+        return out, dict(d.get("summary") or {})
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+        return None
 
 
 def score_mesh(mesh_path: Path, scene, info: dict) -> dict | None:
@@ -670,6 +831,7 @@ class _ModelRenderer:
 
     def __init__(self, cfg, scene, model):
         self.cfg, self.scene, self.model = cfg, scene, model
+        self.bg = scene.background
 
     def render(self, cam):
         from ..render import render_camera
@@ -686,12 +848,20 @@ class _ModelRenderer:
 def render_run(run_dir, out_dir=None, *, device: str | None = None, progress: bool = True) -> dict:
     """Re-render a trained run's test views (``triags render RUN_DIR``) and score them.
 
-    Writes ``<out_dir or RUN_DIR>/renders/test{,_gt}/*.png``; returns the image metrics.
+    Writes ``<out_dir or RUN_DIR>/renders/test{,_gt}/*.png``; returns the image metrics. A run
+    that refined its poses is scored at its fitted test poses (``cameras_test_fitted.json``,
+    fitted now if the run has none), as :func:`evaluate_views` says.
     """
     cfg, scene, model = load_run(run_dir, device)
     out = Path(out_dir or run_dir)
-    views = render_views(_ModelRenderer(cfg, scene, model), scene, out, progress)
-    res = _score_images(out, views, cfg.device)
+    refined = load_refined_cameras(Path(run_dir) / "cameras_refined.json", scene.train_cameras)
+    fitted = Path(run_dir) / "cameras_test_fitted.json"
+    if refined is not None and out.resolve() != Path(run_dir).resolve() and fitted.is_file():
+        ensure_dir(out)
+        atomic_write(out / fitted.name, lambda p: shutil.copyfile(fitted, p), "fitted test cameras")
+    views, res = evaluate_views(
+        _ModelRenderer(cfg, scene, model), scene, cfg, out, refined, progress, reuse_fit=True
+    )
     _say(
         f"rendered {len(views['names'])} {views['split']} views to {out / 'renders'}: PSNR "
         f"{res['psnr']:.2f} dB, SSIM {res['ssim']:.4f}",

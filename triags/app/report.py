@@ -124,8 +124,9 @@ def _metric_rows(metrics: dict) -> list[tuple[str, str]]:
     rows = []
     im = metrics.get("images") or {}
     split = im.get("split", "test")
+    fitted = im.get("test_poses") or {}
     rows += [
-        (f"PSNR ({split}, dB)", _fmt(im.get("psnr"))),
+        (f"PSNR ({split}{', fitted poses' if fitted else ''}, dB)", _fmt(im.get("psnr"))),
         (f"SSIM ({split})", _fmt(im.get("ssim"))),
         (
             "LPIPS",
@@ -134,6 +135,8 @@ def _metric_rows(metrics: dict) -> list[tuple[str, str]]:
             else html.escape(str(im.get("lpips_status", "n/a"))),
         ),
     ]
+    if fitted:
+        rows.append(("PSNR (test, given poses, dB)", _fmt(fitted.get("psnr_given"))))
     geo = metrics.get("geometry") or {}
     if "chamfer" in geo:
         rows += [

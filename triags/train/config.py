@@ -209,6 +209,12 @@ class TrainConfig:
     pose_fixed_view: int | None = 0
     """The training view whose pose stays fixed (the gauge); None: none."""
 
+    test_pose_fit: bool = True
+    """With ``pose_opt``, fit each test view's pose to its photo against the frozen model
+    before it is scored (triags.eval.pose_fit; docs/method.md); never without ``pose_opt``."""
+    test_pose_fit_steps: int = 50
+    """Adam steps of that fit at each of its resolution levels (1/4, 1/2, full)."""
+
     checkpoint_interval: int = 1000
     """Real steps between checkpoints (not rescaled: disk I/O cost is per checkpoint)."""
     keep_checkpoints: int = 2
@@ -479,6 +485,7 @@ def validate(cfg: TrainConfig) -> None:
         "opacity_reset_interval",
         "sh_increase_interval",
         "filter_3d_interval",
+        "test_pose_fit_steps",
     ):
         v = getattr(cfg, name)
         if not isinstance(v, int) or isinstance(v, bool) or v < 1:
