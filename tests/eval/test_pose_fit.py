@@ -250,3 +250,40 @@ def test_the_pipeline_fits_and_reports_test_poses_only_when_poses_were_refined(t
     assert not (out / "cameras_test_fitted.json").exists()
     assert not (out / "renders" / "test_given_poses").exists()
     assert "given poses" not in (out / "report.html").read_text()
+
+
+class _Recorder:
+    """A renderer that records the poses it is asked for and renders grey."""
+
+    def __init__(self):
+        self.viewmats = []
+
+    def render(self, cam):
+        from types import SimpleNamespace
+
+        self.viewmats.append(cam.viewmat.clone())
+        z = torch.zeros(cam.height, cam.width, 1)
+        return SimpleNamespace(color=z.expand(-1, -1, 3) + 0.5, median_depth=z, alpha=z, normal=z)
+
+
+def test_without_a_test_split_the_training_views_are_scored_at_their_refined_poses(tmp_path):
+    """No test split: the few training views scored are rendered at the poses the model was
+    trained with; nothing is fitted, and the unrefined run renders the given poses."""
+    from types import SimpleNamespace
+
+    from triags.app.pipeline import evaluate_views
+
+    train = _cameras(4, seed=3)
+    refined = map_cameras(train, (1.0, np.eye(3), np.array([0.01, 0.0, 0.0])))
+    scene = SimpleNamespace(
+        test_cameras=[], train_cameras=train, image=lambda c: torch.full((H, W, 3), 0.5)
+    )
+    cfg = SimpleNamespace(device="cpu", test_pose_fit=True)
+    for cams, want in ((refined, refined), (None, train)):
+        rec = _Recorder()
+        views, res = evaluate_views(rec, scene, cfg, tmp_path / str(cams is None), cams)
+        assert views["split"] == "train" and len(rec.viewmats) == 4
+        for got, c in zip(rec.viewmats, want):
+            assert torch.equal(got, c.viewmat)
+        assert "test_poses" not in res and res["psnr"] > 40
+        assert not (tmp_path / str(cams is None) / "cameras_test_fitted.json").exists()

@@ -532,19 +532,19 @@ def render_views(
     folder: str = "test",
 ) -> dict:
     """Render the test split (or, without one, a few train views) to ``OUT/renders/<folder>``
-    (the targets to ``OUT/renders/test_gt``); ``cameras``: the test cameras to render instead
-    of the scene's (the fitted ones, same order).
+    (the targets to ``OUT/renders/test_gt``); ``cameras``: the cameras to render instead of
+    the scene's test (or, without a test split, training) cameras, in the same order.
 
     Returns ``{"split": "test"|"train", "names": [...], "grid": [per-view dict of arrays]}``.
     """
     import imageio.v2 as imageio
 
     split = "test" if scene.test_cameras else "train"
-    cams = (
-        list(cameras or scene.test_cameras)
-        if scene.test_cameras
-        else list(scene.train_cameras)[:: max(1, len(scene.train_cameras) // max_grid)][:max_grid]
-    )
+    if scene.test_cameras:
+        cams = list(cameras or scene.test_cameras)
+    else:
+        cams = list(cameras or scene.train_cameras)
+        cams = cams[:: max(1, len(cams) // max_grid)][:max_grid]
     rdir, gdir = out / "renders" / folder, out / "renders" / "test_gt"
     rdir.mkdir(parents=True, exist_ok=True)
     gdir.mkdir(parents=True, exist_ok=True)
@@ -596,19 +596,22 @@ def evaluate_views(
 ):
     """Render and score the test views: ``(views, image metrics)``.
 
-    ``refined``: the refined training cameras when the run corrected its poses (else None).
-    Then, with a test split and ``cfg.test_pose_fit``, the test poses are first fitted against
-    the frozen model (:mod:`triags.eval.pose_fit`), written to ``OUT/cameras_test_fitted.json``
-    and the headline scores are taken at them; the renders at the given poses go to
-    ``renders/test_given_poses`` and their scores to ``images.test_poses``. ``reuse_fit``: a
-    ``cameras_test_fitted.json`` already in ``out`` for the same views is used as it is (the
-    model it was fitted to must be the one rendered)."""
+    ``refined``: the refined training cameras when the run corrected its poses (else None);
+    without a test split the training views are then rendered at them. With a test split and
+    ``cfg.test_pose_fit``, the test poses are first fitted against the frozen model
+    (:mod:`triags.eval.pose_fit`), written to ``OUT/cameras_test_fitted.json`` and the headline
+    scores are taken at them; the renders at the given poses go to ``renders/test_given_poses``
+    and their scores to ``images.test_poses``. ``reuse_fit``: a ``cameras_test_fitted.json``
+    already in ``out`` for the same views is used as it is (the model it was fitted to must be
+    the one rendered)."""
     fitted = info = None
     if refined is not None and scene.test_cameras and cfg.test_pose_fit:
         fitted, info = fit_test_cameras(renderer, scene, cfg, out, refined, progress, reuse_fit)
+    if refined is not None and not scene.test_cameras:
+        fitted = refined  # training views are scored at the poses the model was trained with
     views = render_views(renderer, scene, out, progress, cameras=fitted)
     res = _score_images(out, views, cfg.device)
-    if fitted is not None:
+    if info is not None:
         render_views(renderer, scene, out, progress, folder="test_given_poses")
         given = _score_images(out, views, cfg.device, folder="test_given_poses")
         info.update(
