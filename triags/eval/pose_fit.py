@@ -152,10 +152,11 @@ def fit_pose(
     ``steps`` Adam steps per level of ``levels`` (downscale factors, coarse first), the
     learning rate (radians; translations in units of ``trans_scale``) falling from ``lr`` to
     ``lr * final_lr_frac`` within each level."""
-    dev = image.device
     gt = image.to(torch.float32)
-    cam32 = replace(cam, viewmat=cam.viewmat.to(dev, torch.float32), K=cam.K.to(dev))
-    corr = PoseCorrections(1, fixed=None, trans_scale=trans_scale).to(dev)
+    # the camera stays on the host (Camera.scaled builds its matrices there, the renderer moves
+    # K and the corrected viewmat to the Gaussians' device); the increment lives with the image
+    cam32 = cam.to(dtype=torch.float32)
+    corr = PoseCorrections(1, fixed=None, trans_scale=trans_scale).to(image.device)
     opt = torch.optim.Adam(corr.parameters(), lr=lr)
     decay = final_lr_frac ** (1.0 / max(steps - 1, 1))
     full_stats = ssim_target_stats(gt)
@@ -185,7 +186,7 @@ def fit_pose(
         if last < best:
             best, best_delta = last, corr.delta.detach().clone()
         corr.delta.copy_(best_delta)
-    fitted = corr.corrected([replace(cam, viewmat=cam.viewmat.double().cpu())])[0]
+    fitted = corr.cpu().corrected([replace(cam, viewmat=cam.viewmat.double().cpu())])[0]
     return fitted, before, best
 
 
