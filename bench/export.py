@@ -3,8 +3,8 @@
     python bench/export.py                       # trains a synthetic DTU-like run first
     python bench/export.py --run RUN_DIR         # an existing run on a scene with ground truth
 
-1. Texture: the run's mesh is exported as a textured OBJ (``--texture``, default 1024; the bake,
-   then the least-squares fit to the photos), reopened with trimesh and ray-cast from every
+1. Texture: the run's mesh is exported as a textured OBJ (``--texture``, default 2048 as in
+   ``triags export``; the bake, then the least-squares fit to the photos), reopened with trimesh and ray-cast from every
    training camera (texture sampled bilinearly); its PSNR against the photo is compared with
    the Gaussian render's PSNR on the same pixels. Two pixel sets: every pixel the mesh covers,
    and its interior (the pixel and its 8 neighbours on the mesh, no depth edge among them):
@@ -39,6 +39,8 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from bench_paths import work_dir  # noqa: E402
 
+from triags.app.commands.export import DEFAULT_TEXTURE  # noqa: E402
+
 
 def _train(work: Path, iterations: int) -> Path:
     from triags.app.pipeline import run_pipeline
@@ -66,7 +68,7 @@ def main() -> int:
     )
     ap.add_argument("--run", default=None)
     ap.add_argument("--iterations", type=int, default=1500)
-    ap.add_argument("--texture", type=int, default=1024)
+    ap.add_argument("--texture", type=int, default=DEFAULT_TEXTURE)
     ap.add_argument("--views", type=int, default=3, help="photos blended per texel")
     ap.add_argument("--work", default=work_dir("export"))
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "export.json"))
