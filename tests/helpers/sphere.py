@@ -46,7 +46,8 @@ class SphereScene:
         self.extent = 2.75
         self.center = np.zeros(3)
         self.radius = 0.5
-        self.gt = {}
+        # exact poses, as a synthetic scene without pose noise records it (pose_opt stays off)
+        self.gt = {"meta": {"pose_noise_deg": 0.0, "pose_noise_trans": 0.0}}
 
     def image(self, cam):
         return self._img[cam.name]

@@ -99,7 +99,7 @@ def test_resume_restores_the_pose_corrections_bit_for_bit(tmp_path):
     scene = SphereScene()
     ref = Trainer(_cfg(), scene, tmp_path / "ref", progress=False)
     ref.train()
-    assert ref.poses.delta.abs().sum() > 0 and ref.poses.delta[0].abs().sum() == 0
+    assert ref.poses.delta.abs().sum() > 0
     out = tmp_path / "crashed"
     with pytest.raises(RuntimeError):
         _CrashAt47(_cfg(), scene, out, progress=False).train()
@@ -135,24 +135,55 @@ def _perturbed(scene, deg, frac, seed=0):
 
 
 def _pose_error(cams, truth):
-    """Mean rotation error (degrees) and centre error, after the similarity that best aligns the
-    estimated centres to the true ones (the gauge the images cannot fix)."""
-    from triags.cameras import camera_center
+    """Mean rotation error (degrees) and mean centre error after the similarity that best aligns
+    the estimated centres to the true ones (the gauge the images cannot fix)."""
+    from triags.eval.poses import pose_errors
 
-    A = np.stack([camera_center(c.viewmat).numpy() for c in cams])
-    B = np.stack([camera_center(c.viewmat).numpy() for c in truth])
-    ma, mb = A.mean(0), B.mean(0)
-    U, S, Vt = np.linalg.svd((B - mb).T @ (A - ma))
-    D = np.diag([1, 1, np.sign(np.linalg.det(U @ Vt))])
-    R = U @ D @ Vt
-    s = (S * np.diag(D)).sum() / ((A - ma) ** 2).sum()
-    centre = np.linalg.norm(s * (A - ma) @ R.T + mb - B, axis=1).mean()
-    rot = []
-    for c, t in zip(cams, truth):
-        Re = c.viewmat[:3, :3].numpy() @ R.T  # estimated world-to-camera, in the true frame
-        dR = Re @ t.viewmat[:3, :3].numpy().T
-        rot.append(math.degrees(math.acos(np.clip((np.trace(dR) - 1) / 2, -1, 1))))
-    return float(np.mean(rot)), float(centre)
+    e = pose_errors(
+        np.stack([c.viewmat.double().numpy() for c in cams]),
+        np.stack([c.viewmat.double().numpy() for c in truth]),
+    )
+    return e["mean_rotation_deg"], float(e["position"].mean())
+
+
+@pytest.mark.slow
+def test_joint_refinement_brings_noisy_cameras_back(tmp_path):
+    """1 degree of rotation noise and a centre shift of 1% of the camera distance on every view
+    of a small DTU-like scene: trained jointly with the Gaussians (the default pose settings),
+    the refined poses end closer to the truth than the noisy ones, after a similarity
+    alignment. Not by 2x: at 64x48 a camera orbiting the object (rotation plus the centre shift
+    that keeps the object in place) is seen through parallax alone, so a centre error stays
+    and turns into a rotation error of about its size over the distance (docs/method.md)."""
+    from triags.data import load_scene
+    from triags.data.synthetic import make_scene
+    from triags.train.config import build_config
+
+    path = make_scene(
+        tmp_path / "scene",
+        layout="dtu",
+        seed=0,
+        width=64,
+        height=48,
+        n_views=16,
+        n_gt_points=2000,
+        n_sparse_points=1500,
+    )
+    scene = load_scene(path)
+    truth = list(scene.train_cameras)
+    scene.train_cameras = _perturbed(scene, 1.0, 0.01)
+    cfg = build_config(
+        "radegs",
+        scene_format=scene.format,
+        overrides={"iterations": 600, "pose_opt": True, "checkpoint_interval": 10**6},
+    )
+    trainer = Trainer(cfg, scene, None, progress=False)
+    trainer.train()
+    rot0, centre0 = _pose_error(scene.train_cameras, truth)
+    rot, centre = _pose_error(trainer.refined_cameras(), truth)
+    print(f"rotation {rot0:.3f} -> {rot:.3f} deg, centre {centre0:.4f} -> {centre:.4f}")
+    # measured: 0.959 -> 0.739 degrees, 0.0191 -> 0.0173 (seeded, so the same every run)
+    assert rot < rot0 / 1.2, (rot0, rot)
+    assert centre < centre0, (centre0, centre)
 
 
 def test_a_run_with_pose_correction_writes_and_meshes_with_the_refined_cameras(tmp_path):
@@ -183,6 +214,7 @@ def test_a_run_with_pose_correction_writes_and_meshes_with_the_refined_cameras(t
             "pose_opt": True,
             "pose_from_frac": 0.0,
             "pose_lr": 1e-2,
+            "pose_fixed_view": 0,
             "use_decoupled_appearance": False,
             "mesh": {"resolution": 48, "num_cluster": 50},
         },
@@ -197,3 +229,46 @@ def test_a_run_with_pose_correction_writes_and_meshes_with_the_refined_cameras(t
     cams = load_refined_cameras(out / "cameras_refined.json", load_scene(scene).train_cameras)
     assert np.allclose(cams[3].viewmat.numpy(), views[3]["viewmat_refined"])
     assert mesh_run(out, progress=False)["views"] == 6
+
+
+def test_pose_opt_follows_the_scene_unless_told():
+    from types import SimpleNamespace
+
+    from triags.train.config import TrainConfig, resolve_pose_opt
+
+    def scene(fmt, **meta):
+        return SimpleNamespace(format=fmt, gt={"meta": meta} if meta else {})
+
+    auto = TrainConfig()
+    assert auto.pose_opt is None
+    assert resolve_pose_opt(auto, scene("colmap"))  # SfM poses, `triags process` output
+    assert not resolve_pose_opt(auto, scene("dtu"))
+    assert not resolve_pose_opt(auto, scene("blender"))
+    # a synthetic scene says whether its written poses were perturbed
+    assert not resolve_pose_opt(auto, scene("colmap", pose_noise_deg=0.0, pose_noise_trans=0.0))
+    assert resolve_pose_opt(auto, scene("dtu", pose_noise_deg=1.0, pose_noise_trans=0.0))
+    assert not resolve_pose_opt(TrainConfig(pose_opt=False), scene("colmap"))
+    assert resolve_pose_opt(TrainConfig(pose_opt=True), scene("dtu"))
+
+
+def test_the_trainer_records_the_resolved_pose_opt():
+    cfg = _train_cfg()
+    assert cfg.pose_opt is None
+    t = Trainer(cfg, SphereScene(), None, progress=False)  # exact poses: off
+    assert t.cfg.pose_opt is False and t.state_dict()["config"]["pose_opt"] is False
+
+
+def test_a_cached_depth_keeps_the_pose_it_was_rendered_with():
+    from triags.losses.triangulation import DepthCache, pose_shift
+
+    cache = DepthCache()
+    V = torch.eye(4, dtype=torch.float64)
+    cache.update(3, torch.ones(4, 5), step=7, viewmat=V)
+    moved = se3_exp(torch.tensor([0.002, 0, 0, 0, 0, 0], dtype=torch.float64)) @ V
+    assert torch.equal(cache.viewmat(3), V)
+    assert not cache.stale(3, V, extent=2.0, tol=1e-3)
+    assert cache.stale(3, moved, extent=2.0, tol=1e-3)
+    assert math.isclose(pose_shift(V, moved, 2.0), 0.002, rel_tol=1e-6)
+    restored = DepthCache()
+    restored.load_state_dict(cache.state_dict())
+    assert torch.equal(restored.viewmat(3), V)

@@ -56,6 +56,11 @@ class MultiViewState:
     """CPU generator of the sampled pixels, seeded from the trainer's generator on first use."""
     timing: dict = field(default_factory=lambda: {"mv_s": 0.0, "tggc_s": 0.0, "steps": 0})
     """Seconds spent in the PGSR terms and in TGGC, and the steps that ran them."""
+    tggc_loss: torch.Tensor | None = None
+    """This step's weighted TGGC loss with its graph (the trainer's pose-gradient cut reads
+    it); None when TGGC did not run. Never checkpointed."""
+    rerendered: int = 0
+    """Stale cached neighbour depths rendered again (``tggc.stale_cache`` rerender)."""
 
     def state_dict(self) -> dict:
         return {
@@ -129,10 +134,32 @@ class MultiViewTerms:
             save_neighbors(str(Path(out_dir) / "multi_view.json"), nbs, cameras)
         return MultiViewState(nbs)
 
-    def observe(self, state: MultiViewState, step: int, view: int, render) -> None:
-        """Cache the reference view's render (TGGC reads it when the view is a neighbour)."""
+    def observe(self, state: MultiViewState, step: int, view: int, render, viewmat=None) -> None:
+        """Cache the reference view's render (TGGC reads it when the view is a neighbour), with
+        the pose it was rendered with (``viewmat``) when the poses move."""
         if self.tggc.enabled:
-            state.cache.update(view, render.median_depth, step)
+            state.cache.update(view, render.median_depth, step, viewmat)
+
+    def tggc_views(self, state: MultiViewState, view: int, nb: int) -> list[int]:
+        """The neighbours TGGC triangulates ``view`` from when ``nb`` is the rendered one."""
+        ids = state.neighbors[view][: self.tggc.k]
+        if nb not in ids:  # the rendered neighbour always takes part (it carries gradient)
+            ids = ids[: self.tggc.k - 1] + [nb]
+        return ids
+
+    def stale_views(self, state: MultiViewState, step: int, view: int, nb: int, cameras):
+        """The cached neighbours of this step whose pose moved by more than ``tggc.stale_tol``
+        since their map was rendered (empty unless ``tggc.stale_cache`` is rerender)."""
+        tg = self.tggc
+        if tg.stale_cache != "rerender" or not self.tggc_active(step):
+            return []
+        return [
+            u
+            for u in self.tggc_views(state, view, nb)
+            if u != nb
+            and u in state.cache
+            and state.cache.stale(u, cameras[u].viewmat, self.extent, tg.stale_tol)
+        ]
 
     def pick_neighbor(
         self, state: MultiViewState, step: int, view: int, generator: torch.Generator
@@ -161,8 +188,9 @@ class MultiViewTerms:
         photo ``image``) against the rendered neighbour ``nb`` and, for TGGC, the cached ones.
         ``dump_dir`` overrides ``tggc.dump_dir`` (TGGC residual maps every ``dump_every``)."""
         cam, nb_cam = cameras[view], cameras[nb]
+        state.tggc_loss = None
         if self.tggc.enabled:
-            state.cache.update(nb, nb_render.median_depth, step)
+            state.cache.update(nb, nb_render.median_depth, step, nb_cam.viewmat)
         total = render.median_depth.sum() * 0.0
         terms = {}
         t1 = time.perf_counter()
@@ -185,10 +213,7 @@ class MultiViewTerms:
         t2 = time.perf_counter()
         if self.tggc_active(step):
             tg = self.tggc
-            nbs = state.neighbors[view]
-            ids = nbs[: tg.k]
-            if nb not in ids:  # the rendered neighbour always takes part (it carries gradient)
-                ids = ids[: tg.k - 1] + [nb]
+            ids = self.tggc_views(state, view, nb)
             kept, depths = state.cache.gather(ids, live={nb: nb_render.median_depth})
             sigma = tggc_sigma(tg, step, self.iterations, self.extent, self.start_step)
             if self.cpu and tg.n_pixels > tg.cpu_n_pixels:
@@ -196,7 +221,7 @@ class MultiViewTerms:
             loss, info = tggc_loss(
                 cam,
                 render.median_depth,
-                [cameras[u] for u in kept],
+                [self._observer(state, cameras, u, nb) for u in kept],
                 depths,
                 extent=self.extent,
                 cfg=tg,
@@ -204,6 +229,7 @@ class MultiViewTerms:
                 generator=self._sampler(state, generator),
             )
             total = total + loss
+            state.tggc_loss = loss
             ages = [state.cache.age(u, step) for u in kept if u != nb]
             terms.update(
                 tggc=info["raw"],
@@ -220,6 +246,17 @@ class MultiViewTerms:
         state.timing["tggc_s"] += t3 - t2
         state.timing["steps"] += 1
         return total, terms
+
+    def _observer(self, state: MultiViewState, cameras, u: int, nb: int):
+        """Neighbour ``u``'s camera as its depth map saw it: under ``reproject`` a cached map
+        keeps the (detached) pose it was rendered with, so map and pose stay one observation."""
+        cam = cameras[u]
+        if u == nb or self.tggc.stale_cache != "reproject":
+            return cam
+        old = state.cache.viewmat(u)
+        if old is None:
+            return cam
+        return replace(cam, viewmat=old.to(cam.viewmat.device, cam.viewmat.dtype))
 
     @staticmethod
     def _sampler(state: MultiViewState, generator: torch.Generator) -> torch.Generator:

@@ -101,6 +101,17 @@ class TGGCConfig:
     regularisation start (the paper: 15k of 30k steps)."""
     released_sigma: float = 0.1
     """Fixed Geman-McClure scale in world units (``released`` mode only)."""
+    pose_gradient: bool = True
+    """False: the term's gradient is cut from the camera pose increments (``pose_opt``); the
+    Gaussians still get it. The ablation of the triangulation residual as a pose signal."""
+    stale_cache: str = "reproject"
+    """What a cached neighbour depth is paired with once that neighbour's pose has moved
+    (``pose_opt``): ``reproject`` the pose it was rendered with (the depth stays a consistent
+    observation of the surface), ``rerender`` it with the current pose when it moved by more than
+    ``stale_tol``, or ``keep`` (the current pose; the old behaviour)."""
+    stale_tol: float = 1e-3
+    """Pose change that makes a cached depth stale under ``rerender``: rotation angle (radians)
+    plus camera-centre shift in scene extents."""
     dump_dir: str | None = None
     """Write residual maps (PNG + npy) here, for diagnosis."""
     dump_every: int = 100
@@ -121,6 +132,10 @@ class TGGCConfig:
         if self.solve_dtype not in ("float32", "float64"):
             raise ConfigError(
                 f"tggc.solve_dtype must be float32 or float64, got {self.solve_dtype!r}"
+            )
+        if self.stale_cache not in ("reproject", "rerender", "keep"):
+            raise ConfigError(
+                f"tggc.stale_cache must be reproject, rerender or keep, got {self.stale_cache!r}"
             )
         if self.k < 1 or self.n_pixels < 1:
             raise ConfigError(
@@ -172,13 +187,31 @@ class DepthCache:
     def __init__(self):
         self._depth: dict[int, torch.Tensor] = {}
         self._step: dict[int, int] = {}
+        self._viewmat: dict[int, torch.Tensor] = {}  # the pose each map was rendered with
 
-    def update(self, uid: int, depth: torch.Tensor, step: int) -> None:
+    def update(self, uid: int, depth: torch.Tensor, step: int, viewmat=None) -> None:
         self._depth[int(uid)] = _hw(depth).detach().to(torch.float32)
         self._step[int(uid)] = int(step)
+        if viewmat is not None:
+            # its own precision: with fixed poses the pair is exactly the camera's
+            self._viewmat[int(uid)] = viewmat.detach().clone()
+        else:
+            self._viewmat.pop(int(uid), None)
 
     def get(self, uid: int) -> torch.Tensor | None:
         return self._depth.get(int(uid))
+
+    def viewmat(self, uid: int) -> torch.Tensor | None:
+        """The world-to-camera pose the cached map of ``uid`` was rendered with (None: unknown)."""
+        return self._viewmat.get(int(uid))
+
+    def stale(self, uid: int, viewmat: torch.Tensor, extent: float, tol: float) -> bool:
+        """Whether ``uid``'s cached map was rendered with a pose more than ``tol`` away from
+        ``viewmat`` (rotation angle in radians plus centre shift in units of ``extent``)."""
+        old = self._viewmat.get(int(uid))
+        if old is None:
+            return False
+        return pose_shift(old, viewmat.detach().to(old.device), extent) > tol
 
     def age(self, uid: int, step: int) -> int | None:
         s = self._step.get(int(uid))
@@ -196,13 +229,21 @@ class DepthCache:
 
     def state_dict(self) -> dict:
         # the maps are replaced on update, never written in place: no copy needed
-        return {"depth": dict(self._depth), "step": dict(self._step)}
+        return {
+            "depth": dict(self._depth),
+            "step": dict(self._step),
+            "viewmat": dict(self._viewmat),
+        }
 
     def load_state_dict(self, s: dict, device=None) -> None:
         self._depth = {
             int(k): v.to(device) if device is not None else v for k, v in s["depth"].items()
         }
         self._step = {int(k): int(v) for k, v in s["step"].items()}
+        self._viewmat = {
+            int(k): v.to(device) if device is not None else v
+            for k, v in (s.get("viewmat") or {}).items()
+        }
 
     def gather(self, uids, live: dict | None = None):
         """Depths for ``uids``: the live (differentiable) map where given, else the cached one.
@@ -219,6 +260,17 @@ class DepthCache:
                 kept.append(u)
                 depths.append(d)
         return kept, depths
+
+
+def pose_shift(a: torch.Tensor, b: torch.Tensor, extent: float) -> float:
+    """Distance between two world-to-camera poses: the rotation angle between them (radians)
+    plus the distance of their camera centres in units of ``extent``."""
+    a, b = a.double(), b.double()
+    Ra, Rb = a[:3, :3], b[:3, :3]
+    cos = ((Ra.T @ Rb).trace() - 1) / 2
+    ang = float(torch.arccos(cos.clamp(-1.0, 1.0)))
+    ca, cb = -Ra.T @ a[:3, 3], -Rb.T @ b[:3, 3]
+    return ang + float((ca - cb).norm()) / max(float(extent), 1e-12)
 
 
 # -- DLT -------------------------------------------------------------------------------------

@@ -37,6 +37,7 @@ __all__ = [
     "DEFAULT_METHOD",
     "MASK_MODES",
     "resolve_mask_mode",
+    "resolve_pose_opt",
     "build_config",
     "load_config",
 ]
@@ -200,14 +201,27 @@ class TrainConfig:
     tggc: TGGCConfig = field(default_factory=TGGCConfig)
     """TriaGS's triangulation consensus term (off unless the method preset turns it on)."""
 
-    pose_opt: bool = False
-    """Correct the training cameras' poses while training (triags.model.poses)."""
-    pose_lr: float = 1e-3
-    """Adam learning rate of the pose increments (radians; translations in scene extents)."""
+    pose_opt: bool | None = None
+    """Correct the training cameras' poses while training (triags.model.poses). None: by the
+    scene (:func:`resolve_pose_opt`; the trainer writes the resolved value back here, so the
+    run's config.json and checkpoints record it)."""
+    pose_lr: float = 3e-3
+    """Peak Adam learning rate of the pose increments (radians; translations in scene extents)."""
+    pose_lr_final: float = 1e-5
+    """Learning rate at the end of the run (log-linear decay from the peak, as the means')."""
+    pose_warmup_frac: float = 0.0
+    """Fraction of the pose phase over which the learning rate rises linearly to its peak."""
     pose_from_frac: float = 0.1
     """The poses start moving after this fraction of the run (the Gaussians first take shape)."""
-    pose_fixed_view: int | None = 0
-    """The training view whose pose stays fixed (the gauge); None: none."""
+    pose_eps: float = 0.1
+    """Adam epsilon of the pose optimizer, near the gradients' own size: a weakly observed
+    direction (a camera orbiting the object) then moves with its gradient instead of a full
+    normalised step, which would let it random-walk (docs/method.md)."""
+    pose_means_lr_mult: float = 1.0
+    """The Gaussians' position learning rate is multiplied by this while the poses move."""
+    pose_fixed_view: int | None = None
+    """The training view whose pose stays fixed (the gauge); None (the default): none, the
+    Gaussians' initial points hold the frame (a fixed noisy view pins the others to its error)."""
 
     test_pose_fit: bool = True
     """With ``pose_opt``, fit each test view's pose to its photo against the frozen model
@@ -456,6 +470,25 @@ def resolve_mask_mode(cfg: TrainConfig, scene) -> str:
     sources = getattr(scene, "sources", None) or {}
     files = any(getattr(s, "mask_path", None) is not None for s in sources.values())
     return "background" if files and fmt in _COLMAP_FORMATS else "mesh"
+
+
+# layouts whose poses come from SfM (COLMAP, or nerfstudio's COLMAP / phone-tracking output):
+# refined by default; dtu and blender scenes ship calibrated or exact poses
+_SFM_FORMATS = ("colmap", "tnt", "mip360", "nerfstudio")
+
+
+def resolve_pose_opt(cfg: TrainConfig, scene) -> bool:
+    """Whether a run refines the cameras on ``scene``: ``cfg.pose_opt`` when set, else by the
+    scene. A scene whose ground-truth metadata records its pose noise (``pose_noise_deg`` /
+    ``pose_noise_trans`` in a ``triags synth`` scene's meta.json) is refined when that noise is
+    not zero; otherwise COLMAP-family layouts (``triags process`` output included) are refined
+    and dtu / blender layouts are not."""
+    if cfg.pose_opt is not None:
+        return bool(cfg.pose_opt)
+    meta = (getattr(scene, "gt", None) or {}).get("meta") or {}
+    if "pose_noise_deg" in meta or "pose_noise_trans" in meta:
+        return bool(meta.get("pose_noise_deg") or meta.get("pose_noise_trans"))
+    return getattr(scene, "format", None) in _SFM_FORMATS
 
 
 def validate(cfg: TrainConfig) -> None:

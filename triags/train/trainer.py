@@ -37,7 +37,7 @@ from ..model.poses import PoseCorrections
 from ..outputs import write_text
 from ..render import render_camera
 from .checkpoint import load_latest, save_checkpoint
-from .config import TrainConfig, resolve_mask_mode
+from .config import TrainConfig, resolve_mask_mode, resolve_pose_opt
 
 __all__ = ["Trainer", "TrainingDiverged", "expon_lr"]
 
@@ -146,11 +146,16 @@ class Trainer:
         if app_params:
             self.app_optimizer = torch.optim.Adam(app_params, betas=(0.9, 0.99), eps=1e-15)
         self.poses = self.pose_optimizer = None
+        # None (by the scene) made concrete in the config itself: config.json, checkpoints and
+        # a resume see the value this run trains with
+        cfg.pose_opt = resolve_pose_opt(cfg, scene)
         if cfg.pose_opt:
             self.poses = PoseCorrections(
                 len(self.cameras), cfg.pose_fixed_view, trans_scale=self.extent
             ).to(self.device)
-            self.pose_optimizer = torch.optim.Adam(self.poses.parameters(), lr=cfg.pose_lr)
+            self.pose_optimizer = torch.optim.Adam(
+                self.poses.parameters(), lr=cfg.pose_lr, eps=cfg.pose_eps
+            )
         self._pose_from = int(round(cfg.pose_from_frac * self.sched.iterations))
         self.densifier = DensifyStrategy(self._densify_config(), self.extent, generator=self.gen)
         self.mv_terms = MultiViewTerms(
@@ -281,9 +286,23 @@ class Trainer:
             self.cfg.position_lr_final * self.extent,
             self.sched.iterations,
         )
+        if self.poses is not None and step > self._pose_from:
+            lr_xyz *= self.cfg.pose_means_lr_mult
+            for g in self.pose_optimizer.param_groups:
+                g["lr"] = self._pose_lr(step) * self.lr_scale
         for g in self.optimizer.param_groups:
             g["lr"] = (lr_xyz if g["name"] == "means" else base[g["name"]]) * self.lr_scale
         return lr_xyz * self.lr_scale
+
+    def _pose_lr(self, step: int) -> float:
+        """Linear warm-up over ``pose_warmup_frac`` of the pose phase, then log-linear decay."""
+        c = self.cfg
+        span = max(self.sched.iterations - self._pose_from, 1)
+        t = (step - self._pose_from) / span
+        lr = expon_lr(step - self._pose_from, c.pose_lr, c.pose_lr_final, span)
+        if c.pose_warmup_frac > 0 and t < c.pose_warmup_frac:
+            lr *= t / c.pose_warmup_frac
+        return lr
 
     # -- per-view data -------------------------------------------------------------------------
     def gt_image(self, cam) -> torch.Tensor:
@@ -410,13 +429,21 @@ class Trainer:
         if not terms.enabled:
             return None, {}
         state, i = self.mv_state, self._view_index[cam.uid]
-        terms.observe(state, step, i, render)
+        terms.observe(state, step, i, render, cam.viewmat if self.poses is not None else None)
         j = terms.pick_neighbor(state, step, i, self.gen)
         if j is None:
             return None, {}
         cams = _PosedViews(self, step)
         t0 = time.perf_counter()
         nb_render = self.render(cams[j])
+        if self.poses is not None:
+            # tggc.stale_cache rerender: a cached neighbour whose pose has moved is rendered
+            # again (no gradient, as a cached map) so that map and pose agree
+            for u in terms.stale_views(state, step, i, j, cams):
+                with torch.no_grad():
+                    d = self.render(cams[u]).median_depth
+                state.cache.update(u, d, step, cams[u].viewmat)
+                state.rerendered += 1
         self.timing_mv_render += time.perf_counter() - t0
         return terms(
             state,
@@ -430,6 +457,18 @@ class Trainer:
             self.gt_image(cams[j]),
             self.gen,
         )
+
+    def _tggc_pose_gradient(self) -> torch.Tensor | None:
+        """``tggc.pose_gradient`` false: this step's TGGC gradient with respect to the pose
+        increments, which the trainer takes back out of their gradient after the backward (one
+        extra partial backward; the Gaussians keep the whole gradient)."""
+        if self._mv_state is None:
+            return None
+        tg, self._mv_state.tggc_loss = self._mv_state.tggc_loss, None  # no graph kept past here
+        if self.poses is None or self.cfg.tggc.pose_gradient or tg is None or not tg.requires_grad:
+            return None
+        (g,) = torch.autograd.grad(tg, self.poses.delta, retain_graph=True, allow_unused=True)
+        return g
 
     def _posed(self, cam, step: int):
         """``cam`` with its pose correction once the poses move (the same camera otherwise)."""
@@ -458,7 +497,10 @@ class Trainer:
         if self._diverging(lv):
             self._rollback(step, lv)
             return None
+        cut = self._tggc_pose_gradient()
         loss.backward()
+        if cut is not None:
+            self.poses.delta.grad -= cut
         t3 = time.perf_counter()
         self._committing = True  # from here the step changes the model: no partial-step save
         if step < self.sched.densify_until_iter:

@@ -118,7 +118,9 @@ def add_train_arguments(p: argparse.ArgumentParser, crop_default: str | None = N
         "--pose-opt",
         choices=["on", "off"],
         default=None,
-        help="correct the cameras' poses while training (default off; the refined poses go to "
+        help="correct the cameras' poses while training (default: by the scene, on for "
+        "COLMAP-layout / `triags process` scenes and synthetic scenes with pose noise, off for "
+        "exact-pose synthetic, DTU and Blender scenes; the refined poses go to "
         "OUT/cameras_refined.json and into the mesh)",
     )
     p.add_argument(
