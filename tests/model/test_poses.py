@@ -272,3 +272,37 @@ def test_a_cached_depth_keeps_the_pose_it_was_rendered_with():
     restored = DepthCache()
     restored.load_state_dict(cache.state_dict())
     assert torch.equal(restored.viewmat(3), V)
+
+
+def _grads_per_step(tggc_pose_gradient: bool, steps: int = 6):
+    """The pose increments' and the means' gradients of the first ``steps`` steps of a triags
+    run whose TGGC term runs from the start."""
+    cfg = _cfg(
+        method="triags",
+        pose_from_frac=0.0,
+        tggc={"start_frac": 0.0, "pose_gradient": tggc_pose_gradient},
+    )
+    t = Trainer(cfg, SphereScene(), None, progress=False)
+    seen = []
+    step = t.pose_optimizer.step
+
+    def record(*a, **k):
+        seen.append((t.poses.delta.grad.clone(), t.model.params["means"].grad.clone()))
+        return step(*a, **k)
+
+    t.pose_optimizer.step = record
+    for _ in range(steps):
+        t.train_step()
+    return seen
+
+
+def test_the_tggc_gradient_cut_reaches_the_poses_only():
+    full, cut = _grads_per_step(True), _grads_per_step(False)
+    assert len(full) == len(cut) > 0
+    # up to the first step where the pose gradients part, both runs are in the same state
+    for (pose_f, means_f), (pose_c, means_c) in zip(full, cut):
+        assert torch.equal(means_f, means_c)  # the Gaussians keep TGGC's whole gradient
+        if not torch.allclose(pose_f, pose_c, rtol=0, atol=1e-9):
+            break  # the poses lost its part
+    else:
+        raise AssertionError("the cut never changed the poses' gradient")
