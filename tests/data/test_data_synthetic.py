@@ -285,3 +285,20 @@ def test_exact_depth_paths_name_every_view_or_say_why_not(dtu_scene, tmp_path):
     assert set(paths) == names and all(p.is_file() for p in paths.values())
     with pytest.raises(DatasetError, match="meta.json"):
         exact_depth_paths(tmp_path)
+
+
+def test_object_only_sparse_points_leave_the_ground_unseeded(tmp_path):
+    kw = dict(width=40, height=30, n_views=8, supersample=1, n_sparse_points=300, n_gt_points=2000)
+    kw["write_normals"] = False
+    near = load_scene(make_scene(tmp_path / "near", seed=2, **kw))
+    obj = load_scene(make_scene(tmp_path / "obj", seed=2, sparse_on="object", **kw))
+    ground = -0.5  # the generator's ground plane, z = -0.5
+
+    def on_ground(s):
+        return float((np.abs(s.points[:, 2] - ground) < 1e-3).mean())
+
+    assert on_ground(near) > 0.2
+    assert on_ground(obj) < 0.02  # only object points touching the ground (their bases)
+    assert _meta(tmp_path / "obj")["sparse_on"] == "object"
+    with pytest.raises(Exception, match="sparse_on"):
+        make_scene(tmp_path / "bad", sparse_on="sky", **kw)

@@ -241,6 +241,7 @@ def make_scene(
     pose_noise_deg: float = 0.0,
     pose_noise_trans: float = 0.0,
     write_normals: bool = True,
+    sparse_on: str = "near",
 ) -> Path:
     """Write a synthetic scene with exact ground truth to ``out_dir``; returns its Path.
 
@@ -256,9 +257,14 @@ def make_scene(
             only: the Blender format cannot express an off-centre principal point).
         pose_noise_deg / pose_noise_trans: std of the rotation (degrees) and camera-centre
             (scene units) noise put on the *written* poses.
+        sparse_on: where the SfM-like points lie: "near" (the objects and the ground near
+            them) or "object" (the objects only, as SfM gives on an object-focused capture
+            whose ground has too little texture to match).
     """
     if layout not in LAYOUTS:
         raise ConfigError(f"unknown synthetic layout {layout!r} (choose {' or '.join(LAYOUTS)})")
+    if sparse_on not in ("near", "object"):
+        raise ConfigError(f"sparse_on must be 'near' or 'object', got {sparse_on!r}")
     if width < 8 or height < 8 or supersample < 1:
         raise ConfigError(f"synthetic image size must be at least 8x8, got {width}x{height}")
     if n_views is not None and int(n_views) < 1:
@@ -329,7 +335,10 @@ def make_scene(
             gt_pts.append(r["hit_points"][objsel])
             gt_nrm.append(r["hit_normals"][objsel])
             # sparse-point candidates: visible object and nearby-ground samples
-            near = np.flatnonzero(np.linalg.norm(r["hit_points"][:, :2], axis=1) < 1.2)
+            if sparse_on == "object":
+                near = np.flatnonzero(caster.is_object[r["hit_ids"]])
+            else:
+                near = np.flatnonzero(np.linalg.norm(r["hit_points"][:, :2], axis=1) < 1.2)
             near = rng.choice(near, min(len(near), sp_per_view), replace=False)
             sp.append((r["hit_points"][near], r["hit_ids"][near], r["hit_normals"][near]))
             stem = Path(name).with_suffix("").as_posix()
@@ -377,6 +386,7 @@ def make_scene(
         "K": K.tolist(),
         "supersample": supersample,
         "pose_noise_deg": pose_noise_deg,
+        "sparse_on": sparse_on,
         "pose_noise_trans": pose_noise_trans,
         "scoring_box": [box[0].tolist(), box[1].tolist()],
         "object_bbox": [lo.tolist(), hi.tolist()],

@@ -84,10 +84,10 @@ def extract_mesh(
     bg = scene.background
     use_masks = scene.has_masks() if hasattr(scene, "has_masks") and masks is not False else False
 
-    def frames():
+    def rendered():
         for cam in tqdm(
             cams,
-            desc="mesh: fuse depth",
+            desc="mesh: render depth" if checked else "mesh: fuse depth",
             disable=not progress,
             unit="view",
             dynamic_ncols=True,
@@ -111,6 +111,31 @@ def extract_mesh(
             depth[~keep] = 0.0
             rgb = r.color.clamp(0, 1).cpu().numpy() if mesh_cfg.color else None
             yield cam, depth, rgb
+
+    checked = int(getattr(mesh_cfg, "consistency_views", 0) or 0) > 0
+    dropped = 0
+
+    def frames():
+        nonlocal dropped
+        if not checked:
+            yield from rendered()
+            return
+        # every view's depth first: a pixel is fused only where its neighbours confirm it
+        from ..losses.neighbors import select_neighbors
+        from .consistency import consistent_masks
+
+        views = list(rendered())
+        nbrs = select_neighbors(cams, scene.extent, k=mesh_cfg.consistency_k)
+        masks = consistent_masks(
+            cams,
+            [d for _, d, _ in views],
+            nbrs,
+            rel_tol=mesh_cfg.consistency_tol,
+            min_views=mesh_cfg.consistency_views,
+        )
+        for (cam, depth, rgb), ok in zip(views, masks):
+            dropped += int(((depth > 0) & ~ok).sum())
+            yield cam, np.where(ok, depth, 0.0).astype(depth.dtype), rgb
 
     if params.unbounded:
         # 360 scenes: dense TSDF over the contracted cube (no colour, no sphere crop)
@@ -139,6 +164,7 @@ def extract_mesh(
         "masks": bool(use_masks),
         "crop": None if crop is None else crop.to_dict(),
         "carved_vertices": carved,
+        "inconsistent_pixels": dropped,
         "triangles_raw": int(n_raw),
         "triangles": int(len(mesh.triangles)),
         "vertices": int(len(mesh.vertices)),

@@ -76,6 +76,13 @@ class MeshConfig:
     """360 scenes: no focus-sphere crop, depth truncation from the extent."""
     alpha_threshold: float = 0.5
     """Pixels whose rendered opacity is below this are not fused."""
+    consistency_views: int = 0
+    """Fuse a pixel's depth only where at least this many neighbouring views confirm it
+    (``triags.mesh.consistency``, as MVS fusion does); 0: every rendered pixel is fused."""
+    consistency_k: int = 8
+    """Neighbouring views each depth map is checked against."""
+    consistency_tol: float = 0.01
+    """A neighbour confirms a depth within this fraction of it."""
     carve: bool = True
     """With masks: drop vertices outside the masks' visual hull (``triags.mesh.carve``)."""
     carve_margin: float = 2.0
@@ -501,6 +508,13 @@ def validate(cfg: TrainConfig) -> None:
         )
     if not isinstance(cfg.invert_masks, bool):
         raise ConfigError(f"invert_masks must be true or false, got {cfg.invert_masks!r}")
+    if cfg.mesh.consistency_views < 0 or cfg.mesh.consistency_k < 1:
+        raise ConfigError(
+            f"mesh.consistency_views must be >= 0 and mesh.consistency_k >= 1, got "
+            f"{cfg.mesh.consistency_views} and {cfg.mesh.consistency_k}"
+        )
+    if not cfg.mesh.consistency_tol > 0:
+        raise ConfigError(f"mesh.consistency_tol must be positive, got {cfg.mesh.consistency_tol}")
     if cfg.mesh.carve_margin < 0:
         raise ConfigError(f"mesh.carve_margin must be >= 0 pixels, got {cfg.mesh.carve_margin}")
     if cfg.iterations < 1:

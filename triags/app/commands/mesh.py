@@ -37,6 +37,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="keep clusters as large as the n-th largest (1 = the largest only)",
     )
     p.add_argument(
+        "--consistency",
+        type=int,
+        default=None,
+        metavar="N",
+        help="fuse a pixel's depth only where at least N of its neighbouring views confirm it "
+        "(multi-view consistency, as MVS fusion; 0: off, the default)",
+    )
+    p.add_argument(
         "--crop",
         default=None,
         help="box to mesh: 'auto', 'x0,y0,z0,x1,y1,z1' or 'none'; default: the run's own "
@@ -59,6 +67,7 @@ def run(args) -> int:
             "depth_trunc": args.depth_trunc,
             "resolution": args.resolution,
             "num_cluster": args.num_cluster,
+            "consistency_views": args.consistency,
         }.items()
         if v is not None
     }

@@ -38,6 +38,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=0.0,
         help="std of the camera-centre noise on the written poses (scene units)",
     )
+    p.add_argument(
+        "--sparse-on",
+        choices=["near", "object"],
+        default="near",
+        help="where the SfM-like points lie: the objects and the ground near them (default), "
+        "or the objects only, as SfM gives when the ground is too plain to match",
+    )
 
 
 def run(args) -> int:
@@ -55,6 +62,7 @@ def run(args) -> int:
         supersample=args.supersample,
         pose_noise_deg=args.pose_noise_deg,
         pose_noise_trans=args.pose_noise_trans,
+        sparse_on=args.sparse_on,
     )
     print(out)
     return 0
