@@ -148,6 +148,9 @@ class TrainConfig:
     """Hard cap on densification (CPU budgets)."""
     max_init_points: int | None = None
     """Random subset of the initial points beyond this many."""
+    init_ray_points: float = 0.0
+    """Extra initial points along the training rays (``triags.model.init``), as a fraction of
+    the SfM points: background SfM did not seed gets Gaussians of its own. 0: none."""
 
     position_lr_init: float = 1.6e-4
     """Learning rate of the means at the start, times the scene extent."""

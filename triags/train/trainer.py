@@ -108,6 +108,15 @@ class Trainer:
         if cfg.max_init_points and len(pts) > cfg.max_init_points:
             keep = np.sort(self.rng.choice(len(pts), cfg.max_init_points, replace=False))
             pts, cols = pts[keep], cols[keep]
+        if cfg.init_ray_points > 0:
+            from ..model.init import ray_points
+
+            extra, extra_cols = ray_points(
+                self.cameras, pts, scene.image, int(cfg.init_ray_points * len(pts)), self.rng
+            )
+            log.info("%d initial points along the training rays", len(extra))
+            pts = np.concatenate([np.asarray(pts, np.float64), extra])
+            cols = np.concatenate([np.asarray(cols, np.float64), extra_cols])
         self.model = GaussianModel.from_points(
             pts,
             cols,
