@@ -77,6 +77,13 @@ def main() -> int:
     ap.add_argument("--seeds", default="1,2")
     ap.add_argument("--ray", default="0,0.5", help="init_ray_points values")
     ap.add_argument("--consistency", default="0", help="mesh.consistency_views values")
+    ap.add_argument(
+        "--sparse-on",
+        choices=["object", "near"],
+        default="object",
+        help="where the scenes' SfM-like points lie (near: the objects and the ground around "
+        "them, the generator's default: does the remedy cost anything where SfM did seed?)",
+    )
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--method", default="radegs")
     ap.add_argument("--work", default=work_dir("floaters"))
@@ -95,11 +102,12 @@ def main() -> int:
         "rows": [],
     }
     for seed in (int(s) for s in a.seeds.split(",")):
-        scene_dir = work / f"scene_object_seeded_{seed}"
+        scene_dir = work / f"scene_{a.sparse_on}_seeded_{seed}"
         if not (scene_dir / "meta.json").exists():
-            make_scene(scene_dir, seed=seed, sparse_on="object")
+            make_scene(scene_dir, seed=seed, sparse_on=a.sparse_on)
         for ray in (float(r) for r in a.ray.split(",")):
-            run = work / f"run_{a.method}_{seed}_ray{ray:g}_{a.steps}"
+            tag = "" if a.sparse_on == "object" else f"{a.sparse_on}_"
+            run = work / f"run_{a.method}_{tag}{seed}_ray{ray:g}_{a.steps}"
             if not (run / "metrics.json").exists():
                 run_pipeline(
                     scene_dir,
@@ -128,6 +136,7 @@ def main() -> int:
                 )
                 s = score_mesh(path, scene, {"triangles": len(mesh.triangles)})
                 row = {
+                    "sparse_on": a.sparse_on,
                     "seed": seed,
                     "init_ray_points": ray,
                     "consistency_views": cv,
@@ -138,7 +147,7 @@ def main() -> int:
                 }
                 res["rows"].append(row)
                 print(
-                    f"seed {seed} ray {ray:g} consistency {cv}: Chamfer {row['chamfer']:.4f}, "
+                    f"{a.sparse_on}-seeded, seed {seed} ray {ray:g} consistency {cv}: Chamfer {row['chamfer']:.4f}, "
                     f"F1 {row['f1']:.3f}, depth error object {row['object_median']:.2%} / "
                     f"background {row['background_median']:.2%}, background in front "
                     f"{row['background_in_front']:.0%}",

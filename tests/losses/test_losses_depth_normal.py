@@ -63,6 +63,6 @@ def test_fused_depth_normal_matches_pytorch(use_mask):
     ins = [t.clone().requires_grad_(True) for t in (n, d, md)]
     ref = depth_normal_loss(*ins, K, mask=mask, fused=False)
     ours = depth_normal_loss(*ins, K, mask=mask, fused=True)
-    assert float(ours) == pytest.approx(float(ref), abs=1e-6)
+    assert float(ours.detach()) == pytest.approx(float(ref.detach()), abs=1e-6)
     for a, b in zip(torch.autograd.grad(ref, ins), torch.autograd.grad(ours, ins)):
         assert float((a - b).abs().max() / a.abs().max()) < 1e-4
