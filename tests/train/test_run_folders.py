@@ -152,3 +152,13 @@ def test_bad_intervals_are_config_errors():
     for key in ("checkpoint_interval", "log_interval"):
         with pytest.raises(ConfigError, match=f"{key} must be a whole number >= 1, got 0"):
             build_config("radegs", "none", device="cpu", overrides={key: 0})
+
+
+def test_mesh_overrides_get_the_config_checks(finished):
+    """A bad meshing override (``triags mesh --consistency -1``) is refused before any work,
+    and the run's mesh is left as it was."""
+    _, run = finished
+    before = (run / "mesh.ply").stat().st_mtime_ns
+    with pytest.raises(ConfigError, match="consistency_views"):
+        mesh_run(run, overrides={"consistency_views": -1}, progress=False)
+    assert (run / "mesh.ply").stat().st_mtime_ns == before

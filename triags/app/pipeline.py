@@ -888,6 +888,7 @@ def mesh_run(
 
     cfg, scene, model = load_run(run_dir, device)
     mcfg = dataclasses.replace(cfg.mesh, **(overrides or {}))
+    validate(dataclasses.replace(cfg, mesh=mcfg))  # the overrides get the training checks
     out_path = Path(out_path or Path(run_dir) / "mesh.ply")
     # an explicit --crop (or "auto") replaces the run's box; otherwise the run's own crop.json
     crop = run_crop(
