@@ -88,7 +88,8 @@ def cpu_time_1thread(n, W, H, reps=5):
 
 
 def pair_stats(n, W, H):
-    """Per pixel: 16-pixel rows x 16 lanes evaluated, and Gaussians composited (C++ counters)."""
+    """Per pixel: Gaussian-pixel lanes evaluated (16 a row, 8 a half row) and Gaussians
+    composited (C++ counters); their ratio is the lane utilisation."""
     from triags.native import cpu as cpu_mod
 
     means, quats, scales, opac, colors = surface_scene(n)
@@ -100,7 +101,7 @@ def pair_stats(n, W, H):
         st = cpu_mod.STATS
     finally:
         cpu_mod.STATS = None
-    return 16 * st["rows"] / st["pixels"], st["composited"] / st["pixels"]
+    return st["evaluated"] / st["pixels"], st["composited"] / st["pixels"]
 
 
 def peak_gflops(threads: int) -> float:
@@ -234,9 +235,9 @@ def main():
     out("")
     out(
         "| Gaussians | image | threads | fwd ms | fwd+bwd ms | evaluated/px | composited/px "
-        "| fwd Mpairs/s | fwd+bwd Mpairs/s | % of peak (fwd, fwd+bwd) |"
+        "| lane use | fwd Mpairs/s | fwd+bwd Mpairs/s | % of peak (fwd, fwd+bwd) |"
     )
-    out("|---|---|---|---|---|---|---|---|---|---|")
+    out("|---|---|---|---|---|---|---|---|---|---|---|")
     cpu_rows = []
     for W, H in sizes:
         for n in counts:
@@ -250,7 +251,8 @@ def main():
                 pb = 100 * rb * 1e6 * (FLOP_FWD + FLOP_BWD) / (peaks[t] * 1e9)
                 out(
                     f"| {n // 1000}k | {W}x{H} | {t} | {1e3 * tf:.1f} | {1e3 * tb:.1f} | "
-                    f"{ev:.1f} | {comp:.1f} | {rf:.0f} | {rb:.0f} | {pf:.1f}, {pb:.1f} |"
+                    f"{ev:.1f} | {comp:.1f} | {100 * comp / ev:.0f}% | {rf:.0f} | {rb:.0f} | "
+                    f"{pf:.1f}, {pb:.1f} |"
                 )
                 print(lines[-1], flush=True)
             cf, cb = cpu_time_1thread(n, W, H, reps=args.reps)

@@ -35,6 +35,7 @@ SOURCES = [
     "losses/depth_normal.cpp",
     "losses/consensus.cpp",
     "losses/tggc_obs.cpp",
+    "losses/ncc.cpp",
 ]
 HEADERS = ["gaussian_math.h", "cpu/simd.h", "cpu/raster_cpu.h", "losses/losses_cpu.h"]
 CFLAGS = ["-O3", "-fopenmp", "-march=native", "-fno-math-errno"]

@@ -18,8 +18,10 @@ from ._checks import tensor
 
 F32, I32 = torch.float32, torch.int32
 
-# Set STATS to a dict to have the next composites add their work counters to it: "rows"
-# (16-pixel rows evaluated per Gaussian), "composited" (Gaussian-pixel pairs blended), "pixels".
+# Set STATS to a dict to have the next composites add their work counters to it: "lanes" (pixel
+# lanes of the Gaussian rows that blended at least one pixel: 16 a row, 8 a half row),
+# "evaluated" (every lane whose alpha was computed), "composited" (Gaussian-pixel pairs blended),
+# "pixels". Lane utilisation is composited / evaluated.
 STATS: dict | None = None
 
 
@@ -261,8 +263,13 @@ def bin_splats(
     width: int,
     height: int,
     tile: int,
+    tile_mask: torch.Tensor | None = None,
 ) -> TileBins:
-    """Pack the projected Gaussians into splat records and sort them into tile lists."""
+    """Pack the projected Gaussians into splat records and sort them into tile lists.
+
+    ``tile_mask`` ((tiles_y, tiles_x) bool, or None for all) leaves the lists of the tiles it
+    clears empty: the composite renders them as background and sends no gradient through them.
+    """
     k = "native.cpu.bin_splats"
     lib = _lib()
     n = _n(k, "means2d", means2d)
@@ -272,6 +279,15 @@ def bin_splats(
     opac, depths = _f(k, "opacity", opac, n), _f(k, "depths", depths, n)
     radii, rect = _i(k, "radii", radii, n), _i(k, "rect", rect, n, 4)
     gx, gy = (width + tile - 1) // tile, (height + tile - 1) // tile
+    mask_addr = 0
+    if tile_mask is not None:
+        if tuple(tile_mask.shape) != (gy, gx) or tile_mask.dtype != torch.bool:
+            raise ValueError(
+                f"{k}: tile_mask must be a ({gy}, {gx}) bool tensor for a {width}x{height} image "
+                f"with {tile}-pixel tiles, got {tuple(tile_mask.shape)} {tile_mask.dtype}"
+            )
+        tile_mask = tile_mask.detach().cpu().to(torch.uint8).contiguous()
+        mask_addr = tile_mask.data_ptr()
     splats = torch.empty(n * lib.SPLAT_BYTES + 64, dtype=torch.uint8)
     offset = (splats.data_ptr() + 63) // 64 * 64 - splats.data_ptr()  # 64-byte aligned records
     lib.pack(
@@ -293,6 +309,7 @@ def bin_splats(
         rect.data_ptr(),
         width,
         height,
+        mask_addr,
         ids.data_ptr(),
         offsets.data_ptr(),
     )
@@ -306,6 +323,7 @@ def bin_splats(
         rect.data_ptr(),
         width,
         height,
+        mask_addr,
         offsets.data_ptr(),
         lst.data_ptr(),
         ent.data_ptr(),
@@ -337,7 +355,7 @@ def composite_forward(bins: TileBins, colors, bg):
     W, H = bins.width, bins.height
     out = forward_buffers(W, H, C)
     color, alpha, depth, median, nimg, t_final, nnorm, last, medpos = out
-    stats = torch.zeros(2, dtype=torch.int64) if STATS is not None else None
+    stats = torch.zeros(3, dtype=torch.int64) if STATS is not None else None
     _lib().forward(
         bins.address,
         colors.data_ptr(),
@@ -360,8 +378,9 @@ def composite_forward(bins: TileBins, colors, bg):
         stats.data_ptr() if stats is not None else 0,
     )
     if stats is not None:
-        STATS["rows"] = STATS.get("rows", 0) + int(stats[0])
+        STATS["lanes"] = STATS.get("lanes", 0) + int(stats[0])
         STATS["composited"] = STATS.get("composited", 0) + int(stats[1])
+        STATS["evaluated"] = STATS.get("evaluated", 0) + int(stats[2])
         STATS["pixels"] = STATS.get("pixels", 0) + W * H
     return out
 
@@ -687,3 +706,73 @@ def tggc_observations_backward(a: ObservationInputs, g_o):
         *_obs_args(a), g_o.data_ptr(), g_X.data_ptr(), g_taps.data_ptr(), base.data_ptr(), _nt()
     )
     return g_X, g_taps, base
+
+
+# -- losses: PGSR's NCC patches ------------------------------------------------------------------
+MAX_NCC_RADIUS = 7  # csrc/losses/ncc.cpp holds patches up to 15 x 15
+
+
+def _ncc_args(k, H, uv, ref_gray, nb_gray, radius):
+    H = _f(k, "homographies", H, None, 3, 3)
+    P = H.shape[0]
+    if not 0 <= int(radius) <= MAX_NCC_RADIUS:
+        raise ValueError(f"{k}: patch radius must be in 0..{MAX_NCC_RADIUS}, got {radius}")
+    return (
+        H,
+        _f(k, "uv", uv, P, 2),
+        _f(k, "ref_gray", ref_gray, None, None),
+        _f(k, "nb_gray", nb_gray, None, None),
+    )
+
+
+def ncc_forward(H, uv, ref_gray, nb_gray, s_r: float, s_n: float, radius: int):
+    """PGSR's patch scores ``clamp(1 - cc^2, 0, 2)`` (P,): patches of side ``2 radius + 1``
+    centred on ``uv (P, 2)`` (render pixels) of the reference grey image, warped into the
+    neighbour's by ``H (P, 3, 3)`` (render pixels to render pixels); the grey images are
+    ``s_r`` / ``s_n`` times the render size."""
+    k = "native.cpu.ncc_forward"
+    H, uv, ref_gray, nb_gray = _ncc_args(k, H, uv, ref_gray, nb_gray, radius)
+    score = torch.empty(H.shape[0])
+    _lib().ncc_forward(
+        H.shape[0],
+        H.data_ptr(),
+        uv.data_ptr(),
+        ref_gray.data_ptr(),
+        ref_gray.shape[1],
+        ref_gray.shape[0],
+        nb_gray.data_ptr(),
+        nb_gray.shape[1],
+        nb_gray.shape[0],
+        float(s_r),
+        float(s_n),
+        int(radius),
+        score.data_ptr(),
+        _nt(),
+    )
+    return score
+
+
+def ncc_backward(H, uv, ref_gray, nb_gray, s_r: float, s_n: float, radius: int, g_score):
+    """dL/dH (P, 3, 3) of :func:`ncc_forward` from dL/d(score) (P,)."""
+    k = "native.cpu.ncc_backward"
+    H, uv, ref_gray, nb_gray = _ncc_args(k, H, uv, ref_gray, nb_gray, radius)
+    g_score = _f(k, "g_score", g_score, H.shape[0])
+    g_H = torch.empty_like(H)
+    _lib().ncc_backward(
+        H.shape[0],
+        H.data_ptr(),
+        uv.data_ptr(),
+        ref_gray.data_ptr(),
+        ref_gray.shape[1],
+        ref_gray.shape[0],
+        nb_gray.data_ptr(),
+        nb_gray.shape[1],
+        nb_gray.shape[0],
+        float(s_r),
+        float(s_n),
+        int(radius),
+        g_score.data_ptr(),
+        g_H.data_ptr(),
+        _nt(),
+    )
+    return g_H

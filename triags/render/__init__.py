@@ -58,9 +58,16 @@ import torch
 
 from ..errors import BackendError
 from . import reference
-from .projection import preprocess
+from .projection import TILE, preprocess
 
-__all__ = ["rasterize", "render_camera", "RenderResult", "BackendError", "available_backends"]
+__all__ = [
+    "rasterize",
+    "render_camera",
+    "sample_tiles",
+    "RenderResult",
+    "BackendError",
+    "available_backends",
+]
 
 BACKENDS = ("auto", "reference", "cpu", "cuda")
 
@@ -216,6 +223,7 @@ def rasterize(
     filter_3d=None,
     kernel_size=0.0,
     backend="auto",
+    tile_mask=None,
 ) -> RenderResult:
     """Render N Gaussians into one pinhole view.
 
@@ -225,6 +233,10 @@ def rasterize(
         ((d+1)^2 <= K); viewmat (4, 4) world-to-camera; K (3, 3); width, height in pixels.
         background (C,) (default zeros), near/far planes on camera z, filter_3d (N,) the
         Mip-Splatting 3D filter size, kernel_size the 2D low-pass, backend (see module doc).
+        tile_mask: optional (ceil(H/16), ceil(W/16)) bool: render only these 16x16 tiles (the
+            rest come out empty: background colour, zero alpha, depth, median and normal, no
+            gradient). On the CPU backend the skipped tiles cost nothing; the others render the
+            full view and clear the rest (the same images). :func:`sample_tiles` builds one.
     Returns:
         :class:`RenderResult`.
     Raises:
@@ -249,6 +261,14 @@ def rasterize(
         kernel_size,
     )
     backend = _pick_backend(backend, means.device)
+    if tile_mask is not None:
+        shape = ((height + TILE - 1) // TILE, (width + TILE - 1) // TILE)
+        if not isinstance(tile_mask, torch.Tensor) or tuple(tile_mask.shape) != shape:
+            raise ValueError(
+                f"rasterize: tile_mask must be a {shape} bool tensor for a {width}x{height} "
+                f"image, got {getattr(tile_mask, 'shape', type(tile_mask))}"
+            )
+        tile_mask = tile_mask.to(torch.bool)
     dt = means.dtype if backend == "reference" else torch.float32
     cast = lambda t: None if t is None else t.to(dt)  # noqa: E731
     means, quats, scales, opacities, colors, viewmat, K, filter_3d = map(
@@ -284,15 +304,19 @@ def rasterize(
         kernel_size=kernel_size,
     )
     if backend == "reference":
-        color, alpha, depth, med, normal = reference.composite(p, width, height, bg, grad_tap)
+        out = reference.composite(p, width, height, bg, grad_tap)
     elif backend == "cuda":
         from . import cuda
 
-        color, alpha, depth, med, normal = cuda.composite(p, width, height, bg, grad_tap)
+        out = cuda.composite(p, width, height, bg, grad_tap)
     else:
         from . import cpu
 
-        color, alpha, depth, med, normal = cpu.composite(p, width, height, bg, grad_tap)
+        out = cpu.composite(p, width, height, bg, grad_tap, tile_mask)
+        tile_mask = None  # skipped inside
+    if tile_mask is not None:
+        out = _clear_tiles(out, tile_mask.to(means.device), width, height, bg)
+    color, alpha, depth, med, normal = out
     return RenderResult(
         color,
         alpha,
@@ -307,8 +331,42 @@ def rasterize(
     )
 
 
+def _clear_tiles(out, tile_mask, width: int, height: int, bg):
+    """The composite's images outside ``tile_mask`` set to what an empty tile renders."""
+    keep = tile_mask.repeat_interleave(TILE, 0).repeat_interleave(TILE, 1)[:height, :width]
+    keep = keep[..., None]
+    color, *rest = out
+    color = torch.where(keep, color, bg.to(color.dtype).expand_as(color))
+    return (color, *(torch.where(keep, t, torch.zeros_like(t)) for t in rest))
+
+
+def sample_tiles(uv: torch.Tensor, width: int, height: int) -> torch.Tensor:
+    """The (ceil(H/16), ceil(W/16)) bool mask of the tiles holding the bilinear taps of the
+    continuous pixel coordinates ``uv (..., 2)`` (pixel centres at +0.5); points outside the
+    image mark nothing. What :func:`rasterize`'s ``tile_mask`` needs so that every tap a
+    sampler reads at ``uv`` is rendered."""
+    gy, gx = (height + TILE - 1) // TILE, (width + TILE - 1) // TILE
+    uv = uv.detach().reshape(-1, 2)
+    uv = uv[torch.isfinite(uv).all(-1)].clamp(-2.0, 2.0 * max(width, height) + 2.0)
+    x0 = torch.floor(uv[:, 0] - 0.5).long()
+    y0 = torch.floor(uv[:, 1] - 0.5).long()
+    x = torch.stack([x0, x0 + 1, x0, x0 + 1], -1)  # the four taps
+    y = torch.stack([y0, y0, y0 + 1, y0 + 1], -1)
+    ok = (x >= 0) & (x < width) & (y >= 0) & (y < height)
+    idx = torch.where(ok, (y // TILE) * gx + x // TILE, gy * gx)  # outside: a spare slot
+    mask = torch.zeros(gy * gx + 1, dtype=torch.bool, device=uv.device)
+    mask[idx.reshape(-1)] = True
+    return mask[:-1].reshape(gy, gx)
+
+
 def render_camera(
-    inputs: dict, cam, background=None, *, backend: str = "auto", kernel_size: float = 0.0
+    inputs: dict,
+    cam,
+    background=None,
+    *,
+    backend: str = "auto",
+    kernel_size: float = 0.0,
+    tile_mask=None,
 ) -> RenderResult:
     """Render Gaussians (``inputs``: :func:`rasterize`'s keyword arguments for them, as
     ``GaussianModel.render_inputs()`` gives) into a :class:`triags.cameras.Camera`, on the
@@ -328,4 +386,5 @@ def render_camera(
         background=bg,
         kernel_size=kernel_size,
         backend=backend,
+        tile_mask=tile_mask,
     )

@@ -147,6 +147,7 @@ class _Composite(torch.autograd.Function):
         rect,
         width,
         height,
+        tile_mask,
     ):
         colors, bg = _c(colors), _c(bg)
         bins = kernels.bin_splats(
@@ -162,6 +163,7 @@ class _Composite(torch.autograd.Function):
             width,
             height,
             TILE,
+            tile_mask,
         )
         (color, alpha, depth, median, nimg, t_final, nnorm, last, medpos) = (
             kernels.composite_forward(bins, colors, bg)
@@ -195,7 +197,7 @@ class _Composite(torch.autograd.Function):
             g_median,
             g_normal,
         )
-        return split_grads(grads, g_bg)
+        return split_grads(grads, g_bg) + (None,)
 
 
 KGRAD = 13  # fixed part of the per-Gaussian gradient record (csrc/cpu/raster_cpu.h)
@@ -241,9 +243,16 @@ def split_grads(grads, g_bg):
 
 
 def composite(
-    p: Projected, width: int, height: int, background: torch.Tensor, grad_tap: torch.Tensor | None
+    p: Projected,
+    width: int,
+    height: int,
+    background: torch.Tensor,
+    grad_tap: torch.Tensor | None,
+    tile_mask: torch.Tensor | None = None,
 ):
-    """Same contract as :func:`triags.render.reference.composite`, in C++."""
+    """Same contract as :func:`triags.render.reference.composite`, in C++; ``tile_mask``
+    ((tiles_y, tiles_x) bool) renders only the tiles it sets (the others come out empty: the
+    background colour, zero alpha, depth and normal) and costs only theirs."""
     means2d, tap_abs = tap_inputs(p, grad_tap)
     return _Composite.apply(
         means2d,
@@ -260,6 +269,7 @@ def composite(
         p.rect,
         width,
         height,
+        tile_mask,
     )
 
 

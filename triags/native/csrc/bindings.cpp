@@ -24,15 +24,16 @@ static void pack(int64_t n, addr means2d, addr conic, addr opac, addr plane, add
 }
 
 static int64_t sort_and_count(int64_t n, addr depths, addr radii, addr rect, int w, int h,
-                              addr sorted_ids, addr offsets) {
+                              addr tile_mask, addr sorted_ids, addr offsets) {
   return triags::sort_and_count(n, P<float>(depths), P<int32_t>(radii), P<int32_t>(rect), w, h,
-                                P<int32_t>(sorted_ids), P<int32_t>(offsets));
+                                P<uint8_t>(tile_mask), P<int32_t>(sorted_ids),
+                                P<int32_t>(offsets));
 }
 
-static void fill_tiles(int64_t m, addr sorted_ids, addr rect, int w, int h, addr offsets,
-                       addr list, addr ent, addr gstart) {
-  triags::fill_tiles(m, P<int32_t>(sorted_ids), P<int32_t>(rect), w, h, P<int32_t>(offsets),
-                     P<int32_t>(list), P<int32_t>(ent), P<int32_t>(gstart));
+static void fill_tiles(int64_t m, addr sorted_ids, addr rect, int w, int h, addr tile_mask,
+                       addr offsets, addr list, addr ent, addr gstart) {
+  triags::fill_tiles(m, P<int32_t>(sorted_ids), P<int32_t>(rect), w, h, P<uint8_t>(tile_mask),
+                     P<int32_t>(offsets), P<int32_t>(list), P<int32_t>(ent), P<int32_t>(gstart));
 }
 
 static void forward(addr splats, addr colors, int C, addr bg, addr offsets, addr list, int w,
@@ -163,6 +164,19 @@ static void tggc_observations_backward(int64_t Pn, int k, addr Xr, addr ray, add
                                      P<float>(g_Xr), P<float>(g_taps), P<int64_t>(base), nt);
 }
 
+static void ncc_forward(int64_t Pn, addr H, addr uv, addr ref, int rw, int rh, addr nb, int nw,
+                        int nh, float s_r, float s_n, int radius, addr score, int nt) {
+  triags::ncc_forward(Pn, P<float>(H), P<float>(uv), P<float>(ref), rw, rh, P<float>(nb), nw, nh,
+                      s_r, s_n, radius, P<float>(score), nt);
+}
+
+static void ncc_backward(int64_t Pn, addr H, addr uv, addr ref, int rw, int rh, addr nb, int nw,
+                         int nh, float s_r, float s_n, int radius, addr g_score, addr g_H,
+                         int nt) {
+  triags::ncc_backward(Pn, P<float>(H), P<float>(uv), P<float>(ref), rw, rh, P<float>(nb), nw,
+                       nh, s_r, s_n, radius, P<float>(g_score), P<float>(g_H), nt);
+}
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   const auto nogil = py::call_guard<py::gil_scoped_release>();
   m.attr("SPLAT_BYTES") = (int)sizeof(triags::Splat);
@@ -185,4 +199,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("consensus_solve_backward", &consensus_solve_backward, nogil);
   m.def("tggc_observations", &tggc_observations, nogil);
   m.def("tggc_observations_backward", &tggc_observations_backward, nogil);
+  m.def("ncc_forward", &ncc_forward, nogil);
+  m.def("ncc_backward", &ncc_backward, nogil);
 }

@@ -48,7 +48,8 @@ struct ForwardOut {
   float* nnorm;      // (HW): |sum w n| (unfloored)
   int32_t* last;     // (HW): 1 + list position of the last contributor (0: none)
   int32_t* medpos;   // (HW): list position of the median contributor (-1: none)
-  int64_t* stats = nullptr;  // optional (2), CPU only: rows evaluated (x16 lanes), pairs composited
+  int64_t* stats = nullptr;  // optional (3), CPU only: lanes of the rows that blended, pairs
+                             // composited, all lanes evaluated
 };
 
 // Falloff exponent at offset (dx, dy).
@@ -121,12 +122,20 @@ TRIAGS_HD float alpha_ellipse_k(const Splat& s) {
 
 // Whether the row at offset dy can hold a pixel centre in [xlo, xhi] (absolute u) with
 // alpha >= 1/255: the row cuts the ellipse in u = mx - B dy / A +- sqrt(A k - det dy^2) / A.
-TRIAGS_HD bool row_reaches(const Splat& s, float k, float dy, float xlo, float xhi) {
+// row_span gives that interval [xa, xb] itself (false when the row misses the ellipse).
+TRIAGS_HD bool row_span(const Splat& s, float k, float dy, float& xa, float& xb) {
   const float det = s.A * s.C - s.B * s.B;
   const float disc = s.A * k - det * dy * dy;
   if (!(disc >= 0.0f)) return false;
   const float xc = s.mx - s.B * dy / s.A, half = __builtin_sqrtf(disc) / s.A + 1e-3f;
-  return xc + half >= xlo && xc - half <= xhi;
+  xa = xc - half;
+  xb = xc + half;
+  return true;
+}
+
+TRIAGS_HD bool row_reaches(const Splat& s, float k, float dy, float xlo, float xhi) {
+  float xa, xb;
+  return row_span(s, k, dy, xa, xb) && xb >= xlo && xa <= xhi;
 }
 
 // Exact inverse depth of the max-density plane along the ray through (u, v), and whether the

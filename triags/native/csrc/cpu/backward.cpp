@@ -1,8 +1,8 @@
 // Back-to-front gradient of the compositing, recovering T by division (T_before = T / (1 - a)).
-// Same Gaussian-major tile loop as the forward pass; each Gaussian's gradient over the tile is
-// summed in vector registers and stored once, in the record of that (tile, Gaussian) pair; the
-// records are then summed per Gaussian in a fixed order (no lost updates, and the result is the
-// same for any thread count or schedule).
+// Same Gaussian-major tile loop as the forward pass, visiting the same rows and half rows; each
+// Gaussian's gradient over the tile is summed in per-lane accumulators and stored once, in the
+// record of that (tile, Gaussian) pair; the records are then summed per Gaussian in a fixed
+// order (no lost updates, and the result is the same for any thread count or schedule).
 #include <omp.h>
 
 #include <algorithm>
@@ -15,6 +15,79 @@
 #include "simd.h"
 
 namespace triags {
+namespace {
+
+// Per-row pixel state of a tile as planes of kTile rows x 16 lanes: T, rest R, d/d(depth sum),
+// d/d(alpha) total, d/d(normal sum), d/d(median), d/d(colour) (C planes), last and median
+// positions.
+struct GradState {
+  float *T, *R, *GD, *GA, *GN0, *GN1, *GN2, *GM, *GC;
+  const int32_t *last, *medpos;
+};
+
+// Gaussian k over lanes [off, off + L) of row r; acc holds 16 lanes per gradient slot (the
+// record's order, colours from slot kGradFixed on; C slots). Returns whether any lane
+// took part.
+template <class F, class I>
+inline bool grad_row(const Splat& s, const float* cg, int C, int k, int r, int off, float v,
+                     float dy, const float* xs16, const float* dx16, const float* iz16,
+                     const GradState& t, float* acc) {
+  const int o = r * kTile + off;
+  const F dx = load<F>(dx16 + off), xs = load<F>(xs16 + off);
+  const F vdy = F{} + dy;
+  const F power = falloff_power(dx, vdy, s.A, s.B, s.C);
+  const F ex = exp_neg<F, I>(power);
+  const F raw = s.o * ex;
+  const F alpha = vmin(F{} + kAlphaMax, raw);
+  const I ok = (power <= 0.0f) & (alpha >= kAlphaMin) & ((I{} + k) < load<I>(t.last + o));
+  if (!any(ok)) return false;
+  const F T = load<F>(t.T + o), R = load<F>(t.R + o), GD = load<F>(t.GD + o);
+  const F GN0 = load<F>(t.GN0 + o), GN1 = load<F>(t.GN1 + o), GN2 = load<F>(t.GN2 + o);
+  const F Tj = select(ok, T * vrcp(1.0f - alpha), T);
+  const F w = select(ok, alpha * Tj, F{});
+  F iz = load<F>(iz16 + off) + s.pb * v;
+  const I unclamped = (iz >= s.lo) & (iz <= s.hi);
+  iz = vmin(vmax(iz, F{} + s.lo), F{} + s.hi);
+  const F z = vrcp(iz);
+  F f = GD * z + GN0 * s.nx + GN1 * s.ny + GN2 * s.nz + load<F>(t.GA + o);
+  for (int c = 0; c < C; ++c) {
+    const F gc = load<F>(t.GC + c * kTile * kTile + o);
+    f += gc * cg[c];
+    float* a = acc + (kGradFixed + c) * kTile + off;
+    store(a, load<F>(a) + w * gc);
+  }
+  const I at_med = ok & (load<I>(t.medpos + o) == (I{} + k));
+  const F gz = w * GD + select(at_med, load<F>(t.GM + o), F{});
+  const F gi = select(unclamped, -gz * z * z, F{});
+  const F galpha = select(ok, Tj * (f - R), F{});
+  store(t.R + o, select(ok, alpha * f + (1.0f - alpha) * R, R));
+  store(t.T + o, Tj);
+  const I uncapped = raw <= kAlphaMax;
+  const F gpow = select(uncapped, galpha * alpha, F{});
+  F pdx, pdy;
+  falloff_power_grad(dx, vdy, s.A, s.B, s.C, pdx, pdy);
+  const F gdx = gpow * pdx, gdy = gpow * pdy;
+  const F terms[13] = {-gdx,
+                       -gdy,
+                       vabs(gdx) + vabs(gdy),
+                       gpow * (-0.5f) * dx * dx,
+                       -(gpow * dx * vdy),
+                       gpow * (-0.5f) * vdy * vdy,
+                       select(uncapped, galpha * ex, F{}),
+                       gi * xs,
+                       gi * v,
+                       gi,
+                       w * GN0,
+                       w * GN1,
+                       w * GN2};
+  for (int q = 0; q < kGradFixed; ++q) {
+    float* a = acc + q * kTile + off;
+    store(a, load<F>(a) + terms[q]);
+  }
+  return true;
+}
+
+}  // namespace
 
 void backward_cpu(int64_t n, const Splat* sp, const float* colors, int C, const float* bg,
                   const Bins& bins, int width, int height, int nthreads, const ForwardOut& fwd,
@@ -31,36 +104,36 @@ void backward_cpu(int64_t n, const Splat* sp, const float* colors, int C, const 
 
 #pragma omp parallel num_threads(nthreads)
   {
-
-    // Per-row pixel state: T, rest R, d/d(depth sum), d/d(alpha) total, d/d(normal sum),
-    // d/d(median), d/d(colour) rows, last and median positions.
-    std::vector<v16f> st((size_t)(C + 8) * kTile);
-    std::vector<v16i> last(kTile), medpos(kTile);
-    v16f* T = st.data();
-    v16f* R = T + kTile;
-    v16f* GD = R + kTile;
-    v16f* GA = GD + kTile;
-    v16f* GN0 = GA + kTile;
-    v16f* GN1 = GN0 + kTile;
-    v16f* GN2 = GN1 + kTile;
-    v16f* GM = GN2 + kTile;
-    v16f* GC = GM + kTile;
-    std::vector<v16f> acc_c(C);
+    constexpr int P = kTile * kTile;
+    std::vector<float> fbuf((size_t)(C + 8) * P);
+    std::vector<int32_t> ibuf(2 * P);
+    float* F0 = fbuf.data();
+    const GradState t{F0,         F0 + P,     F0 + 2 * P, F0 + 3 * P,  F0 + 4 * P,
+                      F0 + 5 * P, F0 + 6 * P, F0 + 7 * P, F0 + 8 * P,  ibuf.data(),
+                      ibuf.data() + P};
+    int32_t* last = ibuf.data();
+    int32_t* medpos = ibuf.data() + P;
+    const int nslots = std::max(kGradFixed + C, 16);
+    std::vector<v16f> accv(nslots);  // 16 lanes per slot, v16f-aligned for hsum16
+    float* acc = reinterpret_cast<float*>(accv.data());
+    alignas(64) float xs16[kTile], dx16[kTile], iz16[kTile];
     {
 #pragma omp for schedule(dynamic, 1)
       for (int tile = 0; tile < ntiles; ++tile) {
+        if (offsets[tile] == offsets[tile + 1]) continue;  // no pairs: no record to write
         const int x0 = (tile % gx) * kTile, y0 = (tile / gx) * kTile;
         const int nrows = std::min(kTile, height - y0);
         const v16f xs = lanes() + ((float)x0 + 0.5f);
-        std::fill(st.begin(), st.end(), v16f{});
+        store(xs16, xs);
+        std::fill(fbuf.begin(), fbuf.end(), 0.0f);
+        std::fill(ibuf.begin(), ibuf.begin() + P, 0);
+        std::fill(ibuf.begin() + P, ibuf.end(), -1);
         int maxlast = 0;
         // Pixel-level gradient preparation (normalised depth, normalised normal, background).
-        for (int r = 0; r < kTile; ++r) {
-          last[r] = splati(0);
-          medpos[r] = splati(-1);
-          if (r >= nrows) continue;
+        for (int r = 0; r < nrows; ++r) {
           for (int l = 0; l < kTile && x0 + l < width; ++l) {
             const int64_t p = (int64_t)(y0 + r) * width + x0 + l;
+            const int q = r * kTile + l;
             const float a = fwd.alpha[p];
             float gds = 0.0f, gat = gin.g_alpha[p];
             if (a > 0.0f) {
@@ -83,19 +156,19 @@ void backward_cpu(int64_t n, const Splat* sp, const float* colors, int C, const 
             }
             float bterm = 0.0f;
             for (int c = 0; c < C; ++c) {
-              GC[c * kTile + r][l] = gin.g_color[p * C + c];
+              t.GC[c * P + q] = gin.g_color[p * C + c];
               bterm += gin.g_color[p * C + c] * bg[c];
             }
-            T[r][l] = fwd.t_final[p];
-            R[r][l] = bterm;
-            GD[r][l] = gds;
-            GA[r][l] = gat;
-            GN0[r][l] = g0;
-            GN1[r][l] = g1;
-            GN2[r][l] = g2;
-            GM[r][l] = gin.g_median[p];
-            last[r][l] = fwd.last[p];
-            medpos[r][l] = fwd.medpos[p];
+            t.T[q] = fwd.t_final[p];
+            t.R[q] = bterm;
+            t.GD[q] = gds;
+            t.GA[q] = gat;
+            t.GN0[q] = g0;
+            t.GN1[q] = g1;
+            t.GN2[q] = g2;
+            t.GM[q] = gin.g_median[p];
+            last[q] = fwd.last[p];
+            medpos[q] = fwd.medpos[p];
             maxlast = std::max(maxlast, fwd.last[p]);
           }
         }
@@ -103,6 +176,7 @@ void backward_cpu(int64_t n, const Splat* sp, const float* colors, int C, const 
         if (ke > maxlast)  // never reached by a composited pixel
           std::memset(rec_data + (size_t)std::max(kb, maxlast) * S, 0,
                       sizeof(float) * S * (ke - std::max(kb, maxlast)));
+        const float xlo = (float)x0 + 0.5f, xhi = (float)x0 + (float)kTile - 0.5f;
         for (int k = maxlast - 1; k >= kb; --k) {
           float* o = rec_data + (size_t)k * S;
           const int32_t g = list[k];
@@ -117,74 +191,31 @@ void backward_cpu(int64_t n, const Splat* sp, const float* colors, int C, const 
             continue;
           }
           const float* cg = colors + (int64_t)g * C;
-          const v16f dx = xs - s.mx;
-          const v16f iz_row = s.pa * xs + s.pc;
-          // Gradient sums over the tile, in the order of the record (raster_cpu.h).
-          v16f acc[16];
-          for (int q = 0; q < 16; ++q) acc[q] = v16f{};
-          v16f &a_mx = acc[0], &a_my = acc[1], &a_abs = acc[2], &a_A = acc[3], &a_B = acc[4],
-               &a_C = acc[5], &a_o = acc[6], &a_pa = acc[7], &a_pb = acc[8], &a_pc = acc[9],
-               &a_n0 = acc[10], &a_n1 = acc[11], &a_n2 = acc[12];
-          for (int c = 0; c < C; ++c) acc_c[c] = v16f{};
+          store(dx16, xs - s.mx);
+          store(iz16, s.pa * xs + s.pc);
+          std::fill(accv.begin(), accv.end(), v16f{});
           bool touched = false;
           const float kell = alpha_ellipse_k(s);
-          const float xlo = (float)x0 + 0.5f, xhi = (float)x0 + (float)kTile - 0.5f;
           for (int r = ra; r <= rb; ++r) {
             const float v = (float)(y0 + r) + 0.5f;
             const float dy = v - s.my;
-            if (!row_reaches(s, kell, dy, xlo, xhi)) continue;
-            const v16f vdy = v16f{} + dy;
-            const v16f power = falloff_power(dx, vdy, s.A, s.B, s.C);
-            const v16f ex = exp_neg<v16f, v16i>(power);
-            const v16f raw = s.o * ex;
-            const v16f alpha = vmin(splat(kAlphaMax), raw);
-            const v16i ok = (power <= 0.0f) & (alpha >= kAlphaMin) & (splati(k) < last[r]);
-            if (!any(ok)) continue;
-            touched = true;
-            const v16f Tj = select(ok, T[r] * vrcp(1.0f - alpha), T[r]);
-            const v16f w = select(ok, alpha * Tj, v16f{});
-            v16f iz = iz_row + s.pb * v;
-            const v16i unclamped = (iz >= s.lo) & (iz <= s.hi);
-            iz = vmin(vmax(iz, splat(s.lo)), splat(s.hi));
-            const v16f z = vrcp(iz);
-            v16f f = GD[r] * z + GN0[r] * s.nx + GN1[r] * s.ny + GN2[r] * s.nz + GA[r];
-            for (int c = 0; c < C; ++c) {
-              f += GC[c * kTile + r] * cg[c];
-              acc_c[c] += w * GC[c * kTile + r];
-            }
-            const v16f gz = w * GD[r] + select(ok & (medpos[r] == splati(k)), GM[r], v16f{});
-            const v16f gi = select(unclamped, -gz * z * z, v16f{});
-            a_pa += gi * xs;
-            a_pb += gi * v;
-            a_pc += gi;
-            a_n0 += w * GN0[r];
-            a_n1 += w * GN1[r];
-            a_n2 += w * GN2[r];
-            const v16f galpha = select(ok, Tj * (f - R[r]), v16f{});
-            R[r] = select(ok, alpha * f + (1.0f - alpha) * R[r], R[r]);
-            T[r] = Tj;
-            const v16i uncapped = raw <= kAlphaMax;
-            a_o += select(uncapped, galpha * ex, v16f{});
-            const v16f gpow = select(uncapped, galpha * alpha, v16f{});
-            v16f pdx, pdy;
-            falloff_power_grad(dx, vdy, s.A, s.B, s.C, pdx, pdy);
-            const v16f gdx = gpow * pdx, gdy = gpow * pdy;
-            a_mx -= gdx;
-            a_my -= gdy;
-            a_abs += vabs(gdx) + vabs(gdy);
-            a_A += gpow * (-0.5f) * dx * dx;
-            a_B -= gpow * dx * vdy;
-            a_C += gpow * (-0.5f) * vdy * vdy;
+            float xa, xb;  // the same rows and halves as the forward pass
+            if (!row_span(s, kell, dy, xa, xb) || xb < xlo || xa > xhi) continue;
+            const bool left = xa <= xlo + 7.0f, right = xb >= xlo + 8.0f;
+            if (left && right)
+              touched |= grad_row<v16f, v16i>(s, cg, C, k, r, 0, v, dy, xs16, dx16, iz16, t, acc);
+            else
+              touched |= grad_row<v8f, v8i>(s, cg, C, k, r, left ? 0 : 8, v, dy, xs16, dx16,
+                                            iz16, t, acc);
           }
           if (!touched) {
             std::memset(o, 0, sizeof(float) * S);
             continue;
           }
-          for (int c = 0; c < C && c < 3; ++c) acc[kGradFixed + c] = acc_c[c];
-          const v16f sums = hsum16(acc);
+          // slots 0..15 (13 fixed + 3 colours, zero where C < 3) summed at once; then the rest
+          const v16f sums = hsum16(accv.data());
           __builtin_memcpy(o, &sums, sizeof(sums));
-          for (int c = 3; c < C; ++c) o[kGradFixed + c] = hsum(acc_c[c]);
-
+          for (int c = 3; c < C; ++c) o[kGradFixed + c] = hsum(accv[kGradFixed + c]);
         }
       }
     }

@@ -38,7 +38,8 @@ static void sort_by_depth(const float* depths, std::vector<int32_t>& ids) {
 }
 
 int64_t sort_and_count(int64_t n, const float* depths, const int32_t* radii, const int32_t* rect,
-                       int width, int height, int32_t* sorted_ids, int32_t* offsets) {
+                       int width, int height, const uint8_t* tile_mask, int32_t* sorted_ids,
+                       int32_t* offsets) {
   const int gx = (width + kTile - 1) / kTile, gy = (height + kTile - 1) / kTile;
   const int ntiles = gx * gy;
   std::vector<int32_t> ids;
@@ -51,14 +52,16 @@ int64_t sort_and_count(int64_t n, const float* depths, const int32_t* radii, con
   for (int32_t g : ids) {
     const int32_t* r = rect + 4 * (int64_t)g;
     for (int ty = r[1]; ty < r[3]; ++ty)
-      for (int tx = r[0]; tx < r[2]; ++tx) offsets[ty * gx + tx + 1]++;
+      for (int tx = r[0]; tx < r[2]; ++tx)
+        if (!tile_mask || tile_mask[ty * gx + tx]) offsets[ty * gx + tx + 1]++;
   }
   for (int t = 0; t < ntiles; ++t) offsets[t + 1] += offsets[t];
   return (int64_t)ids.size();
 }
 
 void fill_tiles(int64_t m, const int32_t* sorted_ids, const int32_t* rect, int width, int height,
-                const int32_t* offsets, int32_t* list, int32_t* ent, int32_t* gstart) {
+                const uint8_t* tile_mask, const int32_t* offsets, int32_t* list, int32_t* ent,
+                int32_t* gstart) {
   const int gx = (width + kTile - 1) / kTile, gy = (height + kTile - 1) / kTile;
   std::vector<int32_t> fill(offsets, offsets + gx * gy);
   int32_t cursor = 0;
@@ -68,6 +71,7 @@ void fill_tiles(int64_t m, const int32_t* sorted_ids, const int32_t* rect, int w
     gstart[i] = cursor;
     for (int ty = r[1]; ty < r[3]; ++ty)
       for (int tx = r[0]; tx < r[2]; ++tx) {
+        if (tile_mask && !tile_mask[ty * gx + tx]) continue;
         const int32_t pos = fill[ty * gx + tx]++;
         list[pos] = g;
         ent[cursor++] = pos;

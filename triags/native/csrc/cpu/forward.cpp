@@ -1,6 +1,7 @@
 // Front-to-back compositing, one tile at a time. The loop runs Gaussian-major: each Gaussian of
-// the tile's depth-sorted list updates the 16-pixel rows it can reach, one SIMD vector per row,
-// so the per-pair work is branch-free vector code and every pixel keeps its own early stop.
+// the tile's depth-sorted list updates the 16-pixel rows it can reach, one SIMD vector per row
+// (half a row, 8 lanes, where its footprint on that row lies within one half), so the per-pair
+// work is branch-free vector code and every pixel keeps its own early stop.
 #include <omp.h>
 
 #include <algorithm>
@@ -11,6 +12,58 @@
 #include "simd.h"
 
 namespace triags {
+namespace {
+
+// The per-row state of a tile, as float/int planes of kTile rows x 16 lanes.
+struct TileState {
+  float *T, *A, *D, *N0, *N1, *N2, *MD, *CC;  // CC: C planes
+  int32_t *done, *last, *medpos;
+};
+
+// Gaussian k (record s, colours cg) over lanes [off, off + L) of row r (centre v, offset dy
+// from the Gaussian); dx16 and iz16 hold the tile row's 16 lanes. Returns how many lanes it
+// blended (-1: none was in reach); ndone counts the pixels that stopped.
+template <class F, class I>
+inline int blend(const Splat& s, const float* cg, int C, int k, int r, int off, float v,
+                 float dy, const float* dx16, const float* iz16, const TileState& t,
+                 int& ndone) {
+  const int o = r * kTile + off;
+  const F dx = load<F>(dx16 + off);
+  const F power = falloff_power(dx, F{} + dy, s.A, s.B, s.C);
+  const F alpha = vmin(F{} + kAlphaMax, s.o * exp_neg<F, I>(power));
+  I done = load<I>(t.done + o);
+  I ok = (power <= 0.0f) & (alpha >= kAlphaMin) & ~done;
+  if (!any(ok)) return -1;
+  const F Tr = load<F>(t.T + o);
+  const F test_T = Tr * (1.0f - alpha);
+  const I stop = ok & (test_T < kTStop);
+  if (any(stop)) {
+    store(t.done + o, done | stop);
+    ndone += count(stop);
+    ok &= ~stop;
+  }
+  const F w = select(ok, alpha * Tr, F{});
+  F iz = load<F>(iz16 + off) + s.pb * v;
+  iz = vmin(vmax(iz, F{} + s.lo), F{} + s.hi);
+  const F z = vrcp(iz);
+  store(t.A + o, load<F>(t.A + o) + w);
+  store(t.D + o, load<F>(t.D + o) + w * z);
+  store(t.N0 + o, load<F>(t.N0 + o) + w * s.nx);
+  store(t.N1 + o, load<F>(t.N1 + o) + w * s.ny);
+  store(t.N2 + o, load<F>(t.N2 + o) + w * s.nz);
+  for (int c = 0; c < C; ++c) {
+    float* cc = t.CC + c * kTile * kTile + o;
+    store(cc, load<F>(cc) + w * cg[c]);
+  }
+  const I before_med = ok & (Tr > kMedianT);
+  store(t.MD + o, select(before_med, z, load<F>(t.MD + o)));
+  store(t.medpos + o, select(before_med, I{} + k, load<I>(t.medpos + o)));
+  store(t.last + o, select(ok, I{} + (k + 1), load<I>(t.last + o)));
+  store(t.T + o, select(ok, test_T, Tr));
+  return count(ok);
+}
+
+}  // namespace
 
 void forward_cpu(const Splat* sp, const float* colors, int C, const float* bg,
                  const int32_t* offsets, const int32_t* list, int width, int height,
@@ -21,19 +74,18 @@ void forward_cpu(const Splat* sp, const float* colors, int C, const float* bg,
   // Tiles handed out dynamically: each writes only its own pixels.
 #pragma omp parallel num_threads(nthreads)
   {
-    int64_t n_rows = 0, n_comp = 0;  // statistics (only summed when asked for)
+    // statistics (summed only when asked for): lanes of the rows that blended something, lanes
+    // composited, all lanes evaluated
+    int64_t n_lanes = 0, n_comp = 0, n_eval = 0;
     const bool want_stats = out.stats != nullptr;
-    // Per-row state of the tile: T, done, colour, alpha, depth sum, normal sum, median.
-    std::vector<v16f> acc((size_t)(C + 7) * kTile);
-    std::vector<v16i> done(kTile), last(kTile), medpos(kTile);
-    v16f* T = acc.data();
-    v16f* A = T + kTile;
-    v16f* D = A + kTile;
-    v16f* N0 = D + kTile;
-    v16f* N1 = N0 + kTile;
-    v16f* N2 = N1 + kTile;
-    v16f* MD = N2 + kTile;
-    v16f* CC = MD + kTile;  // C rows of kTile vectors
+    constexpr int P = kTile * kTile;
+    std::vector<float> fbuf((size_t)(C + 7) * P);
+    std::vector<int32_t> ibuf(3 * P);
+    const TileState t{fbuf.data(),         fbuf.data() + P,     fbuf.data() + 2 * P,
+                      fbuf.data() + 3 * P, fbuf.data() + 4 * P, fbuf.data() + 5 * P,
+                      fbuf.data() + 6 * P, fbuf.data() + 7 * P, ibuf.data(),
+                      ibuf.data() + P,     ibuf.data() + 2 * P};
+    alignas(64) float dx16[kTile], iz16[kTile];
     {
 #pragma omp for schedule(dynamic, 1)
       for (int tile = 0; tile < ntiles; ++tile) {
@@ -41,16 +93,18 @@ void forward_cpu(const Splat* sp, const float* colors, int C, const float* bg,
         const int nrows = std::min(kTile, height - y0);
         const v16f xs = lanes() + ((float)x0 + 0.5f);
         const v16i col_out = (lanes() + (float)x0) >= (float)width;
-        std::fill(acc.begin(), acc.end(), v16f{});
+        std::fill(fbuf.begin(), fbuf.end(), 0.0f);
         int ndone = 0;
         for (int r = 0; r < kTile; ++r) {
-          T[r] = splat(1.0f);
-          done[r] = r < nrows ? col_out : splati(-1);
-          ndone += count(done[r]);
-          last[r] = splati(0);
-          medpos[r] = splati(-1);
+          store(t.T + r * kTile, splat(1.0f));
+          const v16i d = r < nrows ? col_out : splati(-1);
+          store(t.done + r * kTile, d);
+          ndone += count(d);
+          store(t.last + r * kTile, splati(0));
+          store(t.medpos + r * kTile, splati(-1));
         }
         const int kb = offsets[tile], ke = offsets[tile + 1];
+        const float xlo = (float)x0 + 0.5f, xhi = (float)x0 + (float)kTile - 0.5f;
         for (int k = kb; k < ke && ndone < kTile * kTile; ++k) {
           const int32_t g = list[k];
           if (k + kPrefetch < ke) {  // Gaussians of a tile are scattered in memory
@@ -61,75 +115,63 @@ void forward_cpu(const Splat* sp, const float* colors, int C, const float* bg,
           int ra, rb;
           if (!row_range(s, y0, nrows, ra, rb)) continue;
           const float* cg = colors + (int64_t)g * C;
-          const v16f dx = xs - s.mx;
-          const v16f iz_row = s.pa * xs + s.pc;
+          store(dx16, xs - s.mx);
+          store(iz16, s.pa * xs + s.pc);
           const float kell = alpha_ellipse_k(s);
-          const float xlo = (float)x0 + 0.5f, xhi = (float)x0 + (float)kTile - 0.5f;
           for (int r = ra; r <= rb; ++r) {
             const float v = (float)(y0 + r) + 0.5f;
             const float dy = v - s.my;
-            if (!row_reaches(s, kell, dy, xlo, xhi)) continue;
-            const v16f power = falloff_power(dx, v16f{} + dy, s.A, s.B, s.C);
-            const v16f alpha = vmin(splat(kAlphaMax), s.o * exp_neg<v16f, v16i>(power));
-            v16i ok = (power <= 0.0f) & (alpha >= kAlphaMin) & ~done[r];
-            if (!any(ok)) continue;
-            const v16f Tr = T[r];
-            const v16f test_T = Tr * (1.0f - alpha);
-            const v16i stop = ok & (test_T < kTStop);
-            if (any(stop)) {
-              done[r] |= stop;
-              ndone += count(stop);
-              ok &= ~stop;
+            float xa, xb;
+            if (!row_span(s, kell, dy, xa, xb) || xb < xlo || xa > xhi) continue;
+            const bool left = xa <= xlo + 7.0f, right = xb >= xlo + 8.0f;
+            int lanes_done;
+            if (left && right) {
+              lanes_done = blend<v16f, v16i>(s, cg, C, k, r, 0, v, dy, dx16, iz16, t, ndone);
+            } else {
+              lanes_done = blend<v8f, v8i>(s, cg, C, k, r, left ? 0 : 8, v, dy, dx16, iz16, t,
+                                           ndone);
             }
             if (want_stats) {
-              ++n_rows;
-              n_comp += count(ok);
+              const int L = left && right ? 16 : 8;
+              n_eval += L;
+              if (lanes_done >= 0) {
+                n_lanes += L;
+                n_comp += lanes_done;
+              }
             }
-            const v16f w = select(ok, alpha * Tr, v16f{});
-            v16f iz = iz_row + s.pb * v;
-            iz = vmin(vmax(iz, splat(s.lo)), splat(s.hi));
-            const v16f z = vrcp(iz);
-            A[r] += w;
-            D[r] += w * z;
-            N0[r] += w * s.nx;
-            N1[r] += w * s.ny;
-            N2[r] += w * s.nz;
-            for (int c = 0; c < C; ++c) CC[c * kTile + r] += w * cg[c];
-            const v16i before_med = ok & (Tr > kMedianT);
-            MD[r] = select(before_med, z, MD[r]);
-            medpos[r] = select(before_med, splati(k), medpos[r]);
-            last[r] = select(ok, splati(k + 1), last[r]);
-            T[r] = select(ok, test_T, Tr);
           }
         }
         for (int r = 0; r < nrows; ++r) {
           const int y = y0 + r;
           for (int l = 0; l < kTile && x0 + l < width; ++l) {
             const int64_t p = (int64_t)y * width + x0 + l;
-            const float t = T[r][l], a = A[r][l];
-            for (int c = 0; c < C; ++c) out.color[p * C + c] = CC[c * kTile + r][l] + t * bg[c];
+            const int q = r * kTile + l;
+            const float tr = t.T[q], a = t.A[q];
+            for (int c = 0; c < C; ++c) out.color[p * C + c] = t.CC[c * P + q] + tr * bg[c];
             out.alpha[p] = a;
-            out.depth[p] = a > 0.0f ? D[r][l] / a : 0.0f;
-            out.median[p] = medpos[r][l] >= 0 ? MD[r][l] : 0.0f;
-            const float n0 = N0[r][l], n1 = N1[r][l], n2 = N2[r][l];
+            out.depth[p] = a > 0.0f ? t.D[q] / a : 0.0f;
+            out.median[p] = t.medpos[q] >= 0 ? t.MD[q] : 0.0f;
+            const float n0 = t.N0[q], n1 = t.N1[q], n2 = t.N2[q];
             const float nn2 = n0 * n0 + n1 * n1 + n2 * n2;
             const float nn = std::sqrt(std::max(nn2, kNormalEps * kNormalEps));
             out.normal[p * 3] = n0 / nn;
             out.normal[p * 3 + 1] = n1 / nn;
             out.normal[p * 3 + 2] = n2 / nn;
             out.nnorm[p] = std::sqrt(nn2);
-            out.t_final[p] = t;
-            out.last[p] = last[r][l];
-            out.medpos[p] = medpos[r][l];
+            out.t_final[p] = tr;
+            out.last[p] = t.last[q];
+            out.medpos[p] = t.medpos[q];
           }
         }
       }
     }
     if (want_stats) {
 #pragma omp atomic
-      out.stats[0] += n_rows;
+      out.stats[0] += n_lanes;
 #pragma omp atomic
       out.stats[1] += n_comp;
+#pragma omp atomic
+      out.stats[2] += n_eval;
     }
   }
 }

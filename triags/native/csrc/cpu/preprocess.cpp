@@ -66,7 +66,7 @@ void preprocess_backward(int64_t n, const float* means, const float* quats, cons
                          float* g_opac, float* g_viewmat, int nthreads) {
   // Pose gradient: partial sums over fixed blocks of Gaussians, added in block order, so that
   // the result does not depend on the number of threads.
-  constexpr int64_t kBlock = 4096;
+  constexpr int64_t kBlock = 1024;  // small enough that 2-16 threads share 20k Gaussians evenly
   const int64_t nblocks = (n + kBlock - 1) / kBlock;
   std::vector<float> pose((std::size_t)nblocks * 12, 0.0f);
 #pragma omp parallel for num_threads(nthreads) schedule(dynamic, 1)
@@ -77,14 +77,17 @@ void preprocess_backward(int64_t n, const float* means, const float* quats, cons
       float* gm = g_means + 3 * i;
       float* gq = g_quats + 4 * i;
       float* gs = g_scales + 3 * i;
-      if (radii[i] <= 0) {  // culled: nothing reached it
+      const float* gin = grads_in + 12 * i;
+      bool reached = false;  // no pixel sent it a gradient (hidden, or in no rendered tile)
+      for (int k = 0; k < 12; ++k) reached |= gin[k] != 0.0f;
+      if (radii[i] <= 0 || !reached) {  // culled, or nothing reached it
         for (int k = 0; k < 3; ++k) gm[k] = gs[k] = 0.0f;
         for (int k = 0; k < 4; ++k) gq[k] = 0.0f;
         g_opac[i] = 0.0f;
         continue;
       }
       project_backward(means + 3 * i, quats + 4 * i, scales + 3 * i, opac[i], cam,
-                       grads_in + 12 * i, gm, gq, gs, g_opac + i, gp, gp + 9);
+                       gin, gm, gq, gs, g_opac + i, gp, gp + 9);
     }
   }
   for (int k = 0; k < 16; ++k) g_viewmat[k] = 0.0f;

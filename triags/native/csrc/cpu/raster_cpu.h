@@ -42,15 +42,19 @@ void pack_splats(int64_t n, const float* means2d, const float* conic, const floa
 
 // Tile binning, step 1: visible Gaussians (radii > 0) sorted by (depth, index) into
 // sorted_ids (n slots), per-tile counts turned into offsets (ntiles + 1). Returns how many
-// Gaussians are visible; offsets[ntiles] is the number of tile-Gaussian pairs.
+// Gaussians are visible; offsets[ntiles] is the number of tile-Gaussian pairs. tile_mask (ntiles,
+// or null for all) leaves the lists of the tiles it zeroes empty: the composite passes then
+// render those tiles as background and send no gradient through them.
 int64_t sort_and_count(int64_t n, const float* depths, const int32_t* radii, const int32_t* rect,
-                       int width, int height, int32_t* sorted_ids, int32_t* offsets);
+                       int width, int height, const uint8_t* tile_mask, int32_t* sorted_ids,
+                       int32_t* offsets);
 
 // Step 2: fill each tile's list in depth order (list holds offsets[ntiles] entries). Also the
 // inverse map for the gradient reduction: the list positions of the i-th sorted Gaussian are
 // ent[gstart[i] .. gstart[i + 1]) (gstart has m + 1 slots).
 void fill_tiles(int64_t m, const int32_t* sorted_ids, const int32_t* rect, int width, int height,
-                const int32_t* offsets, int32_t* list, int32_t* ent, int32_t* gstart);
+                const uint8_t* tile_mask, const int32_t* offsets, int32_t* list, int32_t* ent,
+                int32_t* gstart);
 
 
 void forward_cpu(const Splat* sp, const float* colors, int C, const float* bg,

@@ -14,6 +14,9 @@ namespace triags {
 
 typedef float v16f __attribute__((vector_size(64)));
 typedef int32_t v16i __attribute__((vector_size(64)));
+// Half a row: the loops take it where a Gaussian's row reaches only 8 of the 16 pixels.
+typedef float v8f __attribute__((vector_size(32)));
+typedef int32_t v8i __attribute__((vector_size(32)));
 
 template <>
 inline v16i cvt<v16i, v16f>(v16f x) {
@@ -22,6 +25,27 @@ inline v16i cvt<v16i, v16f>(v16f x) {
 template <>
 inline v16f cvt<v16f, v16i>(v16i x) {
   return __builtin_convertvector(x, v16f);
+}
+template <>
+inline v8i cvt<v8i, v8f>(v8f x) {
+  return __builtin_convertvector(x, v8i);
+}
+template <>
+inline v8f cvt<v8f, v8i>(v8i x) {
+  return __builtin_convertvector(x, v8f);
+}
+
+// Unaligned lane loads and stores of L consecutive floats / ints (a row or half a row of the
+// per-row state arrays).
+template <class V, class T>
+inline V load(const T* p) {
+  V x;
+  __builtin_memcpy(&x, p, sizeof(V));
+  return x;
+}
+template <class V, class T>
+inline void store(T* p, V x) {
+  __builtin_memcpy(p, &x, sizeof(V));
 }
 
 inline v16f splat(float x) { return v16f{} + x; }
@@ -33,6 +57,23 @@ inline v16i select(v16i m, v16i a, v16i b) { return m ? a : b; }
 inline v16f vmin(v16f a, v16f b) { return a < b ? a : b; }
 inline v16f vmax(v16f a, v16f b) { return a > b ? a : b; }
 inline v16f vabs(v16f a) { return a < 0.0f ? -a : a; }
+inline v8f select(v8i m, v8f a, v8f b) { return m ? a : b; }
+inline v8i select(v8i m, v8i a, v8i b) { return m ? a : b; }
+inline v8f vmin(v8f a, v8f b) { return a < b ? a : b; }
+inline v8f vmax(v8f a, v8f b) { return a > b ? a : b; }
+inline v8f vabs(v8f a) { return a < 0.0f ? -a : a; }
+inline v8f vrcp(v8f x) {  // as the 16-lane one, lane for lane
+#if defined(__AVX512F__) && defined(__AVX512VL__)
+  __m256 xv, r;
+  __builtin_memcpy(&xv, &x, sizeof(xv));
+  r = _mm256_rcp14_ps(xv);
+  v8f e;
+  __builtin_memcpy(&e, &r, sizeof(e));
+  return e * (2.0f - x * e);
+#else
+  return 1.0f / x;
+#endif
+}
 
 // 1/x to ~1 ulp: the hardware estimate refined by one Newton step (vdivps is slow).
 inline v16f vrcp(v16f x) {
@@ -63,6 +104,18 @@ inline bool any(v16i m) {
 inline int count(v16i m) {
   int n = 0;
   for (int i = 0; i < 16; ++i) n += m[i] != 0;
+  return n;
+}
+
+inline bool any(v8i m) {
+  int32_t r = 0;
+  for (int i = 0; i < 8; ++i) r |= m[i];
+  return r != 0;
+}
+
+inline int count(v8i m) {
+  int n = 0;
+  for (int i = 0; i < 8; ++i) n += m[i] != 0;
   return n;
 }
 

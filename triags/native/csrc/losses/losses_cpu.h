@@ -57,4 +57,15 @@ void tggc_observations_backward(int64_t Pn, int k, const float* Xr, const float*
                                 const int* sizes, float rel, float occ_px, const float* g_o,
                                 float* g_Xr, float* g_taps, int64_t* base, int nthreads);
 
+// PGSR's NCC of homography-warped patches (ncc.cpp): P patches of side 2 radius + 1 centred on
+// uv (P, 2) render pixels; H (P, 3, 3) maps reference render pixels to neighbour render pixels;
+// the grey images are s_r / s_n times the render size. score (P) = clamp(1 - cc^2, 0, 2). The
+// backward maps g_score (P) to g_H (P, 3, 3).
+void ncc_forward(int64_t P, const float* H, const float* uv, const float* ref_gray, int ref_w,
+                 int ref_h, const float* nb_gray, int nb_w, int nb_h, float s_r, float s_n,
+                 int radius, float* score, int nthreads);
+void ncc_backward(int64_t P, const float* H, const float* uv, const float* ref_gray, int ref_w,
+                  int ref_h, const float* nb_gray, int nb_w, int nb_h, float s_r, float s_n,
+                  int radius, const float* g_score, float* g_H, int nthreads);
+
 }  // namespace triags

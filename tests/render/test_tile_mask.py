@@ -1,0 +1,110 @@
+"""Sparse rendering (``rasterize(tile_mask=...)``): on the tiles it keeps, the images and every
+gradient equal the full render's; elsewhere the empty-tile values; the reference backend's
+fallback (render all, clear the rest) agrees with the CPU kernels that skip the tiles."""
+
+import pytest
+import torch
+
+from triags.render import rasterize, sample_tiles
+
+OUTS = ("color", "alpha", "depth", "median_depth", "normal")
+
+
+def _mask(W, H, seed=0):
+    gy, gx = (H + 15) // 16, (W + 15) // 16
+    m = torch.rand(gy, gx, generator=torch.Generator().manual_seed(seed)) < 0.5
+    m[0, 0], m[-1, -1] = True, False  # both kinds present, the ragged corner tile cleared
+    return m
+
+
+def _pixels(m, W, H):
+    return m.repeat_interleave(16, 0).repeat_interleave(16, 1)[:H, :W]
+
+
+def _run(backend, args, keep, tile_mask, seed=3):
+    args = [a.clone().requires_grad_() if i < 6 else a for i, a in enumerate(args)]
+    r = rasterize(*args, backend=backend, tile_mask=tile_mask)
+    g = torch.Generator().manual_seed(seed)
+    loss = sum(
+        (torch.randn(getattr(r, o).shape, generator=g) * getattr(r, o) * keep[..., None]).sum()
+        for o in OUTS
+    )
+    return r, torch.autograd.grad(loss, args[:6])
+
+
+@pytest.fixture
+def view(scene, camera):
+    W, H = 70, 45  # neither side a multiple of 16
+    means, quats, scales, opac, colors = scene(400, seed=2)
+    vm, K = camera(1, W, H, cx_off=4.0, cy_off=-3.0)
+    return [means, quats, scales, opac, colors, vm, K, W, H]
+
+
+def test_sparse_cpu_render_equals_full_render_on_kept_tiles(view):
+    W, H = view[-2], view[-1]
+    m = _mask(W, H)
+    keep = _pixels(m, W, H)
+    full, g_full = _run("cpu", view, keep, None)
+    sparse, g_sparse = _run("cpu", view, keep, m)
+    assert full.alpha[keep].max() > 0.5 and full.alpha[~keep].max() > 0.5
+    for o in OUTS:
+        a, b = getattr(full, o), getattr(sparse, o)
+        assert torch.equal(a[keep], b[keep]), o
+        if o != "color":
+            assert torch.count_nonzero(b[~keep]) == 0, o
+    assert torch.count_nonzero(sparse.color[~keep]) == 0  # black background
+    for name, a, b in zip(
+        ("means", "quats", "scales", "opac", "colors", "viewmat"), g_full, g_sparse
+    ):
+        assert a.abs().max() > 0, name
+        rel = ((a - b).abs().max() / a.abs().max()).item()
+        assert rel < 1e-6, (name, rel)
+
+
+def test_reference_fallback_matches_cpu_sparse_render(scene, camera):
+    W, H = 40, 34
+    means, quats, scales, opac, colors = scene(150, seed=4)
+    vm, K = camera(2, W, H)
+    bg = torch.tensor([0.3, 0.1, 0.6])
+    args = [means, quats, scales, opac, colors, vm, K, W, H]
+    m = _mask(W, H, seed=1)
+    keep = torch.ones(H, W, dtype=torch.bool)
+    outs = {}
+    for backend in ("reference", "cpu"):
+        a = [t.clone().requires_grad_() if i < 6 else t for i, t in enumerate(args)]
+        r = rasterize(*a, background=bg, backend=backend, tile_mask=m)
+        g = torch.Generator().manual_seed(5)
+        loss = sum(
+            (torch.randn(getattr(r, o).shape, generator=g) * getattr(r, o)).sum() for o in OUTS
+        )
+        outs[backend] = (r, torch.autograd.grad(loss, a[:6]))
+    (r0, g0), (r1, g1) = outs["reference"], outs["cpu"]
+    assert r0.alpha.max() > 0.5
+    out_px = ~_pixels(m, W, H)
+    assert torch.allclose(r1.color[out_px], bg.expand(int(out_px.sum()), 3))
+    for o in OUTS:
+        assert (getattr(r0, o) - getattr(r1, o)).abs().max() < 1e-5, o
+    for a, b in zip(g0, g1):
+        assert ((a - b).abs().max() / a.abs().max()) < 1e-4
+    del keep
+
+
+def test_sample_tiles_marks_every_bilinear_tap():
+    W, H = 40, 20  # 3 x 2 tiles
+    uv = torch.tensor(
+        [
+            [16.2, 5.0],  # taps at columns 15 and 16: tiles (0, 0) and (0, 1)
+            [35.0, 17.0],  # tile (1, 2) only
+            [-3.0, 5.0],  # outside: nothing
+            [float("nan"), 1.0],  # not finite: nothing
+        ]
+    )
+    m = sample_tiles(uv, W, H)
+    expect = torch.tensor([[True, True, False], [False, False, True]])
+    assert torch.equal(m, expect)
+    assert not sample_tiles(torch.zeros(0, 2), W, H).any()
+
+
+def test_bad_tile_mask_is_a_clear_error(view):
+    with pytest.raises(ValueError, match="tile_mask must be a \\(3, 5\\) bool tensor"):
+        rasterize(*view, backend="cpu", tile_mask=torch.ones(2, 5, dtype=torch.bool))
