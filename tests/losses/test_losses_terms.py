@@ -123,3 +123,81 @@ def test_config_dicts_reject_unknown_keys():
         TGGCConfig.from_dict({"kk": 4})
     with pytest.raises(ConfigError):
         TGGCConfig.from_dict({"robust": "huber"})
+
+
+def _region_run(region, clear):
+    """One step of the terms on the plane with ``multi_view.region``; ``clear`` empties the
+    neighbour's depth outside the tiles the region reaches (what the sparse render gives)."""
+    cams = ring_cameras(n=6, spread_deg=25.0, width=64, height=48, f=56.0)
+    terms = MultiViewTerms(
+        MultiViewConfig(enabled=True, region=region, region_block=1),
+        TGGCConfig(enabled=True, k=3, n_pixels=256),
+        extent=3.0,
+        iterations=20,
+        start_step=0,
+        cpu=False,
+    )
+    state = terms.initialize_state(cams)
+    gen = torch.Generator().manual_seed(0)
+    for s, c in enumerate(cams, start=1):  # fill the depth cache
+        terms.observe(state, s, s - 1, render(c))
+    ref = render(cams[2], scale=1.02)
+    terms.observe(state, 7, 2, ref)
+    j = terms.pick_neighbor(state, 7, 2, gen)
+    pix = terms.region_pixels(state, ref, gen)
+    nb = render(cams[j])
+    tiles = terms.neighbor_tiles(cams[2], ref, cams[j], pix)
+    if clear:
+        keep = tiles.repeat_interleave(16, 0).repeat_interleave(16, 1)[..., None]
+        d = (nb.median_depth.detach() * keep).requires_grad_(True)
+        nb = SimpleNamespace(median_depth=d, depth=d, normal=nb.normal)
+    loss, log = terms(
+        state, 7, cams, 2, ref, j, nb, image(cams[2]), image(cams[j]), gen, pixels=pix
+    )
+    loss.backward()
+    return pix, tiles, loss.detach(), log, ref.median_depth.grad, nb.median_depth.grad
+
+
+def test_region_terms_read_only_the_tiles_the_neighbour_renders():
+    pix, tiles, l_full, log_full, g_full, gn_full = _region_run(0.25, clear=False)
+    _, tiles2, l_sparse, log_sparse, g_sparse, gn_sparse = _region_run(0.25, clear=True)
+    assert torch.equal(tiles, tiles2)
+    # a quarter of the 4 x 3 tiles, every pixel with depth, and a neighbour footprint that
+    # leaves tiles out
+    assert len(pix) == 3 * 16 * 16
+    assert 0 < int(tiles.sum()) < tiles.numel()
+    assert log_full["mv_valid"] > 300 and log_full["tggc_valid"] > 100
+    assert log_full["mv_valid"] == log_sparse["mv_valid"]
+    assert log_full["tggc_valid"] == log_sparse["tggc_valid"]
+    assert torch.equal(l_full, l_sparse)
+    assert torch.equal(g_full, g_sparse)
+    keep = tiles.repeat_interleave(16, 0).repeat_interleave(16, 1)[..., None]
+    assert gn_full.abs().sum() > 0
+    assert torch.count_nonzero(gn_full * ~keep) == 0  # no gradient outside the rendered tiles
+    assert torch.allclose(gn_full * keep, gn_sparse)
+
+
+def test_region_one_keeps_every_pixel():
+    cams = ring_cameras(n=3, width=32, height=24, f=32.0)
+    terms = MultiViewTerms(
+        MultiViewConfig(enabled=True),
+        TGGCConfig(),
+        extent=3.0,
+        iterations=10,
+        start_step=0,
+        cpu=False,
+    )
+    state = terms.initialize_state(cams)
+    gen = torch.Generator().manual_seed(0)
+    assert terms.region == 1.0
+    assert terms.region_pixels(state, render(cams[0]), gen) is None
+    assert terms.neighbor_tiles(cams[0], render(cams[0]), cams[1], None) is None
+    cpu_terms = MultiViewTerms(
+        MultiViewConfig(enabled=True),
+        TGGCConfig(),
+        extent=3.0,
+        iterations=10,
+        start_step=0,
+        cpu=True,
+    )
+    assert cpu_terms.region == MultiViewConfig().cpu_region < 1.0

@@ -40,6 +40,33 @@ def test_render_inputs_pass_only_the_active_sh_rows():
     assert m.active_sh_degree == 3 and m.render_inputs()["colors"].shape[1] == 16
 
 
+def test_geometry_only_render_has_the_same_geometry_and_gradients():
+    from triags.render import render_camera
+
+    m = GaussianModel.from_points(_grid(0.05, 8) - 0.175, sh_degree=3, init_opacity=0.6)
+    m.active_sh_degree = 3
+    with torch.no_grad():
+        m.params["sh_rest"].normal_(0, 0.2, generator=torch.Generator().manual_seed(0))
+    K = torch.tensor([[60.0, 0, 32.5], [0, 60.0, 23.0], [0, 0, 1]])
+    cam = Camera(K=K, viewmat=look_at([0.3, -0.2, -1.2], [0, 0, 0]), width=64, height=48)
+    outs = []
+    for geo in (False, True):
+        inputs = m.render_inputs(geometry_only=geo)
+        r = render_camera(inputs, cam, None if geo else [0.1, 0.2, 0.3])
+        loss = (r.median_depth * 2 + r.depth).sum() + r.normal.sum() + r.alpha.sum()
+        g = torch.autograd.grad(loss, [m.params["means"], m.params["log_scales"]])
+        outs.append((r, g))
+    (r0, g0), (r1, g1) = outs
+    assert inputs["colors"].shape == (m.num, 1) and inputs["sh_degree"] is None
+    assert r0.alpha.max() > 0.5
+    for name in ("alpha", "depth", "median_depth", "normal"):
+        assert torch.equal(getattr(r0, name), getattr(r1, name)), name
+    assert torch.count_nonzero(r1.color) == 0
+    for a, b in zip(g0, g1):
+        assert a.abs().max() > 0
+        assert torch.allclose(a, b, rtol=1e-5, atol=1e-6 * a.abs().max().item())
+
+
 def test_filter_3d_uses_nearest_seeing_camera_and_max_focal():
     pts = np.array([[0.0, 0, 0], [0.0, 0, 1.0], [100.0, 0, 0]])  # the last is seen by nobody
     cams = [

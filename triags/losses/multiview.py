@@ -23,6 +23,7 @@ __all__ = [
     "MultiViewConfig",
     "multiview_losses",
     "forward_backward",
+    "neighbor_footprint",
     "sample_map",
     "sample_depth",
     "get_map",
@@ -61,6 +62,16 @@ class MultiViewConfig:
     """Smallest distance between neighbour camera centres, relative to the scene extent."""
     max_dist_rel: float = 0.6
     """Largest distance between neighbour camera centres, relative to the scene extent."""
+    region: float = 1.0
+    """Share of the reference image the multi-view terms (PGSR's and TGGC) use each step, as
+    random blocks of ``region_block`` x ``region_block`` 16-pixel tiles; the neighbour view is
+    rasterized only on the tiles those pixels reach through the reference depth. 1 uses every
+    pixel and renders the whole neighbour, as PGSR."""
+    cpu_region: float = 0.25
+    """``region`` when training on the CPU, where the neighbour's raster costs as much as the
+    main view's (on CUDA the neighbour render is not the step's cost)."""
+    region_block: int = 2
+    """Side of the region's blocks in tiles (bigger blocks: less neighbour border per pixel)."""
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "MultiViewConfig":
@@ -143,26 +154,34 @@ def _in_image(uv: torch.Tensor, width: int, height: int, margin: float = 0.5) ->
     return (u >= margin) & (u <= width - margin) & (v >= margin) & (v <= height - margin)
 
 
-def forward_backward(ref_cam, ref_depth, nb_cam, nb_depth, min_depth: float = 1e-6):
-    """Forward-backward reprojection of every reference pixel through a neighbour's depth.
+def forward_backward(ref_cam, ref_depth, nb_cam, nb_depth, min_depth: float = 1e-6, pixels=None):
+    """Forward-backward reprojection of reference pixels through a neighbour's depth.
+
+    ``pixels`` ((P, 2) long (col, row)) restricts it to those pixels; None takes every one.
 
     Returns:
-        err: (H, W) pixel error between a reference pixel and the round trip
+        err: (H, W) (or (P,)) pixel error between a reference pixel and the round trip
             ref -> neighbour surface -> ref (differentiable in both depths).
-        valid: (H, W) bool: positive reference depth, projection inside the neighbour image in
-            front of it, positive neighbour depth there.
+        valid: (H, W) (or (P,)) bool: positive reference depth, projection inside the neighbour
+            image in front of it, positive neighbour depth there.
     """
     D = _hw(ref_depth)
     Dn = _hw(nb_depth)
     K, V = _cam_tensors(ref_cam, D)
     Kn, Vn = _cam_tensors(nb_cam, D)
     H, W = D.shape
-    uv = pixel_centers(W, H, dtype=D.dtype, device=D.device)
-    X = backproject_depth(D, K, V, uv)  # (H, W, 3) world
+    if pixels is None:
+        uv = pixel_centers(W, H, dtype=D.dtype, device=D.device)
+        d = D
+    else:
+        cols, rows = pixels[:, 0], pixels[:, 1]
+        uv = torch.stack([cols, rows], -1).to(D.dtype) + 0.5
+        d = D[rows, cols]
+    X = backproject_depth(d, K, V, uv)  # world points
     uv_n, z = project(X, Kn, Vn)
     zn, ok = sample_depth(Dn, uv_n)
     valid = (
-        (D > min_depth)
+        (d > min_depth)
         & (z > min_depth)
         & _in_image(uv_n, nb_cam.width, nb_cam.height)
         & ok
@@ -173,6 +192,21 @@ def forward_backward(ref_cam, ref_depth, nb_cam, nb_depth, min_depth: float = 1e
     err = (uv_back - uv).norm(dim=-1)
     err = torch.where(valid, err, torch.zeros_like(err))
     return err, valid
+
+
+def neighbor_footprint(ref_cam, ref_depth, nb_cam, pixels) -> torch.Tensor:
+    """Where the reference ``pixels`` ((P, 2) long (col, row)) land in the neighbour image,
+    through the reference depth (detached): (P', 2) continuous pixel coordinates of the ones in
+    front of the neighbour. What the neighbour must render for the terms at these pixels."""
+    D = _hw(ref_depth).detach()
+    K, V = _cam_tensors(ref_cam, D)
+    Kn, Vn = _cam_tensors(nb_cam, D)
+    cols, rows = pixels[:, 0], pixels[:, 1]
+    d = D[rows, cols]
+    keep = d > 0
+    uv = torch.stack([cols, rows], -1).to(D.dtype)[keep] + 0.5
+    uv_n, z = project(backproject_depth(d[keep], K, V, uv), Kn, Vn)
+    return uv_n[z > 0]
 
 
 def _lncc_sq(ref: torch.Tensor, nb: torch.Tensor) -> torch.Tensor:
@@ -186,8 +220,64 @@ def _lncc_sq(ref: torch.Tensor, nb: torch.Tensor) -> torch.Tensor:
     return (1.0 - cc).clamp(0.0, 2.0)
 
 
+class _FusedNCC(torch.autograd.Function):
+    """:func:`ncc_scores` in C++ (``native/csrc/losses/ncc.cpp``), differentiable in the
+    homographies only (the grey images are photos)."""
+
+    @staticmethod
+    def forward(ctx, Hm, uv, ref_gray, nb_gray, s_r, s_n, radius):
+        from ..native import cpu as kernels
+
+        Hm, uv, ref_gray, nb_gray = (
+            t.detach().to(torch.float32).contiguous() for t in (Hm, uv, ref_gray, nb_gray)
+        )
+        ctx.save_for_backward(Hm, uv, ref_gray, nb_gray)
+        ctx.consts = (s_r, s_n, radius)
+        return kernels.ncc_forward(Hm, uv, ref_gray, nb_gray, s_r, s_n, radius)
+
+    @staticmethod
+    def backward(ctx, g):
+        from ..native import cpu as kernels
+
+        Hm, uv, ref_gray, nb_gray = ctx.saved_tensors
+        g_H = kernels.ncc_backward(
+            Hm, uv, ref_gray, nb_gray, *ctx.consts, g.to(torch.float32).contiguous()
+        )
+        return g_H, None, None, None, None, None, None
+
+
+def ncc_scores(Hm, uv, ref_gray, nb_gray, s_r: float, s_n: float, radius: int, fused=None):
+    """PGSR's patch scores ``clamp(1 - cc^2, 0, 2)`` (P,) of the ``2 radius + 1`` square patches
+    around the reference render pixels ``uv (P, 2)``, read from the grey images (``s_r`` /
+    ``s_n`` times the render size) directly and through the homographies ``Hm (P, 3, 3)``
+    (reference render pixels to neighbour render pixels). ``fused`` (default: float32 CPU with
+    the extension) runs the C++ kernel, else this PyTorch definition."""
+    if fused is None:
+        from .. import native
+
+        fused = (
+            Hm.device.type == "cpu"
+            and Hm.dtype == torch.float32
+            and radius <= 7
+            and native.available()
+        )
+    if fused:
+        return _FusedNCC.apply(Hm, uv, ref_gray, nb_gray, float(s_r), float(s_n), int(radius))
+    o = torch.arange(-radius, radius + 1, dtype=Hm.dtype, device=Hm.device)
+    oy, ox = torch.meshgrid(o, o, indexing="ij")
+    off = torch.stack([ox.reshape(-1), oy.reshape(-1)], -1)  # (S, 2) grey-image pixels
+    g_ref = uv[:, None] * s_r + off[None]  # (P, S, 2) in the reference grey image
+    p_ref = g_ref / s_r  # the same points in render pixels
+    ph = torch.cat([p_ref, torch.ones_like(p_ref[..., :1])], -1)
+    q = ph @ Hm.transpose(1, 2)
+    p_nb = q[..., :2] / (q[..., 2:] + 1e-10)
+    ref_patch = sample_map(ref_gray.detach().to(Hm.dtype), g_ref)
+    nb_patch = sample_map(nb_gray.detach().to(Hm.dtype), p_nb * s_n)
+    return _lncc_sq(ref_patch, nb_patch)
+
+
 def ncc_homography_loss(
-    ref_cam, ref_depth, ref_normal, nb_cam, ref_gray, nb_gray, pix, weights, cfg
+    ref_cam, ref_depth, ref_normal, nb_cam, ref_gray, nb_gray, pix, weights, cfg, fused=None
 ):
     """NCC of 7x7 patches warped by the plane-induced homography (PGSR).
 
@@ -195,6 +285,7 @@ def ncc_homography_loss(
         pix: (P, 2) long (col, row) reference pixels to use; weights: (P,) detached weights.
         ref_gray, nb_gray: (H', W') grey images at any integer multiple of the render size
             (PGSR's ncc_scale); patch offsets are in grey-image pixels.
+        fused: see :func:`ncc_scores`.
     Returns: (raw loss scalar, number of valid patches).
     """
     D = _hw(ref_depth)
@@ -215,18 +306,7 @@ def ncc_homography_loss(
     Hm = (
         Kn @ (R_rel[None] - t_rel[None, :, None] * (n / dist[:, None])[:, None, :]) @ Kinv
     )  # (P,3,3)
-    r = cfg.patch_size // 2
-    o = torch.arange(-r, r + 1, dtype=D.dtype, device=D.device)
-    oy, ox = torch.meshgrid(o, o, indexing="ij")
-    off = torch.stack([ox.reshape(-1), oy.reshape(-1)], -1)  # (S, 2) grey-image pixels
-    g_ref = uv[:, None] * s_r + off[None]  # (P, S, 2) in the reference grey image
-    p_ref = g_ref / s_r  # the same points in render pixels
-    ph = torch.cat([p_ref, torch.ones_like(p_ref[..., :1])], -1)
-    q = ph @ Hm.transpose(1, 2)
-    p_nb = q[..., :2] / (q[..., 2:] + 1e-10)
-    ref_patch = sample_map(ref_gray.detach().to(D.dtype), g_ref)
-    nb_patch = sample_map(nb_gray.detach().to(D.dtype), p_nb * s_n)
-    ncc = _lncc_sq(ref_patch, nb_patch)
+    ncc = ncc_scores(Hm, uv, ref_gray, nb_gray, s_r, s_n, cfg.patch_size // 2, fused)
     ok = ncc < cfg.ncc_valid_th
     if not ok.any():
         return D.sum() * 0.0, 0
@@ -242,6 +322,7 @@ def multiview_losses(
     nb_gray: torch.Tensor | None = None,
     cfg: MultiViewConfig | None = None,
     generator: torch.Generator | None = None,
+    pixels: torch.Tensor | None = None,
 ):
     """PGSR's geometric and NCC losses between the reference view and one rendered neighbour.
 
@@ -249,35 +330,47 @@ def multiview_losses(
         ref_maps, nb_maps: RenderResult (or dict) with ``median_depth`` (H, W, 1); ``ref_maps`` also
             needs ``normal`` (H, W, 3, camera space) for NCC.
         ref_gray, nb_gray: (H', W') grey GT images (see :func:`to_gray`); NCC is skipped when None.
+        pixels: (P, 2) long (col, row): the reference pixels the terms use (NCC patches are
+            drawn from them); None uses every pixel, as PGSR.
     Returns:
         ``(geo, ncc, info)``: weighted scalar losses (zero tensors when nothing is valid) and a dict
-        with ``geo_raw``, ``ncc_raw``, ``mask`` (H, W) bool, ``error`` (H, W) px (detached),
-        ``n_geo``, ``n_ncc``.
+        with ``geo_raw``, ``ncc_raw``, ``mask`` (H, W) bool, ``error`` (H, W) px (detached; zero
+        outside ``pixels``), ``n_geo``, ``n_ncc``.
     """
     cfg = cfg or MultiViewConfig()
     D = _hw(get_map(ref_maps, "median_depth"))
     Dn = _hw(get_map(nb_maps, "median_depth"))
-    err, valid = forward_backward(ref_cam, D, nb_cam, Dn)
-    mask = valid & (err < cfg.pixel_noise_th)
-    w = torch.exp(-err).detach() * mask
+    err, valid = forward_backward(ref_cam, D, nb_cam, Dn, pixels=pixels)
+    keep = valid & (err < cfg.pixel_noise_th)
+    w = torch.exp(-err).detach() * keep
     zero = D.sum() * 0.0
-    info = {"mask": mask.detach(), "error": err.detach(), "n_geo": int(mask.sum()), "n_ncc": 0}
+    if pixels is None:
+        mask, err_map = keep.detach(), err.detach()
+        rows, cols = torch.nonzero(keep, as_tuple=True)
+        w_sel = w[rows, cols]
+    else:
+        mask = torch.zeros_like(D, dtype=torch.bool)
+        err_map = torch.zeros_like(D).detach()
+        mask[pixels[:, 1], pixels[:, 0]] = keep.detach()
+        err_map[pixels[:, 1], pixels[:, 0]] = err.detach()
+        cols, rows = pixels[keep, 0], pixels[keep, 1]
+        w_sel = w[keep]
+    info = {"mask": mask, "error": err_map, "n_geo": int(keep.sum()), "n_ncc": 0}
     if info["n_geo"] == 0:
         info.update(geo_raw=0.0, ncc_raw=0.0)
         return zero, zero, info
-    geo_raw = (w * err)[mask].mean()
+    geo_raw = (w * err)[keep].mean()
     ncc_raw = zero
     if ref_gray is not None and nb_gray is not None and cfg.ncc_weight > 0:
-        rows, cols = torch.nonzero(mask, as_tuple=True)
         if rows.numel() > cfg.sample_num:
             sel = torch.randperm(rows.numel(), generator=generator, device="cpu")[
                 : cfg.sample_num
             ].to(rows.device)
-            rows, cols = rows[sel], cols[sel]
+            rows, cols, w_sel = rows[sel], cols[sel], w_sel[sel]
         pix = torch.stack([cols, rows], -1)
         normal = get_map(ref_maps, "normal")
         ncc_raw, n_ncc = ncc_homography_loss(
-            ref_cam, D, normal, nb_cam, ref_gray, nb_gray, pix, w[rows, cols], cfg
+            ref_cam, D, normal, nb_cam, ref_gray, nb_gray, pix, w_sel, cfg
         )
         info["n_ncc"] = n_ncc
     info.update(geo_raw=float(geo_raw.detach()), ncc_raw=float(ncc_raw.detach()))

@@ -9,9 +9,11 @@ timings). A step of the trainer::
     terms.observe(state, step, i, render)               # the reference render joins the cache
     j = terms.pick_neighbor(state, step, i, generator)  # None: nothing to do this step
     if j is not None:
-        nb_render = render(cameras[j])                  # the only extra render, as in PGSR/TriaGS
+        pix = terms.region_pixels(state, render, generator)  # None: every pixel
+        tiles = terms.neighbor_tiles(cameras[i], render, cameras[j], pix)
+        nb_render = render(cameras[j], tiles)           # the only extra render, as in PGSR/TriaGS
         loss, log = terms(state, step, cameras, i, render, j, nb_render, image_i, image_j,
-                          generator)
+                          generator, pixels=pix)
 
 PGSR's terms run against the rendered neighbour; TGGC triangulates from the ``k`` nearest
 neighbours, the rendered one carrying gradient and the others read from the depth cache.
@@ -27,7 +29,8 @@ from pathlib import Path
 
 import torch
 
-from .multiview import MultiViewConfig, multiview_losses, to_gray
+from ..render import sample_tiles
+from .multiview import MultiViewConfig, multiview_losses, neighbor_footprint, to_gray
 from .neighbors import save_neighbors, select_neighbors
 from .triangulation import (
     DepthCache,
@@ -170,6 +173,47 @@ class MultiViewTerms:
             return None
         return nbs[int(torch.randint(len(nbs), (1,), generator=generator, device=generator.device))]
 
+    @property
+    def region(self) -> float:
+        """The share of the reference image the terms use (``multi_view.region``)."""
+        return float(self.mv.cpu_region if self.cpu else self.mv.region)
+
+    def region_pixels(
+        self, state: MultiViewState, render, generator: torch.Generator
+    ) -> torch.Tensor | None:
+        """This step's reference pixels ((P, 2) long (col, row)): the rendered-depth pixels of
+        random blocks of tiles covering ``region`` of the blocks that hold any depth; None when
+        ``region`` is 1 (every pixel)."""
+        if self.region >= 1.0:
+            return None
+        D = render.median_depth.detach()
+        D = D[..., 0] if D.dim() == 3 else D
+        H, W = D.shape
+        b = 16 * self.mv.region_block
+        by, bx = -(-H // b), -(-W // b)
+        pos = torch.zeros(by * b, bx * b, dtype=torch.bool, device=D.device)
+        pos[:H, :W] = D > 0
+        has = pos.reshape(by, b, bx, b).any(3).any(1).reshape(-1).nonzero()[:, 0]
+        if has.numel() == 0:
+            return torch.zeros(0, 2, dtype=torch.long, device=D.device)
+        n = max(1, int(round(self.region * has.numel())))
+        g = self._sampler(state, generator)
+        pick = has[torch.randperm(has.numel(), generator=g)[:n].to(has.device)]
+        blocks = torch.zeros(by * bx, dtype=torch.bool, device=D.device)
+        blocks[pick] = True
+        sel = blocks.reshape(by, bx).repeat_interleave(b, 0).repeat_interleave(b, 1)
+        rows, cols = torch.nonzero(sel[:H, :W] & (D > 0), as_tuple=True)
+        return torch.stack([cols, rows], -1)
+
+    @staticmethod
+    def neighbor_tiles(cam, render, nb_cam, pixels) -> torch.Tensor | None:
+        """The neighbour's tiles that the reference ``pixels`` reach through the rendered
+        depth (their bilinear taps): the neighbour render's ``tile_mask``; None for all."""
+        if pixels is None:
+            return None
+        uv = neighbor_footprint(cam, render.median_depth, nb_cam, pixels)
+        return sample_tiles(uv, nb_cam.width, nb_cam.height)
+
     def __call__(
         self,
         state: MultiViewState,
@@ -183,13 +227,16 @@ class MultiViewTerms:
         nb_image: torch.Tensor,
         generator: torch.Generator,
         dump_dir=None,
+        pixels: torch.Tensor | None = None,
     ):
         """``(weighted loss, {name: float})`` of the reference ``view`` (rendered ``render``,
         photo ``image``) against the rendered neighbour ``nb`` and, for TGGC, the cached ones.
-        ``dump_dir`` overrides ``tggc.dump_dir`` (TGGC residual maps every ``dump_every``)."""
+        ``dump_dir`` overrides ``tggc.dump_dir`` (TGGC residual maps every ``dump_every``).
+        ``pixels`` (:meth:`region_pixels`) restricts the terms to those reference pixels; the
+        neighbour may then be rendered only where they reach, so its map is not cached."""
         cam, nb_cam = cameras[view], cameras[nb]
         state.tggc_loss = None
-        if self.tggc.enabled:
+        if self.tggc.enabled and pixels is None:
             state.cache.update(nb, nb_render.median_depth, step, nb_cam.viewmat)
         total = render.median_depth.sum() * 0.0
         terms = {}
@@ -207,6 +254,7 @@ class MultiViewTerms:
                 to_gray(nb_image),
                 mv,
                 generator=self._sampler(state, generator),
+                pixels=pixels,
             )
             total = total + geo + ncc
             terms.update(mv_geo=info["geo_raw"], mv_ncc=info["ncc_raw"], mv_valid=info["n_geo"])
@@ -218,6 +266,10 @@ class MultiViewTerms:
             sigma = tggc_sigma(tg, step, self.iterations, self.extent, self.start_step)
             if self.cpu and tg.n_pixels > tg.cpu_n_pixels:
                 tg = replace(tg, n_pixels=tg.cpu_n_pixels)
+            tg_pix = None
+            if pixels is not None:
+                g = self._sampler(state, generator)
+                tg_pix = pixels[torch.randperm(len(pixels), generator=g)[: tg.n_pixels]]
             loss, info = tggc_loss(
                 cam,
                 render.median_depth,
@@ -227,6 +279,7 @@ class MultiViewTerms:
                 cfg=tg,
                 sigma=sigma,
                 generator=self._sampler(state, generator),
+                pixels=tg_pix,
             )
             total = total + loss
             state.tggc_loss = loss

@@ -159,19 +159,26 @@ class GaussianModel:
     def filtered_opacities(self) -> torch.Tensor:
         return self.opacities * self.filter_coefficient()
 
-    def render_inputs(self, sh_degree: int | None = None, use_filter_3d: bool = True) -> dict:
+    def render_inputs(
+        self, sh_degree: int | None = None, use_filter_3d: bool = True, geometry_only: bool = False
+    ) -> dict:
         """Keyword arguments for ``triags.render.rasterize`` (activated parameters).
 
         Only the first ``(d+1)^2`` SH rows are passed, so degree-raising is free.
-        ``use_filter_3d=False`` leaves the Mip-Splatting 3D filter out.
+        ``use_filter_3d=False`` leaves the Mip-Splatting 3D filter out. ``geometry_only`` passes
+        one constant zero colour channel instead of the SH (a render whose depth, normals and
+        alpha are used and whose colour is not: no SH evaluation, one channel to composite).
         """
-        d = self.active_sh_degree if sh_degree is None else int(sh_degree)
-        k = (d + 1) ** 2
-        colors = (
-            self.params["sh_dc"]
-            if k == 1
-            else torch.cat([self.params["sh_dc"], self.params["sh_rest"][:, : k - 1]], dim=1)
-        )
+        if geometry_only:
+            colors, d = self.means.new_zeros(self.num, 1), None
+        else:
+            d = self.active_sh_degree if sh_degree is None else int(sh_degree)
+            k = (d + 1) ** 2
+            colors = (
+                self.params["sh_dc"]
+                if k == 1
+                else torch.cat([self.params["sh_dc"], self.params["sh_rest"][:, : k - 1]], dim=1)
+            )
         return dict(
             means=self.means,
             quats=self.quats,

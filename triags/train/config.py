@@ -522,6 +522,15 @@ def validate(cfg: TrainConfig) -> None:
         raise ConfigError(f"mesh.carve_margin must be >= 0 pixels, got {cfg.mesh.carve_margin}")
     if cfg.iterations < 1:
         raise ConfigError(f"iterations must be >= 1, got {cfg.iterations}")
+    mv = cfg.multi_view
+    for name in ("region", "cpu_region"):
+        v = getattr(mv, name)
+        if not 0 < v <= 1:
+            raise ConfigError(f"multi_view.{name} must be in (0, 1], got {v!r}")
+    if not isinstance(mv.region_block, int) or mv.region_block < 1:
+        raise ConfigError(
+            f"multi_view.region_block must be a whole number >= 1, got {mv.region_block!r}"
+        )
     if cfg.downscale is not None and cfg.downscale < 1:
         raise ConfigError(f"downscale (-r) must be >= 1, got {cfg.downscale}")
     if not 0 <= cfg.sh_degree <= 3:

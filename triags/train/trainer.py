@@ -347,11 +347,21 @@ class Trainer:
                 self._ssim_cache[cam.uid] = stats
         return stats
 
-    def render(self, cam, sh_degree: int | None = None):
-        """Render one view with the current model (a ``triags.render.RenderResult``)."""
-        inputs = self.model.render_inputs(sh_degree, use_filter_3d=self.cfg.filter_3d)
+    def render(self, cam, sh_degree: int | None = None, tile_mask=None, geometry_only=False):
+        """Render one view with the current model (a ``triags.render.RenderResult``);
+        ``tile_mask`` renders only those tiles (``triags.render.rasterize``); ``geometry_only``
+        renders depth, normals and alpha with a constant black colour (the multi-view terms'
+        neighbour views, whose colour no loss reads)."""
+        inputs = self.model.render_inputs(
+            sh_degree, use_filter_3d=self.cfg.filter_3d, geometry_only=geometry_only
+        )
         return render_camera(
-            inputs, cam, self.bg, backend=self.cfg.backend, kernel_size=self.cfg.kernel_size
+            inputs,
+            cam,
+            None if geometry_only else self.bg,
+            backend=self.cfg.backend,
+            kernel_size=self.cfg.kernel_size,
+            tile_mask=tile_mask,
         )
 
     def _next_camera(self):
@@ -443,14 +453,19 @@ class Trainer:
         if j is None:
             return None, {}
         cams = _PosedViews(self, step)
+        pix = terms.region_pixels(state, render, self.gen)
         t0 = time.perf_counter()
-        nb_render = self.render(cams[j])
+        nb_render = self.render(
+            cams[j],
+            tile_mask=terms.neighbor_tiles(cams[i], render, cams[j], pix),
+            geometry_only=True,
+        )
         if self.poses is not None:
             # tggc.stale_cache rerender: a cached neighbour whose pose has moved is rendered
             # again (no gradient, as a cached map) so that map and pose agree
             for u in terms.stale_views(state, step, i, j, cams):
                 with torch.no_grad():
-                    d = self.render(cams[u]).median_depth
+                    d = self.render(cams[u], geometry_only=True).median_depth
                 state.cache.update(u, d, step, cams[u].viewmat)
                 state.rerendered += 1
         self.timing_mv_render += time.perf_counter() - t0
@@ -465,6 +480,7 @@ class Trainer:
             self.gt_image(cam),
             self.gt_image(cams[j]),
             self.gen,
+            pixels=pix,
         )
 
     def _tggc_pose_gradient(self) -> torch.Tensor | None:
