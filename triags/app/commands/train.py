@@ -55,7 +55,7 @@ def add_train_arguments(p: argparse.ArgumentParser, crop_default: str | None = N
         help="3dgs: photometric only; radegs: + depth-normal consistency; "
         "pgsr: + multi-view geometry/NCC; triags: + triangulation consensus. "
         f"Default {DEFAULT_METHOD} (with --resume, the run's own): measured on a CPU, pgsr and "
-        "triags take 1.7-2.3x its time per step; they beat it on triags' own synthetic scenes "
+        "triags take 1.7-2.1x its time per step; they beat it on triags' own synthetic scenes "
         "(-38%% Chamfer) and tie it on real photographs (test PSNR within 0.4 dB; no ground "
         "truth geometry there), so radegs gives the best mesh per minute measured so far "
         "(bench/RESULTS.md)",
