@@ -269,7 +269,8 @@ class MultiViewTerms:
             tg_pix = None
             if pixels is not None:
                 g = self._sampler(state, generator)
-                tg_pix = pixels[torch.randperm(len(pixels), generator=g)[: tg.n_pixels]]
+                sel = torch.randperm(len(pixels), generator=g)[: tg.n_pixels]
+                tg_pix = pixels[sel.to(pixels.device)]
             loss, info = tggc_loss(
                 cam,
                 render.median_depth,
