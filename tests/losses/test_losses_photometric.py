@@ -68,7 +68,7 @@ def test_fused_ssim_matches_pytorch(H, W):
     for stats in (None, ssim_target_stats(y)):
         ours = ssim(x, y, target_stats=stats, fused=True)
         (g_ours,) = torch.autograd.grad(ours, x)
-        assert float(ours) == pytest.approx(float(ref), abs=2e-6)
+        assert float(ours.detach()) == pytest.approx(float(ref.detach()), abs=2e-6)
         assert float((g_ours - g_ref).abs().max() / g_ref.abs().max()) < 1e-4
     assert 0.2 < float(ref) < 0.95
 
