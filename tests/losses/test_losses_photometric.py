@@ -70,7 +70,7 @@ def test_fused_ssim_matches_pytorch(H, W):
         (g_ours,) = torch.autograd.grad(ours, x)
         assert float(ours.detach()) == pytest.approx(float(ref.detach()), abs=2e-6)
         assert float((g_ours - g_ref).abs().max() / g_ref.abs().max()) < 1e-4
-    assert 0.2 < float(ref) < 0.95
+    assert 0.2 < float(ref.detach()) < 0.95
 
 
 def test_fused_ssim_used_only_where_it_applies():
