@@ -82,4 +82,5 @@ def test_fused_ssim_used_only_where_it_applies():
     s2 = ssim(x, a.float())
     assert "Fused" in type(s2.grad_fn).__name__
     # cropped scores (evaluation) are never fused
-    assert float(ssim(x, a.float(), crop_border=True)) != pytest.approx(float(s2), abs=1e-6)
+    cropped = ssim(x, a.float(), crop_border=True).detach()
+    assert float(cropped) != pytest.approx(float(s2.detach()), abs=1e-6)
