@@ -148,6 +148,11 @@ def _cam_tensors(cam, like: torch.Tensor):
     return cam.K.to(like.device, like.dtype), cam.viewmat.to(like.device, like.dtype)
 
 
+def _pixel_uv(pixels: torch.Tensor, dtype) -> torch.Tensor:
+    """The centres (+0.5) of ``pixels`` ((P, 2) long (col, row)) as (P, 2) coordinates."""
+    return pixels.to(dtype) + 0.5
+
+
 def _in_image(uv: torch.Tensor, width: int, height: int, margin: float = 0.5) -> torch.Tensor:
     """Inside the image by ``margin`` px: 0.5 keeps bilinear samples between pixel centres."""
     u, v = uv[..., 0], uv[..., 1]
@@ -174,9 +179,8 @@ def forward_backward(ref_cam, ref_depth, nb_cam, nb_depth, min_depth: float = 1e
         uv = pixel_centers(W, H, dtype=D.dtype, device=D.device)
         d = D
     else:
-        cols, rows = pixels[:, 0], pixels[:, 1]
-        uv = torch.stack([cols, rows], -1).to(D.dtype) + 0.5
-        d = D[rows, cols]
+        uv = _pixel_uv(pixels, D.dtype)
+        d = D[pixels[:, 1], pixels[:, 0]]
     X = backproject_depth(d, K, V, uv)  # world points
     uv_n, z = project(X, Kn, Vn)
     zn, ok = sample_depth(Dn, uv_n)
@@ -201,10 +205,9 @@ def neighbor_footprint(ref_cam, ref_depth, nb_cam, pixels) -> torch.Tensor:
     D = _hw(ref_depth).detach()
     K, V = _cam_tensors(ref_cam, D)
     Kn, Vn = _cam_tensors(nb_cam, D)
-    cols, rows = pixels[:, 0], pixels[:, 1]
-    d = D[rows, cols]
+    d = D[pixels[:, 1], pixels[:, 0]]
     keep = d > 0
-    uv = torch.stack([cols, rows], -1).to(D.dtype)[keep] + 0.5
+    uv = _pixel_uv(pixels[keep], D.dtype)
     uv_n, z = project(backproject_depth(d[keep], K, V, uv), Kn, Vn)
     return uv_n[z > 0]
 
@@ -294,7 +297,7 @@ def ncc_homography_loss(
     s_r = ref_gray.shape[1] / ref_cam.width
     s_n = nb_gray.shape[1] / nb_cam.width
     cols, rows = pix[:, 0], pix[:, 1]
-    uv = torch.stack([cols, rows], -1).to(D.dtype) + 0.5
+    uv = _pixel_uv(pix, D.dtype)
     d = D[rows, cols]
     n = ref_normal[rows, cols].to(D.dtype)  # (P, 3) camera space, facing the camera
     Kinv = torch.linalg.inv(K)

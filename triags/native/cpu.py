@@ -712,17 +712,31 @@ def tggc_observations_backward(a: ObservationInputs, g_o):
 MAX_NCC_RADIUS = 7  # csrc/losses/ncc.cpp holds patches up to 15 x 15
 
 
-def _ncc_args(k, H, uv, ref_gray, nb_gray, radius):
+def _ncc_args(k, H, uv, ref_gray, nb_gray, s_r, s_n, radius):
+    """The checked tensors (kept alive by the caller while C++ reads them) and the argument
+    list the two NCC kernels share."""
     H = _f(k, "homographies", H, None, 3, 3)
     P = H.shape[0]
     if not 0 <= int(radius) <= MAX_NCC_RADIUS:
         raise ValueError(f"{k}: patch radius must be in 0..{MAX_NCC_RADIUS}, got {radius}")
-    return (
-        H,
-        _f(k, "uv", uv, P, 2),
-        _f(k, "ref_gray", ref_gray, None, None),
-        _f(k, "nb_gray", nb_gray, None, None),
+    uv = _f(k, "uv", uv, P, 2)
+    ref_gray = _f(k, "ref_gray", ref_gray, None, None)
+    nb_gray = _f(k, "nb_gray", nb_gray, None, None)
+    args = (
+        P,
+        H.data_ptr(),
+        uv.data_ptr(),
+        ref_gray.data_ptr(),
+        ref_gray.shape[1],
+        ref_gray.shape[0],
+        nb_gray.data_ptr(),
+        nb_gray.shape[1],
+        nb_gray.shape[0],
+        float(s_r),
+        float(s_n),
+        int(radius),
     )
+    return (H, uv, ref_gray, nb_gray), args
 
 
 def ncc_forward(H, uv, ref_gray, nb_gray, s_r: float, s_n: float, radius: int):
@@ -731,48 +745,19 @@ def ncc_forward(H, uv, ref_gray, nb_gray, s_r: float, s_n: float, radius: int):
     neighbour's by ``H (P, 3, 3)`` (render pixels to render pixels); the grey images are
     ``s_r`` / ``s_n`` times the render size."""
     k = "native.cpu.ncc_forward"
-    H, uv, ref_gray, nb_gray = _ncc_args(k, H, uv, ref_gray, nb_gray, radius)
-    score = torch.empty(H.shape[0])
-    _lib().ncc_forward(
-        H.shape[0],
-        H.data_ptr(),
-        uv.data_ptr(),
-        ref_gray.data_ptr(),
-        ref_gray.shape[1],
-        ref_gray.shape[0],
-        nb_gray.data_ptr(),
-        nb_gray.shape[1],
-        nb_gray.shape[0],
-        float(s_r),
-        float(s_n),
-        int(radius),
-        score.data_ptr(),
-        _nt(),
-    )
+    alive, args = _ncc_args(k, H, uv, ref_gray, nb_gray, s_r, s_n, radius)
+    score = torch.empty(args[0])
+    _lib().ncc_forward(*args, score.data_ptr(), _nt())
+    del alive
     return score
 
 
 def ncc_backward(H, uv, ref_gray, nb_gray, s_r: float, s_n: float, radius: int, g_score):
     """dL/dH (P, 3, 3) of :func:`ncc_forward` from dL/d(score) (P,)."""
     k = "native.cpu.ncc_backward"
-    H, uv, ref_gray, nb_gray = _ncc_args(k, H, uv, ref_gray, nb_gray, radius)
-    g_score = _f(k, "g_score", g_score, H.shape[0])
-    g_H = torch.empty_like(H)
-    _lib().ncc_backward(
-        H.shape[0],
-        H.data_ptr(),
-        uv.data_ptr(),
-        ref_gray.data_ptr(),
-        ref_gray.shape[1],
-        ref_gray.shape[0],
-        nb_gray.data_ptr(),
-        nb_gray.shape[1],
-        nb_gray.shape[0],
-        float(s_r),
-        float(s_n),
-        int(radius),
-        g_score.data_ptr(),
-        g_H.data_ptr(),
-        _nt(),
-    )
+    alive, args = _ncc_args(k, H, uv, ref_gray, nb_gray, s_r, s_n, radius)
+    g_score = _f(k, "g_score", g_score, args[0])
+    g_H = torch.empty_like(alive[0])
+    _lib().ncc_backward(*args, g_score.data_ptr(), g_H.data_ptr(), _nt())
+    del alive
     return g_H
