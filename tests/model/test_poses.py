@@ -12,7 +12,7 @@ from tests.helpers.cameras import ring_pose
 from tests.helpers.gaussians import random_gaussians
 from tests.helpers.sphere import SphereScene
 from tests.train.test_trainer import _cfg as _train_cfg
-from triags.model.poses import PoseCorrections, se3_exp
+from triags.model.poses import PoseCorrections, se3_exp, se3_log
 from triags.render import rasterize
 from triags.train.checkpoint import list_checkpoints
 from triags.train.trainer import Trainer
@@ -41,6 +41,51 @@ def test_exponential_map_is_the_matrix_exponential():
     assert torch.autograd.gradcheck(se3_exp, (xi,))
     tiny = (1e-7 * torch.randn(6, generator=g, dtype=torch.float64)).requires_grad_(True)
     assert torch.autograd.gradcheck(se3_exp, (tiny,))
+
+
+def test_the_logarithm_inverts_the_exponential():
+    g = torch.Generator().manual_seed(4)
+    for scale in (0.0, 1e-9, 1e-4, 3e-3, 0.2, 1.5):
+        xi = scale * torch.randn(6, generator=g, dtype=torch.float64)
+        torch.testing.assert_close(se3_log(se3_exp(xi)), xi, atol=1e-14, rtol=1e-12)
+
+
+def _ring(n):
+    return torch.stack([ring_pose(k, dtype=torch.float64)[0] for k in range(n)])
+
+
+def test_the_gauge_projection_removes_a_common_motion_and_keeps_the_rest():
+    """A similarity motion of the whole rig (which changes no image when the Gaussians follow)
+    is taken out of the corrections; a correction of one camera alone is kept; projecting twice
+    is projecting once."""
+    V = _ring(8)
+    # a shifted centre: the world origin is not the rig's
+    V[:, :3, 3] += torch.einsum(
+        "nij,j->ni", V[:, :3, :3], torch.tensor([0.3, -0.2, 0.5], dtype=V.dtype)
+    )
+    ext = 2.0
+    p = PoseCorrections(8, fixed=None, trans_scale=ext).double()
+    p.set_gauge(V)
+    G = se3_exp(torch.tensor([0.004, -0.003, 0.002, 0.01, 0.02, -0.015], dtype=torch.float64))
+    with torch.no_grad():
+        for k in range(8):
+            moved = V[k] @ G
+            moved[:3, 3] *= 1.003  # and a common scale of the world about its origin
+            p.delta[k] = se3_log(moved @ torch.linalg.inv(V[k])) / p.scale
+    before = p.delta.detach().abs().max()
+    p.remove_common_motion()
+    assert before > 5e-3
+    assert p.delta.abs().max() < 0.02 * before  # second-order remainder only
+    with torch.no_grad():
+        p.delta.zero_()
+        p.delta[3] = torch.tensor([0.01, 0.0, -0.01, 0.002, 0.0, 0.001])
+    one = p.delta.detach().clone()
+    p.remove_common_motion()
+    kept = float((p.delta.detach() * one).sum() / (one * one).sum())
+    assert kept > 0.7, kept  # a single camera's own motion is mostly its own
+    again = p.delta.detach().clone()
+    p.remove_common_motion()
+    torch.testing.assert_close(p.delta, again, atol=1e-12, rtol=0)
 
 
 def test_render_gradient_wrt_a_pose_increment_matches_finite_differences():
@@ -107,6 +152,11 @@ def test_resume_restores_the_pose_corrections_bit_for_bit(tmp_path):
     resumed = Trainer(_cfg(), scene, out, progress=False, resume=True)
     resumed.train()
     assert torch.equal(ref.poses.delta, resumed.poses.delta)
+
+    def _what(r):  # the wall time aside
+        return [{k: v for k, v in e.items() if k != "seconds"} for e in r]
+
+    assert len(ref.relocalized) == 1 and _what(ref.relocalized) == _what(resumed.relocalized)
     for name, p in ref.model.params.items():
         assert torch.equal(p, resumed.model.params[name]), name
 
@@ -146,14 +196,34 @@ def _pose_error(cams, truth):
     return e["mean_rotation_deg"], float(e["position"].mean())
 
 
+def _reprojection_px(cams, truth, points):
+    """Per camera, the mean image distance (pixels) between ``points`` projected by the
+    estimated and by the true camera: the error the geometry sees (a camera orbiting the object
+    moves its pose a lot and its image little)."""
+    out = []
+    for c, t in zip(cams, truth):
+        K = c.K.double()
+
+        def proj(V):
+            x = points @ V[:3, :3].T + V[:3, 3]
+            u = x @ K.T
+            return u[:, :2] / u[:, 2:]
+
+        out.append(float((proj(c.viewmat.double()) - proj(t.viewmat.double())).norm(dim=1).mean()))
+    return np.array(out)
+
+
 @pytest.mark.slow
 def test_joint_refinement_brings_noisy_cameras_back(tmp_path):
     """1 degree of rotation noise and a centre shift of 1% of the camera distance on every view
-    of a small DTU-like scene: trained jointly with the Gaussians (the default pose settings),
-    the refined poses end closer to the truth than the noisy ones, after a similarity
-    alignment. Not by 2x: at 64x48 a camera orbiting the object (rotation plus the centre shift
-    that keeps the object in place) is seen through parallax alone, so a centre error stays
-    and turns into a rotation error of about its size over the distance (docs/method.md)."""
+    of a small DTU-like scene, and one view 4 degrees off: trained jointly with the Gaussians
+    (the default pose settings: the common motion projected out, the worst views refitted at
+    0.55 of the run), the refined poses end closer to the truth than the noisy ones, after a
+    similarity alignment, and the far-off view is brought back. The pose error falls less than
+    the reprojection error: at 64x48 a camera orbiting the object (rotation plus the centre
+    shift that keeps the object in place) is seen through parallax alone (docs/method.md)."""
+    import open3d as o3d
+
     from triags.data import load_scene
     from triags.data.synthetic import make_scene
     from triags.train.config import build_config
@@ -170,7 +240,9 @@ def test_joint_refinement_brings_noisy_cameras_back(tmp_path):
     )
     scene = load_scene(path)
     truth = list(scene.train_cameras)
-    scene.train_cameras = _perturbed(scene, 1.0, 0.01)
+    noisy = _perturbed(scene, 1.0, 0.01)
+    noisy[5] = _perturbed(scene, 4.0, 0.01, seed=1)[5]
+    scene.train_cameras = noisy
     cfg = build_config(
         "radegs",
         scene_format=scene.format,
@@ -178,12 +250,24 @@ def test_joint_refinement_brings_noisy_cameras_back(tmp_path):
     )
     trainer = Trainer(cfg, scene, None, progress=False)
     trainer.train()
-    rot0, centre0 = _pose_error(scene.train_cameras, truth)
-    rot, centre = _pose_error(trainer.refined_cameras(), truth)
-    print(f"rotation {rot0:.3f} -> {rot:.3f} deg, centre {centre0:.4f} -> {centre:.4f}")
-    # measured: 0.959 -> 0.739 degrees, 0.0191 -> 0.0173 (seeded, so the same every run)
+    refined = trainer.refined_cameras()
+    rot0, centre0 = _pose_error(noisy, truth)
+    rot, centre = _pose_error(refined, truth)
+    pts = torch.from_numpy(np.asarray(o3d.io.read_point_cloud(str(path / "gt_points.ply")).points))
+    px0, px = _reprojection_px(noisy, truth, pts), _reprojection_px(refined, truth, pts)
+    refit = [v["view"] for r in trainer.relocalized for v in r["views"]]
+    print(
+        f"rotation {rot0:.3f} -> {rot:.3f} deg, centre {centre0:.4f} -> {centre:.4f}, "
+        f"reprojection {px0.mean():.3f} -> {px.mean():.3f} px, view 5 {px0[5]:.2f} -> "
+        f"{px[5]:.2f} px, refitted {refit}"
+    )
+    # measured: 1.161 -> 0.742 deg, 0.0192 -> 0.0188, 1.469 -> 0.771 px (median 1.22 -> 0.81),
+    # view 5 5.41 -> 0.70 px, refitted [3, 5] (seeded: the same every run)
     assert rot < rot0 / 1.2, (rot0, rot)
     assert centre < centre0, (centre0, centre)
+    assert 5 in refit
+    assert px[5] < px0[5] / 4, (px0[5], px[5])
+    assert np.median(px) < np.median(px0) / 1.3, (px0, px)
 
 
 def test_a_run_with_pose_correction_writes_and_meshes_with_the_refined_cameras(tmp_path):
@@ -215,6 +299,7 @@ def test_a_run_with_pose_correction_writes_and_meshes_with_the_refined_cameras(t
             "pose_from_frac": 0.0,
             "pose_lr": 1e-2,
             "pose_fixed_view": 0,
+            "pose_gauge": "none",
             "use_decoupled_appearance": False,
             "mesh": {"resolution": 48, "num_cluster": 50},
         },

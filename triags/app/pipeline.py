@@ -408,6 +408,7 @@ def run_pipeline(
             "final_loss": trainer.loss_ema,
             "events": trainer.events,
             "densification": trainer.densifier.history[-1] if trainer.densifier.history else None,
+            "relocalized": trainer.relocalized if trainer.poses is not None else None,
         },
     }
     views, metrics["images"] = evaluate_views(

@@ -5,14 +5,19 @@ cameras, see the corrected poses.
 A view's corrected pose is ``exp(xi) @ viewmat``: the increment acts in the camera's own frame
 (``xi = (omega, v)``: a rotation vector and a translation, both in camera axes), starts at the
 identity, and its gradient is the rasterizer's exact viewmat gradient pulled through the
-exponential map. Gauge: a joint rigid motion of every camera and the Gaussians changes no
-image, so one view (the first, by default) is held fixed; the remaining freedom, a common
-scale about that camera, is left to the Gaussians (the learning rates keep it from drifting in
-practice; the pose error is measured after a similarity alignment).
+exponential map.
+
+Gauge: a joint similarity motion of every camera and the Gaussians (rotation, translation,
+scale) changes no image, so nothing in the loss stops the rig and the model from drifting
+together, and a drifted model is a wrong model in the input frame (which is the frame of the
+scene's units, of a crop box, of ground truth). :meth:`PoseCorrections.remove_common_motion`
+takes that component out of the corrections after every step, so the cameras keep the input's
+mean frame; alternatively one view is held fixed (its own error then goes into every other).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 
 import torch
@@ -20,7 +25,7 @@ from torch import nn
 
 from ..cameras import Camera
 
-__all__ = ["se3_exp", "PoseCorrections"]
+__all__ = ["se3_exp", "se3_log", "PoseCorrections"]
 
 
 def _skew(w: torch.Tensor) -> torch.Tensor:
@@ -60,6 +65,29 @@ def se3_exp(xi: torch.Tensor) -> torch.Tensor:
     return torch.cat([top, bottom], -2)
 
 
+def se3_log(T: torch.Tensor) -> torch.Tensor:
+    """``(4, 4)`` rigid transform -> its ``(6,)`` increment ``(omega, v)``, the inverse of
+    :func:`se3_exp` for rotations below pi (float64 inside)."""
+    T = T.double()
+    R, t = T[:3, :3], T[:3, 3]
+    W = (R - R.T) / 2  # sin(th) * skew(axis)
+    w_hat = torch.stack([W[2, 1], W[0, 2], W[1, 0]])
+    th = torch.atan2(w_hat.norm(), (torch.trace(R) - 1) / 2)  # accurate at small angles
+    if th < 1e-6:
+        w = w_hat * (1 + th * th / 6)
+    else:
+        w = w_hat * (th / torch.sin(th))
+    Wm = _skew(w)
+    th2 = float((w * w).sum())
+    if th2 < 1e-4:  # the closed form cancels there
+        c = 1 / 12 + th2 / 720
+    else:
+        thf = th2**0.5
+        c = (1 - thf * math.sin(thf) / (2 * (1 - math.cos(thf)))) / th2
+    Jinv = torch.eye(3, dtype=T.dtype) - Wm / 2 + c * (Wm @ Wm)
+    return torch.cat([w, Jinv @ t])
+
+
 class PoseCorrections(nn.Module):
     """One SE(3) increment per view (``delta``, ``(n_views, 6)``, zeros at the start).
 
@@ -79,10 +107,53 @@ class PoseCorrections(nn.Module):
         if fixed is not None:
             mask[fixed] = 0
         self.register_buffer("mask", mask)
+        self._gauge: tuple[torch.Tensor, torch.Tensor] | None = None
+
+    def set_gauge(self, viewmats: torch.Tensor) -> None:
+        """Prepare :meth:`remove_common_motion` for the input poses ``viewmats`` ((n, 4, 4)
+        world-to-camera).
+
+        A world motion ``G`` of every camera, ``V_k -> V_k G``, is the camera-frame increment
+        ``V_k G V_k^-1``: to first order the twist ``Ad(V_k) Xi`` of the world twist ``Xi`` (and,
+        for a common scale ``1 + s`` about the origin, the translation ``s t_k``). Stacked over
+        the views these 7 columns span the corrections that change no image; their least-squares
+        projection is removed."""
+        V = viewmats.detach().double().cpu()
+        if V.shape != (self.delta.shape[0], 4, 4):
+            raise ValueError(f"set_gauge needs ({self.delta.shape[0]}, 4, 4) poses, got {V.shape}")
+        R, t = V[:, :3, :3], V[:, :3, 3]
+        ts = float(self.scale[3])
+        A = torch.zeros(len(V), 6, 7, dtype=torch.float64)
+        A[:, :3, :3] = R
+        A[:, 3:, :3] = _skew(t) @ R / ts
+        A[:, 3:, 3:6] = R / ts
+        A[:, 3:, 6] = t / ts
+        A = A.reshape(-1, 7)
+        dev = self.delta.device
+        self._gauge = (A.to(dev), torch.linalg.pinv(A).to(dev))
+
+    @torch.no_grad()
+    def remove_common_motion(self) -> None:
+        """Take the joint similarity motion out of the corrections (see :meth:`set_gauge`)."""
+        if self._gauge is None:
+            raise RuntimeError("remove_common_motion needs set_gauge(viewmats) first")
+        A, A_pinv = self._gauge
+        d = self.delta.double().reshape(-1)
+        self.delta.copy_((d - A @ (A_pinv @ d)).reshape(self.delta.shape).to(self.delta.dtype))
 
     def increment(self, view: int) -> torch.Tensor:
         """The (4, 4) correction of ``view`` (the identity for the fixed view)."""
         return se3_exp(self.delta[view] * self.mask[view] * self.scale)
+
+    @torch.no_grad()
+    def compose(self, view: int, T: torch.Tensor) -> None:
+        """Move ``view``'s correction by the rigid ``T`` ((4, 4), applied in the camera frame
+        after the current one): a pose fitted elsewhere (:meth:`Trainer.relocalize`) taken in."""
+        if self.mask[view] == 0:
+            return
+        cur = se3_exp((self.delta[view] * self.scale).double())
+        xi = se3_log(T.double().to(cur.device) @ cur)
+        self.delta[view] = (xi / self.scale.double()).to(self.delta.dtype)
 
     def viewmat(self, view: int, viewmat: torch.Tensor) -> torch.Tensor:
         """The corrected world-to-camera pose of ``view`` (differentiable in ``delta``)."""

@@ -229,9 +229,25 @@ class TrainConfig:
     normalised step, which would let it random-walk (docs/method.md)."""
     pose_means_lr_mult: float = 1.0
     """The Gaussians' position learning rate is multiplied by this while the poses move."""
+    pose_relocalize_frac: float = 0.55
+    """At this fraction of the run (0: never) each training view whose photometric loss against
+    the current model exceeds ``pose_relocalize_ratio`` times the median view's has its pose
+    fitted to its photo against the frozen model, coarse to fine
+    (:meth:`triags.train.trainer.Trainer.relocalize`): a camera whose error is beyond the joint
+    gradient's reach (a few pixels) is brought back instead of staying off."""
+    pose_relocalize_ratio: float = 1.5
+    """A view is refitted when its loss is above this multiple of the median view's."""
+    pose_relocalize_steps: int = 25
+    """Adam steps of the refit at each of its resolution levels (1/4, 1/2, full)."""
+    pose_gauge: str = "mean"
+    """How the poses' gauge (a joint similarity motion of cameras and Gaussians, invisible in
+    every image) is pinned. ``mean``: after every step the corrections lose their common
+    similarity component, so the cameras keep the input poses' mean frame
+    (:meth:`triags.model.poses.PoseCorrections.remove_common_motion`); ``none``: nothing but
+    ``pose_fixed_view``, if set (free, the rig and model drift together)."""
     pose_fixed_view: int | None = None
-    """The training view whose pose stays fixed (the gauge); None (the default): none, the
-    Gaussians' initial points hold the frame (a fixed noisy view pins the others to its error)."""
+    """A training view whose pose stays fixed (pins the gauge to that view, whose own error
+    then goes into every other; needs ``pose_gauge`` none). None (the default): no view."""
 
     test_pose_fit: bool = True
     """With ``pose_opt``, fit each test view's pose to its photo against the frozen model
@@ -501,6 +517,9 @@ def resolve_pose_opt(cfg: TrainConfig, scene) -> bool:
     return getattr(scene, "format", None) in _SFM_FORMATS
 
 
+POSE_GAUGES = ("mean", "none")
+
+
 def validate(cfg: TrainConfig) -> None:
     from ..mesh.crop import parse_crop
 
@@ -522,6 +541,21 @@ def validate(cfg: TrainConfig) -> None:
         raise ConfigError(f"mesh.carve_margin must be >= 0 pixels, got {cfg.mesh.carve_margin}")
     if cfg.iterations < 1:
         raise ConfigError(f"iterations must be >= 1, got {cfg.iterations}")
+    if not 0 <= cfg.pose_relocalize_frac < 1:
+        raise ConfigError(
+            f"pose_relocalize_frac must be in [0, 1), got {cfg.pose_relocalize_frac!r}"
+        )
+    if not cfg.pose_relocalize_ratio > 1:
+        raise ConfigError(f"pose_relocalize_ratio must be > 1, got {cfg.pose_relocalize_ratio!r}")
+    if cfg.pose_gauge not in POSE_GAUGES:
+        raise ConfigError(
+            f"unknown pose_gauge {cfg.pose_gauge!r}; choose one of {', '.join(POSE_GAUGES)}"
+        )
+    if cfg.pose_gauge != "none" and cfg.pose_fixed_view is not None:
+        raise ConfigError(
+            f"pose_fixed_view {cfg.pose_fixed_view} and pose_gauge {cfg.pose_gauge!r} both pin "
+            f"the gauge; set pose_gauge none to hold a view fixed"
+        )
     mv = cfg.multi_view
     for name in ("region", "cpu_region"):
         v = getattr(mv, name)
@@ -545,6 +579,7 @@ def validate(cfg: TrainConfig) -> None:
         "sh_increase_interval",
         "filter_3d_interval",
         "test_pose_fit_steps",
+        "pose_relocalize_steps",
     ):
         v = getattr(cfg, name)
         if not isinstance(v, int) or isinstance(v, bool) or v < 1:

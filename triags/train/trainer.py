@@ -162,10 +162,18 @@ class Trainer:
             self.poses = PoseCorrections(
                 len(self.cameras), cfg.pose_fixed_view, trans_scale=self.extent
             ).to(self.device)
+            if cfg.pose_gauge == "mean":
+                self.poses.set_gauge(torch.stack([c.viewmat for c in self.cameras]))
             self.pose_optimizer = torch.optim.Adam(
                 self.poses.parameters(), lr=cfg.pose_lr, eps=cfg.pose_eps
             )
         self._pose_from = int(round(cfg.pose_from_frac * self.sched.iterations))
+        self._relocalize_at = (
+            max(int(round(cfg.pose_relocalize_frac * self.sched.iterations)), self._pose_from + 1)
+            if self.poses is not None and cfg.pose_relocalize_frac > 0
+            else None
+        )
+        self.relocalized: list[dict] = []  # what relocalize() did (metrics.json reports it)
         self.densifier = DensifyStrategy(self._densify_config(), self.extent, generator=self.gen)
         self.mv_terms = MultiViewTerms(
             cfg.multi_view,
@@ -505,6 +513,61 @@ class Trainer:
         """The training cameras with the learned pose corrections (detached)."""
         return list(self.cameras) if self.poses is None else self.poses.corrected(self.cameras)
 
+    def relocalize(self, step: int) -> list[dict]:
+        """Refit the poses of the views the model explains worst (``pose_relocalize_*``).
+
+        Joint training moves a camera by its loss gradient, which only sees misalignments up to
+        about the image's feature size: a view a few pixels off keeps its error (and the model
+        grows a ghost to explain it). With the model frozen, every view's photometric loss is
+        taken at its current pose; a view above ``pose_relocalize_ratio`` times the median has
+        its pose fitted to its photo coarse to fine (:func:`triags.eval.pose_fit.fit_pose`, the
+        lowest-loss iterate kept, so a refit never raises the view's loss) and the fitted
+        increment composed into its correction. Only the outliers: refitting every view against a
+        model that averages their errors lets the weakly observed orbit of each camera wander."""
+        from ..eval.pose_fit import fit_pose, frozen_renderer
+        from ..losses.photometric import photometric_loss
+
+        c = self.cfg
+        t0 = time.perf_counter()
+        inputs = self.model.render_inputs(None, use_filter_3d=c.filter_3d)
+        render = frozen_renderer(inputs, self.bg, backend=c.backend, kernel_size=c.kernel_size)
+        cams = self.refined_cameras()
+        with torch.no_grad():
+            losses = [
+                float(photometric_loss(render(cam).color, self.gt_image(orig), c.lambda_dssim))
+                for cam, orig in zip(cams, self.cameras)
+            ]
+        med = float(np.median(losses))
+        done = []
+        for k in np.flatnonzero(np.asarray(losses) > c.pose_relocalize_ratio * med).tolist():
+            if self.poses.mask[k] == 0:
+                continue
+            fitted, before, after = fit_pose(
+                render,
+                cams[k],
+                self.gt_image(self.cameras[k]),
+                trans_scale=self.extent,
+                steps=c.pose_relocalize_steps,
+                lambda_dssim=c.lambda_dssim,
+            )
+            T = fitted.viewmat.double() @ torch.linalg.inv(cams[k].viewmat.double())
+            self.poses.compose(k, T)
+            st = self.pose_optimizer.state.get(self.poses.delta)
+            if st:  # the old momentum pointed at the old basin
+                st["exp_avg"][k] = 0
+            done.append({"view": k, "loss_before": before, "loss_after": after})
+        if done and c.pose_gauge == "mean":
+            self.poses.remove_common_motion()
+        self.relocalized.append(
+            {
+                "step": step,
+                "median_loss": med,
+                "views": done,
+                "seconds": time.perf_counter() - t0,
+            }
+        )
+        return done
+
     # -- the loop --------------------------------------------------------------------------
     def train_step(self) -> dict | None:
         """One iteration. Returns the log terms, or None when the step was rolled back."""
@@ -538,6 +601,10 @@ class Trainer:
                 self.app_optimizer.step()
             if self.pose_optimizer is not None and step > self._pose_from:
                 self.pose_optimizer.step()
+                if self.cfg.pose_gauge == "mean":
+                    self.poses.remove_common_motion()
+                if step == self._relocalize_at:
+                    self.relocalize(step)
         self.optimizer.zero_grad(set_to_none=True)
         if self.app_optimizer is not None:
             self.app_optimizer.zero_grad(set_to_none=True)
@@ -783,6 +850,7 @@ class Trainer:
             else {
                 "delta": self.poses.delta.detach().clone(),
                 "optimizer": copy.deepcopy(self.pose_optimizer.state_dict()),
+                "relocalized": copy.deepcopy(self.relocalized),
             },
         }
 
@@ -810,6 +878,7 @@ class Trainer:
             with torch.no_grad():
                 self.poses.delta.copy_(s["poses"]["delta"])
             self.pose_optimizer.load_state_dict(s["poses"]["optimizer"])
+            self.relocalized = copy.deepcopy(s["poses"].get("relocalized", []))
         self._mv_state = None  # rebuilt on first use, then filled from the checkpoint if it has one
         if s.get("multiview") is not None:
             self.mv_state.load_state_dict(s["multiview"], self.device)
