@@ -279,6 +279,23 @@ def test_synth_cli(tmp_path):
     assert cli_main(["synth", str(tmp_path / "bad"), "--width", "2"]) == 2  # clear error, no trace
 
 
+def test_synth_cli_pose_noise(tmp_path, capsys):
+    """``--pose-noise DEG,TRANS`` perturbs the written poses and keeps the exact ones."""
+    out = tmp_path / "noisy"
+    small = ["--width", "24", "--height", "20", "--views", "4", "--supersample", "1"]
+    assert cli_main(["synth", str(out), *small, "--pose-noise", "1,0.02"]) == 0
+    meta = _meta(out)
+    assert meta["pose_noise_deg"] == 1.0 and meta["pose_noise_trans"] == 0.02
+    v = meta["views"][0]
+    given = load_scene(out).train_cameras[0].viewmat.double().numpy()
+    assert 1e-3 < np.abs(given - np.array(v["viewmat_true"])).max() < 0.2
+    with pytest.raises(SystemExit):
+        cli_main(["synth", str(tmp_path / "x"), *small, "--pose-noise", "1,a"])
+    assert "DEG or DEG,TRANS" in capsys.readouterr().err
+    both = ["--pose-noise", "1", "--pose-noise-deg", "2"]
+    assert cli_main(["synth", str(tmp_path / "y"), *small, *both]) == 2
+
+
 def test_exact_depth_paths_name_every_view_or_say_why_not(dtu_scene, tmp_path):
     paths = exact_depth_paths(dtu_scene)
     names = {v["name"] for v in _meta(dtu_scene)["views"]}

@@ -4,6 +4,21 @@ from __future__ import annotations
 
 import argparse
 import logging
+import sys
+
+
+def _pose_noise(text: str) -> tuple[float, float | None]:
+    """``DEG`` or ``DEG,TRANS`` -> (degrees, scene units or None)."""
+    parts = text.split(",")
+    try:
+        vals = [float(x) for x in parts]
+    except ValueError:
+        vals = []
+    if len(vals) not in (1, 2) or any(v < 0 for v in vals):
+        raise argparse.ArgumentTypeError(
+            f"--pose-noise takes DEG or DEG,TRANS (non-negative numbers), got {text!r}"
+        )
+    return vals[0], (vals[1] if len(vals) == 2 else None)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -26,6 +41,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--test-views", type=int, default=None, help="blender test views")
     p.add_argument("--supersample", type=int, default=2, help="rays per pixel edge (anti-aliasing)")
+    p.add_argument(
+        "--pose-noise",
+        type=_pose_noise,
+        default=None,
+        metavar="DEG[,TRANS]",
+        help="noise on the written poses: rotation std in degrees and, optionally, camera-centre "
+        "std in scene units (the exact poses stay in meta.json for scoring); the same as "
+        "--pose-noise-deg DEG --pose-noise-trans TRANS",
+    )
     p.add_argument(
         "--pose-noise-deg",
         type=float,
@@ -51,6 +75,15 @@ def run(args) -> int:
     from triags.data.synthetic import make_scene
 
     logging.basicConfig(level=logging.INFO, format="%(message)s")
+    deg, trans = args.pose_noise_deg, args.pose_noise_trans
+    if args.pose_noise is not None:
+        if deg or trans:
+            print(
+                "triags synth: give --pose-noise or --pose-noise-deg/--pose-noise-trans, not both",
+                file=sys.stderr,
+            )
+            return 2
+        deg, trans = args.pose_noise[0], args.pose_noise[1] or 0.0
     out = make_scene(
         args.out,
         layout=args.layout,
@@ -60,8 +93,8 @@ def run(args) -> int:
         n_views=args.views,
         n_test=args.test_views,
         supersample=args.supersample,
-        pose_noise_deg=args.pose_noise_deg,
-        pose_noise_trans=args.pose_noise_trans,
+        pose_noise_deg=deg,
+        pose_noise_trans=trans,
         sparse_on=args.sparse_on,
     )
     print(out)
