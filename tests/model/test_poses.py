@@ -56,7 +56,7 @@ def _ring(n):
 
 def test_the_gauge_projection_removes_a_common_motion_and_keeps_the_rest():
     """A similarity motion of the whole rig (which changes no image when the Gaussians follow)
-    is taken out of the corrections; a correction of one camera alone is kept; projecting twice
+    is taken out of the corrections (the rigid gauge: its rigid part only); a correction of one camera alone is kept; projecting twice
     is projecting once."""
     V = _ring(8)
     # a shifted centre: the world origin is not the rig's
@@ -65,7 +65,7 @@ def test_the_gauge_projection_removes_a_common_motion_and_keeps_the_rest():
     )
     ext = 2.0
     p = PoseCorrections(8, fixed=None, trans_scale=ext).double()
-    p.set_gauge(V)
+    p.set_gauge(V, scale=True)
     G = se3_exp(torch.tensor([0.004, -0.003, 0.002, 0.01, 0.02, -0.015], dtype=torch.float64))
     with torch.no_grad():
         for k in range(8):
@@ -86,6 +86,23 @@ def test_the_gauge_projection_removes_a_common_motion_and_keeps_the_rest():
     again = p.delta.detach().clone()
     p.remove_common_motion()
     torch.testing.assert_close(p.delta, again, atol=1e-12, rtol=0)
+    # the rigid gauge takes out a common rigid motion and leaves a common scale
+    rigid = PoseCorrections(8, fixed=None, trans_scale=ext).double()
+    rigid.set_gauge(V)
+    with torch.no_grad():
+        for k in range(8):
+            rigid.delta[k] = se3_log(V[k] @ G @ torch.linalg.inv(V[k])) / rigid.scale
+    rigid.remove_common_motion()
+    assert rigid.delta.detach().abs().max() < 0.02 * before
+    with torch.no_grad():
+        for k in range(8):
+            scaled = V[k].clone()
+            scaled[:3, 3] *= 1.003
+            rigid.delta[k] = se3_log(scaled @ torch.linalg.inv(V[k])) / rigid.scale
+    s0 = rigid.delta.detach().clone()
+    rigid.remove_common_motion()
+    kept = float((rigid.delta.detach() * s0).sum() / (s0 * s0).sum())
+    assert kept > 0.5, kept
 
 
 def test_render_gradient_wrt_a_pose_increment_matches_finite_differences():
@@ -334,6 +351,27 @@ def test_pose_opt_follows_the_scene_unless_told():
     assert resolve_pose_opt(auto, scene("dtu", pose_noise_deg=1.0, pose_noise_trans=0.0))
     assert not resolve_pose_opt(TrainConfig(pose_opt=False), scene("colmap"))
     assert resolve_pose_opt(TrainConfig(pose_opt=True), scene("dtu"))
+
+
+def test_the_gauge_follows_where_the_intrinsics_come_from():
+    from types import SimpleNamespace
+
+    from triags.errors import ConfigError
+    from triags.train.config import TrainConfig, resolve_pose_gauge, validate
+
+    def scene(fmt, **meta):
+        return SimpleNamespace(format=fmt, gt={"meta": meta} if meta else {})
+
+    auto = TrainConfig()
+    assert resolve_pose_gauge(auto, scene("colmap")) == "rigid"  # SfM intrinsics
+    assert resolve_pose_gauge(auto, scene("dtu")) == "similarity"
+    assert resolve_pose_gauge(auto, scene("colmap", pose_noise_deg=1.0)) == "similarity"
+    assert resolve_pose_gauge(TrainConfig(pose_fixed_view=0), scene("colmap")) == "none"
+    assert resolve_pose_gauge(TrainConfig(pose_gauge="none"), scene("dtu")) == "none"
+    with pytest.raises(ConfigError, match="pose_gauge"):
+        validate(TrainConfig(pose_gauge="mean"))
+    with pytest.raises(ConfigError, match="pose_fixed_view"):
+        validate(TrainConfig(pose_gauge="rigid", pose_fixed_view=0))
 
 
 def test_the_trainer_records_the_resolved_pose_opt():

@@ -109,15 +109,15 @@ class PoseCorrections(nn.Module):
         self.register_buffer("mask", mask)
         self._gauge: tuple[torch.Tensor, torch.Tensor] | None = None
 
-    def set_gauge(self, viewmats: torch.Tensor) -> None:
+    def set_gauge(self, viewmats: torch.Tensor, scale: bool = False) -> None:
         """Prepare :meth:`remove_common_motion` for the input poses ``viewmats`` ((n, 4, 4)
         world-to-camera).
 
         A world motion ``G`` of every camera, ``V_k -> V_k G``, is the camera-frame increment
         ``V_k G V_k^-1``: to first order the twist ``Ad(V_k) Xi`` of the world twist ``Xi`` (and,
         for a common scale ``1 + s`` about the origin, the translation ``s t_k``). Stacked over
-        the views these 7 columns span the corrections that change no image; their least-squares
-        projection is removed."""
+        the views these 7 columns (6 without ``scale``) span the corrections that change no
+        image; their least-squares projection is removed."""
         V = viewmats.detach().double().cpu()
         if V.shape != (self.delta.shape[0], 4, 4):
             raise ValueError(f"set_gauge needs ({self.delta.shape[0]}, 4, 4) poses, got {V.shape}")
@@ -129,17 +129,23 @@ class PoseCorrections(nn.Module):
         A[:, 3:, 3:6] = R / ts
         A[:, 3:, 6] = t / ts
         A = A.reshape(-1, 7)
+        if not scale:
+            A = A[:, :6]
         dev = self.delta.device
         self._gauge = (A.to(dev), torch.linalg.pinv(A).to(dev))
 
     @torch.no_grad()
-    def remove_common_motion(self) -> None:
-        """Take the joint similarity motion out of the corrections (see :meth:`set_gauge`)."""
+    def remove_common_motion(self, grad: bool = False) -> None:
+        """Take the joint similarity motion out of the corrections (see :meth:`set_gauge`);
+        ``grad``: out of their gradient instead (before the optimiser's step)."""
         if self._gauge is None:
             raise RuntimeError("remove_common_motion needs set_gauge(viewmats) first")
+        x = self.delta.grad if grad else self.delta
+        if x is None:
+            return
         A, A_pinv = self._gauge
-        d = self.delta.double().reshape(-1)
-        self.delta.copy_((d - A @ (A_pinv @ d)).reshape(self.delta.shape).to(self.delta.dtype))
+        d = x.double().reshape(-1)
+        x.copy_((d - A @ (A_pinv @ d)).reshape(x.shape).to(x.dtype))
 
     def increment(self, view: int) -> torch.Tensor:
         """The (4, 4) correction of ``view`` (the identity for the fixed view)."""

@@ -38,6 +38,7 @@ __all__ = [
     "MASK_MODES",
     "resolve_mask_mode",
     "resolve_pose_opt",
+    "resolve_pose_gauge",
     "build_config",
     "load_config",
 ]
@@ -239,15 +240,16 @@ class TrainConfig:
     """A view is refitted when its loss is above this multiple of the median view's."""
     pose_relocalize_steps: int = 25
     """Adam steps of the refit at each of its resolution levels (1/4, 1/2, full)."""
-    pose_gauge: str = "mean"
-    """How the poses' gauge (a joint similarity motion of cameras and Gaussians, invisible in
-    every image) is pinned. ``mean``: after every step the corrections lose their common
-    similarity component, so the cameras keep the input poses' mean frame
-    (:meth:`triags.model.poses.PoseCorrections.remove_common_motion`); ``none``: nothing but
-    ``pose_fixed_view``, if set (free, the rig and model drift together)."""
+    pose_gauge: str | None = None
+    """How the poses' gauge (a joint motion of cameras and Gaussians, invisible in every image)
+    is pinned. None: by the scene (:func:`resolve_pose_gauge`; written back like ``pose_opt``). ``rigid``: after every step the corrections lose their common rigid motion, so the
+    cameras keep the input poses' mean position and orientation
+    (:meth:`triags.model.poses.PoseCorrections.remove_common_motion`); ``similarity``: their
+    common scale too; ``none``: nothing but ``pose_fixed_view``, if set (the rig and the model
+    drift together). Chosen by measurement (docs/method.md, Camera refinement)."""
     pose_fixed_view: int | None = None
     """A training view whose pose stays fixed (pins the gauge to that view, whose own error
-    then goes into every other; needs ``pose_gauge`` none). None (the default): no view."""
+    then goes into every other; ``pose_gauge`` none or unset). None (the default): no view."""
 
     test_pose_fit: bool = True
     """With ``pose_opt``, fit each test view's pose to its photo against the frozen model
@@ -517,7 +519,25 @@ def resolve_pose_opt(cfg: TrainConfig, scene) -> bool:
     return getattr(scene, "format", None) in _SFM_FORMATS
 
 
-POSE_GAUGES = ("mean", "none")
+POSE_GAUGES = ("rigid", "similarity", "none")
+
+
+def resolve_pose_gauge(cfg: TrainConfig, scene) -> str:
+    """The gauge a pose-refining run holds: ``cfg.pose_gauge`` when set; ``none`` with a fixed
+    view; else by where the intrinsics come from. Calibrated or exact intrinsics (a scene that
+    records its pose noise, i.e. ``triags synth``; dtu and blender layouts): ``similarity``, a
+    common scale of the cameras is then only drift. Intrinsics estimated by SfM (COLMAP-family
+    layouts): ``rigid``, since a focal-length error is corrected by moving every camera toward
+    or away from the object together, which a similarity gauge would forbid (measured on a
+    scene posed by ``triags process``, docs/method.md)."""
+    if cfg.pose_gauge is not None:
+        return cfg.pose_gauge
+    if cfg.pose_fixed_view is not None:
+        return "none"
+    meta = (getattr(scene, "gt", None) or {}).get("meta") or {}
+    if "pose_noise_deg" in meta or "pose_noise_trans" in meta:
+        return "similarity"
+    return "rigid" if getattr(scene, "format", None) in _SFM_FORMATS else "similarity"
 
 
 def validate(cfg: TrainConfig) -> None:
@@ -547,11 +567,11 @@ def validate(cfg: TrainConfig) -> None:
         )
     if not cfg.pose_relocalize_ratio > 1:
         raise ConfigError(f"pose_relocalize_ratio must be > 1, got {cfg.pose_relocalize_ratio!r}")
-    if cfg.pose_gauge not in POSE_GAUGES:
+    if cfg.pose_gauge is not None and cfg.pose_gauge not in POSE_GAUGES:
         raise ConfigError(
             f"unknown pose_gauge {cfg.pose_gauge!r}; choose one of {', '.join(POSE_GAUGES)}"
         )
-    if cfg.pose_gauge != "none" and cfg.pose_fixed_view is not None:
+    if cfg.pose_gauge not in (None, "none") and cfg.pose_fixed_view is not None:
         raise ConfigError(
             f"pose_fixed_view {cfg.pose_fixed_view} and pose_gauge {cfg.pose_gauge!r} both pin "
             f"the gauge; set pose_gauge none to hold a view fixed"

@@ -37,7 +37,7 @@ from ..model.poses import PoseCorrections
 from ..outputs import write_text
 from ..render import render_camera
 from .checkpoint import load_latest, save_checkpoint
-from .config import TrainConfig, resolve_mask_mode, resolve_pose_opt
+from .config import TrainConfig, resolve_mask_mode, resolve_pose_gauge, resolve_pose_opt
 
 __all__ = ["Trainer", "TrainingDiverged", "expon_lr"]
 
@@ -159,11 +159,15 @@ class Trainer:
         # a resume see the value this run trains with
         cfg.pose_opt = resolve_pose_opt(cfg, scene)
         if cfg.pose_opt:
+            cfg.pose_gauge = resolve_pose_gauge(cfg, scene)
             self.poses = PoseCorrections(
                 len(self.cameras), cfg.pose_fixed_view, trans_scale=self.extent
             ).to(self.device)
-            if cfg.pose_gauge == "mean":
-                self.poses.set_gauge(torch.stack([c.viewmat for c in self.cameras]))
+            if cfg.pose_gauge != "none":
+                self.poses.set_gauge(
+                    torch.stack([c.viewmat for c in self.cameras]),
+                    scale=cfg.pose_gauge == "similarity",
+                )
             self.pose_optimizer = torch.optim.Adam(
                 self.poses.parameters(), lr=cfg.pose_lr, eps=cfg.pose_eps
             )
@@ -556,7 +560,7 @@ class Trainer:
             if st:  # the old momentum pointed at the old basin
                 st["exp_avg"][k] = 0
             done.append({"view": k, "loss_before": before, "loss_after": after})
-        if done and c.pose_gauge == "mean":
+        if done and c.pose_gauge != "none":
             self.poses.remove_common_motion()
         self.relocalized.append(
             {
@@ -601,7 +605,7 @@ class Trainer:
                 self.app_optimizer.step()
             if self.pose_optimizer is not None and step > self._pose_from:
                 self.pose_optimizer.step()
-                if self.cfg.pose_gauge == "mean":
+                if self.cfg.pose_gauge != "none":
                     self.poses.remove_common_motion()
                 if step == self._relocalize_at:
                     self.relocalize(step)
