@@ -135,6 +135,28 @@ def pose_error(est: dict, truth: dict) -> dict:
     return {"rot_deg": e["mean_rotation_deg"], "centre": float(e["position"].mean())}
 
 
+def reprojection_px(est: dict, truth: dict, scene_dir: Path, scene) -> float | None:
+    """Mean over cameras of the mean image distance (pixels) between the ground-truth points
+    projected by the estimated and by the true pose, in the true frame (no alignment): the
+    error the mesh sees. None for a scene whose frame is not the true one (SfM)."""
+    import open3d as o3d
+
+    pc = scene_dir / "gt_points.ply"
+    if not pc.is_file():
+        return None
+    P = np.asarray(o3d.io.read_point_cloud(str(pc)).points)[::10]
+    Ks = {Path(c.name).stem: c.K.double().numpy() for c in scene.train_cameras}
+    errs = []
+    for n in sorted(set(est) & set(truth)):
+
+        def proj(V, K=Ks[n]):
+            u = (P @ V[:3, :3].T + V[:3, 3]) @ K.T
+            return u[:, :2] / u[:, 2:]
+
+        errs.append(np.linalg.norm(proj(est[n]) - proj(truth[n]), axis=1).mean())
+    return float(np.mean(errs))
+
+
 def aligned_chamfer(run: Path, est: dict, truth: dict, gt_scene) -> float | None:
     """Chamfer of the run's mesh after the similarity taking its camera centres to the true
     ones (an SfM frame is arbitrary)."""
@@ -205,6 +227,10 @@ def bench(args) -> dict:
             "chamfer": chamfer,
             **pose_error(est, truth),
             "input": pose_error(_viewmats(sc.train_cameras), truth),
+            "px": None if gt_scene is not None else reprojection_px(est, truth, scene_dir, sc),
+            "input_px": None
+            if gt_scene is not None
+            else reprojection_px(_viewmats(sc.train_cameras), truth, scene_dir, sc),
             "s_per_step": (m.get("train") or {}).get("seconds", 0) / max(args.steps, 1),
             "wall_s": round(time.perf_counter() - t, 1),
         }
@@ -275,18 +301,20 @@ def markdown(res: dict) -> str:
         "",
         f"{res['steps']} steps, {w}x{h}, {res['views']} views; Chamfer against the scene's "
         "ground truth (the SfM scene's mesh aligned by its camera centres); pose error after a "
-        "similarity alignment (input = the poses the run was given).",
+        "similarity alignment (input = the poses the run was given); reprojection: the mean image "
+        "distance of the true points between the estimated and the true camera, unaligned.",
         "",
         "| scene | method | refine | Chamfer | rot err (deg) | centre err | input rot / centre "
-        "| s/step |",
-        "|---|---|---|---|---|---|---|---|",
+        "| reprojection px (input) | s/step |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in res["rows"]:
         ref = ("on" if r["refine"] else "off") + ("" if r["tggc_pose_gradient"] else " (TGGC cut)")
         lines.append(
             f"| {r['scene']} | {r['method']} | {ref} | {_f(r['chamfer'], 5)} | "
             f"{_f(r['rot_deg'], 3)} | {_f(r['centre'], 4)} | {_f(r['input']['rot_deg'], 3)} / "
-            f"{_f(r['input']['centre'], 4)} | {_f(r['s_per_step'], 3)} |"
+            f"{_f(r['input']['centre'], 4)} | {_f(r.get('px'), 2)} ({_f(r.get('input_px'), 2)}) | "
+            f"{_f(r['s_per_step'], 3)} |"
         )
     return "\n".join(lines) + "\n"
 
