@@ -210,6 +210,10 @@ def _screenshot_until(page, cond, timeout: float, path: Path, settle_ms: int = 1
         page.wait_for_timeout(500)
 
 
+def _default_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 class _Command:
     """A ``triags`` subprocess whose output a thread collects (no read ever blocks a test)."""
 
@@ -224,6 +228,9 @@ class _Command:
             stderr=subprocess.STDOUT,
             text=True,
             env=dict(os.environ, PYTHONUNBUFFERED="1", **(env or {})),
+            # a shell's background job (`pytest ... &`) ignores SIGINT and its children inherit
+            # that: Ctrl-C must reach the command as it does in a terminal
+            preexec_fn=_default_sigint,
         )
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
