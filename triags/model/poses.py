@@ -135,17 +135,13 @@ class PoseCorrections(nn.Module):
         self._gauge = (A.to(dev), torch.linalg.pinv(A).to(dev))
 
     @torch.no_grad()
-    def remove_common_motion(self, grad: bool = False) -> None:
-        """Take the joint similarity motion out of the corrections (see :meth:`set_gauge`);
-        ``grad``: out of their gradient instead (before the optimiser's step)."""
+    def remove_common_motion(self) -> None:
+        """Take the joint motion out of the corrections (see :meth:`set_gauge`)."""
         if self._gauge is None:
             raise RuntimeError("remove_common_motion needs set_gauge(viewmats) first")
-        x = self.delta.grad if grad else self.delta
-        if x is None:
-            return
         A, A_pinv = self._gauge
-        d = x.double().reshape(-1)
-        x.copy_((d - A @ (A_pinv @ d)).reshape(x.shape).to(x.dtype))
+        d = self.delta.double().reshape(-1)
+        self.delta.copy_((d - A @ (A_pinv @ d)).reshape(self.delta.shape).to(self.delta.dtype))
 
     def increment(self, view: int) -> torch.Tensor:
         """The (4, 4) correction of ``view`` (the identity for the fixed view)."""

@@ -242,8 +242,9 @@ class TrainConfig:
     """Adam steps of the refit at each of its resolution levels (1/4, 1/2, full)."""
     pose_gauge: str | None = None
     """How the poses' gauge (a joint motion of cameras and Gaussians, invisible in every image)
-    is pinned. None: by the scene (:func:`resolve_pose_gauge`; written back like ``pose_opt``). ``rigid``: after every step the corrections lose their common rigid motion, so the
-    cameras keep the input poses' mean position and orientation
+    is pinned. None: by the scene (:func:`resolve_pose_gauge`; written back like ``pose_opt``).
+    ``rigid``: after every step the corrections lose their common rigid motion, so the cameras
+    keep the input poses' mean position and orientation
     (:meth:`triags.model.poses.PoseCorrections.remove_common_motion`); ``similarity``: their
     common scale too; ``none``: nothing but ``pose_fixed_view``, if set (the rig and the model
     drift together). Chosen by measurement (docs/method.md, Camera refinement)."""
