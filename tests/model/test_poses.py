@@ -173,7 +173,9 @@ def test_resume_restores_the_pose_corrections_bit_for_bit(tmp_path):
     def _what(r):  # the wall time aside
         return [{k: v for k, v in e.items() if k != "seconds"} for e in r]
 
-    assert len(ref.relocalized) == 1 and _what(ref.relocalized) == _what(resumed.relocalized)
+    # the early refit (one step before the poses move) and the late one
+    assert [r["step"] for r in ref.relocalized] == [ref._pose_from - 1, ref._relocalize_at]
+    assert _what(ref.relocalized) == _what(resumed.relocalized)
     for name, p in ref.model.params.items():
         assert torch.equal(p, resumed.model.params[name]), name
 

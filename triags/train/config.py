@@ -238,6 +238,16 @@ class TrainConfig:
     gradient's reach (a few pixels) is brought back instead of staying off."""
     pose_relocalize_ratio: float = 1.5
     """A view is refitted when its loss is above this multiple of the median view's."""
+    pose_relocalize_early_ratio: float = 1.2
+    """A first refit, one step before the poses start moving (``pose_from_frac``, by default
+    just before the first opacity reset), of the views whose loss is above this multiple of the
+    median view's (0: none). The young model has not yet grown ghosts to explain the cameras'
+    errors, so a camera many pixels off still stands out and still fits back (docs/method.md);
+    the bar is lower than the later one's because every view's loss is still high."""
+    pose_relocalize_min_gain: float = 0.1
+    """A refit is kept only when it lowers the view's loss by at least this fraction: a view
+    whose loss is high for its content (fine texture, occlusions) gains a few percent by moving
+    its camera onto the model's errors, a camera that is off gains tens of percent."""
     pose_relocalize_steps: int = 25
     """Adam steps of the refit at each of its resolution levels (1/4, 1/2, full)."""
     pose_gauge: str | None = None
@@ -568,6 +578,15 @@ def validate(cfg: TrainConfig) -> None:
         )
     if not cfg.pose_relocalize_ratio > 1:
         raise ConfigError(f"pose_relocalize_ratio must be > 1, got {cfg.pose_relocalize_ratio!r}")
+    if not 0 <= cfg.pose_relocalize_min_gain < 1:
+        raise ConfigError(
+            f"pose_relocalize_min_gain must be in [0, 1), got {cfg.pose_relocalize_min_gain!r}"
+        )
+    if not (cfg.pose_relocalize_early_ratio == 0 or cfg.pose_relocalize_early_ratio > 1):
+        raise ConfigError(
+            "pose_relocalize_early_ratio must be 0 (off) or > 1, got "
+            f"{cfg.pose_relocalize_early_ratio!r}"
+        )
     if cfg.pose_gauge is not None and cfg.pose_gauge not in POSE_GAUGES:
         raise ConfigError(
             f"unknown pose_gauge {cfg.pose_gauge!r}; choose one of {', '.join(POSE_GAUGES)}"

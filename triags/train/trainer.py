@@ -177,6 +177,14 @@ class Trainer:
             if self.poses is not None and cfg.pose_relocalize_frac > 0
             else None
         )
+        # the early refit: one step before the poses move, while the model is young
+        self._relocalize_early_at = (
+            self._pose_from - 1
+            if self.poses is not None
+            and cfg.pose_relocalize_early_ratio > 0
+            and self._pose_from > 1
+            else None
+        )
         self.relocalized: list[dict] = []  # what relocalize() did (metrics.json reports it)
         self.densifier = DensifyStrategy(self._densify_config(), self.extent, generator=self.gen)
         self.mv_terms = MultiViewTerms(
@@ -517,21 +525,24 @@ class Trainer:
         """The training cameras with the learned pose corrections (detached)."""
         return list(self.cameras) if self.poses is None else self.poses.corrected(self.cameras)
 
-    def relocalize(self, step: int) -> list[dict]:
+    def relocalize(self, step: int, ratio: float | None = None) -> list[dict]:
         """Refit the poses of the views the model explains worst (``pose_relocalize_*``).
 
         Joint training moves a camera by its loss gradient, which only sees misalignments up to
         about the image's feature size: a view a few pixels off keeps its error (and the model
         grows a ghost to explain it). With the model frozen, every view's photometric loss is
-        taken at its current pose; a view above ``pose_relocalize_ratio`` times the median has
-        its pose fitted to its photo coarse to fine (:func:`triags.eval.pose_fit.fit_pose`, the
-        lowest-loss iterate kept, so a refit never raises the view's loss) and the fitted
-        increment composed into its correction. Only the outliers: refitting every view against a
-        model that averages their errors lets the weakly observed orbit of each camera wander."""
+        taken at its current pose; a view above ``ratio`` (default ``pose_relocalize_ratio``)
+        times the median has its pose fitted to its photo coarse to fine
+        (:func:`triags.eval.pose_fit.fit_pose`, the lowest-loss iterate kept, so a refit never
+        raises the view's loss), and the fitted increment is composed into its correction when
+        it lowered the loss by ``pose_relocalize_min_gain`` at least. Only the outliers:
+        refitting every view against a model that averages their errors lets the weakly observed
+        orbit of each camera wander."""
         from ..eval.pose_fit import fit_pose, frozen_renderer
         from ..losses.photometric import photometric_loss
 
         c = self.cfg
+        ratio = c.pose_relocalize_ratio if ratio is None else ratio
         t0 = time.perf_counter()
         inputs = self.model.render_inputs(None, use_filter_3d=c.filter_3d)
         render = frozen_renderer(inputs, self.bg, backend=c.backend, kernel_size=c.kernel_size)
@@ -542,8 +553,8 @@ class Trainer:
                 for cam, orig in zip(cams, self.cameras)
             ]
         med = float(np.median(losses))
-        done = []
-        for k in np.flatnonzero(np.asarray(losses) > c.pose_relocalize_ratio * med).tolist():
+        done, kept = [], []  # refitted; flagged but left (the fit gained too little)
+        for k in np.flatnonzero(np.asarray(losses) > ratio * med).tolist():
             if self.poses.mask[k] == 0:
                 continue
             fitted, before, after = fit_pose(
@@ -554,6 +565,9 @@ class Trainer:
                 steps=c.pose_relocalize_steps,
                 lambda_dssim=c.lambda_dssim,
             )
+            if after > (1.0 - c.pose_relocalize_min_gain) * before:
+                kept.append({"view": k, "loss_before": before, "loss_after": after})
+                continue
             T = fitted.viewmat.double() @ torch.linalg.inv(cams[k].viewmat.double())
             self.poses.compose(k, T)
             st = self.pose_optimizer.state.get(self.poses.delta)
@@ -565,8 +579,10 @@ class Trainer:
         self.relocalized.append(
             {
                 "step": step,
+                "ratio": ratio,
                 "median_loss": med,
                 "views": done,
+                "left": kept,
                 "seconds": time.perf_counter() - t0,
             }
         )
@@ -609,6 +625,8 @@ class Trainer:
                     self.poses.remove_common_motion()
                 if step == self._relocalize_at:
                     self.relocalize(step)
+            elif step == self._relocalize_early_at:
+                self.relocalize(step, self.cfg.pose_relocalize_early_ratio)
         self.optimizer.zero_grad(set_to_none=True)
         if self.app_optimizer is not None:
             self.app_optimizer.zero_grad(set_to_none=True)
