@@ -216,8 +216,10 @@ class TrainConfig:
     """Correct the training cameras' poses while training (triags.model.poses). None: by the
     scene (:func:`resolve_pose_opt`; the trainer writes the resolved value back here, so the
     run's config.json and checkpoints record it)."""
-    pose_lr: float = 3e-3
-    """Peak Adam learning rate of the pose increments (radians; translations in scene extents)."""
+    pose_lr: float = 1e-3
+    """Peak Adam learning rate of the pose increments (radians; translations in scene extents).
+    The far-off views are the refits' work; the joint phase needs only the last pixel, and a
+    faster rate let the rig drift (docs/method.md)."""
     pose_lr_final: float = 1e-5
     """Learning rate at the end of the run (log-linear decay from the peak, as the means')."""
     pose_warmup_frac: float = 0.0
