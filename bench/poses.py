@@ -11,13 +11,16 @@ nothing there), then per noise level and for the SfM scene a run without and wit
 for triags at 1 degree also the row with TGGC's gradient to the poses cut
 (``tggc.pose_gradient false``). Every run goes through ``run_pipeline`` (train, TSDF mesh).
 
-Scoring: Chamfer against the scene's ground-truth points, as the other benches do. A synthetic
-scene's mesh is in the true frame (its sparse points are exact); the SfM scene's mesh is first
-mapped into it by the similarity that aligns the run's (refined) camera centres to the true
-ones, and fused with the exact-pose run's voxel size carried into SfM units. Its Chamfer is not
-comparable with the synthetic rows' (SIFT seeds few points on the object: in --quick the run
-starts from a few hundred), only its off / on pair is. Pose error: mean rotation error (degrees) and mean centre error (scene units) after the
-same alignment (``triags.eval.poses.pose_errors``).
+Scoring: Chamfer against the scene's ground-truth points, as the other benches do, twice. As
+trained: a synthetic scene's mesh is in the true frame (its sparse points are exact). Aligned:
+the mesh carried by the similarity after which the run's cameras project the true surface
+points where the true cameras do (``triags.eval.poses.reprojection_similarity``), the protocol
+of pose-refining methods, whose frame is fixed only up to a similarity that no image sees. The
+SfM scene is scored aligned only (its frame is arbitrary), fused with the exact-pose run's voxel
+size carried into SfM units; its Chamfer is not comparable with the synthetic rows' (SIFT seeds
+few points on the object: in --quick the run starts from a few hundred), only its off / on pair
+is. Pose error: mean rotation error (degrees) and mean centre error (scene units) after a
+similarity alignment of the centres (``triags.eval.poses.pose_errors``).
 
 Quick check (a few minutes on 2 cores)::
 
@@ -157,18 +160,26 @@ def reprojection_px(est: dict, truth: dict, scene_dir: Path, scene) -> float | N
     return float(np.mean(errs))
 
 
-def aligned_chamfer(run: Path, est: dict, truth: dict, gt_scene) -> float | None:
-    """Chamfer of the run's mesh after the similarity taking its camera centres to the true
-    ones (an SfM frame is arbitrary)."""
+def aligned_chamfer(run: Path, est: dict, truth: dict, scene, gt_dir: Path, gt_scene) -> float:
+    """Chamfer of the run's mesh carried into the true frame by the similarity after which the
+    run's cameras project the true surface points where the true cameras do
+    (``triags.eval.poses.reprojection_similarity``): a pose-refining run (and SfM) fixes its
+    frame only up to a similarity, which no image can tell."""
     import open3d as o3d
 
     from triags.app.pipeline import score_mesh
-    from triags.eval.poses import umeyama
+    from triags.eval.poses import reprojection_similarity
 
     names = sorted(set(est) & set(truth))
-    centre = lambda V: -V[:3, :3].T @ V[:3, 3]  # noqa: E731
-    s, R, t = umeyama(
-        np.stack([centre(est[n]) for n in names]), np.stack([centre(truth[n]) for n in names])
+    Ks = {Path(c.name).stem: c.K.double().numpy() for c in scene.train_cameras}
+    ref_Ks = {Path(c.name).stem: c.K.double().numpy() for c in gt_scene.train_cameras}
+    pts = np.asarray(o3d.io.read_point_cloud(str(gt_dir / "gt_points.ply")).points)[::10]
+    s, R, t = reprojection_similarity(
+        np.stack([est[n] for n in names]),
+        np.stack([truth[n] for n in names]),
+        np.stack([Ks[n] for n in names]),
+        pts,
+        ref_Ks=np.stack([ref_Ks[n] for n in names]),
     )
     mesh = o3d.io.read_triangle_mesh(str(run / "mesh.ply"))
     mesh.vertices = o3d.utility.Vector3dVector(s * np.asarray(mesh.vertices) @ R.T + t)
@@ -206,7 +217,7 @@ def bench(args) -> dict:
     root.mkdir(parents=True, exist_ok=True)
     rows = []
 
-    def add(label, method, refine, scene_dir, truth, gt_scene=None, extra=None, deg=None):
+    def add(label, method, refine, scene_dir, truth, gt_dir=None, extra=None, deg=None):
         cut = not ((extra or {}).get("tggc") or {}).get("pose_gradient", True)
         tag = f"{label}_{method}_{'refine' if refine else 'plain'}" + ("_cut" if cut else "")
         out = root / "runs" / tag
@@ -214,10 +225,11 @@ def bench(args) -> dict:
         m = train(scene_dir, out, method, refine, args, extra)
         sc = load_scene(scene_dir)
         est = run_cameras(out, sc)
-        if gt_scene is None:
-            chamfer = (m.get("geometry") or {}).get("chamfer")
-        else:
-            chamfer = aligned_chamfer(out, est, truth, gt_scene)
+        sfm = gt_dir is not None
+        gt_scene = load_scene(gt_dir) if sfm else sc
+        # an SfM frame is arbitrary: its mesh is scored aligned only
+        chamfer = None if sfm else (m.get("geometry") or {}).get("chamfer")
+        aligned = aligned_chamfer(out, est, truth, sc, gt_dir or scene_dir, gt_scene)
         row = {
             "scene": label,
             "noise_deg": deg,
@@ -225,11 +237,12 @@ def bench(args) -> dict:
             "refine": refine,
             "tggc_pose_gradient": not cut,
             "chamfer": chamfer,
+            "chamfer_aligned": aligned,
             **pose_error(est, truth),
             "input": pose_error(_viewmats(sc.train_cameras), truth),
-            "px": None if gt_scene is not None else reprojection_px(est, truth, scene_dir, sc),
+            "px": None if sfm else reprojection_px(est, truth, scene_dir, sc),
             "input_px": None
-            if gt_scene is not None
+            if sfm
             else reprojection_px(_viewmats(sc.train_cameras), truth, scene_dir, sc),
             "s_per_step": (m.get("train") or {}).get("seconds", 0) / max(args.steps, 1),
             "wall_s": round(time.perf_counter() - t, 1),
@@ -251,19 +264,19 @@ def bench(args) -> dict:
                 add(f"noise{deg:g}", method, True, sc, true_poses(sc), extra=cut, deg=deg)
     if args.sfm:
         gt, sc = sfm_scene(root, args)
-        gt_scene = load_scene(gt)
         truth = true_poses(gt)
         mesh = sfm_mesh(root, _viewmats(load_scene(sc).train_cameras), truth)
         for method in args.methods:
             for refine in (False, True):
                 ov = {"mesh": mesh(method)}
-                add("sfm", method, refine, sc, truth, gt_scene=gt_scene, extra=ov)
+                add("sfm", method, refine, sc, truth, gt_dir=gt, extra=ov)
     return {
         "command": "python bench/poses.py " + " ".join(sys.argv[1:]),
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "steps": args.steps,
         "res": list(args.res),
         "views": args.views,
+        "threads": args.threads,
         "rows": rows,
     }
 
@@ -299,19 +312,23 @@ def markdown(res: dict) -> str:
     lines = [
         "# Camera refinement (bench/poses.py)",
         "",
-        f"{res['steps']} steps, {w}x{h}, {res['views']} views; Chamfer against the scene's "
-        "ground truth (the SfM scene's mesh aligned by its camera centres); pose error after a "
-        "similarity alignment (input = the poses the run was given); reprojection: the mean image "
-        "distance of the true points between the estimated and the true camera, unaligned.",
+        f"{res['steps']} steps, {w}x{h}, {res['views']} views, {res.get('threads', 1)} "
+        "thread(s). Chamfer against the scene's ground truth: in the true frame as trained, and "
+        "aligned (the mesh carried by the similarity after which the run's cameras project the "
+        "true points where the true cameras do; a refined or SfM frame is fixed only up to a "
+        "similarity, so the SfM scene is scored aligned only); pose error after a similarity "
+        "alignment of the centres (input = the poses the run was given); reprojection: the mean "
+        "image distance of the true points between the estimated and the true camera, unaligned.",
         "",
-        "| scene | method | refine | Chamfer | rot err (deg) | centre err | input rot / centre "
-        "| reprojection px (input) | s/step |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| scene | method | refine | Chamfer | aligned | rot err (deg) | centre err "
+        "| input rot / centre | reprojection px (input) | s/step |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in res["rows"]:
         ref = ("on" if r["refine"] else "off") + ("" if r["tggc_pose_gradient"] else " (TGGC cut)")
         lines.append(
             f"| {r['scene']} | {r['method']} | {ref} | {_f(r['chamfer'], 5)} | "
+            f"{_f(r.get('chamfer_aligned'), 5)} | "
             f"{_f(r['rot_deg'], 3)} | {_f(r['centre'], 4)} | {_f(r['input']['rot_deg'], 3)} / "
             f"{_f(r['input']['centre'], 4)} | {_f(r.get('px'), 2)} ({_f(r.get('input_px'), 2)}) | "
             f"{_f(r['s_per_step'], 3)} |"
@@ -338,6 +355,7 @@ def parse_args(argv=None):
     ap.add_argument("--sfm-res", type=_res, default=(320, 240), help="render size SfM poses")
     ap.add_argument("--sfm-views", type=int, default=49)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=1, help="torch threads per run")
     ap.add_argument("--out", default=work_dir("poses"))
     ap.add_argument("--json", default=None, help="results JSON (default OUT/poses.json)")
     ap.add_argument("--md", default=None, help="also write the markdown table here")
@@ -360,8 +378,8 @@ def parse_args(argv=None):
 def main(argv=None) -> int:
     import torch
 
-    torch.set_num_threads(1)  # the bench machine's other runs; timings are per core
     args = parse_args(argv)
+    torch.set_num_threads(args.threads)  # 1: the bench machine's other runs; timings per core
     res = bench(args)
     out = Path(args.json or Path(args.out) / "poses.json")
     out.parent.mkdir(parents=True, exist_ok=True)
