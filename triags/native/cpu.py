@@ -345,9 +345,12 @@ def forward_buffers(width: int, height: int, C: int):
     return color, alpha, depth, median, nimg, t_final, nnorm, last, medpos
 
 
-def composite_forward(bins: TileBins, colors, bg):
+def composite_forward(bins: TileBins, colors, bg, median_only: bool = False):
     """Front-to-back compositing. Returns ``color, alpha, depth, median, normal`` images and the
-    per-pixel ``t_final, nnorm, last, medpos`` the backward needs (see :func:`forward_buffers`)."""
+    per-pixel ``t_final, nnorm, last, medpos`` the backward needs (see :func:`forward_buffers`).
+    ``median_only``: each pixel stops once its median is settled; only ``median`` and ``medpos``
+    are the full pass's (the other images hold nothing composited); the backward is
+    :func:`composite_backward_median`."""
     k = "native.cpu.composite_forward"
     colors = _f(k, "colors", colors, bins.n, None)
     C = colors.shape[1]
@@ -376,6 +379,7 @@ def composite_forward(bins: TileBins, colors, bg):
         last.data_ptr(),
         medpos.data_ptr(),
         stats.data_ptr() if stats is not None else 0,
+        bool(median_only),
     )
     if stats is not None:
         STATS["lanes"] = STATS.get("lanes", 0) + int(stats[0])
@@ -761,3 +765,27 @@ def ncc_backward(H, uv, ref_gray, nb_gray, s_r: float, s_n: float, radius: int, 
     _lib().ncc_backward(*args, g_score.data_ptr(), g_H.data_ptr(), _nt())
     del alive
     return g_H
+
+
+def composite_backward_median(bins: TileBins, C: int, medpos, g_median):
+    """Backward of a ``median_only`` :func:`composite_forward`: the same ``(N, GRAD_FIXED + C)``
+    record as :func:`composite_backward` with only the median's gradient, which reaches the
+    depth plane (pa, pb, pc) of each pixel's median Gaussian and nothing else."""
+    k = "native.cpu.composite_backward_median"
+    lib = _lib()
+    W, H, n = bins.width, bins.height, bins.n
+    medpos = _i(k, "medpos", medpos, H * W)
+    g_median = _f(k, "g_median", g_median, H, W, 1)
+    grads = torch.empty(n, lib.GRAD_FIXED + int(C))
+    lib.backward_median(
+        n,
+        bins.address,
+        bins.lst.data_ptr(),
+        int(C),
+        W,
+        H,
+        medpos.data_ptr(),
+        g_median.data_ptr(),
+        grads.data_ptr(),
+    )
+    return grads

@@ -76,11 +76,11 @@ BACKENDS = ("auto", "reference", "cpu", "cuda")
 class RenderResult:
     """Images are (H, W, .) in the input dtype (float32 for the C++ backends)."""
 
-    color: torch.Tensor  # (H, W, C)
-    alpha: torch.Tensor  # (H, W, 1)
-    depth: torch.Tensor  # (H, W, 1) alpha-normalised expected z-depth
+    color: torch.Tensor | None  # (H, W, C); None for a median_only render (so the next three)
+    alpha: torch.Tensor | None  # (H, W, 1)
+    depth: torch.Tensor | None  # (H, W, 1) alpha-normalised expected z-depth
     median_depth: torch.Tensor  # (H, W, 1)
-    normal: torch.Tensor  # (H, W, 3) camera space, facing the camera, unit (0 if none)
+    normal: torch.Tensor | None  # (H, W, 3) camera space, facing the camera, unit (0 if none)
     radii: torch.Tensor  # (N,) int32, 0 = culled
     means2d: torch.Tensor  # (N, 2) projected centres in pixels (detached)
     depths: torch.Tensor  # (N,) camera z of the centres (detached)
@@ -224,6 +224,7 @@ def rasterize(
     kernel_size=0.0,
     backend="auto",
     tile_mask=None,
+    median_only=False,
 ) -> RenderResult:
     """Render N Gaussians into one pinhole view.
 
@@ -237,6 +238,11 @@ def rasterize(
             rest come out empty: background colour, zero alpha, depth, median and normal, no
             gradient). On the CPU backend the skipped tiles cost nothing; the others render the
             full view and clear the rest (the same images). :func:`sample_tiles` builds one.
+        median_only: compute ``median_depth`` alone (and its gradient); the result's colour,
+            alpha, depth and normal are None. On the CPU backend each pixel stops as soon as
+            its median is settled and the backward touches only the median Gaussians' depth
+            planes (a neighbour view whose median depth is all a loss reads); the other
+            backends render everything and drop the rest (the same median).
     Returns:
         :class:`RenderResult`.
     Raises:
@@ -312,11 +318,13 @@ def rasterize(
     else:
         from . import cpu
 
-        out = cpu.composite(p, width, height, bg, grad_tap, tile_mask)
+        out = cpu.composite(p, width, height, bg, grad_tap, tile_mask, bool(median_only))
         tile_mask = None  # skipped inside
     if tile_mask is not None:
         out = _clear_tiles(out, tile_mask.to(means.device), width, height, bg)
     color, alpha, depth, med, normal = out
+    if median_only:
+        color = alpha = depth = normal = None
     return RenderResult(
         color,
         alpha,
@@ -367,10 +375,12 @@ def render_camera(
     backend: str = "auto",
     kernel_size: float = 0.0,
     tile_mask=None,
+    median_only=False,
 ) -> RenderResult:
     """Render Gaussians (``inputs``: :func:`rasterize`'s keyword arguments for them, as
     ``GaussianModel.render_inputs()`` gives) into a :class:`triags.cameras.Camera`, on the
-    Gaussians' device. ``background`` (3,) or None."""
+    Gaussians' device. ``background`` (3,) or None; ``tile_mask``, ``median_only`` as
+    :func:`rasterize`."""
     dev = inputs["means"].device
     bg = (
         None
@@ -387,4 +397,5 @@ def render_camera(
         kernel_size=kernel_size,
         backend=backend,
         tile_mask=tile_mask,
+        median_only=median_only,
     )

@@ -148,6 +148,7 @@ class _Composite(torch.autograd.Function):
         width,
         height,
         tile_mask,
+        median_only=False,
     ):
         colors, bg = _c(colors), _c(bg)
         bins = kernels.bin_splats(
@@ -166,16 +167,24 @@ class _Composite(torch.autograd.Function):
             tile_mask,
         )
         (color, alpha, depth, median, nimg, t_final, nnorm, last, medpos) = (
-            kernels.composite_forward(bins, colors, bg)
+            kernels.composite_forward(bins, colors, bg, median_only)
         )
         ctx.save_for_backward(colors, bg, alpha, depth, nimg, t_final, nnorm, last, medpos)
         ctx.bins = bins
+        ctx.median_only = median_only
+        if median_only:  # nothing was composited into these: no gradient can flow through them
+            ctx.mark_non_differentiable(color, alpha, depth, nimg)
         return color, alpha, depth, median, nimg
 
     @staticmethod
     def backward(ctx, g_color, g_alpha, g_depth, g_median, g_normal):
         colors, bg, alpha, depth, nimg, t_final, nnorm, last, medpos = ctx.saved_tensors
         bins = ctx.bins
+        if ctx.median_only:
+            if g_median is None:
+                g_median = torch.zeros(bins.height, bins.width, 1)
+            grads = kernels.composite_backward_median(bins, colors.shape[1], medpos, _c(g_median))
+            return split_grads(grads, None) + (None, None)
         g_color, g_alpha, g_depth, g_median, g_normal = image_grads(
             (g_color, g_alpha, g_depth, g_median, g_normal), bins.height, bins.width, colors
         )
@@ -197,7 +206,7 @@ class _Composite(torch.autograd.Function):
             g_median,
             g_normal,
         )
-        return split_grads(grads, g_bg) + (None,)
+        return split_grads(grads, g_bg) + (None, None)
 
 
 KGRAD = 13  # fixed part of the per-Gaussian gradient record (csrc/cpu/raster_cpu.h)
@@ -249,10 +258,13 @@ def composite(
     background: torch.Tensor,
     grad_tap: torch.Tensor | None,
     tile_mask: torch.Tensor | None = None,
+    median_only: bool = False,
 ):
     """Same contract as :func:`triags.render.reference.composite`, in C++; ``tile_mask``
     ((tiles_y, tiles_x) bool) renders only the tiles it sets (the others come out empty: the
-    background colour, zero alpha, depth and normal) and costs only theirs."""
+    background colour, zero alpha, depth and normal) and costs only theirs. ``median_only``:
+    only the median depth is computed (the other four outputs hold nothing composited), each
+    pixel stopping once its median is settled."""
     means2d, tap_abs = tap_inputs(p, grad_tap)
     return _Composite.apply(
         means2d,
@@ -270,6 +282,7 @@ def composite(
         width,
         height,
         tile_mask,
+        median_only,
     )
 
 

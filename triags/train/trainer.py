@@ -367,11 +367,19 @@ class Trainer:
                 self._ssim_cache[cam.uid] = stats
         return stats
 
-    def render(self, cam, sh_degree: int | None = None, tile_mask=None, geometry_only=False):
+    def render(
+        self,
+        cam,
+        sh_degree: int | None = None,
+        tile_mask=None,
+        geometry_only=False,
+        median_only=False,
+    ):
         """Render one view with the current model (a ``triags.render.RenderResult``);
         ``tile_mask`` renders only those tiles (``triags.render.rasterize``); ``geometry_only``
-        renders depth, normals and alpha with a constant black colour (the multi-view terms'
-        neighbour views, whose colour no loss reads)."""
+        renders depth, normals and alpha with a constant black colour; ``median_only`` the
+        median depth alone (the multi-view terms' neighbour views, whose median depth is all
+        a loss reads)."""
         inputs = self.model.render_inputs(
             sh_degree, use_filter_3d=self.cfg.filter_3d, geometry_only=geometry_only
         )
@@ -382,6 +390,7 @@ class Trainer:
             backend=self.cfg.backend,
             kernel_size=self.cfg.kernel_size,
             tile_mask=tile_mask,
+            median_only=median_only,
         )
 
     def _next_camera(self):
@@ -479,13 +488,14 @@ class Trainer:
             cams[j],
             tile_mask=terms.neighbor_tiles(cams[i], render, cams[j], pix),
             geometry_only=True,
+            median_only=True,
         )
         if self.poses is not None:
             # tggc.stale_cache rerender: a cached neighbour whose pose has moved is rendered
             # again (no gradient, as a cached map) so that map and pose agree
             for u in terms.stale_views(state, step, i, j, cams):
                 with torch.no_grad():
-                    d = self.render(cams[u], geometry_only=True).median_depth
+                    d = self.render(cams[u], geometry_only=True, median_only=True).median_depth
                 state.cache.update(u, d, step, cams[u].viewmat)
                 state.rerendered += 1
         self.timing_mv_render += time.perf_counter() - t0

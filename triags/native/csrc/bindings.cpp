@@ -39,13 +39,19 @@ static void fill_tiles(int64_t m, addr sorted_ids, addr rect, int w, int h, addr
 static void forward(addr splats, addr colors, int C, addr bg, addr offsets, addr list, int w,
                     int h, int nthreads, addr color, addr alpha, addr depth, addr median,
                     addr normal, addr t_final, addr nnorm, addr last, addr medpos,
-                    addr stats) {
+                    addr stats, bool median_only) {
   triags::ForwardOut out{P<float>(color),   P<float>(alpha),   P<float>(depth),
                          P<float>(median),  P<float>(normal),  P<float>(t_final),
                          P<float>(nnorm),   P<int32_t>(last),  P<int32_t>(medpos),
                          P<int64_t>(stats)};
   triags::forward_cpu(P<triags::Splat>(splats), P<float>(colors), C, P<float>(bg),
-                      P<int32_t>(offsets), P<int32_t>(list), w, h, nthreads, out);
+                      P<int32_t>(offsets), P<int32_t>(list), w, h, nthreads, out, median_only);
+}
+
+static void backward_median(int64_t n, addr splats, addr list, int C, int w, int h, addr medpos,
+                            addr g_median, addr grads) {
+  triags::backward_median_cpu(n, P<triags::Splat>(splats), P<int32_t>(list), C, w, h,
+                              P<int32_t>(medpos), P<float>(g_median), P<float>(grads));
 }
 
 static void backward(int64_t n, addr splats, addr colors, int C, addr bg, addr offsets,
@@ -188,6 +194,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("fill_tiles", &fill_tiles, nogil);
   m.def("forward", &forward, nogil);
   m.def("backward", &backward, nogil);
+  m.def("backward_median", &backward_median, nogil);
   m.def("sh_forward", &sh_forward, nogil);
   m.def("sh_backward", &sh_backward, nogil);
   m.def("ssim_target_stats", &ssim_target_stats, nogil);

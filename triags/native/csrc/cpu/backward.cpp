@@ -234,4 +234,30 @@ void backward_cpu(int64_t n, const Splat* sp, const float* colors, int C, const 
   }
 }
 
+void backward_median_cpu(int64_t n, const Splat* sp, const int32_t* list, int C, int width,
+                         int height, const int32_t* medpos, const float* g_median, float* grads) {
+  const int So = kGradFixed + C;
+  std::memset(grads, 0, sizeof(float) * n * So);
+  for (int y = 0; y < height; ++y) {
+    const float v = (float)y + 0.5f;
+    for (int x = 0; x < width; ++x) {
+      const int64_t p = (int64_t)y * width + x;
+      const int32_t k = medpos[p];
+      const float gm = g_median[p];
+      if (k < 0 || gm == 0.0f) continue;
+      const int32_t g = list[k];
+      const Splat& s = sp[g];
+      const float xs = (float)x + 0.5f;
+      const float iz = (s.pa * xs + s.pc) + s.pb * v;  // the forward's order of operations
+      if (!(iz >= s.lo && iz <= s.hi)) continue;       // clamped: the bounds are constants
+      const float z = 1.0f / iz;
+      const float gi = -gm * z * z;
+      float* o = grads + (int64_t)g * So;
+      o[7] += gi * xs;
+      o[8] += gi * v;
+      o[9] += gi;
+    }
+  }
+}
+
 }  // namespace triags

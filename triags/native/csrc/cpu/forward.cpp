@@ -22,16 +22,18 @@ struct TileState {
 
 // Gaussian k (record s, colours cg) over lanes [off, off + L) of row r (centre v, offset dy
 // from the Gaussian); dx16 and iz16 hold the tile row's 16 lanes. Returns how many lanes it
-// blended (-1: none was in reach); ndone counts the pixels that stopped.
+// blended (-1: none was in reach; -2: every lane had stopped, nothing evaluated); ndone counts
+// the pixels that stopped.
 template <class F, class I>
 inline int blend(const Splat& s, const float* cg, int C, int k, int r, int off, float v,
                  float dy, const float* dx16, const float* iz16, const TileState& t,
                  int& ndone) {
   const int o = r * kTile + off;
+  I done = load<I>(t.done + o);
+  if (!any(~done)) return -2;  // every lane stopped: nothing to evaluate
   const F dx = load<F>(dx16 + off);
   const F power = falloff_power(dx, F{} + dy, s.A, s.B, s.C);
   const F alpha = vmin(F{} + kAlphaMax, s.o * exp_neg<F, I>(power));
-  I done = load<I>(t.done + o);
   I ok = (power <= 0.0f) & (alpha >= kAlphaMin) & ~done;
   if (!any(ok)) return -1;
   const F Tr = load<F>(t.T + o);
@@ -63,11 +65,44 @@ inline int blend(const Splat& s, const float* cg, int C, int k, int r, int off, 
   return count(ok);
 }
 
+// blend() for a median-only render: only T, the median and its list position are kept, and a
+// pixel stops as soon as its median is settled (T at or below kMedianT after this Gaussian: no
+// later one can be composited with T_before > kMedianT). While T_before > kMedianT the full
+// pass cannot stop either (alpha <= kAlphaMax keeps T (1 - alpha) above kTStop), so the median
+// and its position are the full pass's, bit for bit.
+template <class F, class I>
+inline int blend_median(const Splat& s, int k, int r, int off, float v, float dy,
+                        const float* dx16, const float* iz16, const TileState& t, int& ndone) {
+  const int o = r * kTile + off;
+  const I done = load<I>(t.done + o);
+  if (!any(~done)) return -2;
+  const F dx = load<F>(dx16 + off);
+  const F power = falloff_power(dx, F{} + dy, s.A, s.B, s.C);
+  const F alpha = vmin(F{} + kAlphaMax, s.o * exp_neg<F, I>(power));
+  const I ok = (power <= 0.0f) & (alpha >= kAlphaMin) & ~done;
+  if (!any(ok)) return -1;
+  const F Tr = load<F>(t.T + o);
+  const F test_T = Tr * (1.0f - alpha);
+  F iz = load<F>(iz16 + off) + s.pb * v;
+  iz = vmin(vmax(iz, F{} + s.lo), F{} + s.hi);
+  const F z = vrcp(iz);
+  store(t.MD + o, select(ok, z, load<F>(t.MD + o)));
+  store(t.medpos + o, select(ok, I{} + k, load<I>(t.medpos + o)));
+  store(t.last + o, select(ok, I{} + (k + 1), load<I>(t.last + o)));
+  store(t.T + o, select(ok, test_T, Tr));
+  const I settled = ok & (test_T <= kMedianT);
+  if (any(settled)) {
+    store(t.done + o, done | settled);
+    ndone += count(settled);
+  }
+  return count(ok);
+}
+
 }  // namespace
 
 void forward_cpu(const Splat* sp, const float* colors, int C, const float* bg,
                  const int32_t* offsets, const int32_t* list, int width, int height,
-                 int nthreads, const ForwardOut& out) {
+                 int nthreads, const ForwardOut& out, bool median_only) {
   const int gx = (width + kTile - 1) / kTile, gy = (height + kTile - 1) / kTile;
   const int ntiles = gx * gy;
   nthreads = std::max(1, std::min(nthreads, ntiles));
@@ -125,13 +160,18 @@ void forward_cpu(const Splat* sp, const float* colors, int C, const float* bg,
             if (!row_span(s, kell, dy, xa, xb) || xb < xlo || xa > xhi) continue;
             const bool left = xa <= xlo + 7.0f, right = xb >= xlo + 8.0f;
             int lanes_done;
-            if (left && right) {
+            if (median_only) {
+              lanes_done = left && right
+                               ? blend_median<v16f, v16i>(s, k, r, 0, v, dy, dx16, iz16, t, ndone)
+                               : blend_median<v8f, v8i>(s, k, r, left ? 0 : 8, v, dy, dx16,
+                                                        iz16, t, ndone);
+            } else if (left && right) {
               lanes_done = blend<v16f, v16i>(s, cg, C, k, r, 0, v, dy, dx16, iz16, t, ndone);
             } else {
               lanes_done = blend<v8f, v8i>(s, cg, C, k, r, left ? 0 : 8, v, dy, dx16, iz16, t,
                                            ndone);
             }
-            if (want_stats) {
+            if (want_stats && lanes_done != -2) {
               const int L = left && right ? 16 : 8;
               n_eval += L;
               if (lanes_done >= 0) {

@@ -57,9 +57,12 @@ void fill_tiles(int64_t m, const int32_t* sorted_ids, const int32_t* rect, int w
                 int32_t* gstart);
 
 
+// median_only: only out.median, medpos, last and t_final are meaningful (the other images hold
+// nothing composited); each pixel stops once its median is settled. Its backward is
+// backward_median_cpu.
 void forward_cpu(const Splat* sp, const float* colors, int C, const float* bg,
                  const int32_t* offsets, const int32_t* list, int width, int height,
-                 int nthreads, const ForwardOut& out);
+                 int nthreads, const ForwardOut& out, bool median_only = false);
 
 struct BackwardIn {
   const float* g_color;   // (HW, C)
@@ -87,6 +90,13 @@ struct Bins {
 void backward_cpu(int64_t n, const Splat* sp, const float* colors, int C, const float* bg,
                   const Bins& bins, int width, int height, int nthreads, const ForwardOut& fwd,
                   const BackwardIn& gin, float* grads);
+
+// The backward of a median-only forward: the median's gradient reaches only the depth plane
+// (pa, pb, pc) of each pixel's median Gaussian (backward_cpu with every other image gradient
+// zero gives the same). grads (n, kGradFixed + C) is overwritten; pixels in raster order, so the
+// sums do not depend on threads.
+void backward_median_cpu(int64_t n, const Splat* sp, const int32_t* list, int C, int width,
+                         int height, const int32_t* medpos, const float* g_median, float* grads);
 
 // Gaussians of a tile list prefetched ahead of the one being composited (scattered loads).
 constexpr int kPrefetch = 8;
