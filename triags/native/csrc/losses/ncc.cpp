@@ -32,8 +32,19 @@ inline float sample(const Gray& im, float x, float y, float* gx, float* gy) {
   const float x0f = std::floor(fx), y0f = std::floor(fy);
   const float ax = fx - x0f, ay = fy - y0f;
   const int x0 = (int)x0f, y0 = (int)y0f;
-  const float v00 = im.at(x0, y0), v10 = im.at(x0 + 1, y0);
-  const float v01 = im.at(x0, y0 + 1), v11 = im.at(x0 + 1, y0 + 1);
+  float v00, v10, v01, v11;
+  if (x0 >= 0 && y0 >= 0 && x0 + 1 < im.W && y0 + 1 < im.H) {  // all four taps inside
+    const float* r0 = im.p + (int64_t)y0 * im.W + x0;
+    v00 = r0[0];
+    v10 = r0[1];
+    v01 = r0[im.W];
+    v11 = r0[im.W + 1];
+  } else {
+    v00 = im.at(x0, y0);
+    v10 = im.at(x0 + 1, y0);
+    v01 = im.at(x0, y0 + 1);
+    v11 = im.at(x0 + 1, y0 + 1);
+  }
   if (gx) {
     *gx = (1.0f - ay) * (v10 - v00) + ay * (v11 - v01);
     *gy = (1.0f - ax) * (v01 - v00) + ax * (v11 - v10);
@@ -49,18 +60,19 @@ struct Patch {
   float ref[kMaxPatch], nb[kMaxPatch];
   float ph[kMaxPatch][2];  // the reference points in render pixels
   float q[kMaxPatch][3];   // their homogeneous images in the neighbour
+  float dx[kMaxPatch], dy[kMaxPatch];  // the neighbour image's derivatives there (backward)
 };
 
 // Samples of patch i; returns the raw score 1 - cc^2 and the sums the backward needs.
 inline float fill(int64_t i, const float* H, const float* uv, const Gray& ref, const Gray& nb,
-                  float s_r, float s_n, int r, Patch& pt, double* sums) {
+                  float s_r, float s_n, int r, Patch& pt, double* sums, bool grads) {
   const float* h = H + 9 * i;
   const float u = uv[2 * i], v = uv[2 * i + 1];
   int k = 0;
   for (int oy = -r; oy <= r; ++oy)
     for (int ox = -r; ox <= r; ++ox, ++k) {
       const float gxr = u * s_r + (float)ox, gyr = v * s_r + (float)oy;
-      const float px = gxr / s_r, py = gyr / s_r;
+      const float px = s_r == 1.0f ? gxr : gxr / s_r, py = s_r == 1.0f ? gyr : gyr / s_r;
       const float q0 = h[0] * px + h[1] * py + h[2];
       const float q1 = h[3] * px + h[4] * py + h[5];
       const float q2 = h[6] * px + h[7] * py + h[8];
@@ -71,7 +83,8 @@ inline float fill(int64_t i, const float* H, const float* uv, const Gray& ref, c
       pt.q[k][1] = q1;
       pt.q[k][2] = w;
       pt.ref[k] = sample(ref, gxr, gyr, nullptr, nullptr);
-      pt.nb[k] = sample(nb, q0 / w * s_n, q1 / w * s_n, nullptr, nullptr);
+      pt.nb[k] = grads ? sample(nb, q0 / w * s_n, q1 / w * s_n, &pt.dx[k], &pt.dy[k])
+                       : sample(nb, q0 / w * s_n, q1 / w * s_n, nullptr, nullptr);
     }
   const int S = k;
   // double sums: var = sum x^2 - (sum x)^2 / n cancels badly in float32 on flat patches
@@ -108,7 +121,7 @@ void ncc_forward(int64_t P, const float* H, const float* uv, const float* ref_gr
     double sums[5];
 #pragma omp for schedule(static)
     for (int64_t i = 0; i < P; ++i) {
-      const float raw = fill(i, H, uv, ref, nb, s_r, s_n, radius, pt, sums);
+      const float raw = fill(i, H, uv, ref, nb, s_r, s_n, radius, pt, sums, false);
       score[i] = std::min(std::max(raw, 0.0f), 2.0f);
     }
   }
@@ -128,7 +141,7 @@ void ncc_backward(int64_t P, const float* H, const float* uv, const float* ref_g
       for (int j = 0; j < 9; ++j) gh[j] = 0.0f;
       const float g = g_score[i];
       if (g == 0.0f) continue;
-      const float raw = fill(i, H, uv, ref, nb, s_r, s_n, radius, pt, sums);
+      const float raw = fill(i, H, uv, ref, nb, s_r, s_n, radius, pt, sums, true);
       if (!(raw >= 0.0f && raw <= 2.0f)) continue;  // clamped: no gradient (torch.clamp's rule)
       const double sr = sums[0], sn = sums[1], cross = sums[2], var_r = sums[3], den = sums[4];
       const int S = (2 * radius + 1) * (2 * radius + 1);
@@ -139,9 +152,7 @@ void ncc_backward(int64_t P, const float* H, const float* uv, const float* ref_g
       for (int k = 0; k < S; ++k) {
         const float gn = g * (a * (pt.ref[k] - mr) + b * (pt.nb[k] - mn));
         const float w = pt.q[k][2];
-        float dx, dy;
-        sample(nb, pt.q[k][0] / w * s_n, pt.q[k][1] / w * s_n, &dx, &dy);
-        const float gpx = gn * dx * s_n, gpy = gn * dy * s_n;  // d/d(neighbour point)
+        const float gpx = gn * pt.dx[k] * s_n, gpy = gn * pt.dy[k] * s_n;  // d/d(nb point)
         const float gq0 = gpx / w, gq1 = gpy / w;
         const float gq2 = -(gpx * pt.q[k][0] + gpy * pt.q[k][1]) / (w * w);
         const float px = pt.ph[k][0], py = pt.ph[k][1];
