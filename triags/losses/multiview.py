@@ -159,10 +159,53 @@ def _in_image(uv: torch.Tensor, width: int, height: int, margin: float = 0.5) ->
     return (u >= margin) & (u <= width - margin) & (v >= margin) & (v <= height - margin)
 
 
-def forward_backward(ref_cam, ref_depth, nb_cam, nb_depth, min_depth: float = 1e-6, pixels=None):
+class _FusedGeo(torch.autograd.Function):
+    """:func:`forward_backward` in C++ (``native/csrc/losses/geo.cpp``), differentiable in the
+    reference depths and the neighbour's depth map (the poses are constants)."""
+
+    @staticmethod
+    def forward(ctx, d, nb_depth, uv, K, V, Kn, Vn, min_depth):
+        from ..native import cpu as kernels
+
+        t = tuple(
+            x.detach().to(torch.float32).contiguous() for x in (uv, d, K, V, Kn, Vn, nb_depth)
+        )
+        err, valid = kernels.geo_forward(*t, min_depth)
+        ctx.save_for_backward(*t)
+        ctx.min_depth = min_depth
+        ctx.mark_non_differentiable(valid)
+        return err, valid
+
+    @staticmethod
+    def backward(ctx, g_err, _g_valid):
+        from ..native import cpu as kernels
+
+        g_d, g_nb = kernels.geo_backward(
+            *ctx.saved_tensors, ctx.min_depth, g_err.to(torch.float32).contiguous()
+        )
+        return g_d, g_nb, None, None, None, None, None, None
+
+
+def _geo_fused(D, K, V, Kn, Vn) -> bool:
+    """The C++ forward-backward applies: float32 CPU maps, the extension, constant poses."""
+    from .. import native
+
+    return (
+        D.device.type == "cpu"
+        and D.dtype == torch.float32
+        and not (K.requires_grad or V.requires_grad or Kn.requires_grad or Vn.requires_grad)
+        and native.available()
+    )
+
+
+def forward_backward(
+    ref_cam, ref_depth, nb_cam, nb_depth, min_depth: float = 1e-6, pixels=None, fused=None
+):
     """Forward-backward reprojection of reference pixels through a neighbour's depth.
 
     ``pixels`` ((P, 2) long (col, row)) restricts it to those pixels; None takes every one.
+    ``fused`` (default: float32 CPU maps with the extension and poses without gradient) runs the
+    C++ kernel, else this PyTorch definition.
 
     Returns:
         err: (H, W) (or (P,)) pixel error between a reference pixel and the round trip
@@ -181,6 +224,13 @@ def forward_backward(ref_cam, ref_depth, nb_cam, nb_depth, min_depth: float = 1e
     else:
         uv = _pixel_uv(pixels, D.dtype)
         d = D[pixels[:, 1], pixels[:, 0]]
+    if fused is None:
+        fused = _geo_fused(D, K, V, Kn, Vn)
+    if fused:
+        err, valid = _FusedGeo.apply(
+            d.reshape(-1), Dn, uv.reshape(-1, 2), K, V, Kn, Vn, float(min_depth)
+        )
+        return err.reshape(d.shape), valid.reshape(d.shape)
     X = backproject_depth(d, K, V, uv)  # world points
     uv_n, z = project(X, Kn, Vn)
     zn, ok = sample_depth(Dn, uv_n)

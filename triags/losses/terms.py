@@ -211,7 +211,23 @@ class MultiViewTerms:
         depth (their bilinear taps): the neighbour render's ``tile_mask``; None for all."""
         if pixels is None:
             return None
-        uv = neighbor_footprint(cam, render.median_depth, nb_cam, pixels)
+        from .. import native
+        from ..native import cpu as native_cpu
+
+        D = render.median_depth.detach()
+        if D.device.type == "cpu" and native.available():  # one pass in C++, no graph
+            f32 = lambda t: t.detach().to(torch.float32)  # noqa: E731
+            return native_cpu.footprint_tiles(
+                pixels,
+                f32(D[..., 0] if D.dim() == 3 else D),
+                f32(cam.K),
+                f32(cam.viewmat),
+                f32(nb_cam.K),
+                f32(nb_cam.viewmat),
+                nb_cam.width,
+                nb_cam.height,
+            )
+        uv = neighbor_footprint(cam, D, nb_cam, pixels)
         return sample_tiles(uv, nb_cam.width, nb_cam.height)
 
     def __call__(

@@ -36,6 +36,8 @@ SOURCES = [
     "losses/consensus.cpp",
     "losses/tggc_obs.cpp",
     "losses/ncc.cpp",
+    "losses/footprint.cpp",
+    "losses/geo.cpp",
 ]
 HEADERS = ["gaussian_math.h", "cpu/simd.h", "cpu/raster_cpu.h", "losses/losses_cpu.h"]
 CFLAGS = ["-O3", "-fopenmp", "-march=native", "-fno-math-errno"]

@@ -789,3 +789,73 @@ def composite_backward_median(bins: TileBins, C: int, medpos, g_median):
         grads.data_ptr(),
     )
     return grads
+
+
+# -- losses: the multi-view terms' neighbour footprint ------------------------------------------
+def footprint_tiles(pixels, depth, K, viewmat, nb_K, nb_viewmat, nb_width: int, nb_height: int):
+    """The (ceil(Hn/16), ceil(Wn/16)) bool mask of the neighbour tiles holding the bilinear taps
+    of where the reference ``pixels`` ((P, 2) int64 (col, row)) land through the reference
+    ``depth`` ((H, W) float32); what ``neighbor_footprint`` + ``sample_tiles`` give, or a
+    superset at tile edges (csrc/losses/footprint.cpp)."""
+    k = "native.cpu.footprint_tiles"
+    pixels = tensor(k, "pixels", pixels, (None, 2), torch.int64, "cpu")
+    depth = _f(k, "depth", depth, None, None)
+    K, nb_K = _f(k, "K", K, 3, 3), _f(k, "nb_K", nb_K, 3, 3)
+    viewmat, nb_viewmat = _f(k, "viewmat", viewmat, 4, 4), _f(k, "nb_viewmat", nb_viewmat, 4, 4)
+    gy, gx = (nb_height + 15) // 16, (nb_width + 15) // 16
+    mask = torch.empty(gy, gx, dtype=torch.uint8)
+    H, W = depth.shape
+    _lib().footprint_tiles(
+        pixels.shape[0],
+        pixels.data_ptr(),
+        depth.data_ptr(),
+        W,
+        H,
+        K.data_ptr(),
+        viewmat.data_ptr(),
+        nb_K.data_ptr(),
+        nb_viewmat.data_ptr(),
+        int(nb_width),
+        int(nb_height),
+        mask.data_ptr(),
+    )
+    return mask.bool()
+
+
+# -- losses: PGSR's forward-backward reprojection ----------------------------------------------
+def _geo_args(k, uv, d, K, viewmat, nb_K, nb_viewmat, nb_depth):
+    P = _n(k, "uv", uv)
+    uv, d = _f(k, "uv", uv, P, 2), _f(k, "d", d, P)
+    K, nb_K = _f(k, "K", K, 3, 3), _f(k, "nb_K", nb_K, 3, 3)
+    viewmat, nb_viewmat = _f(k, "viewmat", viewmat, 4, 4), _f(k, "nb_viewmat", nb_viewmat, 4, 4)
+    nb_depth = _f(k, "nb_depth", nb_depth, None, None)
+    Hn, Wn = nb_depth.shape
+    keep = (uv, d, K, viewmat, nb_K, nb_viewmat, nb_depth)
+    args = (P,) + tuple(t.data_ptr() for t in keep) + (Wn, Hn)
+    return keep, args
+
+
+def geo_forward(uv, d, K, viewmat, nb_K, nb_viewmat, nb_depth, min_depth: float):
+    """PGSR's forward-backward reprojection error (csrc/losses/geo.cpp): ``err (P)`` pixels and
+    ``valid (P)`` bool of the reference pixels ``uv (P, 2)`` (continuous, centres at +0.5) with
+    depths ``d (P)`` against the neighbour's depth map ``nb_depth (Hn, Wn)``."""
+    keep, args = _geo_args("native.cpu.geo_forward", uv, d, K, viewmat, nb_K, nb_viewmat, nb_depth)
+    err = torch.empty(args[0])
+    valid = torch.empty(args[0], dtype=torch.uint8)
+    _lib().geo_forward(*args, float(min_depth), err.data_ptr(), valid.data_ptr(), _nt())
+    del keep
+    return err, valid.bool()
+
+
+def geo_backward(uv, d, K, viewmat, nb_K, nb_viewmat, nb_depth, min_depth: float, g_err):
+    """For ``g_err (P)``: ``g_d (P)`` and ``g_nb_depth (Hn, Wn)`` (the poses are constants)."""
+    k = "native.cpu.geo_backward"
+    keep, args = _geo_args(k, uv, d, K, viewmat, nb_K, nb_viewmat, nb_depth)
+    g_err = _f(k, "g_err", g_err, args[0])
+    g_d = torch.empty(args[0])
+    g_nb = torch.empty(keep[-1].shape)
+    _lib().geo_backward(
+        *args, float(min_depth), g_err.data_ptr(), g_d.data_ptr(), g_nb.data_ptr(), _nt()
+    )
+    del keep
+    return g_d, g_nb

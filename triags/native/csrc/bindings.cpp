@@ -69,6 +69,27 @@ static void backward(int64_t n, addr splats, addr colors, int C, addr bg, addr o
                        nthreads, fwd, gin, P<float>(grads));
 }
 
+static void footprint_tiles(int64_t n, addr pixels, addr depth, int W, int H, addr K, addr V,
+                            addr Kn, addr Vn, int Wn, int Hn, addr mask) {
+  triags::footprint_tiles(n, P<int64_t>(pixels), P<float>(depth), W, H, P<float>(K), P<float>(V),
+                          P<float>(Kn), P<float>(Vn), Wn, Hn, P<uint8_t>(mask));
+}
+
+static void geo_forward(int64_t n, addr uv, addr d, addr K, addr V, addr Kn, addr Vn, addr Dn,
+                        int Wn, int Hn, float min_depth, addr err, addr valid, int nt) {
+  triags::geo_forward(n, P<float>(uv), P<float>(d), P<float>(K), P<float>(V), P<float>(Kn),
+                      P<float>(Vn), P<float>(Dn), Wn, Hn, min_depth, P<float>(err),
+                      P<uint8_t>(valid), nt);
+}
+
+static void geo_backward(int64_t n, addr uv, addr d, addr K, addr V, addr Kn, addr Vn, addr Dn,
+                         int Wn, int Hn, float min_depth, addr g_err, addr g_d, addr g_Dn,
+                         int nt) {
+  triags::geo_backward(n, P<float>(uv), P<float>(d), P<float>(K), P<float>(V), P<float>(Kn),
+                       P<float>(Vn), P<float>(Dn), Wn, Hn, min_depth, P<float>(g_err),
+                       P<float>(g_d), P<float>(g_Dn), nt);
+}
+
 static triags::Camera camera(addr viewmat, addr K, addr Kinv, int w, int h, float near_plane,
                              float far_plane, float kernel) {
   return triags::make_camera(P<float>(viewmat), P<float>(K), P<float>(Kinv), w, h, near_plane,
@@ -195,6 +216,9 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward", &forward, nogil);
   m.def("backward", &backward, nogil);
   m.def("backward_median", &backward_median, nogil);
+  m.def("footprint_tiles", &footprint_tiles, nogil);
+  m.def("geo_forward", &geo_forward, nogil);
+  m.def("geo_backward", &geo_backward, nogil);
   m.def("sh_forward", &sh_forward, nogil);
   m.def("sh_backward", &sh_backward, nogil);
   m.def("ssim_target_stats", &ssim_target_stats, nogil);

@@ -68,4 +68,22 @@ void ncc_backward(int64_t P, const float* H, const float* uv, const float* ref_g
                   int ref_h, const float* nb_gray, int nb_w, int nb_h, float s_r, float s_n,
                   int radius, const float* g_score, float* g_H, int nthreads);
 
+// PGSR's forward-backward reprojection error (geo.cpp): P reference pixels uv (P, 2) with depths
+// d (P) in the reference (K, V) against the neighbour's depth map Dn (Hn, Wn) (Kn, Vn):
+// err (P) in pixels and valid (P). The backward maps g_err to g_d (P) and g_Dn (Hn, Wn).
+void geo_forward(int64_t P, const float* uv, const float* d, const float* K, const float* V,
+                 const float* Kn, const float* Vn, const float* Dn, int Wn, int Hn,
+                 float min_depth, float* err, uint8_t* valid, int nthreads);
+void geo_backward(int64_t P, const float* uv, const float* d, const float* K, const float* V,
+                  const float* Kn, const float* Vn, const float* Dn, int Wn, int Hn,
+                  float min_depth, const float* g_err, float* g_d, float* g_Dn, int nthreads);
+
+// The neighbour's tiles the multi-view terms read (footprint.cpp): reference pixels (P, 2)
+// int64 (col, row) of depth (H, W) in the reference (K, V) backprojected and projected into the
+// neighbour (Kn, Vn, Wn x Hn); mask (ceil(Hn/16), ceil(Wn/16)) marks the tiles of their bilinear
+// taps. Serial: P is a few thousand pixels.
+void footprint_tiles(int64_t P, const int64_t* pixels, const float* depth, int W, int H,
+                     const float* K, const float* V, const float* Kn, const float* Vn, int Wn,
+                     int Hn, uint8_t* mask);
+
 }  // namespace triags

@@ -1,0 +1,75 @@
+"""The fused forward-backward reprojection kernel against its PyTorch definition
+(``forward_backward(fused=False)``): errors, validity and the gradients to the reference depth
+and the neighbour's depth map, on every pixel and on a pixel list; and the definition runs
+instead whenever a pose carries gradient."""
+
+import pytest
+import torch
+
+from triags.cameras import Camera
+from triags.losses.multiview import forward_backward
+
+
+def _pair(W=48, H=36, skew=0.0):
+    K = torch.tensor([[44.0, skew, 23.5], [0, 46.0, 17.0], [0, 0, 1]])
+    Kn = torch.tensor([[42.0, 0.0, 25.0], [0, 43.0, 18.5], [0, 0, 1]])
+    a = torch.tensor(0.12)
+    Vn = torch.eye(4)
+    Vn[:3, :3] = torch.tensor(
+        [[torch.cos(a), 0, torch.sin(a)], [0, 1, 0], [-torch.sin(a), 0, torch.cos(a)]]
+    )
+    Vn[:3, 3] = torch.tensor([-0.25, 0.03, 0.02])
+    ref = Camera(uid=0, width=W, height=H, K=K, viewmat=torch.eye(4))
+    nb = Camera(uid=1, width=W + 4, height=H - 2, K=Kn, viewmat=Vn)
+    g = torch.Generator().manual_seed(0)
+    yy, xx = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")
+    D = 2.0 + 0.01 * xx + 0.004 * yy + 0.02 * torch.rand(H, W, generator=g)
+    D[5:9, 10:16] = 0.0  # a hole: its pixels and the neighbour pixels reading it are invalid
+    yn, xn = torch.meshgrid(torch.arange(H - 2), torch.arange(W + 4), indexing="ij")
+    Dn = 2.1 + 0.008 * xn - 0.003 * yn + 0.02 * torch.rand(H - 2, W + 4, generator=g)
+    Dn[20:24, 3:12] = 0.0
+    return ref, nb, D.float(), Dn.float()
+
+
+def _run(fused, ref, nb, D, Dn, pixels, keep=None, seed=1):
+    D, Dn = D.clone().requires_grad_(), Dn.clone().requires_grad_()
+    err, valid = forward_backward(ref, D, nb, Dn, pixels=pixels, fused=fused)
+    w = torch.rand(err.shape, generator=torch.Generator().manual_seed(seed))
+    if keep is not None:  # |.| has no gradient direction at 0: float32 and double part there
+        w = w * keep
+    gD, gDn = torch.autograd.grad((w * err).sum(), (D, Dn))
+    return err.detach(), valid, gD, gDn
+
+
+@pytest.mark.parametrize("use_pixels,skew", [(False, 0.0), (False, 1.5), (True, 0.0), (True, 1.5)])
+def test_fused_forward_backward_matches_pytorch(use_pixels, skew):
+    ref, nb, D, Dn = _pair(skew=skew)
+    pix = None
+    if use_pixels:
+        g = torch.Generator().manual_seed(2)
+        pix = torch.stack(
+            [torch.randint(0, 48, (500,), generator=g), torch.randint(0, 36, (500,), generator=g)],
+            -1,
+        )
+    e0, v0, _, _ = _run(False, ref, nb, D, Dn, pix)
+    keep = e0 > 1e-3
+    e0, v0, gD0, gDn0 = _run(False, ref, nb, D, Dn, pix, keep)
+    e1, v1, gD1, gDn1 = _run(True, ref, nb, D, Dn, pix, keep)
+    n = v0.numel()
+    assert 0.5 * n < int(v0.sum()) < n  # most pixels valid, some not (hole, edges)
+    assert int((v0 != v1).sum()) <= max(1, n // 500)  # only a threshold hit by rounding
+    both = v0 & v1
+    assert e0[both].max() > 0.05  # the depths disagree: real errors
+    assert (e0[both] - e1[both]).abs().max() < 2e-3
+    for a, b in ((gD0, gD1), (gDn0, gDn1)):
+        assert a.abs().max() > 0
+        assert ((a - b).abs().max() / a.abs().max()) < 1e-4
+
+
+def test_pose_gradients_take_the_pytorch_definition():
+    ref, nb, D, Dn = _pair()
+    V = nb.viewmat.clone().requires_grad_()
+    nb_g = Camera(uid=1, width=nb.width, height=nb.height, K=nb.K, viewmat=V)
+    err, valid = forward_backward(ref, D, nb_g, Dn)  # fused by default: must fall back
+    (gV,) = torch.autograd.grad(err.sum(), V)
+    assert valid.any() and gV.abs().max() > 0

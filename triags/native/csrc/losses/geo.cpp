@@ -1,0 +1,189 @@
+// PGSR's forward-backward reprojection error (triags/losses/multiview.py, forward_backward),
+// fused, forward and reverse mode, one reference pixel per iteration. For pixel (u, v) with
+// reference depth d:
+//   X   = d K^-1 (u, v, 1)             the surface point in the reference camera frame;
+//   Xn  = M X + b                       the same point in the neighbour's frame (M = Rn R^T,
+//                                       b = tn - M t), projected to (un, vn);
+//   zn  = 1 / bilinear(1 / Dn)(un, vn)  the neighbour's depth there, interpolated in inverse
+//                                       depth (grid_sample: border padding for the values,
+//                                       every weighted tap positive);
+//   Xb  = M^T (zn Kn^-1 (un, vn, 1) - b) the neighbour's surface point, back in the reference
+//                                       frame, projected to (ub, vb);
+//   err = |(ub, vb) - (u, v)|, zero where the pixel is not valid (d, the depth in the
+//         neighbour and zn above min_depth, (un, vn) at least half a pixel inside, taps full).
+// The backward reaches d and the neighbour's depth map (four taps per pixel); the poses are
+// constants here (the PyTorch definition runs when they carry gradient). Double inside.
+#include <cmath>
+#include <cstdint>
+
+#include "losses_cpu.h"
+
+namespace triags {
+namespace {
+
+struct Rig {
+  double fx, fy, cx, cy, sk;      // reference intrinsics
+  double nfx, nfy, ncx, ncy, nsk;  // neighbour intrinsics
+  double M[3][3], b[3];
+};
+
+inline Rig load_rig(const float* K, const float* V, const float* Kn, const float* Vn) {
+  Rig r;
+  r.fx = K[0], r.sk = K[1], r.cx = K[2], r.fy = K[4], r.cy = K[5];
+  r.nfx = Kn[0], r.nsk = Kn[1], r.ncx = Kn[2], r.nfy = Kn[4], r.ncy = Kn[5];
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) {
+      r.M[i][j] = 0.0;
+      for (int k = 0; k < 3; ++k) r.M[i][j] += (double)Vn[4 * i + k] * V[4 * j + k];
+    }
+  for (int i = 0; i < 3; ++i)
+    r.b[i] = Vn[4 * i + 3] - (r.M[i][0] * V[3] + r.M[i][1] * V[7] + r.M[i][2] * V[11]);
+  return r;
+}
+
+// Gradient of (g_u, g_v) at the pixel of camera-frame point X (intrinsics f, s, with z != 0).
+inline void pix_grad(double fx, double fy, double sk, const double X[3], double gu, double gv,
+                     double g[3]) {
+  const double iz = 1.0 / X[2];
+  g[0] = gu * fx * iz;
+  g[1] = (gu * sk + gv * fy) * iz;
+  g[2] = -(gu * (fx * X[0] + sk * X[1]) + gv * fy * X[1]) * iz * iz;
+}
+
+inline double zsafe(double z) { return std::fabs(z) < 1e-12 ? 1e-12 : z; }
+
+struct Eval {
+  bool valid;
+  double err;
+  double r[3], X[3], Xn[3], un, vn, ax, ay, inv[4], zn, rn[3], Xb[3], ub, vb;
+  int64_t idx[4];  // the taps' flat indices (border-clamped)
+  bool pos[4];
+};
+
+inline Eval eval(const Rig& g, double u, double v, double d, const float* Dn, int Wn, int Hn,
+                 double min_depth) {
+  Eval e;
+  e.valid = false;
+  e.err = 0.0;
+  const double y = (v - g.cy) / g.fy;
+  e.r[0] = (u - g.cx - g.sk * y) / g.fx;
+  e.r[1] = y;
+  e.r[2] = 1.0;
+  for (int i = 0; i < 3; ++i) e.X[i] = d * e.r[i];
+  for (int i = 0; i < 3; ++i)
+    e.Xn[i] = g.M[i][0] * e.X[0] + g.M[i][1] * e.X[1] + g.M[i][2] * e.X[2] + g.b[i];
+  const double z = zsafe(e.Xn[2]);
+  e.un = g.nfx * e.Xn[0] / z + g.nsk * e.Xn[1] / z + g.ncx;
+  e.vn = g.nfy * e.Xn[1] / z + g.ncy;
+  if (!(d > min_depth && e.Xn[2] > min_depth)) return e;
+  if (!(e.un >= 0.5 && e.un <= Wn - 0.5 && e.vn >= 0.5 && e.vn <= Hn - 0.5)) return e;
+  const double fu = e.un - 0.5, fv = e.vn - 0.5;
+  const double x0f = std::floor(fu), y0f = std::floor(fv);
+  e.ax = fu - x0f;
+  e.ay = fv - y0f;
+  const int64_t x0 = (int64_t)x0f, y0 = (int64_t)y0f;
+  const int64_t xs[2] = {x0, x0 + 1}, ys[2] = {y0, y0 + 1};
+  const double w4[4] = {(1 - e.ax) * (1 - e.ay), e.ax * (1 - e.ay), (1 - e.ax) * e.ay,
+                        e.ax * e.ay};
+  double full = 0.0, sinv = 0.0;
+  for (int q = 0; q < 4; ++q) {
+    const int64_t xq = xs[q & 1], yq = ys[q >> 1];
+    const bool in = xq >= 0 && xq < Wn && yq >= 0 && yq < Hn;  // zero padding for coverage
+    const int64_t xc = xq < 0 ? 0 : (xq >= Wn ? Wn - 1 : xq);    // border padding for values
+    const int64_t yc = yq < 0 ? 0 : (yq >= Hn ? Hn - 1 : yq);
+    e.idx[q] = yc * Wn + xc;
+    const double t = Dn[e.idx[q]];
+    e.pos[q] = t > 0.0;
+    e.inv[q] = e.pos[q] ? 1.0 / t : 0.0;
+    if (in && e.pos[q]) full += w4[q];
+    sinv += w4[q] * e.inv[q];
+  }
+  if (!(full > 1.0 - 1e-6 && sinv > 0.0)) return e;
+  e.zn = 1.0 / sinv;
+  if (!(e.zn > min_depth)) return e;
+  const double yn = (e.vn - g.ncy) / g.nfy;
+  e.rn[0] = (e.un - g.ncx - g.nsk * yn) / g.nfx;
+  e.rn[1] = yn;
+  e.rn[2] = 1.0;
+  double q[3];
+  for (int i = 0; i < 3; ++i) q[i] = e.zn * e.rn[i] - g.b[i];
+  for (int i = 0; i < 3; ++i) e.Xb[i] = g.M[0][i] * q[0] + g.M[1][i] * q[1] + g.M[2][i] * q[2];
+  const double zb = zsafe(e.Xb[2]);
+  e.ub = g.fx * e.Xb[0] / zb + g.sk * e.Xb[1] / zb + g.cx;
+  e.vb = g.fy * e.Xb[1] / zb + g.cy;
+  e.err = std::sqrt((e.ub - u) * (e.ub - u) + (e.vb - v) * (e.vb - v));
+  e.valid = true;
+  return e;
+}
+
+}  // namespace
+
+void geo_forward(int64_t P, const float* uv, const float* d, const float* K, const float* V,
+                 const float* Kn, const float* Vn, const float* Dn, int Wn, int Hn,
+                 float min_depth, float* err, uint8_t* valid, int nthreads) {
+  const Rig g = load_rig(K, V, Kn, Vn);
+#pragma omp parallel for num_threads(nthreads) schedule(static)
+  for (int64_t p = 0; p < P; ++p) {
+    const Eval e = eval(g, uv[2 * p], uv[2 * p + 1], d[p], Dn, Wn, Hn, min_depth);
+    err[p] = e.valid ? (float)e.err : 0.0f;
+    valid[p] = e.valid;
+  }
+}
+
+void geo_backward(int64_t P, const float* uv, const float* d, const float* K, const float* V,
+                  const float* Kn, const float* Vn, const float* Dn, int Wn, int Hn,
+                  float min_depth, const float* g_err, float* g_d, float* g_Dn, int nthreads) {
+  const Rig g = load_rig(K, V, Kn, Vn);
+  for (int64_t i = 0; i < (int64_t)Wn * Hn; ++i) g_Dn[i] = 0.0f;
+  // per pixel in parallel, the taps' gradients added afterwards in pixel order (no races, the
+  // same sums for any thread count)
+  float* taps = new float[4 * P + 1];
+  int64_t* where = new int64_t[4 * P + 1];
+#pragma omp parallel for num_threads(nthreads) schedule(static)
+  for (int64_t p = 0; p < P; ++p) {
+    g_d[p] = 0.0f;
+    for (int q = 0; q < 4; ++q) taps[4 * p + q] = 0.0f, where[4 * p + q] = -1;
+    const double gerr = g_err[p];
+    if (gerr == 0.0) continue;
+    const double u = uv[2 * p], v = uv[2 * p + 1];
+    const Eval e = eval(g, u, v, d[p], Dn, Wn, Hn, min_depth);
+    if (!e.valid || !(e.err > 0.0)) continue;  // |.| at 0: no gradient (as torch's norm)
+    const double gub = gerr * (e.ub - u) / e.err, gvb = gerr * (e.vb - v) / e.err;
+    double gXb[3];
+    pix_grad(g.fx, g.fy, g.sk, e.Xb, gub, gvb, gXb);
+    double gq[3];  // Xb = M^T q  ->  g_q = M g_Xb
+    for (int i = 0; i < 3; ++i) gq[i] = g.M[i][0] * gXb[0] + g.M[i][1] * gXb[1] + g.M[i][2] * gXb[2];
+    // q = zn rn - b; rn = ((un - ncx - nsk yn) / nfx, yn, 1), yn = (vn - ncy) / nfy
+    const double gzn = gq[0] * e.rn[0] + gq[1] * e.rn[1] + gq[2];
+    const double grx = e.zn * gq[0], gry = e.zn * gq[1] - e.zn * gq[0] * g.nsk / g.nfx;
+    double gun = grx / g.nfx, gvn = gry / g.nfy;
+    // zn = 1 / sinv, sinv = sum w_q(ax, ay) inv_q
+    const double gs = -gzn * e.zn * e.zn;
+    const double ax = e.ax, ay = e.ay;
+    const double w4[4] = {(1 - ax) * (1 - ay), ax * (1 - ay), (1 - ax) * ay, ax * ay};
+    const double* iv = e.inv;
+    gun += gs * ((1 - ay) * (iv[1] - iv[0]) + ay * (iv[3] - iv[2]));
+    gvn += gs * ((1 - ax) * (iv[2] - iv[0]) + ax * (iv[3] - iv[1]));
+    for (int q = 0; q < 4; ++q) {
+      if (!e.pos[q]) continue;  // inv = 0 there, a constant
+      const double t = Dn[e.idx[q]];
+      taps[4 * p + q] = (float)(-gs * w4[q] / (t * t));
+      where[4 * p + q] = e.idx[q];
+    }
+    // (un, vn) = pi_n(Xn), Xn = M X + b, X = d r
+    double gXn[3];
+    pix_grad(g.nfx, g.nfy, g.nsk, e.Xn, gun, gvn, gXn);
+    double gd = 0.0;
+    for (int j = 0; j < 3; ++j) {
+      const double gX = g.M[0][j] * gXn[0] + g.M[1][j] * gXn[1] + g.M[2][j] * gXn[2];
+      gd += gX * e.r[j];
+    }
+    g_d[p] = (float)gd;
+  }
+  for (int64_t i = 0; i < 4 * P; ++i)
+    if (where[i] >= 0) g_Dn[where[i]] += taps[i];
+  delete[] taps;
+  delete[] where;
+}
+
+}  // namespace triags
