@@ -106,18 +106,17 @@ def frame_similarity(initial, refined) -> tuple[float, np.ndarray, np.ndarray]:
 def map_cameras(cameras, similarity) -> list:
     """``cameras`` carried by the world similarity ``X' = s R X + t``: the same images (a
     pinhole view is unchanged when the camera frame is scaled with the world)."""
+    from .poses import map_viewmats
+
+    cameras = list(cameras)
+    if not cameras:
+        return []
     s, R, t = similarity
-    R = torch.as_tensor(R, dtype=torch.float64)
-    t = torch.as_tensor(t, dtype=torch.float64)
-    out = []
-    for c in cameras:
-        V = c.viewmat.double()
-        Rn = V[:3, :3] @ R.T
-        W = torch.eye(4, dtype=torch.float64)
-        W[:3, :3] = Rn
-        W[:3, 3] = s * V[:3, 3] - Rn @ t
-        out.append(replace(c, viewmat=W))
-    return out
+    V = torch.stack([c.viewmat.detach().cpu().double() for c in cameras]).numpy()
+    R = torch.as_tensor(R, dtype=torch.float64).numpy()
+    t = torch.as_tensor(t, dtype=torch.float64).numpy()
+    W = torch.from_numpy(map_viewmats(V, (float(s), R, t)))
+    return [replace(c, viewmat=w) for c, w in zip(cameras, W)]
 
 
 def _downsample(img: torch.Tensor, h: int, w: int) -> torch.Tensor:
