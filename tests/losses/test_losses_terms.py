@@ -146,9 +146,9 @@ def _region_run(region, clear):
     j = terms.pick_neighbor(state, 7, 2, gen)
     pix = terms.region_pixels(state, ref, gen)
     nb = render(cams[j])
-    tiles = terms.neighbor_tiles(cams[2], ref, cams[j], pix)
+    tiles = terms.neighbor_pixels(cams[2], ref, cams[j], pix)
     if clear:
-        keep = tiles.repeat_interleave(16, 0).repeat_interleave(16, 1)[..., None]
+        keep = tiles[..., None]
         d = (nb.median_depth.detach() * keep).requires_grad_(True)
         nb = SimpleNamespace(median_depth=d, depth=d, normal=nb.normal)
     loss, log = terms(
@@ -158,7 +158,7 @@ def _region_run(region, clear):
     return pix, tiles, loss.detach(), log, ref.median_depth.grad, nb.median_depth.grad
 
 
-def test_region_terms_read_only_the_tiles_the_neighbour_renders():
+def test_region_terms_read_only_the_pixels_the_neighbour_renders():
     pix, tiles, l_full, log_full, g_full, gn_full = _region_run(0.25, clear=False)
     _, tiles2, l_sparse, log_sparse, g_sparse, gn_sparse = _region_run(0.25, clear=True)
     assert torch.equal(tiles, tiles2)
@@ -171,9 +171,9 @@ def test_region_terms_read_only_the_tiles_the_neighbour_renders():
     assert log_full["tggc_valid"] == log_sparse["tggc_valid"]
     assert torch.equal(l_full, l_sparse)
     assert torch.equal(g_full, g_sparse)
-    keep = tiles.repeat_interleave(16, 0).repeat_interleave(16, 1)[..., None]
+    keep = tiles[..., None]
     assert gn_full.abs().sum() > 0
-    assert torch.count_nonzero(gn_full * ~keep) == 0  # no gradient outside the rendered tiles
+    assert torch.count_nonzero(gn_full * ~keep) == 0  # no gradient outside the rendered pixels
     assert torch.allclose(gn_full * keep, gn_sparse)
 
 
@@ -191,7 +191,7 @@ def test_region_one_keeps_every_pixel():
     gen = torch.Generator().manual_seed(0)
     assert terms.region == 1.0
     assert terms.region_pixels(state, render(cams[0]), gen) is None
-    assert terms.neighbor_tiles(cams[0], render(cams[0]), cams[1], None) is None
+    assert terms.neighbor_pixels(cams[0], render(cams[0]), cams[1], None) is None
     cpu_terms = MultiViewTerms(
         MultiViewConfig(enabled=True),
         TGGCConfig(),

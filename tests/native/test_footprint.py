@@ -9,7 +9,7 @@ import torch
 from tests.helpers.cameras import ring_pose
 from triags.losses.multiview import neighbor_footprint
 from triags.native import cpu as kernels
-from triags.render import sample_tiles
+from triags.render import pixel_tiles, sample_pixels, sample_tiles
 
 
 def _depth(W, H, seed):
@@ -39,7 +39,13 @@ def test_footprint_kernel_matches_the_pytorch_definition():
             -1,
         )
         want = sample_tiles(neighbor_footprint(ref, D, nb, pix), nb.width, nb.height)
-        got = kernels.footprint_tiles(pix, D, K, vm, Kn, vn, nb.width, nb.height)
+        got, got_px = kernels.footprint_tiles(
+            pix, D, K, vm, Kn, vn, nb.width, nb.height, with_pixels=True
+        )
+        want_px = sample_pixels(neighbor_footprint(ref, D, nb, pix), nb.width, nb.height)
+        assert not (want_px & ~got_px).any()  # never a tap fewer
+        assert int((got_px & ~want_px).sum()) <= 0.01 * int(want_px.sum())
+        assert torch.equal(got, pixel_tiles(got_px))
         assert got.shape == (math.ceil((H - 6) / 16), math.ceil((W + 10) / 16))
         assert 0 < int(want.sum()) < want.numel()  # some tiles reached, not all
         assert not (want & ~got).any()  # never a tile fewer

@@ -108,3 +108,49 @@ def test_sample_tiles_marks_every_bilinear_tap():
 def test_bad_tile_mask_is_a_clear_error(view):
     with pytest.raises(ValueError, match="tile_mask must be a \\(3, 5\\) bool tensor"):
         rasterize(*view, backend="cpu", tile_mask=torch.ones(2, 5, dtype=torch.bool))
+
+
+def test_pixel_mask_renders_those_pixels_exactly(view, scene, camera):
+    from triags.render import sample_pixels
+
+    W, H = view[-2], view[-1]
+    g = torch.Generator().manual_seed(7)
+    uv = torch.rand(60, 2, generator=g) * torch.tensor([W, H])
+    pm = sample_pixels(uv, W, H)
+    assert 60 < int(pm.sum()) <= 240
+    full, g_full = _run("cpu", view, pm, None)
+    for kw in ({"pixel_mask": pm}, {"pixel_mask": pm, "median_only": True}):
+        a = [t.clone().requires_grad_() if i < 6 else t for i, t in enumerate(view)]
+        r = rasterize(*a, backend="cpu", **kw)
+        outs = ("median_depth",) if kw.get("median_only") else OUTS
+        for o in outs:
+            x, y = getattr(full, o), getattr(r, o)
+            assert torch.equal(x[pm], y[pm]), o
+            if o != "color":
+                assert torch.count_nonzero(y[~pm]) == 0, o
+        gen = torch.Generator().manual_seed(3)
+        loss = sum(
+            (torch.randn(getattr(r, o).shape, generator=gen) * getattr(r, o) * pm[..., None]).sum()
+            for o in OUTS
+            if getattr(r, o) is not None
+        )
+        if not kw.get("median_only"):
+            grads = torch.autograd.grad(loss, a[:6])
+            for name, x, y in zip(
+                ("means", "quats", "scales", "opac", "colors", "vm"), g_full, grads
+            ):
+                assert x.abs().max() > 0, name
+                assert ((x - y).abs().max() / x.abs().max()) < 1e-6, name
+    # the reference backend clears the same pixels after a full render
+    ref = rasterize(*view, backend="reference", pixel_mask=pm)
+    assert torch.count_nonzero(ref.alpha[~pm]) == 0
+    assert (ref.alpha[pm] - full.alpha[pm]).abs().max() < 1e-5
+
+
+def test_sample_pixels_marks_every_bilinear_tap():
+    from triags.render import sample_pixels
+
+    m = sample_pixels(torch.tensor([[3.2, 2.0], [-5.0, 1.0]]), 8, 6)
+    want = torch.zeros(6, 8, dtype=torch.bool)
+    want[1:3, 2:4] = True  # taps at columns 2, 3 and rows 1, 2
+    assert torch.equal(m, want)

@@ -10,8 +10,8 @@ timings). A step of the trainer::
     j = terms.pick_neighbor(state, step, i, generator)  # None: nothing to do this step
     if j is not None:
         pix = terms.region_pixels(state, render, generator)  # None: every pixel
-        tiles = terms.neighbor_tiles(cameras[i], render, cameras[j], pix)
-        nb_render = render(cameras[j], tiles)           # the only extra render, as in PGSR/TriaGS
+        mask = terms.neighbor_pixels(cameras[i], render, cameras[j], pix)
+        nb_render = render(cameras[j], mask)            # the only extra render, as in PGSR/TriaGS
         loss, log = terms(state, step, cameras, i, render, j, nb_render, image_i, image_j,
                           generator, pixels=pix)
 
@@ -29,7 +29,7 @@ from pathlib import Path
 
 import torch
 
-from ..render import sample_tiles
+from ..render import sample_pixels
 from .multiview import MultiViewConfig, multiview_losses, neighbor_footprint, to_gray
 from .neighbors import save_neighbors, select_neighbors
 from .triangulation import (
@@ -206,9 +206,10 @@ class MultiViewTerms:
         return torch.stack([cols, rows], -1)
 
     @staticmethod
-    def neighbor_tiles(cam, render, nb_cam, pixels) -> torch.Tensor | None:
-        """The neighbour's tiles that the reference ``pixels`` reach through the rendered
-        depth (their bilinear taps): the neighbour render's ``tile_mask``; None for all."""
+    def neighbor_pixels(cam, render, nb_cam, pixels) -> torch.Tensor | None:
+        """The neighbour's pixels that the reference ``pixels`` reach through the rendered
+        depth (their bilinear taps; a superset by a tap at most where rounding could decide):
+        the neighbour render's ``pixel_mask``; None for all."""
         if pixels is None:
             return None
         from .. import native
@@ -226,9 +227,10 @@ class MultiViewTerms:
                 f32(nb_cam.viewmat),
                 nb_cam.width,
                 nb_cam.height,
-            )
+                with_pixels=True,
+            )[1]
         uv = neighbor_footprint(cam, D, nb_cam, pixels)
-        return sample_tiles(uv, nb_cam.width, nb_cam.height)
+        return sample_pixels(uv, nb_cam.width, nb_cam.height)
 
     def __call__(
         self,

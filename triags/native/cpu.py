@@ -345,17 +345,23 @@ def forward_buffers(width: int, height: int, C: int):
     return color, alpha, depth, median, nimg, t_final, nnorm, last, medpos
 
 
-def composite_forward(bins: TileBins, colors, bg, median_only: bool = False):
+def composite_forward(bins: TileBins, colors, bg, median_only: bool = False, pixel_mask=None):
     """Front-to-back compositing. Returns ``color, alpha, depth, median, normal`` images and the
     per-pixel ``t_final, nnorm, last, medpos`` the backward needs (see :func:`forward_buffers`).
     ``median_only``: each pixel stops once its median is settled; only ``median`` and ``medpos``
     are the full pass's (the other images hold nothing composited); the backward is
-    :func:`composite_backward_median`."""
+    :func:`composite_backward_median`. ``pixel_mask`` ((H, W) bool, or None for all): the
+    pixels it clears composite nothing and come out empty."""
     k = "native.cpu.composite_forward"
     colors = _f(k, "colors", colors, bins.n, None)
     C = colors.shape[1]
     bg = _f(k, "background", bg, C)
     W, H = bins.width, bins.height
+    pm_addr = 0
+    if pixel_mask is not None:
+        pixel_mask = tensor(k, "pixel_mask", pixel_mask, (H, W), torch.bool, "cpu")
+        pixel_mask = pixel_mask.to(torch.uint8).contiguous()
+        pm_addr = pixel_mask.data_ptr()
     out = forward_buffers(W, H, C)
     color, alpha, depth, median, nimg, t_final, nnorm, last, medpos = out
     stats = torch.zeros(3, dtype=torch.int64) if STATS is not None else None
@@ -380,6 +386,7 @@ def composite_forward(bins: TileBins, colors, bg, median_only: bool = False):
         medpos.data_ptr(),
         stats.data_ptr() if stats is not None else 0,
         bool(median_only),
+        pm_addr,
     )
     if stats is not None:
         STATS["lanes"] = STATS.get("lanes", 0) + int(stats[0])
@@ -792,11 +799,15 @@ def composite_backward_median(bins: TileBins, C: int, medpos, g_median):
 
 
 # -- losses: the multi-view terms' neighbour footprint ------------------------------------------
-def footprint_tiles(pixels, depth, K, viewmat, nb_K, nb_viewmat, nb_width: int, nb_height: int):
+def footprint_tiles(
+    pixels, depth, K, viewmat, nb_K, nb_viewmat, nb_width: int, nb_height: int, with_pixels=False
+):
     """The (ceil(Hn/16), ceil(Wn/16)) bool mask of the neighbour tiles holding the bilinear taps
     of where the reference ``pixels`` ((P, 2) int64 (col, row)) land through the reference
     ``depth`` ((H, W) float32); what ``neighbor_footprint`` + ``sample_tiles`` give, or a
-    superset at tile edges (csrc/losses/footprint.cpp)."""
+    superset at tile edges (csrc/losses/footprint.cpp). ``with_pixels``: also the (Hn, Wn) bool
+    mask of the taps themselves (``sample_pixels``' definition, or a superset), as ``(tiles,
+    pixels)``."""
     k = "native.cpu.footprint_tiles"
     pixels = tensor(k, "pixels", pixels, (None, 2), torch.int64, "cpu")
     depth = _f(k, "depth", depth, None, None)
@@ -804,6 +815,7 @@ def footprint_tiles(pixels, depth, K, viewmat, nb_K, nb_viewmat, nb_width: int, 
     viewmat, nb_viewmat = _f(k, "viewmat", viewmat, 4, 4), _f(k, "nb_viewmat", nb_viewmat, 4, 4)
     gy, gx = (nb_height + 15) // 16, (nb_width + 15) // 16
     mask = torch.empty(gy, gx, dtype=torch.uint8)
+    pmask = torch.empty(nb_height, nb_width, dtype=torch.uint8) if with_pixels else None
     H, W = depth.shape
     _lib().footprint_tiles(
         pixels.shape[0],
@@ -818,8 +830,9 @@ def footprint_tiles(pixels, depth, K, viewmat, nb_K, nb_viewmat, nb_width: int, 
         int(nb_width),
         int(nb_height),
         mask.data_ptr(),
+        pmask.data_ptr() if with_pixels else 0,
     )
-    return mask.bool()
+    return (mask.bool(), pmask.bool()) if with_pixels else mask.bool()
 
 
 # -- losses: PGSR's forward-backward reprojection ----------------------------------------------

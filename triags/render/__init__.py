@@ -64,6 +64,8 @@ __all__ = [
     "rasterize",
     "render_camera",
     "sample_tiles",
+    "sample_pixels",
+    "pixel_tiles",
     "RenderResult",
     "BackendError",
     "available_backends",
@@ -225,6 +227,7 @@ def rasterize(
     backend="auto",
     tile_mask=None,
     median_only=False,
+    pixel_mask=None,
 ) -> RenderResult:
     """Render N Gaussians into one pinhole view.
 
@@ -243,6 +246,10 @@ def rasterize(
             its median is settled and the backward touches only the median Gaussians' depth
             planes (a neighbour view whose median depth is all a loss reads); the other
             backends render everything and drop the rest (the same median).
+        pixel_mask: optional (H, W) bool: render only these pixels, the rest come out as an
+            empty tile's (and send no gradient); implies the tiles holding them (and the
+            ``tile_mask`` if one is given too). On the CPU backend the left-out pixels cost
+            nothing. :func:`sample_pixels` builds one.
     Returns:
         :class:`RenderResult`.
     Raises:
@@ -275,6 +282,15 @@ def rasterize(
                 f"image, got {getattr(tile_mask, 'shape', type(tile_mask))}"
             )
         tile_mask = tile_mask.to(torch.bool)
+    if pixel_mask is not None:
+        if not isinstance(pixel_mask, torch.Tensor) or tuple(pixel_mask.shape) != (height, width):
+            raise ValueError(
+                f"rasterize: pixel_mask must be a ({height}, {width}) bool tensor for a "
+                f"{width}x{height} image, got {getattr(pixel_mask, 'shape', type(pixel_mask))}"
+            )
+        pixel_mask = pixel_mask.to(torch.bool)
+        tiles = pixel_tiles(pixel_mask)
+        tile_mask = tiles if tile_mask is None else tile_mask & tiles.to(tile_mask.device)
     dt = means.dtype if backend == "reference" else torch.float32
     cast = lambda t: None if t is None else t.to(dt)  # noqa: E731
     means, quats, scales, opacities, colors, viewmat, K, filter_3d = map(
@@ -318,10 +334,18 @@ def rasterize(
     else:
         from . import cpu
 
-        out = cpu.composite(p, width, height, bg, grad_tap, tile_mask, bool(median_only))
-        tile_mask = None  # skipped inside
-    if tile_mask is not None:
-        out = _clear_tiles(out, tile_mask.to(means.device), width, height, bg)
+        pm = None if pixel_mask is None else pixel_mask.cpu()
+        out = cpu.composite(p, width, height, bg, grad_tap, tile_mask, bool(median_only), pm)
+        tile_mask = pixel_mask = None  # skipped inside
+    if tile_mask is not None or pixel_mask is not None:
+        keep = None
+        if tile_mask is not None:
+            keep = tile_mask.to(means.device).repeat_interleave(TILE, 0)
+            keep = keep.repeat_interleave(TILE, 1)[:height, :width]
+        if pixel_mask is not None:
+            pm = pixel_mask.to(means.device)
+            keep = pm if keep is None else keep & pm
+        out = _clear_pixels(out, keep, bg)
     color, alpha, depth, med, normal = out
     if median_only:
         color = alpha = depth = normal = None
@@ -339,13 +363,40 @@ def rasterize(
     )
 
 
-def _clear_tiles(out, tile_mask, width: int, height: int, bg):
-    """The composite's images outside ``tile_mask`` set to what an empty tile renders."""
-    keep = tile_mask.repeat_interleave(TILE, 0).repeat_interleave(TILE, 1)[:height, :width]
+def _clear_pixels(out, keep, bg):
+    """The composite's images outside ``keep`` ((H, W) bool) set to what an empty tile
+    renders."""
     keep = keep[..., None]
     color, *rest = out
     color = torch.where(keep, color, bg.to(color.dtype).expand_as(color))
     return (color, *(torch.where(keep, t, torch.zeros_like(t)) for t in rest))
+
+
+def pixel_tiles(pixel_mask: torch.Tensor) -> torch.Tensor:
+    """The (ceil(H/16), ceil(W/16)) tiles holding any pixel of an (H, W) bool mask."""
+    H, W = pixel_mask.shape
+    gy, gx = (H + TILE - 1) // TILE, (W + TILE - 1) // TILE
+    pad = torch.zeros(gy * TILE, gx * TILE, dtype=torch.bool, device=pixel_mask.device)
+    pad[:H, :W] = pixel_mask
+    return pad.reshape(gy, TILE, gx, TILE).any(3).any(1)
+
+
+def sample_pixels(uv: torch.Tensor, width: int, height: int) -> torch.Tensor:
+    """The (H, W) bool mask of the pixels a bilinear sampler reads at the continuous pixel
+    coordinates ``uv (..., 2)`` (pixel centres at +0.5; its four taps); points outside the image
+    mark nothing. What :func:`rasterize`'s ``pixel_mask`` needs so that every tap read at
+    ``uv`` is rendered."""
+    uv = uv.detach().reshape(-1, 2)
+    uv = uv[torch.isfinite(uv).all(-1)].clamp(-2.0, 2.0 * max(width, height) + 2.0)
+    x0 = torch.floor(uv[:, 0] - 0.5).long()
+    y0 = torch.floor(uv[:, 1] - 0.5).long()
+    x = torch.stack([x0, x0 + 1, x0, x0 + 1], -1)
+    y = torch.stack([y0, y0, y0 + 1, y0 + 1], -1)
+    ok = (x >= 0) & (x < width) & (y >= 0) & (y < height)
+    idx = torch.where(ok, y * width + x, height * width)  # outside: a spare slot
+    mask = torch.zeros(height * width + 1, dtype=torch.bool, device=uv.device)
+    mask[idx.reshape(-1)] = True
+    return mask[:-1].reshape(height, width)
 
 
 def sample_tiles(uv: torch.Tensor, width: int, height: int) -> torch.Tensor:
@@ -376,11 +427,12 @@ def render_camera(
     kernel_size: float = 0.0,
     tile_mask=None,
     median_only=False,
+    pixel_mask=None,
 ) -> RenderResult:
     """Render Gaussians (``inputs``: :func:`rasterize`'s keyword arguments for them, as
     ``GaussianModel.render_inputs()`` gives) into a :class:`triags.cameras.Camera`, on the
-    Gaussians' device. ``background`` (3,) or None; ``tile_mask``, ``median_only`` as
-    :func:`rasterize`."""
+    Gaussians' device. ``background`` (3,) or None; ``tile_mask``, ``median_only``,
+    ``pixel_mask`` as :func:`rasterize`."""
     dev = inputs["means"].device
     bg = (
         None
@@ -398,4 +450,5 @@ def render_camera(
         backend=backend,
         tile_mask=tile_mask,
         median_only=median_only,
+        pixel_mask=pixel_mask,
     )

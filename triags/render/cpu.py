@@ -149,6 +149,7 @@ class _Composite(torch.autograd.Function):
         height,
         tile_mask,
         median_only=False,
+        pixel_mask=None,
     ):
         colors, bg = _c(colors), _c(bg)
         bins = kernels.bin_splats(
@@ -167,7 +168,7 @@ class _Composite(torch.autograd.Function):
             tile_mask,
         )
         (color, alpha, depth, median, nimg, t_final, nnorm, last, medpos) = (
-            kernels.composite_forward(bins, colors, bg, median_only)
+            kernels.composite_forward(bins, colors, bg, median_only, pixel_mask)
         )
         ctx.save_for_backward(colors, bg, alpha, depth, nimg, t_final, nnorm, last, medpos)
         ctx.bins = bins
@@ -184,7 +185,7 @@ class _Composite(torch.autograd.Function):
             if g_median is None:
                 g_median = torch.zeros(bins.height, bins.width, 1)
             grads = kernels.composite_backward_median(bins, colors.shape[1], medpos, _c(g_median))
-            return split_grads(grads, None) + (None, None)
+            return split_grads(grads, None) + (None, None, None)
         g_color, g_alpha, g_depth, g_median, g_normal = image_grads(
             (g_color, g_alpha, g_depth, g_median, g_normal), bins.height, bins.width, colors
         )
@@ -206,7 +207,7 @@ class _Composite(torch.autograd.Function):
             g_median,
             g_normal,
         )
-        return split_grads(grads, g_bg) + (None, None)
+        return split_grads(grads, g_bg) + (None, None, None)
 
 
 KGRAD = 13  # fixed part of the per-Gaussian gradient record (csrc/cpu/raster_cpu.h)
@@ -259,12 +260,14 @@ def composite(
     grad_tap: torch.Tensor | None,
     tile_mask: torch.Tensor | None = None,
     median_only: bool = False,
+    pixel_mask: torch.Tensor | None = None,
 ):
     """Same contract as :func:`triags.render.reference.composite`, in C++; ``tile_mask``
     ((tiles_y, tiles_x) bool) renders only the tiles it sets (the others come out empty: the
     background colour, zero alpha, depth and normal) and costs only theirs. ``median_only``:
     only the median depth is computed (the other four outputs hold nothing composited), each
-    pixel stopping once its median is settled."""
+    pixel stopping once its median is settled. ``pixel_mask`` ((H, W) bool): only those pixels
+    composite (the others come out empty, like a cleared tile's)."""
     means2d, tap_abs = tap_inputs(p, grad_tap)
     return _Composite.apply(
         means2d,
@@ -283,6 +286,7 @@ def composite(
         height,
         tile_mask,
         median_only,
+        pixel_mask,
     )
 
 

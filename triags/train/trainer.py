@@ -374,9 +374,11 @@ class Trainer:
         tile_mask=None,
         geometry_only=False,
         median_only=False,
+        pixel_mask=None,
     ):
         """Render one view with the current model (a ``triags.render.RenderResult``);
-        ``tile_mask`` renders only those tiles (``triags.render.rasterize``); ``geometry_only``
+        ``tile_mask`` / ``pixel_mask`` render only those tiles / pixels
+        (``triags.render.rasterize``); ``geometry_only``
         renders depth, normals and alpha with a constant black colour; ``median_only`` the
         median depth alone (the multi-view terms' neighbour views, whose median depth is all
         a loss reads)."""
@@ -391,6 +393,7 @@ class Trainer:
             kernel_size=self.cfg.kernel_size,
             tile_mask=tile_mask,
             median_only=median_only,
+            pixel_mask=pixel_mask,
         )
 
     def _next_camera(self):
@@ -486,7 +489,7 @@ class Trainer:
         t0 = time.perf_counter()
         nb_render = self.render(
             cams[j],
-            tile_mask=terms.neighbor_tiles(cams[i], render, cams[j], pix),
+            pixel_mask=terms.neighbor_pixels(cams[i], render, cams[j], pix),
             geometry_only=True,
             median_only=True,
         )

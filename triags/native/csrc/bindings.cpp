@@ -39,13 +39,14 @@ static void fill_tiles(int64_t m, addr sorted_ids, addr rect, int w, int h, addr
 static void forward(addr splats, addr colors, int C, addr bg, addr offsets, addr list, int w,
                     int h, int nthreads, addr color, addr alpha, addr depth, addr median,
                     addr normal, addr t_final, addr nnorm, addr last, addr medpos,
-                    addr stats, bool median_only) {
+                    addr stats, bool median_only, addr pixel_mask) {
   triags::ForwardOut out{P<float>(color),   P<float>(alpha),   P<float>(depth),
                          P<float>(median),  P<float>(normal),  P<float>(t_final),
                          P<float>(nnorm),   P<int32_t>(last),  P<int32_t>(medpos),
                          P<int64_t>(stats)};
   triags::forward_cpu(P<triags::Splat>(splats), P<float>(colors), C, P<float>(bg),
-                      P<int32_t>(offsets), P<int32_t>(list), w, h, nthreads, out, median_only);
+                      P<int32_t>(offsets), P<int32_t>(list), w, h, nthreads, out, median_only,
+                      P<uint8_t>(pixel_mask));
 }
 
 static void backward_median(int64_t n, addr splats, addr list, int C, int w, int h, addr medpos,
@@ -70,9 +71,10 @@ static void backward(int64_t n, addr splats, addr colors, int C, addr bg, addr o
 }
 
 static void footprint_tiles(int64_t n, addr pixels, addr depth, int W, int H, addr K, addr V,
-                            addr Kn, addr Vn, int Wn, int Hn, addr mask) {
+                            addr Kn, addr Vn, int Wn, int Hn, addr mask, addr pixel_mask) {
   triags::footprint_tiles(n, P<int64_t>(pixels), P<float>(depth), W, H, P<float>(K), P<float>(V),
-                          P<float>(Kn), P<float>(Vn), Wn, Hn, P<uint8_t>(mask));
+                          P<float>(Kn), P<float>(Vn), Wn, Hn, P<uint8_t>(mask),
+                          P<uint8_t>(pixel_mask));
 }
 
 static void geo_forward(int64_t n, addr uv, addr d, addr K, addr V, addr Kn, addr Vn, addr Dn,

@@ -44,8 +44,17 @@ int64_t sort_and_count(int64_t n, const float* depths, const int32_t* radii, con
   const int ntiles = gx * gy;
   std::vector<int32_t> ids;
   ids.reserve(n);
-  for (int64_t i = 0; i < n; ++i)
-    if (radii[i] > 0) ids.push_back((int32_t)i);
+  for (int64_t i = 0; i < n; ++i) {
+    if (radii[i] <= 0) continue;
+    if (tile_mask) {  // only the Gaussians of a kept tile are sorted and listed
+      const int32_t* r = rect + 4 * i;
+      bool any = false;
+      for (int ty = r[1]; ty < r[3] && !any; ++ty)
+        for (int tx = r[0]; tx < r[2] && !any; ++tx) any = tile_mask[ty * gx + tx] != 0;
+      if (!any) continue;
+    }
+    ids.push_back((int32_t)i);
+  }
   sort_by_depth(depths, ids);
   std::memcpy(sorted_ids, ids.data(), ids.size() * sizeof(int32_t));
   std::fill(offsets, offsets + ntiles + 1, 0);

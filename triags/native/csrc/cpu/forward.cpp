@@ -102,7 +102,8 @@ inline int blend_median(const Splat& s, int k, int r, int off, float v, float dy
 
 void forward_cpu(const Splat* sp, const float* colors, int C, const float* bg,
                  const int32_t* offsets, const int32_t* list, int width, int height,
-                 int nthreads, const ForwardOut& out, bool median_only) {
+                 int nthreads, const ForwardOut& out, bool median_only,
+                 const uint8_t* pixel_mask) {
   const int gx = (width + kTile - 1) / kTile, gy = (height + kTile - 1) / kTile;
   const int ntiles = gx * gy;
   nthreads = std::max(1, std::min(nthreads, ntiles));
@@ -132,7 +133,12 @@ void forward_cpu(const Splat* sp, const float* colors, int C, const float* bg,
         int ndone = 0;
         for (int r = 0; r < kTile; ++r) {
           store(t.T + r * kTile, splat(1.0f));
-          const v16i d = r < nrows ? col_out : splati(-1);
+          v16i d = r < nrows ? col_out : splati(-1);
+          if (pixel_mask && r < nrows) {  // pixels left out start (and stay) empty
+            const uint8_t* pm = pixel_mask + (int64_t)(y0 + r) * width + x0;
+            for (int l = 0; l < kTile && x0 + l < width; ++l)
+              if (!pm[l]) d[l] = -1;
+          }
           store(t.done + r * kTile, d);
           ndone += count(d);
           store(t.last + r * kTile, splati(0));

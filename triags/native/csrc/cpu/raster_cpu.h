@@ -40,9 +40,9 @@ void preprocess_backward(int64_t n, const float* means, const float* quats, cons
 void pack_splats(int64_t n, const float* means2d, const float* conic, const float* opac,
                  const float* plane, const float* bounds, const float* normal, Splat* out);
 
-// Tile binning, step 1: visible Gaussians (radii > 0) sorted by (depth, index) into
-// sorted_ids (n slots), per-tile counts turned into offsets (ntiles + 1). Returns how many
-// Gaussians are visible; offsets[ntiles] is the number of tile-Gaussian pairs. tile_mask (ntiles,
+// Tile binning, step 1: visible Gaussians (radii > 0; with a tile_mask, those reaching a kept
+// tile) sorted by (depth, index) into sorted_ids (n slots), per-tile counts turned into offsets
+// (ntiles + 1). Returns how many Gaussians were sorted; offsets[ntiles] is the number of tile-Gaussian pairs. tile_mask (ntiles,
 // or null for all) leaves the lists of the tiles it zeroes empty: the composite passes then
 // render those tiles as background and send no gradient through them.
 int64_t sort_and_count(int64_t n, const float* depths, const int32_t* radii, const int32_t* rect,
@@ -59,10 +59,13 @@ void fill_tiles(int64_t m, const int32_t* sorted_ids, const int32_t* rect, int w
 
 // median_only: only out.median, medpos, last and t_final are meaningful (the other images hold
 // nothing composited); each pixel stops once its median is settled. Its backward is
-// backward_median_cpu.
+// backward_median_cpu. pixel_mask (H * W, or null for all): the pixels it zeroes composite
+// nothing (empty outputs, so no gradient either); tiles without a kept pixel are best left out
+// of the bins as well (tile_mask), which is what saves their cost.
 void forward_cpu(const Splat* sp, const float* colors, int C, const float* bg,
                  const int32_t* offsets, const int32_t* list, int width, int height,
-                 int nthreads, const ForwardOut& out, bool median_only = false);
+                 int nthreads, const ForwardOut& out, bool median_only = false,
+                 const uint8_t* pixel_mask = nullptr);
 
 struct BackwardIn {
   const float* g_color;   // (HW, C)

@@ -1,9 +1,10 @@
-// Which of a neighbour's 16x16 tiles the multi-view terms read: each reference pixel with a
-// positive depth is backprojected through that depth, projected into the neighbour and, when in
-// front of it, marks the tiles of its four bilinear taps (triags.losses.terms.neighbor_tiles,
-// whose PyTorch definition is neighbor_footprint + triags.render.sample_tiles). The taps are
-// taken at u - 0.5 +- kTapSlack so that a float32 evaluation of the same point a rounding away
-// cannot read a tap outside the mask: the mask is the PyTorch one or a superset at tile edges.
+// Which of a neighbour's 16x16 tiles (and pixels) the multi-view terms read: each reference
+// pixel with a positive depth is backprojected through that depth, projected into the neighbour
+// and, when in front of it, marks its four bilinear taps and their tiles
+// (triags.losses.terms.neighbor_pixels; the PyTorch definition is neighbor_footprint +
+// triags.render.sample_pixels / sample_tiles). The taps are taken at u - 0.5 +- kTapSlack so
+// that a float32 evaluation of the same point a rounding away cannot read a tap outside the
+// mask: the masks are the PyTorch ones or supersets by a tap.
 #include <cmath>
 #include <cstdint>
 
@@ -18,9 +19,11 @@ constexpr int kTile = 16;
 
 void footprint_tiles(int64_t P, const int64_t* pixels, const float* depth, int W, int H,
                      const float* K, const float* V, const float* Kn, const float* Vn, int Wn,
-                     int Hn, uint8_t* mask) {
+                     int Hn, uint8_t* mask, uint8_t* pixel_mask) {
   const int gx = (Wn + kTile - 1) / kTile, gy = (Hn + kTile - 1) / kTile;
   for (int i = 0; i < gx * gy; ++i) mask[i] = 0;
+  if (pixel_mask)
+    for (int64_t i = 0; i < (int64_t)Wn * Hn; ++i) pixel_mask[i] = 0;
   const double fx = K[0], sk = K[1], cx = K[2], fy = K[4], cy = K[5];
   const double nfx = Kn[0], nsk = Kn[1], ncx = Kn[2], nfy = Kn[4], ncy = Kn[5];
   // M = Rn R^T, b = tn - M t: reference camera frame -> neighbour camera frame
@@ -57,6 +60,7 @@ void footprint_tiles(int64_t P, const int64_t* pixels, const float* depth, int W
       for (int64_t tx = xa; tx <= xb; ++tx) {
         if (tx < 0 || tx >= Wn) continue;
         mask[(ty / kTile) * gx + tx / kTile] = 1;
+        if (pixel_mask) pixel_mask[ty * Wn + tx] = 1;
       }
     }
   }

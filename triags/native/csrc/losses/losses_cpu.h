@@ -81,9 +81,9 @@ void geo_backward(int64_t P, const float* uv, const float* d, const float* K, co
 // The neighbour's tiles the multi-view terms read (footprint.cpp): reference pixels (P, 2)
 // int64 (col, row) of depth (H, W) in the reference (K, V) backprojected and projected into the
 // neighbour (Kn, Vn, Wn x Hn); mask (ceil(Hn/16), ceil(Wn/16)) marks the tiles of their bilinear
-// taps. Serial: P is a few thousand pixels.
+// taps, pixel_mask (Hn, Wn; may be null) the taps. Serial: P is a few thousand pixels.
 void footprint_tiles(int64_t P, const int64_t* pixels, const float* depth, int W, int H,
                      const float* K, const float* V, const float* Kn, const float* Vn, int Wn,
-                     int Hn, uint8_t* mask);
+                     int Hn, uint8_t* mask, uint8_t* pixel_mask);
 
 }  // namespace triags
