@@ -329,6 +329,46 @@ def ncc_scores(Hm, uv, ref_gray, nb_gray, s_r: float, s_n: float, radius: int, f
     return _lncc_sq(ref_patch, nb_patch)
 
 
+class _FusedHomography(torch.autograd.Function):
+    """:func:`plane_homographies` in C++ (``native/csrc/losses/homography.cpp``), differentiable
+    in the depths and normals (the cameras are constants)."""
+
+    @staticmethod
+    def forward(ctx, uv, d, n, K, V, Kn, Vn):
+        from ..native import cpu as kernels
+
+        t = tuple(x.detach().to(torch.float32).contiguous() for x in (uv, d, n, K, V, Kn, Vn))
+        ctx.save_for_backward(*t)
+        return kernels.plane_homographies(*t)
+
+    @staticmethod
+    def backward(ctx, g_H):
+        from ..native import cpu as kernels
+
+        g_d, g_n = kernels.plane_homographies_backward(
+            *ctx.saved_tensors, g_H.to(torch.float32).contiguous()
+        )
+        return None, g_d, g_n, None, None, None, None
+
+
+def plane_homographies(uv, d, n, K, V, Kn, Vn, fused=None) -> torch.Tensor:
+    """PGSR's plane-induced homographies ``(P, 3, 3)``: reference render pixels to neighbour
+    render pixels through the plane of each reference pixel ``uv (P, 2)`` at depth ``d (P)``
+    with camera-space normal ``n (P, 3)``. ``fused`` (default: float32 CPU, the extension, poses
+    without gradient) runs the C++ kernel, else this PyTorch definition."""
+    if fused is None:
+        fused = _geo_fused(d, K, V, Kn, Vn) and n.dtype == torch.float32
+    if fused:
+        return _FusedHomography.apply(uv, d, n, K, V, Kn, Vn)
+    Kinv = torch.linalg.inv(K)
+    ray = torch.cat([uv, torch.ones_like(uv[:, :1])], -1) @ Kinv.T  # z = 1
+    # Plane n.X = -dist in the reference camera; the scale of n cancels in n / dist.
+    dist = (d * (n * ray).sum(-1).abs()).clamp_min(1e-8)
+    R_rel = Vn[:3, :3] @ V[:3, :3].T
+    t_rel = Vn[:3, 3] - R_rel @ V[:3, 3]
+    return Kn @ (R_rel[None] - t_rel[None, :, None] * (n / dist[:, None])[:, None, :]) @ Kinv
+
+
 def ncc_homography_loss(
     ref_cam, ref_depth, ref_normal, nb_cam, ref_gray, nb_gray, pix, weights, cfg, fused=None
 ):
@@ -338,7 +378,7 @@ def ncc_homography_loss(
         pix: (P, 2) long (col, row) reference pixels to use; weights: (P,) detached weights.
         ref_gray, nb_gray: (H', W') grey images at any integer multiple of the render size
             (PGSR's ncc_scale); patch offsets are in grey-image pixels.
-        fused: see :func:`ncc_scores`.
+        fused: see :func:`ncc_scores` and :func:`plane_homographies`.
     Returns: (raw loss scalar, number of valid patches).
     """
     D = _hw(ref_depth)
@@ -350,15 +390,7 @@ def ncc_homography_loss(
     uv = _pixel_uv(pix, D.dtype)
     d = D[rows, cols]
     n = ref_normal[rows, cols].to(D.dtype)  # (P, 3) camera space, facing the camera
-    Kinv = torch.linalg.inv(K)
-    ray = torch.cat([uv, torch.ones_like(uv[:, :1])], -1) @ Kinv.T  # z = 1
-    # Plane n.X = -dist in the reference camera; the scale of n cancels in n / dist.
-    dist = (d * (n * ray).sum(-1).abs()).clamp_min(1e-8)
-    R_rel = Vn[:3, :3] @ V[:3, :3].T
-    t_rel = Vn[:3, 3] - R_rel @ V[:3, 3]
-    Hm = (
-        Kn @ (R_rel[None] - t_rel[None, :, None] * (n / dist[:, None])[:, None, :]) @ Kinv
-    )  # (P,3,3)
+    Hm = plane_homographies(uv, d, n, K, V, Kn, Vn, fused)
     ncc = ncc_scores(Hm, uv, ref_gray, nb_gray, s_r, s_n, cfg.patch_size // 2, fused)
     ok = ncc < cfg.ncc_valid_th
     if not ok.any():

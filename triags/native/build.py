@@ -38,6 +38,7 @@ SOURCES = [
     "losses/ncc.cpp",
     "losses/footprint.cpp",
     "losses/geo.cpp",
+    "losses/homography.cpp",
 ]
 HEADERS = ["gaussian_math.h", "cpu/simd.h", "cpu/raster_cpu.h", "losses/losses_cpu.h"]
 CFLAGS = ["-O3", "-fopenmp", "-march=native", "-fno-math-errno"]

@@ -872,3 +872,42 @@ def geo_backward(uv, d, K, viewmat, nb_K, nb_viewmat, nb_depth, min_depth: float
     )
     del keep
     return g_d, g_nb
+
+
+# -- losses: PGSR's plane-induced homographies -------------------------------------------------
+def _homography_args(k, uv, d, normal, K, viewmat, nb_K, nb_viewmat):
+    P = _n(k, "uv", uv)
+    keep = (
+        _f(k, "uv", uv, P, 2),
+        _f(k, "d", d, P),
+        _f(k, "normal", normal, P, 3),
+        _f(k, "K", K, 3, 3),
+        _f(k, "viewmat", viewmat, 4, 4),
+        _f(k, "nb_K", nb_K, 3, 3),
+        _f(k, "nb_viewmat", nb_viewmat, 4, 4),
+    )
+    return keep, (P,) + tuple(t.data_ptr() for t in keep)
+
+
+def plane_homographies(uv, d, normal, K, viewmat, nb_K, nb_viewmat):
+    """PGSR's homographies ``H (P, 3, 3)`` (reference render pixels to the neighbour's) of the
+    planes through reference pixels ``uv (P, 2)`` at depths ``d (P)`` with camera-space normals
+    ``normal (P, 3)`` (csrc/losses/homography.cpp)."""
+    keep, args = _homography_args(
+        "native.cpu.plane_homographies", uv, d, normal, K, viewmat, nb_K, nb_viewmat
+    )
+    H = torch.empty(args[0], 3, 3)
+    _lib().plane_homographies(*args, H.data_ptr())
+    del keep
+    return H
+
+
+def plane_homographies_backward(uv, d, normal, K, viewmat, nb_K, nb_viewmat, g_H):
+    """For ``g_H (P, 3, 3)``: ``g_d (P)`` and ``g_normal (P, 3)`` (the cameras are constants)."""
+    k = "native.cpu.plane_homographies_backward"
+    keep, args = _homography_args(k, uv, d, normal, K, viewmat, nb_K, nb_viewmat)
+    g_H = _f(k, "g_H", g_H, args[0], 3, 3)
+    g_d, g_n = torch.empty(args[0]), torch.empty(args[0], 3)
+    _lib().plane_homographies_backward(*args, g_H.data_ptr(), g_d.data_ptr(), g_n.data_ptr())
+    del keep
+    return g_d, g_n

@@ -92,6 +92,19 @@ static void geo_backward(int64_t n, addr uv, addr d, addr K, addr V, addr Kn, ad
                        P<float>(g_d), P<float>(g_Dn), nt);
 }
 
+static void plane_homographies(int64_t n, addr uv, addr d, addr nrm, addr K, addr V, addr Kn,
+                               addr Vn, addr H) {
+  triags::plane_homographies(n, P<float>(uv), P<float>(d), P<float>(nrm), P<float>(K),
+                             P<float>(V), P<float>(Kn), P<float>(Vn), P<float>(H));
+}
+
+static void plane_homographies_backward(int64_t n, addr uv, addr d, addr nrm, addr K, addr V,
+                                        addr Kn, addr Vn, addr g_H, addr g_d, addr g_n) {
+  triags::plane_homographies_backward(n, P<float>(uv), P<float>(d), P<float>(nrm), P<float>(K),
+                                      P<float>(V), P<float>(Kn), P<float>(Vn), P<float>(g_H),
+                                      P<float>(g_d), P<float>(g_n));
+}
+
 static triags::Camera camera(addr viewmat, addr K, addr Kinv, int w, int h, float near_plane,
                              float far_plane, float kernel) {
   return triags::make_camera(P<float>(viewmat), P<float>(K), P<float>(Kinv), w, h, near_plane,
@@ -221,6 +234,8 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("footprint_tiles", &footprint_tiles, nogil);
   m.def("geo_forward", &geo_forward, nogil);
   m.def("geo_backward", &geo_backward, nogil);
+  m.def("plane_homographies", &plane_homographies, nogil);
+  m.def("plane_homographies_backward", &plane_homographies_backward, nogil);
   m.def("sh_forward", &sh_forward, nogil);
   m.def("sh_backward", &sh_backward, nogil);
   m.def("ssim_target_stats", &ssim_target_stats, nogil);

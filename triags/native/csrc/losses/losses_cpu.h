@@ -78,6 +78,16 @@ void geo_backward(int64_t P, const float* uv, const float* d, const float* K, co
                   const float* Kn, const float* Vn, const float* Dn, int Wn, int Hn,
                   float min_depth, const float* g_err, float* g_d, float* g_Dn, int nthreads);
 
+// PGSR's plane-induced homographies (homography.cpp): for reference pixels uv (P, 2) with depths
+// d (P) and camera-space normals n (P, 3) in the reference (K, V), H (P, 3, 3) maps reference
+// render pixels to the neighbour's (Kn, Vn). The backward maps g_H to g_d (P) and g_n (P, 3).
+void plane_homographies(int64_t P, const float* uv, const float* d, const float* n,
+                        const float* K, const float* V, const float* Kn, const float* Vn,
+                        float* H);
+void plane_homographies_backward(int64_t P, const float* uv, const float* d, const float* n,
+                                 const float* K, const float* V, const float* Kn,
+                                 const float* Vn, const float* g_H, float* g_d, float* g_n);
+
 // The neighbour's tiles the multi-view terms read (footprint.cpp): reference pixels (P, 2)
 // int64 (col, row) of depth (H, W) in the reference (K, V) backprojected and projected into the
 // neighbour (Kn, Vn, Wn x Hn); mask (ceil(Hn/16), ceil(Wn/16)) marks the tiles of their bilinear
