@@ -131,6 +131,11 @@ void forward_cpu(const Splat* sp, const float* colors, int C, const float* bg,
         const v16i col_out = (lanes() + (float)x0) >= (float)width;
         std::fill(fbuf.begin(), fbuf.end(), 0.0f);
         int ndone = 0;
+        // the rows and columns that still have a pixel to composite: Gaussians and rows outside
+        // them are skipped before any lane is evaluated (a sparse pixel mask leaves most of a
+        // tile empty; a row whose pixels all stopped stays stopped)
+        bool live[kTile][2];  // per row, per half row
+        int rlo = kTile, rhi = -1, clo = kTile, chi = -1;
         for (int r = 0; r < kTile; ++r) {
           store(t.T + r * kTile, splat(1.0f));
           v16i d = r < nrows ? col_out : splati(-1);
@@ -140,12 +145,21 @@ void forward_cpu(const Splat* sp, const float* colors, int C, const float* bg,
               if (!pm[l]) d[l] = -1;
           }
           store(t.done + r * kTile, d);
-          ndone += count(d);
+          const int nd = count(d);
+          ndone += nd;
+          live[r][0] = live[r][1] = false;
+          for (int l = 0; l < kTile; ++l)
+            if (!d[l]) {
+              live[r][l >= 8] = true;
+              clo = std::min(clo, l), chi = std::max(chi, l);
+            }
+          if (nd < kTile) rlo = std::min(rlo, r), rhi = r;
           store(t.last + r * kTile, splati(0));
           store(t.medpos + r * kTile, splati(-1));
         }
-        const int kb = offsets[tile], ke = offsets[tile + 1];
-        const float xlo = (float)x0 + 0.5f, xhi = (float)x0 + (float)kTile - 0.5f;
+        const int kb = offsets[tile], ke = rhi < 0 ? kb : offsets[tile + 1];
+        const float xlo = (float)x0 + 0.5f;
+        const float xlive_lo = xlo + (float)clo, xlive_hi = xlo + (float)chi;
         for (int k = kb; k < ke && ndone < kTile * kTile; ++k) {
           const int32_t g = list[k];
           if (k + kPrefetch < ke) {  // Gaussians of a tile are scattered in memory
@@ -155,16 +169,21 @@ void forward_cpu(const Splat* sp, const float* colors, int C, const float* bg,
           const Splat& s = sp[g];
           int ra, rb;
           if (!row_range(s, y0, nrows, ra, rb)) continue;
+          ra = std::max(ra, rlo), rb = std::min(rb, rhi);
+          if (ra > rb) continue;
           const float* cg = colors + (int64_t)g * C;
           store(dx16, xs - s.mx);
           store(iz16, s.pa * xs + s.pc);
           const float kell = alpha_ellipse_k(s);
           for (int r = ra; r <= rb; ++r) {
+            if (!live[r][0] && !live[r][1]) continue;
             const float v = (float)(y0 + r) + 0.5f;
             const float dy = v - s.my;
             float xa, xb;
-            if (!row_span(s, kell, dy, xa, xb) || xb < xlo || xa > xhi) continue;
-            const bool left = xa <= xlo + 7.0f, right = xb >= xlo + 8.0f;
+            if (!row_span(s, kell, dy, xa, xb) || xb < xlive_lo || xa > xlive_hi) continue;
+            const bool left = live[r][0] && xa <= xlo + 7.0f;
+            const bool right = live[r][1] && xb >= xlo + 8.0f;
+            if (!left && !right) continue;  // the span falls between two pixel centres
             int lanes_done;
             if (median_only) {
               lanes_done = left && right
@@ -177,7 +196,12 @@ void forward_cpu(const Splat* sp, const float* colors, int C, const float* bg,
               lanes_done = blend<v8f, v8i>(s, cg, C, k, r, left ? 0 : 8, v, dy, dx16, iz16, t,
                                            ndone);
             }
-            if (want_stats && lanes_done != -2) {
+            if (lanes_done == -2) {  // the lanes just tried have all stopped, for good
+              if (left) live[r][0] = false;
+              if (right) live[r][1] = false;
+              continue;
+            }
+            if (want_stats) {
               const int L = left && right ? 16 : 8;
               n_eval += L;
               if (lanes_done >= 0) {
