@@ -78,6 +78,9 @@ inline float unit_dir(const float* mean, const float* campos, float* d) {
 
 }  // namespace
 
+// Both passes are latency-bound chains of 16-48 multiply-adds per Gaussian when written as one
+// running sum; RGB (C == 3) keeps the three channels' sums independent and splits the direction
+// gradient's sums in two, which lets consecutive iterations overlap.
 void sh_forward(int64_t n, int K, int C, int degree, const float* means, const float* coeffs,
                 const float* campos, float* out, int nt) {
   const int nb = (degree + 1) * (degree + 1);
@@ -87,6 +90,18 @@ void sh_forward(int64_t n, int K, int C, int degree, const float* means, const f
     unit_dir(means + 3 * i, campos, d);
     sh_basis(degree, d[0], d[1], d[2], b, nullptr);
     const float* co = coeffs + (size_t)i * K * C;
+    if (C == 3) {
+      float s0 = 0.f, s1 = 0.f, s2 = 0.f;
+      for (int k = 0; k < nb; ++k) {
+        s0 += b[k] * co[3 * k];
+        s1 += b[k] * co[3 * k + 1];
+        s2 += b[k] * co[3 * k + 2];
+      }
+      out[i * 3] = std::max(s0 + 0.5f, 0.f);
+      out[i * 3 + 1] = std::max(s1 + 0.5f, 0.f);
+      out[i * 3 + 2] = std::max(s2 + 0.5f, 0.f);
+      continue;
+    }
     for (int c = 0; c < C; ++c) {
       float s = 0.f;
       for (int k = 0; k < nb; ++k) s += b[k] * co[k * C + c];
@@ -106,19 +121,44 @@ void sh_backward(int64_t n, int K, int C, int degree, const float* means, const 
     const float* co = coeffs + (size_t)i * K * C;
     float* gc = g_coeffs + (size_t)i * K * C;
     float gd[3] = {0.f, 0.f, 0.f};
-    for (int k = 0; k < K * C; ++k) gc[k] = 0.f;
-    for (int c = 0; c < C; ++c) {
-      float s = 0.f;
-      for (int k = 0; k < nb; ++k) s += b[k] * co[k * C + c];
-      // clamp_min(., 0) passes the gradient where its input is >= 0 (as torch's clamp)
-      const float g = (s + 0.5f >= 0.f) ? g_out[i * C + c] : 0.f;
-      if (g == 0.f) continue;
+    if (C == 3) {
+      float s0 = 0.f, s1 = 0.f, s2 = 0.f;
       for (int k = 0; k < nb; ++k) {
-        gc[k * C + c] = g * b[k];
-        const float gk = g * co[k * C + c];
-        gd[0] += gk * db[3 * k];
-        gd[1] += gk * db[3 * k + 1];
-        gd[2] += gk * db[3 * k + 2];
+        s0 += b[k] * co[3 * k];
+        s1 += b[k] * co[3 * k + 1];
+        s2 += b[k] * co[3 * k + 2];
+      }
+      // clamp_min(., 0) passes the gradient where its input is >= 0 (as torch's clamp)
+      const float g0 = (s0 + 0.5f >= 0.f) ? g_out[i * 3] : 0.f;
+      const float g1 = (s1 + 0.5f >= 0.f) ? g_out[i * 3 + 1] : 0.f;
+      const float g2 = (s2 + 0.5f >= 0.f) ? g_out[i * 3 + 2] : 0.f;
+      float e[3] = {0.f, 0.f, 0.f}, o[3] = {0.f, 0.f, 0.f};  // even / odd k partial sums
+      for (int k = 0; k < nb; ++k) {
+        gc[3 * k] = g0 * b[k];
+        gc[3 * k + 1] = g1 * b[k];
+        gc[3 * k + 2] = g2 * b[k];
+        const float gk = g0 * co[3 * k] + g1 * co[3 * k + 1] + g2 * co[3 * k + 2];
+        float* acc = (k & 1) ? o : e;
+        acc[0] += gk * db[3 * k];
+        acc[1] += gk * db[3 * k + 1];
+        acc[2] += gk * db[3 * k + 2];
+      }
+      for (int k = 3 * nb; k < K * 3; ++k) gc[k] = 0.f;
+      for (int a = 0; a < 3; ++a) gd[a] = e[a] + o[a];
+    } else {
+      for (int k = 0; k < K * C; ++k) gc[k] = 0.f;
+      for (int c = 0; c < C; ++c) {
+        float s = 0.f;
+        for (int k = 0; k < nb; ++k) s += b[k] * co[k * C + c];
+        const float g = (s + 0.5f >= 0.f) ? g_out[i * C + c] : 0.f;
+        if (g == 0.f) continue;
+        for (int k = 0; k < nb; ++k) {
+          gc[k * C + c] = g * b[k];
+          const float gk = g * co[k * C + c];
+          gd[0] += gk * db[3 * k];
+          gd[1] += gk * db[3 * k + 1];
+          gd[2] += gk * db[3 * k + 2];
+        }
       }
     }
     // through d = v / |v|: dL/dv = (gd - d (d . gd)) / |v|
