@@ -129,6 +129,9 @@ void backward_cpu(int64_t n, const Splat* sp, const float* colors, int C, const 
         std::fill(ibuf.begin(), ibuf.begin() + P, 0);
         std::fill(ibuf.begin() + P, ibuf.end(), -1);
         int maxlast = 0;
+        // per half row, the end of the longest list prefix a pixel composited: Gaussians at or
+        // past it cannot touch that half (its pixels had stopped), so it is not evaluated
+        int hlast[kTile][2] = {};
         // Pixel-level gradient preparation (normalised depth, normalised normal, background).
         for (int r = 0; r < nrows; ++r) {
           for (int l = 0; l < kTile && x0 + l < width; ++l) {
@@ -170,6 +173,7 @@ void backward_cpu(int64_t n, const Splat* sp, const float* colors, int C, const 
             last[q] = fwd.last[p];
             medpos[q] = fwd.medpos[p];
             maxlast = std::max(maxlast, fwd.last[p]);
+            hlast[r][l >= 8] = std::max(hlast[r][l >= 8], fwd.last[p]);
           }
         }
         const int kb = offsets[tile], ke = offsets[tile + 1];
@@ -197,11 +201,14 @@ void backward_cpu(int64_t n, const Splat* sp, const float* colors, int C, const 
           bool touched = false;
           const float kell = alpha_ellipse_k(s);
           for (int r = ra; r <= rb; ++r) {
+            const bool live_l = k < hlast[r][0], live_r = k < hlast[r][1];
+            if (!live_l && !live_r) continue;
             const float v = (float)(y0 + r) + 0.5f;
             const float dy = v - s.my;
             float xa, xb;  // the same rows and halves as the forward pass
             if (!row_span(s, kell, dy, xa, xb) || xb < xlo || xa > xhi) continue;
-            const bool left = xa <= xlo + 7.0f, right = xb >= xlo + 8.0f;
+            const bool left = live_l && xa <= xlo + 7.0f, right = live_r && xb >= xlo + 8.0f;
+            if (!left && !right) continue;
             if (left && right)
               touched |= grad_row<v16f, v16i>(s, cg, C, k, r, 0, v, dy, xs16, dx16, iz16, t, acc);
             else
