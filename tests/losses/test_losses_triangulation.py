@@ -315,6 +315,42 @@ def test_fused_consensus_point_gradient_in_the_observations():
     assert float((ga - gb).abs().max() / gb.abs().max()) < 1e-4
 
 
+def test_fused_irls_matches_the_pytorch_loop():
+    """consensus_point_irls in C++ (the whole re-weighting loop) against the PyTorch loop: the
+    consensus points after two re-weightings, and the gradient to the observations through the
+    last solve; an outlying view's weight must have moved the point."""
+    from triags.losses.triangulation import consensus_point, consensus_point_irls
+
+    g = torch.Generator().manual_seed(2)
+    cams = ring_cameras(n=6, spread_deg=40.0, width=80, height=60, f=80.0)
+    P = torch.stack([c.K.double() @ c.viewmat.double()[:3] for c in cams]).float()
+    Pn = 96
+    X = 0.3 * torch.randn(Pn, 3, generator=g, dtype=torch.float64)
+    Xh = torch.cat([X, torch.ones(Pn, 1, dtype=torch.float64)], 1)
+    proj = torch.einsum("vij,pj->pvi", P.double(), Xh)
+    O = (proj[..., :2] / proj[..., 2:]).float() + 0.5 * torch.randn(Pn, 6, 2, generator=g)
+    O[:, 3] += 15.0  # one view disagrees by far: the re-weighting must discount it
+    w = torch.ones(Pn, 6)
+    X0 = (X + 0.01 * torch.randn(Pn, 3, generator=g, dtype=torch.float64)).float()
+    s = proj[:, 0, 2].float()
+    Y = (X[:, None] + 0.002 * torch.randn(Pn, 5, 3, generator=g, dtype=torch.float64)).float()
+    Y[:, 2] += 0.2  # view 3's point on the reference ray (Y is indexed from view 1)
+    outs = []
+    for fused in (False, True):
+        Og = O.clone().requires_grad_(True)
+        Xs, ok = consensus_point_irls(Og, P, w, X0, s, Y, 0.01, 2, fused=fused)
+        wts = torch.randn(Pn, 3, generator=torch.Generator().manual_seed(3))
+        (Xs[ok] * wts[ok]).sum().backward()
+        outs.append((Xs.detach(), ok, Og.grad))
+    (x0, ok0, g0), (x1, ok1, g1) = outs
+    assert torch.equal(ok0, ok1) and ok0.all()
+    assert (x0 - x1).norm(dim=-1).max() < 1e-5
+    plain, _ = consensus_point(O, P, w, X0, s, fused=False)
+    assert (plain - x0).norm(dim=-1).median() > 10 * (x0 - X.float()).norm(dim=-1).median()
+    assert g0.abs().max() > 0
+    assert float((g0 - g1).abs().max() / g0.abs().max()) < 1e-4
+
+
 def test_fused_observations_match_pytorch_values_gates_and_gradients(scene):
     """consensus_observations in C++ against its PyTorch definition, on a scene where every gate
     fires: an occluder in one neighbour, a perturbed reference (so X_j != X_r), pixels near the

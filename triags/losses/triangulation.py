@@ -373,6 +373,55 @@ class _ConsensusSolve(torch.autograd.Function):
         )
 
 
+class _ConsensusIRLS(torch.autograd.Function):
+    """The IRLS loop of :func:`consensus_point_irls` in C++ (``consensus_irls``): ``x`` and
+    ``ok`` of the last solve, differentiable in ``O`` through that solve alone (its weights are
+    detached, as the PyTorch loop's)."""
+
+    @staticmethod
+    def forward(ctx, O, P, w, X0, s, Y, scale, iters):
+        from ..native import cpu as kernels
+
+        O, P, w, X0, s, Y = (t.detach().to(torch.float32).contiguous() for t in (O, P, w, X0, s, Y))
+        x, ok, w_last = kernels.consensus_irls(O, P, w, X0, s, Y, scale, iters)
+        ctx.save_for_backward(O, P, w_last, X0, s)
+        ctx.mark_non_differentiable(ok)
+        return x, ok.bool()
+
+    @staticmethod
+    def backward(ctx, g_x, _g_ok):
+        from ..native import cpu as kernels
+
+        O, P, w, X0, s = ctx.saved_tensors
+        g_O = kernels.consensus_solve_backward(O, P, w, X0, s, g_x.to(torch.float32))
+        return g_O, None, None, None, None, None, None, None
+
+
+def _consensus_x(O, x, ok, X0, s):
+    # as the homogeneous path: h4 = 1 / |(-x, 1)| must exceed 1e-6
+    ok = ok & ((x.detach() * x.detach()).sum(-1) < 1e12)
+    return X0 - s[:, None] * torch.where(ok[:, None], x, torch.zeros_like(x)), ok
+
+
+def consensus_point_irls(O, P, w, X0, s, Y, scale: float, iters: int, fused: bool | None = None):
+    """:func:`consensus_point` followed by ``iters`` re-weighted solves: after each, neighbour
+    view ``v`` gets ``w / (1 + (|X* - Y_v| / scale)^2)`` (``Y (P, V - 1, 3)`` its point on the
+    reference ray, :func:`_irls_weights`). Only the last solve carries gradient. ``fused``
+    (default: float32 CPU with the extension) runs the whole loop in C++."""
+    if fused is None:
+        from .. import native
+
+        fused = O.device.type == "cpu" and O.dtype == torch.float32 and native.available()
+    if fused:
+        x, ok = _ConsensusIRLS.apply(O, P, w, X0, s, Y, float(scale), int(iters))
+        return _consensus_x(O, x.to(O.dtype), ok, X0, s)
+    X_star, ok = consensus_point(O, P, w, X0, s, fused=False)
+    for _ in range(iters):
+        w_it = _irls_weights_scaled(w, X_star.detach(), Y, scale)
+        X_star, ok = consensus_point(O, P, w_it, X0, s, fused=False)
+    return X_star, ok
+
+
 def consensus_point(O, P, w, X0, s, fused: bool | None = None):
     """The consensus ``X* (P, 3)`` and ``ok (P,)`` of the conditioned inhomogeneous DLT.
 
@@ -391,9 +440,7 @@ def consensus_point(O, P, w, X0, s, fused: bool | None = None):
         h = solve_dlt(dlt_rows(_conditioned_P(P, X0, s), O), w, "normal", torch.float64)
         ok = h[:, 3].abs() > 0
         x = -h[:, :3] / torch.where(ok, h[:, 3], torch.ones_like(h[:, 3]))[:, None]
-    # as the homogeneous path: h4 = 1 / |(-x, 1)| must exceed 1e-6
-    ok = ok & ((x.detach() * x.detach()).sum(-1) < 1e12)
-    return X0 - s[:, None] * torch.where(ok[:, None], x, torch.zeros_like(x)), ok
+    return _consensus_x(O, x, ok, X0, s)
 
 
 def _conditioned_P(P: torch.Tensor, X0: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
@@ -701,11 +748,11 @@ def tggc_loss(
         if cfg.detach_consensus:
             O = O.detach()
         if cfg.solver == "normal" and sdt == torch.float64:
-            # the closed-form solve, fused in C++ on the CPU (same arithmetic, float64 inside)
-            X_star, h4_ok = consensus_point(O, P_all, w, X0, s, fused=fused)
-            for _ in range(cfg.irls_iters):
-                w_irls = _irls_weights(cfg, w, X_star.detach(), Y_all, sigma)
-                X_star, h4_ok = consensus_point(O, P_all, w_irls, X0, s, fused=fused)
+            # the closed-form solve and its re-weighting, fused in C++ on the CPU (same
+            # arithmetic, float64 inside)
+            X_star, h4_ok = consensus_point_irls(
+                O, P_all, w, X0, s, Y_all, cfg.irls_scale_sigma * sigma, cfg.irls_iters, fused
+            )
         else:
             Pc = _conditioned_P(P_all, X0, s)
             A = dlt_rows(Pc, O)
@@ -762,9 +809,14 @@ def _irls_weights(cfg, w, X_star, Y_all, sigma):
     """Cauchy weights on each neighbour's 3D disagreement with the current consensus, at the
     Geman-McClure scale: a view whose surface point on the reference ray is many sigma away (an
     occluder the forward-backward gate let through) stops pulling X*."""
+    return _irls_weights_scaled(w, X_star, Y_all, cfg.irls_scale_sigma * sigma)
+
+
+@torch.no_grad()
+def _irls_weights_scaled(w, X_star, Y_all, scale: float):
     err = (X_star[:, None] - Y_all).norm(dim=-1)  # (P, k)
     w_irls = w.clone()
-    w_irls[:, 1:] = w[:, 1:] / (1.0 + (err / (cfg.irls_scale_sigma * sigma)) ** 2)
+    w_irls[:, 1:] = w[:, 1:] / (1.0 + (err / scale) ** 2)
     return w_irls
 
 

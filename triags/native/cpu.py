@@ -616,6 +616,36 @@ def consensus_solve(O, P, w, X0, s):
     return x, ok
 
 
+def consensus_irls(O, P, w, X0, s, Y, scale: float, iters: int):
+    """:func:`consensus_solve` re-weighted ``iters`` times: views ``v >= 1`` by
+    ``w / (1 + (|X* - Y_v| / scale)^2)`` with ``Y (Pn, V - 1, 3)`` their points on the reference
+    ray. Returns the last solve's ``x (Pn, 3)``, ``ok (Pn,)`` uint8 and weights ``(Pn, V)``."""
+    k = "native.cpu.consensus_irls"
+    O, P, w, X0, s = _consensus_args(k, O, P, w, X0, s)
+    Pn, V = O.shape[:2]
+    Y = _f(k, "Y", Y, Pn, V - 1, 3)
+    if not scale > 0 or iters < 0:
+        raise ValueError(f"{k}: scale must be positive and iters >= 0, got {scale}, {iters}")
+    x, ok, w_out = torch.empty(Pn, 3), torch.empty(Pn, dtype=torch.uint8), torch.empty(Pn, V)
+    _lib().consensus_irls(
+        Pn,
+        V,
+        P.data_ptr(),
+        O.data_ptr(),
+        w.data_ptr(),
+        X0.data_ptr(),
+        s.data_ptr(),
+        Y.data_ptr(),
+        float(scale),
+        int(iters),
+        x.data_ptr(),
+        ok.data_ptr(),
+        w_out.data_ptr(),
+        _nt(),
+    )
+    return x, ok, w_out
+
+
 def consensus_solve_backward(O, P, w, X0, s, g_x):
     """``g_O (Pn, V, 2)`` of :func:`consensus_solve` for ``g_x (Pn, 3)``."""
     k = "native.cpu.consensus_solve_backward"

@@ -182,6 +182,13 @@ static void consensus_solve(int64_t Pn, int V, addr cams, addr O, addr w, addr X
                           P<float>(s), P<float>(x), P<uint8_t>(ok), nt);
 }
 
+static void consensus_irls(int64_t Pn, int V, addr cams, addr O, addr w, addr X0, addr s, addr Y,
+                           float scale, int iters, addr x, addr ok, addr w_out, int nt) {
+  triags::consensus_irls(Pn, V, P<float>(cams), P<float>(O), P<float>(w), P<float>(X0),
+                         P<float>(s), P<float>(Y), scale, iters, P<float>(x), P<uint8_t>(ok),
+                         P<float>(w_out), nt);
+}
+
 static void consensus_solve_backward(int64_t Pn, int V, addr cams, addr O, addr w, addr X0,
                                      addr s, addr g_x, addr g_O, int nt) {
   triags::consensus_solve_backward(Pn, V, P<float>(cams), P<float>(O), P<float>(w), P<float>(X0),
@@ -245,6 +252,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("depth_normal_backward", &depth_normal_backward, nogil);
   m.def("consensus_solve", &consensus_solve, nogil);
   m.def("consensus_solve_backward", &consensus_solve_backward, nogil);
+  m.def("consensus_irls", &consensus_irls, nogil);
   m.def("tggc_observations", &tggc_observations, nogil);
   m.def("tggc_observations_backward", &tggc_observations_backward, nogil);
   m.def("ncc_forward", &ncc_forward, nogil);

@@ -98,6 +98,42 @@ void consensus_solve(int64_t Pn, int V, const float* P, const float* O, const fl
   }
 }
 
+// consensus_solve re-weighted: after each solve, view v >= 1 gets w_pv / (1 + (e_v / scale)^2)
+// with e_v = |X* - Y_pv| (Y (Pn, V - 1, 3): its point on the reference ray; view 0 keeps its
+// weight) and the pixel is solved again, iters times (triags/losses/triangulation.py,
+// _irls_weights). As the PyTorch loop, X* is X0 where the solve failed or |x|^2 >= 1e12, and is
+// taken from the float-rounded x. Writes the last solve's x and ok and its weights w_out
+// (Pn, V), which are what its backward (consensus_solve_backward) needs.
+void consensus_irls(int64_t Pn, int V, const float* P, const float* O, const float* w,
+                    const float* X0, const float* s, const float* Y, float scale, int iters,
+                    float* x_out, uint8_t* ok, float* w_out, int nt) {
+#pragma omp parallel for schedule(static) num_threads(nt)
+  for (int64_t p = 0; p < Pn; ++p) {
+    const double X[3] = {X0[3 * p], X0[3 * p + 1], X0[3 * p + 2]};
+    const float* Op = O + 2 * V * p;
+    float* wp = w_out + V * p;
+    for (int v = 0; v < V; ++v) wp[v] = w[V * p + v];
+    double x[3], Minv[3][3];
+    bool good = solve_pixel(V, P, Op, wp, X, s[p], x, Minv);
+    for (int it = 0; it < iters; ++it) {
+      float xf[3] = {(float)x[0], (float)x[1], (float)x[2]};
+      const float xx = xf[0] * xf[0] + xf[1] * xf[1] + xf[2] * xf[2];
+      const bool use = good && xx < 1e12f;
+      float Xs[3];
+      for (int a = 0; a < 3; ++a) Xs[a] = X0[3 * p + a] - s[p] * (use ? xf[a] : 0.0f);
+      for (int v = 1; v < V; ++v) {
+        const float* y = Y + 3 * ((V - 1) * p + (v - 1));
+        const float e0 = Xs[0] - y[0], e1 = Xs[1] - y[1], e2 = Xs[2] - y[2];
+        const float r = std::sqrt(e0 * e0 + e1 * e1 + e2 * e2) / scale;
+        wp[v] = w[V * p + v] / (1.0f + r * r);
+      }
+      good = solve_pixel(V, P, Op, wp, X, s[p], x, Minv);
+    }
+    ok[p] = good ? 1 : 0;
+    for (int a = 0; a < 3; ++a) x_out[3 * p + a] = (float)x[a];
+  }
+}
+
 // g_x (Pn, 3) -> g_O (Pn, V, 2) (rows of zero-weight views and singular pixels get 0).
 void consensus_solve_backward(int64_t Pn, int V, const float* P, const float* O, const float* w,
                               const float* X0, const float* s, const float* g_x, float* g_O,

@@ -34,9 +34,13 @@ void depth_normal_backward(int H, int W, int nmaps, const float* normal, const f
 
 // TGGC consensus solve in the conditioned frame (consensus.cpp): P (V, 3, 4), O (Pn, V, 2),
 // w (Pn, V), X0 (Pn, 3), s (Pn) -> x (Pn, 3), ok (Pn); X* = X0 - s x. The backward maps
-// g_x (Pn, 3) to g_O (Pn, V, 2).
+// g_x (Pn, 3) to g_O (Pn, V, 2). consensus_irls re-weights the views by their points Y
+// (Pn, V - 1, 3) on the reference ray and solves again, iters times.
 void consensus_solve(int64_t Pn, int V, const float* P, const float* O, const float* w,
                      const float* X0, const float* s, float* x, uint8_t* ok, int nthreads);
+void consensus_irls(int64_t Pn, int V, const float* P, const float* O, const float* w,
+                    const float* X0, const float* s, const float* Y, float scale, int iters,
+                    float* x, uint8_t* ok, float* w_out, int nthreads);
 void consensus_solve_backward(int64_t Pn, int V, const float* P, const float* O, const float* w,
                               const float* X0, const float* s, const float* g_x, float* g_O,
                               int nthreads);
