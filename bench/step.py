@@ -112,6 +112,24 @@ def time_method(tr, n_views: int, steps: int) -> dict:
     }
 
 
+def lane_use(tr, cameras, n_views: int = 10) -> dict:
+    """Composited / evaluated Gaussian-pixel lanes of full renders of the first ``n_views``
+    training views (the C++ forward's counters, ``triags.native.cpu.STATS``)."""
+    import torch
+
+    from triags.native import cpu as native_cpu
+
+    native_cpu.STATS = {}
+    try:
+        with torch.no_grad():
+            for cam in cameras[:n_views]:
+                tr.render(cam)
+        s = native_cpu.STATS
+    finally:
+        native_cpu.STATS = None
+    return {"composited": s["composited"], "evaluated": s["evaluated"], "views": n_views}
+
+
 def profile(work: Path, method: str, n_gauss: int, sh: int, threads: int) -> str:
     import torch
     from torch.profiler import ProfilerActivity
@@ -161,7 +179,9 @@ def main() -> int:
             r = time_method(tr, len(sc.train_cameras), a.steps)
             runs[m].append(r)
             print(f"[{alt + 1}/{a.alternations}] {m}: {r['median_ms']:.1f} ms/step", flush=True)
-    cam = trainers[a.methods[0]][1].train_cameras[0]
+    tr0, sc0 = trainers[a.methods[0]]
+    lanes = lane_use(tr0, sc0.train_cameras)
+    cam = sc0.train_cameras[0]
     lines = [
         f"# Training step, {cam.width}x{cam.height}, {a.gaussians} Gaussians, SH {a.sh_degree}",
         "",
@@ -184,12 +204,19 @@ def main() -> int:
         for m in a.methods:
             rat = " / ".join(f"{r['median_ms'] / b:.2f}" for r, b in zip(runs[m], base))
             lines.append(f"- {m}: {rat}")
+    lines += [
+        "",
+        f"Phases: mean over the alternations (ms). Lane utilisation of a full render of "
+        f"{lanes['views']} training views ({a.methods[0]}'s model after the runs): "
+        f"{100 * lanes['composited'] / lanes['evaluated']:.1f}% of the evaluated Gaussian-pixel "
+        f"lanes composited.",
+    ]
     text = "\n".join(lines) + "\n"
     print(text)
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(text)
-    out.with_suffix(".json").write_text(json.dumps(runs, indent=1))
+    out.with_suffix(".json").write_text(json.dumps({"runs": runs, "lanes": lanes}, indent=1))
     return 0
 
 
