@@ -35,6 +35,21 @@ def test_wrong_shape_dtype_and_device_are_named():
             torch.zeros(4, 3),
             torch.ones(4),
         )
+    irls = (torch.zeros(4, 3, 2), torch.zeros(3, 3, 4), torch.ones(4, 3), torch.zeros(4, 3))
+    with pytest.raises(ValueError, match=r"consensus_irls: Y must have shape \(4, 2, 3\)"):
+        kernels.consensus_irls(*irls, torch.ones(4), torch.zeros(4, 3, 3), 0.1, 2)
+    with pytest.raises(ValueError, match="consensus_irls: iters must be >= 0 and scale positive"):
+        kernels.consensus_irls(*irls, torch.ones(4), torch.zeros(4, 2, 3), 0.0, 2)
+    with pytest.raises(ValueError, match="plane_homographies: normal must have shape"):
+        kernels.plane_homographies(
+            torch.zeros(5, 2),
+            torch.ones(5),
+            torch.zeros(5, 2),
+            torch.eye(3),
+            torch.eye(4),
+            torch.eye(3),
+            torch.eye(4),
+        )
     with pytest.raises(
         ValueError, match="sh_forward: means must be a tensor with a leading dimension"
     ):

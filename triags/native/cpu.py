@@ -624,8 +624,8 @@ def consensus_irls(O, P, w, X0, s, Y, scale: float, iters: int):
     O, P, w, X0, s = _consensus_args(k, O, P, w, X0, s)
     Pn, V = O.shape[:2]
     Y = _f(k, "Y", Y, Pn, V - 1, 3)
-    if not scale > 0 or iters < 0:
-        raise ValueError(f"{k}: scale must be positive and iters >= 0, got {scale}, {iters}")
+    if iters < 0 or (iters > 0 and not scale > 0):
+        raise ValueError(f"{k}: iters must be >= 0 and scale positive, got {iters}, {scale}")
     x, ok, w_out = torch.empty(Pn, 3), torch.empty(Pn, dtype=torch.uint8), torch.empty(Pn, V)
     _lib().consensus_irls(
         Pn,
