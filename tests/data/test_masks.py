@@ -185,6 +185,10 @@ def test_background_mode_replaces_masked_pixels_by_the_background(tmp_path):
     assert torch.equal(gt[~m], torch.ones_like(gt[~m]))  # the (white) background
     assert torch.equal(gt[m], before[m])
     assert torch.equal(scene.image(cam), before)  # the cached image is untouched
+    # the composite is kept per view and is that view's: another view gets its own
+    assert t.gt_image(cam) is gt
+    other = max(scene.train_cameras, key=lambda c: c.name)
+    assert other.uid != cam.uid and not torch.equal(t.gt_image(other), gt)
     # mesh / off / ignore train on the image as it is
     for mode in ("mesh", "off", "ignore"):
         assert torch.equal(_trainer(scene, mode).gt_image(cam), before)

@@ -95,6 +95,7 @@ class Trainer:
         self.extent = float(scene.extent)
         self.bg = scene.background.to(self.device, torch.float32)
         self._ssim_cache: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}  # gt_ssim_stats
+        self._masked_gt: dict[int, torch.Tensor] = {}  # gt_image under mask_mode background
         self.mask_mode = resolve_mask_mode(cfg, scene)  # what the masks do to the loss
         if self.mask_mode in ("background", "ignore"):
             if not (hasattr(scene, "has_masks") and scene.has_masks()):
@@ -339,11 +340,18 @@ class Trainer:
 
         ``mask_mode`` background: the pixels outside the view's mask are the background colour
         (a new tensor: the scene's cached image is never changed)."""
+        img = self._masked_gt.get(cam.uid)
+        if img is not None:
+            return img
         img = self.scene.image(cam).to(self.device, torch.float32)
         if self.mask_mode == "background":
             m = self.view_mask(cam)
             if m is not None:
                 img = torch.where(m[..., None], img, self.bg)
+                # the composite is a new tensor per call: keep it while all views fit the
+                # budget (a multi-view step asks for two views, each pass for every view)
+                if img.numel() * img.element_size() * len(self.cameras) <= self._GT_CACHE_BYTES:
+                    self._masked_gt[cam.uid] = img
         return img
 
     def view_mask(self, cam) -> torch.Tensor | None:
@@ -351,6 +359,8 @@ class Trainer:
         get = getattr(self.scene, "mask", None)
         m = get(cam) if get is not None else None
         return None if m is None else m.to(self.device)
+
+    _GT_CACHE_BYTES = 128 * 2**20  # masked training images (256x192 x 49 views = 29 MB)
 
     # SSIM statistics of the ground truth never change: keep them per view while they are small
     # (6 floats a pixel; 256x192 x 49 views = 58 MB), recompute beyond this budget.
