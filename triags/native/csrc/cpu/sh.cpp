@@ -76,6 +76,17 @@ inline float unit_dir(const float* mean, const float* campos, float* d) {
   return len;
 }
 
+// The three channels' basis sums, kept as independent chains.
+inline void rgb_sums(int nb, const float* b, const float* co, float sum[3]) {
+  float s0 = 0.f, s1 = 0.f, s2 = 0.f;
+  for (int k = 0; k < nb; ++k) {
+    s0 += b[k] * co[3 * k];
+    s1 += b[k] * co[3 * k + 1];
+    s2 += b[k] * co[3 * k + 2];
+  }
+  sum[0] = s0, sum[1] = s1, sum[2] = s2;
+}
+
 }  // namespace
 
 // Both passes are latency-bound chains of 16-48 multiply-adds per Gaussian when written as one
@@ -91,15 +102,9 @@ void sh_forward(int64_t n, int K, int C, int degree, const float* means, const f
     sh_basis(degree, d[0], d[1], d[2], b, nullptr);
     const float* co = coeffs + (size_t)i * K * C;
     if (C == 3) {
-      float s0 = 0.f, s1 = 0.f, s2 = 0.f;
-      for (int k = 0; k < nb; ++k) {
-        s0 += b[k] * co[3 * k];
-        s1 += b[k] * co[3 * k + 1];
-        s2 += b[k] * co[3 * k + 2];
-      }
-      out[i * 3] = std::max(s0 + 0.5f, 0.f);
-      out[i * 3 + 1] = std::max(s1 + 0.5f, 0.f);
-      out[i * 3 + 2] = std::max(s2 + 0.5f, 0.f);
+      float sum[3];
+      rgb_sums(nb, b, co, sum);
+      for (int c = 0; c < 3; ++c) out[i * 3 + c] = std::max(sum[c] + 0.5f, 0.f);
       continue;
     }
     for (int c = 0; c < C; ++c) {
@@ -122,16 +127,12 @@ void sh_backward(int64_t n, int K, int C, int degree, const float* means, const 
     float* gc = g_coeffs + (size_t)i * K * C;
     float gd[3] = {0.f, 0.f, 0.f};
     if (C == 3) {
-      float s0 = 0.f, s1 = 0.f, s2 = 0.f;
-      for (int k = 0; k < nb; ++k) {
-        s0 += b[k] * co[3 * k];
-        s1 += b[k] * co[3 * k + 1];
-        s2 += b[k] * co[3 * k + 2];
-      }
+      float sum[3];
+      rgb_sums(nb, b, co, sum);
       // clamp_min(., 0) passes the gradient where its input is >= 0 (as torch's clamp)
-      const float g0 = (s0 + 0.5f >= 0.f) ? g_out[i * 3] : 0.f;
-      const float g1 = (s1 + 0.5f >= 0.f) ? g_out[i * 3 + 1] : 0.f;
-      const float g2 = (s2 + 0.5f >= 0.f) ? g_out[i * 3 + 2] : 0.f;
+      const float g0 = (sum[0] + 0.5f >= 0.f) ? g_out[i * 3] : 0.f;
+      const float g1 = (sum[1] + 0.5f >= 0.f) ? g_out[i * 3 + 1] : 0.f;
+      const float g2 = (sum[2] + 0.5f >= 0.f) ? g_out[i * 3 + 2] : 0.f;
       float e[3] = {0.f, 0.f, 0.f}, o[3] = {0.f, 0.f, 0.f};  // even / odd k partial sums
       for (int k = 0; k < nb; ++k) {
         gc[3 * k] = g0 * b[k];

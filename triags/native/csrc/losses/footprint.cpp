@@ -28,13 +28,7 @@ void footprint_tiles(int64_t P, const int64_t* pixels, const float* depth, int W
   const double nfx = Kn[0], nsk = Kn[1], ncx = Kn[2], nfy = Kn[4], ncy = Kn[5];
   // M = Rn R^T, b = tn - M t: reference camera frame -> neighbour camera frame
   double M[3][3], b[3];
-  for (int i = 0; i < 3; ++i)
-    for (int j = 0; j < 3; ++j) {
-      M[i][j] = 0.0;
-      for (int k = 0; k < 3; ++k) M[i][j] += (double)Vn[4 * i + k] * V[4 * j + k];
-    }
-  for (int i = 0; i < 3; ++i)
-    b[i] = Vn[4 * i + 3] - (M[i][0] * V[3] + M[i][1] * V[7] + M[i][2] * V[11]);
+  relative_pose(V, Vn, M, b);
   for (int64_t p = 0; p < P; ++p) {
     const int64_t c = pixels[2 * p], r = pixels[2 * p + 1];
     if (c < 0 || c >= W || r < 0 || r >= H) continue;

@@ -31,13 +31,7 @@ inline Rig load_rig(const float* K, const float* V, const float* Kn, const float
   Rig r;
   r.fx = K[0], r.sk = K[1], r.cx = K[2], r.fy = K[4], r.cy = K[5];
   r.nfx = Kn[0], r.nsk = Kn[1], r.ncx = Kn[2], r.nfy = Kn[4], r.ncy = Kn[5];
-  for (int i = 0; i < 3; ++i)
-    for (int j = 0; j < 3; ++j) {
-      r.M[i][j] = 0.0;
-      for (int k = 0; k < 3; ++k) r.M[i][j] += (double)Vn[4 * i + k] * V[4 * j + k];
-    }
-  for (int i = 0; i < 3; ++i)
-    r.b[i] = Vn[4 * i + 3] - (r.M[i][0] * V[3] + r.M[i][1] * V[7] + r.M[i][2] * V[11]);
+  relative_pose(V, Vn, r.M, r.b);
   return r;
 }
 

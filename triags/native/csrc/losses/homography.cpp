@@ -43,13 +43,7 @@ Planes load(const float* K, const float* V, const float* Kn, const float* Vn) {
   for (int i = 0; i < 3; ++i)
     for (int j = 0; j < 3; ++j) k[i][j] = K[3 * i + j], kn[i][j] = Kn[3 * i + j];
   inverse3(k, p.Ki);
-  for (int i = 0; i < 3; ++i)
-    for (int j = 0; j < 3; ++j) {
-      M[i][j] = 0.0;
-      for (int l = 0; l < 3; ++l) M[i][j] += (double)Vn[4 * i + l] * V[4 * j + l];
-    }
-  for (int i = 0; i < 3; ++i)
-    b[i] = Vn[4 * i + 3] - (M[i][0] * V[3] + M[i][1] * V[7] + M[i][2] * V[11]);
+  relative_pose(V, Vn, M, b);
   for (int i = 0; i < 3; ++i) {
     p.b[i] = kn[i][0] * b[0] + kn[i][1] * b[1] + kn[i][2] * b[2];
     for (int j = 0; j < 3; ++j)

@@ -10,6 +10,18 @@
 
 namespace triags {
 
+// The reference camera frame to the neighbour's for world-to-camera 4x4 poses V, Vn (row-major):
+// X_n = M X + b with M = Rn R^T, b = tn - M t, in double (geo, footprint and homography share it).
+inline void relative_pose(const float* V, const float* Vn, double M[3][3], double b[3]) {
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) {
+      M[i][j] = 0.0;
+      for (int k = 0; k < 3; ++k) M[i][j] += (double)Vn[4 * i + k] * V[4 * j + k];
+    }
+  for (int i = 0; i < 3; ++i)
+    b[i] = Vn[4 * i + 3] - (M[i][0] * V[3] + M[i][1] * V[7] + M[i][2] * V[11]);
+}
+
 // SSIM, Gaussian window g (length win), zero padding (ssim.cpp). Images (H, W, C); statistics
 // planar: ystats (2C, H, W) = [mu_y; E[y^2]], xstats (3C, H, W) = [mu_x; E[x^2]; E[xy]].
 // ssim_forward returns the SUM of the SSIM map; ssim_backward writes gx = grad * d(sum)/dx.
