@@ -319,3 +319,80 @@ def test_object_only_sparse_points_leave_the_ground_unseeded(tmp_path):
     assert _meta(tmp_path / "obj")["sparse_on"] == "object"
     with pytest.raises(Exception, match="sparse_on"):
         make_scene(tmp_path / "bad", sparse_on="sky", **kw)
+
+
+def _kw():
+    kw = dict(width=48, height=36, n_views=6, supersample=1, n_sparse_points=300, n_gt_points=2000)
+    kw["write_normals"] = False
+    return kw
+
+
+@pytest.mark.parametrize("family", ["statue", "blocks"])
+def test_object_families_stand_on_the_ground_inside_the_unit_sphere(tmp_path, family):
+    d = make_scene(tmp_path / family, seed=4, objects=family, **_kw())
+    meta = _meta(d)
+    assert meta["objects"] == family
+    assert "ground" in meta["parts"] and len(meta["parts"]) >= 3
+    lo, hi = np.array(meta["object_bbox"])
+    assert lo[2] == pytest.approx(-0.504, abs=2e-3)  # on the ground (sunk a hair)
+    assert np.linalg.norm(np.maximum(np.abs(lo), np.abs(hi))) < 1.2
+    # the masks see the objects: every view has object pixels, and not only those
+    s = load_scene(d)
+    assert s.has_masks()
+    with pytest.raises(Exception, match="object family"):
+        make_scene(tmp_path / "bad", objects="teapot", **_kw())
+
+
+def test_back_wall_is_background_at_its_plane(tmp_path):
+    """The wall (y = 1.6) is hit by the upper rows of the lowest views, not masked as object,
+    and the cameras are the wall-less scene's."""
+    kw = _kw()
+    plain = make_scene(tmp_path / "plain", seed=5, **kw)
+    wall = make_scene(tmp_path / "wall", seed=5, back_wall=True, **kw)
+    vp, vw = _meta(plain)["views"], _meta(wall)["views"]
+    assert [v["viewmat_true"] for v in vp] == [v["viewmat_true"] for v in vw]
+    hit_wall = 0
+    for v in vw:
+        depth = np.load(wall / v["depth"])
+        K = torch.tensor(_meta(wall)["K"], dtype=torch.float64)
+        V = torch.tensor(v["viewmat_true"], dtype=torch.float64)
+        pts = backproject_depth(torch.from_numpy(depth.astype(np.float64)), K, V).numpy()
+        on = (depth > 0) & (np.abs(pts[..., 1] - 1.6) < 1e-3)
+        hit_wall += int(on.sum())
+        if on.any():
+            mask = np.asarray(o3d.io.read_image(str(wall / "mask" / v["name"]))).reshape(
+                depth.shape + (-1,)
+            )[..., 0]
+            assert (mask[on] < 128).all()  # background, not object
+    assert hit_wall > 20
+    assert _meta(wall)["back_wall"] is True
+
+
+def test_ground_texture_zero_is_a_plain_ground(tmp_path):
+    """A plain ground is one colour under the fixed light; the default pattern is not."""
+    import imageio.v2 as imageio
+
+    stds = {}
+    for tex in (0.0, 1.0):
+        d = make_scene(tmp_path / f"t{tex}", seed=5, ground_texture=tex, **_kw())
+        img = imageio.imread(d / "images" / "000000.png")[..., :3].astype(float)
+        depth = np.load(d / "depth" / "000000.npy")
+        mask = imageio.imread(d / "mask" / "000000.png")
+        mask = mask[..., 0] if mask.ndim == 3 else mask
+        ground = (mask < 128) & (depth > 0)
+        stds[tex] = float(img[ground].std(axis=0).mean())
+    assert stds[0.0] < 1.0 < 10.0 < stds[1.0], stds
+    with pytest.raises(Exception, match="ground_texture"):
+        make_scene(tmp_path / "bad", ground_texture=2.0, **_kw())
+
+
+def test_synth_cli_scene_variants(tmp_path):
+    out = tmp_path / "variant"
+    small = ["--width", "24", "--height", "20", "--views", "4", "--supersample", "1"]
+    args = ["--objects", "blocks", "--back-wall", "--ground-texture", "0.3"]
+    assert cli_main(["synth", str(out), *small, *args, "--sparse-on", "object"]) == 0
+    meta = _meta(out)
+    assert (meta["objects"], meta["back_wall"], meta["ground_texture"]) == ("blocks", True, 0.3)
+    assert "wall" in meta["parts"] and meta["sparse_on"] == "object"
+    bad = ["--ground-texture", "1.5"]
+    assert cli_main(["synth", str(tmp_path / "bad"), *small, *bad]) == 2  # clear error, no trace

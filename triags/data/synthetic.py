@@ -36,7 +36,7 @@ from ..cameras import look_at
 from ..errors import ConfigError
 from .colmap import write_colmap_text
 from .common import write_points_ply
-from .synthetic_geometry import Caster, make_ground, make_object
+from .synthetic_geometry import OBJECT_FAMILIES, Caster, make_back_wall, make_ground, make_object
 
 log = logging.getLogger("triags.data")
 
@@ -242,6 +242,9 @@ def make_scene(
     pose_noise_trans: float = 0.0,
     write_normals: bool = True,
     sparse_on: str = "near",
+    objects: str = "tabletop",
+    ground_texture: float = 1.0,
+    back_wall: bool = False,
 ) -> Path:
     """Write a synthetic scene with exact ground truth to ``out_dir``; returns its Path.
 
@@ -260,11 +263,23 @@ def make_scene(
         sparse_on: where the SfM-like points lie: "near" (the objects and the ground near
             them) or "object" (the objects only, as SfM gives on an object-focused capture
             whose ground has too little texture to match).
+        objects: the object family (``synthetic_geometry.OBJECT_FAMILIES``): "tabletop" (five
+            small parts), "statue" (one tall figure on a plinth) or "blocks" (boxes and
+            cylinders, one stacked).
+        ground_texture: strength of the ground's (and the wall's) texture, 0 (plain colour) to
+            1 (the full pattern): how much a view's pixels there can be matched (dtu only).
+        back_wall: a textured wall behind the objects (dtu only): background at a second depth.
     """
     if layout not in LAYOUTS:
         raise ConfigError(f"unknown synthetic layout {layout!r} (choose {' or '.join(LAYOUTS)})")
     if sparse_on not in ("near", "object"):
         raise ConfigError(f"sparse_on must be 'near' or 'object', got {sparse_on!r}")
+    if objects not in OBJECT_FAMILIES:
+        raise ConfigError(
+            f"unknown object family {objects!r} (choose {', '.join(OBJECT_FAMILIES)})"
+        )
+    if not 0.0 <= float(ground_texture) <= 1.0:
+        raise ConfigError(f"ground_texture must be in [0, 1], got {ground_texture}")
     if width < 8 or height < 8 or supersample < 1:
         raise ConfigError(f"synthetic image size must be at least 8x8, got {width}x{height}")
     if n_views is not None and int(n_views) < 1:
@@ -273,9 +288,15 @@ def make_scene(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
-    parts = make_object(rng, GROUND_Z)
+    parts = make_object(rng, GROUND_Z, objects)
     if layout == "dtu":
         parts.append(make_ground(rng, GROUND_Z))
+        if back_wall:
+            # its own stream: the cameras and the ground stay those of the wall-less scene
+            parts.append(make_back_wall(np.random.default_rng(seed + 104729), GROUND_Z))
+        for p in parts:
+            if not p.is_object:
+                p.texture = float(ground_texture)
         n_views = 49 if n_views is None else int(n_views)
         c_obj, r_obj = _bounding_sphere(parts)
         dist = 2.4
@@ -387,6 +408,9 @@ def make_scene(
         "supersample": supersample,
         "pose_noise_deg": pose_noise_deg,
         "sparse_on": sparse_on,
+        "objects": objects,
+        "ground_texture": float(ground_texture),
+        "back_wall": bool(back_wall),
         "pose_noise_trans": pose_noise_trans,
         "scoring_box": [box[0].tolist(), box[1].tolist()],
         "object_bbox": [lo.tolist(), hi.tolist()],

@@ -29,6 +29,7 @@ class Part:
     tex_amp: np.ndarray  # (T,)
     checker: float  # checker cell size (scene units)
     is_object: bool = True
+    texture: float = 1.0  # strength of the colour noise and checker: 0 plain, 1 full
 
 
 def _o3d_arrays(m: o3d.geometry.TriangleMesh) -> tuple[np.ndarray, np.ndarray]:
@@ -86,9 +87,24 @@ def displaced_blob(rng, radius: float, subdiv: int = 5) -> tuple[np.ndarray, np.
     return d * (radius * (1.0 + bump))[:, None], f
 
 
-def make_object(rng: np.random.Generator, ground_z: float = -0.5) -> list[Part]:
-    """The object of interest: a displaced blob, an upright torus, a sharp box, a thin plate
-    and a thin rod, standing on the plane z = ground_z, all inside the unit sphere."""
+OBJECT_FAMILIES = ("tabletop", "statue", "blocks")
+
+
+def make_object(
+    rng: np.random.Generator, ground_z: float = -0.5, family: str = "tabletop"
+) -> list[Part]:
+    """The object of interest, standing on the plane z = ground_z inside the unit sphere.
+
+    ``tabletop``: a displaced blob, an upright torus, a sharp box, a thin plate and a thin rod;
+    ``statue``: one tall smooth figure on a square plinth (one large connected surface, like
+    DTU's figurines); ``blocks``: a cluster of boxes and cylinders, some stacked (flat faces and
+    sharp edges, like DTU's building-block scans)."""
+    if family == "statue":
+        return _statue(rng, ground_z)
+    if family == "blocks":
+        return _blocks(rng, ground_z)
+    if family != "tabletop":
+        raise ValueError(f"unknown object family {family!r} (choose from {OBJECT_FAMILIES})")
     sink = 0.004  # a hair below the ground so no light leaks along the contact line
     parts = []
     r_blob = 0.27 * rng.uniform(0.9, 1.1)
@@ -123,6 +139,63 @@ def make_object(rng: np.random.Generator, ground_z: float = -0.5) -> list[Part]:
     return parts
 
 
+def _statue(rng: np.random.Generator, ground_z: float) -> list[Part]:
+    sink = 0.004
+    side, tall = 0.5 * rng.uniform(0.9, 1.1), 0.12 * rng.uniform(0.9, 1.1)
+    v, f = _o3d_arrays(o3d.geometry.TriangleMesh.create_box(side, side, tall))
+    v = (v - np.array([side / 2, side / 2, 0.0])) @ _rot_z(rng.uniform(0, np.pi / 2)).T
+    v[:, 2] += ground_z - sink
+    parts = [_part(rng, "plinth", (v, f), 0.06)]
+    v, f = displaced_blob(rng, 0.24 * rng.uniform(0.9, 1.1))
+    v[:, 2] *= 1.9  # a standing figure, not a ball
+    v[:, :2] += rng.uniform(-0.04, 0.04, 2)
+    v[:, 2] += ground_z + tall - v[:, 2].min() - sink
+    parts.append(_part(rng, "figure", (v, f), 0.08))
+    return parts
+
+
+def _blocks(rng: np.random.Generator, ground_z: float) -> list[Part]:
+    sink = 0.004
+    parts, tops = [], []
+    n = int(rng.integers(5, 8))
+    angles = rng.uniform(0, 2 * np.pi) + np.arange(n) * (2 * np.pi / n) + rng.uniform(-0.2, 0.2, n)
+    for i, a in enumerate(angles):
+        ring = 0.45 * rng.uniform(0.5, 1.0) if i else 0.0
+        if rng.uniform() < 0.6:
+            dims = rng.uniform(0.12, 0.3, 3)
+            v, f = _o3d_arrays(o3d.geometry.TriangleMesh.create_box(*dims))
+            v = (v - dims / 2) @ _rot_z(rng.uniform(0, np.pi)).T
+            name = f"block{i}"
+        else:
+            r, h = rng.uniform(0.05, 0.11), rng.uniform(0.12, 0.35)
+            v, f = _o3d_arrays(o3d.geometry.TriangleMesh.create_cylinder(r, h, 32, 2))
+            name = f"cylinder{i}"
+        v = _place(v, a, ring, ground_z, sink)
+        parts.append(_part(rng, name, (v, f), 0.05))
+        tops.append(v)
+    # one block stacked on the first: a contact edge seen from above
+    base = tops[0]
+    dims = np.array([0.14, 0.1, 0.1]) * rng.uniform(0.9, 1.1, 3)
+    v, f = _o3d_arrays(o3d.geometry.TriangleMesh.create_box(*dims))
+    v = (v - dims / 2) @ _rot_z(rng.uniform(0, np.pi)).T
+    v = v - np.array([0.0, 0.0, v[:, 2].min()])
+    v += np.array([*base[:, :2].mean(0), base[:, 2].max() - sink])
+    parts.append(_part(rng, "stacked", (v, f), 0.04))
+    return parts
+
+
+def make_back_wall(
+    rng: np.random.Generator, ground_z: float, y: float = 1.6, half: float = 4.0, top: float = 3.0
+) -> Part:
+    """A vertical textured wall at ``y`` (behind the objects as the dtu layout's cameras, on
+    the -y side, see them), from the ground up to ``top``: background at a second depth."""
+    v = np.array([[-half, y, ground_z], [half, y, ground_z], [half, y, top], [-half, y, top]])
+    f = np.array([[0, 2, 1], [0, 3, 2]], np.int32)
+    p = _part(rng, "wall", (v, f), 0.15, is_object=False)
+    p.base_color = np.array([0.62, 0.66, 0.72])
+    return p
+
+
 def _place(v: np.ndarray, angle: float, ring: float, ground_z: float, sink: float) -> np.ndarray:
     v = v - np.array([v[:, 0].mean(), v[:, 1].mean(), v[:, 2].min()])
     return v + np.array([ring * np.cos(angle), ring * np.sin(angle), ground_z - sink])
@@ -152,7 +225,11 @@ def albedo(part: Part, pts: np.ndarray) -> np.ndarray:
     cell = np.floor(p / np.float32(part.checker)).astype(np.int64).sum(1) & 1
     chk = np.float32(0.78) + np.float32(0.22) * cell[:, None].astype(np.float32)
     base = part.base_color.astype(np.float32)
-    return np.clip(base * (np.float32(0.35) + np.float32(0.65) * n) * chk, 0.0, 1.0)
+    tex = (np.float32(0.35) + np.float32(0.65) * n) * chk
+    if part.texture != 1.0:  # fade towards the mean of the full pattern (0.5 noise, half cells)
+        t = np.float32(part.texture)
+        tex = t * tex + (np.float32(1.0) - t) * np.float32((0.35 + 0.65 * 0.5) * 0.89)
+    return np.clip(base * tex, 0.0, 1.0)
 
 
 def shade(alb: np.ndarray, normals: np.ndarray) -> np.ndarray:

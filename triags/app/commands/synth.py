@@ -69,6 +69,25 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="where the SfM-like points lie: the objects and the ground near them (default), "
         "or the objects only, as SfM gives when the ground is too plain to match",
     )
+    p.add_argument(
+        "--objects",
+        choices=["tabletop", "statue", "blocks"],
+        default="tabletop",
+        help="object family: five small parts (default), one tall figure on a plinth, or "
+        "boxes and cylinders with one stacked",
+    )
+    p.add_argument(
+        "--ground-texture",
+        type=float,
+        default=1.0,
+        metavar="S",
+        help="texture strength of the ground (and wall), 0 plain to 1 full (default 1; dtu)",
+    )
+    p.add_argument(
+        "--back-wall",
+        action="store_true",
+        help="a textured wall behind the objects: background at a second depth (dtu)",
+    )
 
 
 def run(args) -> int:
@@ -96,6 +115,9 @@ def run(args) -> int:
         pose_noise_deg=deg,
         pose_noise_trans=trans,
         sparse_on=args.sparse_on,
+        objects=args.objects,
+        ground_texture=args.ground_texture,
+        back_wall=args.back_wall,
     )
     print(out)
     return 0
