@@ -198,7 +198,7 @@ def train(scene: Path, out: Path, method: str, refine: bool, args, extra=None) -
         "mesh": {"num_cluster": 50, **extra.pop("mesh", {})},
         "max_width": args.res[0],
         "mask_mode": "mesh",  # every scene as the dtu preset trains: full images, carved mesh
-        "seed": args.seed,
+        "seed": args.seed if args.train_seed is None else args.train_seed,
         **extra,
     }
     if (out / "metrics.json").is_file():
@@ -220,6 +220,9 @@ def bench(args) -> dict:
     def add(label, method, refine, scene_dir, truth, gt_dir=None, extra=None, deg=None):
         cut = not ((extra or {}).get("tggc") or {}).get("pose_gradient", True)
         tag = f"{label}_{method}_{'refine' if refine else 'plain'}" + ("_cut" if cut else "")
+        # the scenes are per seed: so are the runs (seed 0 keeps the earlier names)
+        tag += f"_s{args.seed}" if args.seed else ""
+        tag += "" if args.train_seed is None else f"_ts{args.train_seed}"
         out = root / "runs" / tag
         t = time.perf_counter()
         m = train(scene_dir, out, method, refine, args, extra)
@@ -236,6 +239,7 @@ def bench(args) -> dict:
             "method": method,
             "refine": refine,
             "tggc_pose_gradient": not cut,
+            "train_seed": args.seed if args.train_seed is None else args.train_seed,
             "chamfer": chamfer,
             "chamfer_aligned": aligned,
             **pose_error(est, truth),
@@ -265,7 +269,7 @@ def bench(args) -> dict:
     if args.sfm:
         gt, sc = sfm_scene(root, args)
         truth = true_poses(gt)
-        mesh = sfm_mesh(root, _viewmats(load_scene(sc).train_cameras), truth)
+        mesh = sfm_mesh(root, _viewmats(load_scene(sc).train_cameras), truth, args.seed)
         for method in args.methods:
             for refine in (False, True):
                 ov = {"mesh": mesh(method)}
@@ -281,7 +285,7 @@ def bench(args) -> dict:
     }
 
 
-def sfm_mesh(root: Path, est: dict, truth: dict):
+def sfm_mesh(root: Path, est: dict, truth: dict, seed: int = 0):
     """Per method, the TSDF voxel and truncation of its exact-pose run, in the SfM scene's units
     (its scale is arbitrary: the default, relative to its camera extent, would mesh it coarser
     than the synthetic scenes and score the mesher, not the poses)."""
@@ -294,7 +298,8 @@ def sfm_mesh(root: Path, est: dict, truth: dict):
     )
 
     def for_method(method: str) -> dict:
-        m = root / "runs" / f"exact_{method}_plain" / "metrics.json"
+        tag = f"exact_{method}_plain" + (f"_s{seed}" if seed else "")
+        m = root / "runs" / tag / "metrics.json"
         tsdf = (json.loads(m.read_text()).get("mesh") or {}).get("tsdf") or {}
         if not tsdf.get("voxel_size"):
             return {}
@@ -354,7 +359,14 @@ def parse_args(argv=None):
     ap.add_argument("--sfm", action=argparse.BooleanOptionalAction, default=True)
     ap.add_argument("--sfm-res", type=_res, default=(320, 240), help="render size SfM poses")
     ap.add_argument("--sfm-views", type=int, default=49)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=0, help="scene seed (and training seed)")
+    ap.add_argument(
+        "--train-seed",
+        type=int,
+        default=None,
+        help="training seed, when it should differ from the scene's: run-to-run spread on the "
+        "same scenes",
+    )
     ap.add_argument("--threads", type=int, default=1, help="torch threads per run")
     ap.add_argument("--out", default=work_dir("poses"))
     ap.add_argument("--json", default=None, help="results JSON (default OUT/poses.json)")
