@@ -3,6 +3,7 @@ and on the background, with and without the remedies (issue 15, first part).
 
     python bench/floaters.py                          # seeds 1 and 2, ray points 0 and 0.5
     python bench/floaters.py --seeds 1 --ray 0,0.25,0.5 --consistency 0,2
+    python bench/floaters.py --seeds 1,3 --placement sweep,uniform
 
 Scenes: ``triags synth`` DTU-like scenes (200x150, 49 views) whose SfM-like points lie on the
 objects only (``sparse_on="object"``, as SfM gives when the ground is too plain to match), so
@@ -76,6 +77,11 @@ def main() -> int:
     )
     ap.add_argument("--seeds", default="1,2")
     ap.add_argument("--ray", default="0,0.5", help="init_ray_points values")
+    ap.add_argument(
+        "--placement",
+        default="sweep",
+        help="init_ray_placement values for the runs with ray points (sweep, uniform)",
+    )
     ap.add_argument("--consistency", default="0", help="mesh.consistency_views values")
     ap.add_argument(
         "--sparse-on",
@@ -105,9 +111,14 @@ def main() -> int:
         scene_dir = work / f"scene_{a.sparse_on}_seeded_{seed}"
         if not (scene_dir / "meta.json").exists():
             make_scene(scene_dir, seed=seed, sparse_on=a.sparse_on)
-        for ray in (float(r) for r in a.ray.split(",")):
+        rays = [float(r) for r in a.ray.split(",")]
+        placements = [p for p in a.placement.split(",") if p]
+        for ray, placement in [(0.0, "sweep")] * (0.0 in rays) + [
+            (r, p) for r in rays if r > 0 for p in placements
+        ]:
             tag = "" if a.sparse_on == "object" else f"{a.sparse_on}_"
-            run = work / f"run_{a.method}_{tag}{seed}_ray{ray:g}_{a.steps}"
+            pl = f"_{placement}" if ray > 0 else ""
+            run = work / f"run_{a.method}_{tag}{seed}_ray{ray:g}{pl}_{a.steps}"
             if not (run / "metrics.json").exists():
                 run_pipeline(
                     scene_dir,
@@ -119,6 +130,7 @@ def main() -> int:
                     overrides={
                         "mask_mode": "off",
                         "init_ray_points": ray,
+                        "init_ray_placement": placement,
                         "mesh": {"num_cluster": 50},
                     },
                 )
@@ -139,6 +151,10 @@ def main() -> int:
                     "sparse_on": a.sparse_on,
                     "seed": seed,
                     "init_ray_points": ray,
+                    "placement": placement if ray > 0 else None,
+                    "train_seconds": json.loads((run / "metrics.json").read_text())["train"][
+                        "seconds"
+                    ],
                     "consistency_views": cv,
                     "chamfer": s["chamfer"],
                     "f1": s["f1"],
@@ -147,7 +163,8 @@ def main() -> int:
                 }
                 res["rows"].append(row)
                 print(
-                    f"{a.sparse_on}-seeded, seed {seed} ray {ray:g} consistency {cv}: Chamfer {row['chamfer']:.4f}, "
+                    f"{a.sparse_on}-seeded, seed {seed} ray {ray:g}{pl} consistency {cv}: "
+                    f"Chamfer {row['chamfer']:.4f}, "
                     f"F1 {row['f1']:.3f}, depth error object {row['object_median']:.2%} / "
                     f"background {row['background_median']:.2%}, background in front "
                     f"{row['background_in_front']:.0%}",

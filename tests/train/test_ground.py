@@ -1,5 +1,5 @@
 """Background that SfM did not seed: on a scene whose SfM-like points lie on the objects only,
-training with ray points (``init_ray_points``) puts the ground where it is, and without them it
+training with ray points (``init_ray_points``, swept placement) puts the ground where it is, and without them it
 floats in front of it (the depth rendered at the ground's pixels against the exact depth)."""
 
 from pathlib import Path
@@ -60,6 +60,7 @@ def test_object_seeded_ground_trains_to_the_truth_with_ray_points(tmp_path):
         tr = Trainer(cfg, scene, progress=False)
         tr.train()
         err[ray] = _ground_error(tr, scene, scene_dir)
-    # measured (2026-12-17): 8.8% without ray points, 1.3% with them
+    # measured (2026-12-17, uniform placement): 8.8% without ray points, 1.3% with them; the
+    # swept placement, the default since, passes the same bounds (2026-12-21, 150 s)
     assert err[0.5] < 0.02, err
     assert err[0.0] > 3.0 * err[0.5], err

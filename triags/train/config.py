@@ -152,6 +152,10 @@ class TrainConfig:
     init_ray_points: float = 0.0
     """Extra initial points along the training rays (``triags.model.init``), as a fraction of
     the SfM points: background SfM did not seed gets Gaussians of its own. 0: none."""
+    init_ray_placement: str = "sweep"
+    """How a ray point's depth is chosen: ``sweep`` (where a plane sweep over the nearest views
+    finds a distinct photo-consistent depth; pixels without one get no point) or ``uniform``
+    (random over the SfM depth range); ``triags.model.init``."""
 
     position_lr_init: float = 1.6e-4
     """Learning rate of the means at the start, times the scene extent."""
@@ -560,6 +564,10 @@ def validate(cfg: TrainConfig) -> None:
     if cfg.mask_mode not in MASK_MODES:
         raise ConfigError(
             f"unknown mask_mode {cfg.mask_mode!r}; choose one of {', '.join(MASK_MODES)}"
+        )
+    if cfg.init_ray_placement not in ("sweep", "uniform"):
+        raise ConfigError(
+            f"init_ray_placement must be sweep or uniform, got {cfg.init_ray_placement!r}"
         )
     if not isinstance(cfg.invert_masks, bool):
         raise ConfigError(f"invert_masks must be true or false, got {cfg.invert_masks!r}")

@@ -113,9 +113,16 @@ class Trainer:
             from ..model.init import ray_points
 
             extra, extra_cols = ray_points(
-                self.cameras, pts, scene.image, int(cfg.init_ray_points * len(pts)), self.rng
+                self.cameras,
+                pts,
+                scene.image,
+                int(cfg.init_ray_points * len(pts)),
+                self.rng,
+                placement=cfg.init_ray_placement,
             )
-            log.info("%d initial points along the training rays", len(extra))
+            log.info(
+                "%d initial points along the training rays (%s)", len(extra), cfg.init_ray_placement
+            )
             pts = np.concatenate([np.asarray(pts, np.float64), extra])
             cols = np.concatenate([np.asarray(cols, np.float64), extra_cols])
         self.model = GaussianModel.from_points(
