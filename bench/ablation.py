@@ -11,8 +11,17 @@ Variants (``--variants``, comma separated; default all):
     triags_detached               k=12 with the consensus X* detached (a fixed target)
     literal                       the paper's formulation read literally (degenerate; control)
     released                      the released code's sign handling (ablation of the bug)
-Scenes (``--scenes``): ``dtu:<seed>`` / ``blender:<seed>``; ``--noise-scene dtu:0`` adds a copy
-with 0.5 degree rotation noise on the written poses, trained with ``--noise-variants``.
+Scenes (``--scenes``): ``dtu:<seed>`` / ``blender:<seed>``, a dtu scene optionally with
+``:<opt>+<opt>...`` from ``statue`` / ``blocks`` (object family; default the tabletop parts),
+``wall`` (a textured back wall), ``obj`` (SfM-like points on the objects only, as an
+object-focused capture gives), ``tex<S>`` (ground texture strength S in [0, 1]);
+``--seeds 0,1,2`` repeats every spec with each seed instead of its own. ``--noise-scene dtu:0``
+adds a copy with 0.5 degree rotation noise on the written poses, trained with
+``--noise-variants``.
+
+Per dtu run also the mesh's per-pixel depth error against the exact depth maps, split by the
+masks into object and background pixels (``floaters.depth_errors``); the summary table gives
+each variant's mean and 95% interval (Student t over the scenes x seeds) per metric.
 
 Runs train at ``--width`` x ``--height`` (the CPU scale's ``max_width`` is raised to it). A small
 CPU version, then the run behind ``bench/results/ablation_320.md`` (about 2 h on 2 cores)::
@@ -22,6 +31,14 @@ CPU version, then the run behind ``bench/results/ablation_320.md`` (about 2 h on
     python bench/ablation.py --steps 1000 --width 320 --height 240 --views 32 --floor \\
         --variants 3dgs,radegs,pgsr,triags_k1,triags_k4,triags_k8,triags_k12,triags_l2,triags_detached,literal \\
         --out /tmp/ablation320 --md bench/results/ablation_320.md
+
+The background benchmark (six scene kinds x three seeds, the CPU defaults; about 72 default runs,
+~6 h on 2 quiet cores here)::
+
+    python bench/ablation.py --steps 3000 --width 200 --height 150 --views 49 --noise-scene '' \\
+        --scenes dtu:0:obj,dtu:0:obj+wall,dtu:0:statue+obj,dtu:0:blocks+obj+wall,dtu:0:obj+tex0.3,dtu:0 \\
+        --seeds 1,2,3 --variants 3dgs,radegs,pgsr,triags_k12 --mask-mode off \\
+        --out /tmp/background --md bench/results/background.md
 
 Timings on a shared 2-core machine are noisy; the table says so.
 """
@@ -62,13 +79,57 @@ def _merge(a: dict, b: dict) -> dict:
     return out
 
 
+def scene_options(opts: str) -> dict:
+    """``make_scene`` keywords of a spec's ``+``-joined options (module doc)."""
+    kw: dict = {}
+    for o in (o for o in opts.split("+") if o):
+        if o in ("statue", "blocks", "tabletop"):
+            kw["objects"] = o
+        elif o == "wall":
+            kw["back_wall"] = True
+        elif o == "obj":
+            kw["sparse_on"] = "object"
+        elif o.startswith("tex"):
+            try:
+                kw["ground_texture"] = float(o[3:])
+            except ValueError:
+                raise SystemExit(f"ablation: scene option {o!r}: tex takes a number (tex0.3)")
+        else:
+            raise SystemExit(
+                f"ablation: unknown scene option {o!r} (statue, blocks, wall, obj, tex<S>)"
+            )
+    return kw
+
+
+def expand_specs(specs: list[str], seeds: list[int] | None) -> list[str]:
+    """Every spec once per seed of ``seeds`` (its own seed replaced), or as given."""
+    if not seeds:
+        return specs
+    out = []
+    for spec in specs:
+        layout, _, rest = spec.split(":", 2) + [""] * (2 - spec.count(":"))
+        out += [":".join([layout, str(s)] + ([rest] if rest else [])) for s in seeds]
+    return out
+
+
+def scene_kind(name: str) -> str:
+    """A scene name without its seed: the runs a summary row pools."""
+    head, _, opts = name.partition("_")
+    return head.rstrip("0123456789") + (f"_{opts}" if opts else "")
+
+
 def make_scenes(specs, root: Path, width: int, height: int, views: int | None, noise_spec=None):
     from triags.data.synthetic import make_scene
 
     scenes = {}
     for spec, noisy in [(s, False) for s in specs] + ([(noise_spec, True)] if noise_spec else []):
-        layout, seed = spec.split(":")
-        name = f"{layout}{seed}" + ("_noise0.5deg" if noisy else "")
+        layout, seed, *rest = spec.split(":")
+        opts = rest[0] if rest else ""
+        kw = scene_options(opts)
+        if kw and layout != "dtu":
+            raise SystemExit(f"ablation: scene options are for dtu scenes, not {spec!r}")
+        name = f"{layout}{seed}" + (f"_{opts.replace('+', '_')}" if opts else "")
+        name += "_noise0.5deg" if noisy else ""
         path = root / name
         meta = path / "meta.json"
         if meta.is_file():  # a cached scene is reused only if it was made at this size
@@ -88,6 +149,7 @@ def make_scenes(specs, root: Path, width: int, height: int, views: int | None, n
                 n_views=views,
                 n_gt_points=50_000,
                 pose_noise_deg=0.5 if noisy else 0.0,
+                **kw,
             )
         scenes[name] = path
     return scenes
@@ -111,8 +173,18 @@ def run_one(scene_path: Path, out: Path, variant: str, steps: int, extra: dict, 
         scene_path, out, method=method, iterations=steps, device="cpu", progress=False, overrides=ov
     )
     geo = m.get("geometry") or {}
+    depth = {}
+    if (out / "mesh.ply").is_file() and (Path(scene_path) / "mask").is_dir():
+        import open3d as o3d
+        from floaters import depth_errors
+
+        from triags.data import load_scene
+
+        mesh = o3d.io.read_triangle_mesh(str(out / "mesh.ply"))
+        depth = depth_errors(mesh, load_scene(scene_path), Path(scene_path))
     return {
         **_geometry(geo),
+        **{f"depth_{k}": v for k, v in depth.items()},
         "psnr": (m.get("images") or {}).get("psnr"),
         "its_per_s": m["train"]["its_per_s"],
         "train_s": m["train"]["seconds"],
@@ -180,6 +252,67 @@ def _fmt(x, nd=4):
     return "-" if x is None else (f"{x:.{nd}f}" if isinstance(x, float) else str(x))
 
 
+def interval(xs: list[float]) -> tuple[float, float] | None:
+    """Mean and the half-width of its 95% Student-t interval (None for fewer than 2)."""
+    import numpy as np
+    from scipy import stats
+
+    x = np.asarray([v for v in xs if v is not None], float)
+    if len(x) < 2:
+        return None
+    return float(x.mean()), float(stats.t.ppf(0.975, len(x) - 1) * x.std(ddof=1) / np.sqrt(len(x)))
+
+
+SUMMARY = (
+    ("chamfer", 5),
+    ("f1", 3),
+    ("depth_object_median", 4),
+    ("depth_background_median", 4),
+    ("depth_background_in_front", 3),
+)
+
+
+def summary_lines(results: dict) -> list[str]:
+    """Per variant, mean +- 95% half-interval over every (non-noise) dtu scene and seed, and per
+    scene kind (the seeds of one spec) for Chamfer and the two depth errors."""
+    dtu = sorted({s for s, _ in results if s.startswith("dtu") and "noise" not in s})
+    variants = [v for v in VARIANTS if any(v == vv for _, vv in results)]
+    if not dtu or not variants:
+        return []
+    out = [
+        f"## Summary: mean and 95% interval over {len(dtu)} dtu scenes (scene kinds x seeds)",
+        "",
+        "| variant | n | " + " | ".join(m for m, _ in SUMMARY) + " |",
+        "|---|---|" + "---|" * len(SUMMARY),
+    ]
+    for v in variants:
+        cells, n = [], 0
+        for metric, nd in SUMMARY:
+            xs = [results.get((s, v), {}).get(metric) for s in dtu]
+            n = max(n, sum(x is not None for x in xs))
+            ci = interval(xs)
+            cells.append("-" if ci is None else f"{ci[0]:.{nd}f} +- {ci[1]:.{nd}f}")
+        out.append(f"| {v} | {n} | " + " | ".join(cells) + " |")
+    kinds = sorted({scene_kind(s) for s in dtu})
+    if len(kinds) < len(dtu):
+        for metric, nd in SUMMARY[:1] + SUMMARY[2:4]:
+            out += [
+                "",
+                f"### {metric} per scene kind (mean +- 95% over its seeds)",
+                "",
+                "| variant | " + " | ".join(kinds) + " |",
+                "|---|" + "---|" * len(kinds),
+            ]
+            for v in variants:
+                cells = []
+                for k in kinds:
+                    xs = [results.get((s, v), {}).get(metric) for s in dtu if scene_kind(s) == k]
+                    ci = interval(xs)
+                    cells.append("-" if ci is None else f"{ci[0]:.{nd}f} +- {ci[1]:.{nd}f}")
+                out.append(f"| {v} | " + " | ".join(cells) + " |")
+    return out + [""]
+
+
 def write_markdown(results: dict, path: Path, args) -> None:
     scenes = sorted({s for s, _ in results})
     variants = [v for v in list(VARIANTS) + [FLOOR] if any(v == vv for _, vv in results)]
@@ -190,7 +323,10 @@ def write_markdown(results: dict, path: Path, args) -> None:
         "CPU, 2 cores (iterations/s are noisy when runs share the machine: see the notes).",
         "",
     ]
-    for metric, nd in (("chamfer", 5), ("f1", 3), ("psnr", 2), ("its_per_s", 2)):
+    per_run = (("chamfer", 5), ("f1", 3), ("psnr", 2), ("its_per_s", 2))
+    if any("depth_background_median" in r for r in results.values() if isinstance(r, dict)):
+        per_run += (("depth_object_median", 4), ("depth_background_median", 4))
+    for metric, nd in per_run:
         lines += [
             f"## {metric}",
             "",
@@ -210,6 +346,7 @@ def write_markdown(results: dict, path: Path, args) -> None:
                 mean += f" (n={len(dtu)})"  # not comparable with full rows
             lines.append(f"| {v} | " + " | ".join(_fmt(x, nd) for x in vals) + f" | {mean} |")
         lines.append("")
+    lines += summary_lines(results)
     path.parent.mkdir(parents=True, exist_ok=True)
     # hand-written notes below the marker survive regeneration of the tables
     marker = "<!-- notes: kept when the tables are regenerated -->"
@@ -227,6 +364,8 @@ def common_overrides(args) -> dict:
     # Train at the size the table names: without max_width the CPU scale (max_width 256) quietly
     # halves a 320-wide scene.
     extra = {"mesh": {"num_cluster": 50}, "max_width": args.width}
+    if args.mask_mode:
+        extra["mask_mode"] = args.mask_mode
     if args.n_pixels:
         extra["tggc"] = {"n_pixels": args.n_pixels, "cpu_n_pixels": args.n_pixels}
     if args.overrides:
@@ -242,6 +381,14 @@ def parse_args(argv=None) -> argparse.Namespace:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     ap.add_argument("--scenes", default="dtu:0,dtu:1,dtu:2,blender:0")
+    ap.add_argument(
+        "--seeds", default=None, help="run every scene spec with each of these seeds (0,1,2)"
+    )
+    ap.add_argument(
+        "--mask-mode",
+        default=None,
+        help="mask_mode for every run (off: train on the full images, background included)",
+    )
     ap.add_argument("--variants", default=",".join(VARIANTS))
     ap.add_argument(
         "--noise-scene", default="dtu:0", help="scene copied with 0.5 deg pose noise ('' = none)"
@@ -282,6 +429,8 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     root = Path(args.out)
     specs = [s for s in args.scenes.split(",") if s]
+    seeds = [int(x) for x in args.seeds.split(",") if x] if args.seeds else None
+    specs = expand_specs(specs, seeds)
     scenes = make_scenes(
         specs, root / "scenes", args.width, args.height, args.views, args.noise_scene or None
     )
