@@ -89,7 +89,7 @@ def _exact_pose_scene(gt, out, points, colors):
 def test_mesh_on_recovered_poses_close_to_exact_poses(synthetic, tmp_path):
     import open3d as o3d
 
-    from triags.app.pipeline import run_pipeline, score_mesh
+    from triags.app.pipeline import load_refined_cameras, run_pipeline, score_mesh
 
     root, gt, res = synthetic
     gt_scene, est_scene = load_scene(gt), load_scene(res.scene)
@@ -105,6 +105,18 @@ def test_mesh_on_recovered_poses_close_to_exact_poses(synthetic, tmp_path):
     kw = dict(method="radegs", preset="none", iterations=600, progress=False)
     exact = run_pipeline(exact_dir, tmp_path / "exact", overrides={"seed": 0}, **kw)
     run_pipeline(res.scene, tmp_path / "sfm", overrides={"seed": 0}, **kw)
+    # pose refinement moves the cameras the mesh was fused from, so the mesh lives in the frame
+    # of the refined poses: align by those, or a common drift of the refined orbit reads as
+    # geometry error
+    refined = load_refined_cameras(
+        tmp_path / "sfm" / "cameras_refined.json", est_scene.train_cameras
+    )
+    if refined is not None:
+        r = {c.name.rsplit(".", 1)[0]: c.viewmat.double().numpy() for c in refined}
+        both = sorted(set(g) & set(r))
+        s, R, t = umeyama(
+            np.stack([centre(r[n]) for n in both]), np.stack([centre(g[n]) for n in both])
+        )
     mesh = o3d.io.read_triangle_mesh(str(tmp_path / "sfm" / "mesh.ply"))
     v = np.asarray(mesh.vertices)
     mesh.vertices = o3d.utility.Vector3dVector(s * v @ R.T + t)
