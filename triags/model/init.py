@@ -28,7 +28,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..cameras import pixel_rays, project
+from ..cameras import backproject_depth, pixel_rays, project
 
 __all__ = ["ray_points", "sweep_depths", "distinct_peaks"]
 
@@ -81,7 +81,7 @@ def sweep_depths(
     r = torch.arange(-radius, radius + 1)
     oy, ox = torch.meshgrid(r, r, indexing="ij")
     K = ref.K.double().cpu()
-    R = ref.viewmat[:3, :3].double().cpu()
+    V = ref.viewmat.double().cpu()
     C = ref.center.double().cpu()
     g0 = grey(ref)
     scores, stds = [], []
@@ -96,11 +96,9 @@ def sweep_depths(
         n = px.shape[0]
         a = g0[py, px].double()  # (n, P)
         std = a.std(dim=1, unbiased=False)
-        # world rays through the patch's pixel centres at unit camera z (as ``pixel_rays``)
-        x = px.double() + 0.5 - K[0, 2] - K[0, 1] * (py.double() + 0.5 - K[1, 2]) / K[1, 1]
-        x = x / K[0, 0]
-        y = (py.double() + 0.5 - K[1, 2]) / K[1, 1]
-        rays = torch.stack([x, y, torch.ones_like(x)], -1) @ R  # R^T d, rows
+        # world rays through the patch's pixel centres, scaled to unit camera z
+        uv = torch.stack([px.double() + 0.5, py.double() + 0.5], -1)
+        rays = backproject_depth(uv.new_ones(uv.shape[:-1]), K, V, uv) - C
         # float32 from here: hypotheses a pixel apart in depth move ~1e-4 px at this precision
         X = (C + depths[None, :, None, None] * rays[:, None]).float()  # (n, D, P, 3)
         an = ((a - a.mean(dim=1, keepdim=True)) / (std[:, None] + 1e-6)).float()
