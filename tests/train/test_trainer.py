@@ -112,9 +112,9 @@ class NaNAt(Trainer):
     nan_steps = {33}
     one_shot = True
 
-    def render(self, cam, sh_degree=None):
-        r = super().render(cam, sh_degree)
-        if self.step + 1 in self.nan_steps:
+    def render(self, cam, sh_degree=None, **kw):
+        r = super().render(cam, sh_degree, **kw)
+        if self.step + 1 in self.nan_steps and r.color is not None:
             if self.one_shot:  # a transient fault: it does not recur after the rollback
                 self.nan_steps = self.nan_steps - {self.step + 1}
             r.color = r.color * float("nan")

@@ -45,6 +45,15 @@ def inverse_sigmoid(x: torch.Tensor) -> torch.Tensor:
     return torch.log(x / (1 - x))
 
 
+def geometry_inputs(inputs: dict) -> dict:
+    """:meth:`GaussianModel.render_inputs` for a render whose depth, normals and alpha are used
+    and whose colour is not: one constant zero colour channel instead of the SH (no SH
+    evaluation, one channel to composite) and the same geometry tensors, so that a step's colour
+    and geometry renders share their activations."""
+    n = inputs["means"].shape[0]
+    return dict(inputs, colors=inputs["means"].new_zeros(n, 1), sh_degree=None)
+
+
 class GaussianModel:
     """A set of 3D Gaussians.
 
@@ -165,29 +174,41 @@ class GaussianModel:
         """Keyword arguments for ``triags.render.rasterize`` (activated parameters).
 
         Only the first ``(d+1)^2`` SH rows are passed, so degree-raising is free.
-        ``use_filter_3d=False`` leaves the Mip-Splatting 3D filter out. ``geometry_only`` passes
-        one constant zero colour channel instead of the SH (a render whose depth, normals and
-        alpha are used and whose colour is not: no SH evaluation, one channel to composite).
+        ``use_filter_3d=False`` leaves the Mip-Splatting 3D filter out; with it, the filter is
+        applied here (dilated scales, scaled opacities; ``filter_3d`` is None in the result), so
+        that renders of several views in one step can share one set of activations and one
+        backward through them (:func:`geometry_inputs`). The quaternions are passed as stored:
+        the rasterizer normalises them and differentiates through that. ``geometry_only``: see
+        :func:`geometry_inputs`.
         """
-        if geometry_only:
-            colors, d = self.means.new_zeros(self.num, 1), None
-        else:
-            d = self.active_sh_degree if sh_degree is None else int(sh_degree)
-            k = (d + 1) ** 2
-            colors = (
-                self.params["sh_dc"]
-                if k == 1
-                else torch.cat([self.params["sh_dc"], self.params["sh_rest"][:, : k - 1]], dim=1)
+        scales = self.scales
+        opacities = self.opacities
+        if use_filter_3d and self.filter_3d is not None:
+            s2 = scales.square()
+            f2 = self.filter_3d.square()[:, None]
+            scales, opacities = (
+                torch.sqrt(s2 + f2),
+                opacities * torch.sqrt((s2 / (s2 + f2)).prod(-1)),
             )
-        return dict(
+        d = self.active_sh_degree if sh_degree is None else int(sh_degree)
+        k = (d + 1) ** 2
+        inputs = dict(
             means=self.means,
-            quats=self.quats,
-            scales=self.scales,
-            opacities=self.opacities,
-            colors=colors,
+            quats=self.params["quats"],
+            scales=scales,
+            opacities=opacities,
+            colors=None,
             sh_degree=d,
-            filter_3d=self.filter_3d if use_filter_3d else None,
+            filter_3d=None,
         )
+        if geometry_only:
+            return geometry_inputs(inputs)
+        inputs["colors"] = (
+            self.params["sh_dc"]
+            if k == 1
+            else torch.cat([self.params["sh_dc"], self.params["sh_rest"][:, : k - 1]], dim=1)
+        )
+        return inputs
 
     def oneup_sh_degree(self) -> None:
         self.active_sh_degree = min(self.active_sh_degree + 1, self.max_sh_degree)

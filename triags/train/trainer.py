@@ -32,7 +32,7 @@ from ..errors import CheckpointError, TriagsError
 from ..losses.terms import MultiViewState, MultiViewTerms
 from ..model.appearance import DecoupledAppearance, ExposureModel
 from ..model.densify import DensifyConfig, DensifyStrategy
-from ..model.gaussians import GaussianModel
+from ..model.gaussians import GaussianModel, geometry_inputs
 from ..model.poses import PoseCorrections
 from ..outputs import write_text
 from ..render import render_camera
@@ -205,6 +205,7 @@ class Trainer:
         )
         self._mv_state: MultiViewState | None = None
         self._view_index = {c.uid: i for i, c in enumerate(self.cameras)}
+        self._step_inputs = None  # this step's render inputs, shared by its renders
         self.timing_mv_render = 0.0  # seconds rendering the multi-view terms' neighbour views
 
         self.step = 0
@@ -392,16 +393,21 @@ class Trainer:
         geometry_only=False,
         median_only=False,
         pixel_mask=None,
+        inputs=None,
     ):
         """Render one view with the current model (a ``triags.render.RenderResult``);
         ``tile_mask`` / ``pixel_mask`` render only those tiles / pixels
         (``triags.render.rasterize``); ``geometry_only``
         renders depth, normals and alpha with a constant black colour; ``median_only`` the
         median depth alone (the multi-view terms' neighbour views, whose median depth is all
-        a loss reads)."""
-        inputs = self.model.render_inputs(
-            sh_degree, use_filter_3d=self.cfg.filter_3d, geometry_only=geometry_only
-        )
+        a loss reads); ``inputs``: the model's render inputs when the caller has them already
+        (``geometry_only`` then makes their geometry-only form)."""
+        if inputs is None:
+            inputs = self.model.render_inputs(
+                sh_degree, use_filter_3d=self.cfg.filter_3d, geometry_only=geometry_only
+            )
+        elif geometry_only:
+            inputs = geometry_inputs(inputs)
         return render_camera(
             inputs,
             cam,
@@ -509,6 +515,7 @@ class Trainer:
             pixel_mask=terms.neighbor_pixels(cams[i], render, cams[j], pix),
             geometry_only=True,
             median_only=True,
+            inputs=self._step_inputs,  # one set of activations (and their backward) per step
         )
         if self.poses is not None:
             # tggc.stale_cache rerender: a cached neighbour whose pose has moved is rendered
@@ -627,7 +634,8 @@ class Trainer:
         if step % self.sched.sh_increase_interval == 0:
             self.model.oneup_sh_degree()
         cam = self._posed(self._next_camera(), step)
-        r = self.render(cam)
+        self._step_inputs = self.model.render_inputs(None, use_filter_3d=self.cfg.filter_3d)
+        r = self.render(cam, inputs=self._step_inputs)
         t1 = time.perf_counter()
         loss, terms = self._losses(step, cam, r)
         t2 = time.perf_counter()
@@ -657,6 +665,7 @@ class Trainer:
                     self.relocalize(step)
             elif step == self._relocalize_early_at:
                 self.relocalize(step, self.cfg.pose_relocalize_early_ratio)
+        self._step_inputs = None  # the graph's tensors: not kept past the step
         self.optimizer.zero_grad(set_to_none=True)
         if self.app_optimizer is not None:
             self.app_optimizer.zero_grad(set_to_none=True)
@@ -801,6 +810,7 @@ class Trainer:
         self.model.active_sh_degree = s["sh"]
         if s["mv"] is not None:
             self.mv_state.load_state_dict(s["mv"], self.device)
+        self._step_inputs = None
         self.optimizer.zero_grad(set_to_none=True)
         if self.app_optimizer is not None:
             self.app_optimizer.zero_grad(set_to_none=True)
