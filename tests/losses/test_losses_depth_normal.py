@@ -66,3 +66,19 @@ def test_fused_depth_normal_matches_pytorch(use_mask):
     assert float(ours.detach()) == pytest.approx(float(ref.detach()), abs=1e-6)
     for a, b in zip(torch.autograd.grad(ref, ins), torch.autograd.grad(ours, ins)):
         assert float((a - b).abs().max() / a.abs().max()) < 1e-4
+
+
+def test_kept_ray_maps_follow_the_intrinsics():
+    """The per-step ray maps are kept per intrinsics: a second camera, or a changed focal
+    length, must get its own map, never the last one's."""
+    from triags.losses.depth_normal import _camera_rays, depth_to_points_camera
+
+    like = torch.zeros(1, dtype=torch.float32)
+    Ks = [
+        torch.tensor([[50.0, 0, 24.0], [0, 52.0, 20.0], [0, 0, 1]]),
+        torch.tensor([[61.0, 0.5, 23.0], [0, 60.0, 21.5], [0, 0, 1]]),
+    ]
+    for K in Ks * 3 + [Ks[0] * torch.tensor([[1.1], [1.1], [1.0]])]:
+        want = depth_to_points_camera(torch.ones(40, 48), K)
+        assert torch.equal(_camera_rays(K, 40, 48, like), want)
+    assert _camera_rays(Ks[0], 20, 24, like).shape == (20, 24, 3)

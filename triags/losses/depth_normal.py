@@ -44,9 +44,25 @@ def _normals_from_points(P: torch.Tensor) -> torch.Tensor:
     return F.pad(n, (0, 0, 1, 1, 1, 1))
 
 
+_RAYS: dict[tuple, torch.Tensor] = {}  # a few intrinsics' ray maps: every step needs one
+_RAYS_KEPT = 4
+
+
 def _camera_rays(K: torch.Tensor, H: int, W: int, like: torch.Tensor) -> torch.Tensor:
-    """(H, W, 3) camera-space rays with z = 1 through the pixel centres (no gradient)."""
-    return depth_to_points_camera(torch.ones(H, W, dtype=like.dtype, device=like.device), K)
+    """(H, W, 3) camera-space rays with z = 1 through the pixel centres (no gradient).
+
+    Kept for the last few intrinsics: a training step needs the map of its view's camera,
+    which most captures share, and building it is ~2 ms at 256x192 on a CPU."""
+    key = (tuple(K.detach().reshape(-1).tolist()), int(H), int(W), like.dtype, like.device)
+    rays = _RAYS.pop(key, None)
+    if rays is None:
+        with torch.no_grad():
+            ones = torch.ones(H, W, dtype=like.dtype, device=like.device)
+            rays = depth_to_points_camera(ones, K.detach())
+    _RAYS[key] = rays  # most recent last
+    while len(_RAYS) > _RAYS_KEPT:
+        _RAYS.pop(next(iter(_RAYS)))
+    return rays
 
 
 def depth_to_normal(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
