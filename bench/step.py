@@ -9,7 +9,10 @@ reader (``sparse/0``); 20,000 initial Gaussians on its surface points (jittered 
 screen coverage is a trained model's), densification off, SH degree 3, the multi-view terms on
 from the first step. Each method's timing is the median over ``--steps`` steps after one pass
 over the views; ``--alternations`` repeats the method loop so that load drifting during the run
-shows up as spread instead of as a ratio.
+shows up as spread instead of as a ratio. The ratios to radegs come from a finer interleaving
+after that: ``--rounds`` rounds of ``--block`` steps of every method in turn, the ratio of block
+medians taken per round, and its median and quartiles over the rounds reported (this VM's speed
+drifts by more than 1.25x within minutes, which a 30-step alternation cannot tell from a ratio).
 
 The split of a pgsr/triags step: main render (forward), neighbour render (forward), PGSR's
 geometric + NCC terms, TGGC, the rest of the losses, backward (all of it: the rasterizer's
@@ -112,6 +115,25 @@ def time_method(tr, n_views: int, steps: int) -> dict:
     }
 
 
+def interleaved(trainers: dict, rounds: int, block: int) -> dict:
+    """Per method, the ratio to radegs of each round's block median: ``{method: [ratio, ...]}``."""
+    import numpy as np
+
+    out: dict[str, list[float]] = {m: [] for m in trainers}
+    for _ in range(rounds):
+        med = {}
+        for m, (tr, _sc) in trainers.items():
+            per = []
+            for _ in range(block):
+                t0 = time.perf_counter()
+                tr.train_step()
+                per.append(time.perf_counter() - t0)
+            med[m] = float(np.median(per))
+        for m in trainers:
+            out[m].append(med[m] / med["radegs"])
+    return out
+
+
 def lane_use(tr, cameras, n_views: int = 10) -> dict:
     """Composited / evaluated Gaussian-pixel lanes of full renders of the first ``n_views``
     training views (the C++ forward's counters, ``triags.native.cpu.STATS``)."""
@@ -155,6 +177,8 @@ def main() -> int:
     ap.add_argument("--steps", type=int, default=40)
     ap.add_argument("--sh-degree", type=int, default=3)
     ap.add_argument("--alternations", type=int, default=2)
+    ap.add_argument("--rounds", type=int, default=12, help="interleaved ratio rounds (0: none)")
+    ap.add_argument("--block", type=int, default=5, help="steps per method per round")
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 2)
     ap.add_argument("--profile", metavar="METHOD", choices=METHODS)
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "step.md"))
@@ -179,6 +203,9 @@ def main() -> int:
             r = time_method(tr, len(sc.train_cameras), a.steps)
             runs[m].append(r)
             print(f"[{alt + 1}/{a.alternations}] {m}: {r['median_ms']:.1f} ms/step", flush=True)
+    ratios = {}
+    if a.rounds > 0 and "radegs" in trainers:
+        ratios = interleaved(trainers, a.rounds, a.block)
     tr0, sc0 = trainers[a.methods[0]]
     lanes = lane_use(tr0, sc0.train_cameras)
     cam = sc0.train_cameras[0]
@@ -187,7 +214,8 @@ def main() -> int:
         "",
         f"{started}, {platform.processor() or platform.machine()}, {a.threads} threads, "
         f"load average {load0:.1f} at the start; `python bench/step.py "
-        f"--methods {' '.join(a.methods)} --alternations {a.alternations}`",
+        f"--methods {' '.join(a.methods)} --alternations {a.alternations} --rounds {a.rounds} "
+        f"--block {a.block}`",
         "",
         "| method | ms/step (median per alternation) | "
         + " | ".join(runs[a.methods[0]][0]["phases_ms"])
@@ -204,6 +232,15 @@ def main() -> int:
         for m in a.methods:
             rat = " / ".join(f"{r['median_ms'] / b:.2f}" for r, b in zip(runs[m], base))
             lines.append(f"- {m}: {rat}")
+    if ratios:
+        lines += [
+            "",
+            f"Ratio to radegs, interleaved ({a.rounds} rounds of {a.block} steps of each method "
+            "in turn; median over the rounds [quartiles]):",
+        ]
+        for m in a.methods:
+            q = np.percentile(ratios[m], [25, 50, 75])
+            lines.append(f"- {m}: **{q[1]:.2f}** [{q[0]:.2f}, {q[2]:.2f}]")
     lines += [
         "",
         f"Phases: mean over the alternations (ms). Lane utilisation of a full render of "
@@ -216,7 +253,9 @@ def main() -> int:
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(text)
-    out.with_suffix(".json").write_text(json.dumps({"runs": runs, "lanes": lanes}, indent=1))
+    out.with_suffix(".json").write_text(
+        json.dumps({"runs": runs, "lanes": lanes, "interleaved_ratios": ratios}, indent=1)
+    )
     return 0
 
 
