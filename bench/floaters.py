@@ -4,13 +4,15 @@ and on the background, with and without the remedies (issue 15, first part).
     python bench/floaters.py                          # seeds 1 and 2, ray points 0 and 0.5
     python bench/floaters.py --seeds 1 --ray 0,0.25,0.5 --consistency 0,2
     python bench/floaters.py --seeds 1,3 --placement sweep,uniform
+    python bench/floaters.py --seeds 1 --ray 0,0.5 --prune 1   # free-space pruning on
 
 Scenes: ``triags synth`` DTU-like scenes (200x150, 49 views) whose SfM-like points lie on the
 objects only (``sparse_on="object"``, as SfM gives when the ground is too plain to match), so
 the ground the cameras see starts with no Gaussians. Each run: ``radegs`` with the CPU defaults
 (3000 steps), trained on the full images (``mask_mode off``: the ground is part of the scene),
 meshed with every connected part kept (``num_cluster`` 50), once per ``--consistency`` value
-(fusion-time multi-view consistency, ``mesh.consistency_views``).
+(fusion-time multi-view consistency, ``mesh.consistency_views``); ``--prune`` 0/1 trains
+without / with free-space pruning (``prune_contradicted``).
 
 Scores per mesh: Chamfer / F1 against the objects' ground truth (the other benches' scoring),
 and the per-pixel depth error of the mesh (ray cast from every training camera) against the
@@ -83,6 +85,7 @@ def main() -> int:
         help="init_ray_placement values for the runs with ray points (sweep, uniform)",
     )
     ap.add_argument("--consistency", default="0", help="mesh.consistency_views values")
+    ap.add_argument("--prune", default="0", help="prune_contradicted values (0, 1)")
     ap.add_argument(
         "--sparse-on",
         choices=["object", "near"],
@@ -113,11 +116,15 @@ def main() -> int:
             make_scene(scene_dir, seed=seed, sparse_on=a.sparse_on)
         rays = [float(r) for r in a.ray.split(",")]
         placements = [p for p in a.placement.split(",") if p]
-        for ray, placement in [(0.0, "sweep")] * (0.0 in rays) + [
+        combos = [(0.0, "sweep")] * (0.0 in rays) + [
             (r, p) for r in rays if r > 0 for p in placements
+        ]
+        for (ray, placement), prune in [
+            (c, bool(int(q))) for c in combos for q in a.prune.split(",")
         ]:
             tag = "" if a.sparse_on == "object" else f"{a.sparse_on}_"
             pl = f"_{placement}" if ray > 0 else ""
+            pl += "_prune" if prune else ""
             run = work / f"run_{a.method}_{tag}{seed}_ray{ray:g}{pl}_{a.steps}"
             if not (run / "metrics.json").exists():
                 run_pipeline(
@@ -131,6 +138,7 @@ def main() -> int:
                         "mask_mode": "off",
                         "init_ray_points": ray,
                         "init_ray_placement": placement,
+                        "prune_contradicted": prune,
                         "mesh": {"num_cluster": 50},
                     },
                 )
@@ -152,6 +160,10 @@ def main() -> int:
                     "seed": seed,
                     "init_ray_points": ray,
                     "placement": placement if ray > 0 else None,
+                    "prune_contradicted": prune,
+                    "pruned": json.loads((run / "metrics.json").read_text())["train"].get(
+                        "pruned_contradicted", 0
+                    ),
                     "train_seconds": json.loads((run / "metrics.json").read_text())["train"][
                         "seconds"
                     ],

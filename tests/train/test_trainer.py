@@ -141,3 +141,45 @@ def test_persistent_nan_stops_with_a_clear_error(sphere_scene):
     tr.nan_steps, tr.one_shot = set(range(10, STEPS + 1)), False
     with pytest.raises(TrainingDiverged, match="diverged at step 10"):
         tr.train()
+
+
+def test_free_space_pruning_drops_floaters_and_keeps_the_ground(sphere_scene):
+    """A model that is a ground square (flat discs on it) plus small floaters 0.15 above it,
+    seen by a ring of views looking down: the pruning renders the model's own depths and
+    removes the floaters alone, and the optimiser's state follows the removed rows."""
+    import copy
+
+    from tests.helpers.cameras import ring_cameras
+    from triags.model.gaussians import inverse_sigmoid
+
+    t = torch.linspace(-1.0, 1.0, 40)
+    gx, gy = torch.meshgrid(t, t, indexing="ij")
+    ground = torch.stack([gx.reshape(-1), gy.reshape(-1), torch.zeros(1600)], 1)
+    g = torch.Generator().manual_seed(3)
+    floaters = torch.rand(40, 3, generator=g) - 0.5
+    floaters[:, 2] = 0.15
+    sc = copy.copy(sphere_scene)
+    # 160x120: at 40x30 one pixel of a ground seen at 34 degrees spans ~4% of its depth,
+    # which the 3x3 nearest-surface window takes off the margin
+    sc.train_cameras = ring_cameras(
+        n=8, radius=3.0, elev=2.0, spread_deg=360, width=160, height=120, f=160.0
+    )
+    sc.image = lambda cam: torch.full((cam.height, cam.width, 3), 0.5)
+    sc.points = torch.cat([ground, floaters]).numpy()
+    sc.point_colors = torch.full((1640, 3), 0.5).numpy()
+    tr = Trainer(_cfg(), sc, progress=False)
+    m = tr.model
+    with torch.no_grad():  # discs flat on the ground, floaters small and half transparent
+        m.params["quats"][:] = torch.tensor([1.0, 0.0, 0.0, 0.0])
+        m.params["log_scales"][:1600] = torch.tensor([0.03, 0.03, 0.002]).log()
+        m.params["log_scales"][1600:] = math.log(0.01)
+        m.params["opacity_logits"][:1600] = inverse_sigmoid(torch.tensor(0.95))
+        m.params["opacity_logits"][1600:] = inverse_sigmoid(torch.tensor(0.3))
+    assert tr.train_step() is not None  # Adam has state for every row now
+    removed = tr.prune_contradicted()
+    z = m.means.detach()[:, 2]
+    assert (z > 0.1).sum() == 0, int((z > 0.1).sum())  # the floaters went
+    assert removed <= 40 + 0.02 * 1600, removed  # and hardly any of the ground
+    assert m.filter_3d.shape[0] == m.num == tr.densifier.accum.shape[0]
+    assert tr.optimizer.state[m.params["means"]]["exp_avg"].shape[0] == m.num
+    assert tr.train_step() is not None

@@ -408,6 +408,7 @@ def run_pipeline(
             "final_loss": trainer.loss_ema,
             "events": trainer.events,
             "densification": trainer.densifier.history[-1] if trainer.densifier.history else None,
+            "pruned_contradicted": sum(e.get("contradicted", 0) for e in trainer.densifier.history),
             "relocalized": trainer.relocalized if trainer.poses is not None else None,
         },
     }

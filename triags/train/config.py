@@ -196,6 +196,16 @@ class TrainConfig:
     """Gaussians larger than this on screen (px) are pruned after the first opacity reset."""
     prune_max_world_frac: float = 0.1
     """Gaussians larger than this fraction of the extent are pruned after the first reset."""
+    prune_contradicted: bool = False
+    """Free-space pruning at every densification event (``triags.model.visibility``): drop the
+    Gaussians whose centres the training views see through (their rendered surface lies more
+    than ``prune_contradicted_tol`` behind the centre in ``prune_contradicted_views`` views or
+    more, and in more views than see the centre on their surface). Costs one median-depth
+    render per training view per event."""
+    prune_contradicted_tol: float = 0.03
+    """Relative depth margin of the free-space test."""
+    prune_contradicted_views: int = 2
+    """Views that must see through a Gaussian before it is pruned."""
     filter_3d_interval: int = 100
     """Steps (30k frame) between recomputations of the 3D filter."""
 
@@ -564,6 +574,11 @@ def validate(cfg: TrainConfig) -> None:
     if cfg.mask_mode not in MASK_MODES:
         raise ConfigError(
             f"unknown mask_mode {cfg.mask_mode!r}; choose one of {', '.join(MASK_MODES)}"
+        )
+    if not 0.0 < cfg.prune_contradicted_tol < 1.0 or cfg.prune_contradicted_views < 1:
+        raise ConfigError(
+            "prune_contradicted_tol must be in (0, 1) and prune_contradicted_views >= 1, got "
+            f"{cfg.prune_contradicted_tol}, {cfg.prune_contradicted_views}"
         )
     if cfg.init_ray_placement not in ("sweep", "uniform"):
         raise ConfigError(

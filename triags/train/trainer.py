@@ -552,6 +552,39 @@ class Trainer:
         (g,) = torch.autograd.grad(tg, self.poses.delta, retain_graph=True, allow_unused=True)
         return g
 
+    @torch.no_grad()
+    def prune_contradicted(self) -> int:
+        """Free-space pruning (``cfg.prune_contradicted``): drop the Gaussians the training
+        views, at their current poses, see through. Returns how many went."""
+        from ..model.densify import keep_params
+        from ..model.visibility import contradicted
+
+        c = self.cfg
+        inputs = geometry_inputs(self.model.render_inputs(None, use_filter_3d=c.filter_3d))
+
+        def depth(cam):
+            r = render_camera(
+                inputs, cam, None, backend=c.backend, kernel_size=c.kernel_size, median_only=True
+            )
+            return r.median_depth
+
+        mask, _ = contradicted(
+            self.model.means,
+            self.refined_cameras(),
+            depth,
+            scales=inputs["scales"],
+            quats=inputs["quats"],
+            rel_tol=c.prune_contradicted_tol,
+            min_views=c.prune_contradicted_views,
+        )
+        n = int(mask.sum())
+        if n == 0 or n == self.model.num:  # never delete the whole model
+            return 0
+        keep_params(self.model, self.optimizer, ~mask)
+        self.model.filter_3d = self.model.filter_3d[~mask]
+        self.densifier.reset_stats(self.model.num, self.model.device)
+        return n
+
     def _posed(self, cam, step: int):
         """``cam`` with its pose correction once the poses move (the same camera otherwise)."""
         if self.poses is None or step <= self._pose_from:
@@ -651,7 +684,9 @@ class Trainer:
         self._committing = True  # from here the step changes the model: no partial-step save
         if step < self.sched.densify_until_iter:
             self.densifier.update_stats(self.model, r, cam.width, cam.height)
-        self.densifier.step_post_backward(step, self.model, self.optimizer, self.cameras)
+        event = self.densifier.step_post_backward(step, self.model, self.optimizer, self.cameras)
+        if event is not None and self.cfg.prune_contradicted:
+            event["contradicted"] = self.prune_contradicted()
         t4 = time.perf_counter()
         if step < self.sched.iterations:
             self.optimizer.step()
