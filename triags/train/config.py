@@ -197,7 +197,8 @@ class TrainConfig:
     prune_max_world_frac: float = 0.1
     """Gaussians larger than this fraction of the extent are pruned after the first reset."""
     prune_contradicted: bool = False
-    """Free-space pruning at every densification event (``triags.model.visibility``): drop the
+    """Free-space pruning at the last densification event before each opacity reset and at
+    the last one (``triags.model.visibility``): drop the
     Gaussians whose centres the training views see through (their rendered surface lies more
     than ``prune_contradicted_tol`` behind the centre in ``prune_contradicted_views`` views or
     more, and in more views than see the centre on their surface). Costs one median-depth

@@ -552,6 +552,16 @@ class Trainer:
         (g,) = torch.autograd.grad(tg, self.poses.delta, retain_graph=True, allow_unused=True)
         return g
 
+    def _prune_due(self, step: int) -> bool:
+        """Free-space pruning runs at the last densification event before each opacity reset
+        and at the last one of the run: opacities have then had the longest to recover (right
+        after a reset every view sees through everything), and a Gaussian wrongly judged at
+        one of ~100 events would be gone for good."""
+        s = self.sched
+        last = s.densify_until_iter - 1 - (s.densify_until_iter - 1) % s.densification_interval
+        nxt = (step // s.opacity_reset_interval + 1) * s.opacity_reset_interval
+        return step == last or step + s.densification_interval >= nxt
+
     @torch.no_grad()
     def prune_contradicted(self) -> int:
         """Free-space pruning (``cfg.prune_contradicted``): drop the Gaussians the training
@@ -685,7 +695,7 @@ class Trainer:
         if step < self.sched.densify_until_iter:
             self.densifier.update_stats(self.model, r, cam.width, cam.height)
         event = self.densifier.step_post_backward(step, self.model, self.optimizer, self.cameras)
-        if event is not None and self.cfg.prune_contradicted:
+        if event is not None and self.cfg.prune_contradicted and self._prune_due(step):
             event["contradicted"] = self.prune_contradicted()
         t4 = time.perf_counter()
         if step < self.sched.iterations:
