@@ -183,3 +183,19 @@ def test_free_space_pruning_drops_floaters_and_keeps_the_ground(sphere_scene):
     assert m.filter_3d.shape[0] == m.num == tr.densifier.accum.shape[0]
     assert tr.optimizer.state[m.params["means"]]["exp_avg"].shape[0] == m.num
     assert tr.train_step() is not None
+
+
+def test_free_space_pruning_waits_for_opacities_to_recover_from_a_reset(sphere_scene):
+    """Pruning runs at the last densification event before each opacity reset and at the
+    last event, never at or right after a reset (when every view sees through everything)."""
+
+    def due(until):
+        tr = Trainer(_cfg(densify_until_iter=until), sphere_scene, progress=False)
+        s = tr.sched
+        assert (s.densification_interval, s.opacity_reset_interval) == (15, 45)
+        return [k for k in range(1, 60) if k % 15 == 0 and tr._prune_due(k)]
+
+    # events 15, 30, 45 and a reset at 45: the event before it; the last one is the reset's
+    assert due(30000) == [30]
+    # events 15, 30 (the last), the reset at 45 after densification ends
+    assert due(20000) == [30]

@@ -558,6 +558,8 @@ class Trainer:
         after a reset every view sees through everything), and a Gaussian wrongly judged at
         one of ~100 events would be gone for good."""
         s = self.sched
+        if step % s.opacity_reset_interval == 0:  # the reset follows this event's densification
+            return False
         last = s.densify_until_iter - 1 - (s.densify_until_iter - 1) % s.densification_interval
         nxt = (step // s.opacity_reset_interval + 1) * s.opacity_reset_interval
         return step == last or step + s.densification_interval >= nxt
