@@ -181,15 +181,10 @@ class GaussianModel:
         the rasterizer normalises them and differentiates through that. ``geometry_only``: see
         :func:`geometry_inputs`.
         """
-        scales = self.scales
-        opacities = self.opacities
-        if use_filter_3d and self.filter_3d is not None:
-            s2 = scales.square()
-            f2 = self.filter_3d.square()[:, None]
-            scales, opacities = (
-                torch.sqrt(s2 + f2),
-                opacities * torch.sqrt((s2 / (s2 + f2)).prod(-1)),
-            )
+        from ..render.projection import apply_filter_3d
+
+        f3d = self.filter_3d if use_filter_3d else None
+        scales, opacities = apply_filter_3d(self.scales, self.opacities, f3d)
         d = self.active_sh_degree if sh_degree is None else int(sh_degree)
         k = (d + 1) ** 2
         inputs = dict(
