@@ -405,3 +405,37 @@ def test_fused_observations_match_pytorch_values_gates_and_gradients(scene):
     for a, b in ((gd1, gd2), (gm1, gm2)):
         assert b.abs().sum() > 0
         assert float((a - b).abs().max() / b.abs().max()) < 2e-3
+
+
+def test_refined_cameras_get_the_whole_gradient_on_the_cpu(scene):
+    """With cameras that carry a gradient (pose refinement), the default path on float32 CPU
+    maps gives every camera the gradient of the PyTorch definition: the C++ observations and
+    solve hold the cameras constant, so they must not run then."""
+    from dataclasses import replace
+
+    from triags.model.poses import se3_exp
+
+    cams, D = scene
+
+    def grads(fused):
+        xi = torch.zeros(len(cams), 6, requires_grad=True)
+        live = [
+            replace(c, viewmat=se3_exp(xi[i]) @ c.viewmat.float(), K=c.K.float())
+            for i, c in enumerate(cams)
+        ]
+        loss, _ = tggc_loss(
+            live[REF],
+            (D[REF] + 0.02).float(),
+            [live[j] for j in NBS],
+            [D[j].float() for j in NBS],
+            extent=EXTENT,
+            cfg=TGGCConfig(n_pixels=512),
+            generator=torch.Generator().manual_seed(0),
+            fused=fused,
+        )
+        loss.backward()
+        return xi.grad
+
+    auto, definition = grads(None), grads(False)
+    assert definition[NBS].abs().sum(1).min() > 0  # every neighbour's pose gets one
+    torch.testing.assert_close(auto, definition)

@@ -649,7 +649,8 @@ def tggc_loss(
         pixel_weights: optional (H, W) detached per-pixel weights (released mode uses them like
             the released code's geo weights).
         fused: run the neighbour observations and the solve in C++ (default: float32 CPU with
-            the extension); False runs the PyTorch definitions.
+            the extension, and cameras without gradient: the C++ paths hold them constant);
+            False runs the PyTorch definitions.
     Returns:
         ``(loss, info)``: ``cfg.weight * mean rho`` over valid pixels (a zero tensor when none) and a
         dict: ``residual`` (P,) ``||X_r - X*||`` (detached), ``valid`` (P,) bool, ``pixels`` (P, 2),
@@ -693,6 +694,9 @@ def tggc_loss(
     # All neighbours at once (one op per stage, not per view: op overhead dominated at k = 12).
     Ks = torch.stack([c.K.to(dev, dt) for c, _ in views])  # (k, 3, 3)
     Vs = torch.stack([c.viewmat.to(dev, dt) for c, _ in views])  # (k, 4, 4)
+    if fused is None and any(t.requires_grad for t in (K, Vm, Ks, Vs)):
+        # refined cameras: the C++ paths hold the cameras constant, the definitions do not
+        fused = False
     sizes = torch.tensor([[c.width, c.height] for c, _ in views], device=dev, dtype=dt)  # (k, 2)
     P_all = torch.cat([(K @ Vm[:3])[None], Ks @ Vs[:, :3]], 0)  # (k+1, 3, 4)
     C_r = -(Vm[:3, :3].T @ Vm[:3, 3])
