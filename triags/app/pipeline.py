@@ -17,6 +17,7 @@ Run folder layout (fixed; the suite runner and ``triags eval`` read it)::
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import resource
@@ -410,6 +411,7 @@ def run_pipeline(
             "densification": trainer.densifier.history[-1] if trainer.densifier.history else None,
             "pruned_contradicted": sum(e.get("contradicted", 0) for e in trainer.densifier.history),
             "relocalized": trainer.relocalized if trainer.poses is not None else None,
+            "focal_scale": trainer.poses.focal_scale() if trainer.poses is not None else None,
         },
     }
     views, metrics["images"] = evaluate_views(
@@ -481,7 +483,8 @@ def run_crop(run_dir: Path, value, scene, *, reuse: bool = False, write: bool = 
 
 def save_refined_cameras(path: Path, initial, refined) -> None:
     """``cameras_refined.json``: per training view its intrinsics and the world-to-camera pose
-    as given and as refined (OpenCV axes, as triags.cameras)."""
+    as given and as refined (OpenCV axes, as triags.cameras), and the refined intrinsics
+    (``K_refined``: the given ones unless the focal length was refined)."""
     write_json(
         path,
         {
@@ -490,6 +493,7 @@ def save_refined_cameras(path: Path, initial, refined) -> None:
                 {
                     "name": a.name,
                     "K": a.K.tolist(),
+                    "K_refined": b.K.tolist(),
                     "viewmat_initial": a.viewmat.tolist(),
                     "viewmat_refined": b.viewmat.tolist(),
                 }
@@ -500,17 +504,26 @@ def save_refined_cameras(path: Path, initial, refined) -> None:
     )
 
 
-def load_refined_cameras(path: Path, cameras):
-    """The training cameras with the poses of ``cameras_refined.json`` (None without one)."""
-    import dataclasses
+def focal_factor(initial, refined) -> float:
+    """The focal-length factor a run learned (1.0 unless it refined the focal length): the
+    ratio of the first refined training camera's ``fx`` to the given one's."""
+    if not refined:
+        return 1.0
+    return float(refined[0].K[0, 0]) / float(initial[0].K[0, 0])
 
+
+def load_refined_cameras(path: Path, cameras):
+    """The training cameras with the poses (and intrinsics) of ``cameras_refined.json`` (None
+    without one)."""
     if not path.is_file():
         return None
     try:
         views = {v["name"]: v for v in json.loads(path.read_text())["views"]}
         return [
             dataclasses.replace(
-                c, viewmat=torch.tensor(views[c.name]["viewmat_refined"], dtype=torch.float64)
+                c,
+                viewmat=torch.tensor(views[c.name]["viewmat_refined"], dtype=torch.float64),
+                K=torch.tensor(views[c.name].get("K_refined", c.K.tolist()), dtype=c.K.dtype),
             )
             for c in cameras
         ]
@@ -641,6 +654,7 @@ def fit_test_cameras(
     summary for the metrics; ``OUT/cameras_test_fitted.json`` is written (or, with ``reuse``,
     read when it holds the same views)."""
     from ..eval.pose_fit import fit_test_poses, frozen_renderer
+    from ..model.poses import scale_focal
 
     path = out / "cameras_test_fitted.json"
     reused = load_fitted_test_cameras(path, scene.test_cameras) if reuse else None
@@ -658,9 +672,12 @@ def fit_test_cameras(
     )
     n = len(scene.test_cameras)
     _say(f"fitting the {n} test poses against the frozen model (refined training poses)", progress)
+    # the focal correction is shared by the capture: the test views take it too
+    f = focal_factor(scene.train_cameras, refined)
+    test_cams = [dataclasses.replace(c, K=scale_focal(c.K, f)) for c in scene.test_cameras]
     fit = fit_test_poses(
         render,
-        scene.test_cameras,
+        test_cams,
         [gt_of(c).to(dev, torch.float32) for c in scene.test_cameras],
         trans_scale=float(scene.extent),
         train_initial=scene.train_cameras,
@@ -672,6 +689,7 @@ def fit_test_cameras(
         {
             "name": a.name,
             "K": a.K.tolist(),
+            "K_fitted": b.K.tolist(),
             "viewmat_given": a.viewmat.tolist(),
             "viewmat_mapped": m.viewmat.tolist(),
             "viewmat_fitted": b.viewmat.tolist(),
@@ -722,8 +740,6 @@ def fit_test_cameras(
 def load_fitted_test_cameras(path: Path, cameras):
     """``(test cameras with the fitted poses of cameras_test_fitted.json, its summary)``, or
     None without a file that names every one of ``cameras`` with the same given pose."""
-    import dataclasses
-
     if not path.is_file():
         return None
     try:
@@ -735,7 +751,8 @@ def load_fitted_test_cameras(path: Path, cameras):
             if not np.allclose(np.array(v["viewmat_given"]), c.viewmat.double().numpy()):
                 return None
             V = torch.tensor(v["viewmat_fitted"], dtype=torch.float64)
-            out.append(dataclasses.replace(c, viewmat=V))
+            K = torch.tensor(v.get("K_fitted", c.K.tolist()), dtype=c.K.dtype)
+            out.append(dataclasses.replace(c, viewmat=V, K=K))
         return out, dict(d.get("summary") or {})
     except (json.JSONDecodeError, KeyError, TypeError, ValueError):
         return None
@@ -884,8 +901,6 @@ def mesh_run(
     progress: bool = True,
 ) -> dict:
     """Fuse a trained run's depth maps into a mesh (``triags mesh RUN_DIR``)."""
-    import dataclasses
-
     from ..mesh.extract import extract_mesh
 
     cfg, scene, model = load_run(run_dir, device)

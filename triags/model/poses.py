@@ -13,6 +13,11 @@ together, and a drifted model is a wrong model in the input frame (which is the 
 scene's units, of a crop box, of ground truth). :meth:`PoseCorrections.remove_common_motion`
 takes that component out of the corrections after every step, so the cameras keep the input's
 mean frame; alternatively one view is held fixed (its own error then goes into every other).
+
+Focal length: optionally one correction shared by every view (``focal=True``), a log-scale
+``log_focal`` applied to ``fx``, ``fy`` and the skew with the principal point held: SfM estimates
+one focal length per capture, and its error is common to every view. Its gradient is the
+rasterizer's exact intrinsics gradient.
 """
 
 from __future__ import annotations
@@ -25,7 +30,17 @@ from torch import nn
 
 from ..cameras import Camera
 
-__all__ = ["se3_exp", "se3_log", "PoseCorrections"]
+__all__ = ["se3_exp", "se3_log", "scale_focal", "PoseCorrections"]
+
+
+def scale_focal(K: torch.Tensor, factor: torch.Tensor | float) -> torch.Tensor:
+    """``K`` (3, 3) with ``fx``, ``fy`` and the skew multiplied by ``factor`` (the principal
+    point held); differentiable in both."""
+    f = torch.as_tensor(factor, dtype=K.dtype, device=K.device).reshape(())
+    scaled = torch.tensor(
+        [[True, True, False], [False, True, False], [False, False, False]], device=K.device
+    )
+    return K * torch.where(scaled, f, torch.ones_like(f))
 
 
 def _skew(w: torch.Tensor) -> torch.Tensor:
@@ -94,12 +109,16 @@ class PoseCorrections(nn.Module):
     Args:
         n_views: training views; ``fixed``: the view whose pose is never corrected (None:
             none, when something else pins the gauge); ``trans_scale``: the unit of the
-            translation parameters (the scene extent).
+            translation parameters (the scene extent); ``focal``: also learn ``log_focal``,
+            one focal-length scale shared by every view (None otherwise).
     """
 
-    def __init__(self, n_views: int, fixed: int | None = 0, trans_scale: float = 1.0):
+    def __init__(
+        self, n_views: int, fixed: int | None = 0, trans_scale: float = 1.0, focal: bool = False
+    ):
         super().__init__()
         self.delta = nn.Parameter(torch.zeros(n_views, 6))
+        self.log_focal = nn.Parameter(torch.zeros(())) if focal else None
         self.fixed = fixed
         # translations are learned in units of the scene extent: one learning rate fits both
         self.register_buffer("scale", torch.tensor([1.0, 1.0, 1.0] + [float(trans_scale)] * 3))
@@ -161,14 +180,39 @@ class PoseCorrections(nn.Module):
         """The corrected world-to-camera pose of ``view`` (differentiable in ``delta``)."""
         return self.increment(view).to(viewmat.dtype) @ viewmat.to(self.delta.device)
 
+    def focal_scale(self) -> float:
+        """The learned focal-length factor (1 without a focal correction)."""
+        return 1.0 if self.log_focal is None else float(self.log_focal.detach().exp())
+
+    def intrinsics(self, K: torch.Tensor) -> torch.Tensor:
+        """``K`` with the shared focal correction (``K`` itself without one; differentiable in
+        ``log_focal``)."""
+        if self.log_focal is None:
+            return K
+        return scale_focal(K.to(self.log_focal.device), self.log_focal.exp().to(K.dtype))
+
     def camera(self, cam: Camera, view: int) -> Camera:
-        """``cam`` with its corrected pose, float32 like the renders, carrying the gradient."""
-        return replace(cam, viewmat=self.viewmat(view, cam.viewmat.to(torch.float32)))
+        """``cam`` with its corrected pose (and focal length), float32 like the renders,
+        carrying the gradient."""
+        vm = self.viewmat(view, cam.viewmat.to(torch.float32))
+        if self.log_focal is None:
+            return replace(cam, viewmat=vm)
+        return replace(cam, viewmat=vm, K=self.intrinsics(cam.K.to(torch.float32)))
 
     @torch.no_grad()
     def corrected(self, cameras) -> list[Camera]:
         """Detached corrected cameras in the input's precision (outputs, meshing, scoring)."""
         xi = (self.delta * self.mask * self.scale).double()
-        return [
+        out = [
             replace(c, viewmat=se3_exp(xi[i]) @ c.viewmat.double()) for i, c in enumerate(cameras)
         ]
+        return out if self.log_focal is None else self.unseen(out)
+
+    @torch.no_grad()
+    def unseen(self, cameras) -> list[Camera]:
+        """Cameras that were not trained (test views) with the shared focal correction, their
+        poses as given (they are fitted separately)."""
+        if self.log_focal is None:
+            return list(cameras)
+        f = self.focal_scale()
+        return [replace(c, K=scale_focal(c.K.double(), f).to(c.K.dtype)) for c in cameras]

@@ -2,7 +2,7 @@
 
 ``_Preprocess`` projects every Gaussian (``gaussian_math.h``: EWA, 2D filter, conic, exact
 depth plane, normal) and back-propagates by hand into means, quaternions, scales, opacities and
-the camera pose; ``_ShColors`` evaluates the view-dependent SH colours; ``_Composite`` bins into
+the camera pose (the intrinsics, when asked, through the PyTorch projection); ``_ShColors`` evaluates the view-dependent SH colours; ``_Composite`` bins into
 16x16 tiles, composites and back-propagates. The 3D filter is a PyTorch op before them. float32,
 with ``torch.get_num_threads()`` threads; the kernels are called through
 :mod:`triags.native.cpu`, which checks and allocates. No buffer is per pixel per Gaussian:
@@ -54,7 +54,45 @@ class _Preprocess(torch.autograd.Function):
         g_means, g_quats, g_scales, g_op, g_vm = kernels.preprocess_backward(
             means, quats, scales, opac, radii, viewmat, K, Kinv, *ctx.cam, gin
         )
-        return g_means, g_quats, g_scales, g_op, g_vm, None, None, None, None, None, None
+        g_K = None
+        if ctx.needs_input_grad[5]:
+            g_K = _intrinsics_grad(means, quats, scales, opac, radii, viewmat, K, ctx.cam, gin)
+        return g_means, g_quats, g_scales, g_op, g_vm, g_K, None, None, None, None, None
+
+
+def _intrinsics_grad(means, quats, scales, opac, radii, viewmat, K, cam, gin):
+    """dL/dK of the projection (asked only when the focal length is refined): the PyTorch
+    definition (``projection.preprocess``) re-run on the Gaussians a gradient reached, and its
+    vector-Jacobian product with the incoming gradients, in float64."""
+    from .projection import preprocess as reference_preprocess
+
+    width, height, near, far, kernel = cam
+    rows = (radii > 0) & (gin != 0).any(1)
+    if not rows.any():
+        return torch.zeros_like(K)
+    d = lambda t: t[rows].double()  # noqa: E731
+    Kd = K.double().requires_grad_(True)
+    with torch.enable_grad():
+        p = reference_preprocess(
+            d(means),
+            d(quats) / d(quats).norm(dim=-1, keepdim=True),
+            d(scales),
+            d(opac),
+            torch.zeros(int(rows.sum()), 3, dtype=torch.float64),
+            viewmat.double(),
+            Kd,
+            width,
+            height,
+            near_plane=near,
+            far_plane=far,
+            kernel_size=kernel,
+        )
+        g = gin[rows].double()
+        outs = (p.means2d, p.conic, p.opacity, p.plane, p.normal)
+        grads = (g[:, 0:2], g[:, 2:5], g[:, 5], g[:, 6:9], g[:, 9:12])
+        pairs = [(o, g) for o, g in zip(outs, grads) if o.requires_grad]  # the normal: no K
+        (g_K,) = torch.autograd.grad([o for o, _ in pairs], Kd, [g for _, g in pairs])
+    return g_K.to(K.dtype)
 
 
 class _ShColors(torch.autograd.Function):

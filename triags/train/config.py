@@ -237,6 +237,12 @@ class TrainConfig:
     faster rate let the rig drift (docs/method.md)."""
     pose_lr_final: float = 1e-5
     """Learning rate at the end of the run (log-linear decay from the peak, as the means')."""
+    pose_focal: bool = False
+    """With ``pose_opt``, also learn one focal-length scale shared by every view (the principal
+    point held; :class:`triags.model.poses.PoseCorrections`): for intrinsics estimated by SfM.
+    Off by default: chosen by measurement (docs/method.md, Camera refinement)."""
+    pose_focal_lr: float = 1e-4
+    """Peak Adam learning rate of the focal correction's log-scale (decays with the poses')."""
     pose_warmup_frac: float = 0.0
     """Fraction of the pose phase over which the learning rate rises linearly to its peak."""
     pose_from_frac: float = 0.1
@@ -576,6 +582,8 @@ def validate(cfg: TrainConfig) -> None:
         raise ConfigError(
             f"unknown mask_mode {cfg.mask_mode!r}; choose one of {', '.join(MASK_MODES)}"
         )
+    if cfg.pose_focal_lr < 0:
+        raise ConfigError(f"pose_focal_lr must be >= 0, got {cfg.pose_focal_lr}")
     if not 0.0 < cfg.prune_contradicted_tol < 1.0 or cfg.prune_contradicted_views < 1:
         raise ConfigError(
             "prune_contradicted_tol must be in (0, 1) and prune_contradicted_views >= 1, got "

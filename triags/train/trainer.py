@@ -166,19 +166,34 @@ class Trainer:
         # None (by the scene) made concrete in the config itself: config.json, checkpoints and
         # a resume see the value this run trains with
         cfg.pose_opt = resolve_pose_opt(cfg, scene)
+        if cfg.pose_focal and not cfg.pose_opt:
+            log.warning("pose_focal needs pose_opt: the focal length is not refined on this scene")
         if cfg.pose_opt:
             cfg.pose_gauge = resolve_pose_gauge(cfg, scene)
             self.poses = PoseCorrections(
-                len(self.cameras), cfg.pose_fixed_view, trans_scale=self.extent
+                len(self.cameras),
+                cfg.pose_fixed_view,
+                trans_scale=self.extent,
+                focal=cfg.pose_focal,
             ).to(self.device)
             if cfg.pose_gauge != "none":
                 self.poses.set_gauge(
                     torch.stack([c.viewmat for c in self.cameras]),
                     scale=cfg.pose_gauge == "similarity",
                 )
-            self.pose_optimizer = torch.optim.Adam(
-                self.poses.parameters(), lr=cfg.pose_lr, eps=cfg.pose_eps
-            )
+            groups = [{"params": [self.poses.delta], "lr": cfg.pose_lr, "name": "poses"}]
+            if self.poses.log_focal is not None:
+                # one scalar that every view sees: its gradient is large and steady, so the
+                # plain normalised Adam step (eps small) at its own rate
+                groups.append(
+                    {
+                        "params": [self.poses.log_focal],
+                        "lr": cfg.pose_focal_lr,
+                        "eps": 1e-8,
+                        "name": "focal",
+                    }
+                )
+            self.pose_optimizer = torch.optim.Adam(groups, lr=cfg.pose_lr, eps=cfg.pose_eps)
         self._pose_from = int(round(cfg.pose_from_frac * self.sched.iterations))
         self._relocalize_at = (
             max(int(round(cfg.pose_relocalize_frac * self.sched.iterations)), self._pose_from + 1)
@@ -326,18 +341,24 @@ class Trainer:
         )
         if self.poses is not None and step > self._pose_from:
             lr_xyz *= self.cfg.pose_means_lr_mult
+            c = self.cfg
             for g in self.pose_optimizer.param_groups:
-                g["lr"] = self._pose_lr(step) * self.lr_scale
+                if g.get("name") == "focal":  # the same schedule, from its own peak
+                    decay = c.pose_lr_final / c.pose_lr if c.pose_lr > 0 else 1.0
+                    peak, final = c.pose_focal_lr, c.pose_focal_lr * decay
+                else:
+                    peak, final = c.pose_lr, c.pose_lr_final
+                g["lr"] = self._pose_lr(step, peak, final) * self.lr_scale
         for g in self.optimizer.param_groups:
             g["lr"] = (lr_xyz if g["name"] == "means" else base[g["name"]]) * self.lr_scale
         return lr_xyz * self.lr_scale
 
-    def _pose_lr(self, step: int) -> float:
+    def _pose_lr(self, step: int, peak: float, final: float) -> float:
         """Linear warm-up over ``pose_warmup_frac`` of the pose phase, then log-linear decay."""
         c = self.cfg
         span = max(self.sched.iterations - self._pose_from, 1)
         t = (step - self._pose_from) / span
-        lr = expon_lr(step - self._pose_from, c.pose_lr, c.pose_lr_final, span)
+        lr = expon_lr(step - self._pose_from, peak, final, span)
         if c.pose_warmup_frac > 0 and t < c.pose_warmup_frac:
             lr *= t / c.pose_warmup_frac
         return lr
@@ -958,6 +979,9 @@ class Trainer:
             if self.poses is None
             else {
                 "delta": self.poses.delta.detach().clone(),
+                "log_focal": None
+                if self.poses.log_focal is None
+                else self.poses.log_focal.detach().clone(),
                 "optimizer": copy.deepcopy(self.pose_optimizer.state_dict()),
                 "relocalized": copy.deepcopy(self.relocalized),
             },
@@ -986,6 +1010,8 @@ class Trainer:
         if self.poses is not None and s.get("poses"):
             with torch.no_grad():
                 self.poses.delta.copy_(s["poses"]["delta"])
+                if self.poses.log_focal is not None and s["poses"].get("log_focal") is not None:
+                    self.poses.log_focal.copy_(s["poses"]["log_focal"])
             self.pose_optimizer.load_state_dict(s["poses"]["optimizer"])
             self.relocalized = copy.deepcopy(s["poses"].get("relocalized", []))
         self._mv_state = None  # rebuilt on first use, then filled from the checkpoint if it has one

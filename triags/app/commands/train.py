@@ -124,6 +124,13 @@ def add_train_arguments(p: argparse.ArgumentParser, crop_default: str | None = N
         "OUT/cameras_refined.json and into the mesh)",
     )
     p.add_argument(
+        "--pose-focal",
+        choices=["on", "off"],
+        default=None,
+        help="with pose correction, also refine one focal length shared by every view "
+        "(principal point held; default off)",
+    )
+    p.add_argument(
         "--overwrite",
         action="store_true",
         help="clear OUT first (only a triags run folder); without it a non-empty OUT is refused",
@@ -170,6 +177,8 @@ def train_overrides(args) -> dict:
         ov["mesh"] = mesh_ov
     if args.pose_opt is not None:
         ov["pose_opt"] = args.pose_opt == "on"
+    if getattr(args, "pose_focal", None) is not None:
+        ov["pose_focal"] = args.pose_focal == "on"
     if args.seed is not None:
         ov["seed"] = args.seed
     if args.mask_mode is not None:
