@@ -19,6 +19,11 @@ costs the remaining steps of the run (500 at the CPU defaults: about a minute he
     python bench/tggc_background.py continue RUN_DIR SCENE_DIR --checkpoint step_002500.pt \\
         --variants '{"off": null, "on": {}, "light": {"weight": 0.03}}'
 
+``maps``: a PNG of the signed depth error of the final models of RUN_DIR and ``--against``
+runs, per view, beside the photo::
+
+    python bench/tggc_background.py maps PGSR_RUN SCENE_DIR --against TRIAGS_RUN --png OUT.png
+
 ``RUN_DIR`` must hold ``checkpoints/`` (the ablation keeps the last two) and
 ``multi_view.json``.
 """
@@ -166,20 +171,64 @@ def continue_(args) -> dict:
     return out
 
 
+def maps(args) -> dict:
+    """A PNG: per view, the signed relative depth error of each run's final model (blue behind,
+    red in front) beside the photo."""
+    import imageio.v2 as imageio
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from triags.app.pipeline import _ModelRenderer, load_run
+
+    runs = [Path(args.run_dir)] + [Path(r) for r in args.against.split(",") if r]
+    scene_dir = Path(args.scene_dir)
+    views = [int(v) for v in args.views.split(",")]
+    fig, ax = plt.subplots(
+        len(views), len(runs) + 1, figsize=(3.2 * (len(runs) + 1), 2.6 * len(views)), squeeze=False
+    )
+    out = {}
+    for j, run in enumerate(runs):
+        cfg, scene, model = load_run(run, "cpu")
+        renderer = _ModelRenderer(cfg, scene, model)
+        for i, v in enumerate(views):
+            cam = scene.train_cameras[v]
+            gt, part = _parts(scene_dir, cam)
+            with torch.no_grad():
+                d = renderer.render(cam).median_depth[..., 0].double().numpy()
+            e = np.where((part >= 0) & (d > 0), (d - gt) / np.where(gt > 0, gt, 1.0), np.nan)
+            im = ax[i, j].imshow(e, cmap="RdBu", vmin=-0.01, vmax=0.01)
+            ax[i, j].set_title(f"{run.name}, view {v}", fontsize=8)
+            ax[i, j].axis("off")
+            out[f"{run.name}/{v}"] = round(float(np.nanmedian(e[part > 0])), 5)
+            if j == 0:
+                photo = imageio.imread(scene_dir / "images" / cam.name)
+                ax[i, -1].imshow(photo[..., :3])
+                ax[i, -1].axis("off")
+    fig.colorbar(im, ax=ax.ravel().tolist(), shrink=0.6, label="(depth - true) / true")
+    fig.savefig(args.png, dpi=80)
+    out["png"] = args.png
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    ap.add_argument("what", choices=["force", "continue"])
+    ap.add_argument("what", choices=["force", "continue", "maps"])
     ap.add_argument("run_dir")
     ap.add_argument("scene_dir")
     ap.add_argument("--checkpoint", default="step_002500.pt")
     ap.add_argument("--k", type=int, default=12, help="force: neighbours in the consensus")
     ap.add_argument("--sigma-rel", type=float, default=0.003, help="force: Geman-McClure scale")
     ap.add_argument("--variants", default='{"off": null, "on": {}}', help="continue: JSON")
+    ap.add_argument("--against", default="", help="maps: more run folders, comma separated")
+    ap.add_argument("--views", default="0,24", help="maps: training views")
+    ap.add_argument("--png", default="tggc_background.png", help="maps: the picture")
     ap.add_argument("--json", default=None, help="write the figures here too")
     args = ap.parse_args(argv)
-    res = force(args) if args.what == "force" else continue_(args)
+    res = {"force": force, "continue": continue_, "maps": maps}[args.what](args)
     print(json.dumps(res, indent=1))
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=1) + "\n")
