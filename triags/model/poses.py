@@ -210,8 +210,9 @@ class PoseCorrections(nn.Module):
 
     @torch.no_grad()
     def unseen(self, cameras) -> list[Camera]:
-        """Cameras that were not trained (test views) with the shared focal correction, their
-        poses as given (they are fitted separately)."""
+        """``cameras`` with the shared focal correction and their poses as given: views that
+        were not trained (test views, whose poses are fitted separately), and the last step of
+        :meth:`corrected`."""
         if self.log_focal is None:
             return list(cameras)
         f = self.focal_scale()
