@@ -8,6 +8,7 @@ import torch
 from tests.helpers.cameras import ring_pose
 from tests.helpers.gaussians import random_gaussians
 from tests.helpers.sphere import SphereScene
+from tests.model.test_poses import _CrashAt47
 from tests.train.test_trainer import _cfg as _train_cfg
 from triags.cameras import Camera
 from triags.model.poses import PoseCorrections, scale_focal
@@ -89,13 +90,6 @@ def test_the_focal_correction_scales_the_focal_length_only():
 
 def _cfg(**kw):
     return _train_cfg(**{"pose_opt": True, "pose_focal": True, "pose_from_frac": 0.2, **kw})
-
-
-class _CrashAt47(Trainer):
-    def train_step(self):
-        if self.step + 1 == 47:
-            raise RuntimeError("crash")
-        return super().train_step()
 
 
 def test_resume_restores_the_focal_correction_bit_for_bit(tmp_path):
