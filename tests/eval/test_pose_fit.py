@@ -287,3 +287,22 @@ def test_without_a_test_split_the_training_views_are_scored_at_their_refined_pos
             assert torch.equal(got, c.viewmat)
         assert "test_poses" not in res and res["psnr"] > 40
         assert not (tmp_path / str(cams is None) / "cameras_test_fitted.json").exists()
+
+
+def test_the_frozen_renderer_leaves_a_models_sh_without_gradient():
+    """A model's render inputs carry its SH as the (DC, rest) pair: frozen, a pose gradient
+    flows and no parameter of the model receives one."""
+    from triags.model.gaussians import GaussianModel
+
+    g = np.random.default_rng(0)
+    m = GaussianModel.from_points(g.uniform(-0.4, 0.4, (200, 3)), sh_degree=3, init_opacity=0.5)
+    m.active_sh_degree = 3
+    render = frozen_renderer(m.render_inputs(), backend="cpu")
+    vm = look_at([0.2, -0.3, -2.0], [0, 0, 0]).requires_grad_(True)
+    cam = Camera(
+        K=torch.tensor([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1]]), viewmat=vm, width=W, height=H
+    )
+    r = render(cam)
+    r.color.sum().backward()
+    assert float(vm.grad.abs().max()) > 0
+    assert all(p.grad is None for p in m.params.values())

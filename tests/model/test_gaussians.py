@@ -29,15 +29,17 @@ def test_init_from_points_knn_scale_colour_opacity():
     assert torch.allclose(m.quats, torch.tensor([1.0, 0, 0, 0]).expand(m.num, 4))
 
 
-def test_render_inputs_pass_only_the_active_sh_rows():
+def test_render_inputs_pass_the_stored_sh_and_the_active_degree():
     m = GaussianModel.from_points(_grid(), sh_degree=3)
-    assert m.render_inputs()["colors"].shape[1] == 1
+    dc, rest = m.render_inputs()["colors"]
+    assert dc is m.params["sh_dc"] and rest is m.params["sh_rest"]
+    assert m.render_inputs()["sh_degree"] == 0
     m.oneup_sh_degree()
     m.oneup_sh_degree()
-    assert m.render_inputs()["colors"].shape[1] == 9 and m.render_inputs()["sh_degree"] == 2
+    assert m.render_inputs()["sh_degree"] == 2
     for _ in range(3):
         m.oneup_sh_degree()
-    assert m.active_sh_degree == 3 and m.render_inputs()["colors"].shape[1] == 16
+    assert m.active_sh_degree == 3 and m.render_inputs()["sh_degree"] == 3
 
 
 def test_geometry_only_render_has_the_same_geometry_and_gradients():

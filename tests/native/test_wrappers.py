@@ -67,3 +67,39 @@ def test_non_contiguous_inputs_give_the_contiguous_result():
     assert not strided.is_contiguous()
     assert torch.equal(kernels.depth_normal_forward(normal, depths, strided), ref)
     assert ref.shape == (2, 6, 5) and torch.isfinite(ref).all()
+
+
+def test_projection_backward_reads_strided_and_missing_gradients():
+    """The projection's backward takes its five incoming gradients as autograd hands them
+    over: strided columns of one record, an expanded view, or None (zero), each giving what
+    its contiguous copy gives."""
+    g = torch.Generator().manual_seed(4)
+    n = 300
+    means = torch.randn(n, 3, generator=g) * 0.3 + torch.tensor([0.0, 0.0, 3.0])
+    quats = torch.nn.functional.normalize(torch.randn(n, 4, generator=g), dim=-1)
+    scales = 0.02 + 0.05 * torch.rand(n, 3, generator=g)
+    opac = 0.2 + 0.7 * torch.rand(n, generator=g)
+    vm, K = torch.eye(4), torch.tensor([[80.0, 0.0, 32.0], [0.0, 80.0, 24.0], [0.0, 0.0, 1.0]])
+    Kinv = torch.linalg.inv(K)
+    cam = (64, 48, 0.01, 100.0, 0.0)
+    radii = kernels.preprocess(means, quats, scales, opac, vm, K, Kinv, *cam)[7]
+    assert (radii > 0).sum() > n // 2
+    record = torch.randn(n, 16, generator=g)  # as the composite's (N, 13 + C) gradient record
+    parts = [record[:, 0:2], record[:, 2:5], record[:, 5], record[:, 6:9], record[:, 9:12]]
+    assert not parts[0].is_contiguous()
+    args = (means, quats, scales, opac, radii, vm, K, Kinv, *cam)
+    strided = kernels.preprocess_backward(*args, *parts)
+    contiguous = kernels.preprocess_backward(*args, *[p.contiguous() for p in parts])
+    for a, b in zip(strided, contiguous):
+        assert torch.equal(a, b)
+    assert float(strided[0].abs().max()) > 0
+    # None reads as zeros; a broadcast (stride 0) view as its copy
+    expanded = torch.tensor([0.3, -0.2, 0.5]).expand(n, 3)
+    with_none = kernels.preprocess_backward(*args, parts[0], None, parts[2], expanded, None)
+    zeros = kernels.preprocess_backward(
+        *args, parts[0], torch.zeros(n, 3), parts[2], expanded.contiguous(), torch.zeros(n, 3)
+    )
+    for a, b in zip(with_none, zeros):
+        assert torch.equal(a, b)
+    with pytest.raises(ValueError, match=r"preprocess_backward: g_plane must have shape"):
+        kernels.preprocess_backward(*args, None, None, None, torch.zeros(n, 2), None)

@@ -72,6 +72,27 @@ def test_cpu_matches_reference_sh_filters_lowpass(scene, camera):
     )
 
 
+def test_cpu_reads_the_sh_pair_as_the_reference_reads_it_joined(scene, camera):
+    """colors as the model's (DC, rest) pair: the CPU backend reads them apart, the reference
+    joins them; the images and both tensors' gradients agree."""
+    W, H = 56, 44
+    means, quats, scales, opac, sh = scene(250, seed=8, sh_degree=3)
+    vm, K = camera(2, W, H, cx_off=3.0)
+    outs = []
+    for backend in ("reference", "cpu"):
+        dc = sh[:, :1].clone().requires_grad_(True)
+        rest = sh[:, 1:].clone().requires_grad_(True)
+        m = means.clone().requires_grad_(True)
+        r = rasterize(m, quats, scales, opac, (dc, rest), vm, K, W, H, sh_degree=2, backend=backend)
+        w = torch.randn(r.color.shape, generator=torch.Generator().manual_seed(1))
+        outs.append((r.color.detach(), *torch.autograd.grad((w * r.color).sum(), [m, dc, rest])))
+    assert outs[0][0].max() > 0.1
+    for name, a, b in zip(("color", "means", "dc", "rest"), *outs):
+        assert a.abs().max() > 0, name
+        assert float((a - b).abs().max() / a.abs().max()) < 1e-4, name
+    assert torch.equal(outs[1][3][:, 8:], torch.zeros_like(outs[1][3][:, 8:]))
+
+
 def test_cpu_matches_reference_many_channels(scene, camera):
     W, H = 40, 36
     means, quats, scales, opac, feats = scene(200, seed=6, C=5)

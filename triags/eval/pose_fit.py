@@ -67,11 +67,19 @@ class PoseFit:
     seconds: list = field(default_factory=list)
 
 
+def _detached(v):
+    if isinstance(v, torch.Tensor):
+        return v.detach()
+    if isinstance(v, (tuple, list)):  # the SH as the model's (DC, rest) pair
+        return tuple(_detached(t) for t in v)
+    return v
+
+
 def frozen_renderer(inputs: dict, background=None, *, backend="auto", kernel_size=0.0):
     """``render(cam)`` of fixed Gaussians: ``inputs`` (``GaussianModel.render_inputs()``) are
     detached once, so the fit's backward pass computes the pose gradient alone and leaves the
     model's ``.grad`` untouched."""
-    frozen = {k: (v.detach() if isinstance(v, torch.Tensor) else v) for k, v in inputs.items()}
+    frozen = {k: _detached(v) for k, v in inputs.items()}
 
     def render(cam):
         return render_camera(frozen, cam, background, backend=backend, kernel_size=kernel_size)

@@ -173,7 +173,8 @@ class GaussianModel:
     ) -> dict:
         """Keyword arguments for ``triags.render.rasterize`` (activated parameters).
 
-        Only the first ``(d+1)^2`` SH rows are passed, so degree-raising is free.
+        The SH come as the stored pair (DC, rest) with ``sh_degree`` the active degree: the
+        rasterizer evaluates only the first ``(d+1)^2`` coefficients.
         ``use_filter_3d=False`` leaves the Mip-Splatting 3D filter out; with it, the filter is
         applied here (dilated scales, scaled opacities; ``filter_3d`` is None in the result), so
         that renders of several views in one step can share one set of activations and one
@@ -186,7 +187,6 @@ class GaussianModel:
         f3d = self.filter_3d if use_filter_3d else None
         scales, opacities = apply_filter_3d(self.scales, self.opacities, f3d)
         d = self.active_sh_degree if sh_degree is None else int(sh_degree)
-        k = (d + 1) ** 2
         inputs = dict(
             means=self.means,
             quats=self.params["quats"],
@@ -198,11 +198,10 @@ class GaussianModel:
         )
         if geometry_only:
             return geometry_inputs(inputs)
-        inputs["colors"] = (
-            self.params["sh_dc"]
-            if k == 1
-            else torch.cat([self.params["sh_dc"], self.params["sh_rest"][:, : k - 1]], dim=1)
-        )
+        # the stored tensors as they are: joined (and cut to the active degree) they would be
+        # copied every step and their gradients split into copies; the rasterizer reads only
+        # the active degree's coefficients and gives the rest a zero gradient
+        inputs["colors"] = (self.params["sh_dc"], self.params["sh_rest"])
         return inputs
 
     def oneup_sh_degree(self) -> None:

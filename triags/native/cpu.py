@@ -50,6 +50,20 @@ def _i(kernel, name, t, *shape):
     return tensor(kernel, name, t, shape, I32, "cpu")
 
 
+def _strided(kernel, name, t, *shape):
+    """A float32 CPU input the kernel reads through its strides (no contiguous copy; an
+    expanded view is read as it is): checked like :func:`_f`, whose message a bad one gets."""
+    if (
+        isinstance(t, torch.Tensor)
+        and t.dtype == F32
+        and t.device.type == "cpu"
+        and t.dim() == len(shape)
+        and all(s is None or s == d for s, d in zip(shape, t.shape))
+    ):
+        return t
+    return _f(kernel, name, t, *shape)
+
+
 # -- rasterizer: projection --------------------------------------------------------------------
 def preprocess(
     means,
@@ -126,11 +140,16 @@ def preprocess_backward(
     near: float,
     far: float,
     kernel: float,
-    grads_in,
+    g_means2d=None,
+    g_conic=None,
+    g_opac=None,
+    g_plane=None,
+    g_normal=None,
 ):
-    """Gradients of the projection. ``grads_in (N, 12)``: dL/d(u, v, A, B, C, o, pa, pb, pc, nx,
-    ny, nz). Returns ``g_means (N, 3), g_quats (N, 4), g_scales (N, 3), g_opac (N,),
-    g_viewmat (4, 4)``."""
+    """Gradients of the projection from those of its outputs: ``g_means2d (N, 2), g_conic (N,
+    3), g_opac (N,), g_plane (N, 3), g_normal (N, 3)``, each None where no gradient reached it
+    (read where they lie, never joined). Returns ``g_means (N, 3), g_quats (N, 4), g_scales
+    (N, 3), g_opac (N,), g_viewmat (4, 4)``."""
     k = "native.cpu.preprocess_backward"
     n = _n(k, "means", means)
     means, quats, scales = (
@@ -144,7 +163,19 @@ def preprocess_backward(
         _f(k, "K", K, 3, 3),
         _f(k, "Kinv", Kinv, 3, 3),
     )
-    grads_in = _f(k, "grads_in", grads_in, n, 12)
+    parts = [
+        None if g is None else _strided(k, name, g, n, *shape)
+        for g, name, shape in (
+            (g_means2d, "g_means2d", (2,)),
+            (g_conic, "g_conic", (3,)),
+            (g_opac, "g_opac", ()),
+            (g_plane, "g_plane", (3,)),
+            (g_normal, "g_normal", (3,)),
+        )
+    ]
+    ptr = [0 if g is None else g.data_ptr() for g in parts]
+    row = [0 if g is None else g.stride(0) for g in parts]
+    col = [0 if g is None or g.dim() == 1 else g.stride(1) for g in parts]
     g_means, g_scales = torch.empty(n, 3), torch.empty(n, 3)
     g_quats, g_op = torch.empty(n, 4), torch.empty(n)
     g_vm = torch.empty(4, 4)
@@ -163,7 +194,9 @@ def preprocess_backward(
         float(near),
         float(far),
         float(kernel),
-        grads_in.data_ptr(),
+        ptr,
+        row,
+        col,
         g_means.data_ptr(),
         g_quats.data_ptr(),
         g_scales.data_ptr(),
@@ -174,58 +207,83 @@ def preprocess_backward(
     return g_means, g_quats, g_scales, g_op, g_vm
 
 
-def sh_forward(means, coeffs, campos, degree: int):
-    """View-dependent colours ``(N, C)`` of SH ``coeffs (N, K, C)`` seen from ``campos (3,)``."""
+def _sh_args(k, n, coeffs, rest, degree):
+    """Checked coefficient tensors and the (K, C, dc, sd, rest, sr) arguments of the SH
+    kernels: one ``coeffs (N, K, C)`` tensor, or (``rest`` given) the model's DC ``coeffs
+    (N, 1, C)`` and ``rest (N, K - 1, C)``, read where they lie."""
+    if rest is None:
+        coeffs = _f(k, "coeffs", coeffs, n, None, None)
+        _, K, C = coeffs.shape
+        row = K * C
+        dims = (K, C, coeffs.data_ptr(), row, coeffs.data_ptr() + 4 * C, row)
+    else:
+        coeffs = _f(k, "dc", coeffs, n, 1, None)
+        C = coeffs.shape[2]
+        rest = _f(k, "rest", rest, n, None, C)
+        K = 1 + rest.shape[1]
+        dims = (K, C, coeffs.data_ptr(), C, rest.data_ptr(), rest.shape[1] * C)
+    if not 0 <= degree <= 3 or K < (degree + 1) ** 2:
+        raise ValueError(
+            f"{k}: degree {degree} needs (degree + 1)^2 <= {K} coefficients and degree <= 3"
+        )
+    return coeffs, rest, dims
+
+
+def sh_forward(means, coeffs, campos, degree: int, rest=None):
+    """View-dependent colours ``(N, C)`` of SH ``coeffs (N, K, C)`` seen from ``campos (3,)``;
+    with ``rest``, ``coeffs`` is the DC part ``(N, 1, C)`` and ``rest`` the others ``(N, K-1, C)``
+    (never joined: the model stores them apart)."""
     k = "native.cpu.sh_forward"
     n = _n(k, "means", means)
     means = _f(k, "means", means, n, 3)
-    coeffs = _f(k, "coeffs", coeffs, n, None, None)
+    degree = int(degree)
+    coeffs, rest, (K, C, dc, sd, rs, sr) = _sh_args(k, n, coeffs, rest, degree)
     campos = _f(k, "campos", campos, 3)
-    if not 0 <= degree <= 3 or coeffs.shape[1] < (degree + 1) ** 2:
-        raise ValueError(
-            f"{k}: degree {degree} needs (degree + 1)^2 <= {coeffs.shape[1]} "
-            f"coefficients and degree <= 3"
-        )
-    _, K, C = coeffs.shape
     out = torch.empty(n, C)
     _lib().sh_forward(
-        n,
-        K,
-        C,
-        int(degree),
-        means.data_ptr(),
-        coeffs.data_ptr(),
-        campos.data_ptr(),
-        out.data_ptr(),
-        _nt(),
+        n, K, C, degree, means.data_ptr(), dc, sd, rs, sr, campos.data_ptr(), out.data_ptr(), _nt()
     )
     return out
 
 
-def sh_backward(means, coeffs, campos, degree: int, g_out):
-    """``(g_coeffs (N, K, C), g_means (N, 3))`` of :func:`sh_forward` for ``g_out (N, C)``."""
+def sh_backward(means, coeffs, campos, degree: int, g_out, rest=None):
+    """``(g_coeffs (N, K, C), g_means (N, 3))`` of :func:`sh_forward` for ``g_out (N, C)``; with
+    ``rest``, ``(g_dc (N, 1, C), g_rest (N, K-1, C), g_means)``."""
     k = "native.cpu.sh_backward"
     n = _n(k, "means", means)
     means = _f(k, "means", means, n, 3)
-    coeffs = _f(k, "coeffs", coeffs, n, None, None)
+    degree = int(degree)
+    coeffs, rest, (K, C, dc, sd, rs, sr) = _sh_args(k, n, coeffs, rest, degree)
     campos = _f(k, "campos", campos, 3)
-    _, K, C = coeffs.shape
-    g_out = _f(k, "g_out", g_out, n, C)
-    g_coeffs, g_means = torch.empty(n, K, C), torch.empty(n, 3)
+    g_out = _strided(k, "g_out", g_out, n, C)
+    if g_out.stride(1) != 1:  # rows may be apart (a record's columns), channels adjacent
+        g_out = g_out.contiguous()
+    g_means = torch.empty(n, 3)
+    if rest is None:
+        g_coeffs = torch.empty(n, K, C)
+        g_dc, g_rs, outs = g_coeffs.data_ptr(), g_coeffs.data_ptr() + 4 * C, (g_coeffs,)
+    else:
+        g_dc_t, g_rest_t = torch.empty(n, 1, C), torch.empty(n, K - 1, C)
+        g_dc, g_rs, outs = g_dc_t.data_ptr(), g_rest_t.data_ptr(), (g_dc_t, g_rest_t)
     _lib().sh_backward(
         n,
         K,
         C,
-        int(degree),
+        degree,
         means.data_ptr(),
-        coeffs.data_ptr(),
+        dc,
+        sd,
+        rs,
+        sr,
         campos.data_ptr(),
         g_out.data_ptr(),
-        g_coeffs.data_ptr(),
+        g_out.stride(0),
+        g_dc,
+        g_rs,
         g_means.data_ptr(),
         _nt(),
     )
-    return g_coeffs, g_means
+    return (*outs, g_means)
 
 
 # -- rasterizer: binning and compositing -------------------------------------------------------

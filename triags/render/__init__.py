@@ -58,7 +58,7 @@ import torch
 
 from ..errors import BackendError
 from . import reference
-from .projection import TILE, preprocess
+from .projection import TILE, join_sh, preprocess
 
 __all__ = [
     "rasterize",
@@ -88,6 +88,10 @@ class RenderResult:
     depths: torch.Tensor  # (N,) camera z of the centres (detached)
     grad_tap: torch.Tensor | None = None  # (N, 3) zero leaf; .grad = (du, dv, abs) after backward
     backend: str = ""
+
+
+def _tensors(colors) -> tuple:
+    return tuple(colors) if isinstance(colors, (tuple, list)) else (colors,)
 
 
 def _check(name, t, shape):
@@ -132,11 +136,22 @@ def _validate(
         _check("colors", colors, (N, None))
         C = colors.shape[1]
     else:
-        _check("colors", colors, (N, None, 3))
-        if not 0 <= int(sh_degree) <= 3 or (int(sh_degree) + 1) ** 2 > colors.shape[1]:
+        if isinstance(colors, (tuple, list)):
+            if len(colors) != 2:
+                raise ValueError(
+                    "rasterize: SH colors must be one (N, K, 3) tensor or the pair "
+                    f"(DC (N, 1, 3), rest (N, K-1, 3)), got {len(colors)} tensors"
+                )
+            _check("colors[0] (SH DC)", colors[0], (N, 1, 3))
+            _check("colors[1] (SH rest)", colors[1], (N, None, 3))
+            K_sh = 1 + colors[1].shape[1]
+        else:
+            _check("colors", colors, (N, None, 3))
+            K_sh = colors.shape[1]
+        if not 0 <= int(sh_degree) <= 3 or (int(sh_degree) + 1) ** 2 > K_sh:
             raise ValueError(
                 f"rasterize: sh_degree={sh_degree} needs (d+1)^2 <= "
-                f"{colors.shape[1]} SH coefficients and d in 0..3"
+                f"{K_sh} SH coefficients and d in 0..3"
             )
         C = 3
     _check("viewmat", viewmat, (4, 4))
@@ -234,7 +249,9 @@ def rasterize(
     Args:
         means (N, 3), quats (N, 4) wxyz (normalised inside), scales (N, 3) linear, opacities
         (N,) in [0, 1]; colors (N, C) features, or (N, K, 3) SH with ``sh_degree`` d
-        ((d+1)^2 <= K); viewmat (4, 4) world-to-camera; K (3, 3); width, height in pixels.
+        ((d+1)^2 <= K), or the SH as the pair (DC (N, 1, 3), rest (N, K-1, 3)) that a model
+        stores (the CPU backend reads them apart; the others join them); viewmat (4, 4)
+        world-to-camera; K (3, 3); width, height in pixels.
         background (C,) (default zeros), near/far planes on camera z, filter_3d (N,) the
         Mip-Splatting 3D filter size, kernel_size the 2D low-pass, backend (see module doc).
         tile_mask: optional (ceil(H/16), ceil(W/16)) bool: render only these 16x16 tiles (the
@@ -293,12 +310,17 @@ def rasterize(
         tile_mask = tiles if tile_mask is None else tile_mask & tiles.to(tile_mask.device)
     dt = means.dtype if backend == "reference" else torch.float32
     cast = lambda t: None if t is None else t.to(dt)  # noqa: E731
-    means, quats, scales, opacities, colors, viewmat, K, filter_3d = map(
-        cast, (means, quats, scales, opacities, colors, viewmat, K, filter_3d)
+    if isinstance(colors, (tuple, list)):
+        # the CPU backend reads the model's DC and rest tensors apart; the others take one
+        colors = tuple(map(cast, colors)) if backend == "cpu" else join_sh(colors)
+    means, quats, scales, opacities, viewmat, K, filter_3d = map(
+        cast, (means, quats, scales, opacities, viewmat, K, filter_3d)
     )
+    if not isinstance(colors, tuple):
+        colors = cast(colors)
     bg = torch.zeros(C, dtype=dt, device=means.device) if background is None else cast(background)
 
-    inputs = (means, quats, scales, opacities, colors, viewmat, K, filter_3d, bg)
+    inputs = (means, quats, scales, opacities, *_tensors(colors), viewmat, K, filter_3d, bg)
     wants_grad = torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in inputs)
     grad_tap = None
     if wants_grad:

@@ -14,7 +14,7 @@ from __future__ import annotations
 import torch
 
 from ..native import cpu as kernels
-from .projection import TILE, Projected, apply_filter_3d, view_colors
+from .projection import TILE, Projected, apply_filter_3d, join_sh, view_colors
 
 
 def _c(t: torch.Tensor, dtype=torch.float32) -> torch.Tensor:
@@ -33,29 +33,26 @@ class _Preprocess(torch.autograd.Function):
         )
         ctx.save_for_backward(means, quats, scales, opac, radii, viewmat, K, Kinv)
         ctx.cam = (width, height, float(near), float(far), float(kernel))
+        ctx.set_materialize_grads(False)  # an unused output's gradient stays None, not zeros
         ctx.mark_non_differentiable(bounds, depths, radii, rect)
         return means2d, conic, opac_out, plane, normal, bounds, depths, radii, rect
 
     @staticmethod
     def backward(ctx, g_means2d, g_conic, g_opac, g_plane, g_normal, *_):
         means, quats, scales, opac, radii, viewmat, K, Kinv = ctx.saved_tensors
-        n = means.shape[0]
-        parts = [
-            g_means2d,
-            g_conic,
-            g_opac[:, None] if g_opac is not None else None,
-            g_plane,
-            g_normal,
-        ]
-        widths = (2, 3, 1, 3, 3)
-        gin = torch.cat(
-            [torch.zeros(n, w) if g is None else g.float() for g, w in zip(parts, widths)], 1
-        )
+        parts = (g_means2d, g_conic, g_opac, g_plane, g_normal)
         g_means, g_quats, g_scales, g_op, g_vm = kernels.preprocess_backward(
-            means, quats, scales, opac, radii, viewmat, K, Kinv, *ctx.cam, gin
+            means, quats, scales, opac, radii, viewmat, K, Kinv, *ctx.cam, *parts
         )
         g_K = None
         if ctx.needs_input_grad[5]:
+            gin = torch.cat(  # (N, 12): only this rare path (focal refinement) joins them
+                [
+                    torch.zeros(means.shape[0], w) if g is None else g.float().reshape(-1, w)
+                    for g, w in zip(parts, (2, 3, 1, 3, 3))
+                ],
+                1,
+            )
             g_K = _intrinsics_grad(means, quats, scales, opac, radii, viewmat, K, ctx.cam, gin)
         return g_means, g_quats, g_scales, g_op, g_vm, g_K, None, None, None, None, None
 
@@ -96,35 +93,47 @@ def _intrinsics_grad(means, quats, scales, opac, radii, viewmat, K, cam, gin):
 
 
 class _ShColors(torch.autograd.Function):
-    """``projection.view_colors`` for SH features in C++: one pass per Gaussian each way."""
+    """``projection.view_colors`` for SH features in C++: one pass per Gaussian each way. The
+    coefficients come as one (N, K, 3) tensor, or as the model's DC and rest tensors (``rest``),
+    which are read and given gradients in place: joining them would copy every coefficient
+    forward and split the gradient into copies backward."""
 
     @staticmethod
-    def forward(ctx, means, coeffs, campos, degree):
+    def forward(ctx, means, coeffs, campos, degree, rest=None):
         means, coeffs, campos = map(_c, (means, coeffs, campos))
-        out = kernels.sh_forward(means, coeffs, campos, degree)
-        ctx.save_for_backward(means, coeffs, campos)
+        rest = None if rest is None else _c(rest)
+        out = kernels.sh_forward(means, coeffs, campos, degree, rest=rest)
+        ctx.save_for_backward(means, coeffs, campos, rest)
         ctx.degree = degree
         return out
 
     @staticmethod
     def backward(ctx, g_out):
-        means, coeffs, campos = ctx.saved_tensors
-        g_coeffs, g_means = kernels.sh_backward(means, coeffs, campos, ctx.degree, _c(g_out))
+        means, coeffs, campos, rest = ctx.saved_tensors
+        *g_sh, g_means = kernels.sh_backward(means, coeffs, campos, ctx.degree, g_out, rest=rest)
+        # at degree 0 the rest is not read: no gradient (None, as a slice it was never cut
+        # from would get), so the optimiser leaves its moments alone until the degree rises
+        g_rest = g_sh[1] if rest is not None and ctx.degree > 0 else None
         # the camera centre moves every direction at once: its gradient is minus their sum
-        return g_means, g_coeffs, -g_means.sum(0), None
+        return g_means, g_sh[0], -g_means.sum(0), None, g_rest
 
 
 def sh_colors(means, colors, viewmat, sh_degree):
-    """:func:`triags.render.projection.view_colors` with the SH evaluation in C++."""
+    """:func:`triags.render.projection.view_colors` with the SH evaluation in C++; ``colors``
+    may be the pair (DC (N, 1, 3), rest (N, K-1, 3))."""
+    split = isinstance(colors, (tuple, list))
+    K = colors[0].shape[1] + colors[1].shape[1] if split else colors.shape[1]
     if (
         sh_degree is None
-        or colors.dim() != 3
-        or colors.shape[1] < (sh_degree + 1) ** 2
+        or (not split and colors.dim() != 3)
+        or K < (sh_degree + 1) ** 2
         or sh_degree > 3
     ):
-        return view_colors(means, colors, viewmat, sh_degree)
+        return view_colors(means, join_sh(colors), viewmat, sh_degree)
     Rw, tw = viewmat[:3, :3], viewmat[:3, 3]
     campos = -(Rw.T @ tw)  # autograd carries its gradient on to the pose
+    if split:
+        return _ShColors.apply(means, colors[0], campos, int(sh_degree), colors[1])
     return _ShColors.apply(means, colors, campos, int(sh_degree))
 
 
@@ -211,6 +220,7 @@ class _Composite(torch.autograd.Function):
         ctx.save_for_backward(colors, bg, alpha, depth, nimg, t_final, nnorm, last, medpos)
         ctx.bins = bins
         ctx.median_only = median_only
+        ctx.set_materialize_grads(False)  # image_grads fills in what is None
         if median_only:  # nothing was composited into these: no gradient can flow through them
             ctx.mark_non_differentiable(color, alpha, depth, nimg)
         return color, alpha, depth, median, nimg

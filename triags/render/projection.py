@@ -123,6 +123,14 @@ def apply_filter_3d(scales, opacities, filter_3d):
     return torch.sqrt(s2 + f2), opacities * torch.sqrt((s2 / (s2 + f2)).prod(-1))
 
 
+def join_sh(colors):
+    """SH coefficients as one (N, K, C) tensor: ``colors`` itself, or the pair (DC (N, 1, C),
+    rest (N, K-1, C)) that a model stores, joined."""
+    if isinstance(colors, (tuple, list)):
+        return torch.cat(list(colors), dim=1)
+    return colors
+
+
 def view_colors(means, colors, viewmat, sh_degree):
     """(N, C) colours: features as given, or SH at the view direction + 0.5, clamped at 0."""
     if sh_degree is None:

@@ -3,7 +3,9 @@
 // outputs and passes data addresses; this keeps the extension free of the torch C++ headers, so
 // it builds in seconds, not minutes.
 #include <pybind11/pybind11.h>
+#include <pybind11/stl.h>
 
+#include <array>
 #include <cstdint>
 
 #include "cpu/raster_cpu.h"
@@ -125,26 +127,35 @@ static void preprocess(int64_t n, addr means, addr quats, addr scales, addr opac
 
 static void preprocess_backward(int64_t n, addr means, addr quats, addr scales, addr opac,
                                 addr radii, addr viewmat, addr K, addr Kinv, int w, int h,
-                                float near_plane, float far_plane, float kernel, addr grads_in,
-                                addr g_means, addr g_quats, addr g_scales, addr g_opac,
-                                addr g_viewmat, int nthreads) {
+                                float near_plane, float far_plane, float kernel,
+                                std::array<addr, 5> g_ptr, std::array<int64_t, 5> g_row,
+                                std::array<int64_t, 5> g_col, addr g_means, addr g_quats,
+                                addr g_scales, addr g_opac, addr g_viewmat, int nthreads) {
   const triags::Camera cam = camera(viewmat, K, Kinv, w, h, near_plane, far_plane, kernel);
+  triags::ProjectionGrads grads;
+  for (int p = 0; p < 5; ++p) {
+    grads.ptr[p] = P<float>(g_ptr[p]);
+    grads.row[p] = g_row[p];
+    grads.col[p] = g_col[p];
+  }
   triags::preprocess_backward(n, P<float>(means), P<float>(quats), P<float>(scales),
-                              P<float>(opac), P<int32_t>(radii), cam, P<float>(grads_in),
-                              P<float>(g_means), P<float>(g_quats), P<float>(g_scales),
-                              P<float>(g_opac), P<float>(g_viewmat), nthreads);
+                              P<float>(opac), P<int32_t>(radii), cam, grads, P<float>(g_means),
+                              P<float>(g_quats), P<float>(g_scales), P<float>(g_opac),
+                              P<float>(g_viewmat), nthreads);
 }
 
-static void sh_forward(int64_t n, int K, int C, int degree, addr means, addr coeffs,
-                       addr campos, addr out, int nt) {
-  triags::sh_forward(n, K, C, degree, P<float>(means), P<float>(coeffs), P<float>(campos),
-                     P<float>(out), nt);
+static void sh_forward(int64_t n, int K, int C, int degree, addr means, addr dc, int64_t sd,
+                       addr rest, int64_t sr, addr campos, addr out, int nt) {
+  triags::sh_forward(n, K, C, degree, P<float>(means), P<float>(dc), sd, P<float>(rest), sr,
+                     P<float>(campos), P<float>(out), nt);
 }
 
-static void sh_backward(int64_t n, int K, int C, int degree, addr means, addr coeffs,
-                        addr campos, addr g_out, addr g_coeffs, addr g_means, int nt) {
-  triags::sh_backward(n, K, C, degree, P<float>(means), P<float>(coeffs), P<float>(campos),
-                      P<float>(g_out), P<float>(g_coeffs), P<float>(g_means), nt);
+static void sh_backward(int64_t n, int K, int C, int degree, addr means, addr dc, int64_t sd,
+                        addr rest, int64_t sr, addr campos, addr g_out, int64_t sg,
+                        addr g_dc, addr g_rest, addr g_means, int nt) {
+  triags::sh_backward(n, K, C, degree, P<float>(means), P<float>(dc), sd, P<float>(rest), sr,
+                      P<float>(campos), P<float>(g_out), sg, P<float>(g_dc), P<float>(g_rest),
+                      P<float>(g_means), nt);
 }
 
 static void ssim_target_stats(int H, int W, int C, addr y, addr g, int win, addr ystats,

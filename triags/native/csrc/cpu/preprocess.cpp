@@ -62,8 +62,11 @@ void preprocess_forward(int64_t n, const float* means, const float* quats, const
 
 void preprocess_backward(int64_t n, const float* means, const float* quats, const float* scales,
                          const float* opac, const int32_t* radii, const Camera& cam,
-                         const float* grads_in, float* g_means, float* g_quats, float* g_scales,
-                         float* g_opac, float* g_viewmat, int nthreads) {
+                         const ProjectionGrads& grads, float* g_means, float* g_quats,
+                         float* g_scales, float* g_opac, float* g_viewmat, int nthreads) {
+  // the five outputs' gradients are read where autograd left them (usually strided columns of
+  // the composite's per-Gaussian record): joining them into one (N, 12) array would copy each
+  constexpr int kWidth[5] = {2, 3, 1, 3, 3};
   // Pose gradient: partial sums over fixed blocks of Gaussians, added in block order, so that
   // the result does not depend on the number of threads.
   constexpr int64_t kBlock = 1024;  // small enough that 2-16 threads share 20k Gaussians evenly
@@ -77,7 +80,10 @@ void preprocess_backward(int64_t n, const float* means, const float* quats, cons
       float* gm = g_means + 3 * i;
       float* gq = g_quats + 4 * i;
       float* gs = g_scales + 3 * i;
-      const float* gin = grads_in + 12 * i;
+      float gin[12];  // dL/d(u, v, A, B, C, o, pa, pb, pc, nx, ny, nz)
+      for (int p = 0, k = 0; p < 5; k += kWidth[p], ++p)
+        for (int c = 0; c < kWidth[p]; ++c)
+          gin[k + c] = grads.ptr[p] ? grads.ptr[p][i * grads.row[p] + c * grads.col[p]] : 0.0f;
       bool reached = false;  // no pixel sent it a gradient (hidden, or in no rendered tile)
       for (int k = 0; k < 12; ++k) reached |= gin[k] != 0.0f;
       if (radii[i] <= 0 || !reached) {  // culled, or nothing reached it

@@ -29,12 +29,19 @@ Camera make_camera(const float* viewmat, const float* K, const float* Kinv, int 
 void preprocess_forward(int64_t n, const float* means, const float* quats, const float* scales,
                         const float* opac, const Camera& cam, const PreprocessOut& out);
 
-// grads_in (N, 12): dL/d(u, v, A, B, C, o, pa, pb, pc, nx, ny, nz). g_viewmat (4x4) is
-// overwritten with the sum over Gaussians (last row zero).
+// The projection's incoming gradients, one strided array per output as autograd hands them
+// over (element (i, c) at ptr[p] + i * row[p] + c * col[p]; ptr[p] null: no gradient reached
+// it), in the order means2d (N, 2), conic (N, 3), opacity (N), plane (N, 3), normal (N, 3).
+struct ProjectionGrads {
+  const float* ptr[5];
+  int64_t row[5], col[5];
+};
+
+// g_viewmat (4x4) is overwritten with the sum over Gaussians (last row zero).
 void preprocess_backward(int64_t n, const float* means, const float* quats, const float* scales,
                          const float* opac, const int32_t* radii, const Camera& cam,
-                         const float* grads_in, float* g_means, float* g_quats, float* g_scales,
-                         float* g_opac, float* g_viewmat, int nthreads);
+                         const ProjectionGrads& grads, float* g_means, float* g_quats,
+                         float* g_scales, float* g_opac, float* g_viewmat, int nthreads);
 
 // Per-Gaussian records from the projected quantities (radii == 0 marks culled Gaussians).
 void pack_splats(int64_t n, const float* means2d, const float* conic, const float* opac,
@@ -117,13 +124,18 @@ inline bool row_range(const Splat& s, int y0, int nrows, int& ra, int& rb) {
 }
 
 
-// View-dependent colours, SH degree <= 3 (sh.cpp). coeffs (N, K, C) with K >= (degree+1)^2,
-// out (N, C) = max(SH(dir) + 0.5, 0) with dir = normalize(mean - campos). The backward writes
-// g_coeffs (N, K, C; rows above the degree zero) and the direction's gradient into g_means.
-void sh_forward(int64_t n, int K, int C, int degree, const float* means, const float* coeffs,
-                const float* campos, float* out, int nthreads);
-void sh_backward(int64_t n, int K, int C, int degree, const float* means, const float* coeffs,
-                 const float* campos, const float* g_out, float* g_coeffs, float* g_means,
+// View-dependent colours, SH degree <= 3 (sh.cpp). K coefficients of C channels per Gaussian:
+// coefficient 0 at dc + i * sd, coefficient k >= 1 at rest + i * sr + (k - 1) * C (one (N, K, C)
+// tensor, or separate DC and rest tensors); K >= (degree+1)^2. out (N, C) = max(SH(dir) + 0.5, 0)
+// with dir = normalize(mean - campos). The backward reads g_out (N, C) with rows sg apart and
+// writes g_dc / g_rest in the same layout
+// (rest rows above the degree zero) and the direction's gradient into g_means.
+void sh_forward(int64_t n, int K, int C, int degree, const float* means, const float* dc,
+                int64_t sd, const float* rest, int64_t sr, const float* campos, float* out,
+                int nthreads);
+void sh_backward(int64_t n, int K, int C, int degree, const float* means, const float* dc,
+                 int64_t sd, const float* rest, int64_t sr, const float* campos,
+                 const float* g_out, int64_t sg, float* g_dc, float* g_rest, float* g_means,
                  int nthreads);
 
 }  // namespace triags

@@ -76,13 +76,15 @@ inline float unit_dir(const float* mean, const float* campos, float* d) {
   return len;
 }
 
-// The three channels' basis sums, kept as independent chains.
-inline void rgb_sums(int nb, const float* b, const float* co, float sum[3]) {
-  float s0 = 0.f, s1 = 0.f, s2 = 0.f;
-  for (int k = 0; k < nb; ++k) {
-    s0 += b[k] * co[3 * k];
-    s1 += b[k] * co[3 * k + 1];
-    s2 += b[k] * co[3 * k + 2];
+// The three channels' basis sums, kept as independent chains: b0 * c0 for the DC term, then
+// the nr coefficients co with basis values br.
+inline void rgb_sums(float b0, const float* c0, int nr, const float* br, const float* co,
+                     float sum[3]) {
+  float s0 = b0 * c0[0], s1 = b0 * c0[1], s2 = b0 * c0[2];
+  for (int k = 0; k < nr; ++k) {
+    s0 += br[k] * co[3 * k];
+    s1 += br[k] * co[3 * k + 1];
+    s2 += br[k] * co[3 * k + 2];
   }
   sum[0] = s0, sum[1] = s1, sum[2] = s2;
 }
@@ -91,71 +93,91 @@ inline void rgb_sums(int nb, const float* b, const float* co, float sum[3]) {
 
 // Both passes are latency-bound chains of 16-48 multiply-adds per Gaussian when written as one
 // running sum; RGB (C == 3) keeps the three channels' sums independent and splits the direction
-// gradient's sums in two, which lets consecutive iterations overlap.
-void sh_forward(int64_t n, int K, int C, int degree, const float* means, const float* coeffs,
-                const float* campos, float* out, int nt) {
+// gradient's sums in two, which lets consecutive iterations overlap. Coefficient 0 of Gaussian i
+// is read at dc + i * sd, coefficient k >= 1 at rest + i * sr + (k - 1) * C: one (N, K, C) tensor
+// (sd = sr = K * C, rest = dc + C) or the model's separate DC and rest tensors, never joined.
+void sh_forward(int64_t n, int K, int C, int degree, const float* means, const float* dc,
+                int64_t sd, const float* rest, int64_t sr, const float* campos, float* out,
+                int nt) {
+  (void)K;
   const int nb = (degree + 1) * (degree + 1);
 #pragma omp parallel for schedule(static) num_threads(nt)
   for (int64_t i = 0; i < n; ++i) {
     float d[3], b[16];
     unit_dir(means + 3 * i, campos, d);
     sh_basis(degree, d[0], d[1], d[2], b, nullptr);
-    const float* co = coeffs + (size_t)i * K * C;
+    const float* c0 = dc + i * sd;
+    const float* co = rest + i * sr;
     if (C == 3) {
       float sum[3];
-      rgb_sums(nb, b, co, sum);
+      rgb_sums(b[0], c0, nb - 1, b + 1, co, sum);
       for (int c = 0; c < 3; ++c) out[i * 3 + c] = std::max(sum[c] + 0.5f, 0.f);
       continue;
     }
     for (int c = 0; c < C; ++c) {
-      float s = 0.f;
-      for (int k = 0; k < nb; ++k) s += b[k] * co[k * C + c];
+      float s = b[0] * c0[c];
+      for (int k = 1; k < nb; ++k) s += b[k] * co[(k - 1) * C + c];
       out[i * C + c] = std::max(s + 0.5f, 0.f);
     }
   }
 }
 
-void sh_backward(int64_t n, int K, int C, int degree, const float* means, const float* coeffs,
-                 const float* campos, const float* g_out, float* g_coeffs, float* g_means, int nt) {
+// g_out's rows are sg floats apart (a column block of the composite's gradient record); g_dc
+// and g_rest take the layout of dc and rest (strides sd, sr); rest rows above the degree get
+// zeros.
+void sh_backward(int64_t n, int K, int C, int degree, const float* means, const float* dc,
+                 int64_t sd, const float* rest, int64_t sr, const float* campos,
+                 const float* g_out, int64_t sg, float* g_dc, float* g_rest, float* g_means,
+                 int nt) {
   const int nb = (degree + 1) * (degree + 1);
 #pragma omp parallel for schedule(static) num_threads(nt)
   for (int64_t i = 0; i < n; ++i) {
     float d[3], b[16], db[48];
     const float len = unit_dir(means + 3 * i, campos, d);
     sh_basis(degree, d[0], d[1], d[2], b, db);
-    const float* co = coeffs + (size_t)i * K * C;
-    float* gc = g_coeffs + (size_t)i * K * C;
+    const float* c0 = dc + i * sd;
+    const float* co = rest + i * sr;
+    float* g0p = g_dc + i * sd;
+    float* gc = g_rest + i * sr;
     float gd[3] = {0.f, 0.f, 0.f};
     if (C == 3) {
       float sum[3];
-      rgb_sums(nb, b, co, sum);
+      rgb_sums(b[0], c0, nb - 1, b + 1, co, sum);
       // clamp_min(., 0) passes the gradient where its input is >= 0 (as torch's clamp)
-      const float g0 = (sum[0] + 0.5f >= 0.f) ? g_out[i * 3] : 0.f;
-      const float g1 = (sum[1] + 0.5f >= 0.f) ? g_out[i * 3 + 1] : 0.f;
-      const float g2 = (sum[2] + 0.5f >= 0.f) ? g_out[i * 3 + 2] : 0.f;
+      const float g0 = (sum[0] + 0.5f >= 0.f) ? g_out[i * sg] : 0.f;
+      const float g1 = (sum[1] + 0.5f >= 0.f) ? g_out[i * sg + 1] : 0.f;
+      const float g2 = (sum[2] + 0.5f >= 0.f) ? g_out[i * sg + 2] : 0.f;
+      // k = 0 has no direction derivative (db[0..2] == 0)
+      g0p[0] = g0 * b[0];
+      g0p[1] = g1 * b[0];
+      g0p[2] = g2 * b[0];
       float e[3] = {0.f, 0.f, 0.f}, o[3] = {0.f, 0.f, 0.f};  // even / odd k partial sums
-      for (int k = 0; k < nb; ++k) {
-        gc[3 * k] = g0 * b[k];
-        gc[3 * k + 1] = g1 * b[k];
-        gc[3 * k + 2] = g2 * b[k];
-        const float gk = g0 * co[3 * k] + g1 * co[3 * k + 1] + g2 * co[3 * k + 2];
+      for (int k = 1; k < nb; ++k) {
+        const float* ck = co + 3 * (k - 1);
+        float* gk_out = gc + 3 * (k - 1);
+        gk_out[0] = g0 * b[k];
+        gk_out[1] = g1 * b[k];
+        gk_out[2] = g2 * b[k];
+        const float gk = g0 * ck[0] + g1 * ck[1] + g2 * ck[2];
         float* acc = (k & 1) ? o : e;
         acc[0] += gk * db[3 * k];
         acc[1] += gk * db[3 * k + 1];
         acc[2] += gk * db[3 * k + 2];
       }
-      for (int k = 3 * nb; k < K * 3; ++k) gc[k] = 0.f;
+      for (int k = 3 * (nb - 1); k < (K - 1) * 3; ++k) gc[k] = 0.f;
       for (int a = 0; a < 3; ++a) gd[a] = e[a] + o[a];
     } else {
-      for (int k = 0; k < K * C; ++k) gc[k] = 0.f;
+      for (int c = 0; c < C; ++c) g0p[c] = 0.f;
+      for (int k = 0; k < (K - 1) * C; ++k) gc[k] = 0.f;
       for (int c = 0; c < C; ++c) {
-        float s = 0.f;
-        for (int k = 0; k < nb; ++k) s += b[k] * co[k * C + c];
-        const float g = (s + 0.5f >= 0.f) ? g_out[i * C + c] : 0.f;
+        float s = b[0] * c0[c];
+        for (int k = 1; k < nb; ++k) s += b[k] * co[(k - 1) * C + c];
+        const float g = (s + 0.5f >= 0.f) ? g_out[i * sg + c] : 0.f;
         if (g == 0.f) continue;
-        for (int k = 0; k < nb; ++k) {
-          gc[k * C + c] = g * b[k];
-          const float gk = g * co[k * C + c];
+        g0p[c] = g * b[0];
+        for (int k = 1; k < nb; ++k) {
+          gc[(k - 1) * C + c] = g * b[k];
+          const float gk = g * co[(k - 1) * C + c];
           gd[0] += gk * db[3 * k];
           gd[1] += gk * db[3 * k + 1];
           gd[2] += gk * db[3 * k + 2];
