@@ -200,7 +200,8 @@ class GaussianModel:
             return geometry_inputs(inputs)
         # the stored tensors as they are: joined (and cut to the active degree) they would be
         # copied every step and their gradients split into copies; the rasterizer reads only
-        # the active degree's coefficients and gives the rest a zero gradient
+        # the active degree's coefficients and gives the rows above it a zero gradient (and
+        # the rest none at all at degree 0, so the optimiser leaves it alone until then)
         inputs["colors"] = (self.params["sh_dc"], self.params["sh_rest"])
         return inputs
 
