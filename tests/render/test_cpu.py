@@ -93,6 +93,20 @@ def test_cpu_reads_the_sh_pair_as_the_reference_reads_it_joined(scene, camera):
     assert torch.equal(outs[1][3][:, 8:], torch.zeros_like(outs[1][3][:, 8:]))
 
 
+@pytest.mark.parametrize("backend", ["reference", "cpu"])
+def test_the_sh_rest_gets_no_gradient_at_degree_0(scene, camera, backend):
+    """At degree 0 the rest is not read: it gets no gradient at all (not zeros), on every
+    backend, so an optimiser leaves its state alone until the degree rises."""
+    means, quats, scales, opac, sh = scene(100, seed=9, sh_degree=3)
+    vm, K = camera(1, 40, 30)
+    dc, rest = sh[:, :1].clone().requires_grad_(True), sh[:, 1:].clone().requires_grad_(True)
+    r = rasterize(
+        means, quats, scales, opac, (dc, rest), vm, K, 40, 30, sh_degree=0, backend=backend
+    )
+    r.color.sum().backward()
+    assert rest.grad is None and float(dc.grad.abs().max()) > 0
+
+
 def test_cpu_matches_reference_many_channels(scene, camera):
     W, H = 40, 36
     means, quats, scales, opac, feats = scene(200, seed=6, C=5)

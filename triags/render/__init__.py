@@ -312,7 +312,7 @@ def rasterize(
     cast = lambda t: None if t is None else t.to(dt)  # noqa: E731
     if isinstance(colors, (tuple, list)):
         # the CPU backend reads the model's DC and rest tensors apart; the others take one
-        colors = tuple(map(cast, colors)) if backend == "cpu" else join_sh(colors)
+        colors = tuple(map(cast, colors)) if backend == "cpu" else join_sh(colors, sh_degree)
     means, quats, scales, opacities, viewmat, K, filter_3d = map(
         cast, (means, quats, scales, opacities, viewmat, K, filter_3d)
     )

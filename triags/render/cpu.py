@@ -129,7 +129,7 @@ def sh_colors(means, colors, viewmat, sh_degree):
         or K < (sh_degree + 1) ** 2
         or sh_degree > 3
     ):
-        return view_colors(means, join_sh(colors), viewmat, sh_degree)
+        return view_colors(means, join_sh(colors, sh_degree), viewmat, sh_degree)
     Rw, tw = viewmat[:3, :3], viewmat[:3, 3]
     campos = -(Rw.T @ tw)  # autograd carries its gradient on to the pose
     if split:

@@ -123,12 +123,20 @@ def apply_filter_3d(scales, opacities, filter_3d):
     return torch.sqrt(s2 + f2), opacities * torch.sqrt((s2 / (s2 + f2)).prod(-1))
 
 
-def join_sh(colors):
+def join_sh(colors, sh_degree=None):
     """SH coefficients as one (N, K, C) tensor: ``colors`` itself, or the pair (DC (N, 1, C),
-    rest (N, K-1, C)) that a model stores, joined."""
-    if isinstance(colors, (tuple, list)):
-        return torch.cat(list(colors), dim=1)
-    return colors
+    rest (N, K-1, C)) that a model stores, joined; with ``sh_degree`` d the pair's rest is cut
+    to the (d+1)^2 - 1 rows that degree reads (none at degree 0: the rest then gets no gradient
+    at all, which the optimiser sees)."""
+    if not isinstance(colors, (tuple, list)):
+        return colors
+    dc, rest = colors
+    if sh_degree is not None:
+        k = (int(sh_degree) + 1) ** 2
+        if k == 1:
+            return dc
+        rest = rest[:, : k - 1]
+    return torch.cat([dc, rest], dim=1)
 
 
 def view_colors(means, colors, viewmat, sh_degree):
