@@ -7,11 +7,18 @@ import torch
 
 
 def tensor(
-    kernel: str, name: str, t, shape: tuple, dtype: torch.dtype, device: str
+    kernel: str,
+    name: str,
+    t,
+    shape: tuple,
+    dtype: torch.dtype,
+    device: str,
+    contiguous: bool = True,
 ) -> torch.Tensor:
     """``t`` made contiguous, after checking it is a tensor of ``dtype`` on ``device`` whose shape
     matches ``shape`` (``None`` entries match any size). Returns the contiguous tensor, which
-    the caller must keep alive for as long as C++ reads its address."""
+    the caller must keep alive for as long as C++ reads its address; ``contiguous=False``
+    returns ``t`` itself, for a kernel that reads it through its strides."""
     if not isinstance(t, torch.Tensor):
         raise ValueError(f"{kernel}: {name} must be a tensor, got {type(t).__name__}")
     if t.device.type != device:
@@ -21,4 +28,4 @@ def tensor(
     if len(shape) != t.dim() or any(s is not None and s != d for s, d in zip(shape, t.shape)):
         want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
         raise ValueError(f"{kernel}: {name} must have shape {want}, got {tuple(t.shape)}")
-    return t.contiguous()
+    return t.contiguous() if contiguous else t

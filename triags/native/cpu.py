@@ -51,17 +51,9 @@ def _i(kernel, name, t, *shape):
 
 
 def _strided(kernel, name, t, *shape):
-    """A float32 CPU input the kernel reads through its strides (no contiguous copy; an
-    expanded view is read as it is): checked like :func:`_f`, whose message a bad one gets."""
-    if (
-        isinstance(t, torch.Tensor)
-        and t.dtype == F32
-        and t.device.type == "cpu"
-        and t.dim() == len(shape)
-        and all(s is None or s == d for s, d in zip(shape, t.shape))
-    ):
-        return t
-    return _f(kernel, name, t, *shape)
+    """:func:`_f` without the contiguous copy: for a kernel that reads ``t`` through its strides
+    (an expanded view is read as it is)."""
+    return tensor(kernel, name, t, shape, F32, "cpu", contiguous=False)
 
 
 # -- rasterizer: projection --------------------------------------------------------------------
