@@ -598,6 +598,68 @@ class _ConsensusObservations(torch.autograd.Function):
         return (g_X, None, *g_maps)
 
 
+class _TGGCFused(torch.autograd.Function):
+    """The mean ``rho`` over the valid pixels of the ``consensus`` loss in one C++ pass
+    (``native.cpu.tggc_loss_fused``), differentiable in the reference depth ``D (H, W)`` and the
+    neighbour maps. The pass writes each valid pixel's gradient as it goes, so the backward
+    scales them by ``1 / n_valid`` and scatters them into ``D`` and the maps."""
+
+    @staticmethod
+    def forward(ctx, D, consts, *maps):
+        from ..native import cpu as kernels
+
+        pix, K, Vm, P_all, Ks, Vs, kw = consts
+        ms = [m.detach().to(torch.float32) for m in maps]
+        out = kernels.tggc_loss_fused(D.detach(), pix, K, Vm, P_all, Ks, Vs, ms, **kw)
+        valid = out.valid.bool()
+        n = int(valid.sum())
+        ctx.out, ctx.n, ctx.shape, ctx.pix = out, n, D.shape, pix
+        ctx.map_shapes = [m.shape for m in ms]
+        raw = out.rho[valid].sum() / n if n else out.rho.new_zeros(())
+        side = (valid, out.residual, out.X_star, out.n_views, out.view_valid.bool())
+        ctx.mark_non_differentiable(*side)
+        return (raw.to(D.dtype), *side)
+
+    @staticmethod
+    def backward(ctx, g_raw, *_g_side):
+        out, n = ctx.out, ctx.n
+        H, W = ctx.shape
+        c = g_raw.to(torch.float32) / n if n else g_raw.to(torch.float32) * 0.0
+        g_D = None
+        if ctx.needs_input_grad[0]:
+            flat = ctx.pix[:, 1] * W + ctx.pix[:, 0]
+            g_D = torch.zeros(H * W).index_add_(0, flat, out.g_d * c).view(H, W)
+        g_maps = []
+        for j, shape in enumerate(ctx.map_shapes):
+            if not ctx.needs_input_grad[2 + j]:
+                g_maps.append(None)
+                continue
+            Wj = shape[1]
+            idx = out.base[:, j, None] + torch.tensor([0, 1, Wj, Wj + 1])
+            g = torch.zeros(shape[0] * Wj).index_add_(
+                0, idx.reshape(-1), (out.g_taps[:, j] * c).reshape(-1)
+            )
+            g_maps.append(g.view(shape))
+        return (g_D, None, *g_maps)
+
+
+def _fused_loss(cfg, mode, sdt, D, fused, cams, maps) -> bool:
+    """Whether :func:`tggc_loss` runs as one C++ pass (:class:`_TGGCFused`): ``fused`` not
+    False, the consensus with the closed-form solve, float32 on the CPU with the extension,
+    and cameras without gradient (the pass holds them constant)."""
+    if fused is False or mode != "consensus" or cfg.solver != "normal" or sdt != torch.float64:
+        return False
+    from .. import native
+
+    return (
+        D.device.type == "cpu"
+        and D.dtype == torch.float32
+        and native.available()
+        and all(m.device.type == "cpu" for m in maps)
+        and not any(t.requires_grad for t in cams)
+    )
+
+
 def _sample_pixels(D: torch.Tensor, n: int, generator) -> torch.Tensor:
     rows, cols = torch.nonzero(D > 0, as_tuple=True)
     if rows.numel() > n:
@@ -668,9 +730,6 @@ def tggc_loss(
     K = ref_cam.K.to(dev, dt)
     Vm = ref_cam.viewmat.to(dev, dt)
     pix = _sample_pixels(D, cfg.n_pixels, generator) if pixels is None else pixels.to(dev).long()
-    uv = pix.to(dt) + 0.5
-    d = D[pix[:, 1], pix[:, 0]]
-    X_r = backproject_depth(d, K, Vm, uv)  # (P, 3)
     if sigma is None:
         sigma = cfg.released_sigma if mode == "released" else cfg.sigma_start_rel * extent
 
@@ -697,8 +756,15 @@ def tggc_loss(
     if fused is None and any(t.requires_grad for t in (K, Vm, Ks, Vs)):
         # refined cameras: the C++ paths hold the cameras constant, the definitions do not
         fused = False
-    sizes = torch.tensor([[c.width, c.height] for c, _ in views], device=dev, dtype=dt)  # (k, 2)
     P_all = torch.cat([(K @ Vm[:3])[None], Ks @ Vs[:, :3]], 0)  # (k+1, 3, 4)
+    sdt = torch.float64 if cfg.solve_dtype == "float64" else torch.float32
+    maps = [_hw(nd) for _, nd in views] if mode == "consensus" else []
+    if _fused_loss(cfg, mode, sdt, D, fused, (K, Vm, Ks, Vs), maps):
+        return _tggc_fused(cfg, D, pix, K, Vm, P_all, Ks, Vs, maps, sigma, extent, empty)
+    sizes = torch.tensor([[c.width, c.height] for c, _ in views], device=dev, dtype=dt)  # (k, 2)
+    uv = pix.to(dt) + 0.5
+    d = D[pix[:, 1], pix[:, 0]]
+    X_r = backproject_depth(d, K, Vm, uv)  # (P, 3)
     C_r = -(Vm[:3, :3].T @ Vm[:3, 3])
     ray = backproject_depth(torch.ones_like(d), K, Vm, uv) - C_r
     ray = ray / ray.norm(dim=-1, keepdim=True)
@@ -711,7 +777,7 @@ def tggc_loss(
             Vm,
             Ks,
             Vs,
-            [_hw(nd).to(dt) for _, nd in views],
+            [m.to(dt) for m in maps],
             cfg.edge_rel,
             cfg.occlusion_px,
             fused=fused,
@@ -739,7 +805,6 @@ def tggc_loss(
         torch.cat([torch.ones_like(view_valid[:, :1]), view_valid], 1)[..., None], O, uv[:, None]
     )
     w = torch.cat([torch.ones_like(d[:, None]), view_valid.to(dt)], 1).detach()
-    sdt = torch.float64 if cfg.solve_dtype == "float64" else torch.float32
 
     if mode == "released":
         return _released(
@@ -805,6 +870,34 @@ def tggc_loss(
         "n_valid": int(valid.sum()),
         "flipped_frac": 0.0,
     }
+    return cfg.weight * raw, info
+
+
+def _tggc_fused(cfg, D, pix, K, Vm, P_all, Ks, Vs, maps, sigma, extent, empty):
+    """:func:`tggc_loss`'s ``consensus`` result from the one-pass kernel (same ``info``)."""
+    kw = dict(
+        rel=cfg.edge_rel,
+        occ_px=cfg.occlusion_px,
+        min_views=cfg.min_views,
+        irls_scale=cfg.irls_scale_sigma * sigma,
+        irls_iters=cfg.irls_iters,
+        sigma=sigma,
+        robust=cfg.robust,
+        max_r2=(cfg.max_residual_rel * extent) ** 2,
+        through_consensus=not cfg.detach_consensus,
+    )
+    consts = (pix, K.detach(), Vm.detach(), P_all.detach(), Ks.detach(), Vs.detach(), kw)
+    raw, valid, residual, X_star, n_views, view_valid = _TGGCFused.apply(D, consts, *maps)
+    info = dict(empty)
+    info.update(
+        residual=residual,
+        valid=valid,
+        n_views=n_views,
+        view_valid=view_valid,
+        X_star=X_star,
+        raw=float(raw.detach()),
+        n_valid=int(valid.sum()),
+    )
     return cfg.weight * raw, info
 
 

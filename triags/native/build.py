@@ -35,12 +35,19 @@ SOURCES = [
     "losses/depth_normal.cpp",
     "losses/consensus.cpp",
     "losses/tggc_obs.cpp",
+    "losses/tggc_loss.cpp",
     "losses/ncc.cpp",
     "losses/footprint.cpp",
     "losses/geo.cpp",
     "losses/homography.cpp",
 ]
-HEADERS = ["gaussian_math.h", "cpu/simd.h", "cpu/raster_cpu.h", "losses/losses_cpu.h"]
+HEADERS = [
+    "gaussian_math.h",
+    "cpu/simd.h",
+    "cpu/raster_cpu.h",
+    "losses/losses_cpu.h",
+    "losses/tggc_pixel.h",
+]
 CFLAGS = ["-O3", "-fopenmp", "-march=native", "-fno-math-errno"]
 _lock = threading.Lock()
 _module = None

@@ -799,6 +799,118 @@ def tggc_observations_backward(a: ObservationInputs, g_o):
     return g_X, g_taps, base
 
 
+@dataclass
+class TGGCLossOutputs:
+    """What :func:`tggc_loss_fused` writes, per sampled pixel (see its doc)."""
+
+    rho: torch.Tensor  # (Pn,) robust cost (0 where not valid)
+    valid: torch.Tensor  # (Pn,) uint8
+    residual: torch.Tensor  # (Pn,) |X_r - X*| (0 where dropped before the solve)
+    X_star: torch.Tensor  # (Pn, 3) the consensus (0 where dropped)
+    n_views: torch.Tensor  # (Pn,) int64 valid neighbours
+    view_valid: torch.Tensor  # (Pn, k) uint8
+    g_d: torch.Tensor  # (Pn,) d rho / d depth (0 where not valid)
+    g_taps: torch.Tensor  # (Pn, k, 4) d rho / d the four taps of each neighbour map
+    base: torch.Tensor  # (Pn, k) int64 flat index of the first tap (taps base + {0, 1, W, W + 1})
+
+
+def tggc_loss_fused(
+    D,
+    pixels,
+    K,
+    V,
+    P_all,
+    Ks,
+    Vs,
+    maps,
+    *,
+    rel: float,
+    occ_px: float,
+    min_views: int,
+    irls_scale: float,
+    irls_iters: int,
+    sigma: float,
+    robust: str,
+    max_r2: float,
+    through_consensus: bool,
+) -> TGGCLossOutputs:
+    """The TGGC ``consensus`` loss in one pass (``csrc/losses/tggc_loss.cpp``): reference depth
+    ``D (H, W)`` at ``pixels (Pn, 2)`` int64 ``(col, row)``, reference ``K (3, 3)``,
+    ``V (4, 4)``, projection matrices ``P_all (k + 1, 3, 4)`` (reference first), neighbours
+    ``Ks (k, 3, 3)``, ``Vs (k, 4, 4)`` and their depth maps ``maps`` (k tensors (H_j, W_j)).
+    The gradients are those of each pixel's ``rho`` (``robust`` ``gm`` or ``l2``)."""
+    kn = "native.cpu.tggc_loss_fused"
+    D = _f(kn, "depth", D, None, None)
+    H, W = D.shape
+    pixels = tensor(kn, "pixels", pixels, (None, 2), torch.int64, "cpu")
+    Pn, k = pixels.shape[0], len(maps)
+    if Pn and (
+        int(pixels[:, 0].min()) < 0
+        or int(pixels[:, 0].max()) >= W
+        or int(pixels[:, 1].min()) < 0
+        or int(pixels[:, 1].max()) >= H
+    ):
+        raise ValueError(f"{kn}: pixels must lie inside the ({H}, {W}) depth map")
+    if robust not in ("gm", "l2") or irls_iters < 0 or min_views < 0:
+        raise ValueError(
+            f"{kn}: robust must be gm or l2, irls_iters and min_views >= 0; got {robust!r}, "
+            f"{irls_iters}, {min_views}"
+        )
+    if irls_iters > 0 and not irls_scale > 0 or not sigma > 0:
+        raise ValueError(f"{kn}: irls_scale and sigma must be positive, got {irls_scale}, {sigma}")
+    K, V = _f(kn, "K", K, 3, 3), _f(kn, "viewmat", V, 4, 4)
+    P_all = _f(kn, "P_all", P_all, k + 1, 3, 4)
+    Ks, Vs = _f(kn, "Ks", Ks, k, 3, 3), _f(kn, "Vs", Vs, k, 4, 4)
+    ms = tuple(_f(kn, f"maps[{j}]", m, None, None) for j, m in enumerate(maps))
+    ptrs = torch.tensor([m.data_ptr() for m in ms], dtype=torch.int64)
+    sizes = torch.tensor([[m.shape[1], m.shape[0]] for m in ms], dtype=I32).reshape(k, 2)
+    out = TGGCLossOutputs(
+        rho=torch.empty(Pn),
+        valid=torch.empty(Pn, dtype=torch.uint8),
+        residual=torch.empty(Pn),
+        X_star=torch.empty(Pn, 3),
+        n_views=torch.empty(Pn, dtype=torch.int64),
+        view_valid=torch.empty(Pn, k, dtype=torch.uint8),
+        g_d=torch.empty(Pn),
+        g_taps=torch.empty(Pn, k, 4),
+        base=torch.empty(Pn, k, dtype=torch.int64),
+    )
+    _lib().tggc_loss_fused(
+        Pn,
+        k,
+        D.data_ptr(),
+        W,
+        pixels.data_ptr(),
+        K.data_ptr(),
+        V.data_ptr(),
+        P_all.data_ptr(),
+        Ks.data_ptr(),
+        Vs.data_ptr(),
+        ptrs.data_ptr(),
+        sizes.data_ptr(),
+        float(rel),
+        float(occ_px),
+        int(min_views),
+        float(irls_scale),
+        int(irls_iters),
+        float(sigma),
+        1 if robust == "gm" else 0,
+        float(max_r2),
+        1 if through_consensus else 0,
+        out.rho.data_ptr(),
+        out.valid.data_ptr(),
+        out.residual.data_ptr(),
+        out.X_star.data_ptr(),
+        out.n_views.data_ptr(),
+        out.view_valid.data_ptr(),
+        out.g_d.data_ptr(),
+        out.g_taps.data_ptr(),
+        out.base.data_ptr(),
+        _nt(),
+    )
+    return out
+
+
 # -- losses: PGSR's NCC patches ------------------------------------------------------------------
 MAX_NCC_RADIUS = 7  # csrc/losses/ncc.cpp holds patches up to 15 x 15
 

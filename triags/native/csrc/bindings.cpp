@@ -224,6 +224,20 @@ static void tggc_observations_backward(int64_t Pn, int k, addr Xr, addr ray, add
                                      P<float>(g_Xr), P<float>(g_taps), P<int64_t>(base), nt);
 }
 
+static void tggc_loss_fused(int64_t Pn, int k, addr D, int W, addr pix, addr Kref, addr Vref,
+                            addr Pall, addr Ks, addr Vs, addr maps, addr sizes, float rel,
+                            float occ, int min_views, float irls_scale, int iters, double sigma,
+                            int gm, double max_r2, int through, addr rho, addr valid,
+                            addr residual, addr Xstar, addr n_views, addr view_valid, addr g_d,
+                            addr g_taps, addr base, int nt) {
+  triags::tggc_loss_fused(Pn, k, P<float>(D), W, P<int64_t>(pix), P<float>(Kref), P<float>(Vref),
+                          P<float>(Pall), P<float>(Ks), P<float>(Vs), P<int64_t>(maps),
+                          P<int>(sizes), rel, occ, min_views, irls_scale, iters, sigma, gm,
+                          max_r2, through, P<float>(rho), P<uint8_t>(valid), P<float>(residual),
+                          P<float>(Xstar), P<int64_t>(n_views), P<uint8_t>(view_valid),
+                          P<float>(g_d), P<float>(g_taps), P<int64_t>(base), nt);
+}
+
 static void ncc_forward(int64_t Pn, addr H, addr uv, addr ref, int rw, int rh, addr nb, int nw,
                         int nh, float s_r, float s_n, int radius, addr score, int nt) {
   triags::ncc_forward(Pn, P<float>(H), P<float>(uv), P<float>(ref), rw, rh, P<float>(nb), nw, nh,
@@ -266,6 +280,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("consensus_irls", &consensus_irls, nogil);
   m.def("tggc_observations", &tggc_observations, nogil);
   m.def("tggc_observations_backward", &tggc_observations_backward, nogil);
+  m.def("tggc_loss_fused", &tggc_loss_fused, nogil);
   m.def("ncc_forward", &ncc_forward, nogil);
   m.def("ncc_backward", &ncc_backward, nogil);
 }

@@ -1,0 +1,136 @@
+"""The one-pass TGGC loss (``native/csrc/losses/tggc_loss.cpp``) against the PyTorch definition
+(``tggc_loss(fused=False)``) on a scene where every gate fires: the loss, the per-pixel results
+and the gradients to the reference depth and to two live neighbour maps, for each robust cost,
+with and without the gradient through the consensus, with and without re-weighting."""
+
+import pytest
+import torch
+
+from tests.helpers.cameras import ring_cameras
+from tests.helpers.planes import plane_depth, rect_occluder_depth
+from triags.losses.triangulation import TGGCConfig, tggc_loss
+
+NW = torch.tensor([0.2, -0.1, 1.0], dtype=torch.float64)
+NW = NW / NW.norm()
+EXTENT = 3.0
+REF = 3
+NBS = [0, 1, 2, 4, 5, 6]
+LIVE = (1, 4)  # positions in NBS whose maps carry gradient
+
+
+@pytest.fixture(scope="module")
+def scene():
+    cams = ring_cameras(n=7, spread_deg=30.0, width=80, height=60, f=80.0)
+    D = [plane_depth(c, NW, 0.05) for c in cams]
+    maps = [D[j].float() for j in NBS]
+    # an occluder in one neighbour and a smaller map in another: the gates and bounds all fire
+    maps[2] = rect_occluder_depth(
+        cams[NBS[2]], D[NBS[2]], [0.0, 0.0, 0.3], 0.2, [0.0, 0.0, 1.0]
+    ).float()
+    maps[5] = maps[5][:50, :70].contiguous()
+    g = torch.Generator().manual_seed(3)
+    ref = D[REF].float() * (1 + 0.01 * torch.randn(D[REF].shape, generator=g))
+    return cams, ref, maps
+
+
+def _run(scene, fused, pixels=None, **kw):
+    cams, ref, maps = scene
+    d = ref.clone().requires_grad_(True)
+    live = {j: maps[j].clone().requires_grad_(True) for j in LIVE}
+    nbd = [live.get(j, m) for j, m in enumerate(maps)]
+    loss, info = tggc_loss(
+        cams[REF],
+        d,
+        [cams[j] for j in NBS],
+        nbd,
+        extent=EXTENT,
+        cfg=TGGCConfig(n_pixels=3000, **kw),
+        sigma=0.01,
+        pixels=pixels,
+        generator=torch.Generator().manual_seed(0),
+        fused=fused,
+    )
+    loss.backward()
+    return loss.detach(), info, d.grad, [live[j].grad for j in LIVE]
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [
+        {},
+        {"robust": "l2"},
+        {"detach_consensus": True},
+        {"irls_iters": 0, "min_views": 3},
+    ],
+    ids=["gm", "l2", "detached", "no-irls-min3"],
+)
+def test_one_pass_loss_matches_the_definition(scene, kw, monkeypatch):
+    from triags.native import cpu as kernels
+
+    calls = []
+    real = kernels.tggc_loss_fused
+    monkeypatch.setattr(
+        kernels, "tggc_loss_fused", lambda *a, **k: calls.append(1) or real(*a, **k)
+    )
+    l1, i1, gd1, gm1 = _run(scene, None, **kw)
+    assert calls, "the default path on float32 CPU maps must run the one-pass kernel"
+    l0, i0, gd0, gm0 = _run(scene, False, **kw)
+    assert torch.equal(i1["pixels"], i0["pixels"])
+    v0, v1 = i0["valid"], i1["valid"]
+    assert 1000 < int(v0.sum()) < len(v0)  # some pixels fail (occluded, off the map)
+    assert (v0 != v1).float().mean() < 2e-3  # a pixel on a threshold may part
+    assert (i0["n_views"] != i1["n_views"]).float().mean() < 2e-3
+    assert (i0["view_valid"] != i1["view_valid"]).float().mean() < 1e-3
+    both = v0 & v1
+    assert (i1["residual"][both] - i0["residual"][both]).abs().max() < 1e-5 * EXTENT
+    assert (i1["X_star"][both] - i0["X_star"][both]).norm(dim=-1).max() < 1e-5 * EXTENT
+    assert float(l1) == pytest.approx(float(l0), rel=2e-3)
+    assert i1["n_valid"] == int(v1.sum()) and i1["raw"] == pytest.approx(float(l1) / 0.1)
+    for a, b in ((gd1, gd0), *zip(gm1, gm0)):
+        if kw.get("detach_consensus") and b is not gd0:
+            assert a is None or not a.abs().any()  # no gradient reaches a neighbour then
+            continue
+        assert b.abs().sum() > 0
+        assert float((a - b).abs().max() / b.abs().max()) < 1e-2  # float32 cancellation in r
+        assert float((a - b).abs().sum() / b.abs().sum()) < 1e-3
+
+
+def test_one_pass_loss_repeated_pixels_and_none_valid(scene):
+    """A pixel listed twice counts twice, as in the definition; with no valid pixel the loss is
+    zero and its gradient too."""
+    cams, ref, _ = scene
+    pix = torch.tensor([[40, 30], [40, 30], [41, 29]])
+    l1, _, gd1, _ = _run(scene, None, pixels=pix)
+    l0, _, gd0, _ = _run(scene, False, pixels=pix)
+    assert float(l1) == pytest.approx(float(l0), rel=1e-3, abs=1e-9)
+    torch.testing.assert_close(gd1, gd0, rtol=5e-3, atol=1e-7)
+    far = torch.tensor([[0, 0]])  # the corner: no neighbour sees it within the occlusion gate
+    loss, info, gd, _ = _run(scene, None, pixels=far, min_views=6)
+    assert info["n_valid"] == 0 and float(loss) == 0.0 and not gd.abs().any()
+
+
+def test_one_pass_kernel_rejects_bad_pixels(scene):
+    from triags.native import cpu as kernels
+
+    cams, ref, maps = scene
+    K, V = cams[REF].K.float(), cams[REF].viewmat.float()
+    Ks = torch.stack([cams[j].K.float() for j in NBS])
+    Vs = torch.stack([cams[j].viewmat.float() for j in NBS])
+    P_all = torch.cat([(K @ V[:3])[None], Ks @ Vs[:, :3]])
+    kw = dict(
+        rel=0.1,
+        occ_px=4.0,
+        min_views=1,
+        irls_scale=0.005,
+        irls_iters=2,
+        sigma=0.01,
+        robust="gm",
+        max_r2=1.0,
+        through_consensus=True,
+    )
+    with pytest.raises(ValueError, match="tggc_loss_fused: pixels must lie inside"):
+        kernels.tggc_loss_fused(ref, torch.tensor([[80, 0]]), K, V, P_all, Ks, Vs, maps, **kw)
+    with pytest.raises(ValueError, match="tggc_loss_fused: pixels must be torch.int64"):
+        kernels.tggc_loss_fused(ref, torch.tensor([[1.0, 0.0]]), K, V, P_all, Ks, Vs, maps, **kw)
+    with pytest.raises(ValueError, match="P_all must have shape"):
+        kernels.tggc_loss_fused(ref, torch.tensor([[1, 0]]), K, V, P_all[:3], Ks, Vs, maps, **kw)

@@ -1,0 +1,311 @@
+// Per-pixel pieces of the TGGC term, shared by the batched kernels (tggc_obs.cpp,
+// consensus.cpp) and the fused loss (tggc_loss.cpp): a neighbour's observation of a reference
+// point and its reverse mode, and the conditioned normal-equation solve, its re-weighting and
+// its reverse mode. See those files for the arithmetic they define.
+#pragma once
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <vector>
+
+namespace triags {
+namespace tggc {
+
+struct View {
+  double R[3][3], t[3], fx, fy, cx, cy, sk, C[3];
+  int W, H;
+};
+
+inline View load_view(const float* K, const float* V, int W, int H) {
+  View v;
+  for (int i = 0; i < 3; ++i) {
+    for (int j = 0; j < 3; ++j) v.R[i][j] = V[4 * i + j];
+    v.t[i] = V[4 * i + 3];
+  }
+  v.fx = K[0];
+  v.sk = K[1];
+  v.cx = K[2];
+  v.fy = K[4];
+  v.cy = K[5];
+  for (int i = 0; i < 3; ++i)  // C = -R^T t
+    v.C[i] = -(v.R[0][i] * v.t[0] + v.R[1][i] * v.t[1] + v.R[2][i] * v.t[2]);
+  v.W = W;
+  v.H = H;
+  return v;
+}
+
+inline void to_cam(const View& v, const double X[3], double Xc[3]) {
+  for (int i = 0; i < 3; ++i)
+    Xc[i] = v.R[i][0] * X[0] + v.R[i][1] * X[1] + v.R[i][2] * X[2] + v.t[i];
+}
+
+// pixel of a camera-frame point (z clamped away from 0 as cameras.project does)
+inline void pix(const View& v, const double Xc[3], double& u, double& w) {
+  const double z = std::fabs(Xc[2]) < 1e-12 ? 1e-12 : Xc[2];
+  u = v.fx * Xc[0] / z + v.sk * Xc[1] / z + v.cx;
+  w = v.fy * Xc[1] / z + v.cy;
+}
+
+// world-space gradient of (g_u, g_v) at camera-frame point Xc
+inline void pix_grad(const View& v, const double Xc[3], double gu, double gv, double g[3]) {
+  const double z = Xc[2];
+  const double iz = 1.0 / z;
+  const double gc[3] = {gu * v.fx * iz, (gu * v.sk + gv * v.fy) * iz,
+                        -(gu * (v.fx * Xc[0] + v.sk * Xc[1]) + gv * v.fy * Xc[1]) * iz * iz};
+  for (int i = 0; i < 3; ++i) g[i] = v.R[0][i] * gc[0] + v.R[1][i] * gc[1] + v.R[2][i] * gc[2];
+}
+
+// Everything the forward computes for one pair; the backward recomputes it.
+struct Pair {
+  bool ok;
+  double Xc[3];      // X_r in camera j
+  double ax, ay;     // bilinear weights
+  double inv[4];     // 1 / taps
+  double sinv, dj;   // interpolated inverse depth, depth
+  double q;          // d_j / z_j
+  double Xj[3], Y[3], Yc[3], tt;
+  int64_t base;      // y0 * W + x0 (clamped into the map)
+};
+
+inline Pair eval_pair(const View& nb, const float* map, const View& ref, const double Xr[3],
+                      const double ray[3], const double uvr[2], double rel, double occ) {
+  Pair p;
+  p.ok = false;
+  to_cam(nb, Xr, p.Xc);
+  double u, v;
+  pix(nb, p.Xc, u, v);
+  const bool inside = u >= 0.5 && v >= 0.5 && u <= nb.W - 0.5 && v <= nb.H - 0.5;
+  const double fu = u - 0.5, fv = v - 0.5;
+  const double x0f = std::floor(fu), y0f = std::floor(fv);
+  p.ax = fu - x0f;
+  p.ay = fv - y0f;
+  int64_t x0 = std::isfinite(x0f) ? (int64_t)std::max(std::min(x0f, 1e9), -1e9) : -1;
+  int64_t y0 = std::isfinite(y0f) ? (int64_t)std::max(std::min(y0f, 1e9), -1e9) : -1;
+  const bool taps_in = x0 >= 0 && x0 + 1 < nb.W && y0 >= 0 && y0 + 1 < nb.H;
+  x0 = std::max<int64_t>(0, std::min<int64_t>(x0, std::max(nb.W - 2, 0)));
+  y0 = std::max<int64_t>(0, std::min<int64_t>(y0, std::max(nb.H - 2, 0)));
+  p.base = y0 * nb.W + x0;
+  if (!(inside && p.Xc[2] > 0 && taps_in)) return p;
+  const int64_t offs[4] = {0, 1, nb.W, nb.W + 1};
+  double lo = 1e300, hi = -1e300, tap[4];
+  for (int i = 0; i < 4; ++i) {
+    tap[i] = map[p.base + offs[i]];
+    lo = std::min(lo, tap[i]);
+    hi = std::max(hi, tap[i]);
+  }
+  // (float) as the PyTorch gate, which compares float32 values
+  if (!(lo > 0 && (float)hi <= (float)((1.0 + rel) * lo))) return p;
+  const double w4[4] = {(1 - p.ax) * (1 - p.ay), p.ax * (1 - p.ay), (1 - p.ax) * p.ay, p.ax * p.ay};
+  p.sinv = 0.0;
+  for (int i = 0; i < 4; ++i) {
+    p.inv[i] = 1.0 / tap[i];
+    p.sinv += w4[i] * p.inv[i];
+  }
+  p.dj = 1.0 / p.sinv;
+  p.q = p.dj / p.Xc[2];
+  for (int i = 0; i < 3; ++i) p.Xj[i] = nb.C[i] + p.q * (Xr[i] - nb.C[i]);
+  p.tt = 0.0;
+  for (int i = 0; i < 3; ++i) p.tt += (p.Xj[i] - ref.C[i]) * ray[i];
+  for (int i = 0; i < 3; ++i) p.Y[i] = ref.C[i] + p.tt * ray[i];
+  to_cam(nb, p.Y, p.Yc);
+  double Xjc[3], bu, bv;
+  to_cam(ref, p.Xj, Xjc);
+  pix(ref, Xjc, bu, bv);
+  const double fb = std::sqrt((bu - uvr[0]) * (bu - uvr[0]) + (bv - uvr[1]) * (bv - uvr[1]));
+  p.ok = p.tt > 0 && p.Yc[2] > 0 && fb < occ;
+  return p;
+}
+
+inline std::vector<View> load_neighbours(int k, const float* Ks, const float* Vs, const int* sizes) {
+  std::vector<View> nbs(k);
+  for (int j = 0; j < k; ++j) nbs[j] = load_view(Ks + 9 * j, Vs + 16 * j, sizes[2 * j], sizes[2 * j + 1]);
+  return nbs;
+}
+
+// reference point, unit ray and pixel of pixel p, in double
+inline void load_pixel(int64_t p, const float* Xr, const float* ray, const float* uv, double X[3],
+                       double r[3], double uvr[2]) {
+  for (int i = 0; i < 3; ++i) {
+    X[i] = Xr[3 * p + i];
+    r[i] = ray[3 * p + i];
+  }
+  uvr[0] = uv[2 * p];
+  uvr[1] = uv[2 * p + 1];
+}
+
+// Reverse mode of eval_pair followed by o = pi_j(Y) for an ok pair: (g_u, g_v) of o to the
+// reference point (accumulated into gX) and the four taps (written to g_taps).
+inline void pair_backward(const View& nb, const Pair& q, const double X[3], const double r[3],
+                          double gu, double gv, double gX[3], float g_taps[4]) {
+  // o = pi_j(Y)
+  double gY[3];
+  pix_grad(nb, q.Yc, gu, gv, gY);
+  // Y = C_r + t ray; t = (X_j - C_r) . ray  ->  g_Xj = (g_Y . ray) ray
+  const double gt = gY[0] * r[0] + gY[1] * r[1] + gY[2] * r[2];
+  const double gXj[3] = {gt * r[0], gt * r[1], gt * r[2]};
+  // X_j = C_j + q (X_r - C_j)
+  double gq = 0.0;
+  for (int i = 0; i < 3; ++i) {
+    gX[i] += q.q * gXj[i];
+    gq += gXj[i] * (X[i] - nb.C[i]);
+  }
+  // q = d_j / z_j, z_j = R_j[2] . X_r + t_j[2]
+  const double z = q.Xc[2];
+  const double gdj = gq / z;
+  const double gz = -gq * q.dj / (z * z);
+  for (int i = 0; i < 3; ++i) gX[i] += gz * nb.R[2][i];
+  // d_j = 1 / sinv, sinv = sum_i w_i(ax, ay) / tap_i
+  const double gs = -gdj * q.dj * q.dj;
+  const double ax = q.ax, ay = q.ay;
+  const double w4[4] = {(1 - ax) * (1 - ay), ax * (1 - ay), (1 - ax) * ay, ax * ay};
+  for (int i = 0; i < 4; ++i) g_taps[i] = (float)(-gs * w4[i] * q.inv[i] * q.inv[i]);
+  const double gax = gs * (-(1 - ay) * q.inv[0] + (1 - ay) * q.inv[1] - ay * q.inv[2] + ay * q.inv[3]);
+  const double gay = gs * (-(1 - ax) * q.inv[0] - ax * q.inv[1] + (1 - ax) * q.inv[2] + ax * q.inv[3]);
+  // ax = u_j - 0.5 - floor(.), u_j = pi_j(X_r)
+  double gU[3];
+  pix_grad(nb, q.Xc, gax, gay, gU);
+  for (int i = 0; i < 3; ++i) gX[i] += gU[i];
+}
+
+struct Rows {
+  double r[2][4];
+  double n2;  // squared Frobenius norm of the 2x4 block
+};
+
+// Conditioned DLT rows of observation (u, v) in view P (3x4 row-major, float).
+inline Rows conditioned_rows(const float* P, const double X0[3], double s, double u, double v) {
+  double Pc[3][4];
+  for (int i = 0; i < 3; ++i) {
+    const float* row = P + 4 * i;
+    Pc[i][0] = s * row[0];
+    Pc[i][1] = s * row[1];
+    Pc[i][2] = s * row[2];
+    Pc[i][3] = row[0] * X0[0] + row[1] * X0[1] + row[2] * X0[2] + row[3];
+  }
+  Rows R;
+  R.n2 = 0.0;
+  for (int k = 0; k < 4; ++k) {
+    R.r[0][k] = u * Pc[2][k] - Pc[0][k];
+    R.r[1][k] = v * Pc[2][k] - Pc[1][k];
+    R.n2 += R.r[0][k] * R.r[0][k] + R.r[1][k] * R.r[1][k];
+  }
+  R.n2 = std::max(R.n2, 1e-60);  // dlt_rows clamps the norm at 1e-30
+  return R;
+}
+
+// the third row of P_v T_p (what du and dv multiply)
+inline void third_row(const float* P, const double X0[3], double s, double out[4]) {
+  const float* row = P + 8;
+  out[0] = s * row[0];
+  out[1] = s * row[1];
+  out[2] = s * row[2];
+  out[3] = row[0] * X0[0] + row[1] * X0[1] + row[2] * X0[2] + row[3];
+}
+
+// M (4x4) of pixel p; returns false for a singular 3x3 block (as _solve3's test).
+inline bool solve_pixel(int V, const float* P, const float* O, const float* w, const double X0[3],
+                        double s, double x[3], double Minv[3][3]) {
+  double M[4][4] = {};
+  for (int v = 0; v < V; ++v) {
+    const double wv = std::max((double)w[v], 0.0);
+    if (wv == 0.0) continue;
+    const Rows R = conditioned_rows(P + 12 * v, X0, s, O[2 * v], O[2 * v + 1]);
+    const double c = wv / R.n2;
+    for (int j = 0; j < 2; ++j)
+      for (int a = 0; a < 4; ++a)
+        for (int b = 0; b < 4; ++b) M[a][b] += c * R.r[j][a] * R.r[j][b];
+  }
+  const double c0[3] = {M[1][1] * M[2][2] - M[1][2] * M[2][1], M[1][2] * M[2][0] - M[1][0] * M[2][2],
+                        M[1][0] * M[2][1] - M[1][1] * M[2][0]};
+  const double det = M[0][0] * c0[0] + M[0][1] * c0[1] + M[0][2] * c0[2];
+  const double tr = (std::fabs(M[0][0]) + std::fabs(M[1][1]) + std::fabs(M[2][2])) / 3.0;
+  if (!(std::fabs(det) > 1e-10 * tr * tr * tr)) {
+    x[0] = x[1] = x[2] = 0.0;
+    return false;
+  }
+  // inverse of the symmetric 3x3 block by cofactors
+  Minv[0][0] = c0[0] / det;
+  Minv[0][1] = (M[0][2] * M[2][1] - M[0][1] * M[2][2]) / det;
+  Minv[0][2] = (M[0][1] * M[1][2] - M[0][2] * M[1][1]) / det;
+  Minv[1][0] = c0[1] / det;
+  Minv[1][1] = (M[0][0] * M[2][2] - M[0][2] * M[2][0]) / det;
+  Minv[1][2] = (M[0][2] * M[1][0] - M[0][0] * M[1][2]) / det;
+  Minv[2][0] = c0[2] / det;
+  Minv[2][1] = (M[0][1] * M[2][0] - M[0][0] * M[2][1]) / det;
+  Minv[2][2] = (M[0][0] * M[1][1] - M[0][1] * M[1][0]) / det;
+  for (int a = 0; a < 3; ++a)
+    x[a] = Minv[a][0] * M[0][3] + Minv[a][1] * M[1][3] + Minv[a][2] * M[2][3];
+  return true;
+}
+
+// The re-weighted solve of one pixel (consensus_irls): w_in the starting weights, wp the
+// last solve's (written), Y (V - 1, 3) the views' points on the reference ray. Returns the last
+// solve's success; x and Minv are its solution and inverse.
+inline bool irls_pixel(int V, const float* P, const float* Op, const float* w_in, float* wp,
+                       const float X0f[3], float s, const float* Y, float scale, int iters,
+                       double x[3], double Minv[3][3]) {
+  const double X[3] = {X0f[0], X0f[1], X0f[2]};
+  for (int v = 0; v < V; ++v) wp[v] = w_in[v];
+  bool good = solve_pixel(V, P, Op, wp, X, s, x, Minv);
+  for (int it = 0; it < iters; ++it) {
+    float xf[3] = {(float)x[0], (float)x[1], (float)x[2]};
+    const float xx = xf[0] * xf[0] + xf[1] * xf[1] + xf[2] * xf[2];
+    const bool use = good && xx < 1e12f;
+    float Xs[3];
+    for (int a = 0; a < 3; ++a) Xs[a] = X0f[a] - s * (use ? xf[a] : 0.0f);
+    for (int v = 1; v < V; ++v) {
+      const float* y = Y + 3 * (v - 1);
+      const float e0 = Xs[0] - y[0], e1 = Xs[1] - y[1], e2 = Xs[2] - y[2];
+      const float r = std::sqrt(e0 * e0 + e1 * e1 + e2 * e2) / scale;
+      wp[v] = w_in[v] / (1.0f + r * r);
+    }
+    good = solve_pixel(V, P, Op, wp, X, s, x, Minv);
+  }
+  return good;
+}
+
+// Reverse mode of a successful solve (x, Minv from solve_pixel with the same inputs): g_x (3)
+// to g_O (V, 2); rows of zero-weight views get 0.
+inline void solve_backward_pixel(int V, const float* P, const float* Op, const float* wp,
+                                 const double X[3], double s, const double x[3],
+                                 const double Minv[3][3], const double g_x[3], float* gOp) {
+  for (int k = 0; k < 2 * V; ++k) gOp[k] = 0.f;
+  // x = M33^-1 m: with lam = M33^-1 g_x, dL/dM33 = -lam x^T and dL/dm = lam; G holds dL/dM
+  // for the entries the solve reads (M[:3, :3] and M[:3, 3]), zero elsewhere.
+  double lam[3];
+  for (int a = 0; a < 3; ++a) lam[a] = Minv[a][0] * g_x[0] + Minv[a][1] * g_x[1] + Minv[a][2] * g_x[2];
+  double G[4][4] = {};
+  for (int a = 0; a < 3; ++a) {
+    for (int b = 0; b < 3; ++b) G[a][b] = -lam[a] * x[b];
+    G[a][3] = lam[a];
+  }
+  double S[4][4];
+  for (int a = 0; a < 4; ++a)
+    for (int b = 0; b < 4; ++b) S[a][b] = G[a][b] + G[b][a];
+  for (int v = 0; v < V; ++v) {
+    const double wv = std::max((double)wp[v], 0.0);
+    if (wv == 0.0) continue;
+    const Rows R = conditioned_rows(P + 12 * v, X, s, Op[2 * v], Op[2 * v + 1]);
+    // T = wv / n2 * sum_j r_j^T G r_j; dT/dr_i = wv/n2 S r_i - 2 wv T' r_i / n2^2
+    double quad = 0.0;
+    for (int j = 0; j < 2; ++j)
+      for (int a = 0; a < 4; ++a)
+        for (int b = 0; b < 4; ++b) quad += R.r[j][a] * G[a][b] * R.r[j][b];
+    double p3[4];
+    third_row(P + 12 * v, X, s, p3);
+    for (int j = 0; j < 2; ++j) {
+      double g = 0.0;
+      for (int a = 0; a < 4; ++a) {
+        double Sr = 0.0;
+        for (int b = 0; b < 4; ++b) Sr += S[a][b] * R.r[j][b];
+        const double gr = wv / R.n2 * Sr - 2.0 * wv * quad * R.r[j][a] / (R.n2 * R.n2);
+        g += gr * p3[a];  // r_j = o_j P3 - P_j: d r_j / d o_j = P3
+      }
+      gOp[2 * v + j] = (float)g;
+    }
+  }
+}
+
+}  // namespace tggc
+}  // namespace triags
