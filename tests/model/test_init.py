@@ -38,7 +38,7 @@ def test_ray_points_lie_on_pixel_rays_within_the_sfm_depth_range():
     assert empty.shape == (0, 3)
 
 
-def _ground_scene(tmp_path):
+def _ground_scene(tmp_path, **kw):
     from triags.data import load_scene
     from triags.data.synthetic import make_scene
 
@@ -51,8 +51,45 @@ def _ground_scene(tmp_path):
         n_gt_points=2000,
         n_sparse_points=1500,
         sparse_on="object",
+        **kw,
     )
     return d, load_scene(d)
+
+
+def _depth_errors(d, cams, pts):
+    """Relative depth error against the truth of each point in the view whose ray it is on."""
+    rel = []
+    for cam in cams:
+        uv, z = project(torch.from_numpy(pts), cam.K.double(), cam.viewmat.double())
+        uv, z = uv.numpy(), z.numpy()
+        mine = np.all(np.abs(uv - np.floor(uv) - 0.5) < 1e-6, axis=1) & (z > 0)
+        ix, iy = np.floor(uv[mine]).astype(int).T
+        ok = (ix >= 0) & (ix < cam.width) & (iy >= 0) & (iy < cam.height)
+        g = np.load(d / "depth" / f"{Path(cam.name).stem}.npy")[iy[ok], ix[ok]]
+        hit = np.isfinite(g) & (g > 0)
+        rel.append(np.abs(z[mine][ok][hit] - g[hit]) / g[hit])
+    return np.concatenate(rel)
+
+
+def test_the_texture_gate_seeds_a_weakly_textured_ground(tmp_path):
+    """On a ground at 0.2 of the generator's texture the old gate (0.02) seeds little of it;
+    the default (MIN_STD) seeds several times more, at the same small depth error."""
+    from triags.model.init import MIN_STD
+
+    d, scene = _ground_scene(tmp_path, ground_texture=0.2)
+    cams = scene.train_cameras
+    found = {}
+    for std in (0.02, MIN_STD):
+        pts, _ = ray_points(
+            cams, scene.points, scene.image, 240, np.random.default_rng(0), min_std=std
+        )
+        found[std] = (len(pts), _depth_errors(d, cams, pts))
+    n_old, n_new = found[0.02][0], found[MIN_STD][0]
+    rel = found[MIN_STD][1]
+    # measured (2026-12-23, 80x60): 33 points at 0.02, 237 at 0.01 (of 240 asked), median
+    # error 0.7%, 90th percentile 3.5%
+    assert n_new > 3 * max(n_old, 1), (n_old, n_new)
+    assert np.median(rel) < 0.015 and np.percentile(rel, 90) < 0.08
 
 
 def test_swept_ray_points_land_on_the_unseeded_ground(tmp_path):

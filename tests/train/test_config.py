@@ -63,6 +63,8 @@ def test_bad_options_raise_config_errors():
         build_config(overrides={"lamda_dssim": 0.1})
     with pytest.raises(ConfigError, match="iterations"):
         build_config(overrides={"iterations": 0})
+    with pytest.raises(ConfigError, match="init_ray_min_std"):
+        build_config(overrides={"init_ray_min_std": -0.01})
 
 
 def test_config_json_round_trip(tmp_path):

@@ -30,9 +30,13 @@ import torch.nn.functional as F
 
 from ..cameras import backproject_depth, pixel_rays, project
 
-__all__ = ["ray_points", "sweep_depths", "distinct_peaks"]
+__all__ = ["ray_points", "sweep_depths", "distinct_peaks", "MIN_STD"]
 
 PLACEMENTS = ("sweep", "uniform")
+# Grey-level std (images in [0, 1]) a swept patch needs. 0.02 left a weakly textured ground
+# (texture at 0.3 of the generator's) 95% unseeded; 0.01 seeds 63% of it at a median depth
+# error of 0.4% and still places no point in an open sky (docs/method.md).
+MIN_STD = 0.01
 
 
 def _image(images, cam) -> np.ndarray:
@@ -164,7 +168,7 @@ def ray_points(
     placement: str = "sweep",
     k: int = 4,
     n_depths: int = 64,
-    min_std: float = 0.02,
+    min_std: float = MIN_STD,
     min_ncc: float = 0.6,
     min_margin: float = 0.3,
 ):

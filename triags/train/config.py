@@ -23,6 +23,7 @@ from pathlib import Path
 from ..errors import ConfigError
 from ..losses.multiview import MultiViewConfig
 from ..losses.triangulation import TGGCConfig
+from ..model.init import MIN_STD
 from ..outputs import write_json
 
 __all__ = [
@@ -156,6 +157,9 @@ class TrainConfig:
     """How a ray point's depth is chosen: ``sweep`` (where a plane sweep over the nearest views
     finds a distinct photo-consistent depth; pixels without one get no point) or ``uniform``
     (random over the SfM depth range); ``triags.model.init``."""
+    init_ray_min_std: float = MIN_STD
+    """Swept placement: grey-level std (images in [0, 1]) a pixel's patch needs before its sweep
+    may place a point; flatter patches (sky, a plain wall) get none (``triags.model.init``)."""
 
     position_lr_init: float = 1.6e-4
     """Learning rate of the means at the start, times the scene extent."""
@@ -589,6 +593,8 @@ def validate(cfg: TrainConfig) -> None:
             "prune_contradicted_tol must be in (0, 1) and prune_contradicted_views >= 1, got "
             f"{cfg.prune_contradicted_tol}, {cfg.prune_contradicted_views}"
         )
+    if not cfg.init_ray_min_std >= 0:
+        raise ConfigError(f"init_ray_min_std must be >= 0, got {cfg.init_ray_min_std!r}")
     if cfg.init_ray_placement not in ("sweep", "uniform"):
         raise ConfigError(
             f"init_ray_placement must be sweep or uniform, got {cfg.init_ray_placement!r}"

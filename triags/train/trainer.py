@@ -119,6 +119,7 @@ class Trainer:
                 int(cfg.init_ray_points * len(pts)),
                 self.rng,
                 placement=cfg.init_ray_placement,
+                min_std=cfg.init_ray_min_std,
             )
             log.info(
                 "%d initial points along the training rays (%s)", len(extra), cfg.init_ray_placement
