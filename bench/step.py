@@ -3,6 +3,7 @@
     python bench/step.py                       # all methods, writes bench/results/step.md
     python bench/step.py --methods radegs triags --alternations 2
     python bench/step.py --profile triags      # torch.profiler table of one method's step
+    python bench/step.py --methods radegs triags triags_pose   # the cost of pose refinement
 
 The scene: the synthetic DTU-like capture (seed 0) at 256x192, 49 views, read through the COLMAP
 reader (``sparse/0``); 20,000 initial Gaussians on its surface points (jittered copies, so the
@@ -35,7 +36,10 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from bench_paths import work_dir  # noqa: E402
 
-METHODS = ("3dgs", "radegs", "pgsr", "triags")
+METHODS = ("3dgs", "radegs", "pgsr", "triags", "triags_pose")
+# the bench's default set; triags_pose is triags with the pose increments trained from the
+# first step (what a COLMAP scene gets by default), on the CPU the TGGC definitions' path
+DEFAULT_METHODS = METHODS[:4]
 
 
 def scene_dir(work: Path) -> Path:
@@ -59,8 +63,9 @@ def make_trainer(work: Path, method: str, n_gauss: int, sh_degree: int):
     idx = rng.integers(0, len(sc.points), n_gauss)
     sc.points = (sc.points[idx] + rng.normal(0, 0.01, (n_gauss, 3))).astype(np.float32)
     sc.point_colors = sc.point_colors[idx]
+    pose = method == "triags_pose"
     cfg = build_config(
-        method,
+        "triags" if pose else method,
         "none",
         device="cpu",
         overrides={
@@ -70,7 +75,10 @@ def make_trainer(work: Path, method: str, n_gauss: int, sh_degree: int):
             "densify_until_iter": 0,
             "checkpoint_interval": 10**9,
             "use_decoupled_appearance": False,
-            "pose_opt": False,
+            "pose_opt": pose,
+            "pose_from_frac": 0.0,
+            "pose_relocalize_frac": 0.0,
+            "pose_relocalize_early_ratio": 0.0,
         },
     )
     tr = Trainer(cfg, sc, progress=False)
@@ -172,7 +180,7 @@ def main() -> int:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     ap.add_argument("--work", default=work_dir("step"))
-    ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
+    ap.add_argument("--methods", nargs="+", default=list(DEFAULT_METHODS), choices=METHODS)
     ap.add_argument("--gaussians", type=int, default=20000)
     ap.add_argument("--steps", type=int, default=40)
     ap.add_argument("--sh-degree", type=int, default=3)
