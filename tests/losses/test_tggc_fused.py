@@ -134,3 +134,29 @@ def test_one_pass_kernel_rejects_bad_pixels(scene):
         kernels.tggc_loss_fused(ref, torch.tensor([[1.0, 0.0]]), K, V, P_all, Ks, Vs, maps, **kw)
     with pytest.raises(ValueError, match="P_all must have shape"):
         kernels.tggc_loss_fused(ref, torch.tensor([[1, 0]]), K, V, P_all[:3], Ks, Vs, maps, **kw)
+
+
+def test_one_pass_loss_gives_a_float64_map_its_own_dtype(scene):
+    """A neighbour map of another dtype than the reference depth is read as float32 and gets
+    its gradient back in its own dtype, equal to the definition's."""
+    cams, ref, maps = scene
+    out = []
+    for fused in (None, False):
+        d = ref.clone().requires_grad_(True)
+        live = maps[1].double().requires_grad_(True)
+        nbd = [live if j == 1 else m for j, m in enumerate(maps)]
+        loss, _ = tggc_loss(
+            cams[REF],
+            d,
+            [cams[j] for j in NBS],
+            nbd,
+            extent=EXTENT,
+            cfg=TGGCConfig(n_pixels=2000),
+            sigma=0.01,
+            generator=torch.Generator().manual_seed(0),
+            fused=fused,
+        )
+        loss.backward()
+        out.append(live.grad)
+    assert out[0].dtype == torch.float64
+    assert float((out[0] - out[1]).abs().sum() / out[1].abs().sum()) < 1e-3

@@ -614,7 +614,7 @@ class _TGGCFused(torch.autograd.Function):
         valid = out.valid.bool()
         n = int(valid.sum())
         ctx.out, ctx.n, ctx.shape, ctx.pix = out, n, D.shape, pix
-        ctx.map_shapes = [m.shape for m in ms]
+        ctx.map_shapes = [(m.shape, m.dtype) for m in maps]
         raw = out.rho[valid].sum() / n if n else out.rho.new_zeros(())
         side = (valid, out.residual, out.X_star, out.n_views, out.view_valid.bool())
         ctx.mark_non_differentiable(*side)
@@ -630,7 +630,7 @@ class _TGGCFused(torch.autograd.Function):
             flat = ctx.pix[:, 1] * W + ctx.pix[:, 0]
             g_D = torch.zeros(H * W).index_add_(0, flat, out.g_d * c).view(H, W)
         g_maps = []
-        for j, shape in enumerate(ctx.map_shapes):
+        for j, (shape, dtype) in enumerate(ctx.map_shapes):
             if not ctx.needs_input_grad[2 + j]:
                 g_maps.append(None)
                 continue
@@ -639,7 +639,7 @@ class _TGGCFused(torch.autograd.Function):
             g = torch.zeros(shape[0] * Wj).index_add_(
                 0, idx.reshape(-1), (out.g_taps[:, j] * c).reshape(-1)
             )
-            g_maps.append(g.view(shape))
+            g_maps.append(g.view(shape).to(dtype))
         return (g_D, None, *g_maps)
 
 
