@@ -736,12 +736,21 @@ class ObservationInputs:
     occ: float
 
 
+def _depth_maps(kn, maps):
+    """The checked maps, their addresses (k,) int64 and sizes (k, 2) int32 ``(W_j, H_j)``: how
+    the TGGC kernels take k maps of possibly different sizes."""
+    ms = tuple(_f(kn, f"maps[{j}]", m, None, None) for j, m in enumerate(maps))
+    ptrs = torch.tensor([m.data_ptr() for m in ms], dtype=torch.int64)
+    sizes = torch.tensor([[m.shape[1], m.shape[0]] for m in ms], dtype=I32).reshape(len(ms), 2)
+    return ms, ptrs, sizes
+
+
 def observation_inputs(Xr, ray, uv, K, V, Ks, Vs, maps, rel: float, occ_px: float):
     """Check and hold the inputs of :func:`tggc_observations` (see :class:`ObservationInputs`)."""
     kn = "native.cpu.tggc_observations"
     Xr = _f(kn, "X_r", Xr, None, 3)
     Pn, k = Xr.shape[0], len(maps)
-    ms = tuple(_f(kn, f"maps[{j}]", m, None, None) for j, m in enumerate(maps))
+    ms, ptrs, sizes = _depth_maps(kn, maps)
     return ObservationInputs(
         Xr,
         _f(kn, "ray", ray, Pn, 3),
@@ -751,8 +760,8 @@ def observation_inputs(Xr, ray, uv, K, V, Ks, Vs, maps, rel: float, occ_px: floa
         _f(kn, "Ks", Ks, k, 3, 3),
         _f(kn, "Vs", Vs, k, 4, 4),
         ms,
-        torch.tensor([m.data_ptr() for m in ms], dtype=torch.int64),
-        torch.tensor([[m.shape[1], m.shape[0]] for m in ms], dtype=I32).reshape(k, 2),
+        ptrs,
+        sizes,
         float(rel),
         float(occ_px),
     )
@@ -844,12 +853,7 @@ def tggc_loss_fused(
     H, W = D.shape
     pixels = tensor(kn, "pixels", pixels, (None, 2), torch.int64, "cpu")
     Pn, k = pixels.shape[0], len(maps)
-    if Pn and (
-        int(pixels[:, 0].min()) < 0
-        or int(pixels[:, 0].max()) >= W
-        or int(pixels[:, 1].min()) < 0
-        or int(pixels[:, 1].max()) >= H
-    ):
+    if Pn and (int(pixels.min()) < 0 or (pixels.amax(0) >= torch.tensor([W, H])).any()):
         raise ValueError(f"{kn}: pixels must lie inside the ({H}, {W}) depth map")
     if robust not in ("gm", "l2") or irls_iters < 0 or min_views < 0:
         raise ValueError(
@@ -861,9 +865,7 @@ def tggc_loss_fused(
     K, V = _f(kn, "K", K, 3, 3), _f(kn, "viewmat", V, 4, 4)
     P_all = _f(kn, "P_all", P_all, k + 1, 3, 4)
     Ks, Vs = _f(kn, "Ks", Ks, k, 3, 3), _f(kn, "Vs", Vs, k, 4, 4)
-    ms = tuple(_f(kn, f"maps[{j}]", m, None, None) for j, m in enumerate(maps))
-    ptrs = torch.tensor([m.data_ptr() for m in ms], dtype=torch.int64)
-    sizes = torch.tensor([[m.shape[1], m.shape[0]] for m in ms], dtype=I32).reshape(k, 2)
+    _ms, ptrs, sizes = _depth_maps(kn, maps)  # _ms keeps the addresses alive
     out = TGGCLossOutputs(
         rho=torch.empty(Pn),
         valid=torch.empty(Pn, dtype=torch.uint8),
