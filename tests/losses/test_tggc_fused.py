@@ -160,3 +160,79 @@ def test_one_pass_loss_gives_a_float64_map_its_own_dtype(scene):
         out.append(live.grad)
     assert out[0].dtype == torch.float64
     assert float((out[0] - out[1]).abs().sum() / out[1].abs().sum()) < 1e-3
+
+
+def _run_posed(scene, fused, focal=False, **kw):
+    """``_run`` with every camera's pose (and with ``focal`` its focal length) under a small
+    trained increment, as ``pose_opt`` gives them: the gradients to the increments too."""
+    from dataclasses import replace
+
+    from triags.model.poses import se3_exp
+
+    cams, ref, maps = scene
+    ids = [REF, *NBS]
+    g = torch.Generator().manual_seed(5)
+    xi = (1e-3 * torch.randn(len(ids), 6, generator=g)).requires_grad_(True)
+    lf = torch.zeros((), requires_grad=True)
+    posed = {}
+    for i, j in enumerate(ids):
+        c = cams[j]
+        K = c.K.float()
+        if focal:
+            K = K * torch.stack([lf.exp(), lf.exp(), torch.ones(())])[:, None]
+        posed[j] = replace(c, viewmat=se3_exp(xi[i]) @ c.viewmat.float(), K=K)
+    d = ref.clone().requires_grad_(True)
+    live = {j: maps[j].clone().requires_grad_(True) for j in LIVE}
+    nbd = [live.get(j, m) for j, m in enumerate(maps)]
+    loss, info = tggc_loss(
+        posed[REF],
+        d,
+        [posed[j] for j in NBS],
+        nbd,
+        extent=EXTENT,
+        cfg=TGGCConfig(n_pixels=3000, **kw),
+        sigma=0.01,
+        generator=torch.Generator().manual_seed(0),
+        fused=fused,
+    )
+    loss.backward()
+    return loss.detach(), info, d.grad, [live[j].grad for j in LIVE], xi.grad
+
+
+@pytest.mark.parametrize(
+    "kw", [{}, {"robust": "l2"}, {"detach_consensus": True}], ids=["gm", "l2", "detached"]
+)
+def test_one_pass_loss_differentiates_the_poses(scene, kw, monkeypatch):
+    """Refined cameras (poses carrying a gradient) stay on the one pass, and its gradient to
+    every pose increment (the reference's and each neighbour's) is the definition's."""
+    from triags.native import cpu as kernels
+
+    calls = []
+    real = kernels.tggc_loss_fused
+    monkeypatch.setattr(
+        kernels, "tggc_loss_fused", lambda *a, **k: calls.append(k["cam_grad"]) or real(*a, **k)
+    )
+    l1, i1, gd1, gm1, gx1 = _run_posed(scene, None, **kw)
+    assert calls == [True]
+    l0, i0, gd0, gm0, gx0 = _run_posed(scene, False, **kw)
+    assert float(l1) == pytest.approx(float(l0), rel=2e-3)
+    assert (i0["valid"] != i1["valid"]).float().mean() < 2e-3
+    assert gx0.abs().min() > 0  # every view's rotation and translation is reached
+    err = (gx1 - gx0).norm(dim=1) / gx0.norm(dim=1)
+    assert float(err.max()) < 1e-2, err
+    assert float((gx1 - gx0).norm() / gx0.norm()) < 3e-3
+    assert float((gd1 - gd0).abs().sum() / gd0.abs().sum()) < 1e-3
+    if not kw.get("detach_consensus"):
+        for a, b in zip(gm1, gm0):
+            assert float((a - b).abs().sum() / b.abs().sum()) < 1e-3
+
+
+def test_one_pass_loss_leaves_a_refined_focal_length_to_the_definition(scene, monkeypatch):
+    """The pass does not differentiate the intrinsics: a trained focal length takes the
+    definitions' path."""
+    from triags.native import cpu as kernels
+
+    calls = []
+    monkeypatch.setattr(kernels, "tggc_loss_fused", lambda *a, **k: calls.append(1))
+    _, info, _, _, gx = _run_posed(scene, None, focal=True)
+    assert not calls and info["n_valid"] > 1000 and gx.abs().sum() > 0

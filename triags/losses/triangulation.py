@@ -600,21 +600,28 @@ class _ConsensusObservations(torch.autograd.Function):
 
 class _TGGCFused(torch.autograd.Function):
     """The mean ``rho`` over the valid pixels of the ``consensus`` loss in one C++ pass
-    (``native.cpu.tggc_loss_fused``), differentiable in the reference depth ``D (H, W)`` and the
-    neighbour maps. The pass writes each valid pixel's gradient as it goes, so the backward
+    (``native.cpu.tggc_loss_fused``), differentiable in the reference depth ``D (H, W)``, the
+    neighbour maps and the cameras' ``[R | t]`` (``Vm (4, 4)``, ``Vs (k, 4, 4)``) and projection
+    matrices ``P_all`` (the intrinsics are constants). The pass writes each valid pixel's
+    gradient as it goes (and sums the cameras' when one of them needs it), so the backward
     scales them by ``1 / n_valid`` and scatters them into ``D`` and the maps."""
 
     @staticmethod
-    def forward(ctx, D, consts, *maps):
+    def forward(ctx, D, Vm, Vs, P_all, consts, *maps):
         from ..native import cpu as kernels
 
-        pix, K, Vm, P_all, Ks, Vs, kw = consts
+        pix, K, Ks, kw = consts
+        ctx.cam_grad = any(ctx.needs_input_grad[1:4])
         ms = [m.detach().to(torch.float32) for m in maps]
-        out = kernels.tggc_loss_fused(D.detach(), pix, K, Vm, P_all, Ks, Vs, ms, **kw)
+        Vm, Vs, P_all = Vm.detach(), Vs.detach(), P_all.detach()
+        out = kernels.tggc_loss_fused(
+            D.detach(), pix, K, Vm, P_all, Ks, Vs, ms, cam_grad=ctx.cam_grad, **kw
+        )
         valid = out.valid.bool()
         n = int(valid.sum())
         ctx.out, ctx.n, ctx.shape, ctx.pix = out, n, D.shape, pix
         ctx.map_shapes = [(m.shape, m.dtype) for m in maps]
+        ctx.cam_dtype = Vm.dtype
         raw = out.rho[valid].sum() / n if n else out.rho.new_zeros(())
         side = (valid, out.residual, out.X_star, out.n_views, out.view_valid.bool())
         ctx.mark_non_differentiable(*side)
@@ -629,9 +636,17 @@ class _TGGCFused(torch.autograd.Function):
         if ctx.needs_input_grad[0]:
             flat = ctx.pix[:, 1] * W + ctx.pix[:, 0]
             g_D = torch.zeros(H * W).index_add_(0, flat, out.g_d * c).view(H, W)
+        g_Vm = g_Vs = g_P = None
+        if ctx.cam_grad:
+            cd = c.to(torch.float64)
+            g_V = torch.zeros(out.g_V.shape[0], 4, 4, dtype=torch.float64)
+            g_V[:, :3] = out.g_V * cd
+            g_Vm = g_V[0].to(ctx.cam_dtype) if ctx.needs_input_grad[1] else None
+            g_Vs = g_V[1:].to(ctx.cam_dtype) if ctx.needs_input_grad[2] else None
+            g_P = (out.g_P * cd).to(ctx.cam_dtype) if ctx.needs_input_grad[3] else None
         g_maps = []
         for j, (shape, dtype) in enumerate(ctx.map_shapes):
-            if not ctx.needs_input_grad[2 + j]:
+            if not ctx.needs_input_grad[5 + j]:
                 g_maps.append(None)
                 continue
             Wj = shape[1]
@@ -640,13 +655,13 @@ class _TGGCFused(torch.autograd.Function):
                 0, idx.reshape(-1), (out.g_taps[:, j] * c).reshape(-1)
             )
             g_maps.append(g.view(shape).to(dtype))
-        return (g_D, None, *g_maps)
+        return (g_D, g_Vm, g_Vs, g_P, None, *g_maps)
 
 
-def _fused_loss(cfg, mode, sdt, D, fused, cams, maps) -> bool:
+def _fused_loss(cfg, mode, sdt, D, fused, intrinsics, maps) -> bool:
     """Whether :func:`tggc_loss` runs as one C++ pass (:class:`_TGGCFused`): ``fused`` not
     False, the consensus with the closed-form solve, float32 on the CPU with the extension,
-    and cameras without gradient (the pass holds them constant)."""
+    and intrinsics without gradient (the pass differentiates the poses, not ``K``)."""
     if fused is False or mode != "consensus" or cfg.solver != "normal" or sdt != torch.float64:
         return False
     from .. import native
@@ -656,7 +671,7 @@ def _fused_loss(cfg, mode, sdt, D, fused, cams, maps) -> bool:
         and D.dtype == torch.float32
         and native.available()
         and all(m.device.type == "cpu" for m in maps)
-        and not any(t.requires_grad for t in cams)
+        and not any(t.requires_grad for t in intrinsics)
     )
 
 
@@ -710,9 +725,10 @@ def tggc_loss(
             with positive depth.
         pixel_weights: optional (H, W) detached per-pixel weights (released mode uses them like
             the released code's geo weights).
-        fused: run the neighbour observations and the solve in C++ (default: float32 CPU with
-            the extension, and cameras without gradient: the C++ paths hold them constant);
-            False runs the PyTorch definitions.
+        fused: run the term in C++ (default: float32 CPU with the extension; with the
+            consensus and the closed-form solve one pass, differentiable in the poses, else the
+            batched kernels, which hold the cameras constant and so give way to the
+            definitions when a camera carries a gradient); False runs the PyTorch definitions.
     Returns:
         ``(loss, info)``: ``cfg.weight * mean rho`` over valid pixels (a zero tensor when none) and a
         dict: ``residual`` (P,) ``||X_r - X*||`` (detached), ``valid`` (P,) bool, ``pixels`` (P, 2),
@@ -753,14 +769,15 @@ def tggc_loss(
     # All neighbours at once (one op per stage, not per view: op overhead dominated at k = 12).
     Ks = torch.stack([c.K.to(dev, dt) for c, _ in views])  # (k, 3, 3)
     Vs = torch.stack([c.viewmat.to(dev, dt) for c, _ in views])  # (k, 4, 4)
-    if fused is None and any(t.requires_grad for t in (K, Vm, Ks, Vs)):
-        # refined cameras: the C++ paths hold the cameras constant, the definitions do not
-        fused = False
     P_all = torch.cat([(K @ Vm[:3])[None], Ks @ Vs[:, :3]], 0)  # (k+1, 3, 4)
     sdt = torch.float64 if cfg.solve_dtype == "float64" else torch.float32
     maps = [_hw(nd) for _, nd in views] if mode == "consensus" else []
-    if _fused_loss(cfg, mode, sdt, D, fused, (K, Vm, Ks, Vs), maps):
+    if _fused_loss(cfg, mode, sdt, D, fused, (K, Ks), maps):
         return _tggc_fused(cfg, D, pix, K, Vm, P_all, Ks, Vs, maps, sigma, extent, empty)
+    if fused is None and any(t.requires_grad for t in (K, Vm, Ks, Vs)):
+        # refined cameras outside the one pass: the batched C++ kernels hold the cameras
+        # constant, the definitions do not
+        fused = False
     sizes = torch.tensor([[c.width, c.height] for c, _ in views], device=dev, dtype=dt)  # (k, 2)
     uv = pix.to(dt) + 0.5
     d = D[pix[:, 1], pix[:, 0]]
@@ -886,8 +903,10 @@ def _tggc_fused(cfg, D, pix, K, Vm, P_all, Ks, Vs, maps, sigma, extent, empty):
         max_r2=(cfg.max_residual_rel * extent) ** 2,
         through_consensus=not cfg.detach_consensus,
     )
-    consts = (pix, K.detach(), Vm.detach(), P_all.detach(), Ks.detach(), Vs.detach(), kw)
-    raw, valid, residual, X_star, n_views, view_valid = _TGGCFused.apply(D, consts, *maps)
+    consts = (pix, K.detach(), Ks.detach(), kw)
+    raw, valid, residual, X_star, n_views, view_valid = _TGGCFused.apply(
+        D, Vm, Vs, P_all, consts, *maps
+    )
     info = dict(empty)
     info.update(
         residual=residual,

@@ -821,6 +821,8 @@ class TGGCLossOutputs:
     g_d: torch.Tensor  # (Pn,) d rho / d depth (0 where not valid)
     g_taps: torch.Tensor  # (Pn, k, 4) d rho / d the four taps of each neighbour map
     base: torch.Tensor  # (Pn, k) int64 flat index of the first tap (taps base + {0, 1, W, W + 1})
+    g_V: torch.Tensor | None = None  # (k + 1, 3, 4) float64 sum over valid pixels, d rho / d [R|t]
+    g_P: torch.Tensor | None = None  # (k + 1, 3, 4) float64 the same for P_all
 
 
 def tggc_loss_fused(
@@ -842,12 +844,15 @@ def tggc_loss_fused(
     robust: str,
     max_r2: float,
     through_consensus: bool,
+    cam_grad: bool = False,
 ) -> TGGCLossOutputs:
     """The TGGC ``consensus`` loss in one pass (``csrc/losses/tggc_loss.cpp``): reference depth
     ``D (H, W)`` at ``pixels (Pn, 2)`` int64 ``(col, row)``, reference ``K (3, 3)``,
     ``V (4, 4)``, projection matrices ``P_all (k + 1, 3, 4)`` (reference first), neighbours
     ``Ks (k, 3, 3)``, ``Vs (k, 4, 4)`` and their depth maps ``maps`` (k tensors (H_j, W_j)).
-    The gradients are those of each pixel's ``rho`` (``robust`` ``gm`` or ``l2``)."""
+    The gradients are those of each pixel's ``rho`` (``robust`` ``gm`` or ``l2``); with
+    ``cam_grad`` also ``g_V`` and ``g_P``, summed over the valid pixels: with respect to each
+    view's ``[R | t]`` (reference first; ``P_all`` held fixed) and to ``P_all``."""
     kn = "native.cpu.tggc_loss_fused"
     D = _f(kn, "depth", D, None, None)
     H, W = D.shape
@@ -877,6 +882,9 @@ def tggc_loss_fused(
         g_taps=torch.empty(Pn, k, 4),
         base=torch.empty(Pn, k, dtype=torch.int64),
     )
+    if cam_grad:
+        out.g_V = torch.empty(k + 1, 3, 4, dtype=torch.float64)
+        out.g_P = torch.empty(k + 1, 3, 4, dtype=torch.float64)
     _lib().tggc_loss_fused(
         Pn,
         k,
@@ -908,6 +916,8 @@ def tggc_loss_fused(
         out.g_d.data_ptr(),
         out.g_taps.data_ptr(),
         out.base.data_ptr(),
+        out.g_V.data_ptr() if cam_grad else 0,
+        out.g_P.data_ptr() if cam_grad else 0,
         _nt(),
     )
     return out

@@ -229,13 +229,14 @@ static void tggc_loss_fused(int64_t Pn, int k, addr D, int W, addr pix, addr Kre
                             float occ, int min_views, float irls_scale, int iters, double sigma,
                             int gm, double max_r2, int through, addr rho, addr valid,
                             addr residual, addr Xstar, addr n_views, addr view_valid, addr g_d,
-                            addr g_taps, addr base, int nt) {
+                            addr g_taps, addr base, addr g_V, addr g_P, int nt) {
   triags::tggc_loss_fused(Pn, k, P<float>(D), W, P<int64_t>(pix), P<float>(Kref), P<float>(Vref),
                           P<float>(Pall), P<float>(Ks), P<float>(Vs), P<int64_t>(maps),
                           P<int>(sizes), rel, occ, min_views, irls_scale, iters, sigma, gm,
                           max_r2, through, P<float>(rho), P<uint8_t>(valid), P<float>(residual),
                           P<float>(Xstar), P<int64_t>(n_views), P<uint8_t>(view_valid),
-                          P<float>(g_d), P<float>(g_taps), P<int64_t>(base), nt);
+                          P<float>(g_d), P<float>(g_taps), P<int64_t>(base), P<double>(g_V),
+                          P<double>(g_P), nt);
 }
 
 static void ncc_forward(int64_t Pn, addr H, addr uv, addr ref, int rw, int rh, addr nb, int nw,

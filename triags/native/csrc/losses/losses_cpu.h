@@ -78,13 +78,16 @@ void tggc_observations_backward(int64_t Pn, int k, const float* Xr, const float*
 // X* (3), the valid neighbour count and gates view_valid (Pn, k), and for valid pixels the
 // gradient of rho with respect to the pixel's depth (g_d) and the neighbour taps g_taps
 // (Pn, k, 4) at the flat index base (Pn, k). Pall (k + 1, 3, 4) the projection matrices.
+// g_V and g_P (k + 1, 3, 4) double, both null or both set: the gradients of the sum of rho
+// over the valid pixels with respect to each view's [R | t] (reference first) and to Pall.
 void tggc_loss_fused(int64_t Pn, int k, const float* D, int W, const int64_t* pix,
                      const float* Kref, const float* Vref, const float* Pall, const float* Ks,
                      const float* Vs, const int64_t* maps, const int* sizes, float rel,
                      float occ_px, int min_views, float irls_scale, int iters, double sigma,
                      int gm, double max_r2, int through_consensus, float* rho, uint8_t* valid,
                      float* residual, float* Xstar, int64_t* n_views, uint8_t* view_valid,
-                     float* g_d, float* g_taps, int64_t* base, int nthreads);
+                     float* g_d, float* g_taps, int64_t* base, double* g_V, double* g_P,
+                     int nthreads);
 
 // PGSR's NCC of homography-warped patches (ncc.cpp): P patches of side 2 radius + 1 centred on
 // uv (P, 2) render pixels; H (P, 3, 3) maps reference render pixels to neighbour render pixels;

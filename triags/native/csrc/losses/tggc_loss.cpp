@@ -9,7 +9,9 @@
 // The loss is the mean of rho over the valid pixels, so the same pass also writes each valid
 // pixel's gradient of its rho with respect to d and to the four taps of each neighbour map it
 // read (through the direct term and, unless the consensus is detached, through the last solve
-// and the observations); the backward only scales and scatters them. Arithmetic as the
+// and the observations); the backward only scales and scatters them. With g_V / g_P given
+// (refined cameras) it also sums over the valid pixels the gradient with respect to every
+// view's [R | t] (reference first) and to the projection matrices the solve reads. Arithmetic as the
 // batched kernels (their per-pixel pieces are shared, tggc_pixel.h): observations and the
 // solve's inputs in float32, the rest in double.
 #include "losses_cpu.h"
@@ -25,15 +27,23 @@ void tggc_loss_fused(int64_t Pn, int k, const float* D, int W, const int64_t* pi
                      float occ_px, int min_views, float irls_scale, int iters, double sigma,
                      int gm, double max_r2, int through_consensus, float* rho, uint8_t* valid,
                      float* residual, float* Xstar, int64_t* n_views, uint8_t* view_valid,
-                     float* g_d, float* g_taps, int64_t* base, int nt) {
+                     float* g_d, float* g_taps, int64_t* base, double* g_V, double* g_P,
+                     int nt) {
   const View ref = load_view(Kref, Vref, 0, 0);
   const std::vector<View> nbs = load_neighbours(k, Ks, Vs, sizes);
   const int V = k + 1;
   const double s2 = sigma * sigma;
+  const bool cam_grad = g_V != nullptr;
+  if (cam_grad)
+    for (int i = 0; i < 12 * V; ++i) g_V[i] = g_P[i] = 0.0;
 #pragma omp parallel num_threads(nt)
   {
     std::vector<Pair> pairs(k);
     std::vector<float> Op(2 * V), w(V), wp(V), Y(3 * k), gO(2 * V);
+    // this thread's camera gradients: [R | t] of the reference (0) and the neighbours, and the
+    // projection matrices of the solve
+    std::vector<CamGrad> gcam(cam_grad ? V : 0);
+    std::vector<double> gPt(cam_grad ? 12 * V : 0, 0.0);
 #pragma omp for schedule(static)
     for (int64_t p = 0; p < Pn; ++p) {
       rho[p] = 0.f;
@@ -106,14 +116,39 @@ void tggc_loss_fused(int64_t Pn, int k, const float* D, int W, const int64_t* pi
         gX[i] = 2.0 * res[i] * drho;  // direct: through X_r
         gx[i] = (double)s * gX[i];    // through X* = X0 - s x
       }
+      // the solve depends on the cameras even where the consensus is detached from O
+      if (through_consensus || cam_grad)
+        solve_backward_pixel(V, Pall, Op.data(), wp.data(), X, s, x, Minv, gx, gO.data(),
+                             cam_grad ? gPt.data() : nullptr);
+      double gCr[3] = {0, 0, 0}, gray[3] = {0, 0, 0};
       if (through_consensus) {
-        solve_backward_pixel(V, Pall, Op.data(), wp.data(), X, s, x, Minv, gx, gO.data());
-        for (int j = 0; j < k; ++j)
-          if (pairs[j].ok)
-            pair_backward(nbs[j], pairs[j], X, r, gO[2 * (j + 1)], gO[2 * (j + 1) + 1], gX,
-                          g_taps + 4 * (k * p + j));
+        for (int j = 0; j < k; ++j) {
+          if (!pairs[j].ok) continue;
+          const PairCamGrad pc{&gcam[cam_grad ? j + 1 : 0], gCr, gray, ref.C};
+          pair_backward(nbs[j], pairs[j], X, r, gO[2 * (j + 1)], gO[2 * (j + 1) + 1], gX,
+                        g_taps + 4 * (k * p + j), cam_grad ? &pc : nullptr);
+        }
       }
       g_d[p] = (float)(gX[0] * e[0] + gX[1] * e[1] + gX[2] * e[2]);
+      if (!cam_grad) continue;
+      // the reference: X_r = d e + C_r, ray = e / |e|, e = R^T (xc, y, 1), C_r = -R^T t
+      const double gr_dot = gray[0] * r[0] + gray[1] * r[1] + gray[2] * r[2];
+      double ge[3];
+      for (int i = 0; i < 3; ++i) {
+        ge[i] = (double)d * gX[i] + (gray[i] - gr_dot * r[i]) / en;
+        gCr[i] += gX[i];
+      }
+      const double kk[3] = {xc, y, 1.0};
+      for (int a = 0; a < 3; ++a)
+        for (int i = 0; i < 3; ++i) gcam[0].R[a][i] += kk[a] * ge[i];
+      gcam[0].add_centre(ref, gCr);
+    }
+    if (cam_grad) {
+#pragma omp critical
+      {
+        for (int v = 0; v < V; ++v) gcam[v].add_to(g_V + 12 * v);
+        for (int i = 0; i < 12 * V; ++i) g_P[i] += gPt[i];
+      }
     }
   }
 }

@@ -47,14 +47,47 @@ inline void pix(const View& v, const double Xc[3], double& u, double& w) {
   w = v.fy * Xc[1] / z + v.cy;
 }
 
-// world-space gradient of (g_u, g_v) at camera-frame point Xc
-inline void pix_grad(const View& v, const double Xc[3], double gu, double gv, double g[3]) {
-  const double z = Xc[2];
-  const double iz = 1.0 / z;
-  const double gc[3] = {gu * v.fx * iz, (gu * v.sk + gv * v.fy) * iz,
-                        -(gu * (v.fx * Xc[0] + v.sk * Xc[1]) + gv * v.fy * Xc[1]) * iz * iz};
+// camera-frame gradient of (g_u, g_v) at camera-frame point Xc
+inline void pix_grad_cam(const View& v, const double Xc[3], double gu, double gv, double gc[3]) {
+  const double iz = 1.0 / Xc[2];
+  gc[0] = gu * v.fx * iz;
+  gc[1] = (gu * v.sk + gv * v.fy) * iz;
+  gc[2] = -(gu * (v.fx * Xc[0] + v.sk * Xc[1]) + gv * v.fy * Xc[1]) * iz * iz;
+}
+
+// world-space gradient R^T g of a camera-frame gradient g
+inline void to_world(const View& v, const double gc[3], double g[3]) {
   for (int i = 0; i < 3; ++i) g[i] = v.R[0][i] * gc[0] + v.R[1][i] * gc[1] + v.R[2][i] * gc[2];
 }
+
+// Gradient with respect to a view's [R | t] (world to camera), accumulated.
+struct CamGrad {
+  double R[3][3] = {}, t[3] = {};
+  // Xc = R X + t with camera-frame gradient gc
+  void add_point(const double gc[3], const double X[3]) {
+    for (int a = 0; a < 3; ++a) {
+      for (int b = 0; b < 3; ++b) R[a][b] += gc[a] * X[b];
+      t[a] += gc[a];
+    }
+  }
+  // the centre C = -R^T t with world gradient gC
+  void add_centre(const View& v, const double gC[3]) {
+    for (int a = 0; a < 3; ++a) {
+      double s = 0.0;
+      for (int b = 0; b < 3; ++b) {
+        R[a][b] -= v.t[a] * gC[b];
+        s += v.R[a][b] * gC[b];
+      }
+      t[a] -= s;
+    }
+  }
+  void add_to(double* out) const {  // (3, 4) row-major
+    for (int a = 0; a < 3; ++a) {
+      for (int b = 0; b < 3; ++b) out[4 * a + b] += R[a][b];
+      out[4 * a + 3] += t[a];
+    }
+  }
+};
 
 // Everything the forward computes for one pair; the backward recomputes it.
 struct Pair {
@@ -135,12 +168,23 @@ inline void load_pixel(int64_t p, const float* Xr, const float* ray, const float
 }
 
 // Reverse mode of eval_pair followed by o = pi_j(Y) for an ok pair: (g_u, g_v) of o to the
-// reference point (accumulated into gX) and the four taps (written to g_taps).
+// reference point (accumulated into gX) and the four taps (written to g_taps). With cam set,
+// also to the neighbour's [R | t] (cam->nb) and to the reference centre and unit ray
+// (cam->gCr, cam->gray), which the consensus treats as constants of the pixel otherwise.
+struct PairCamGrad {
+  CamGrad* nb;
+  double* gCr;
+  double* gray;
+  const double* Cr;
+};
+
 inline void pair_backward(const View& nb, const Pair& q, const double X[3], const double r[3],
-                          double gu, double gv, double gX[3], float g_taps[4]) {
-  // o = pi_j(Y)
-  double gY[3];
-  pix_grad(nb, q.Yc, gu, gv, gY);
+                          double gu, double gv, double gX[3], float g_taps[4],
+                          const PairCamGrad* cam = nullptr) {
+  // o = pi_j(Y), Yc = R_j Y + t_j
+  double gcY[3], gY[3];
+  pix_grad_cam(nb, q.Yc, gu, gv, gcY);
+  to_world(nb, gcY, gY);
   // Y = C_r + t ray; t = (X_j - C_r) . ray  ->  g_Xj = (g_Y . ray) ray
   const double gt = gY[0] * r[0] + gY[1] * r[1] + gY[2] * r[2];
   const double gXj[3] = {gt * r[0], gt * r[1], gt * r[2]};
@@ -154,7 +198,6 @@ inline void pair_backward(const View& nb, const Pair& q, const double X[3], cons
   const double z = q.Xc[2];
   const double gdj = gq / z;
   const double gz = -gq * q.dj / (z * z);
-  for (int i = 0; i < 3; ++i) gX[i] += gz * nb.R[2][i];
   // d_j = 1 / sinv, sinv = sum_i w_i(ax, ay) / tap_i
   const double gs = -gdj * q.dj * q.dj;
   const double ax = q.ax, ay = q.ay;
@@ -162,10 +205,21 @@ inline void pair_backward(const View& nb, const Pair& q, const double X[3], cons
   for (int i = 0; i < 4; ++i) g_taps[i] = (float)(-gs * w4[i] * q.inv[i] * q.inv[i]);
   const double gax = gs * (-(1 - ay) * q.inv[0] + (1 - ay) * q.inv[1] - ay * q.inv[2] + ay * q.inv[3]);
   const double gay = gs * (-(1 - ax) * q.inv[0] - ax * q.inv[1] + (1 - ax) * q.inv[2] + ax * q.inv[3]);
-  // ax = u_j - 0.5 - floor(.), u_j = pi_j(X_r)
-  double gU[3];
-  pix_grad(nb, q.Xc, gax, gay, gU);
+  // ax = u_j - 0.5 - floor(.), u_j = pi_j(X_r); with z_j, the camera-frame gradient of X_r in j
+  double gcU[3], gU[3];
+  pix_grad_cam(nb, q.Xc, gax, gay, gcU);
+  gcU[2] += gz;
+  to_world(nb, gcU, gU);
   for (int i = 0; i < 3; ++i) gX[i] += gU[i];
+  if (cam == nullptr) return;
+  cam->nb->add_point(gcY, q.Y);
+  cam->nb->add_point(gcU, X);
+  const double gCj[3] = {(1 - q.q) * gXj[0], (1 - q.q) * gXj[1], (1 - q.q) * gXj[2]};
+  cam->nb->add_centre(nb, gCj);
+  for (int i = 0; i < 3; ++i) {
+    cam->gCr[i] += gY[i] - gt * r[i];
+    cam->gray[i] += q.tt * gY[i] + gt * (q.Xj[i] - cam->Cr[i]);
+  }
 }
 
 struct Rows {
@@ -266,10 +320,12 @@ inline bool irls_pixel(int V, const float* P, const float* Op, const float* w_in
 }
 
 // Reverse mode of a successful solve (x, Minv from solve_pixel with the same inputs): g_x (3)
-// to g_O (V, 2); rows of zero-weight views get 0.
+// to g_O (V, 2); rows of zero-weight views get 0. gP, when given, accumulates the gradient
+// with respect to the views' projection matrices (V, 3, 4).
 inline void solve_backward_pixel(int V, const float* P, const float* Op, const float* wp,
                                  const double X[3], double s, const double x[3],
-                                 const double Minv[3][3], const double g_x[3], float* gOp) {
+                                 const double Minv[3][3], const double g_x[3], float* gOp,
+                                 double* gP = nullptr) {
   for (int k = 0; k < 2 * V; ++k) gOp[k] = 0.f;
   // x = M33^-1 m: with lam = M33^-1 g_x, dL/dM33 = -lam x^T and dL/dm = lam; G holds dL/dM
   // for the entries the solve reads (M[:3, :3] and M[:3, 3]), zero elsewhere.
@@ -294,6 +350,7 @@ inline void solve_backward_pixel(int V, const float* P, const float* Op, const f
         for (int b = 0; b < 4; ++b) quad += R.r[j][a] * G[a][b] * R.r[j][b];
     double p3[4];
     third_row(P + 12 * v, X, s, p3);
+    double gPc[3][4] = {};  // of P_v T_p
     for (int j = 0; j < 2; ++j) {
       double g = 0.0;
       for (int a = 0; a < 4; ++a) {
@@ -301,8 +358,17 @@ inline void solve_backward_pixel(int V, const float* P, const float* Op, const f
         for (int b = 0; b < 4; ++b) Sr += S[a][b] * R.r[j][b];
         const double gr = wv / R.n2 * Sr - 2.0 * wv * quad * R.r[j][a] / (R.n2 * R.n2);
         g += gr * p3[a];  // r_j = o_j P3 - P_j: d r_j / d o_j = P3
+        gPc[2][a] += Op[2 * v + j] * gr;
+        gPc[j][a] -= gr;
       }
       gOp[2 * v + j] = (float)g;
+    }
+    if (gP == nullptr) continue;
+    // P_v T_p = [s P[:, :3], P[:, :3] X0 + P[:, 3]] (T_p a constant of the pixel)
+    double* out = gP + 12 * v;
+    for (int i = 0; i < 3; ++i) {
+      for (int a = 0; a < 3; ++a) out[4 * i + a] += s * gPc[i][a] + X[a] * gPc[i][3];
+      out[4 * i + 3] += gPc[i][3];
     }
   }
 }
