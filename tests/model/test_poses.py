@@ -434,3 +434,35 @@ def test_the_tggc_gradient_cut_reaches_the_poses_only():
             break  # the poses lost its part
     else:
         raise AssertionError("the cut never changed the poses' gradient")
+
+
+@pytest.mark.parametrize("focal", [False, True])
+def test_a_cached_neighbour_under_its_old_pose_keeps_this_steps_intrinsics(focal):
+    """TGGC reads a cached map with the pose it was rendered with: the multi-view terms' view
+    of the cameras hands that camera out without building its corrected pose, and with a
+    refined focal length it carries the corrected intrinsics."""
+    from triags.train.trainer import _PosedViews
+
+    t = Trainer(_cfg(pose_focal=focal), SphereScene(), None, progress=False)
+    with torch.no_grad():
+        t.poses.delta.add_(0.01)
+        if focal:
+            t.poses.log_focal.fill_(0.05)
+    step = t._pose_from + 1
+    built = []
+    real = t.poses.camera
+    t.poses.camera = lambda cam, view: built.append(view) or real(cam, view)
+    views = _PosedViews(t, step)
+    old = se3_exp(torch.tensor([0.0, 0.01, 0, 0, 0, 0], dtype=torch.float64)) @ t.cameras[2].viewmat
+    cam = views.with_pose(2, old)
+    torch.testing.assert_close(cam.viewmat, old.to(cam.viewmat.dtype), rtol=0, atol=0)
+    assert cam.uid == t.cameras[2].uid and cam.width == t.cameras[2].width
+    if focal:
+        assert built == [2]
+        torch.testing.assert_close(cam.K, views[2].K)
+        assert float(cam.K[0, 0].detach()) == pytest.approx(
+            float(t.cameras[2].K[0, 0]) * math.exp(0.05)
+        )
+    else:
+        assert built == []
+        assert torch.equal(cam.K, t.cameras[2].K)

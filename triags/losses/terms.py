@@ -321,13 +321,18 @@ class MultiViewTerms:
 
     def _observer(self, state: MultiViewState, cameras, u: int, nb: int):
         """Neighbour ``u``'s camera as its depth map saw it: under ``reproject`` a cached map
-        keeps the (detached) pose it was rendered with, so map and pose stay one observation."""
-        cam = cameras[u]
-        if u == nb or self.tggc.stale_cache != "reproject":
-            return cam
-        old = state.cache.viewmat(u)
+        keeps the (detached) pose it was rendered with, so map and pose stay one observation.
+        ``cameras`` may offer ``with_pose(u, viewmat)`` (camera ``u``'s intrinsics of this step
+        under a given pose), which spares building a corrected pose that is then replaced."""
+        old = None
+        if u != nb and self.tggc.stale_cache == "reproject":
+            old = state.cache.viewmat(u)
         if old is None:
-            return cam
+            return cameras[u]
+        with_pose = getattr(cameras, "with_pose", None)
+        if with_pose is not None:
+            return with_pose(u, old)
+        cam = cameras[u]
         return replace(cam, viewmat=old.to(cam.viewmat.device, cam.viewmat.dtype))
 
     @staticmethod

@@ -23,6 +23,7 @@ import signal
 import sys
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -1054,6 +1055,16 @@ class _PosedViews:
         if k not in self._done:
             self._done[k] = self.trainer._posed(self.trainer.cameras[k], self.step)
         return self._done[k]
+
+    def with_pose(self, k: int, viewmat: torch.Tensor):
+        """Camera ``k`` under ``viewmat`` with this step's intrinsics; its corrected pose is not
+        built unless the focal length is refined (the intrinsics come with it then)."""
+        tr = self.trainer
+        if tr.poses is not None and tr.poses.log_focal is not None and self.step > tr._pose_from:
+            cam = self[k]
+        else:
+            cam = tr.cameras[k]
+        return replace(cam, viewmat=viewmat.to(cam.viewmat.device, cam.viewmat.dtype))
 
     def __len__(self) -> int:
         return len(self.trainer.cameras)
