@@ -1,7 +1,7 @@
 """The fused forward-backward reprojection kernel against its PyTorch definition
 (``forward_backward(fused=False)``): errors, validity and the gradients to the reference depth
-and the neighbour's depth map, on every pixel and on a pixel list; and the definition runs
-instead whenever a pose carries gradient."""
+and the neighbour's depth map, on every pixel and on a pixel list, and to both poses; and the
+definition runs instead when an intrinsic matrix carries gradient."""
 
 import pytest
 import torch
@@ -66,10 +66,47 @@ def test_fused_forward_backward_matches_pytorch(use_pixels, skew):
         assert ((a - b).abs().max() / a.abs().max()) < 1e-4
 
 
-def test_pose_gradients_take_the_pytorch_definition():
+def _posed(cam, xi):
+    from dataclasses import replace
+
+    from triags.model.poses import se3_exp
+
+    return replace(cam, viewmat=se3_exp(xi) @ cam.viewmat.float())
+
+
+@pytest.mark.parametrize("use_pixels", [False, True])
+def test_fused_pose_gradients_match_pytorch(use_pixels):
+    """Both poses under trained increments (a moved reference too: every term of the relative
+    pose is exercised): the kernel's gradients to them are the definition's."""
+    ref, nb, D, Dn = _pair(skew=1.5)
+    pix = None
+    if use_pixels:
+        g = torch.Generator().manual_seed(2)
+        pix = torch.stack(
+            [torch.randint(0, 48, (500,), generator=g), torch.randint(0, 36, (500,), generator=g)],
+            -1,
+        )
+    base = torch.tensor([[0.03, -0.02, 0.01, 0.05, 0.02, -0.04], [0.01, 0.02, -0.01, 0, 0, 0]])
+    out = []
+    for fused in (False, True):
+        xi = base.clone().requires_grad_()
+        err, valid = forward_backward(
+            _posed(ref, xi[0]), D, _posed(nb, xi[1]), Dn, pixels=pix, fused=fused
+        )
+        w = torch.rand(err.shape, generator=torch.Generator().manual_seed(1)) * (err > 1e-3)
+        (g,) = torch.autograd.grad((w * err).sum(), xi)
+        out.append(g)
+    assert valid.sum() > 100 and out[0].abs().min() > 0
+    torch.testing.assert_close(out[1], out[0], rtol=2e-4, atol=1e-4 * float(out[0].abs().max()))
+
+
+def test_a_focal_gradient_takes_the_pytorch_definition(monkeypatch):
+    from triags.native import cpu as kernels
+
+    monkeypatch.setattr(kernels, "geo_forward", None)  # would fail if called
     ref, nb, D, Dn = _pair()
-    V = nb.viewmat.clone().requires_grad_()
-    nb_g = Camera(uid=1, width=nb.width, height=nb.height, K=nb.K, viewmat=V)
-    err, valid = forward_backward(ref, D, nb_g, Dn)  # fused by default: must fall back
-    (gV,) = torch.autograd.grad(err.sum(), V)
-    assert valid.any() and gV.abs().max() > 0
+    K = nb.K.clone().requires_grad_()
+    nb_g = Camera(uid=1, width=nb.width, height=nb.height, K=K, viewmat=nb.viewmat)
+    err, valid = forward_backward(ref, D, nb_g, Dn)
+    (gK,) = torch.autograd.grad(err.sum(), K)
+    assert valid.any() and gK.abs().max() > 0

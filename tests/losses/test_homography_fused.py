@@ -1,7 +1,8 @@
 """The fused plane-induced homographies of PGSR's NCC term against their PyTorch definition
 (``plane_homographies(fused=False)``): the matrices and the gradients to the depths and the
-normals, with a skewed K and with normals nearly parallel to the image plane's rays; the
-definition runs instead when a pose carries gradient; the NCC loss is the same either way."""
+normals, with a skewed K and with normals nearly parallel to the image plane's rays, and to both
+poses; the definition runs instead when an intrinsic matrix carries gradient; the NCC loss is
+the same either way."""
 
 import torch
 
@@ -65,13 +66,33 @@ def test_pytorch_definition_matches_finite_differences():
     )
 
 
-def test_pose_gradients_take_the_pytorch_definition():
+def test_fused_pose_gradients_match_pytorch():
+    from triags.model.poses import se3_exp
+
+    K, V, Kn, Vn = _rig()
+    uv, d, n = _inputs(P=300)
+    w = torch.randn(300, 3, 3, generator=torch.Generator().manual_seed(4))
+    base = torch.tensor([[0.03, -0.02, 0.01, 0.05, 0.02, -0.04], [0.01, 0.02, -0.01, 0, 0, 0]])
+    out = []
+    for fused in (False, True):
+        xi = base.clone().requires_grad_()
+        H = plane_homographies(uv, d, n, K, se3_exp(xi[0]) @ V, Kn, se3_exp(xi[1]) @ Vn, fused)
+        (g,) = torch.autograd.grad((w * H).sum(), xi)
+        out.append(g)
+    assert out[0].abs().min() > 0
+    torch.testing.assert_close(out[1], out[0], rtol=1e-4, atol=1e-5 * float(out[0].abs().max()))
+
+
+def test_a_focal_gradient_takes_the_pytorch_definition(monkeypatch):
+    from triags.native import cpu as kernels
+
+    monkeypatch.setattr(kernels, "plane_homographies", None)  # would fail if called
     K, V, Kn, Vn = _rig()
     uv, d, n = _inputs(P=50)
-    Vg = Vn.clone().requires_grad_()
-    H = plane_homographies(uv, d, n, K, V, Kn, Vg)  # fused by default: must fall back
-    (gV,) = torch.autograd.grad(H.sum(), Vg)
-    assert gV.abs().max() > 0
+    Kg = Kn.clone().requires_grad_()
+    H = plane_homographies(uv, d, n, K, V, Kg, Vn)
+    (gK,) = torch.autograd.grad(H.sum(), Kg)
+    assert gK.abs().max() > 0
 
 
 def test_ncc_loss_is_the_same_fused_or_not():

@@ -159,9 +159,27 @@ def _in_image(uv: torch.Tensor, width: int, height: int, margin: float = 0.5) ->
     return (u >= margin) & (u <= width - margin) & (v >= margin) & (v <= height - margin)
 
 
+def _relative_pose_vjp(V: torch.Tensor, Vn: torch.Tensor, g_rel: torch.Tensor | None):
+    """The gradients ``(4, 4)`` of the two world-to-camera poses from that of the relative pose
+    ``M = Rn R^T``, ``b = tn - M t`` (``g_rel (12,)``: g_M row-major, g_b), as the kernels give it;
+    ``(None, None)`` without one."""
+    if g_rel is None:
+        return None, None
+    V, Vn = V.detach().double(), Vn.detach().double()
+    R, t, Rn = V[:3, :3], V[:3, 3], Vn[:3, :3]
+    M = Rn @ R.T
+    g_b = g_rel[9:]
+    g_M = g_rel[:9].view(3, 3) - torch.outer(g_b, t)
+    g_V, g_Vn = torch.zeros(4, 4, dtype=torch.float64), torch.zeros(4, 4, dtype=torch.float64)
+    g_V[:3, :3], g_V[:3, 3] = g_M.T @ Rn, -M.T @ g_b
+    g_Vn[:3, :3], g_Vn[:3, 3] = g_M @ R, g_b
+    return g_V, g_Vn
+
+
 class _FusedGeo(torch.autograd.Function):
     """:func:`forward_backward` in C++ (``native/csrc/losses/geo.cpp``), differentiable in the
-    reference depths and the neighbour's depth map (the poses are constants)."""
+    reference depths, the neighbour's depth map and the two poses (the intrinsics are
+    constants)."""
 
     @staticmethod
     def forward(ctx, d, nb_depth, uv, K, V, Kn, Vn, min_depth):
@@ -173,6 +191,7 @@ class _FusedGeo(torch.autograd.Function):
         err, valid = kernels.geo_forward(*t, min_depth)
         ctx.save_for_backward(*t)
         ctx.min_depth = min_depth
+        ctx.pose_dtypes = (V.dtype, Vn.dtype)
         ctx.mark_non_differentiable(valid)
         return err, valid
 
@@ -180,20 +199,33 @@ class _FusedGeo(torch.autograd.Function):
     def backward(ctx, g_err, _g_valid):
         from ..native import cpu as kernels
 
-        g_d, g_nb = kernels.geo_backward(
-            *ctx.saved_tensors, ctx.min_depth, g_err.to(torch.float32).contiguous()
+        pose = ctx.needs_input_grad[4] or ctx.needs_input_grad[6]
+        g_d, g_nb, g_rel = kernels.geo_backward(
+            *ctx.saved_tensors, ctx.min_depth, g_err.to(torch.float32).contiguous(), pose=pose
         )
-        return g_d, g_nb, None, None, None, None, None, None
+        _uv, _d, _K, V, _Kn, Vn, _Dn = ctx.saved_tensors
+        g_V, g_Vn = _pose_grads(ctx, 4, 6, V, Vn, g_rel)
+        return g_d, g_nb, None, None, g_V, None, g_Vn, None
+
+
+def _pose_grads(ctx, iv: int, ivn: int, V, Vn, g_rel):
+    """The poses' gradients of a fused term's backward, in their input dtypes, where asked."""
+    g_V, g_Vn = _relative_pose_vjp(V, Vn, g_rel)
+    dt = ctx.pose_dtypes
+    g_V = g_V.to(dt[0]) if g_V is not None and ctx.needs_input_grad[iv] else None
+    g_Vn = g_Vn.to(dt[1]) if g_Vn is not None and ctx.needs_input_grad[ivn] else None
+    return g_V, g_Vn
 
 
 def _geo_fused(D, K, V, Kn, Vn) -> bool:
-    """The C++ forward-backward applies: float32 CPU maps, the extension, constant poses."""
+    """The C++ forward-backward applies: float32 CPU maps, the extension, intrinsics without
+    gradient (the kernels differentiate the poses, not ``K``)."""
     from .. import native
 
     return (
         D.device.type == "cpu"
         and D.dtype == torch.float32
-        and not (K.requires_grad or V.requires_grad or Kn.requires_grad or Vn.requires_grad)
+        and not (K.requires_grad or Kn.requires_grad)
         and native.available()
     )
 
@@ -204,8 +236,8 @@ def forward_backward(
     """Forward-backward reprojection of reference pixels through a neighbour's depth.
 
     ``pixels`` ((P, 2) long (col, row)) restricts it to those pixels; None takes every one.
-    ``fused`` (default: float32 CPU maps with the extension and poses without gradient) runs the
-    C++ kernel, else this PyTorch definition.
+    ``fused`` (default: float32 CPU maps with the extension and intrinsics without gradient)
+    runs the C++ kernel, else this PyTorch definition.
 
     Returns:
         err: (H, W) (or (P,)) pixel error between a reference pixel and the round trip
@@ -331,7 +363,7 @@ def ncc_scores(Hm, uv, ref_gray, nb_gray, s_r: float, s_n: float, radius: int, f
 
 class _FusedHomography(torch.autograd.Function):
     """:func:`plane_homographies` in C++ (``native/csrc/losses/homography.cpp``), differentiable
-    in the depths and normals (the cameras are constants)."""
+    in the depths, the normals and the two poses (the intrinsics are constants)."""
 
     @staticmethod
     def forward(ctx, uv, d, n, K, V, Kn, Vn):
@@ -339,23 +371,27 @@ class _FusedHomography(torch.autograd.Function):
 
         t = tuple(x.detach().to(torch.float32).contiguous() for x in (uv, d, n, K, V, Kn, Vn))
         ctx.save_for_backward(*t)
+        ctx.pose_dtypes = (V.dtype, Vn.dtype)
         return kernels.plane_homographies(*t)
 
     @staticmethod
     def backward(ctx, g_H):
         from ..native import cpu as kernels
 
-        g_d, g_n = kernels.plane_homographies_backward(
-            *ctx.saved_tensors, g_H.to(torch.float32).contiguous()
+        pose = ctx.needs_input_grad[4] or ctx.needs_input_grad[6]
+        g_d, g_n, g_rel = kernels.plane_homographies_backward(
+            *ctx.saved_tensors, g_H.to(torch.float32).contiguous(), pose=pose
         )
-        return None, g_d, g_n, None, None, None, None
+        _uv, _d, _n, _K, V, _Kn, Vn = ctx.saved_tensors
+        g_V, g_Vn = _pose_grads(ctx, 4, 6, V, Vn, g_rel)
+        return None, g_d, g_n, None, g_V, None, g_Vn
 
 
 def plane_homographies(uv, d, n, K, V, Kn, Vn, fused=None) -> torch.Tensor:
     """PGSR's plane-induced homographies ``(P, 3, 3)``: reference render pixels to neighbour
     render pixels through the plane of each reference pixel ``uv (P, 2)`` at depth ``d (P)``
-    with camera-space normal ``n (P, 3)``. ``fused`` (default: float32 CPU, the extension, poses
-    without gradient) runs the C++ kernel, else this PyTorch definition."""
+    with camera-space normal ``n (P, 3)``. ``fused`` (default: float32 CPU, the extension,
+    intrinsics without gradient) runs the C++ kernel, else this PyTorch definition."""
     if fused is None:
         fused = _geo_fused(d, K, V, Kn, Vn) and n.dtype == torch.float32
     if fused:

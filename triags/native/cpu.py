@@ -1064,18 +1064,29 @@ def geo_forward(uv, d, K, viewmat, nb_K, nb_viewmat, nb_depth, min_depth: float)
     return err, valid.bool()
 
 
-def geo_backward(uv, d, K, viewmat, nb_K, nb_viewmat, nb_depth, min_depth: float, g_err):
-    """For ``g_err (P)``: ``g_d (P)`` and ``g_nb_depth (Hn, Wn)`` (the poses are constants)."""
+def geo_backward(
+    uv, d, K, viewmat, nb_K, nb_viewmat, nb_depth, min_depth: float, g_err, pose: bool = False
+):
+    """For ``g_err (P)``: ``g_d (P)`` and ``g_nb_depth (Hn, Wn)``, and with ``pose`` the
+    gradient ``(12,)`` float64 to the relative pose (``M = Rn R^T`` row-major, then
+    ``b = tn - M t``), else None."""
     k = "native.cpu.geo_backward"
     keep, args = _geo_args(k, uv, d, K, viewmat, nb_K, nb_viewmat, nb_depth)
     g_err = _f(k, "g_err", g_err, args[0])
     g_d = torch.empty(args[0])
     g_nb = torch.empty(keep[-1].shape)
+    g_rel = torch.empty(12, dtype=torch.float64) if pose else None
     _lib().geo_backward(
-        *args, float(min_depth), g_err.data_ptr(), g_d.data_ptr(), g_nb.data_ptr(), _nt()
+        *args,
+        float(min_depth),
+        g_err.data_ptr(),
+        g_d.data_ptr(),
+        g_nb.data_ptr(),
+        g_rel.data_ptr() if pose else 0,
+        _nt(),
     )
     del keep
-    return g_d, g_nb
+    return g_d, g_nb, g_rel
 
 
 # -- losses: PGSR's plane-induced homographies -------------------------------------------------
@@ -1106,12 +1117,18 @@ def plane_homographies(uv, d, normal, K, viewmat, nb_K, nb_viewmat):
     return H
 
 
-def plane_homographies_backward(uv, d, normal, K, viewmat, nb_K, nb_viewmat, g_H):
-    """For ``g_H (P, 3, 3)``: ``g_d (P)`` and ``g_normal (P, 3)`` (the cameras are constants)."""
+def plane_homographies_backward(
+    uv, d, normal, K, viewmat, nb_K, nb_viewmat, g_H, pose: bool = False
+):
+    """For ``g_H (P, 3, 3)``: ``g_d (P)`` and ``g_normal (P, 3)``, and with ``pose`` the
+    relative pose's gradient as :func:`geo_backward`'s, else None."""
     k = "native.cpu.plane_homographies_backward"
     keep, args = _homography_args(k, uv, d, normal, K, viewmat, nb_K, nb_viewmat)
     g_H = _f(k, "g_H", g_H, args[0], 3, 3)
     g_d, g_n = torch.empty(args[0]), torch.empty(args[0], 3)
-    _lib().plane_homographies_backward(*args, g_H.data_ptr(), g_d.data_ptr(), g_n.data_ptr())
+    g_rel = torch.empty(12, dtype=torch.float64) if pose else None
+    _lib().plane_homographies_backward(
+        *args, g_H.data_ptr(), g_d.data_ptr(), g_n.data_ptr(), g_rel.data_ptr() if pose else 0
+    )
     del keep
-    return g_d, g_n
+    return g_d, g_n, g_rel

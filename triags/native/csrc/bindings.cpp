@@ -88,10 +88,10 @@ static void geo_forward(int64_t n, addr uv, addr d, addr K, addr V, addr Kn, add
 
 static void geo_backward(int64_t n, addr uv, addr d, addr K, addr V, addr Kn, addr Vn, addr Dn,
                          int Wn, int Hn, float min_depth, addr g_err, addr g_d, addr g_Dn,
-                         int nt) {
+                         addr g_rel, int nt) {
   triags::geo_backward(n, P<float>(uv), P<float>(d), P<float>(K), P<float>(V), P<float>(Kn),
                        P<float>(Vn), P<float>(Dn), Wn, Hn, min_depth, P<float>(g_err),
-                       P<float>(g_d), P<float>(g_Dn), nt);
+                       P<float>(g_d), P<float>(g_Dn), P<double>(g_rel), nt);
 }
 
 static void plane_homographies(int64_t n, addr uv, addr d, addr nrm, addr K, addr V, addr Kn,
@@ -101,10 +101,11 @@ static void plane_homographies(int64_t n, addr uv, addr d, addr nrm, addr K, add
 }
 
 static void plane_homographies_backward(int64_t n, addr uv, addr d, addr nrm, addr K, addr V,
-                                        addr Kn, addr Vn, addr g_H, addr g_d, addr g_n) {
+                                        addr Kn, addr Vn, addr g_H, addr g_d, addr g_n,
+                                        addr g_rel) {
   triags::plane_homographies_backward(n, P<float>(uv), P<float>(d), P<float>(nrm), P<float>(K),
                                       P<float>(V), P<float>(Kn), P<float>(Vn), P<float>(g_H),
-                                      P<float>(g_d), P<float>(g_n));
+                                      P<float>(g_d), P<float>(g_n), P<double>(g_rel));
 }
 
 static triags::Camera camera(addr viewmat, addr K, addr Kinv, int w, int h, float near_plane,

@@ -11,8 +11,9 @@
 //                                       frame, projected to (ub, vb);
 //   err = |(ub, vb) - (u, v)|, zero where the pixel is not valid (d, the depth in the
 //         neighbour and zn above min_depth, (un, vn) at least half a pixel inside, taps full).
-// The backward reaches d and the neighbour's depth map (four taps per pixel); the poses are
-// constants here (the PyTorch definition runs when they carry gradient). Double inside.
+// The backward reaches d and the neighbour's depth map (four taps per pixel) and, when asked,
+// the relative pose (M, b), summed over the pixels; the intrinsics are constants here (the
+// PyTorch definition runs when they carry gradient). Double inside.
 #include <cmath>
 #include <cstdint>
 
@@ -126,15 +127,19 @@ void geo_forward(int64_t P, const float* uv, const float* d, const float* K, con
 
 void geo_backward(int64_t P, const float* uv, const float* d, const float* K, const float* V,
                   const float* Kn, const float* Vn, const float* Dn, int Wn, int Hn,
-                  float min_depth, const float* g_err, float* g_d, float* g_Dn, int nthreads) {
+                  float min_depth, const float* g_err, float* g_d, float* g_Dn, double* g_rel,
+                  int nthreads) {
   const Rig g = load_rig(K, V, Kn, Vn);
   for (int64_t i = 0; i < (int64_t)Wn * Hn; ++i) g_Dn[i] = 0.0f;
   // per pixel in parallel, the taps' gradients added afterwards in pixel order (no races, the
-  // same sums for any thread count)
+  // same sums for any thread count); the pose's per pixel too, for the same reason
   float* taps = new float[4 * P + 1];
   int64_t* where = new int64_t[4 * P + 1];
+  double* rel = g_rel != nullptr ? new double[12 * P + 1] : nullptr;
 #pragma omp parallel for num_threads(nthreads) schedule(static)
   for (int64_t p = 0; p < P; ++p) {
+    if (rel != nullptr)
+      for (int i = 0; i < 12; ++i) rel[12 * p + i] = 0.0;
     g_d[p] = 0.0f;
     for (int q = 0; q < 4; ++q) taps[4 * p + q] = 0.0f, where[4 * p + q] = -1;
     const double gerr = g_err[p];
@@ -173,9 +178,23 @@ void geo_backward(int64_t P, const float* uv, const float* d, const float* K, co
       gd += gX * e.r[j];
     }
     g_d[p] = (float)gd;
+    if (rel == nullptr) continue;
+    // Xn = M X + b; q = zn rn - b; Xb = M^T q
+    double* gr = rel + 12 * p;
+    for (int a = 0; a < 3; ++a) {
+      const double qa = e.zn * e.rn[a] - g.b[a];
+      for (int j = 0; j < 3; ++j) gr[3 * a + j] = gXn[a] * e.X[j] + qa * gXb[j];
+      gr[9 + a] = gXn[a] - gq[a];
+    }
   }
   for (int64_t i = 0; i < 4 * P; ++i)
     if (where[i] >= 0) g_Dn[where[i]] += taps[i];
+  if (rel != nullptr) {
+    for (int i = 0; i < 12; ++i) g_rel[i] = 0.0;
+    for (int64_t p = 0; p < P; ++p)
+      for (int i = 0; i < 12; ++i) g_rel[i] += rel[12 * p + i];
+    delete[] rel;
+  }
   delete[] taps;
   delete[] where;
 }

@@ -4,8 +4,9 @@
 //   dist = max(d |n . r|, 1e-8)          the plane n . X = -dist through the surface point;
 //   H    = Kn (M - b (n / dist)^T) K^-1  with M = Rn R^T, b = tn - M t,
 // written as H = A - b' c^T with A = Kn M K^-1, b' = Kn b and c = K^-T n / dist. The backward
-// maps dL/dH to dL/dd and dL/dn (the cameras are constants: the PyTorch definition runs when they
-// carry gradient). Double inside; a few thousand patches, so one thread.
+// maps dL/dH to dL/dd and dL/dn and, when asked, to the relative pose: dL/dM = Kn^T G K^-T and
+// dL/db = -Kn^T G c, summed over the pixels (the intrinsics are constants: the PyTorch
+// definition runs when they carry gradient). Double inside; a few thousand patches, one thread.
 #include <cmath>
 #include <cstdint>
 
@@ -18,6 +19,7 @@ struct Planes {
   double Ki[3][3];  // K^-1
   double A[3][3];   // Kn M K^-1
   double b[3];      // Kn b
+  double Kn[3][3];
 };
 
 void inverse3(const double m[3][3], double out[3][3]) {
@@ -43,6 +45,8 @@ Planes load(const float* K, const float* V, const float* Kn, const float* Vn) {
   for (int i = 0; i < 3; ++i)
     for (int j = 0; j < 3; ++j) k[i][j] = K[3 * i + j], kn[i][j] = Kn[3 * i + j];
   inverse3(k, p.Ki);
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) p.Kn[i][j] = kn[i][j];
   relative_pose(V, Vn, M, b);
   for (int i = 0; i < 3; ++i) {
     p.b[i] = kn[i][0] * b[0] + kn[i][1] * b[1] + kn[i][2] * b[2];
@@ -90,11 +94,23 @@ void plane_homographies(int64_t P, const float* uv, const float* d, const float*
 
 void plane_homographies_backward(int64_t P, const float* uv, const float* d, const float* n,
                                  const float* K, const float* V, const float* Kn,
-                                 const float* Vn, const float* g_H, float* g_d, float* g_n) {
+                                 const float* Vn, const float* g_H, float* g_d, float* g_n,
+                                 double* g_rel) {
   const Planes p = load(K, V, Kn, Vn);
+  double sG[3][3] = {}, sGc[3] = {};  // sums over the pixels of G and G c
   for (int64_t i = 0; i < P; ++i) {
     const Pixel q = pixel(p, uv + 2 * i, d[i], n + 3 * i);
     const float* G = g_H + 9 * i;
+    if (g_rel != nullptr) {
+      double c[3];
+      for (int j = 0; j < 3; ++j)
+        c[j] = (p.Ki[0][j] * q.n[0] + p.Ki[1][j] * q.n[1] + p.Ki[2][j] * q.n[2]) / q.dist;
+      for (int a = 0; a < 3; ++a)
+        for (int j = 0; j < 3; ++j) {
+          sG[a][j] += G[3 * a + j];
+          sGc[a] += G[3 * a + j] * c[j];
+        }
+    }
     double gc[3], ga[3];
     for (int j = 0; j < 3; ++j)  // dL/dc = -G^T b'
       gc[j] = -(G[j] * p.b[0] + G[3 + j] * p.b[1] + G[6 + j] * p.b[2]);
@@ -106,6 +122,16 @@ void plane_homographies_backward(int64_t P, const float* uv, const float* d, con
     g_d[i] = (float)(g_dist * std::fabs(q.s));
     for (int j = 0; j < 3; ++j)
       g_n[3 * i + j] = (float)(ga[j] / q.dist + g_dist * d[i] * sgn * q.r[j]);
+  }
+  if (g_rel == nullptr) return;
+  // A = Kn M K^-1: dL/dM = Kn^T sG K^-T; b' = Kn b: dL/db = -Kn^T sGc
+  double T[3][3];  // Kn^T sG
+  for (int a = 0; a < 3; ++a)
+    for (int j = 0; j < 3; ++j) T[a][j] = p.Kn[0][a] * sG[0][j] + p.Kn[1][a] * sG[1][j] + p.Kn[2][a] * sG[2][j];
+  for (int a = 0; a < 3; ++a) {
+    for (int j = 0; j < 3; ++j)
+      g_rel[3 * a + j] = T[a][0] * p.Ki[j][0] + T[a][1] * p.Ki[j][1] + T[a][2] * p.Ki[j][2];
+    g_rel[9 + a] = -(p.Kn[0][a] * sGc[0] + p.Kn[1][a] * sGc[1] + p.Kn[2][a] * sGc[2]);
   }
 }
 

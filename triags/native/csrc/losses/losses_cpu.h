@@ -102,23 +102,28 @@ void ncc_backward(int64_t P, const float* H, const float* uv, const float* ref_g
 
 // PGSR's forward-backward reprojection error (geo.cpp): P reference pixels uv (P, 2) with depths
 // d (P) in the reference (K, V) against the neighbour's depth map Dn (Hn, Wn) (Kn, Vn):
-// err (P) in pixels and valid (P). The backward maps g_err to g_d (P) and g_Dn (Hn, Wn).
+// err (P) in pixels and valid (P). The backward maps g_err to g_d (P) and g_Dn (Hn, Wn) and,
+// when g_rel (12 doubles) is given, to the relative pose M = Rn R^T, b = tn - M t
+// (g_rel = [g_M row-major, g_b], summed over the pixels).
 void geo_forward(int64_t P, const float* uv, const float* d, const float* K, const float* V,
                  const float* Kn, const float* Vn, const float* Dn, int Wn, int Hn,
                  float min_depth, float* err, uint8_t* valid, int nthreads);
 void geo_backward(int64_t P, const float* uv, const float* d, const float* K, const float* V,
                   const float* Kn, const float* Vn, const float* Dn, int Wn, int Hn,
-                  float min_depth, const float* g_err, float* g_d, float* g_Dn, int nthreads);
+                  float min_depth, const float* g_err, float* g_d, float* g_Dn, double* g_rel,
+                  int nthreads);
 
 // PGSR's plane-induced homographies (homography.cpp): for reference pixels uv (P, 2) with depths
 // d (P) and camera-space normals n (P, 3) in the reference (K, V), H (P, 3, 3) maps reference
-// render pixels to the neighbour's (Kn, Vn). The backward maps g_H to g_d (P) and g_n (P, 3).
+// render pixels to the neighbour's (Kn, Vn). The backward maps g_H to g_d (P) and g_n (P, 3)
+// and, when g_rel is given, to the relative pose as geo_backward's.
 void plane_homographies(int64_t P, const float* uv, const float* d, const float* n,
                         const float* K, const float* V, const float* Kn, const float* Vn,
                         float* H);
 void plane_homographies_backward(int64_t P, const float* uv, const float* d, const float* n,
                                  const float* K, const float* V, const float* Kn,
-                                 const float* Vn, const float* g_H, float* g_d, float* g_n);
+                                 const float* Vn, const float* g_H, float* g_d, float* g_n,
+                                 double* g_rel);
 
 // The neighbour's tiles the multi-view terms read (footprint.cpp): reference pixels (P, 2)
 // int64 (col, row) of depth (H, W) in the reference (K, V) backprojected and projected into the
