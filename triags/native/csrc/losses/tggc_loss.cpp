@@ -40,6 +40,7 @@ void tggc_loss_fused(int64_t Pn, int k, const float* D, int W, const int64_t* pi
   {
     std::vector<Pair> pairs(k);
     std::vector<float> Op(2 * V), w(V), wp(V), Y(3 * k), gO(2 * V);
+    std::vector<Rows> rows(V);
     // this thread's camera gradients: [R | t] of the reference (0) and the neighbours, and the
     // projection matrices of the solve
     std::vector<CamGrad> gcam(cam_grad ? V : 0);
@@ -95,8 +96,9 @@ void tggc_loss_fused(int64_t Pn, int k, const float* D, int W, const int64_t* pi
       if (nv < min_views) continue;
       const float s = std::max(d, 1e-8f);
       double x[3], Minv[3][3];
-      const bool good =
-          irls_pixel(V, Pall, Op.data(), w.data(), wp.data(), Xrf, s, Y.data(), irls_scale, iters, x, Minv);
+      build_rows(V, Pall, Op.data(), w.data(), X, s, rows.data());
+      const bool good = irls_rows(V, rows.data(), w.data(), wp.data(), Xrf, s, Y.data(),
+                                  irls_scale, iters, x, Minv);
       const float xf[3] = {(float)x[0], (float)x[1], (float)x[2]};
       const bool use = good && xf[0] * xf[0] + xf[1] * xf[1] + xf[2] * xf[2] < 1e12f;
       double res[3], r2 = 0.0;
@@ -118,8 +120,8 @@ void tggc_loss_fused(int64_t Pn, int k, const float* D, int W, const int64_t* pi
       }
       // the solve depends on the cameras even where the consensus is detached from O
       if (through_consensus || cam_grad)
-        solve_backward_pixel(V, Pall, Op.data(), wp.data(), X, s, x, Minv, gx, gO.data(),
-                             cam_grad ? gPt.data() : nullptr);
+        solve_backward_rows(V, rows.data(), Op.data(), wp.data(), X, s, x, Minv, gx, gO.data(),
+                            cam_grad ? gPt.data() : nullptr);
       double gCr[3] = {0, 0, 0}, gray[3] = {0, 0, 0};
       if (through_consensus) {
         for (int j = 0; j < k; ++j) {

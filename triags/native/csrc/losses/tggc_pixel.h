@@ -224,7 +224,8 @@ inline void pair_backward(const View& nb, const Pair& q, const double X[3], cons
 
 struct Rows {
   double r[2][4];
-  double n2;  // squared Frobenius norm of the 2x4 block
+  double p3[4];  // the third row of P_v T_p (what du and dv multiply)
+  double n2;     // squared Frobenius norm of the 2x4 block
 };
 
 // Conditioned DLT rows of observation (u, v) in view P (3x4 row-major, float).
@@ -242,34 +243,41 @@ inline Rows conditioned_rows(const float* P, const double X0[3], double s, doubl
   for (int k = 0; k < 4; ++k) {
     R.r[0][k] = u * Pc[2][k] - Pc[0][k];
     R.r[1][k] = v * Pc[2][k] - Pc[1][k];
+    R.p3[k] = Pc[2][k];
     R.n2 += R.r[0][k] * R.r[0][k] + R.r[1][k] * R.r[1][k];
   }
   R.n2 = std::max(R.n2, 1e-60);  // dlt_rows clamps the norm at 1e-30
   return R;
 }
 
-// the third row of P_v T_p (what du and dv multiply)
-inline void third_row(const float* P, const double X0[3], double s, double out[4]) {
-  const float* row = P + 8;
-  out[0] = s * row[0];
-  out[1] = s * row[1];
-  out[2] = s * row[2];
-  out[3] = row[0] * X0[0] + row[1] * X0[1] + row[2] * X0[2] + row[3];
+// The rows of every view of a pixel with a positive weight: they stay the same through the
+// re-weighted solves and the backward, which only change the weights.
+inline void build_rows(int V, const float* P, const float* O, const float* w, const double X0[3],
+                       double s, Rows* R) {
+  for (int v = 0; v < V; ++v)
+    if (w[v] > 0.f) R[v] = conditioned_rows(P + 12 * v, X0, s, O[2 * v], O[2 * v + 1]);
 }
 
-// M (4x4) of pixel p; returns false for a singular 3x3 block (as _solve3's test).
-inline bool solve_pixel(int V, const float* P, const float* O, const float* w, const double X0[3],
-                        double s, double x[3], double Minv[3][3]) {
-  double M[4][4] = {};
+// The solve of rows R (from build_rows with weights positive wherever w is); returns false for
+// a singular 3x3 block (as _solve3's test). Only the entries it reads (M[:3, :3], symmetric,
+// and M[:3, 3]) are accumulated.
+inline bool solve_rows(int V, const Rows* R, const float* w, double x[3], double Minv[3][3]) {
+  double M[3][4] = {};
   for (int v = 0; v < V; ++v) {
     const double wv = std::max((double)w[v], 0.0);
     if (wv == 0.0) continue;
-    const Rows R = conditioned_rows(P + 12 * v, X0, s, O[2 * v], O[2 * v + 1]);
-    const double c = wv / R.n2;
-    for (int j = 0; j < 2; ++j)
-      for (int a = 0; a < 4; ++a)
-        for (int b = 0; b < 4; ++b) M[a][b] += c * R.r[j][a] * R.r[j][b];
+    const double c = wv / R[v].n2;
+    for (int j = 0; j < 2; ++j) {
+      const double* r = R[v].r[j];
+      for (int a = 0; a < 3; ++a) {
+        const double cr = c * r[a];
+        for (int b = a; b < 4; ++b) M[a][b] += cr * r[b];
+      }
+    }
   }
+  M[1][0] = M[0][1];
+  M[2][0] = M[0][2];
+  M[2][1] = M[1][2];
   const double c0[3] = {M[1][1] * M[2][2] - M[1][2] * M[2][1], M[1][2] * M[2][0] - M[1][0] * M[2][2],
                         M[1][0] * M[2][1] - M[1][1] * M[2][0]};
   const double det = M[0][0] * c0[0] + M[0][1] * c0[1] + M[0][2] * c0[2];
@@ -293,15 +301,22 @@ inline bool solve_pixel(int V, const float* P, const float* O, const float* w, c
   return true;
 }
 
-// The re-weighted solve of one pixel (consensus_irls): w_in the starting weights, wp the
-// last solve's (written), Y (V - 1, 3) the views' points on the reference ray. Returns the last
-// solve's success; x and Minv are its solution and inverse.
-inline bool irls_pixel(int V, const float* P, const float* Op, const float* w_in, float* wp,
-                       const float X0f[3], float s, const float* Y, float scale, int iters,
-                       double x[3], double Minv[3][3]) {
-  const double X[3] = {X0f[0], X0f[1], X0f[2]};
+// M (4x4) of pixel p solved; returns false for a singular 3x3 block.
+inline bool solve_pixel(int V, const float* P, const float* O, const float* w, const double X0[3],
+                        double s, double x[3], double Minv[3][3]) {
+  std::vector<Rows> R(V);
+  build_rows(V, P, O, w, X0, s, R.data());
+  return solve_rows(V, R.data(), w, x, Minv);
+}
+
+// The re-weighted solve of one pixel (consensus_irls) on its rows R (built with w_in): wp the
+// last solve's weights (written), Y (V - 1, 3) the views' points on the reference ray. Returns
+// the last solve's success; x and Minv are its solution and inverse.
+inline bool irls_rows(int V, const Rows* R, const float* w_in, float* wp, const float X0f[3],
+                      float s, const float* Y, float scale, int iters, double x[3],
+                      double Minv[3][3]) {
   for (int v = 0; v < V; ++v) wp[v] = w_in[v];
-  bool good = solve_pixel(V, P, Op, wp, X, s, x, Minv);
+  bool good = solve_rows(V, R, wp, x, Minv);
   for (int it = 0; it < iters; ++it) {
     float xf[3] = {(float)x[0], (float)x[1], (float)x[2]};
     const float xx = xf[0] * xf[0] + xf[1] * xf[1] + xf[2] * xf[2];
@@ -314,18 +329,28 @@ inline bool irls_pixel(int V, const float* P, const float* Op, const float* w_in
       const float r = std::sqrt(e0 * e0 + e1 * e1 + e2 * e2) / scale;
       wp[v] = w_in[v] / (1.0f + r * r);
     }
-    good = solve_pixel(V, P, Op, wp, X, s, x, Minv);
+    good = solve_rows(V, R, wp, x, Minv);
   }
   return good;
 }
 
-// Reverse mode of a successful solve (x, Minv from solve_pixel with the same inputs): g_x (3)
-// to g_O (V, 2); rows of zero-weight views get 0. gP, when given, accumulates the gradient
-// with respect to the views' projection matrices (V, 3, 4).
-inline void solve_backward_pixel(int V, const float* P, const float* Op, const float* wp,
-                                 const double X[3], double s, const double x[3],
-                                 const double Minv[3][3], const double g_x[3], float* gOp,
-                                 double* gP = nullptr) {
+inline bool irls_pixel(int V, const float* P, const float* Op, const float* w_in, float* wp,
+                       const float X0f[3], float s, const float* Y, float scale, int iters,
+                       double x[3], double Minv[3][3]) {
+  const double X[3] = {X0f[0], X0f[1], X0f[2]};
+  std::vector<Rows> R(V);
+  build_rows(V, P, Op, w_in, X, s, R.data());
+  return irls_rows(V, R.data(), w_in, wp, X0f, s, Y, scale, iters, x, Minv);
+}
+
+// Reverse mode of a successful solve on rows R (x, Minv from solve_rows with the weights wp):
+// g_x (3) to g_O (V, 2); rows of zero-weight views get 0. gP, when given, accumulates the
+// gradient with respect to the views' projection matrices P (V, 3, 4), with X, s the pixel's
+// conditioning.
+inline void solve_backward_rows(int V, const Rows* Rs, const float* Op, const float* wp,
+                                const double X[3], double s, const double x[3],
+                                const double Minv[3][3], const double g_x[3], float* gOp,
+                                double* gP = nullptr) {
   for (int k = 0; k < 2 * V; ++k) gOp[k] = 0.f;
   // x = M33^-1 m: with lam = M33^-1 g_x, dL/dM33 = -lam x^T and dL/dm = lam; G holds dL/dM
   // for the entries the solve reads (M[:3, :3] and M[:3, 3]), zero elsewhere.
@@ -342,14 +367,12 @@ inline void solve_backward_pixel(int V, const float* P, const float* Op, const f
   for (int v = 0; v < V; ++v) {
     const double wv = std::max((double)wp[v], 0.0);
     if (wv == 0.0) continue;
-    const Rows R = conditioned_rows(P + 12 * v, X, s, Op[2 * v], Op[2 * v + 1]);
+    const Rows& R = Rs[v];
     // T = wv / n2 * sum_j r_j^T G r_j; dT/dr_i = wv/n2 S r_i - 2 wv T' r_i / n2^2
     double quad = 0.0;
     for (int j = 0; j < 2; ++j)
       for (int a = 0; a < 4; ++a)
         for (int b = 0; b < 4; ++b) quad += R.r[j][a] * G[a][b] * R.r[j][b];
-    double p3[4];
-    third_row(P + 12 * v, X, s, p3);
     double gPc[3][4] = {};  // of P_v T_p
     for (int j = 0; j < 2; ++j) {
       double g = 0.0;
@@ -357,7 +380,7 @@ inline void solve_backward_pixel(int V, const float* P, const float* Op, const f
         double Sr = 0.0;
         for (int b = 0; b < 4; ++b) Sr += S[a][b] * R.r[j][b];
         const double gr = wv / R.n2 * Sr - 2.0 * wv * quad * R.r[j][a] / (R.n2 * R.n2);
-        g += gr * p3[a];  // r_j = o_j P3 - P_j: d r_j / d o_j = P3
+        g += gr * R.p3[a];  // r_j = o_j P3 - P_j: d r_j / d o_j = P3
         gPc[2][a] += Op[2 * v + j] * gr;
         gPc[j][a] -= gr;
       }
@@ -371,6 +394,14 @@ inline void solve_backward_pixel(int V, const float* P, const float* Op, const f
       out[4 * i + 3] += gPc[i][3];
     }
   }
+}
+
+inline void solve_backward_pixel(int V, const float* P, const float* Op, const float* wp,
+                                 const double X[3], double s, const double x[3],
+                                 const double Minv[3][3], const double g_x[3], float* gOp) {
+  std::vector<Rows> R(V);
+  build_rows(V, P, Op, wp, X, s, R.data());
+  solve_backward_rows(V, R.data(), Op, wp, X, s, x, Minv, g_x, gOp);
 }
 
 }  // namespace tggc
