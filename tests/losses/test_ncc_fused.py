@@ -23,8 +23,14 @@ def _homographies(P, seed):
     return Hm
 
 
-@pytest.mark.parametrize("s_r,s_n,radius", [(1.0, 1.0, 3), (2.0, 1.0, 2), (1.0, 0.5, 3)])
-def test_fused_ncc_matches_pytorch(s_r, s_n, radius):
+@pytest.mark.parametrize(
+    "s_r,s_n,radius,off",
+    [(1.0, 1.0, 3, 0.5), (2.0, 1.0, 2, 0.5), (1.0, 0.5, 3, 0.5), (1.0, 1.0, 3, 0.3)],
+    ids=["centres", "ref-2x", "nb-half", "off-centre"],
+)
+def test_fused_ncc_matches_pytorch(s_r, s_n, radius, off):
+    """Pixel centres on a same-size reference read it at whole pixels (the kernel's shortcut);
+    a larger reference or off-centre points take the bilinear taps."""
     W, H = 48, 40
     ref = _gray(int(H * s_r), int(W * s_r), 1)
     nb = _gray(int(H * s_n), int(W * s_n), 2)
@@ -33,7 +39,7 @@ def test_fused_ncc_matches_pytorch(s_r, s_n, radius):
     uv = torch.stack(
         [torch.randint(0, W, (P,), generator=g), torch.randint(0, H, (P,), generator=g)], -1
     )
-    uv = uv.float() + 0.5  # includes border pixels: the patches read zero padding
+    uv = uv.float() + off  # includes border pixels: the patches read zero padding
     Hm0 = _homographies(P, 4)
     w = torch.rand(P, generator=g)
     out = {}

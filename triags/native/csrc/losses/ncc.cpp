@@ -68,6 +68,12 @@ inline float fill(int64_t i, const float* H, const float* uv, const Gray& ref, c
                   float s_r, float s_n, int r, Patch& pt, double* sums, bool grads) {
   const float* h = H + 9 * i;
   const float u = uv[2 * i], v = uv[2 * i + 1];
+  // a patch on pixel centres of a same-size grey image reads the reference at whole pixels:
+  // the bilinear weights are 0 and the sample is the pixel itself (bit for bit)
+  const float cu = u * s_r - 0.5f, cv = v * s_r - 0.5f;
+  const bool direct = s_r == 1.0f && cu == std::floor(cu) && cv == std::floor(cv) &&
+                      std::fabs(cu) < 1e8f && std::fabs(cv) < 1e8f;
+  const int iu = direct ? (int)cu : 0, iv = direct ? (int)cv : 0;
   int k = 0;
   for (int oy = -r; oy <= r; ++oy)
     for (int ox = -r; ox <= r; ++ox, ++k) {
@@ -82,7 +88,7 @@ inline float fill(int64_t i, const float* H, const float* uv, const Gray& ref, c
       pt.q[k][0] = q0;
       pt.q[k][1] = q1;
       pt.q[k][2] = w;
-      pt.ref[k] = sample(ref, gxr, gyr, nullptr, nullptr);
+      pt.ref[k] = direct ? ref.at(iu + ox, iv + oy) : sample(ref, gxr, gyr, nullptr, nullptr);
       pt.nb[k] = grads ? sample(nb, q0 / w * s_n, q1 / w * s_n, &pt.dx[k], &pt.dy[k])
                        : sample(nb, q0 / w * s_n, q1 / w * s_n, nullptr, nullptr);
     }
