@@ -8,6 +8,8 @@
 #include "losses_cpu.h"
 #include "tggc_pixel.h"
 
+#include <vector>
+
 namespace triags {
 
 using namespace tggc;
@@ -16,12 +18,17 @@ using namespace tggc;
 // s (Pn). Writes x (Pn, 3) and ok (Pn, uint8).
 void consensus_solve(int64_t Pn, int V, const float* P, const float* O, const float* w,
                      const float* X0, const float* s, float* x_out, uint8_t* ok, int nt) {
-#pragma omp parallel for schedule(static) num_threads(nt)
-  for (int64_t p = 0; p < Pn; ++p) {
-    const double X[3] = {X0[3 * p], X0[3 * p + 1], X0[3 * p + 2]};
-    double x[3], Minv[3][3];
-    ok[p] = solve_pixel(V, P, O + 2 * V * p, w + V * p, X, s[p], x, Minv) ? 1 : 0;
-    for (int a = 0; a < 3; ++a) x_out[3 * p + a] = (float)x[a];
+#pragma omp parallel num_threads(nt)
+  {
+    std::vector<Rows> R(V);  // one buffer per thread, not per pixel
+#pragma omp for schedule(static)
+    for (int64_t p = 0; p < Pn; ++p) {
+      const double X[3] = {X0[3 * p], X0[3 * p + 1], X0[3 * p + 2]};
+      double x[3], Minv[3][3];
+      build_rows(V, P, O + 2 * V * p, w + V * p, X, s[p], R.data());
+      ok[p] = solve_rows(V, R.data(), w + V * p, x, Minv) ? 1 : 0;
+      for (int a = 0; a < 3; ++a) x_out[3 * p + a] = (float)x[a];
+    }
   }
 }
 
@@ -34,13 +41,20 @@ void consensus_solve(int64_t Pn, int V, const float* P, const float* O, const fl
 void consensus_irls(int64_t Pn, int V, const float* P, const float* O, const float* w,
                     const float* X0, const float* s, const float* Y, float scale, int iters,
                     float* x_out, uint8_t* ok, float* w_out, int nt) {
-#pragma omp parallel for schedule(static) num_threads(nt)
-  for (int64_t p = 0; p < Pn; ++p) {
-    double x[3], Minv[3][3];
-    const bool good = irls_pixel(V, P, O + 2 * V * p, w + V * p, w_out + V * p, X0 + 3 * p, s[p],
-                                 Y + 3 * (V - 1) * p, scale, iters, x, Minv);
-    ok[p] = good ? 1 : 0;
-    for (int a = 0; a < 3; ++a) x_out[3 * p + a] = (float)x[a];
+#pragma omp parallel num_threads(nt)
+  {
+    std::vector<Rows> R(V);
+#pragma omp for schedule(static)
+    for (int64_t p = 0; p < Pn; ++p) {
+      const float* X0f = X0 + 3 * p;
+      const double X[3] = {X0f[0], X0f[1], X0f[2]};
+      double x[3], Minv[3][3];
+      build_rows(V, P, O + 2 * V * p, w + V * p, X, s[p], R.data());
+      const bool good = irls_rows(V, R.data(), w + V * p, w_out + V * p, X0f, s[p],
+                                  Y + 3 * (V - 1) * p, scale, iters, x, Minv);
+      ok[p] = good ? 1 : 0;
+      for (int a = 0; a < 3; ++a) x_out[3 * p + a] = (float)x[a];
+    }
   }
 }
 
@@ -48,17 +62,23 @@ void consensus_irls(int64_t Pn, int V, const float* P, const float* O, const flo
 void consensus_solve_backward(int64_t Pn, int V, const float* P, const float* O, const float* w,
                               const float* X0, const float* s, const float* g_x, float* g_O,
                               int nt) {
-#pragma omp parallel for schedule(static) num_threads(nt)
-  for (int64_t p = 0; p < Pn; ++p) {
-    const double X[3] = {X0[3 * p], X0[3 * p + 1], X0[3 * p + 2]};
-    const float* Op = O + 2 * V * p;
-    const float* wp = w + V * p;
-    float* gOp = g_O + 2 * V * p;
-    for (int k = 0; k < 2 * V; ++k) gOp[k] = 0.f;
-    double x[3], Minv[3][3];
-    if (!solve_pixel(V, P, Op, wp, X, s[p], x, Minv)) continue;
-    const double g[3] = {g_x[3 * p], g_x[3 * p + 1], g_x[3 * p + 2]};
-    solve_backward_pixel(V, P, Op, wp, X, s[p], x, Minv, g, gOp);
+#pragma omp parallel num_threads(nt)
+  {
+    std::vector<Rows> R(V);
+#pragma omp for schedule(static)
+    for (int64_t p = 0; p < Pn; ++p) {
+      const double X[3] = {X0[3 * p], X0[3 * p + 1], X0[3 * p + 2]};
+      const float* Op = O + 2 * V * p;
+      const float* wp = w + V * p;
+      float* gOp = g_O + 2 * V * p;
+      for (int k = 0; k < 2 * V; ++k) gOp[k] = 0.f;
+      double x[3], Minv[3][3];
+      // the rows are built once and serve the solve and its reverse
+      build_rows(V, P, Op, wp, X, s[p], R.data());
+      if (!solve_rows(V, R.data(), wp, x, Minv)) continue;
+      const double g[3] = {g_x[3 * p], g_x[3 * p + 1], g_x[3 * p + 2]};
+      solve_backward_rows(V, R.data(), Op, wp, X, s[p], x, Minv, g, gOp);
+    }
   }
 }
 

@@ -301,14 +301,6 @@ inline bool solve_rows(int V, const Rows* R, const float* w, double x[3], double
   return true;
 }
 
-// M (4x4) of pixel p solved; returns false for a singular 3x3 block.
-inline bool solve_pixel(int V, const float* P, const float* O, const float* w, const double X0[3],
-                        double s, double x[3], double Minv[3][3]) {
-  std::vector<Rows> R(V);
-  build_rows(V, P, O, w, X0, s, R.data());
-  return solve_rows(V, R.data(), w, x, Minv);
-}
-
 // The re-weighted solve of one pixel (consensus_irls) on its rows R (built with w_in): wp the
 // last solve's weights (written), Y (V - 1, 3) the views' points on the reference ray. Returns
 // the last solve's success; x and Minv are its solution and inverse.
@@ -332,15 +324,6 @@ inline bool irls_rows(int V, const Rows* R, const float* w_in, float* wp, const 
     good = solve_rows(V, R, wp, x, Minv);
   }
   return good;
-}
-
-inline bool irls_pixel(int V, const float* P, const float* Op, const float* w_in, float* wp,
-                       const float X0f[3], float s, const float* Y, float scale, int iters,
-                       double x[3], double Minv[3][3]) {
-  const double X[3] = {X0f[0], X0f[1], X0f[2]};
-  std::vector<Rows> R(V);
-  build_rows(V, P, Op, w_in, X, s, R.data());
-  return irls_rows(V, R.data(), w_in, wp, X0f, s, Y, scale, iters, x, Minv);
 }
 
 // Reverse mode of a successful solve on rows R (x, Minv from solve_rows with the weights wp):
@@ -394,14 +377,6 @@ inline void solve_backward_rows(int V, const Rows* Rs, const float* Op, const fl
       out[4 * i + 3] += gPc[i][3];
     }
   }
-}
-
-inline void solve_backward_pixel(int V, const float* P, const float* Op, const float* wp,
-                                 const double X[3], double s, const double x[3],
-                                 const double Minv[3][3], const double g_x[3], float* gOp) {
-  std::vector<Rows> R(V);
-  build_rows(V, P, Op, wp, X, s, R.data());
-  solve_backward_rows(V, R.data(), Op, wp, X, s, x, Minv, g_x, gOp);
 }
 
 }  // namespace tggc
