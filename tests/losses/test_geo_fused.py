@@ -31,6 +31,14 @@ def _pair(W=48, H=36, skew=0.0):
     return ref, nb, D.float(), Dn.float()
 
 
+def _pixels(n: int = 500, W: int = 48, H: int = 36) -> torch.Tensor:
+    """(n, 2) random (col, row) pixels of a ``_pair`` reference, repeats allowed."""
+    g = torch.Generator().manual_seed(2)
+    return torch.stack(
+        [torch.randint(0, W, (n,), generator=g), torch.randint(0, H, (n,), generator=g)], -1
+    )
+
+
 def _run(fused, ref, nb, D, Dn, pixels, keep=None, seed=1):
     D, Dn = D.clone().requires_grad_(), Dn.clone().requires_grad_()
     err, valid = forward_backward(ref, D, nb, Dn, pixels=pixels, fused=fused)
@@ -44,13 +52,7 @@ def _run(fused, ref, nb, D, Dn, pixels, keep=None, seed=1):
 @pytest.mark.parametrize("use_pixels,skew", [(False, 0.0), (False, 1.5), (True, 0.0), (True, 1.5)])
 def test_fused_forward_backward_matches_pytorch(use_pixels, skew):
     ref, nb, D, Dn = _pair(skew=skew)
-    pix = None
-    if use_pixels:
-        g = torch.Generator().manual_seed(2)
-        pix = torch.stack(
-            [torch.randint(0, 48, (500,), generator=g), torch.randint(0, 36, (500,), generator=g)],
-            -1,
-        )
+    pix = _pixels() if use_pixels else None
     e0, v0, _, _ = _run(False, ref, nb, D, Dn, pix)
     keep = e0 > 1e-3
     e0, v0, gD0, gDn0 = _run(False, ref, nb, D, Dn, pix, keep)
@@ -79,13 +81,7 @@ def test_fused_pose_gradients_match_pytorch(use_pixels):
     """Both poses under trained increments (a moved reference too: every term of the relative
     pose is exercised): the kernel's gradients to them are the definition's."""
     ref, nb, D, Dn = _pair(skew=1.5)
-    pix = None
-    if use_pixels:
-        g = torch.Generator().manual_seed(2)
-        pix = torch.stack(
-            [torch.randint(0, 48, (500,), generator=g), torch.randint(0, 36, (500,), generator=g)],
-            -1,
-        )
+    pix = _pixels() if use_pixels else None
     base = torch.tensor([[0.03, -0.02, 0.01, 0.05, 0.02, -0.04], [0.01, 0.02, -0.01, 0, 0, 0]])
     out = []
     for fused in (False, True):

@@ -33,8 +33,11 @@ def scene():
     return cams, ref, maps
 
 
-def _run(scene, fused, pixels=None, **kw):
-    cams, ref, maps = scene
+def _run(scene, fused, pixels=None, cams=None, **kw):
+    """Loss, info and the gradients to the reference depth and the live neighbour maps;
+    ``cams`` (indexable by view) replaces the scene's cameras."""
+    scene_cams, ref, maps = scene
+    cams = scene_cams if cams is None else cams
     d = ref.clone().requires_grad_(True)
     live = {j: maps[j].clone().requires_grad_(True) for j in LIVE}
     nbd = [live.get(j, m) for j, m in enumerate(maps)]
@@ -169,7 +172,7 @@ def _run_posed(scene, fused, focal=False, **kw):
 
     from triags.model.poses import se3_exp
 
-    cams, ref, maps = scene
+    cams = scene[0]
     ids = [REF, *NBS]
     g = torch.Generator().manual_seed(5)
     xi = (1e-3 * torch.randn(len(ids), 6, generator=g)).requires_grad_(True)
@@ -181,22 +184,8 @@ def _run_posed(scene, fused, focal=False, **kw):
         if focal:
             K = K * torch.stack([lf.exp(), lf.exp(), torch.ones(())])[:, None]
         posed[j] = replace(c, viewmat=se3_exp(xi[i]) @ c.viewmat.float(), K=K)
-    d = ref.clone().requires_grad_(True)
-    live = {j: maps[j].clone().requires_grad_(True) for j in LIVE}
-    nbd = [live.get(j, m) for j, m in enumerate(maps)]
-    loss, info = tggc_loss(
-        posed[REF],
-        d,
-        [posed[j] for j in NBS],
-        nbd,
-        extent=EXTENT,
-        cfg=TGGCConfig(n_pixels=3000, **kw),
-        sigma=0.01,
-        generator=torch.Generator().manual_seed(0),
-        fused=fused,
-    )
-    loss.backward()
-    return loss.detach(), info, d.grad, [live[j].grad for j in LIVE], xi.grad
+    loss, info, gd, gm = _run(scene, fused, cams=posed, **kw)
+    return loss, info, gd, gm, xi.grad
 
 
 @pytest.mark.parametrize(
