@@ -52,14 +52,11 @@ def check(scene_dir: Path, stds, radii, n_views: int, per_view: int, seed: int) 
         mask = mask[..., 0] if mask.ndim == 3 else mask
         if truth.shape != (cam.height, cam.width):
             raise SystemExit(f"{scene_dir}: depth {truth.shape} is not the view's size")
-        uv, z = I.project(pts, cam.K.double(), cam.viewmat.double())
-        uv, z = uv.numpy(), z.numpy()
-        seen = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width)
-        seen &= (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
-        if seen.sum() < 2:
+        seen = I.seen_points(cam, pts)
+        if seen is None:
             continue
-        lo, hi = np.percentile(z[seen], [2, 98])
-        ix, iy = I._unseeded_pixels(cam, uv[seen], per_view, rng)
+        uv_seen, lo, hi = seen
+        ix, iy = I._unseeded_pixels(cam, uv_seen, per_view, rng)
         bg = ~mask[iy, ix] & (truth[iy, ix] > 0)  # background the truth has a depth for
         ix, iy = ix[bg], iy[bg]
         nbs = [cams[j] for j in I._neighbours(cams, i, 4)]

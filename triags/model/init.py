@@ -30,7 +30,7 @@ import torch.nn.functional as F
 
 from ..cameras import backproject_depth, pixel_rays, project
 
-__all__ = ["ray_points", "sweep_depths", "distinct_peaks", "MIN_STD"]
+__all__ = ["ray_points", "seen_points", "sweep_depths", "distinct_peaks", "MIN_STD"]
 
 PLACEMENTS = ("sweep", "uniform")
 # Grey-level std (images in [0, 1]) a swept patch needs. 0.02 left a weakly textured ground
@@ -198,19 +198,16 @@ def ray_points(
     for i, (cam, m) in enumerate(zip(cams, per)):
         if m == 0:
             continue
-        uv, z = project(P, cam.K.double().cpu(), cam.viewmat.double().cpu())
-        uv, z = uv.numpy(), z.numpy()
-        seen = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width)
-        seen &= (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
-        if seen.sum() < 2:
+        seen = seen_points(cam, P)
+        if seen is None:
             continue
-        lo, hi = np.percentile(z[seen], [2, 98])
+        uv_seen, lo, hi = seen
         if placement == "uniform":
             ix = rng.integers(0, cam.width, m)
             iy = rng.integers(0, cam.height, m)
             d = rng.uniform(lo, far * hi, m)
         else:
-            ix, iy = _unseeded_pixels(cam, uv[seen], 4 * m, rng)
+            ix, iy = _unseeded_pixels(cam, uv_seen, 4 * m, rng)
             nbs = [cams[j] for j in _neighbours(cams, i, k)]
             depths, score, std = sweep_depths(cam, nbs, grey, ix, iy, lo, far * hi, n_depths)
             ok, best = distinct_peaks(score, std, min_std, min_ncc, min_margin)
@@ -223,6 +220,20 @@ def ray_points(
     if not xyz:
         return np.zeros((0, 3)), np.zeros((0, 3))
     return np.concatenate(xyz), np.concatenate(rgb).astype(np.float64)
+
+
+def seen_points(cam, P: torch.Tensor):
+    """``(uv (S, 2), lo, hi)``: the pixels of the SfM points ``P`` (float64) inside ``cam`` and
+    the 2nd / 98th percentile of their depths (the range a view's ray points are swept over);
+    None when fewer than two project into it."""
+    uv, z = project(P, cam.K.double().cpu(), cam.viewmat.double().cpu())
+    uv, z = uv.numpy(), z.numpy()
+    seen = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width)
+    seen &= (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
+    if seen.sum() < 2:
+        return None
+    lo, hi = np.percentile(z[seen], [2, 98])
+    return uv[seen], lo, hi
 
 
 def _unseeded_pixels(cam, uv_sfm: np.ndarray, m: int, rng: np.random.Generator):
