@@ -201,3 +201,69 @@ def test_region_one_keeps_every_pixel():
         cpu=True,
     )
     assert cpu_terms.region == MultiViewConfig().cpu_region < 1.0
+
+
+def test_spread_gate_keeps_two_layer_pixels_out_of_the_consensus():
+    """``tggc.spread_max_rel``: where a view's median and expected depths disagree (a layer in
+    front of the surface), that pixel neither enters the depth cache nor draws the pull as a
+    reference, and a median-only neighbour render is masked by its view's cached map. With
+    ``spread_behind_only`` a median in front of the expected depth is trusted."""
+    cams = ring_cameras(n=6, spread_deg=25.0, width=48, height=36, f=48.0)
+    behind = (slice(10, 26), slice(14, 34))  # the median 2% behind the expected depth
+    ahead = (slice(28, 34), slice(4, 44))  # the median 2% in front of it
+
+    def layered(cam, scale=1.0, median_only=False):
+        r = render(cam, scale)
+        if median_only:
+            return SimpleNamespace(median_depth=r.median_depth, depth=None, normal=None)
+        exp = r.median_depth.detach().clone()
+        exp[behind] *= 0.98  # the expected depth of a semi-transparent layer in front
+        exp[ahead] *= 1.02
+        return SimpleNamespace(median_depth=r.median_depth, depth=exp, normal=r.normal)
+
+    def clean(t, fill=1.0):
+        """``t`` with the two-layer blocks set to ``fill``."""
+        t = t.clone()
+        t[behind] = t[ahead] = fill
+        return t
+
+    grads = {}
+    for tau, side in ((0.0, False), (0.005, False), (0.005, True)):
+        gen = torch.Generator().manual_seed(0)
+        terms = MultiViewTerms(
+            MultiViewConfig(enabled=False),
+            TGGCConfig(
+                enabled=True, k=4, n_pixels=4096, spread_max_rel=tau, spread_behind_only=side
+            ),
+            extent=3.0,
+            iterations=20,
+            start_step=10,
+        )
+        state = terms.initialize_state(cams)
+        for s, c in enumerate(cams, start=1):
+            terms.observe(state, s, s - 1, layered(c))
+        cached = state.cache.get(0)
+        assert (clean(cached) > 0).all()
+        assert (cached[behind] == 0).all() == (tau > 0)
+        assert (cached[ahead] == 0).all() == (tau > 0 and not side)
+        assert (cached[ahead] > 0).all() == (tau == 0 or side)
+        ref = layered(cams[2], scale=1.02)
+        terms.observe(state, 11, 2, ref)
+        j = terms.pick_neighbor(state, 11, 2, gen)
+        nb = layered(cams[j], median_only=True)
+        loss, log = terms(state, 11, cams, 2, ref, j, nb, image(cams[2]), image(cams[j]), gen)
+        loss.backward()
+        g = ref.median_depth.grad[..., 0].abs()
+        grads[tau, side] = (
+            g[behind].sum().item(),
+            g[ahead].sum().item(),
+            clean(g, 0.0).sum().item(),
+        )
+        # the median-only neighbour's map is masked where its cached map says so
+        masked = terms.reliable_depth(nb, state.cache.get(j))
+        assert (masked[behind] == 0).all() == (tau > 0)
+        assert (clean(masked) > 0).all()
+    (b0, a0, c0), (b1, a1, c1), (b2, a2, c2) = grads.values()
+    assert b0 > 0 and a0 > 0 and b1 == 0.0 and a1 == 0.0  # gated pixels draw no pull
+    assert b2 == 0.0 and a2 > 0.5 * a0  # one-sided: the median in front still does
+    assert min(c1, c2) > 0.5 * c0  # the single-layer pixels keep theirs

@@ -141,7 +141,25 @@ class MultiViewTerms:
         """Cache the reference view's render (TGGC reads it when the view is a neighbour), with
         the pose it was rendered with (``viewmat``) when the poses move."""
         if self.tggc.enabled:
-            state.cache.update(view, render.median_depth, step, viewmat)
+            state.cache.update(view, self.reliable_depth(render), step, viewmat)
+
+    def reliable_depth(self, render, like: torch.Tensor | None = None) -> torch.Tensor:
+        """The render's median depth with the pixels ``tggc.spread_max_rel`` distrusts set to
+        0 (the consensus reads 0 as no surface). A median-only render has no expected depth:
+        ``like`` (the view's cached map from its last full render) then says which pixels."""
+        D = render.median_depth
+        tau = float(self.tggc.spread_max_rel)
+        if tau <= 0:
+            return D
+        if render.depth is not None:
+            med, exp = D.detach(), render.depth.detach()
+            gap = med - exp if self.tggc.spread_behind_only else (med - exp).abs()
+            keep = gap <= tau * med
+        elif like is not None:
+            keep = like.reshape(D.shape).to(D.device) > 0
+        else:
+            return D
+        return torch.where(keep, D, torch.zeros_like(D))
 
     def tggc_views(self, state: MultiViewState, view: int, nb: int) -> list[int]:
         """The neighbours TGGC triangulates ``view`` from when ``nb`` is the rendered one."""
@@ -254,8 +272,11 @@ class MultiViewTerms:
         neighbour may then be rendered only where they reach, so its map is not cached."""
         cam, nb_cam = cameras[view], cameras[nb]
         state.tggc_loss = None
-        if self.tggc.enabled and pixels is None:
-            state.cache.update(nb, nb_render.median_depth, step, nb_cam.viewmat)
+        nb_depth = None
+        if self.tggc.enabled:
+            nb_depth = self.reliable_depth(nb_render, state.cache.get(nb))
+            if pixels is None:
+                state.cache.update(nb, nb_depth, step, nb_cam.viewmat)
         total = render.median_depth.sum() * 0.0
         terms = {}
         t1 = time.perf_counter()
@@ -280,18 +301,23 @@ class MultiViewTerms:
         if self.tggc_active(step):
             tg = self.tggc
             ids = self.tggc_views(state, view, nb)
-            kept, depths = state.cache.gather(ids, live={nb: nb_render.median_depth})
+            kept, depths = state.cache.gather(ids, live={nb: nb_depth})
             sigma = tggc_sigma(tg, step, self.iterations, self.extent, self.start_step)
             if self.cpu and tg.n_pixels > tg.cpu_n_pixels:
                 tg = replace(tg, n_pixels=tg.cpu_n_pixels)
+            ref_depth = self.reliable_depth(render)
             tg_pix = None
             if pixels is not None:
+                cand = pixels
+                if tg.spread_max_rel > 0:  # the distrusted reference pixels are not drawn
+                    D = ref_depth.detach().reshape(ref_depth.shape[0], ref_depth.shape[1])
+                    cand = pixels[D[pixels[:, 1], pixels[:, 0]] > 0]
                 g = self._sampler(state, generator)
-                sel = torch.randperm(len(pixels), generator=g)[: tg.n_pixels]
-                tg_pix = pixels[sel.to(pixels.device)]
+                sel = torch.randperm(len(cand), generator=g)[: tg.n_pixels]
+                tg_pix = cand[sel.to(cand.device)]
             loss, info = tggc_loss(
                 cam,
-                render.median_depth,
+                ref_depth,
                 [self._observer(state, cameras, u, nb) for u in kept],
                 depths,
                 extent=self.extent,

@@ -90,6 +90,16 @@ class TGGCConfig:
     """Neighbour depth samples whose bilinear taps differ by more than this are dropped."""
     min_views: int = 1
     """Valid neighbours a pixel needs to count."""
+    spread_max_rel: float = 0.0
+    """Depth reliability gate (0: off). A view's pixel whose median and expected depths differ
+    by more than this fraction of the median takes no part in the consensus, neither as a
+    reference pixel nor as a neighbour's observation: its ray crosses more than one layer
+    (typically a thin semi-transparent population in front of the surface), and a consensus
+    built from such depths spreads that layer's bias into the views that were right
+    (docs/method.md, "Where the consensus is trusted")."""
+    spread_behind_only: bool = False
+    """With ``spread_max_rel``: distrust only the pixels whose median lies behind their expected
+    depth (mass in front of the median's surface); a median in front of the mass is kept."""
     solver: str = "normal"
     """``normal`` (h4 = 1, closed-form 3x3), ``eigh`` (4x4 normal matrix) or ``svd`` (full A)."""
     solve_dtype: str = "float64"

@@ -545,7 +545,8 @@ class Trainer:
             # again (no gradient, as a cached map) so that map and pose agree
             for u in terms.stale_views(state, step, i, j, cams):
                 with torch.no_grad():
-                    d = self.render(cams[u], geometry_only=True, median_only=True).median_depth
+                    r = self.render(cams[u], geometry_only=True, median_only=True)
+                d = terms.reliable_depth(r, state.cache.get(u))
                 state.cache.update(u, d, step, cams[u].viewmat)
                 state.rerendered += 1
         self.timing_mv_render += time.perf_counter() - t0
