@@ -267,3 +267,50 @@ def test_spread_gate_keeps_two_layer_pixels_out_of_the_consensus():
     assert b0 > 0 and a0 > 0 and b1 == 0.0 and a1 == 0.0  # gated pixels draw no pull
     assert b2 == 0.0 and a2 > 0.5 * a0  # one-sided: the median in front still does
     assert min(c1, c2) > 0.5 * c0  # the single-layer pixels keep theirs
+
+
+def test_spread_gate_filters_the_region_pixels_too():
+    """The CPU path passes the region's pixels: the distrusted ones are not drawn from them, so
+    the budget of ``n_pixels`` goes to pixels that count (1000 of the 1408 trusted ones)."""
+    cams = ring_cameras(n=6, spread_deg=25.0, width=48, height=36, f=48.0)
+    block = (slice(10, 26), slice(14, 34))
+
+    def layered(cam, scale=1.0):
+        r = render(cam, scale)
+        exp = r.median_depth.detach().clone()
+        exp[block] *= 0.98
+        return SimpleNamespace(median_depth=r.median_depth, depth=exp, normal=r.normal)
+
+    terms = MultiViewTerms(
+        MultiViewConfig(enabled=False),
+        TGGCConfig(enabled=True, k=4, n_pixels=1000, spread_max_rel=0.005),
+        extent=3.0,
+        iterations=20,
+        start_step=10,
+    )
+    state = terms.initialize_state(cams)
+    for s, c in enumerate(cams, start=1):
+        terms.observe(state, s, s - 1, layered(c))
+    gen = torch.Generator().manual_seed(0)
+    ref = layered(cams[2], scale=1.02)
+    terms.observe(state, 11, 2, ref)
+    j = terms.pick_neighbor(state, 11, 2, gen)
+    rows, cols = torch.meshgrid(torch.arange(36), torch.arange(48), indexing="ij")
+    pix = torch.stack([cols.reshape(-1), rows.reshape(-1)], -1)
+    loss, log = terms(
+        state,
+        11,
+        cams,
+        2,
+        ref,
+        j,
+        layered(cams[j]),
+        image(cams[2]),
+        image(cams[j]),
+        gen,
+        pixels=pix,
+    )
+    loss.backward()
+    g = ref.median_depth.grad[..., 0].abs()
+    assert g[block].sum() == 0.0 and g.sum() > 0
+    assert log["tggc_valid"] > 900

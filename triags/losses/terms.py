@@ -30,7 +30,7 @@ from pathlib import Path
 import torch
 
 from ..render import sample_pixels
-from .multiview import MultiViewConfig, multiview_losses, neighbor_footprint, to_gray
+from .multiview import MultiViewConfig, _hw, multiview_losses, neighbor_footprint, to_gray
 from .neighbors import save_neighbors, select_neighbors
 from .triangulation import (
     DepthCache,
@@ -310,7 +310,7 @@ class MultiViewTerms:
             if pixels is not None:
                 cand = pixels
                 if tg.spread_max_rel > 0:  # the distrusted reference pixels are not drawn
-                    D = ref_depth.detach().reshape(ref_depth.shape[0], ref_depth.shape[1])
+                    D = _hw(ref_depth.detach())
                     cand = pixels[D[pixels[:, 1], pixels[:, 0]] > 0]
                 g = self._sampler(state, generator)
                 sel = torch.randperm(len(cand), generator=g)[: tg.n_pixels]
