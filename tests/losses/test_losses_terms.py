@@ -314,3 +314,11 @@ def test_spread_gate_filters_the_region_pixels_too():
     g = ref.median_depth.grad[..., 0].abs()
     assert g[block].sum() == 0.0 and g.sum() > 0
     assert log["tggc_valid"] > 900
+
+
+@pytest.mark.parametrize("bad", ["abc", -0.01, float("nan"), True])
+def test_a_bad_spread_gate_is_a_config_error(bad):
+    from triags.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="spread_max_rel"):
+        TGGCConfig.from_dict({"enabled": True, "spread_max_rel": bad})

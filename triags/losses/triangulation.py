@@ -147,6 +147,11 @@ class TGGCConfig:
             raise ConfigError(
                 f"tggc.stale_cache must be reproject, rerender or keep, got {self.stale_cache!r}"
             )
+        tau = self.spread_max_rel
+        if isinstance(tau, bool) or not isinstance(tau, (int, float)) or not 0 <= tau < math.inf:
+            raise ConfigError(
+                f"tggc.spread_max_rel must be a number >= 0 (0: off), got {self.spread_max_rel!r}"
+            )
         if self.k < 1 or self.n_pixels < 1:
             raise ConfigError(
                 f"tggc.k and tggc.n_pixels must be >= 1, got {self.k}, {self.n_pixels}"
