@@ -5,7 +5,7 @@ import numpy as np
 from tests.helpers.cameras import sphere_cameras
 from tests.helpers.sphere import sphere_hits
 from triags.cameras import Camera
-from triags.mesh.tsdf import clean_mesh, fuse, mesh_bounds
+from triags.mesh.tsdf import canonical_order, clean_mesh, fuse, mesh_bounds
 
 R_SPHERE = 0.5
 W, H, F = 96, 72, 90.0
@@ -96,3 +96,44 @@ def test_contracted_tsdf_finds_the_sphere_and_round_trips_contraction():
     assert len(mesh.triangles) > 500
     assert abs(np.median(r) - R_SPHERE) < 0.25 * vox
     assert np.percentile(np.abs(r - R_SPHERE), 95) < vox
+
+
+def _triangle_set(mesh) -> set:
+    """Each triangle as its three corner positions, rotated to start at the smallest corner:
+    the surface and its orientation, independent of any indexing."""
+    v, f = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+    out = set()
+    for tri in v[f]:
+        corners = [tuple(p) for p in tri]
+        k = corners.index(min(corners))
+        out.add(tuple(corners[k:] + corners[:k]))
+    return out
+
+
+def test_fused_mesh_order_does_not_depend_on_how_it_was_indexed():
+    import open3d as o3d
+
+    cams = _cameras(n=12)
+    params = mesh_bounds(cams, center=[0, 0, 0], object_radius=R_SPHERE, resolution=48)
+    mesh = fuse([(c, _sphere_depth(c), np.full((H, W, 3), 0.25)) for c in cams], params)
+    v, f = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+    assert len(f) > 500
+    # the order a multi-threaded hash map might hand out: vertices shuffled, triangles shuffled
+    # and each rotated
+    rng = np.random.default_rng(3)
+    perm = rng.permutation(len(v))
+    inv = np.empty_like(perm)
+    inv[perm] = np.arange(len(perm))
+    g = inv[f][rng.permutation(len(f))]
+    g = np.take_along_axis(g, (rng.integers(0, 3, len(g))[:, None] + np.arange(3)) % 3, 1)
+    shuffled = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(v[perm]), o3d.utility.Vector3iVector(g.astype(np.int32))
+    )
+    shuffled.vertex_colors = o3d.utility.Vector3dVector(np.asarray(mesh.vertex_colors)[perm])
+    again = canonical_order(shuffled)
+    assert np.array_equal(np.asarray(again.vertices), v)
+    assert np.array_equal(np.asarray(again.triangles), f)
+    assert np.array_equal(np.asarray(again.vertex_colors), np.asarray(mesh.vertex_colors))
+    assert _triangle_set(again) == _triangle_set(mesh)
+    # sorted: the vertices by x, then y, then z
+    assert np.all(np.diff(v[:, 0]) >= 0)

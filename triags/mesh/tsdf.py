@@ -27,6 +27,7 @@ __all__ = [
     "TSDFParams",
     "mesh_bounds",
     "fuse",
+    "canonical_order",
     "clean_mesh",
     "crop_to_sphere",
     "contract",
@@ -186,7 +187,36 @@ def fuse(
         mesh.vertex_colors = o3d.utility.Vector3dVector(
             np.clip(np.asarray(mesh.vertex_colors), 0.0, 1.0)
         )
-    return mesh
+    return canonical_order(mesh)
+
+
+def canonical_order(mesh: o3d.geometry.TriangleMesh) -> o3d.geometry.TriangleMesh:
+    """The same surface with its vertices sorted by position and its triangles sorted.
+
+    The voxel block grid's hash map is filled by several threads, so the order in which it hands
+    out blocks, and with it the order of the extracted vertices and triangles, changes from run
+    to run while the geometry does not. Whatever samples a mesh by index afterwards (scoring,
+    cleaning) then differs too; a fixed order makes the same depths give the same file.
+    """
+    V = np.asarray(mesh.vertices)
+    F = np.asarray(mesh.triangles)
+    if len(V) == 0:
+        return mesh
+    order = np.lexsort(V.T[::-1])  # x, then y, then z
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    F = rank[F]
+    # start each triangle at its smallest index (a rotation keeps its orientation), then sort
+    F = np.take_along_axis(F, (np.argmin(F, 1)[:, None] + np.arange(3)) % 3, 1)
+    F = F[np.lexsort(F.T[::-1])]
+    out = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(V[order]), o3d.utility.Vector3iVector(F.astype(np.int32))
+    )
+    if mesh.has_vertex_colors():
+        out.vertex_colors = o3d.utility.Vector3dVector(np.asarray(mesh.vertex_colors)[order])
+    if mesh.has_vertex_normals():
+        out.vertex_normals = o3d.utility.Vector3dVector(np.asarray(mesh.vertex_normals)[order])
+    return out
 
 
 def _grid(attrs, dtypes, chans, params: TSDFParams, block_res: int, depth: np.ndarray):
