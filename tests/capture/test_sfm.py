@@ -44,7 +44,9 @@ def synthetic(tmp_path_factory):
     gt = make_scene(root / "gt", width=320, height=240, seed=1, principal_offset=(0.0, 0.0))
     photos = root / "photos"
     shutil.copytree(gt / "images", photos)  # the renders alone: no poses, no points
-    res = process(photos, root / "scene", max_size=1600)
+    # one thread: COLMAP's multi-threaded matching and mapping are not repeatable (thread order
+    # moves the poses by ~1e-4, the points more), and the mesh-ratio test below would ride on it
+    res = process(photos, root / "scene", max_size=1600, sfm=SfMOptions(threads=1))
     return root, gt, res
 
 

@@ -64,9 +64,10 @@ class SfMOptions:
     fallback: bool = True
     """try the other mapper when the first registers under ``min_registered``."""
     seed: int = 0
-    """random seed of RANSAC and the mappers (reproducible poses)."""
+    """random seed of RANSAC and the mappers."""
     threads: int = -1
-    """CPU threads (-1: all)."""
+    """CPU threads (-1: all). Only ``threads=1`` repeats a run exactly: with more, COLMAP's
+    thread order moves the poses slightly (~1e-4 in the camera matrices) from run to run."""
 
     def validate(self) -> None:
         for name, value, choices in (
