@@ -305,3 +305,25 @@ def test_bad_shapes_and_backends():
         rasterize(means, quats, scales, opac, colors, vm, K, 40, 30, backend="cuda")
     with pytest.raises(BackendError, match="unknown backend"):
         rasterize(means, quats, scales, opac, colors, vm, K, 40, 30, backend="gpu")
+
+
+def test_check_finite_off_skips_only_the_value_scans():
+    means, quats, scales, opac, colors = _scene(5, 0)
+    vm = look_at([0, -3, 0], [0, 0, 0]).float()
+    K = torch.tensor([[50.0, 0, 20], [0, 50.0, 15], [0, 0, 1]])
+    good = rasterize(means, quats, scales, opac, colors, vm, K, 40, 30, backend="reference")
+    again = rasterize(
+        means, quats, scales, opac, colors, vm, K, 40, 30, backend="reference", check_finite=False
+    )
+    assert torch.equal(good.color, again.color)
+    bad = means.clone()
+    bad[0, 0] = float("nan")
+    with pytest.raises(ValueError, match="means"):
+        rasterize(bad, quats, scales, opac, colors, vm, K, 40, 30, backend="reference")
+    # the caller vouched for the values: no scan, a NaN goes through (it renders, unchecked)
+    rasterize(
+        bad, quats, scales, opac, colors, vm, K, 40, 30, backend="reference", check_finite=False
+    )
+    # shapes are still checked
+    with pytest.raises(ValueError, match="quats"):
+        rasterize(means, quats[:, :3], scales, opac, colors, vm, K, 40, 30, check_finite=False)

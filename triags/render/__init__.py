@@ -94,7 +94,7 @@ def _tensors(colors) -> tuple:
     return tuple(colors) if isinstance(colors, (tuple, list)) else (colors,)
 
 
-def _check(name, t, shape):
+def _check(name, t, shape, finite=True):
     if not isinstance(t, torch.Tensor):
         raise ValueError(f"rasterize: {name} must be a torch.Tensor, got {type(t).__name__}")
     if t.dim() != len(shape) or any(s is not None and s != d for s, d in zip(shape, t.shape)):
@@ -104,7 +104,7 @@ def _check(name, t, shape):
         raise ValueError(f"rasterize: {name} must be a floating-point tensor, got {t.dtype}")
     # one reduction instead of an elementwise test (this runs every training step): the sum is
     # finite whenever every element is, and only then is the exact test needed to be sure
-    if not torch.isfinite(t.detach().sum()) and not torch.isfinite(t).all():
+    if finite and not torch.isfinite(t.detach().sum()) and not torch.isfinite(t).all():
         raise ValueError(f"rasterize: {name} contains NaN or infinite values")
 
 
@@ -124,16 +124,18 @@ def _validate(
     near_plane,
     far_plane,
     kernel_size,
+    check_finite=True,
 ):
-    _check("means", means, (None, 3))
+    f = check_finite
+    _check("means", means, (None, 3), f)
     N = means.shape[0]
-    _check("quats", quats, (N, 4))
-    _check("scales", scales, (N, 3))
+    _check("quats", quats, (N, 4), f)
+    _check("scales", scales, (N, 3), f)
     if opacities.dim() == 2 and opacities.shape[1:] == (1,):
         opacities = opacities[:, 0]
-    _check("opacities", opacities, (N,))
+    _check("opacities", opacities, (N,), f)
     if sh_degree is None:
-        _check("colors", colors, (N, None))
+        _check("colors", colors, (N, None), f)
         C = colors.shape[1]
     else:
         if isinstance(colors, (tuple, list)):
@@ -142,11 +144,11 @@ def _validate(
                     "rasterize: SH colors must be one (N, K, 3) tensor or the pair "
                     f"(DC (N, 1, 3), rest (N, K-1, 3)), got {len(colors)} tensors"
                 )
-            _check("colors[0] (SH DC)", colors[0], (N, 1, 3))
-            _check("colors[1] (SH rest)", colors[1], (N, None, 3))
+            _check("colors[0] (SH DC)", colors[0], (N, 1, 3), f)
+            _check("colors[1] (SH rest)", colors[1], (N, None, 3), f)
             K_sh = 1 + colors[1].shape[1]
         else:
-            _check("colors", colors, (N, None, 3))
+            _check("colors", colors, (N, None, 3), f)
             K_sh = colors.shape[1]
         if not 0 <= int(sh_degree) <= 3 or (int(sh_degree) + 1) ** 2 > K_sh:
             raise ValueError(
@@ -165,8 +167,8 @@ def _validate(
     if filter_3d is not None:
         if filter_3d.dim() == 2 and filter_3d.shape[1:] == (1,):
             filter_3d = filter_3d[:, 0]
-        _check("filter_3d", filter_3d, (N,))
-    if (scales <= 0).any():
+        _check("filter_3d", filter_3d, (N,), f)
+    if f and (scales <= 0).any():
         raise ValueError("rasterize: scales must be positive (linear, not log)")
     for name, val in (
         ("near_plane", near_plane),
@@ -243,6 +245,7 @@ def rasterize(
     tile_mask=None,
     median_only=False,
     pixel_mask=None,
+    check_finite=True,
 ) -> RenderResult:
     """Render N Gaussians into one pinhole view.
 
@@ -267,6 +270,10 @@ def rasterize(
             empty tile's (and send no gradient); implies the tiles holding them (and the
             ``tile_mask`` if one is given too). On the CPU backend the left-out pixels cost
             nothing. :func:`sample_pixels` builds one.
+        check_finite: False skips the NaN/inf and positive-scale scans of the N-sized inputs
+            (their shapes and dtypes are still checked): for a second render, in the same
+            step, of inputs that a first render has scanned (the multi-view terms' neighbour
+            view; the scans are ~1% of a training step).
     Returns:
         :class:`RenderResult`.
     Raises:
@@ -289,6 +296,7 @@ def rasterize(
         near_plane,
         far_plane,
         kernel_size,
+        check_finite,
     )
     backend = _pick_backend(backend, means.device)
     if tile_mask is not None:
@@ -450,11 +458,12 @@ def render_camera(
     tile_mask=None,
     median_only=False,
     pixel_mask=None,
+    check_finite=True,
 ) -> RenderResult:
     """Render Gaussians (``inputs``: :func:`rasterize`'s keyword arguments for them, as
     ``GaussianModel.render_inputs()`` gives) into a :class:`triags.cameras.Camera`, on the
     Gaussians' device. ``background`` (3,) or None; ``tile_mask``, ``median_only``,
-    ``pixel_mask`` as :func:`rasterize`."""
+    ``pixel_mask``, ``check_finite`` as :func:`rasterize`."""
     dev = inputs["means"].device
     bg = (
         None
@@ -473,4 +482,5 @@ def render_camera(
         tile_mask=tile_mask,
         median_only=median_only,
         pixel_mask=pixel_mask,
+        check_finite=check_finite,
     )

@@ -39,6 +39,7 @@ from ..outputs import write_text
 from ..render import render_camera
 from .checkpoint import load_latest, save_checkpoint
 from .config import TrainConfig, resolve_mask_mode, resolve_pose_gauge, resolve_pose_opt
+from .memory import keep_freed_memory
 
 __all__ = ["Trainer", "TrainingDiverged", "expon_lr"]
 
@@ -91,6 +92,7 @@ class Trainer:
         self.progress = progress
         self.device = torch.device(cfg.device)
         self._seed_everything(cfg.seed)
+        keep_freed_memory()  # freed step buffers stay mapped: no page faults for their reuse
 
         self.cameras = list(scene.train_cameras)
         self.extent = float(scene.extent)
@@ -417,6 +419,7 @@ class Trainer:
         median_only=False,
         pixel_mask=None,
         inputs=None,
+        check_finite=True,
     ):
         """Render one view with the current model (a ``triags.render.RenderResult``);
         ``tile_mask`` / ``pixel_mask`` render only those tiles / pixels
@@ -424,7 +427,8 @@ class Trainer:
         renders depth, normals and alpha with a constant black colour; ``median_only`` the
         median depth alone (the multi-view terms' neighbour views, whose median depth is all
         a loss reads); ``inputs``: the model's render inputs when the caller has them already
-        (``geometry_only`` then makes their geometry-only form)."""
+        (``geometry_only`` then makes their geometry-only form); ``check_finite`` as
+        ``triags.render.rasterize``."""
         if inputs is None:
             inputs = self.model.render_inputs(
                 sh_degree, use_filter_3d=self.cfg.filter_3d, geometry_only=geometry_only
@@ -440,6 +444,7 @@ class Trainer:
             tile_mask=tile_mask,
             median_only=median_only,
             pixel_mask=pixel_mask,
+            check_finite=check_finite,
         )
 
     def _next_camera(self):
@@ -539,6 +544,8 @@ class Trainer:
             geometry_only=True,
             median_only=True,
             inputs=self._step_inputs,  # one set of activations (and their backward) per step
+            # the main render of this step scanned these inputs already
+            check_finite=self._step_inputs is None,
         )
         if self.poses is not None:
             # tggc.stale_cache rerender: a cached neighbour whose pose has moved is rendered
