@@ -39,7 +39,9 @@ print((during.hblkhd - before.hblkhd) / 1e6, (after.fordblks - before.fordblks) 
 
 
 def _child(mode: str) -> tuple[float, float]:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
+    # the parent's allocator settings would decide the outcome: none of them here
+    drop = ("MALLOC_", "GLIBC_TUNABLES", "LD_PRELOAD", "TRIAGS_KEEP_FREED_MEMORY")
+    env = {k: v for k, v in os.environ.items() if not k.startswith(drop)}
     out = subprocess.run(
         [sys.executable, "-c", _CHILD, mode], capture_output=True, text=True, env=env
     )
@@ -55,8 +57,9 @@ def test_a_freed_step_buffer_stays_in_the_heap():
     # glibc's defaults: the 20 MB buffer is its own mapping, unmapped on free
     assert mapped >= 20.0 and kept < 1.0, (mapped, kept)
     mapped, kept = _child("keep")
-    # kept: it came from the heap, and its pages stay for the next step's buffers
-    assert mapped < 1.0 and kept >= 20.0, (mapped, kept)
+    # kept: it came from the heap, and its pages stay for the next step's buffers (the heap's
+    # free top before it may have covered part of it, hence not the full 20 MB)
+    assert mapped < 1.0 and kept >= 16.0, (mapped, kept)
 
 
 @pytest.mark.parametrize(

@@ -197,6 +197,8 @@ def canonical_order(mesh: o3d.geometry.TriangleMesh) -> o3d.geometry.TriangleMes
     out blocks, and with it the order of the extracted vertices and triangles, changes from run
     to run while the geometry does not. Whatever samples a mesh by index afterwards (scoring,
     cleaning) then differs too; a fixed order makes the same depths give the same file.
+    Vertex colours and normals follow their vertices; other attributes (triangle normals, UVs),
+    which fusion does not make, are dropped.
     """
     V = np.asarray(mesh.vertices)
     F = np.asarray(mesh.triangles)

@@ -9,15 +9,16 @@ memory kept ~20 (bench/RESULTS.md, "Training step, every method"; 0-5% of the st
 within this VM's run-to-run noise). Kept: a trim threshold of 1 GiB and a fixed mmap threshold
 at glibc's ceiling (32 MiB), set once per process when the first trainer starts.
 
-A ``MALLOC_TRIM_THRESHOLD_`` or ``MALLOC_MMAP_THRESHOLD_`` in the environment wins (glibc read
-it at start-up), ``TRIAGS_KEEP_FREED_MEMORY=0`` keeps glibc's defaults (a process that must
-give memory back between steps); other C libraries are left alone.
+Buffers above 32 MiB (a scene of millions of Gaussians has some) are still mapped per step.
+A ``MALLOC_TRIM_THRESHOLD_``, ``MALLOC_MMAP_THRESHOLD_`` or a ``GLIBC_TUNABLES`` malloc
+threshold in the environment wins (glibc read it at start-up); ``TRIAGS_KEEP_FREED_MEMORY=0``
+keeps glibc's defaults (a process that must give memory back between steps); other C
+libraries are left alone.
 """
 
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import logging
 import os
 import sys
@@ -27,6 +28,7 @@ log = logging.getLogger(__name__)
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
 TRIM_BYTES = 1 << 30
+DEFAULT_TRIM_BYTES = 128 << 10
 MMAP_BYTES = 32 << 20  # glibc refuses more on 64-bit (HEAP_MAX_SIZE / 2)
 
 _applied: bool | None = None
@@ -38,20 +40,32 @@ def keep_freed_memory() -> bool:
     if _applied is not None:
         return _applied
     _applied = False
-    if not sys.platform.startswith("linux"):
+    if not sys.platform.startswith("linux") or not _glibc():
         return False
     if any(k in os.environ for k in ("MALLOC_TRIM_THRESHOLD_", "MALLOC_MMAP_THRESHOLD_")):
+        return False
+    tunables = os.environ.get("GLIBC_TUNABLES", "")
+    if "malloc.trim_threshold" in tunables or "malloc.mmap_threshold" in tunables:
         return False
     if os.environ.get("TRIAGS_KEEP_FREED_MEMORY", "1").strip() in ("0", "false", "no", "off"):
         return False
     try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):  # musl and others: no mallopt
+        mallopt = ctypes.CDLL(None).mallopt  # the process's own C library
+    except (OSError, AttributeError):
         return False
     mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
-    ok = mallopt(_M_TRIM_THRESHOLD, TRIM_BYTES) == 1 and mallopt(_M_MMAP_THRESHOLD, MMAP_BYTES) == 1
-    if not ok:
-        log.debug("mallopt refused the thresholds; malloc keeps its defaults")
-    _applied = ok
-    return ok
+    if mallopt(_M_TRIM_THRESHOLD, TRIM_BYTES) != 1:
+        return False
+    if mallopt(_M_MMAP_THRESHOLD, MMAP_BYTES) != 1:  # both or neither
+        mallopt(_M_TRIM_THRESHOLD, DEFAULT_TRIM_BYTES)
+        log.debug("mallopt refused the mmap threshold; malloc keeps its defaults")
+        return False
+    _applied = True
+    return True
+
+
+def _glibc() -> bool:
+    try:
+        return bool(os.confstr("CS_GNU_LIBC_VERSION"))
+    except (ValueError, OSError, AttributeError):  # not glibc (musl has no such name)
+        return False
