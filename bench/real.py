@@ -3,8 +3,10 @@
     python bench/real.py                                  # every scene and method preset
     python bench/real.py --scenes sceaux_castle --methods radegs,triags --iterations 3000
 
-Scenes come from ``../shared/data/real`` (``--data``; see its README); the benchmark skips with
-a message when that folder is absent (a user's clone has none). For each photo folder (the fox's
+Scenes come from the folder ``--data`` names (default ``$TRIAGS_REAL_DATA``): one subfolder per
+capture (``fox/``, ``sceaux_castle/``, ``sacre_coeur/``, each with its ``images/``); the
+photographs are not in the repository, and the benchmark skips with a message when no such
+folder is given (a user's clone has none). For each photo folder (the fox's
 poses are discarded too) the first method runs ``triags run PHOTOS -o WORK/<scene>`` (structure
 from motion, then training), the other methods ``triags run WORK/<scene>/scene`` on the posed
 scene; ``fox_transforms`` is ``triags train`` on the fox's own published transforms
@@ -23,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import subprocess
 import sys
@@ -149,7 +152,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    ap.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "real"))
+    ap.add_argument("--data", default=os.environ.get("TRIAGS_REAL_DATA", ""))
     ap.add_argument("--scenes", default=",".join(SCENES))
     ap.add_argument("--methods", default=",".join(METHODS))
     ap.add_argument("--iterations", type=int, default=3000)
@@ -157,9 +160,10 @@ def main() -> int:
     ap.add_argument("--results", default=str(ROOT / "bench" / "results"))
     ap.add_argument("--fresh", action="store_true", help="delete earlier runs of these scenes")
     a = ap.parse_args()
-    data = Path(a.data)
-    if not data.is_dir():
-        print(f"bench/real.py: skipped: no real photographs at {data} (see the README's data note)")
+    data = Path(a.data) if a.data else None
+    if data is None or not data.is_dir():
+        where = f"at {data}" if data else "given (--data or TRIAGS_REAL_DATA)"
+        print(f"bench/real.py: skipped: no folder of real photographs {where}")
         return 0
     work, results = Path(a.work), Path(a.results)
     work.mkdir(parents=True, exist_ok=True)
