@@ -62,6 +62,36 @@ def test_fused_ncc_matches_pytorch(s_r, s_n, radius, off):
     assert rel < 1e-4, rel
 
 
+def test_ncc_backward_from_the_forwards_taps_equals_sampling_again():
+    """The forward's kept neighbour samples and derivatives give the backward bit for bit what
+    sampling the neighbour again gives, borders and far-off points included."""
+    from triags.native import cpu as kernels
+
+    W, H = 48, 40
+    ref, nb = _gray(H, W, 1), _gray(H, W, 2)
+    g = torch.Generator().manual_seed(3)
+    P = 300
+    uv = (
+        torch.stack(
+            [torch.randint(0, W, (P,), generator=g), torch.randint(0, H, (P,), generator=g)], -1
+        ).float()
+        + 0.5
+    )
+    Hm = _homographies(P, 4)
+    Hm[:5, 0, 2] += 1e4  # patches that land far outside the neighbour read padding only
+    w = torch.rand(P, generator=g)
+    s0 = kernels.ncc_forward(Hm, uv, ref, nb, 1.0, 1.0, 3)
+    s1, taps = kernels.ncc_forward(Hm, uv, ref, nb, 1.0, 1.0, 3, keep_taps=True)
+    assert taps.shape == (P, 3, 49)
+    assert torch.equal(s0, s1)
+    g0 = kernels.ncc_backward(Hm, uv, ref, nb, 1.0, 1.0, 3, w)
+    g1 = kernels.ncc_backward(Hm, uv, ref, nb, 1.0, 1.0, 3, w, taps)
+    assert g0.abs().max() > 0
+    assert torch.equal(g0, g1)
+    with pytest.raises(ValueError, match="taps"):
+        kernels.ncc_backward(Hm, uv, ref, nb, 1.0, 1.0, 3, w, taps[:, :2])
+
+
 def test_fused_ncc_term_gives_the_same_depth_and_normal_gradients(camera_pair):
     ref_cam, nb_cam, depth, normal = camera_pair
     W, H = ref_cam.width, ref_cam.height

@@ -316,17 +316,22 @@ class _FusedNCC(torch.autograd.Function):
         Hm, uv, ref_gray, nb_gray = (
             t.detach().to(torch.float32).contiguous() for t in (Hm, uv, ref_gray, nb_gray)
         )
-        ctx.save_for_backward(Hm, uv, ref_gray, nb_gray)
+        # the neighbour's samples are kept for the backward (12 bytes a patch pixel), which
+        # then does not sample the neighbour again
+        score, taps = kernels.ncc_forward(
+            Hm, uv, ref_gray, nb_gray, s_r, s_n, radius, keep_taps=True
+        )
+        ctx.save_for_backward(Hm, uv, ref_gray, nb_gray, taps)
         ctx.consts = (s_r, s_n, radius)
-        return kernels.ncc_forward(Hm, uv, ref_gray, nb_gray, s_r, s_n, radius)
+        return score
 
     @staticmethod
     def backward(ctx, g):
         from ..native import cpu as kernels
 
-        Hm, uv, ref_gray, nb_gray = ctx.saved_tensors
+        Hm, uv, ref_gray, nb_gray, taps = ctx.saved_tensors
         g_H = kernels.ncc_backward(
-            Hm, uv, ref_gray, nb_gray, *ctx.consts, g.to(torch.float32).contiguous()
+            Hm, uv, ref_gray, nb_gray, *ctx.consts, g.to(torch.float32).contiguous(), taps
         )
         return g_H, None, None, None, None, None, None
 

@@ -954,27 +954,39 @@ def _ncc_args(k, H, uv, ref_gray, nb_gray, s_r, s_n, radius):
     return (H, uv, ref_gray, nb_gray), args
 
 
-def ncc_forward(H, uv, ref_gray, nb_gray, s_r: float, s_n: float, radius: int):
+def ncc_forward(
+    H, uv, ref_gray, nb_gray, s_r: float, s_n: float, radius: int, keep_taps: bool = False
+):
     """PGSR's patch scores ``clamp(1 - cc^2, 0, 2)`` (P,): patches of side ``2 radius + 1``
     centred on ``uv (P, 2)`` (render pixels) of the reference grey image, warped into the
     neighbour's by ``H (P, 3, 3)`` (render pixels to render pixels); the grey images are
-    ``s_r`` / ``s_n`` times the render size."""
+    ``s_r`` / ``s_n`` times the render size. ``keep_taps``: also return the neighbour samples
+    and their image derivatives ``(P, 3, S)``, which spare :func:`ncc_backward` sampling the
+    neighbour again."""
     k = "native.cpu.ncc_forward"
     alive, args = _ncc_args(k, H, uv, ref_gray, nb_gray, s_r, s_n, radius)
     score = torch.empty(args[0])
-    _lib().ncc_forward(*args, score.data_ptr(), _nt())
+    side = 2 * int(radius) + 1
+    taps = torch.empty(args[0], 3, side * side) if keep_taps else None
+    _lib().ncc_forward(*args, score.data_ptr(), 0 if taps is None else taps.data_ptr(), _nt())
     del alive
-    return score
+    return (score, taps) if keep_taps else score
 
 
-def ncc_backward(H, uv, ref_gray, nb_gray, s_r: float, s_n: float, radius: int, g_score):
-    """dL/dH (P, 3, 3) of :func:`ncc_forward` from dL/d(score) (P,)."""
+def ncc_backward(H, uv, ref_gray, nb_gray, s_r: float, s_n: float, radius: int, g_score, taps=None):
+    """dL/dH (P, 3, 3) of :func:`ncc_forward` from dL/d(score) (P,); ``taps``: what the forward
+    kept with ``keep_taps`` (else the neighbour is sampled again)."""
     k = "native.cpu.ncc_backward"
     alive, args = _ncc_args(k, H, uv, ref_gray, nb_gray, s_r, s_n, radius)
     g_score = _f(k, "g_score", g_score, args[0])
+    side = 2 * int(radius) + 1
+    if taps is not None:
+        taps = _f(k, "taps", taps, args[0], 3, side * side)
     g_H = torch.empty_like(alive[0])
-    _lib().ncc_backward(*args, g_score.data_ptr(), g_H.data_ptr(), _nt())
-    del alive
+    _lib().ncc_backward(
+        *args, g_score.data_ptr(), 0 if taps is None else taps.data_ptr(), g_H.data_ptr(), _nt()
+    )
+    del alive, taps
     return g_H
 
 

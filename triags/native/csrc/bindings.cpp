@@ -241,16 +241,18 @@ static void tggc_loss_fused(int64_t Pn, int k, addr D, int W, addr pix, addr Kre
 }
 
 static void ncc_forward(int64_t Pn, addr H, addr uv, addr ref, int rw, int rh, addr nb, int nw,
-                        int nh, float s_r, float s_n, int radius, addr score, int nt) {
+                        int nh, float s_r, float s_n, int radius, addr score, addr taps,
+                        int nt) {
   triags::ncc_forward(Pn, P<float>(H), P<float>(uv), P<float>(ref), rw, rh, P<float>(nb), nw, nh,
-                      s_r, s_n, radius, P<float>(score), nt);
+                      s_r, s_n, radius, P<float>(score), P<float>(taps), nt);
 }
 
 static void ncc_backward(int64_t Pn, addr H, addr uv, addr ref, int rw, int rh, addr nb, int nw,
-                         int nh, float s_r, float s_n, int radius, addr g_score, addr g_H,
-                         int nt) {
+                         int nh, float s_r, float s_n, int radius, addr g_score, addr taps,
+                         addr g_H, int nt) {
   triags::ncc_backward(Pn, P<float>(H), P<float>(uv), P<float>(ref), rw, rh, P<float>(nb), nw,
-                       nh, s_r, s_n, radius, P<float>(g_score), P<float>(g_H), nt);
+                       nh, s_r, s_n, radius, P<float>(g_score), P<float>(taps), P<float>(g_H),
+                       nt);
 }
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {

@@ -92,13 +92,16 @@ void tggc_loss_fused(int64_t Pn, int k, const float* D, int W, const int64_t* pi
 // PGSR's NCC of homography-warped patches (ncc.cpp): P patches of side 2 radius + 1 centred on
 // uv (P, 2) render pixels; H (P, 3, 3) maps reference render pixels to neighbour render pixels;
 // the grey images are s_r / s_n times the render size. score (P) = clamp(1 - cc^2, 0, 2). The
-// backward maps g_score (P) to g_H (P, 3, 3).
+// backward maps g_score (P) to g_H (P, 3, 3). taps (P, 3, S), S = (2 radius + 1)^2, or null:
+// the forward writes each patch's neighbour samples and their x and y derivatives there, and a
+// backward given them reads them instead of sampling the neighbour again.
 void ncc_forward(int64_t P, const float* H, const float* uv, const float* ref_gray, int ref_w,
                  int ref_h, const float* nb_gray, int nb_w, int nb_h, float s_r, float s_n,
-                 int radius, float* score, int nthreads);
+                 int radius, float* score, float* taps, int nthreads);
 void ncc_backward(int64_t P, const float* H, const float* uv, const float* ref_gray, int ref_w,
                   int ref_h, const float* nb_gray, int nb_w, int nb_h, float s_r, float s_n,
-                  int radius, const float* g_score, float* g_H, int nthreads);
+                  int radius, const float* g_score, const float* taps, float* g_H,
+                  int nthreads);
 
 // PGSR's forward-backward reprojection error (geo.cpp): P reference pixels uv (P, 2) with depths
 // d (P) in the reference (K, V) against the neighbour's depth map Dn (Hn, Wn) (Kn, Vn):

@@ -56,51 +56,106 @@ constexpr float kHomEps = 1e-10f;  // added to the homogeneous w, as the PyTorch
 constexpr float kCCEps = 1e-8f;    // added to var_r * var_n
 constexpr int kMaxPatch = 15 * 15;
 
+// The patch's offsets in grey-image pixels, row-major (one flat loop over them vectorises).
+struct Offsets {
+  float ox[kMaxPatch], oy[kMaxPatch];
+  int r, S;
+  explicit Offsets(int radius) : r(radius), S((2 * radius + 1) * (2 * radius + 1)) {
+    int k = 0;
+    for (int oy_ = -r; oy_ <= r; ++oy_)
+      for (int ox_ = -r; ox_ <= r; ++ox_, ++k) {
+        ox[k] = (float)ox_;
+        oy[k] = (float)oy_;
+      }
+  }
+};
+
+// One patch's samples, as structure-of-arrays: the arithmetic runs as vector loops and only
+// the bilinear taps are scalar.
 struct Patch {
   float ref[kMaxPatch], nb[kMaxPatch];
-  float ph[kMaxPatch][2];  // the reference points in render pixels
-  float q[kMaxPatch][3];   // their homogeneous images in the neighbour
+  float px[kMaxPatch], py[kMaxPatch];              // the reference points in render pixels
+  float q0[kMaxPatch], q1[kMaxPatch], w[kMaxPatch];  // their homogeneous images in the neighbour
+  float x[kMaxPatch], y[kMaxPatch];  // where they are read in the neighbour's grey image
   float dx[kMaxPatch], dy[kMaxPatch];  // the neighbour image's derivatives there (backward)
 };
 
 // Samples of patch i; returns the raw score 1 - cc^2 and the sums the backward needs.
 inline float fill(int64_t i, const float* H, const float* uv, const Gray& ref, const Gray& nb,
-                  float s_r, float s_n, int r, Patch& pt, double* sums, bool grads) {
+                  float s_r, float s_n, const Offsets& off, Patch& pt, double* sums,
+                  bool grads, const float* taps_in, float* taps_out) {
   const float* h = H + 9 * i;
   const float u = uv[2 * i], v = uv[2 * i + 1];
+  const int S = off.S, r = off.r;
+  const float su = u * s_r, sv = v * s_r;
+  const float h0 = h[0], h1 = h[1], h2 = h[2], h3 = h[3], h4 = h[4], h5 = h[5], h6 = h[6],
+              h7 = h[7], h8 = h[8];
+#pragma omp simd
+  for (int k = 0; k < S; ++k) {
+    const float px = (su + off.ox[k]) / s_r, py = (sv + off.oy[k]) / s_r;
+    const float q0 = h0 * px + h1 * py + h2;
+    const float q1 = h3 * px + h4 * py + h5;
+    const float w = h6 * px + h7 * py + h8 + kHomEps;
+    pt.px[k] = px;
+    pt.py[k] = py;
+    pt.q0[k] = q0;
+    pt.q1[k] = q1;
+    pt.w[k] = w;
+    pt.x[k] = q0 / w * s_n;
+    pt.y[k] = q1 / w * s_n;
+  }
   // a patch on pixel centres of a same-size grey image reads the reference at whole pixels:
   // the bilinear weights are 0 and the sample is the pixel itself (bit for bit)
-  const float cu = u * s_r - 0.5f, cv = v * s_r - 0.5f;
+  const float cu = su - 0.5f, cv = sv - 0.5f;
   const bool direct = s_r == 1.0f && cu == std::floor(cu) && cv == std::floor(cv) &&
                       std::fabs(cu) < 1e8f && std::fabs(cv) < 1e8f;
-  const int iu = direct ? (int)cu : 0, iv = direct ? (int)cv : 0;
-  int k = 0;
-  for (int oy = -r; oy <= r; ++oy)
-    for (int ox = -r; ox <= r; ++ox, ++k) {
-      const float gxr = u * s_r + (float)ox, gyr = v * s_r + (float)oy;
-      const float px = s_r == 1.0f ? gxr : gxr / s_r, py = s_r == 1.0f ? gyr : gyr / s_r;
-      const float q0 = h[0] * px + h[1] * py + h[2];
-      const float q1 = h[3] * px + h[4] * py + h[5];
-      const float q2 = h[6] * px + h[7] * py + h[8];
-      const float w = q2 + kHomEps;
-      pt.ph[k][0] = px;
-      pt.ph[k][1] = py;
-      pt.q[k][0] = q0;
-      pt.q[k][1] = q1;
-      pt.q[k][2] = w;
-      pt.ref[k] = direct ? ref.at(iu + ox, iv + oy) : sample(ref, gxr, gyr, nullptr, nullptr);
-      pt.nb[k] = grads ? sample(nb, q0 / w * s_n, q1 / w * s_n, &pt.dx[k], &pt.dy[k])
-                       : sample(nb, q0 / w * s_n, q1 / w * s_n, nullptr, nullptr);
+  if (direct) {
+    const int iu = (int)cu, iv = (int)cv;
+    if (iu - r >= 0 && iv - r >= 0 && iu + r < ref.W && iv + r < ref.H) {
+      int k = 0;
+      for (int oy = -r; oy <= r; ++oy) {
+        const float* row = ref.p + (int64_t)(iv + oy) * ref.W + iu - r;
+        for (int j = 0; j <= 2 * r; ++j, ++k) pt.ref[k] = row[j];
+      }
+    } else {
+      int k = 0;
+      for (int oy = -r; oy <= r; ++oy)
+        for (int ox = -r; ox <= r; ++ox, ++k) pt.ref[k] = ref.at(iu + ox, iv + oy);
     }
-  const int S = k;
+  } else {
+    for (int k = 0; k < S; ++k)
+      pt.ref[k] = sample(ref, su + off.ox[k], sv + off.oy[k], nullptr, nullptr);
+  }
+  if (taps_in) {  // the forward's neighbour samples and derivatives: [nb | dx | dy] per patch
+    const float* t = taps_in + 3 * S * i;
+    for (int k = 0; k < S; ++k) {
+      pt.nb[k] = t[k];
+      pt.dx[k] = t[S + k];
+      pt.dy[k] = t[2 * S + k];
+    }
+  } else if (grads || taps_out) {
+    for (int k = 0; k < S; ++k) pt.nb[k] = sample(nb, pt.x[k], pt.y[k], &pt.dx[k], &pt.dy[k]);
+    if (taps_out) {
+      float* t = taps_out + 3 * S * i;
+      for (int k = 0; k < S; ++k) {
+        t[k] = pt.nb[k];
+        t[S + k] = pt.dx[k];
+        t[2 * S + k] = pt.dy[k];
+      }
+    }
+  } else {
+    for (int k = 0; k < S; ++k) pt.nb[k] = sample(nb, pt.x[k], pt.y[k], nullptr, nullptr);
+  }
   // double sums: var = sum x^2 - (sum x)^2 / n cancels badly in float32 on flat patches
   double sr = 0, sn = 0, srn = 0, srr = 0, snn = 0;
+#pragma omp simd reduction(+ : sr, sn, srn, srr, snn)
   for (int j = 0; j < S; ++j) {
-    sr += pt.ref[j];
-    sn += pt.nb[j];
-    srn += (double)pt.ref[j] * pt.nb[j];
-    srr += (double)pt.ref[j] * pt.ref[j];
-    snn += (double)pt.nb[j] * pt.nb[j];
+    const double a = pt.ref[j], b = pt.nb[j];
+    sr += a;
+    sn += b;
+    srn += a * b;
+    srr += a * a;
+    snn += b * b;
   }
   const double n = (double)S;
   const double cross = srn - sn / n * sr;
@@ -119,15 +174,16 @@ inline float fill(int64_t i, const float* H, const float* uv, const Gray& ref, c
 
 void ncc_forward(int64_t P, const float* H, const float* uv, const float* ref_gray, int ref_w,
                  int ref_h, const float* nb_gray, int nb_w, int nb_h, float s_r, float s_n,
-                 int radius, float* score, int nthreads) {
+                 int radius, float* score, float* taps, int nthreads) {
   const Gray ref{ref_gray, ref_w, ref_h}, nb{nb_gray, nb_w, nb_h};
+  const Offsets off(radius);
 #pragma omp parallel num_threads(nthreads)
   {
     Patch pt;
     double sums[5];
 #pragma omp for schedule(static)
     for (int64_t i = 0; i < P; ++i) {
-      const float raw = fill(i, H, uv, ref, nb, s_r, s_n, radius, pt, sums, false);
+      const float raw = fill(i, H, uv, ref, nb, s_r, s_n, off, pt, sums, false, nullptr, taps);
       score[i] = std::min(std::max(raw, 0.0f), 2.0f);
     }
   }
@@ -135,8 +191,10 @@ void ncc_forward(int64_t P, const float* H, const float* uv, const float* ref_gr
 
 void ncc_backward(int64_t P, const float* H, const float* uv, const float* ref_gray, int ref_w,
                   int ref_h, const float* nb_gray, int nb_w, int nb_h, float s_r, float s_n,
-                  int radius, const float* g_score, float* g_H, int nthreads) {
+                  int radius, const float* g_score, const float* taps, float* g_H,
+                  int nthreads) {
   const Gray ref{ref_gray, ref_w, ref_h}, nb{nb_gray, nb_w, nb_h};
+  const Offsets off(radius);
 #pragma omp parallel num_threads(nthreads)
   {
     Patch pt;
@@ -147,31 +205,42 @@ void ncc_backward(int64_t P, const float* H, const float* uv, const float* ref_g
       for (int j = 0; j < 9; ++j) gh[j] = 0.0f;
       const float g = g_score[i];
       if (g == 0.0f) continue;
-      const float raw = fill(i, H, uv, ref, nb, s_r, s_n, radius, pt, sums, true);
+      const float raw = fill(i, H, uv, ref, nb, s_r, s_n, off, pt, sums, true, taps, nullptr);
       if (!(raw >= 0.0f && raw <= 2.0f)) continue;  // clamped: no gradient (torch.clamp's rule)
       const double sr = sums[0], sn = sums[1], cross = sums[2], var_r = sums[3], den = sums[4];
-      const int S = (2 * radius + 1) * (2 * radius + 1);
+      const int S = off.S;
       const float mr = (float)(sr / S), mn = (float)(sn / S);
       // d(raw)/d(nb_k) = -(2 cross (r_k - sr/n) / den - cross^2 var_r (2 nb_k - 2 sn/n) / den^2)
       const float a = (float)(-2.0 * cross / den);
       const float b = (float)(2.0 * cross * cross * var_r / (den * den));
+      float g0 = 0, g1 = 0, g2 = 0, g3 = 0, g4 = 0, g5 = 0, g6 = 0, g7 = 0, g8 = 0;
+#pragma omp simd reduction(+ : g0, g1, g2, g3, g4, g5, g6, g7, g8)
       for (int k = 0; k < S; ++k) {
         const float gn = g * (a * (pt.ref[k] - mr) + b * (pt.nb[k] - mn));
-        const float w = pt.q[k][2];
+        const float w = pt.w[k];
         const float gpx = gn * pt.dx[k] * s_n, gpy = gn * pt.dy[k] * s_n;  // d/d(nb point)
         const float gq0 = gpx / w, gq1 = gpy / w;
-        const float gq2 = -(gpx * pt.q[k][0] + gpy * pt.q[k][1]) / (w * w);
-        const float px = pt.ph[k][0], py = pt.ph[k][1];
-        gh[0] += gq0 * px;
-        gh[1] += gq0 * py;
-        gh[2] += gq0;
-        gh[3] += gq1 * px;
-        gh[4] += gq1 * py;
-        gh[5] += gq1;
-        gh[6] += gq2 * px;
-        gh[7] += gq2 * py;
-        gh[8] += gq2;
+        const float gq2 = -(gpx * pt.q0[k] + gpy * pt.q1[k]) / (w * w);
+        const float px = pt.px[k], py = pt.py[k];
+        g0 += gq0 * px;
+        g1 += gq0 * py;
+        g2 += gq0;
+        g3 += gq1 * px;
+        g4 += gq1 * py;
+        g5 += gq1;
+        g6 += gq2 * px;
+        g7 += gq2 * py;
+        g8 += gq2;
       }
+      gh[0] = g0;
+      gh[1] = g1;
+      gh[2] = g2;
+      gh[3] = g3;
+      gh[4] = g4;
+      gh[5] = g5;
+      gh[6] = g6;
+      gh[7] = g7;
+      gh[8] = g8;
     }
   }
 }
