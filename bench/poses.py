@@ -26,9 +26,8 @@ Quick check (a few minutes on 2 cores)::
 
     python bench/poses.py --quick
 
-The full run (the lead schedules it): 37 runs of 3000 steps at 128x96, 32 views, plus SfM on
-49 renders at 320x240; estimated 5-6 h on 2 quiet cores from the 64x48 step times (radegs
-~0.1, pgsr ~0.15, triags ~0.25 s/step expected at 128x96; not measured at that size)::
+The full run: 37 runs of 3000 steps at 128x96, 32 views, plus SfM on 49 renders at 320x240;
+about 2 h on 2 quiet cores (measured 2026-12-24: 2-4 minutes a run)::
 
     python bench/poses.py --out ~/.cache/triags/bench/poses \\
         --md bench/results/poses.md --json bench/results/poses.json
@@ -223,9 +222,10 @@ def bench(args) -> dict:
         # the scenes are per seed: so are the runs (seed 0 keeps the earlier names)
         tag += f"_s{args.seed}" if args.seed else ""
         tag += "" if args.train_seed is None else f"_ts{args.train_seed}"
+        tag += f"_{args.tag}" if args.overrides else ""
         out = root / "runs" / tag
         t = time.perf_counter()
-        m = train(scene_dir, out, method, refine, args, extra)
+        m = train(scene_dir, out, method, refine, args, {**args.overrides, **(extra or {})})
         sc = load_scene(scene_dir)
         est = run_cameras(out, sc)
         sfm = gt_dir is not None
@@ -281,6 +281,7 @@ def bench(args) -> dict:
         "res": list(args.res),
         "views": args.views,
         "threads": args.threads,
+        "overrides": args.overrides,
         "rows": rows,
     }
 
@@ -368,6 +369,14 @@ def parse_args(argv=None):
         "same scenes",
     )
     ap.add_argument("--threads", type=int, default=1, help="torch threads per run")
+    ap.add_argument(
+        "--overrides",
+        type=json.loads,
+        default={},
+        help="JSON config overrides for every run, e.g. "
+        "'{\"pose_relocalize_early_ratio\": 0.5}' (the runs' names then end in --tag)",
+    )
+    ap.add_argument("--tag", default="ov", help="run-name suffix of runs with --overrides")
     ap.add_argument("--out", default=work_dir("poses"))
     ap.add_argument("--json", default=None, help="results JSON (default OUT/poses.json)")
     ap.add_argument("--md", default=None, help="also write the markdown table here")

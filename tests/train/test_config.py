@@ -65,6 +65,13 @@ def test_bad_options_raise_config_errors():
         build_config(overrides={"iterations": 0})
     with pytest.raises(ConfigError, match="init_ray_min_std"):
         build_config(overrides={"init_ray_min_std": -0.01})
+    with pytest.raises(ConfigError, match="pose_relocalize_early_ratio"):
+        build_config(overrides={"pose_relocalize_early_ratio": -1.0})
+    # below 1 the early refit tests every view above that share of the median loss
+    assert (
+        build_config(overrides={"pose_relocalize_early_ratio": 0.5}).pose_relocalize_early_ratio
+        == 0.5
+    )
 
 
 def test_config_json_round_trip(tmp_path):

@@ -270,7 +270,10 @@ class TrainConfig:
     just before the first opacity reset), of the views whose loss is above this multiple of the
     median view's (0: none). The young model has not yet grown ghosts to explain the cameras'
     errors, so a camera many pixels off still stands out and still fits back (docs/method.md);
-    the bar is lower than the later one's because every view's loss is still high."""
+    the bar is lower than the later one's because every view's loss is still high. Below 1
+    (0.5: in practice every view) the fit's gain alone decides: with poses degrees off, the
+    views far off do not all stand out by their loss, and testing every view brings them back
+    (measured at 2 degrees), at ~0.6 s a view at 128x96 on 2 CPU cores."""
     pose_relocalize_min_gain: float = 0.1
     """A refit is kept only when it lowers the view's loss by at least this fraction: a view
     whose loss is high for its content (fine texture, occlusions) gains a few percent by moving
@@ -622,9 +625,9 @@ def validate(cfg: TrainConfig) -> None:
         raise ConfigError(
             f"pose_relocalize_min_gain must be in [0, 1), got {cfg.pose_relocalize_min_gain!r}"
         )
-    if not (cfg.pose_relocalize_early_ratio == 0 or cfg.pose_relocalize_early_ratio > 1):
+    if not cfg.pose_relocalize_early_ratio >= 0:
         raise ConfigError(
-            "pose_relocalize_early_ratio must be 0 (off) or > 1, got "
+            "pose_relocalize_early_ratio must be >= 0 (0: off), got "
             f"{cfg.pose_relocalize_early_ratio!r}"
         )
     if cfg.pose_gauge is not None and cfg.pose_gauge not in POSE_GAUGES:
