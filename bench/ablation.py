@@ -72,13 +72,6 @@ VARIANTS: dict[str, tuple[str, dict]] = {
 FLOOR = "gt_depth_tsdf"
 
 
-def _merge(a: dict, b: dict) -> dict:
-    out = dict(a)
-    for k, v in b.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
-
-
 def scene_options(opts: str) -> dict:
     """``make_scene`` keywords of a spec's ``+``-joined options (module doc)."""
     kw: dict = {}
@@ -161,11 +154,12 @@ def _geometry(geo: dict) -> dict:
 
 def run_one(scene_path: Path, out: Path, variant: str, steps: int, extra: dict, dump: bool) -> dict:
     from triags.app.pipeline import run_pipeline
+    from triags.train.config import merge_overrides
 
     method, ov = VARIANTS[variant]
-    ov = _merge(ov, extra)
+    ov = merge_overrides(ov, extra)
     if dump and method == "triags":
-        ov = _merge(
+        ov = merge_overrides(
             ov, {"tggc": {"dump_dir": str(out / "residuals"), "dump_every": max(steps // 10, 1)}}
         )
     t = time.perf_counter()
@@ -369,8 +363,10 @@ def common_overrides(args) -> dict:
     if args.n_pixels:
         extra["tggc"] = {"n_pixels": args.n_pixels, "cpu_n_pixels": args.n_pixels}
     if args.overrides:
+        from triags.train.config import merge_overrides
+
         try:
-            extra = _merge(extra, json.loads(args.overrides))
+            extra = merge_overrides(extra, json.loads(args.overrides))
         except ValueError as e:
             raise SystemExit(f"ablation: --overrides is not JSON ({e})")
     return extra

@@ -211,6 +211,7 @@ def train(scene: Path, out: Path, method: str, refine: bool, args, extra=None) -
 
 def bench(args) -> dict:
     from triags.data import load_scene
+    from triags.train.config import merge_overrides
 
     root = Path(args.out)
     root.mkdir(parents=True, exist_ok=True)
@@ -225,7 +226,9 @@ def bench(args) -> dict:
         tag += f"_{args.tag}" if args.overrides else ""
         out = root / "runs" / tag
         t = time.perf_counter()
-        m = train(scene_dir, out, method, refine, args, {**args.overrides, **(extra or {})})
+        m = train(
+            scene_dir, out, method, refine, args, merge_overrides(args.overrides, extra or {})
+        )
         sc = load_scene(scene_dir)
         est = run_cameras(out, sc)
         sfm = gt_dir is not None

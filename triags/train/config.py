@@ -42,6 +42,7 @@ __all__ = [
     "resolve_pose_gauge",
     "build_config",
     "load_config",
+    "merge_overrides",
 ]
 
 REFERENCE_ITERATIONS = 30000
@@ -460,11 +461,13 @@ def _section(d, where: str) -> dict:
     return d
 
 
-def _merge(base: dict, upd: dict) -> dict:
+def merge_overrides(base: dict, upd: dict) -> dict:
+    """``base`` with ``upd`` laid over it, nested dicts merged key by key (how presets,
+    methods and ``--set`` overrides combine)."""
     out = dict(base)
     for k, v in upd.items():
         if isinstance(v, dict) and isinstance(out.get(k), dict):
-            out[k] = _merge(out[k], v)
+            out[k] = merge_overrides(out[k], v)
         else:
             out[k] = v
     return out
@@ -504,15 +507,15 @@ def build_config(
     d = TrainConfig().to_dict()
     name = resolve_preset(preset, scene_format)
     if name:
-        d = _merge(d, DATASET_PRESETS[name])
+        d = merge_overrides(d, DATASET_PRESETS[name])
     if cpu_scale is None:
         cpu_scale = str(device).startswith("cpu")
     if cpu_scale:
-        d = _merge(d, CPU_SCALE)
+        d = merge_overrides(d, CPU_SCALE)
         if name and DATASET_PRESETS[name].get("downscale"):
             d["downscale"] = None  # let max_width choose the CPU resolution
-    d = _merge(d, METHODS[method])
-    d = _merge(d, overrides or {})
+    d = merge_overrides(d, METHODS[method])
+    d = merge_overrides(d, overrides or {})
     d["method"], d["preset"], d["device"] = method, name or "none", str(device)
     cfg = TrainConfig.from_dict(d)
     validate(cfg)
