@@ -322,3 +322,34 @@ def test_a_bad_spread_gate_is_a_config_error(bad):
 
     with pytest.raises(ConfigError, match="spread_max_rel"):
         TGGCConfig.from_dict({"enabled": True, "spread_max_rel": bad})
+
+
+@pytest.mark.parametrize("b", [16, 32])
+def test_region_selection_cpp_matches_the_pytorch_definition(b):
+    """The C++ block scan and pixel list give what the PyTorch definition gives (the same ids,
+    the same pixels in the same order) on an image whose sides are not multiples of the block,
+    with empty blocks, zero, negative and NaN depths."""
+    from triags import native
+    from triags.losses.terms import _block_pixels, _depth_blocks
+
+    if not native.available():
+        pytest.skip("the C++ extension is not built here")
+    g = torch.Generator().manual_seed(3)
+    H, W = 75, 101
+    D = torch.rand(H, W, generator=g) + 0.5
+    D[torch.rand(H, W, generator=g) < 0.3] = 0.0
+    D[:, :40] = 0.0  # whole blocks without depth
+    D[60:, 90:] = -1.0
+    D[5, 70] = float("nan")
+    ids = _depth_blocks(D, b, fused=True)
+    assert torch.equal(ids, _depth_blocks(D, b, fused=False))
+    by, bx = -(-H // b), -(-W // b)
+    assert 0 < len(ids) < by * bx
+    chosen = torch.zeros(by * bx, dtype=torch.bool)
+    chosen[ids[torch.randperm(len(ids), generator=g)[: len(ids) // 2 + 1]]] = True
+    chosen = chosen.reshape(by, bx)
+    pix = _block_pixels(D, b, chosen, fused=True)
+    ref = _block_pixels(D, b, chosen, fused=False)
+    assert pix.dtype == torch.long and len(pix) > 100
+    assert torch.equal(pix, ref)
+    assert bool((D[pix[:, 1], pix[:, 0]] > 0).all())

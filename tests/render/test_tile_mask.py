@@ -119,7 +119,13 @@ def test_pixel_mask_renders_those_pixels_exactly(view, scene, camera):
     pm = sample_pixels(uv, W, H)
     assert 60 < int(pm.sum()) <= 240
     full, g_full = _run("cpu", view, pm, None)
-    for kw in ({"pixel_mask": pm}, {"pixel_mask": pm, "median_only": True}):
+    gy, gx = -(-H // 16), -(-W // 16)
+    every_tile = torch.ones(gy, gx, dtype=torch.bool)  # binned as given: the same images
+    for kw in (
+        {"pixel_mask": pm},
+        {"pixel_mask": pm, "median_only": True},
+        {"pixel_mask": pm, "tile_mask": every_tile},
+    ):
         a = [t.clone().requires_grad_() if i < 6 else t for i, t in enumerate(view)]
         r = rasterize(*a, backend="cpu", **kw)
         outs = ("median_depth",) if kw.get("median_only") else OUTS
@@ -145,6 +151,29 @@ def test_pixel_mask_renders_those_pixels_exactly(view, scene, camera):
     ref = rasterize(*view, backend="reference", pixel_mask=pm)
     assert torch.count_nonzero(ref.alpha[~pm]) == 0
     assert (ref.alpha[pm] - full.alpha[pm]).abs().max() < 1e-5
+
+
+def test_pixel_and_tile_masks_together_render_the_pixels_inside_both(view):
+    """A tile mask given with a pixel mask is binned as it is; the pixels of the pixel mask in
+    the tiles it leaves out come out empty, the others as with the pixel mask alone."""
+    from triags.render import pixel_tiles, sample_pixels
+
+    W, H = view[-2], view[-1]
+    g = torch.Generator().manual_seed(11)
+    uv = torch.rand(80, 2, generator=g) * torch.tensor([W, H])
+    pm = sample_pixels(uv, W, H)
+    tiles = pixel_tiles(pm)
+    cut = tiles.clone()
+    cut[tiles.nonzero()[0, 0], tiles.nonzero()[0, 1]] = False  # one tile with pixels dropped
+    keep = cut.repeat_interleave(16, 0).repeat_interleave(16, 1)[:H, :W] & pm
+    assert 0 < int(keep.sum()) < int(pm.sum())
+    alone = rasterize(*view, backend="cpu", pixel_mask=pm)
+    both = rasterize(*view, backend="cpu", pixel_mask=pm, tile_mask=cut)
+    for o in OUTS:
+        x, y = getattr(alone, o), getattr(both, o)
+        assert torch.equal(x[keep], y[keep]), o
+        if o != "color":
+            assert torch.count_nonzero(y[~keep]) == 0, o
 
 
 def test_sample_pixels_marks_every_bilinear_tap():

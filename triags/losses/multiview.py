@@ -449,6 +449,7 @@ def multiview_losses(
     cfg: MultiViewConfig | None = None,
     generator: torch.Generator | None = None,
     pixels: torch.Tensor | None = None,
+    maps: bool = True,
 ):
     """PGSR's geometric and NCC losses between the reference view and one rendered neighbour.
 
@@ -458,42 +459,47 @@ def multiview_losses(
         ref_gray, nb_gray: (H', W') grey GT images (see :func:`to_gray`); NCC is skipped when None.
         pixels: (P, 2) long (col, row): the reference pixels the terms use (NCC patches are
             drawn from them); None uses every pixel, as PGSR.
+        maps: build ``info``'s ``mask`` and ``error`` images (a training step does not read
+            them).
     Returns:
         ``(geo, ncc, info)``: weighted scalar losses (zero tensors when nothing is valid) and a dict
         with ``geo_raw``, ``ncc_raw``, ``mask`` (H, W) bool, ``error`` (H, W) px (detached; zero
-        outside ``pixels``), ``n_geo``, ``n_ncc``.
+        outside ``pixels``; both only with ``maps``), ``n_geo``, ``n_ncc``.
     """
     cfg = cfg or MultiViewConfig()
     D = _hw(get_map(ref_maps, "median_depth"))
     Dn = _hw(get_map(nb_maps, "median_depth"))
     err, valid = forward_backward(ref_cam, D, nb_cam, Dn, pixels=pixels)
     keep = valid & (err < cfg.pixel_noise_th)
-    w = torch.exp(-err).detach() * keep
-    zero = D.sum() * 0.0
+    # the kept pixels by index: every later op runs on them alone
+    idx = keep.reshape(-1).nonzero()[:, 0]
     if pixels is None:
-        mask, err_map = keep.detach(), err.detach()
-        rows, cols = torch.nonzero(keep, as_tuple=True)
-        w_sel = w[rows, cols]
+        W = D.shape[1]
+        pix = torch.stack([idx % W, idx // W], -1)
     else:
+        pix = pixels[idx]
+    info = {"n_geo": int(idx.numel()), "n_ncc": 0}
+    if maps:
         mask = torch.zeros_like(D, dtype=torch.bool)
-        err_map = torch.zeros_like(D).detach()
-        mask[pixels[:, 1], pixels[:, 0]] = keep.detach()
-        err_map[pixels[:, 1], pixels[:, 0]] = err.detach()
-        cols, rows = pixels[keep, 0], pixels[keep, 1]
-        w_sel = w[keep]
-    info = {"mask": mask, "error": err_map, "n_geo": int(keep.sum()), "n_ncc": 0}
+        err_map = torch.zeros_like(D)
+        mask[pix[:, 1], pix[:, 0]] = True
+        if pixels is None:
+            err_map = err.detach().clone()
+        else:
+            err_map[pixels[:, 1], pixels[:, 0]] = err.detach()
+        info.update(mask=mask, error=err_map)
+    zero = D.new_zeros(())
     if info["n_geo"] == 0:
         info.update(geo_raw=0.0, ncc_raw=0.0)
         return zero, zero, info
-    geo_raw = (w * err)[keep].mean()
+    e = err.reshape(-1)[idx]
+    w_sel = torch.exp(-e.detach())
+    geo_raw = (w_sel * e).mean()
     ncc_raw = zero
     if ref_gray is not None and nb_gray is not None and cfg.ncc_weight > 0:
-        if rows.numel() > cfg.sample_num:
-            sel = torch.randperm(rows.numel(), generator=generator, device="cpu")[
-                : cfg.sample_num
-            ].to(rows.device)
-            rows, cols, w_sel = rows[sel], cols[sel], w_sel[sel]
-        pix = torch.stack([cols, rows], -1)
+        if len(pix) > cfg.sample_num:
+            sel = torch.randperm(len(pix), generator=generator, device="cpu")[: cfg.sample_num]
+            pix, w_sel = pix[sel.to(pix.device)], w_sel[sel.to(pix.device)]
         normal = get_map(ref_maps, "normal")
         ncc_raw, n_ncc = ncc_homography_loss(
             ref_cam, D, normal, nb_cam, ref_gray, nb_gray, pix, w_sel, cfg

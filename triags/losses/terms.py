@@ -29,7 +29,7 @@ from pathlib import Path
 
 import torch
 
-from ..render import sample_pixels
+from ..render import pixel_tiles, sample_pixels
 from .multiview import MultiViewConfig, _hw, multiview_losses, neighbor_footprint, to_gray
 from .neighbors import save_neighbors, select_neighbors
 from .triangulation import (
@@ -206,30 +206,33 @@ class MultiViewTerms:
             return None
         D = render.median_depth.detach()
         D = D[..., 0] if D.dim() == 3 else D
-        H, W = D.shape
         b = 16 * self.mv.region_block
-        by, bx = -(-H // b), -(-W // b)
-        pos = torch.zeros(by * b, bx * b, dtype=torch.bool, device=D.device)
-        pos[:H, :W] = D > 0
-        has = pos.reshape(by, b, bx, b).any(3).any(1).reshape(-1).nonzero()[:, 0]
+        fused = D.device.type == "cpu" and D.dtype == torch.float32 and _native()
+        has = _depth_blocks(D, b, fused)
         if has.numel() == 0:
             return torch.zeros(0, 2, dtype=torch.long, device=D.device)
         n = max(1, int(round(self.region * has.numel())))
         g = self._sampler(state, generator)
         pick = has[torch.randperm(has.numel(), generator=g)[:n].to(has.device)]
+        H, W = D.shape
+        by, bx = -(-H // b), -(-W // b)
         blocks = torch.zeros(by * bx, dtype=torch.bool, device=D.device)
         blocks[pick] = True
-        sel = blocks.reshape(by, bx).repeat_interleave(b, 0).repeat_interleave(b, 1)
-        rows, cols = torch.nonzero(sel[:H, :W] & (D > 0), as_tuple=True)
-        return torch.stack([cols, rows], -1)
+        return _block_pixels(D, b, blocks.reshape(by, bx), fused)
 
     @staticmethod
     def neighbor_pixels(cam, render, nb_cam, pixels) -> torch.Tensor | None:
         """The neighbour's pixels that the reference ``pixels`` reach through the rendered
         depth (their bilinear taps; a superset by a tap at most where rounding could decide):
         the neighbour render's ``pixel_mask``; None for all."""
+        return MultiViewTerms.neighbor_masks(cam, render, nb_cam, pixels)[1]
+
+    @staticmethod
+    def neighbor_masks(cam, render, nb_cam, pixels):
+        """``(tile_mask, pixel_mask)`` of the neighbour render: :meth:`neighbor_pixels` and
+        the 16x16 tiles holding them, or ``(None, None)`` for all."""
         if pixels is None:
-            return None
+            return None, None
         from .. import native
         from ..native import cpu as native_cpu
 
@@ -246,9 +249,10 @@ class MultiViewTerms:
                 nb_cam.width,
                 nb_cam.height,
                 with_pixels=True,
-            )[1]
+            )
         uv = neighbor_footprint(cam, D, nb_cam, pixels)
-        return sample_pixels(uv, nb_cam.width, nb_cam.height)
+        pm = sample_pixels(uv, nb_cam.width, nb_cam.height)
+        return pixel_tiles(pm), pm
 
     def __call__(
         self,
@@ -277,7 +281,7 @@ class MultiViewTerms:
             nb_depth = self.reliable_depth(nb_render, state.cache.get(nb))
             if pixels is None:
                 state.cache.update(nb, nb_depth, step, nb_cam.viewmat)
-        total = render.median_depth.sum() * 0.0
+        total = render.median_depth.new_zeros(())
         terms = {}
         t1 = time.perf_counter()
         if self.mv_active(step):
@@ -294,6 +298,7 @@ class MultiViewTerms:
                 mv,
                 generator=self._sampler(state, generator),
                 pixels=pixels,
+                maps=False,
             )
             total = total + geo + ncc
             terms.update(mv_geo=info["geo_raw"], mv_ncc=info["ncc_raw"], mv_valid=info["n_geo"])
@@ -368,6 +373,39 @@ class MultiViewTerms:
             seed = int(torch.randint(2**31 - 1, (1,), generator=generator, device=generator.device))
             state.sampler = torch.Generator().manual_seed(seed)
         return state.sampler
+
+
+def _native() -> bool:
+    from .. import native
+
+    return native.available()
+
+
+def _depth_blocks(D: torch.Tensor, b: int, fused: bool) -> torch.Tensor:
+    """The row-major ids of the ``b`` x ``b`` pixel blocks of ``D`` (H, W) holding a positive
+    depth; ``fused``: the C++ pass, else this PyTorch definition."""
+    if fused:
+        from ..native import cpu as native_cpu
+
+        return native_cpu.depth_blocks(D, b)
+    H, W = D.shape
+    by, bx = -(-H // b), -(-W // b)
+    pos = torch.zeros(by * b, bx * b, dtype=torch.bool, device=D.device)
+    pos[:H, :W] = D > 0
+    return pos.reshape(by, b, bx, b).any(3).any(1).reshape(-1).nonzero()[:, 0]
+
+
+def _block_pixels(D: torch.Tensor, b: int, chosen: torch.Tensor, fused: bool) -> torch.Tensor:
+    """The positive-depth pixels ((P, 2) long (col, row), row-major) of ``D`` inside the blocks
+    ``chosen`` ((ceil(H/b), ceil(W/b)) bool) marks."""
+    if fused:
+        from ..native import cpu as native_cpu
+
+        return native_cpu.block_pixels(D, b, chosen)
+    H, W = D.shape
+    sel = chosen.repeat_interleave(b, 0).repeat_interleave(b, 1)
+    rows, cols = torch.nonzero(sel[:H, :W] & (D > 0), as_tuple=True)
+    return torch.stack([cols, rows], -1)
 
 
 def _dump(folder: Path, step: int, cam, info: dict) -> None:

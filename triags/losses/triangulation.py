@@ -767,7 +767,7 @@ def tggc_loss(
     views = [
         (c, nd) for c, nd in zip(nb_cams, nb_depths) if (nd is not None or mode != "consensus")
     ]
-    zero = D.sum() * 0.0
+    zero = D.new_zeros(())
     empty = {
         "residual": torch.zeros(len(pix), dtype=dt),
         "valid": torch.zeros(len(pix), dtype=torch.bool),

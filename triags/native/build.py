@@ -38,6 +38,7 @@ SOURCES = [
     "losses/tggc_loss.cpp",
     "losses/ncc.cpp",
     "losses/footprint.cpp",
+    "losses/region.cpp",
     "losses/geo.cpp",
     "losses/homography.cpp",
 ]

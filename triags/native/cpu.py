@@ -340,16 +340,6 @@ def bin_splats(
         mask_addr = tile_mask.data_ptr()
     splats = torch.empty(n * lib.SPLAT_BYTES + 64, dtype=torch.uint8)
     offset = (splats.data_ptr() + 63) // 64 * 64 - splats.data_ptr()  # 64-byte aligned records
-    lib.pack(
-        n,
-        means2d.data_ptr(),
-        conic.data_ptr(),
-        opac.data_ptr(),
-        plane.data_ptr(),
-        bounds.data_ptr(),
-        normal.data_ptr(),
-        splats.data_ptr() + offset,
-    )
     ids = torch.empty(n, dtype=I32)
     offsets = torch.empty(gx * gy + 1, dtype=I32)
     m = lib.sort_and_count(
@@ -362,6 +352,18 @@ def bin_splats(
         mask_addr,
         ids.data_ptr(),
         offsets.data_ptr(),
+    )
+    # only the binned Gaussians get a record: no kernel reads another
+    lib.pack(
+        m,
+        ids.data_ptr(),
+        means2d.data_ptr(),
+        conic.data_ptr(),
+        opac.data_ptr(),
+        plane.data_ptr(),
+        bounds.data_ptr(),
+        normal.data_ptr(),
+        splats.data_ptr() + offset,
     )
     npairs = int(offsets[-1])
     lst = torch.empty(max(npairs, 1), dtype=I32)
@@ -1049,6 +1051,30 @@ def footprint_tiles(
         pmask.data_ptr() if with_pixels else 0,
     )
     return (mask.bool(), pmask.bool()) if with_pixels else mask.bool()
+
+
+def depth_blocks(depth, block: int) -> torch.Tensor:
+    """The row-major ids ((B,) int64) of the ``block`` x ``block`` pixel blocks of ``depth``
+    ((H, W) float32) that hold a positive depth (csrc/losses/region.cpp)."""
+    k = "native.cpu.depth_blocks"
+    depth = _f(k, "depth", depth, None, None)
+    H, W = depth.shape
+    out = torch.empty(-(-H // block) * -(-W // block), dtype=torch.int64)
+    n = _lib().depth_blocks(depth.data_ptr(), W, H, int(block), out.data_ptr())
+    return out[:n]
+
+
+def block_pixels(depth, block: int, chosen) -> torch.Tensor:
+    """The positive-depth pixels ((P, 2) int64 (col, row), row-major) of ``depth`` ((H, W)
+    float32) inside the ``block`` x ``block`` blocks marked in ``chosen`` ((ceil(H/block),
+    ceil(W/block)) bool) (csrc/losses/region.cpp)."""
+    k = "native.cpu.block_pixels"
+    depth = _f(k, "depth", depth, None, None)
+    H, W = depth.shape
+    chosen = tensor(k, "chosen", chosen, (-(-H // block), -(-W // block)), torch.bool, "cpu")
+    out = torch.empty(H * W, 2, dtype=torch.int64)
+    n = _lib().block_pixels(depth.data_ptr(), W, H, int(block), chosen.data_ptr(), out.data_ptr())
+    return out[:n]
 
 
 # -- losses: PGSR's forward-backward reprojection ----------------------------------------------

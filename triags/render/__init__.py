@@ -267,9 +267,10 @@ def rasterize(
             planes (a neighbour view whose median depth is all a loss reads); the other
             backends render everything and drop the rest (the same median).
         pixel_mask: optional (H, W) bool: render only these pixels, the rest come out as an
-            empty tile's (and send no gradient); implies the tiles holding them (and the
-            ``tile_mask`` if one is given too). On the CPU backend the left-out pixels cost
-            nothing. :func:`sample_pixels` builds one.
+            empty tile's (and send no gradient); implies the tiles holding them, unless a
+            ``tile_mask`` is given too: then only its pixels inside those tiles render, and its
+            tiles are the ones binned. On the CPU backend the left-out pixels cost nothing.
+            :func:`sample_pixels` builds one.
         check_finite: False skips the NaN/inf and positive-scale scans of the N-sized inputs
             (their shapes and dtypes are still checked): for a second render, in the same
             step, of inputs that a first render has scanned (the multi-view terms' neighbour
@@ -314,8 +315,11 @@ def rasterize(
                 f"{width}x{height} image, got {getattr(pixel_mask, 'shape', type(pixel_mask))}"
             )
         pixel_mask = pixel_mask.to(torch.bool)
-        tiles = pixel_tiles(pixel_mask)
-        tile_mask = tiles if tile_mask is None else tile_mask & tiles.to(tile_mask.device)
+        if tile_mask is None:
+            # the tiles of a given tile_mask are binned as they are: its tiles without a pixel
+            # of the mask come out empty all the same, and a caller that has the pixels' tiles
+            # (the multi-view footprint) spares the scan
+            tile_mask = pixel_tiles(pixel_mask)
     dt = means.dtype if backend == "reference" else torch.float32
     cast = lambda t: None if t is None else t.to(dt)  # noqa: E731
     if isinstance(colors, (tuple, list)):

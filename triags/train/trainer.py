@@ -538,9 +538,11 @@ class Trainer:
         cams = _PosedViews(self, step)
         pix = terms.region_pixels(state, render, self.gen)
         t0 = time.perf_counter()
+        tiles, pixels = terms.neighbor_masks(cams[i], render, cams[j], pix)
         nb_render = self.render(
             cams[j],
-            pixel_mask=terms.neighbor_pixels(cams[i], render, cams[j], pix),
+            tile_mask=tiles,
+            pixel_mask=pixels,
             geometry_only=True,
             median_only=True,
             inputs=self._step_inputs,  # one set of activations (and their backward) per step

@@ -19,10 +19,11 @@ static T* P(addr a) {
   return reinterpret_cast<T*>(a);
 }
 
-static void pack(int64_t n, addr means2d, addr conic, addr opac, addr plane, addr bounds,
-                 addr normal, addr out) {
-  triags::pack_splats(n, P<float>(means2d), P<float>(conic), P<float>(opac), P<float>(plane),
-                      P<float>(bounds), P<float>(normal), P<triags::Splat>(out));
+static void pack(int64_t m, addr ids, addr means2d, addr conic, addr opac, addr plane,
+                 addr bounds, addr normal, addr out) {
+  triags::pack_splats(m, P<int32_t>(ids), P<float>(means2d), P<float>(conic), P<float>(opac),
+                      P<float>(plane), P<float>(bounds), P<float>(normal),
+                      P<triags::Splat>(out));
 }
 
 static int64_t sort_and_count(int64_t n, addr depths, addr radii, addr rect, int w, int h,
@@ -77,6 +78,14 @@ static void footprint_tiles(int64_t n, addr pixels, addr depth, int W, int H, ad
   triags::footprint_tiles(n, P<int64_t>(pixels), P<float>(depth), W, H, P<float>(K), P<float>(V),
                           P<float>(Kn), P<float>(Vn), Wn, Hn, P<uint8_t>(mask),
                           P<uint8_t>(pixel_mask));
+}
+
+static int64_t depth_blocks(addr depth, int W, int H, int b, addr out) {
+  return triags::depth_blocks(P<float>(depth), W, H, b, P<int64_t>(out));
+}
+
+static int64_t block_pixels(addr depth, int W, int H, int b, addr chosen, addr out) {
+  return triags::block_pixels(P<float>(depth), W, H, b, P<uint8_t>(chosen), P<int64_t>(out));
 }
 
 static void geo_forward(int64_t n, addr uv, addr d, addr K, addr V, addr Kn, addr Vn, addr Dn,
@@ -268,6 +277,8 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("backward", &backward, nogil);
   m.def("backward_median", &backward_median, nogil);
   m.def("footprint_tiles", &footprint_tiles, nogil);
+  m.def("depth_blocks", &depth_blocks, nogil);
+  m.def("block_pixels", &block_pixels, nogil);
   m.def("geo_forward", &geo_forward, nogil);
   m.def("geo_backward", &geo_backward, nogil);
   m.def("plane_homographies", &plane_homographies, nogil);

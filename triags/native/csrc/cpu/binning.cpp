@@ -8,12 +8,14 @@
 
 namespace triags {
 
-void pack_splats(int64_t n, const float* means2d, const float* conic, const float* opac,
-                 const float* plane, const float* bounds, const float* normal, Splat* out) {
+void pack_splats(int64_t m, const int32_t* ids, const float* means2d, const float* conic,
+                 const float* opac, const float* plane, const float* bounds, const float* normal,
+                 Splat* out) {
 #pragma omp parallel for schedule(dynamic, 4096)
-    for (int64_t i = 0; i < n; ++i) {
-      out[i] = make_splat(i, means2d, conic, opac, plane, bounds, normal);
-    }
+  for (int64_t k = 0; k < m; ++k) {
+    const int64_t i = ids[k];
+    out[i] = make_splat(i, means2d, conic, opac, plane, bounds, normal);
+  }
 }
 
 // LSD radix sort of visible Gaussians by the bits of their (positive) depth; stable, so equal
@@ -42,16 +44,27 @@ int64_t sort_and_count(int64_t n, const float* depths, const int32_t* radii, con
                        int32_t* offsets) {
   const int gx = (width + kTile - 1) / kTile, gy = (height + kTile - 1) / kTile;
   const int ntiles = gx * gy;
+  // with a tile_mask only the Gaussians of a kept tile are sorted and listed; a summed-area
+  // table of the kept tiles answers "any kept tile in this rectangle" in four reads
+  std::vector<int32_t> sat;
+  if (tile_mask) {
+    sat.assign((size_t)(gx + 1) * (gy + 1), 0);
+    for (int ty = 0; ty < gy; ++ty)
+      for (int tx = 0; tx < gx; ++tx)
+        sat[(ty + 1) * (gx + 1) + tx + 1] = (tile_mask[ty * gx + tx] != 0) +
+                                            sat[ty * (gx + 1) + tx + 1] +
+                                            sat[(ty + 1) * (gx + 1) + tx] - sat[ty * (gx + 1) + tx];
+  }
   std::vector<int32_t> ids;
   ids.reserve(n);
   for (int64_t i = 0; i < n; ++i) {
     if (radii[i] <= 0) continue;
-    if (tile_mask) {  // only the Gaussians of a kept tile are sorted and listed
+    if (tile_mask) {
       const int32_t* r = rect + 4 * i;
-      bool any = false;
-      for (int ty = r[1]; ty < r[3] && !any; ++ty)
-        for (int tx = r[0]; tx < r[2] && !any; ++tx) any = tile_mask[ty * gx + tx] != 0;
-      if (!any) continue;
+      if (r[2] <= r[0] || r[3] <= r[1]) continue;
+      const int32_t kept = sat[r[3] * (gx + 1) + r[2]] - sat[r[1] * (gx + 1) + r[2]] -
+                           sat[r[3] * (gx + 1) + r[0]] + sat[r[1] * (gx + 1) + r[0]];
+      if (kept == 0) continue;
     }
     ids.push_back((int32_t)i);
   }

@@ -136,4 +136,12 @@ void footprint_tiles(int64_t P, const int64_t* pixels, const float* depth, int W
                      const float* K, const float* V, const float* Kn, const float* Vn, int Wn,
                      int Hn, uint8_t* mask, uint8_t* pixel_mask);
 
+// The multi-view terms' reference pixels (region.cpp), depth (H, W): depth_blocks writes to out
+// (ceil(H/b) * ceil(W/b)) the row-major ids of the b x b blocks holding a positive depth and
+// returns their count; block_pixels writes to out (H * W, 2) int64 (col, row) the positive-depth
+// pixels of the blocks marked in chosen (ceil(H/b), ceil(W/b)), row-major, and returns their count.
+int64_t depth_blocks(const float* depth, int W, int H, int b, int64_t* out);
+int64_t block_pixels(const float* depth, int W, int H, int b, const uint8_t* chosen,
+                     int64_t* out);
+
 }  // namespace triags

@@ -1,0 +1,49 @@
+// The reference pixels the multi-view terms use in a step (triags.losses.terms.region_pixels):
+// the image is cut into square blocks of b pixels; depth_blocks lists the blocks holding any
+// positive depth, block_pixels the positive-depth pixels of the chosen blocks. Both in row-major
+// order, as torch.nonzero gives them, so the C++ and PyTorch selections are the same list.
+#include <cstdint>
+
+#include "losses_cpu.h"
+
+namespace triags {
+
+int64_t depth_blocks(const float* depth, int W, int H, int b, int64_t* out) {
+  const int bx = (W + b - 1) / b, by = (H + b - 1) / b;
+  int64_t n = 0;
+  for (int j = 0; j < by; ++j) {
+    for (int i = 0; i < bx; ++i) {
+      bool any = false;
+      for (int r = j * b; r < H && r < (j + 1) * b && !any; ++r) {
+        const float* row = depth + (int64_t)r * W;
+        for (int c = i * b; c < W && c < (i + 1) * b; ++c)
+          if (row[c] > 0.0f) {
+            any = true;
+            break;
+          }
+      }
+      if (any) out[n++] = (int64_t)j * bx + i;
+    }
+  }
+  return n;
+}
+
+int64_t block_pixels(const float* depth, int W, int H, int b, const uint8_t* chosen,
+                     int64_t* out) {
+  const int bx = (W + b - 1) / b;
+  int64_t n = 0;
+  for (int r = 0; r < H; ++r) {
+    const float* row = depth + (int64_t)r * W;
+    const uint8_t* brow = chosen + (int64_t)(r / b) * bx;
+    for (int c = 0; c < W; ++c) {
+      if (brow[c / b] && row[c] > 0.0f) {
+        out[2 * n] = c;
+        out[2 * n + 1] = r;
+        ++n;
+      }
+    }
+  }
+  return n;
+}
+
+}  // namespace triags
