@@ -119,6 +119,21 @@ def test_unreadable_photo_skipped_and_second_run_reuses_copies(tmp_path):
     assert (prep.folder / "a.jpg").stat().st_mtime_ns != before
 
 
+def test_no_readable_photo_names_the_files_and_why(tmp_path):
+    src = tmp_path / "in"
+    src.mkdir()
+    (src / "broken.jpg").write_bytes(b"not a jpeg")
+    with pytest.raises(CaptureError) as e:
+        prepare_photos(list_photos(src), tmp_path / "out")
+    msg = str(e.value)
+    assert msg.startswith(f"{src}: no readable photos among 1 input file: broken.jpg: ")
+    assert "cannot decode" in msg
+    for i in range(5):
+        (src / f"x{i}.jpg").write_bytes(b"")
+    with pytest.raises(CaptureError, match=r"among 6 input files: broken.jpg: .*\(and 3 more\)"):
+        prepare_photos(list_photos(src), tmp_path / "out")
+
+
 def test_name_collision_and_empty_folder(tmp_path):
     src = tmp_path / "in"
     src.mkdir()

@@ -216,7 +216,13 @@ def prepare_photos(
         sources[name], scale[name] = src, s
     write_json(manifest_path, new)
     if not names:
-        raise CaptureError(f"no readable photos among {len(photos)} input files")
+        shown = "; ".join(f"{Path(f).name}: {why}" for f, why in skipped[:3])
+        more = f" (and {len(skipped) - 3} more)" if len(skipped) > 3 else ""
+        noun = "input file" if len(photos) == 1 else "input files"
+        raise CaptureError(
+            f"{Path(photos[0]).parent if photos else out_dir}: no readable photos among "
+            f"{len(photos)} {noun}" + (f": {shown}{more}" if shown else "")
+        )
     if has_mask:
         missing = [n for n in names if not (mask_dir / f"{n}.png").is_file()]
         if missing:
