@@ -98,7 +98,9 @@ def get_map(maps, name: str) -> torch.Tensor:
 
 
 def _hw(t: torch.Tensor) -> torch.Tensor:
-    return t[..., 0] if t.dim() == 3 and t.shape[-1] == 1 else t
+    # a view whose backward is a view too (indexing [..., 0] would materialise a full-size
+    # gradient in its backward)
+    return t.squeeze(-1) if t.dim() == 3 and t.shape[-1] == 1 else t
 
 
 def to_gray(img: torch.Tensor) -> torch.Tensor:
@@ -231,11 +233,20 @@ def _geo_fused(D, K, V, Kn, Vn) -> bool:
 
 
 def forward_backward(
-    ref_cam, ref_depth, nb_cam, nb_depth, min_depth: float = 1e-6, pixels=None, fused=None
+    ref_cam,
+    ref_depth,
+    nb_cam,
+    nb_depth,
+    min_depth: float = 1e-6,
+    pixels=None,
+    fused=None,
+    depths=None,
 ):
     """Forward-backward reprojection of reference pixels through a neighbour's depth.
 
     ``pixels`` ((P, 2) long (col, row)) restricts it to those pixels; None takes every one.
+    ``depths`` (P,): the reference depth already read at ``pixels`` (a caller that reads it
+    once for several terms).
     ``fused`` (default: float32 CPU maps with the extension and intrinsics without gradient)
     runs the C++ kernel, else this PyTorch definition.
 
@@ -255,7 +266,7 @@ def forward_backward(
         d = D
     else:
         uv = _pixel_uv(pixels, D.dtype)
-        d = D[pixels[:, 1], pixels[:, 0]]
+        d = D[pixels[:, 1], pixels[:, 0]] if depths is None else depths
     if fused is None:
         fused = _geo_fused(D, K, V, Kn, Vn)
     if fused:
@@ -411,7 +422,17 @@ def plane_homographies(uv, d, n, K, V, Kn, Vn, fused=None) -> torch.Tensor:
 
 
 def ncc_homography_loss(
-    ref_cam, ref_depth, ref_normal, nb_cam, ref_gray, nb_gray, pix, weights, cfg, fused=None
+    ref_cam,
+    ref_depth,
+    ref_normal,
+    nb_cam,
+    ref_gray,
+    nb_gray,
+    pix,
+    weights,
+    cfg,
+    fused=None,
+    depths=None,
 ):
     """NCC of 7x7 patches warped by the plane-induced homography (PGSR).
 
@@ -420,6 +441,7 @@ def ncc_homography_loss(
         ref_gray, nb_gray: (H', W') grey images at any integer multiple of the render size
             (PGSR's ncc_scale); patch offsets are in grey-image pixels.
         fused: see :func:`ncc_scores` and :func:`plane_homographies`.
+        depths: (P,) the reference depth at ``pix`` when the caller has read it already.
     Returns: (raw loss scalar, number of valid patches).
     """
     D = _hw(ref_depth)
@@ -429,7 +451,7 @@ def ncc_homography_loss(
     s_n = nb_gray.shape[1] / nb_cam.width
     cols, rows = pix[:, 0], pix[:, 1]
     uv = _pixel_uv(pix, D.dtype)
-    d = D[rows, cols]
+    d = D[rows, cols] if depths is None else depths
     n = ref_normal[rows, cols].to(D.dtype)  # (P, 3) camera space, facing the camera
     Hm = plane_homographies(uv, d, n, K, V, Kn, Vn, fused)
     ncc = ncc_scores(Hm, uv, ref_gray, nb_gray, s_r, s_n, cfg.patch_size // 2, fused)
@@ -469,7 +491,11 @@ def multiview_losses(
     cfg = cfg or MultiViewConfig()
     D = _hw(get_map(ref_maps, "median_depth"))
     Dn = _hw(get_map(nb_maps, "median_depth"))
-    err, valid = forward_backward(ref_cam, D, nb_cam, Dn, pixels=pixels)
+    # the reference depth read once at the pixels, for both terms (one gradient scatter)
+    d_all = D.reshape(-1) if pixels is None else D[pixels[:, 1], pixels[:, 0]]
+    err, valid = forward_backward(
+        ref_cam, D, nb_cam, Dn, pixels=pixels, depths=None if pixels is None else d_all
+    )
     keep = valid & (err < cfg.pixel_noise_th)
     # the kept pixels by index: every later op runs on them alone
     idx = keep.reshape(-1).nonzero()[:, 0]
@@ -497,12 +523,14 @@ def multiview_losses(
     geo_raw = (w_sel * e).mean()
     ncc_raw = zero
     if ref_gray is not None and nb_gray is not None and cfg.ncc_weight > 0:
+        d_sel = d_all[idx]
         if len(pix) > cfg.sample_num:
             sel = torch.randperm(len(pix), generator=generator, device="cpu")[: cfg.sample_num]
-            pix, w_sel = pix[sel.to(pix.device)], w_sel[sel.to(pix.device)]
+            sel = sel.to(pix.device)
+            pix, w_sel, d_sel = pix[sel], w_sel[sel], d_sel[sel]
         normal = get_map(ref_maps, "normal")
         ncc_raw, n_ncc = ncc_homography_loss(
-            ref_cam, D, normal, nb_cam, ref_gray, nb_gray, pix, w_sel, cfg
+            ref_cam, D, normal, nb_cam, ref_gray, nb_gray, pix, w_sel, cfg, depths=d_sel
         )
         info["n_ncc"] = n_ncc
     info.update(geo_raw=float(geo_raw.detach()), ncc_raw=float(ncc_raw.detach()))

@@ -401,8 +401,8 @@ def composite_forward(bins: TileBins, colors, bg, median_only: bool = False, pix
     """Front-to-back compositing. Returns ``color, alpha, depth, median, normal`` images and the
     per-pixel ``t_final, nnorm, last, medpos`` the backward needs (see :func:`forward_buffers`).
     ``median_only``: each pixel stops once its median is settled; only ``median`` and ``medpos``
-    are the full pass's (the other images hold nothing composited); the backward is
-    :func:`composite_backward_median`. ``pixel_mask`` ((H, W) bool, or None for all): the
+    are the full pass's, ``color``, ``alpha``, ``depth``, ``normal`` and ``nnorm`` are None; the
+    backward is :func:`composite_backward_median`. ``pixel_mask`` ((H, W) bool, or None for all): the
     pixels it clears composite nothing and come out empty."""
     k = "native.cpu.composite_forward"
     colors = _f(k, "colors", colors, bins.n, None)
@@ -445,6 +445,8 @@ def composite_forward(bins: TileBins, colors, bg, median_only: bool = False, pix
         STATS["composited"] = STATS.get("composited", 0) + int(stats[1])
         STATS["evaluated"] = STATS.get("evaluated", 0) + int(stats[2])
         STATS["pixels"] = STATS.get("pixels", 0) + W * H
+    if median_only:  # the kernel wrote no colour, alpha, depth, normal or normal norm
+        return None, None, None, median, None, t_final, None, last, medpos
     return out
 
 

@@ -221,8 +221,7 @@ class _Composite(torch.autograd.Function):
         ctx.bins = bins
         ctx.median_only = median_only
         ctx.set_materialize_grads(False)  # image_grads fills in what is None
-        if median_only:  # nothing was composited into these: no gradient can flow through them
-            ctx.mark_non_differentiable(color, alpha, depth, nimg)
+        # median_only: color, alpha, depth and nimg are None (nothing was composited into them)
         return color, alpha, depth, median, nimg
 
     @staticmethod
@@ -313,8 +312,8 @@ def composite(
     """Same contract as :func:`triags.render.reference.composite`, in C++; ``tile_mask``
     ((tiles_y, tiles_x) bool) renders only the tiles it sets (the others come out empty: the
     background colour, zero alpha, depth and normal) and costs only theirs. ``median_only``:
-    only the median depth is computed (the other four outputs hold nothing composited), each
-    pixel stopping once its median is settled. ``pixel_mask`` ((H, W) bool): only those pixels
+    only the median depth is computed (the other four outputs are None), each pixel stopping
+    once its median is settled. ``pixel_mask`` ((H, W) bool): only those pixels
     composite (the others come out empty, like a cleared tile's)."""
     means2d, tap_abs = tap_inputs(p, grad_tap)
     return _Composite.apply(

@@ -98,6 +98,25 @@ inline int blend_median(const Splat& s, int k, int r, int off, float v, float dy
   return count(ok);
 }
 
+// The outputs of a tile with no Gaussian: what the composite loop leaves there (T = 1).
+inline void write_empty(const ForwardOut& out, const float* bg, int C, int x0, int y0, int nrows,
+                        int width, bool median_only) {
+  for (int r = 0; r < nrows; ++r) {
+    for (int l = 0; l < kTile && x0 + l < width; ++l) {
+      const int64_t p = (int64_t)(y0 + r) * width + x0 + l;
+      out.median[p] = 0.0f;
+      out.t_final[p] = 1.0f;
+      out.last[p] = 0;
+      out.medpos[p] = -1;
+      if (median_only) continue;
+      for (int c = 0; c < C; ++c) out.color[p * C + c] = bg[c];
+      out.alpha[p] = out.depth[p] = 0.0f;
+      out.normal[p * 3] = out.normal[p * 3 + 1] = out.normal[p * 3 + 2] = 0.0f;
+      out.nnorm[p] = 0.0f;
+    }
+  }
+}
+
 }  // namespace
 
 void forward_cpu(const Splat* sp, const float* colors, int C, const float* bg,
@@ -127,6 +146,10 @@ void forward_cpu(const Splat* sp, const float* colors, int C, const float* bg,
       for (int tile = 0; tile < ntiles; ++tile) {
         const int x0 = (tile % gx) * kTile, y0 = (tile / gx) * kTile;
         const int nrows = std::min(kTile, height - y0);
+        if (offsets[tile] == offsets[tile + 1]) {  // nothing binned here: an empty tile
+          write_empty(out, bg, C, x0, y0, nrows, width, median_only);
+          continue;
+        }
         const v16f xs = lanes() + ((float)x0 + 0.5f);
         const v16i col_out = (lanes() + (float)x0) >= (float)width;
         std::fill(fbuf.begin(), fbuf.end(), 0.0f);
@@ -217,10 +240,14 @@ void forward_cpu(const Splat* sp, const float* colors, int C, const float* bg,
             const int64_t p = (int64_t)y * width + x0 + l;
             const int q = r * kTile + l;
             const float tr = t.T[q], a = t.A[q];
+            out.median[p] = t.medpos[q] >= 0 ? t.MD[q] : 0.0f;
+            out.t_final[p] = tr;
+            out.last[p] = t.last[q];
+            out.medpos[p] = t.medpos[q];
+            if (median_only) continue;  // nothing else was composited, nothing reads it
             for (int c = 0; c < C; ++c) out.color[p * C + c] = t.CC[c * P + q] + tr * bg[c];
             out.alpha[p] = a;
             out.depth[p] = a > 0.0f ? t.D[q] / a : 0.0f;
-            out.median[p] = t.medpos[q] >= 0 ? t.MD[q] : 0.0f;
             const float n0 = t.N0[q], n1 = t.N1[q], n2 = t.N2[q];
             const float nn2 = n0 * n0 + n1 * n1 + n2 * n2;
             const float nn = std::sqrt(std::max(nn2, kNormalEps * kNormalEps));
@@ -228,9 +255,6 @@ void forward_cpu(const Splat* sp, const float* colors, int C, const float* bg,
             out.normal[p * 3 + 1] = n1 / nn;
             out.normal[p * 3 + 2] = n2 / nn;
             out.nnorm[p] = std::sqrt(nn2);
-            out.t_final[p] = tr;
-            out.last[p] = t.last[q];
-            out.medpos[p] = t.medpos[q];
           }
         }
       }
