@@ -353,3 +353,19 @@ def test_region_selection_cpp_matches_the_pytorch_definition(b):
     assert pix.dtype == torch.long and len(pix) > 100
     assert torch.equal(pix, ref)
     assert bool((D[pix[:, 1], pix[:, 0]] > 0).all())
+
+
+def test_grey_images_are_kept_per_view_within_the_budget():
+    from triags.losses.multiview import to_gray
+    from triags.losses.terms import MultiViewState
+
+    st = MultiViewState([[1], [0]])
+    img = torch.rand(12, 16, 3)
+    g = st.gray_image(0, img, n_views=2)
+    assert torch.equal(g, to_gray(img)) and st.gray_image(0, img, 2) is g
+    bigger = torch.rand(24, 32, 3)  # a view at another size is converted again
+    assert torch.equal(st.gray_image(0, bigger, 2), to_gray(bigger))
+    st2 = MultiViewState([[1], [0]])
+    st2.GRAY_CACHE_BYTES = 12 * 16 * 4  # one view's worth: two views do not fit
+    st2.gray_image(1, img, n_views=2)
+    assert st2.gray == {}

@@ -64,6 +64,20 @@ class MultiViewState:
     it); None when TGGC did not run. Never checkpointed."""
     rerendered: int = 0
     """Stale cached neighbour depths rendered again (``tggc.stale_cache`` rerender)."""
+    gray: dict = field(default_factory=dict)
+    """Per view, its photo's grey image for the NCC patches (the photos never change), while
+    every view's fits ``GRAY_CACHE_BYTES``. Never checkpointed."""
+
+    GRAY_CACHE_BYTES = 64 * 2**20  # 256x192 x 49 views = 9.6 MB
+
+    def gray_image(self, view: int, image: torch.Tensor, n_views: int) -> torch.Tensor:
+        """``to_gray(image)`` of training view ``view``, kept while all views fit the budget."""
+        g = self.gray.get(view)
+        if g is None or g.shape != image.shape[:2]:
+            g = to_gray(image)
+            if g.numel() * g.element_size() * n_views <= self.GRAY_CACHE_BYTES:
+                self.gray[view] = g
+        return g
 
     def state_dict(self) -> dict:
         return {
@@ -293,8 +307,8 @@ class MultiViewTerms:
                 render,
                 nb_cam,
                 nb_render,
-                to_gray(image),
-                to_gray(nb_image),
+                state.gray_image(view, image, len(cameras)),
+                state.gray_image(nb, nb_image, len(cameras)),
                 mv,
                 generator=self._sampler(state, generator),
                 pixels=pixels,
