@@ -93,3 +93,16 @@ def test_non_finite_pose_is_rejected():
     V[0, 3] = float("nan")
     with pytest.raises(ValueError, match="NaN"):
         Camera(K=torch.eye(3), viewmat=V, width=4, height=4, name="bad")
+
+
+def test_intrinsics_inverse_closed_form_and_fallback():
+    from triags.cameras import intrinsics_inverse
+
+    K = torch.tensor([[410.5, 0.7, 131.2], [0.0, 398.25, 97.6], [0.0, 0.0, 1.0]])
+    for dt in (torch.float32, torch.float64):
+        Ki = intrinsics_inverse(K.to(dt))
+        assert Ki.dtype == dt
+        ref = torch.linalg.inv(K.double())
+        assert (Ki.double() - ref).abs().max() < (1e-12 if dt == torch.float64 else 1e-7)
+    odd = torch.tensor([[2.0, 0.0, 1.0], [0.5, 3.0, 1.0], [0.0, 0.1, 1.0]])  # not a pinhole K
+    assert torch.allclose(intrinsics_inverse(odd) @ odd, torch.eye(3), atol=1e-6)

@@ -28,6 +28,7 @@ __all__ = [
     "qvec_to_rotmat",
     "rotmat_to_qvec",
     "look_at",
+    "intrinsics_inverse",
     "pixel_centers",
     "project",
     "backproject_depth",
@@ -239,6 +240,23 @@ def camera_center(viewmat: torch.Tensor) -> torch.Tensor:
     R = viewmat[..., :3, :3]
     t = viewmat[..., :3, 3:]
     return -(R.transpose(-1, -2) @ t)[..., 0]
+
+
+def intrinsics_inverse(K: torch.Tensor) -> torch.Tensor:
+    """``K^-1`` of a (3, 3) pinhole matrix, in ``K``'s dtype and device. The upper-triangular
+    form ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]`` is inverted in closed form from float64
+    scalars (a LAPACK call costs ~0.1 ms on the CPU, every render); any other matrix by
+    ``torch.linalg.inv``."""
+    k = K.detach().double().cpu().reshape(-1).tolist()
+    if k[3] != 0.0 or k[6] != 0.0 or k[7] != 0.0 or k[8] != 1.0 or k[0] == 0.0 or k[4] == 0.0:
+        return torch.linalg.inv(K)
+    fx, s, cx, fy, cy = k[0], k[1], k[2], k[4], k[5]
+    inv = [
+        [1.0 / fx, -s / (fx * fy), (s * cy - cx * fy) / (fx * fy)],
+        [0.0, 1.0 / fy, -cy / fy],
+        [0.0, 0.0, 1.0],
+    ]
+    return torch.tensor(inv, dtype=torch.float64).to(K.device, K.dtype)
 
 
 def pixel_centers(width: int, height: int, dtype=torch.float32, device=None) -> torch.Tensor:

@@ -183,3 +183,20 @@ def test_sample_pixels_marks_every_bilinear_tap():
     want = torch.zeros(6, 8, dtype=torch.bool)
     want[1:3, 2:4] = True  # taps at columns 2, 3 and rows 1, 2
     assert torch.equal(m, want)
+
+
+def test_without_the_densify_tap_the_gradients_are_the_same(view):
+    """``densify_tap=False`` (the neighbour render) leaves the tap out and changes no
+    gradient."""
+    full = torch.ones(view[-1], view[-2], dtype=torch.bool)
+    r, g = _run("cpu", view, full, None)
+    assert r.grad_tap is not None
+    args = [a.clone().requires_grad_() if i < 6 else a for i, a in enumerate(view)]
+    r2 = rasterize(*args, backend="cpu", densify_tap=False)
+    assert r2.grad_tap is None
+    gen = torch.Generator().manual_seed(3)
+    loss = sum(
+        (torch.randn(getattr(r2, o).shape, generator=gen) * getattr(r2, o)).sum() for o in OUTS
+    )
+    for a, b in zip(g, torch.autograd.grad(loss, args[:6])):
+        assert torch.equal(a, b)

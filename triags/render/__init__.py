@@ -246,6 +246,7 @@ def rasterize(
     median_only=False,
     pixel_mask=None,
     check_finite=True,
+    densify_tap=True,
 ) -> RenderResult:
     """Render N Gaussians into one pinhole view.
 
@@ -275,6 +276,8 @@ def rasterize(
             (their shapes and dtypes are still checked): for a second render, in the same
             step, of inputs that a first render has scanned (the multi-view terms' neighbour
             view; the scans are ~1% of a training step).
+        densify_tap: False leaves out the densification tap (``grad_tap`` None): for a render
+            whose screen-space gradients nothing reads (the multi-view terms' neighbour).
     Returns:
         :class:`RenderResult`.
     Raises:
@@ -335,7 +338,7 @@ def rasterize(
     inputs = (means, quats, scales, opacities, *_tensors(colors), viewmat, K, filter_3d, bg)
     wants_grad = torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in inputs)
     grad_tap = None
-    if wants_grad:
+    if wants_grad and densify_tap:
         grad_tap = torch.zeros(means.shape[0], 3, dtype=dt, device=means.device, requires_grad=True)
 
     project = preprocess
@@ -463,11 +466,12 @@ def render_camera(
     median_only=False,
     pixel_mask=None,
     check_finite=True,
+    densify_tap=True,
 ) -> RenderResult:
     """Render Gaussians (``inputs``: :func:`rasterize`'s keyword arguments for them, as
     ``GaussianModel.render_inputs()`` gives) into a :class:`triags.cameras.Camera`, on the
     Gaussians' device. ``background`` (3,) or None; ``tile_mask``, ``median_only``,
-    ``pixel_mask``, ``check_finite`` as :func:`rasterize`."""
+    ``pixel_mask``, ``check_finite``, ``densify_tap`` as :func:`rasterize`."""
     dev = inputs["means"].device
     bg = (
         None
@@ -487,4 +491,5 @@ def render_camera(
         median_only=median_only,
         pixel_mask=pixel_mask,
         check_finite=check_finite,
+        densify_tap=densify_tap,
     )

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import torch
 
+from ..cameras import intrinsics_inverse
 from ..native import cpu as kernels
 from .projection import TILE, Projected, apply_filter_3d, join_sh, view_colors
 
@@ -27,7 +28,7 @@ class _Preprocess(torch.autograd.Function):
     @staticmethod
     def forward(ctx, means, quats, scales, opac, viewmat, K, width, height, near, far, kernel):
         means, quats, scales, opac, viewmat, K = map(_c, (means, quats, scales, opac, viewmat, K))
-        Kinv = _c(torch.linalg.inv(K))
+        Kinv = _c(intrinsics_inverse(K))
         (means2d, conic, opac_out, plane, bounds, normal, depths, radii, rect) = kernels.preprocess(
             means, quats, scales, opac, viewmat, K, Kinv, width, height, near, far, kernel
         )

@@ -420,6 +420,7 @@ class Trainer:
         pixel_mask=None,
         inputs=None,
         check_finite=True,
+        densify_tap=True,
     ):
         """Render one view with the current model (a ``triags.render.RenderResult``);
         ``tile_mask`` / ``pixel_mask`` render only those tiles / pixels
@@ -427,8 +428,8 @@ class Trainer:
         renders depth, normals and alpha with a constant black colour; ``median_only`` the
         median depth alone (the multi-view terms' neighbour views, whose median depth is all
         a loss reads); ``inputs``: the model's render inputs when the caller has them already
-        (``geometry_only`` then makes their geometry-only form); ``check_finite`` as
-        ``triags.render.rasterize``."""
+        (``geometry_only`` then makes their geometry-only form); ``check_finite`` and
+        ``densify_tap`` as ``triags.render.rasterize``."""
         if inputs is None:
             inputs = self.model.render_inputs(
                 sh_degree, use_filter_3d=self.cfg.filter_3d, geometry_only=geometry_only
@@ -445,6 +446,7 @@ class Trainer:
             median_only=median_only,
             pixel_mask=pixel_mask,
             check_finite=check_finite,
+            densify_tap=densify_tap,
         )
 
     def _next_camera(self):
@@ -548,6 +550,7 @@ class Trainer:
             inputs=self._step_inputs,  # one set of activations (and their backward) per step
             # the main render of this step scanned these inputs already
             check_finite=self._step_inputs is None,
+            densify_tap=False,  # densification reads the main view's screen gradients only
         )
         if self.poses is not None:
             # tggc.stale_cache rerender: a cached neighbour whose pose has moved is rendered
