@@ -782,8 +782,9 @@ def tggc_loss(
         return zero, empty
 
     # All neighbours at once (one op per stage, not per view: op overhead dominated at k = 12).
-    Ks = torch.stack([c.K.to(dev, dt) for c, _ in views])  # (k, 3, 3)
-    Vs = torch.stack([c.viewmat.to(dev, dt) for c, _ in views])  # (k, 4, 4)
+    # stacked as they are, converted once (one copy each, not one a view)
+    Ks = torch.stack([c.K for c, _ in views]).to(dev, dt)  # (k, 3, 3)
+    Vs = torch.stack([c.viewmat for c, _ in views]).to(dev, dt)  # (k, 4, 4)
     P_all = torch.cat([(K @ Vm[:3])[None], Ks @ Vs[:, :3]], 0)  # (k+1, 3, 4)
     sdt = torch.float64 if cfg.solve_dtype == "float64" else torch.float32
     maps = [_hw(nd) for _, nd in views] if mode == "consensus" else []
