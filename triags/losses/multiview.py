@@ -456,9 +456,11 @@ def ncc_homography_loss(
     Hm = plane_homographies(uv, d, n, K, V, Kn, Vn, fused)
     ncc = ncc_scores(Hm, uv, ref_gray, nb_gray, s_r, s_n, cfg.patch_size // 2, fused)
     ok = ncc < cfg.ncc_valid_th
-    if not ok.any():
-        return D.sum() * 0.0, 0
-    return (ncc * weights)[ok].mean(), int(ok.sum())
+    n_ok = int(ok.sum())
+    if n_ok == 0:
+        return D.new_zeros(()), 0
+    # the mean over the valid patches as a masked sum: no gather and no scatter in its backward
+    return torch.where(ok, ncc * weights, 0.0).sum() / n_ok, n_ok
 
 
 def multiview_losses(
@@ -523,11 +525,12 @@ def multiview_losses(
     geo_raw = (w_sel * e).mean()
     ncc_raw = zero
     if ref_gray is not None and nb_gray is not None and cfg.ncc_weight > 0:
-        d_sel = d_all[idx]
+        at = idx
         if len(pix) > cfg.sample_num:
             sel = torch.randperm(len(pix), generator=generator, device="cpu")[: cfg.sample_num]
             sel = sel.to(pix.device)
-            pix, w_sel, d_sel = pix[sel], w_sel[sel], d_sel[sel]
+            pix, w_sel, at = pix[sel], w_sel[sel], idx[sel]
+        d_sel = d_all[at]
         normal = get_map(ref_maps, "normal")
         ncc_raw, n_ncc = ncc_homography_loss(
             ref_cam, D, normal, nb_cam, ref_gray, nb_gray, pix, w_sel, cfg, depths=d_sel
