@@ -509,11 +509,11 @@ def multiview_losses(
     info = {"n_geo": int(idx.numel()), "n_ncc": 0}
     if maps:
         mask = torch.zeros_like(D, dtype=torch.bool)
-        err_map = torch.zeros_like(D)
         mask[pix[:, 1], pix[:, 0]] = True
         if pixels is None:
             err_map = err.detach().clone()
         else:
+            err_map = torch.zeros_like(D)
             err_map[pixels[:, 1], pixels[:, 0]] = err.detach()
         info.update(mask=mask, error=err_map)
     zero = D.new_zeros(())

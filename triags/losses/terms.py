@@ -247,11 +247,10 @@ class MultiViewTerms:
         the 16x16 tiles holding them, or ``(None, None)`` for all."""
         if pixels is None:
             return None, None
-        from .. import native
         from ..native import cpu as native_cpu
 
         D = render.median_depth.detach()
-        if D.device.type == "cpu" and native.available():  # one pass in C++, no graph
+        if D.device.type == "cpu" and _native():  # one pass in C++, no graph
             f32 = lambda t: t.detach().to(torch.float32)  # noqa: E731
             return native_cpu.footprint_tiles(
                 pixels,
