@@ -2,6 +2,8 @@
 and the argument, before any address reaches C++. (The values are held to the PyTorch
 definitions by the tests of each caller: tests/render, tests/losses.)"""
 
+import math
+
 import pytest
 import torch
 
@@ -103,3 +105,48 @@ def test_projection_backward_reads_strided_and_missing_gradients():
         assert torch.equal(a, b)
     with pytest.raises(ValueError, match=r"preprocess_backward: g_plane must have shape"):
         kernels.preprocess_backward(*args, None, None, None, torch.zeros(n, 2), None)
+
+
+def test_projection_with_a_tile_mask_skips_only_gaussians_that_miss_its_tiles():
+    """With a tile mask the projection leaves out (radius 0) Gaussians whose extent misses
+    every kept tile, decided before their covariance is built; every Gaussian the full
+    projection puts on a kept tile comes out exactly as without the mask."""
+    g = torch.Generator().manual_seed(11)
+    n = 4000
+    means = torch.randn(n, 3, generator=g) * torch.tensor([1.5, 1.2, 0.8])
+    means[:, 2] += 4.0
+    quats = torch.nn.functional.normalize(torch.randn(n, 4, generator=g), dim=-1)
+    # needles and discs as well as round blobs: the bound must hold for every shape
+    scales = torch.exp(torch.randn(n, 3, generator=g) * 0.9 - 3.5)
+    opac = 0.1 + 0.8 * torch.rand(n, generator=g)
+    angle = 0.4
+    vm = torch.eye(4)
+    vm[:3, :3] = torch.tensor(
+        [
+            [math.cos(angle), 0.0, math.sin(angle)],
+            [0.0, 1.0, 0.0],
+            [-math.sin(angle), 0.0, math.cos(angle)],
+        ]
+    )
+    vm[:3, 3] = torch.tensor([0.3, -0.1, 0.5])
+    K = torch.tensor([[140.0, 2.0, 61.0], [0.0, 150.0, 43.0], [0.0, 0.0, 1.0]])
+    Kinv = torch.linalg.inv(K)
+    W, H = 130, 90
+    for kernel in (0.0, 0.3):
+        cam = (W, H, 0.01, 100.0, kernel)
+        full = kernels.preprocess(means, quats, scales, opac, vm, K, Kinv, *cam)
+        for seed in range(3):
+            mask = torch.rand(6, 9, generator=torch.Generator().manual_seed(seed)) < 0.25
+            part = kernels.preprocess(means, quats, scales, opac, vm, K, Kinv, *cam, mask)
+            r = full[8].long()
+            kept = torch.zeros(n, dtype=torch.bool)
+            for i in torch.nonzero(full[7] > 0)[:, 0].tolist():
+                x0, y0, x1, y1 = r[i].tolist()
+                kept[i] = bool(mask[y0:y1, x0:x1].any())
+            skipped = part[7] == 0
+            assert not (kept & skipped).any(), "a Gaussian on a kept tile was left out"
+            assert int((skipped & (full[7] > 0)).sum()) > n // 10  # the bound does cut
+            for a, b in zip(full, part):
+                assert torch.equal(a[kept], b[kept])
+            assert torch.equal(part[0][skipped], full[0][skipped])  # centre and depth
+            assert torch.equal(part[6][skipped], full[6][skipped])

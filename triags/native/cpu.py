@@ -70,11 +70,18 @@ def preprocess(
     near: float,
     far: float,
     kernel: float,
+    tile_mask: torch.Tensor | None = None,
 ):
     """Project N Gaussians. Returns ``means2d (N, 2), conic (N, 3), opacity (N,), plane (N, 3),
-    bounds (N, 2), normal (N, 3), depths (N,)`` float32 and ``radii (N,), rect (N, 4)`` int32."""
+    bounds (N, 2), normal (N, 3), depths (N,)`` float32 and ``radii (N,), rect (N, 4)`` int32.
+
+    ``tile_mask`` ((tiles_y, tiles_x) bool, or None): a Gaussian whose extent surely misses
+    every kept tile is not projected (radius 0, empty rect; only its centre pixel and depth are
+    written). Binning with the same mask leaves it out either way, so the images are the same.
+    """
     k = "native.cpu.preprocess"
     n = _n(k, "means", means)
+    mask = _tile_mask(k, tile_mask, int(width), int(height))
     means, quats, scales = (
         _f(k, "means", means, n, 3),
         _f(k, "quats", quats, n, 4),
@@ -114,8 +121,23 @@ def preprocess(
         depths.data_ptr(),
         radii.data_ptr(),
         rect.data_ptr(),
+        0 if mask is None else mask.data_ptr(),
     )
     return means2d, conic, opac_out, plane, bounds, normal, depths, radii, rect
+
+
+def _tile_mask(k: str, tile_mask, width: int, height: int) -> torch.Tensor | None:
+    """A (tiles_y, tiles_x) bool tile mask as the uint8 array the kernels read, or None."""
+    if tile_mask is None:
+        return None
+    tile = _lib().TILE
+    gx, gy = (width + tile - 1) // tile, (height + tile - 1) // tile
+    if tuple(tile_mask.shape) != (gy, gx) or tile_mask.dtype != torch.bool:
+        raise ValueError(
+            f"{k}: tile_mask must be a ({gy}, {gx}) bool tensor for a {width}x{height} image "
+            f"with {tile}-pixel tiles, got {tuple(tile_mask.shape)} {tile_mask.dtype}"
+        )
+    return tile_mask.detach().cpu().to(torch.uint8).contiguous()
 
 
 def preprocess_backward(
@@ -329,15 +351,10 @@ def bin_splats(
     opac, depths = _f(k, "opacity", opac, n), _f(k, "depths", depths, n)
     radii, rect = _i(k, "radii", radii, n), _i(k, "rect", rect, n, 4)
     gx, gy = (width + tile - 1) // tile, (height + tile - 1) // tile
-    mask_addr = 0
-    if tile_mask is not None:
-        if tuple(tile_mask.shape) != (gy, gx) or tile_mask.dtype != torch.bool:
-            raise ValueError(
-                f"{k}: tile_mask must be a ({gy}, {gx}) bool tensor for a {width}x{height} image "
-                f"with {tile}-pixel tiles, got {tuple(tile_mask.shape)} {tile_mask.dtype}"
-            )
-        tile_mask = tile_mask.detach().cpu().to(torch.uint8).contiguous()
-        mask_addr = tile_mask.data_ptr()
+    if tile != lib.TILE:
+        raise ValueError(f"{k}: the kernels bin into {lib.TILE}-pixel tiles, got tile={tile}")
+    tile_mask = _tile_mask(k, tile_mask, width, height)
+    mask_addr = 0 if tile_mask is None else tile_mask.data_ptr()
     splats = torch.empty(n * lib.SPLAT_BYTES + 64, dtype=torch.uint8)
     offset = (splats.data_ptr() + 63) // 64 * 64 - splats.data_ptr()  # 64-byte aligned records
     ids = torch.empty(n, dtype=I32)

@@ -52,6 +52,7 @@ Conventions and decisions (``docs/method.md`` says where they depart from RaDe-G
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import torch
@@ -345,7 +346,8 @@ def rasterize(
     if backend == "cpu":
         from . import cpu
 
-        project = cpu.preprocess
+        # the Gaussians that miss every binned tile need no projection
+        project = functools.partial(cpu.preprocess, tile_mask=tile_mask)
     p = project(
         means,
         quats,

@@ -26,11 +26,25 @@ class _Preprocess(torch.autograd.Function):
     """C++ projection of every Gaussian (gaussian_math.h), with its hand-written backward."""
 
     @staticmethod
-    def forward(ctx, means, quats, scales, opac, viewmat, K, width, height, near, far, kernel):
+    def forward(
+        ctx, means, quats, scales, opac, viewmat, K, width, height, near, far, kernel, tile_mask
+    ):
         means, quats, scales, opac, viewmat, K = map(_c, (means, quats, scales, opac, viewmat, K))
         Kinv = _c(intrinsics_inverse(K))
         (means2d, conic, opac_out, plane, bounds, normal, depths, radii, rect) = kernels.preprocess(
-            means, quats, scales, opac, viewmat, K, Kinv, width, height, near, far, kernel
+            means,
+            quats,
+            scales,
+            opac,
+            viewmat,
+            K,
+            Kinv,
+            width,
+            height,
+            near,
+            far,
+            kernel,
+            tile_mask,
         )
         ctx.save_for_backward(means, quats, scales, opac, radii, viewmat, K, Kinv)
         ctx.cam = (width, height, float(near), float(far), float(kernel))
@@ -55,7 +69,7 @@ class _Preprocess(torch.autograd.Function):
                 1,
             )
             g_K = _intrinsics_grad(means, quats, scales, opac, radii, viewmat, K, ctx.cam, gin)
-        return g_means, g_quats, g_scales, g_op, g_vm, g_K, None, None, None, None, None
+        return g_means, g_quats, g_scales, g_op, g_vm, g_K, None, None, None, None, None, None
 
 
 def _intrinsics_grad(means, quats, scales, opac, radii, viewmat, K, cam, gin):
@@ -154,8 +168,11 @@ def preprocess(
     far_plane=1e10,
     filter_3d=None,
     kernel_size=0.0,
+    tile_mask=None,
 ) -> Projected:
-    """:func:`triags.render.projection.preprocess` with the projection in C++ (float32)."""
+    """:func:`triags.render.projection.preprocess` with the projection in C++ (float32).
+    ``tile_mask`` ((tiles_y, tiles_x) bool, or None): the Gaussians that surely miss every
+    kept tile are not projected (radius 0), for a render that bins with the same mask."""
     scales, opacities = apply_filter_3d(scales, opacities, filter_3d)
     (means2d, conic, opac, plane, normal, bounds, depths, radii, rect) = _Preprocess.apply(
         means,
@@ -169,6 +186,7 @@ def preprocess(
         near_plane,
         far_plane,
         kernel_size,
+        tile_mask,
     )
     rgb = sh_colors(means, colors, viewmat, sh_degree)
     return Projected(means2d, conic, opac, plane, bounds, normal, rgb, depths, radii, rect)

@@ -126,13 +126,14 @@ static triags::Camera camera(addr viewmat, addr K, addr Kinv, int w, int h, floa
 static void preprocess(int64_t n, addr means, addr quats, addr scales, addr opac, addr viewmat,
                        addr K, addr Kinv, int w, int h, float near_plane, float far_plane,
                        float kernel, addr means2d, addr conic, addr opac_out, addr plane,
-                       addr bounds, addr normal, addr depths, addr radii, addr rect) {
+                       addr bounds, addr normal, addr depths, addr radii, addr rect,
+                       addr tile_mask) {
   const triags::Camera cam = camera(viewmat, K, Kinv, w, h, near_plane, far_plane, kernel);
   triags::PreprocessOut out{P<float>(means2d), P<float>(conic),  P<float>(opac_out),
                             P<float>(plane),   P<float>(bounds), P<float>(normal),
                             P<float>(depths),  P<int32_t>(radii), P<int32_t>(rect)};
   triags::preprocess_forward(n, P<float>(means), P<float>(quats), P<float>(scales), P<float>(opac),
-                             cam, out);
+                             cam, out, P<uint8_t>(tile_mask));
 }
 
 static void preprocess_backward(int64_t n, addr means, addr quats, addr scales, addr opac,
@@ -267,6 +268,7 @@ static void ncc_backward(int64_t Pn, addr H, addr uv, addr ref, int rw, int rh, 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   const auto nogil = py::call_guard<py::gil_scoped_release>();
   m.attr("SPLAT_BYTES") = (int)sizeof(triags::Splat);
+  m.attr("TILE") = triags::kTile;
   m.attr("GRAD_FIXED") = triags::kGradFixed;
   m.def("preprocess", &preprocess, nogil);
   m.def("preprocess_backward", &preprocess_backward, nogil);

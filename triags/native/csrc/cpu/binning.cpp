@@ -46,26 +46,13 @@ int64_t sort_and_count(int64_t n, const float* depths, const int32_t* radii, con
   const int ntiles = gx * gy;
   // with a tile_mask only the Gaussians of a kept tile are sorted and listed; a summed-area
   // table of the kept tiles answers "any kept tile in this rectangle" in four reads
-  std::vector<int32_t> sat;
-  if (tile_mask) {
-    sat.assign((size_t)(gx + 1) * (gy + 1), 0);
-    for (int ty = 0; ty < gy; ++ty)
-      for (int tx = 0; tx < gx; ++tx)
-        sat[(ty + 1) * (gx + 1) + tx + 1] = (tile_mask[ty * gx + tx] != 0) +
-                                            sat[ty * (gx + 1) + tx + 1] +
-                                            sat[(ty + 1) * (gx + 1) + tx] - sat[ty * (gx + 1) + tx];
-  }
+  const std::vector<int32_t> sat =
+      tile_mask ? tile_table(tile_mask, gx, gy) : std::vector<int32_t>();
   std::vector<int32_t> ids;
   ids.reserve(n);
   for (int64_t i = 0; i < n; ++i) {
     if (radii[i] <= 0) continue;
-    if (tile_mask) {
-      const int32_t* r = rect + 4 * i;
-      if (r[2] <= r[0] || r[3] <= r[1]) continue;
-      const int32_t kept = sat[r[3] * (gx + 1) + r[2]] - sat[r[1] * (gx + 1) + r[2]] -
-                           sat[r[3] * (gx + 1) + r[0]] + sat[r[1] * (gx + 1) + r[0]];
-      if (kept == 0) continue;
-    }
+    if (tile_mask && !any_kept(sat, gx, rect + 4 * i)) continue;
     ids.push_back((int32_t)i);
   }
   sort_by_depth(depths, ids);

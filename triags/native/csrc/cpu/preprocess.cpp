@@ -1,7 +1,8 @@
 // Per-Gaussian preprocessing on the CPU: the shared math of gaussian_math.h over all Gaussians
 // (forward), and its reverse mode with per-thread camera-pose gradient sums (backward).
+#include <algorithm>
+#include <cmath>
 #include <cstddef>
-
 #include <vector>
 
 #include "raster_cpu.h"
@@ -34,10 +35,80 @@ Camera make_camera(const float* viewmat, const float* K, const float* Kinv, int 
   return c;
 }
 
+std::vector<int32_t> tile_table(const uint8_t* mask, int gx, int gy) {
+  std::vector<int32_t> sat((std::size_t)(gx + 1) * (gy + 1), 0);
+  for (int ty = 0; ty < gy; ++ty)
+    for (int tx = 0; tx < gx; ++tx)
+      sat[(ty + 1) * (gx + 1) + tx + 1] = (mask[ty * gx + tx] != 0) + sat[ty * (gx + 1) + tx + 1] +
+                                          sat[(ty + 1) * (gx + 1) + tx] - sat[ty * (gx + 1) + tx];
+  return sat;
+}
+
+namespace {
+
+// True when Gaussian i's tile rectangle surely misses every kept tile, decided from its centre
+// and largest scale before the covariance is built. The bound holds the projection's own
+// extent: the 2D covariance J Sc J^T + kI has largest eigenvalue at most smax^2 l(J J^T) + k
+// (Sc <= smax^2 I), project_forward's eigenvalue adds at most sqrt(0.1) to the true one, and
+// the margins absorb float rounding. Its centre pixel is computed as project_forward's.
+bool misses_tiles(const float* mean, const float* scale, const Camera& cam,
+                  const std::vector<int32_t>& sat, int gx, int gy, float& u, float& v, float& z) {
+  const float* R = cam.R;
+  float tc[3];
+  for (int k = 0; k < 3; ++k)
+    tc[k] = R[3 * k] * mean[0] + R[3 * k + 1] * mean[1] + R[3 * k + 2] * mean[2] + cam.t[k];
+  z = tc[2];
+  const float zs = z > cam.near_plane ? z : 1.0f;
+  u = (cam.fx * tc[0] + cam.sk * tc[1]) / zs + cam.cx;
+  v = cam.fy * tc[1] / zs + cam.cy;
+  const float rx = tc[0] / zs, ry = tc[1] / zs;
+  const float txz = rx < -cam.lxn ? -cam.lxn : (rx > cam.lxp ? cam.lxp : rx);
+  const float tyz = ry < -cam.lyn ? -cam.lyn : (ry > cam.lyp ? cam.lyp : ry);
+  // z^2 J J^T, J the EWA Jacobian (2x3, J[1][0] = 0), and its largest eigenvalue
+  const float j2 = cam.fx * txz + cam.sk * tyz, j5 = cam.fy * tyz;
+  const float a = cam.fx * cam.fx + cam.sk * cam.sk + j2 * j2, b = cam.sk * cam.fy + j2 * j5,
+              c = cam.fy * cam.fy + j5 * j5;
+  const float mid = 0.5f * (a + c), half = 0.5f * (a - c);
+  const float jj = (mid + std::sqrt(half * half + b * b)) / (zs * zs);
+  const float smax = std::max(scale[0], std::max(scale[1], scale[2]));
+  const float lam = (smax * smax * jj + cam.kernel) * 1.01f + 0.33f;
+  const float radius = std::ceil(3.0f * std::sqrt(lam)) + 1.0f;
+  if (!(radius < 1e7f) || !(std::fabs(u) < 1e7f) || !(std::fabs(v) < 1e7f))
+    return false;  // too large, or not finite: leave it to the full projection
+  const float px = u - 0.5f, py = v - 0.5f;
+  const float rf[4] = {std::floor((px - radius) / kTile), std::floor((py - radius) / kTile),
+                       std::floor((px + radius + kTile - 1) / kTile),
+                       std::floor((py + radius + kTile - 1) / kTile)};
+  const float lim[4] = {(float)gx, (float)gy, (float)gx, (float)gy};
+  int32_t r[4];
+  for (int k = 0; k < 4; ++k) r[k] = (int32_t)std::max(0.0f, std::min(rf[k], lim[k]));
+  return !any_kept(sat, gx, r);
+}
+
+}  // namespace
+
 void preprocess_forward(int64_t n, const float* means, const float* quats, const float* scales,
-                        const float* opac, const Camera& cam, const PreprocessOut& out) {
+                        const float* opac, const Camera& cam, const PreprocessOut& out,
+                        const uint8_t* tile_mask) {
+  const int gx = (cam.width + kTile - 1) / kTile, gy = (cam.height + kTile - 1) / kTile;
+  const std::vector<int32_t> sat =
+      tile_mask ? tile_table(tile_mask, gx, gy) : std::vector<int32_t>();
 #pragma omp parallel for schedule(dynamic, 2048)
   for (int64_t i = 0; i < n; ++i) {
+    float u, v, z;
+    if (tile_mask && misses_tiles(means + 3 * i, scales + 3 * i, cam, sat, gx, gy, u, v, z)) {
+      // not binned, so nothing reads the rest; the backward skips it (radius 0)
+      out.means2d[2 * i] = u;
+      out.means2d[2 * i + 1] = v;
+      for (int k = 0; k < 3; ++k)
+        out.conic[3 * i + k] = out.plane[3 * i + k] = out.normal[3 * i + k] = 0.0f;
+      out.opac[i] = 0.0f;
+      out.bounds[2 * i] = out.bounds[2 * i + 1] = 0.0f;
+      out.depths[i] = z;
+      out.radii[i] = 0;
+      for (int k = 0; k < 4; ++k) out.rect[4 * i + k] = 0;
+      continue;
+    }
     Projected p;
     project_forward(means + 3 * i, quats + 4 * i, scales + 3 * i, opac[i], cam, p);
     out.means2d[2 * i] = p.u;

@@ -5,6 +5,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <vector>
 
 #include "../gaussian_math.h"
 
@@ -22,12 +23,27 @@ struct PreprocessOut {
   int32_t* rect;   // (N, 4)
 };
 
+// Summed-area table ((gy + 1) x (gx + 1)) of a (gy, gx) tile mask: any_kept answers "is a
+// kept tile in this tile rectangle" in four reads.
+std::vector<int32_t> tile_table(const uint8_t* mask, int gx, int gy);
+
+// rect: (x0, y0, x1, y1), half-open, already clamped to the grid
+inline bool any_kept(const std::vector<int32_t>& sat, int gx, const int32_t* r) {
+  if (r[2] <= r[0] || r[3] <= r[1]) return false;
+  return sat[r[3] * (gx + 1) + r[2]] - sat[r[1] * (gx + 1) + r[2]] - sat[r[3] * (gx + 1) + r[0]] +
+             sat[r[1] * (gx + 1) + r[0]] >
+         0;
+}
+
 Camera make_camera(const float* viewmat, const float* K, const float* Kinv, int width, int height,
                    float near_plane, float far_plane, float kernel);
 
-// Projection of every Gaussian (scales and opacities already through the 3D filter).
+// Projection of every Gaussian (scales and opacities already through the 3D filter). With a
+// tile_mask ((H/16, W/16) row-major, or null), a Gaussian whose extent surely misses every kept
+// tile is not projected: radius 0 and an empty rect, its centre pixel and depth only.
 void preprocess_forward(int64_t n, const float* means, const float* quats, const float* scales,
-                        const float* opac, const Camera& cam, const PreprocessOut& out);
+                        const float* opac, const Camera& cam, const PreprocessOut& out,
+                        const uint8_t* tile_mask = nullptr);
 
 // The projection's incoming gradients, one strided array per output as autograd hands them
 // over (element (i, c) at ptr[p] + i * row[p] + c * col[p]; ptr[p] null: no gradient reached
