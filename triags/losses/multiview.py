@@ -150,6 +150,19 @@ def _cam_tensors(cam, like: torch.Tensor):
     return cam.K.to(like.device, like.dtype), cam.viewmat.to(like.device, like.dtype)
 
 
+def _flat(pixels: torch.Tensor, width: int) -> torch.Tensor:
+    """Row-major flat indices (P,) of ``pixels`` ((P, 2) long (col, row))."""
+    return pixels[:, 1] * width + pixels[:, 0]
+
+
+def at_pixels(img: torch.Tensor, flat: torch.Tensor) -> torch.Tensor:
+    """An (H, W) or (H, W, C) map read at flat pixel indices ``flat (P,)``: (P,) or (P, C).
+    One ``index_select`` (its backward one ``index_add``), not 2D advanced indexing, whose
+    backward costs twice as much."""
+    rows = img.reshape(img.shape[0] * img.shape[1], -1).index_select(0, flat)
+    return rows.squeeze(1) if img.dim() == 2 else rows
+
+
 def _pixel_uv(pixels: torch.Tensor, dtype) -> torch.Tensor:
     """The centres (+0.5) of ``pixels`` ((P, 2) long (col, row)) as (P, 2) coordinates."""
     return pixels.to(dtype) + 0.5
@@ -266,7 +279,7 @@ def forward_backward(
         d = D
     else:
         uv = _pixel_uv(pixels, D.dtype)
-        d = D[pixels[:, 1], pixels[:, 0]] if depths is None else depths
+        d = at_pixels(D, _flat(pixels, W)) if depths is None else depths
     if fused is None:
         fused = _geo_fused(D, K, V, Kn, Vn)
     if fused:
@@ -298,7 +311,7 @@ def neighbor_footprint(ref_cam, ref_depth, nb_cam, pixels) -> torch.Tensor:
     D = _hw(ref_depth).detach()
     K, V = _cam_tensors(ref_cam, D)
     Kn, Vn = _cam_tensors(nb_cam, D)
-    d = D[pixels[:, 1], pixels[:, 0]]
+    d = at_pixels(D, _flat(pixels, D.shape[1]))
     keep = d > 0
     uv = _pixel_uv(pixels[keep], D.dtype)
     uv_n, z = project(backproject_depth(d[keep], K, V, uv), Kn, Vn)
@@ -449,10 +462,10 @@ def ncc_homography_loss(
     Kn, Vn = _cam_tensors(nb_cam, D)
     s_r = ref_gray.shape[1] / ref_cam.width
     s_n = nb_gray.shape[1] / nb_cam.width
-    cols, rows = pix[:, 0], pix[:, 1]
     uv = _pixel_uv(pix, D.dtype)
-    d = D[rows, cols] if depths is None else depths
-    n = ref_normal[rows, cols].to(D.dtype)  # (P, 3) camera space, facing the camera
+    flat = _flat(pix, D.shape[1])
+    d = at_pixels(D, flat) if depths is None else depths
+    n = at_pixels(ref_normal, flat).to(D.dtype)  # (P, 3) camera space, facing the camera
     Hm = plane_homographies(uv, d, n, K, V, Kn, Vn, fused)
     ncc = ncc_scores(Hm, uv, ref_gray, nb_gray, s_r, s_n, cfg.patch_size // 2, fused)
     ok = ncc < cfg.ncc_valid_th
@@ -493,25 +506,25 @@ def multiview_losses(
     cfg = cfg or MultiViewConfig()
     D = _hw(get_map(ref_maps, "median_depth"))
     Dn = _hw(get_map(nb_maps, "median_depth"))
+    W = D.shape[1]
     # the reference depth read once at the pixels, for both terms (one gradient scatter)
-    d_all = D.reshape(-1) if pixels is None else D[pixels[:, 1], pixels[:, 0]]
+    d_all = D.reshape(-1) if pixels is None else at_pixels(D, _flat(pixels, W))
     err, valid = forward_backward(
         ref_cam, D, nb_cam, Dn, pixels=pixels, depths=None if pixels is None else d_all
     )
+    err, valid = err.reshape(-1), valid.reshape(-1)
     keep = valid & (err < cfg.pixel_noise_th)
-    # the kept pixels by index: every later op runs on them alone
-    idx = keep.reshape(-1).nonzero()[:, 0]
+    idx = keep.nonzero()[:, 0]  # the kept pixels by index: NCC runs on them alone
     if pixels is None:
-        W = D.shape[1]
         pix = torch.stack([idx % W, idx // W], -1)
     else:
-        pix = pixels[idx]
+        pix = pixels.index_select(0, idx)
     info = {"n_geo": int(idx.numel()), "n_ncc": 0}
     if maps:
         mask = torch.zeros_like(D, dtype=torch.bool)
         mask[pix[:, 1], pix[:, 0]] = True
         if pixels is None:
-            err_map = err.detach().clone()
+            err_map = err.detach().clone().view_as(D)
         else:
             err_map = torch.zeros_like(D)
             err_map[pixels[:, 1], pixels[:, 0]] = err.detach()
@@ -520,17 +533,18 @@ def multiview_losses(
     if info["n_geo"] == 0:
         info.update(geo_raw=0.0, ncc_raw=0.0)
         return zero, zero, info
-    e = err.reshape(-1)[idx]
-    w_sel = torch.exp(-e.detach())
-    geo_raw = (w_sel * e).mean()
+    w_all = torch.exp(-err.detach())
+    # the mean over the kept pixels as a masked sum: no gather and no scatter in its backward
+    geo_raw = torch.where(keep, w_all * err, 0.0).sum() / info["n_geo"]
     ncc_raw = zero
     if ref_gray is not None and nb_gray is not None and cfg.ncc_weight > 0:
         at = idx
         if len(pix) > cfg.sample_num:
             sel = torch.randperm(len(pix), generator=generator, device="cpu")[: cfg.sample_num]
             sel = sel.to(pix.device)
-            pix, w_sel, at = pix[sel], w_sel[sel], idx[sel]
-        d_sel = d_all[at]
+            pix, at = pix.index_select(0, sel), idx.index_select(0, sel)
+        w_sel = w_all.index_select(0, at)
+        d_sel = d_all.index_select(0, at)
         normal = get_map(ref_maps, "normal")
         ncc_raw, n_ncc = ncc_homography_loss(
             ref_cam, D, normal, nb_cam, ref_gray, nb_gray, pix, w_sel, cfg, depths=d_sel
