@@ -372,6 +372,7 @@ def bin_splats(
     )
     # only the binned Gaussians get a record: no kernel reads another
     lib.pack(
+        n,
         m,
         ids.data_ptr(),
         means2d.data_ptr(),

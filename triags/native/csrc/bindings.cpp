@@ -19,9 +19,9 @@ static T* P(addr a) {
   return reinterpret_cast<T*>(a);
 }
 
-static void pack(int64_t m, addr ids, addr means2d, addr conic, addr opac, addr plane,
-                 addr bounds, addr normal, addr out) {
-  triags::pack_splats(m, P<int32_t>(ids), P<float>(means2d), P<float>(conic), P<float>(opac),
+static void pack(int64_t n, int64_t m, addr ids, addr means2d, addr conic, addr opac,
+                 addr plane, addr bounds, addr normal, addr out) {
+  triags::pack_splats(n, m, P<int32_t>(ids), P<float>(means2d), P<float>(conic), P<float>(opac),
                       P<float>(plane), P<float>(bounds), P<float>(normal),
                       P<triags::Splat>(out));
 }

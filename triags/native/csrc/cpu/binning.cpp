@@ -8,14 +8,15 @@
 
 namespace triags {
 
-void pack_splats(int64_t m, const int32_t* ids, const float* means2d, const float* conic,
-                 const float* opac, const float* plane, const float* bounds, const float* normal,
-                 Splat* out) {
-#pragma omp parallel for schedule(dynamic, 4096)
-  for (int64_t k = 0; k < m; ++k) {
-    const int64_t i = ids[k];
-    out[i] = make_splat(i, means2d, conic, opac, plane, bounds, normal);
-  }
+void pack_splats(int64_t n, int64_t m, const int32_t* ids, const float* means2d,
+                 const float* conic, const float* opac, const float* plane, const float* bounds,
+                 const float* normal, Splat* out) {
+  // in index order, not the ids' depth order: the reads and writes then stream through memory
+  std::vector<uint8_t> binned(n, 0);
+  for (int64_t k = 0; k < m; ++k) binned[ids[k]] = 1;
+#pragma omp parallel for schedule(static)
+  for (int64_t i = 0; i < n; ++i)
+    if (binned[i]) out[i] = make_splat(i, means2d, conic, opac, plane, bounds, normal);
 }
 
 // LSD radix sort of visible Gaussians by the bits of their (positive) depth; stable, so equal

@@ -61,9 +61,9 @@ void preprocess_backward(int64_t n, const float* means, const float* quats, cons
 
 // Per-Gaussian records from the projected quantities, for the m Gaussians ids lists (the
 // binned ones: the composite reads no other record), each at out[id].
-void pack_splats(int64_t m, const int32_t* ids, const float* means2d, const float* conic,
-                 const float* opac, const float* plane, const float* bounds, const float* normal,
-                 Splat* out);
+void pack_splats(int64_t n, int64_t m, const int32_t* ids, const float* means2d,
+                 const float* conic, const float* opac, const float* plane, const float* bounds,
+                 const float* normal, Splat* out);
 
 // Tile binning, step 1: visible Gaussians (radii > 0; with a tile_mask, those reaching a kept
 // tile) sorted by (depth, index) into sorted_ids (n slots), per-tile counts turned into offsets
