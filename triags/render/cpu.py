@@ -31,20 +31,9 @@ class _Preprocess(torch.autograd.Function):
     ):
         means, quats, scales, opac, viewmat, K = map(_c, (means, quats, scales, opac, viewmat, K))
         Kinv = _c(intrinsics_inverse(K))
+        cam = (viewmat, K, Kinv, width, height, near, far, kernel)
         (means2d, conic, opac_out, plane, bounds, normal, depths, radii, rect) = kernels.preprocess(
-            means,
-            quats,
-            scales,
-            opac,
-            viewmat,
-            K,
-            Kinv,
-            width,
-            height,
-            near,
-            far,
-            kernel,
-            tile_mask,
+            means, quats, scales, opac, *cam, tile_mask
         )
         ctx.save_for_backward(means, quats, scales, opac, radii, viewmat, K, Kinv)
         ctx.cam = (width, height, float(near), float(far), float(kernel))
