@@ -1012,28 +1012,28 @@ def ncc_backward(H, uv, ref_gray, nb_gray, s_r: float, s_n: float, radius: int, 
     return g_H
 
 
-def composite_backward_median(bins: TileBins, C: int, medpos, g_median):
-    """Backward of a ``median_only`` :func:`composite_forward`: the same ``(N, GRAD_FIXED + C)``
-    record as :func:`composite_backward` with only the median's gradient, which reaches the
-    depth plane (pa, pb, pc) of each pixel's median Gaussian and nothing else."""
+def composite_backward_median(bins: TileBins, medpos, g_median):
+    """Backward of a ``median_only`` :func:`composite_forward`: the gradient ``(N, 3)`` of the
+    depth planes (pa, pb, pc), the only quantity the median's gradient reaches (each pixel's
+    median Gaussian's); what :func:`composite_backward` gives in those columns, every other
+    column of its record being zero."""
     k = "native.cpu.composite_backward_median"
     lib = _lib()
     W, H, n = bins.width, bins.height, bins.n
     medpos = _i(k, "medpos", medpos, H * W)
     g_median = _f(k, "g_median", g_median, H, W, 1)
-    grads = torch.empty(n, lib.GRAD_FIXED + int(C))
+    g_plane = torch.empty(n, 3)
     lib.backward_median(
         n,
         bins.address,
         bins.lst.data_ptr(),
-        int(C),
         W,
         H,
         medpos.data_ptr(),
         g_median.data_ptr(),
-        grads.data_ptr(),
+        g_plane.data_ptr(),
     )
-    return grads
+    return g_plane
 
 
 # -- losses: the multi-view terms' neighbour footprint ------------------------------------------

@@ -239,8 +239,9 @@ class _Composite(torch.autograd.Function):
         if ctx.median_only:
             if g_median is None:
                 g_median = torch.zeros(bins.height, bins.width, 1)
-            grads = kernels.composite_backward_median(bins, colors.shape[1], medpos, _c(g_median))
-            return split_grads(grads, None) + (None, None, None)
+            g_plane = kernels.composite_backward_median(bins, medpos, _c(g_median))
+            # nothing else gets a gradient: the preprocess backward then reads the planes alone
+            return (None,) * 4 + (g_plane,) + (None,) * 12
         g_color, g_alpha, g_depth, g_median, g_normal = image_grads(
             (g_color, g_alpha, g_depth, g_median, g_normal), bins.height, bins.width, colors
         )

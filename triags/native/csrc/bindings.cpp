@@ -52,10 +52,10 @@ static void forward(addr splats, addr colors, int C, addr bg, addr offsets, addr
                       P<uint8_t>(pixel_mask));
 }
 
-static void backward_median(int64_t n, addr splats, addr list, int C, int w, int h, addr medpos,
-                            addr g_median, addr grads) {
-  triags::backward_median_cpu(n, P<triags::Splat>(splats), P<int32_t>(list), C, w, h,
-                              P<int32_t>(medpos), P<float>(g_median), P<float>(grads));
+static void backward_median(int64_t n, addr splats, addr list, int w, int h, addr medpos,
+                            addr g_median, addr g_plane) {
+  triags::backward_median_cpu(n, P<triags::Splat>(splats), P<int32_t>(list), w, h,
+                              P<int32_t>(medpos), P<float>(g_median), P<float>(g_plane));
 }
 
 static void backward(int64_t n, addr splats, addr colors, int C, addr bg, addr offsets,

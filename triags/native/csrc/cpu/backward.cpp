@@ -241,10 +241,9 @@ void backward_cpu(int64_t n, const Splat* sp, const float* colors, int C, const 
   }
 }
 
-void backward_median_cpu(int64_t n, const Splat* sp, const int32_t* list, int C, int width,
-                         int height, const int32_t* medpos, const float* g_median, float* grads) {
-  const int So = kGradFixed + C;
-  std::memset(grads, 0, sizeof(float) * n * So);
+void backward_median_cpu(int64_t n, const Splat* sp, const int32_t* list, int width, int height,
+                         const int32_t* medpos, const float* g_median, float* g_plane) {
+  std::memset(g_plane, 0, sizeof(float) * n * 3);
   for (int y = 0; y < height; ++y) {
     const float v = (float)y + 0.5f;
     for (int x = 0; x < width; ++x) {
@@ -259,10 +258,10 @@ void backward_median_cpu(int64_t n, const Splat* sp, const int32_t* list, int C,
       if (!(iz >= s.lo && iz <= s.hi)) continue;       // clamped: the bounds are constants
       const float z = 1.0f / iz;
       const float gi = -gm * z * z;
-      float* o = grads + (int64_t)g * So;
-      o[7] += gi * xs;
-      o[8] += gi * v;
-      o[9] += gi;
+      float* o = g_plane + (int64_t)g * 3;
+      o[0] += gi * xs;
+      o[1] += gi * v;
+      o[2] += gi;
     }
   }
 }

@@ -121,10 +121,10 @@ void backward_cpu(int64_t n, const Splat* sp, const float* colors, int C, const 
 
 // The backward of a median-only forward: the median's gradient reaches only the depth plane
 // (pa, pb, pc) of each pixel's median Gaussian (backward_cpu with every other image gradient
-// zero gives the same). grads (n, kGradFixed + C) is overwritten; pixels in raster order, so the
-// sums do not depend on threads.
-void backward_median_cpu(int64_t n, const Splat* sp, const int32_t* list, int C, int width,
-                         int height, const int32_t* medpos, const float* g_median, float* grads);
+// zero gives the same there, and zeros elsewhere). g_plane (n, 3) is overwritten; pixels in
+// raster order, so the sums do not depend on threads.
+void backward_median_cpu(int64_t n, const Splat* sp, const int32_t* list, int width, int height,
+                         const int32_t* medpos, const float* g_median, float* g_plane);
 
 // Gaussians of a tile list prefetched ahead of the one being composited (scattered loads).
 constexpr int kPrefetch = 8;
