@@ -152,12 +152,14 @@ void preprocess_backward(int64_t n, const float* means, const float* quats, cons
       float* gq = g_quats + 4 * i;
       float* gs = g_scales + 3 * i;
       float gin[12];  // dL/d(u, v, A, B, C, o, pa, pb, pc, nx, ny, nz)
-      for (int p = 0, k = 0; p < 5; k += kWidth[p], ++p)
-        for (int c = 0; c < kWidth[p]; ++c)
-          gin[k + c] = grads.ptr[p] ? grads.ptr[p][i * grads.row[p] + c * grads.col[p]] : 0.0f;
       bool reached = false;  // no pixel sent it a gradient (hidden, or in no rendered tile)
-      for (int k = 0; k < 12; ++k) reached |= gin[k] != 0.0f;
-      if (radii[i] <= 0 || !reached) {  // culled, or nothing reached it
+      if (radii[i] > 0) {
+        for (int p = 0, k = 0; p < 5; k += kWidth[p], ++p)
+          for (int c = 0; c < kWidth[p]; ++c)
+            gin[k + c] = grads.ptr[p] ? grads.ptr[p][i * grads.row[p] + c * grads.col[p]] : 0.0f;
+        for (int k = 0; k < 12; ++k) reached |= gin[k] != 0.0f;
+      }
+      if (!reached) {  // culled, or nothing reached it
         for (int k = 0; k < 3; ++k) gm[k] = gs[k] = 0.0f;
         for (int k = 0; k < 4; ++k) gq[k] = 0.0f;
         g_opac[i] = 0.0f;
