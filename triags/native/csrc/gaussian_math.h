@@ -285,6 +285,22 @@ TRIAGS_HD void project_state(const float* mean, const float* quat, const float* 
   st.mnorm = __builtin_sqrtf(st.m[0] * st.m[0] + st.m[1] * st.m[1] + st.m[2] * st.m[2]);
 }
 
+// The tiles (x0, y0, x1, y1), half-open and clamped to the grid, that a footprint of the given
+// pixel radius around pixel centre (u, v) touches. Monotone in radius: a larger radius gives a
+// rectangle holding the smaller one's (what a conservative cull relies on).
+TRIAGS_HD void tile_rect(float u, float v, float radius, const Camera& cam, int rect[4]) {
+  const int gx = (cam.width + kTile - 1) / kTile, gy = (cam.height + kTile - 1) / kTile;
+  const float px = u - 0.5f, py = v - 0.5f;
+  float rf[4] = {__builtin_floorf((px - radius) / kTile), __builtin_floorf((py - radius) / kTile),
+                 __builtin_floorf((px + radius + kTile - 1) / kTile),
+                 __builtin_floorf((py + radius + kTile - 1) / kTile)};
+  const float lim[4] = {(float)gx, (float)gy, (float)gx, (float)gy};
+  for (int k = 0; k < 4; ++k) {
+    float r = rf[k] < 0.0f ? 0.0f : (rf[k] > lim[k] ? lim[k] : rf[k]);
+    rect[k] = r == r ? (int)r : 0;  // NaN -> 0
+  }
+}
+
 TRIAGS_HD void project_forward(const float* mean, const float* quat, const float* scale,
                                float opacity, const Camera& cam, Projected& out) {
   ProjState st;
@@ -315,16 +331,7 @@ TRIAGS_HD void project_forward(const float* mean, const float* quat, const float
   const float disc = mid * mid - st.det1;
   const float lam = mid + __builtin_sqrtf(disc > 0.1f ? disc : 0.1f);
   const float radius = __builtin_ceilf(3.0f * __builtin_sqrtf(lam > 0.0f ? lam : 0.0f));
-  const int gx = (cam.width + kTile - 1) / kTile, gy = (cam.height + kTile - 1) / kTile;
-  const float px = out.u - 0.5f, py = out.v - 0.5f;
-  float rf[4] = {__builtin_floorf((px - radius) / kTile), __builtin_floorf((py - radius) / kTile),
-                 __builtin_floorf((px + radius + kTile - 1) / kTile),
-                 __builtin_floorf((py + radius + kTile - 1) / kTile)};
-  const float lim[4] = {(float)gx, (float)gy, (float)gx, (float)gy};
-  for (int k = 0; k < 4; ++k) {
-    float r = rf[k] < 0.0f ? 0.0f : (rf[k] > lim[k] ? lim[k] : rf[k]);
-    out.rect[k] = r == r ? (int)r : 0;  // NaN -> 0
-  }
+  tile_rect(out.u, out.v, radius, cam, out.rect);
   const int area = (out.rect[2] - out.rect[0]) * (out.rect[3] - out.rect[1]);
   const bool visible = z > cam.near_plane && z <= cam.far_plane && st.det1 > 0.0f &&
                        st.coef_ok && area > 0;

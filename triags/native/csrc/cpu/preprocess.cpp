@@ -52,7 +52,7 @@ namespace {
 // (Sc <= smax^2 I), project_forward's eigenvalue adds at most sqrt(0.1) to the true one, and
 // the margins absorb float rounding. Its centre pixel is computed as project_forward's.
 bool misses_tiles(const float* mean, const float* scale, const Camera& cam,
-                  const std::vector<int32_t>& sat, int gx, int gy, float& u, float& v, float& z) {
+                  const std::vector<int32_t>& sat, int gx, float& u, float& v, float& z) {
   const float* R = cam.R;
   float tc[3];
   for (int k = 0; k < 3; ++k)
@@ -75,13 +75,8 @@ bool misses_tiles(const float* mean, const float* scale, const Camera& cam,
   const float radius = std::ceil(3.0f * std::sqrt(lam)) + 1.0f;
   if (!(radius < 1e7f) || !(std::fabs(u) < 1e7f) || !(std::fabs(v) < 1e7f))
     return false;  // too large, or not finite: leave it to the full projection
-  const float px = u - 0.5f, py = v - 0.5f;
-  const float rf[4] = {std::floor((px - radius) / kTile), std::floor((py - radius) / kTile),
-                       std::floor((px + radius + kTile - 1) / kTile),
-                       std::floor((py + radius + kTile - 1) / kTile)};
-  const float lim[4] = {(float)gx, (float)gy, (float)gx, (float)gy};
-  int32_t r[4];
-  for (int k = 0; k < 4; ++k) r[k] = (int32_t)std::max(0.0f, std::min(rf[k], lim[k]));
+  int r[4];
+  tile_rect(u, v, radius, cam, r);  // project_forward's rectangle, for the larger radius
   return !any_kept(sat, gx, r);
 }
 
@@ -96,7 +91,7 @@ void preprocess_forward(int64_t n, const float* means, const float* quats, const
 #pragma omp parallel for schedule(dynamic, 2048)
   for (int64_t i = 0; i < n; ++i) {
     float u, v, z;
-    if (tile_mask && misses_tiles(means + 3 * i, scales + 3 * i, cam, sat, gx, gy, u, v, z)) {
+    if (tile_mask && misses_tiles(means + 3 * i, scales + 3 * i, cam, sat, gx, u, v, z)) {
       // not binned, so nothing reads the rest; the backward skips it (radius 0)
       out.means2d[2 * i] = u;
       out.means2d[2 * i + 1] = v;
