@@ -246,7 +246,8 @@ def intrinsics_inverse(K: torch.Tensor) -> torch.Tensor:
     """``K^-1`` of a (3, 3) pinhole matrix, in ``K``'s dtype and device. The upper-triangular
     form ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]`` is inverted in closed form from float64
     scalars (a LAPACK call costs ~0.1 ms on the CPU, every render); any other matrix by
-    ``torch.linalg.inv``."""
+    ``torch.linalg.inv``. The closed form carries no gradient to ``K``: for the kernels'
+    constants (a refined focal length takes the PyTorch projection's path)."""
     k = K.detach().double().cpu().reshape(-1).tolist()
     if k[3] != 0.0 or k[6] != 0.0 or k[7] != 0.0 or k[8] != 1.0 or k[0] == 0.0 or k[4] == 0.0:
         return torch.linalg.inv(K)
