@@ -89,6 +89,40 @@ inline v16f vrcp(v16f x) {
 #endif
 }
 
+// Lane-wise floor (the rounding instruction where there is one).
+inline v16f vfloor(v16f x) {
+#if defined(__AVX512F__)
+  __m512 xv;
+  __builtin_memcpy(&xv, &x, sizeof(xv));
+  xv = _mm512_roundscale_ps(xv, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
+  v16f r;
+  __builtin_memcpy(&r, &xv, sizeof(r));
+  return r;
+#else
+  v16f r;
+  for (int i = 0; i < 16; ++i) r[i] = __builtin_floorf(x[i]);
+  return r;
+#endif
+}
+
+// base[idx[i]] where mask[i] is set, 0 elsewhere (an unset lane's index is never read).
+inline v16f gather(const float* base, v16i idx, v16i mask) {
+#if defined(__AVX512F__)
+  __m512i iv, mv;
+  __builtin_memcpy(&iv, &idx, sizeof(iv));
+  __builtin_memcpy(&mv, &mask, sizeof(mv));
+  const __m512 r = _mm512_mask_i32gather_ps(_mm512_setzero_ps(),
+                                            _mm512_test_epi32_mask(mv, mv), iv, base, 4);
+  v16f e;
+  __builtin_memcpy(&e, &r, sizeof(e));
+  return e;
+#else
+  v16f r;
+  for (int i = 0; i < 16; ++i) r[i] = mask[i] ? base[idx[i]] : 0.0f;
+  return r;
+#endif
+}
+
 inline bool any(v16i m) {
 #if defined(__AVX512F__)
   __m512i x;

@@ -8,6 +8,7 @@
 #include <cmath>
 #include <cstdint>
 
+#include "../cpu/simd.h"
 #include "losses_cpu.h"
 
 namespace triags {
@@ -21,46 +22,46 @@ struct Gray {
   }
 };
 
-// Bilinear sample at continuous (x, y) and, if gx is given, its derivatives in x and y.
-inline float sample(const Gray& im, float x, float y, float* gx, float* gy) {
-  const float fx = x - 0.5f, fy = y - 0.5f;
-  // far outside (or not finite): every tap is padding; also keeps the int casts defined
-  if (!(fx > -2.0f && fx < (float)im.W + 1.0f && fy > -2.0f && fy < (float)im.H + 1.0f)) {
-    if (gx) *gx = *gy = 0.0f;
-    return 0.0f;
-  }
-  const float x0f = std::floor(fx), y0f = std::floor(fy);
-  const float ax = fx - x0f, ay = fy - y0f;
-  const int x0 = (int)x0f, y0 = (int)y0f;
-  float v00, v10, v01, v11;
-  if (x0 >= 0 && y0 >= 0 && x0 + 1 < im.W && y0 + 1 < im.H) {  // all four taps inside
-    const float* r0 = im.p + (int64_t)y0 * im.W + x0;
-    v00 = r0[0];
-    v10 = r0[1];
-    v01 = r0[im.W];
-    v11 = r0[im.W + 1];
-  } else {
-    v00 = im.at(x0, y0);
-    v10 = im.at(x0 + 1, y0);
-    v01 = im.at(x0, y0 + 1);
-    v11 = im.at(x0 + 1, y0 + 1);
-  }
+// Bilinear samples at 16 continuous points (x, y) and, if gx is given, their derivatives in x
+// and y. A tap outside the image reads 0; a point far outside (or not finite) reads 0 with
+// zero derivatives.
+inline void sample16(const Gray& im, v16f x, v16f y, float* out, float* gx, float* gy) {
+  v16f fx = x - 0.5f, fy = y - 0.5f;
+  const v16i near = (fx > -2.0f) & (fx < (float)im.W + 1.0f) & (fy > -2.0f) &
+                    (fy < (float)im.H + 1.0f);
+  // far lanes read nothing; zeroing them keeps the int conversions defined
+  fx = select(near, fx, v16f{});
+  fy = select(near, fy, v16f{});
+  const v16f x0f = vfloor(fx), y0f = vfloor(fy);
+  const v16f ax = fx - x0f, ay = fy - y0f;
+  const v16i x0 = cvt<v16i, v16f>(x0f), y0 = cvt<v16i, v16f>(y0f);
+  const v16i cx0 = (x0 >= 0) & (x0 < im.W), cx1 = (x0 >= -1) & (x0 + 1 < im.W);
+  const v16i cy0 = near & (y0 >= 0) & (y0 < im.H), cy1 = near & (y0 >= -1) & (y0 + 1 < im.H);
+  const v16i i00 = y0 * im.W + x0;
+  const v16f v00 = gather(im.p, i00, cx0 & cy0);
+  const v16f v10 = gather(im.p, i00 + 1, cx1 & cy0);
+  const v16f v01 = gather(im.p, i00 + im.W, cx0 & cy1);
+  const v16f v11 = gather(im.p, i00 + (im.W + 1), cx1 & cy1);
   if (gx) {
-    *gx = (1.0f - ay) * (v10 - v00) + ay * (v11 - v01);
-    *gy = (1.0f - ax) * (v01 - v00) + ax * (v11 - v10);
+    store(gx, (1.0f - ay) * (v10 - v00) + ay * (v11 - v01));
+    store(gy, (1.0f - ax) * (v01 - v00) + ax * (v11 - v10));
   }
-  return (1.0f - ay) * ((1.0f - ax) * v00 + ax * v10) + ay * ((1.0f - ax) * v01 + ax * v11);
+  store(out, (1.0f - ay) * ((1.0f - ax) * v00 + ax * v10) + ay * ((1.0f - ax) * v01 + ax * v11));
 }
 
 constexpr float kHomEps = 1e-10f;  // added to the homogeneous w, as the PyTorch definition
 constexpr float kCCEps = 1e-8f;    // added to var_r * var_n
 constexpr int kMaxPatch = 15 * 15;
+constexpr int kPad = (kMaxPatch + 15) / 16 * 16;  // whole 16-lane blocks
 
 // The patch's offsets in grey-image pixels, row-major (one flat loop over them vectorises).
+// S is padded to Sp, whole 16-lane blocks, with offset 0: the padding lanes are computed and
+// never summed.
 struct Offsets {
-  float ox[kMaxPatch], oy[kMaxPatch];
-  int r, S;
-  explicit Offsets(int radius) : r(radius), S((2 * radius + 1) * (2 * radius + 1)) {
+  float ox[kPad] = {}, oy[kPad] = {};
+  int r, S, Sp;
+  explicit Offsets(int radius)
+      : r(radius), S((2 * radius + 1) * (2 * radius + 1)), Sp((S + 15) / 16 * 16) {
     int k = 0;
     for (int oy_ = -r; oy_ <= r; ++oy_)
       for (int ox_ = -r; ox_ <= r; ++ox_, ++k) {
@@ -70,14 +71,14 @@ struct Offsets {
   }
 };
 
-// One patch's samples, as structure-of-arrays: the arithmetic runs as vector loops and only
-// the bilinear taps are scalar.
+// One patch's samples, as structure-of-arrays: every loop runs on vectors, the bilinear taps
+// as 16-lane gathers.
 struct Patch {
-  float ref[kMaxPatch], nb[kMaxPatch];
-  float px[kMaxPatch], py[kMaxPatch];              // the reference points in render pixels
-  float q0[kMaxPatch], q1[kMaxPatch], w[kMaxPatch];  // their homogeneous images in the neighbour
-  float x[kMaxPatch], y[kMaxPatch];  // where they are read in the neighbour's grey image
-  float dx[kMaxPatch], dy[kMaxPatch];  // the neighbour image's derivatives there (backward)
+  float ref[kPad], nb[kPad];
+  float px[kPad], py[kPad];          // the reference points in render pixels
+  float q0[kPad], q1[kPad], w[kPad];  // their homogeneous images in the neighbour
+  float x[kPad], y[kPad];            // where they are read in the neighbour's grey image
+  float dx[kPad], dy[kPad];          // the neighbour image's derivatives there (backward)
 };
 
 // Samples of patch i; returns the raw score 1 - cc^2 and the sums the backward needs.
@@ -86,12 +87,12 @@ inline float fill(int64_t i, const float* H, const float* uv, const Gray& ref, c
                   bool grads, const float* taps_in, float* taps_out) {
   const float* h = H + 9 * i;
   const float u = uv[2 * i], v = uv[2 * i + 1];
-  const int S = off.S, r = off.r;
+  const int S = off.S, Sp = off.Sp, r = off.r;
   const float su = u * s_r, sv = v * s_r;
   const float h0 = h[0], h1 = h[1], h2 = h[2], h3 = h[3], h4 = h[4], h5 = h[5], h6 = h[6],
               h7 = h[7], h8 = h[8];
 #pragma omp simd
-  for (int k = 0; k < S; ++k) {
+  for (int k = 0; k < Sp; ++k) {
     const float px = (su + off.ox[k]) / s_r, py = (sv + off.oy[k]) / s_r;
     const float q0 = h0 * px + h1 * py + h2;
     const float q1 = h3 * px + h4 * py + h5;
@@ -123,8 +124,9 @@ inline float fill(int64_t i, const float* H, const float* uv, const Gray& ref, c
         for (int ox = -r; ox <= r; ++ox, ++k) pt.ref[k] = ref.at(iu + ox, iv + oy);
     }
   } else {
-    for (int k = 0; k < S; ++k)
-      pt.ref[k] = sample(ref, su + off.ox[k], sv + off.oy[k], nullptr, nullptr);
+    for (int k = 0; k < Sp; k += 16)
+      sample16(ref, su + load<v16f>(off.ox + k), sv + load<v16f>(off.oy + k), pt.ref + k,
+               nullptr, nullptr);
   }
   if (taps_in) {  // the forward's neighbour samples and derivatives: [nb | dx | dy] per patch
     const float* t = taps_in + 3 * S * i;
@@ -134,7 +136,9 @@ inline float fill(int64_t i, const float* H, const float* uv, const Gray& ref, c
       pt.dy[k] = t[2 * S + k];
     }
   } else if (grads || taps_out) {
-    for (int k = 0; k < S; ++k) pt.nb[k] = sample(nb, pt.x[k], pt.y[k], &pt.dx[k], &pt.dy[k]);
+    for (int k = 0; k < Sp; k += 16)
+      sample16(nb, load<v16f>(pt.x + k), load<v16f>(pt.y + k), pt.nb + k, pt.dx + k,
+               pt.dy + k);
     if (taps_out) {
       float* t = taps_out + 3 * S * i;
       for (int k = 0; k < S; ++k) {
@@ -144,7 +148,8 @@ inline float fill(int64_t i, const float* H, const float* uv, const Gray& ref, c
       }
     }
   } else {
-    for (int k = 0; k < S; ++k) pt.nb[k] = sample(nb, pt.x[k], pt.y[k], nullptr, nullptr);
+    for (int k = 0; k < Sp; k += 16)
+      sample16(nb, load<v16f>(pt.x + k), load<v16f>(pt.y + k), pt.nb + k, nullptr, nullptr);
   }
   // double sums: var = sum x^2 - (sum x)^2 / n cancels badly in float32 on flat patches
   double sr = 0, sn = 0, srn = 0, srr = 0, snn = 0;
