@@ -98,6 +98,35 @@ def test_one_pass_loss_matches_the_definition(scene, kw, monkeypatch):
         assert float((a - b).abs().sum() / b.abs().sum()) < 1e-3
 
 
+def test_one_pass_loss_with_more_neighbours_than_one_vector_group(scene):
+    """The pass evaluates a pixel's pairs eight neighbours at a time: with eleven (the scene's
+    six, then five of them again) the second group, partly filled, gives each repeated view the
+    first one's gates and the definition's results."""
+    cams, ref, maps = scene
+    order = list(range(len(NBS))) + [0, 1, 2, 4, 5]  # map 2 has the occluder, map 5 is smaller
+    out = []
+    for fused in (None, False):
+        loss, info = tggc_loss(
+            cams[REF],
+            ref,
+            [cams[NBS[j]] for j in order],
+            [maps[j] for j in order],
+            extent=EXTENT,
+            cfg=TGGCConfig(n_pixels=3000),
+            sigma=0.01,
+            generator=torch.Generator().manual_seed(0),
+            fused=fused,
+        )
+        out.append((float(loss), info))
+    (l1, i1), (l0, i0) = out
+    vv = i1["view_valid"]
+    assert vv.shape[1] == len(order) and 0.2 < float(vv.float().mean()) < 0.99
+    assert torch.equal(vv[:, len(NBS) :], vv[:, order[len(NBS) :]])
+    assert (vv != i0["view_valid"]).float().mean() < 1e-3
+    assert (i1["valid"] != i0["valid"]).float().mean() < 2e-3
+    assert l1 == pytest.approx(l0, rel=2e-3)
+
+
 def test_one_pass_loss_repeated_pixels_and_none_valid(scene):
     """A pixel listed twice counts twice, as in the definition; with no valid pixel the loss is
     zero and its gradient too."""

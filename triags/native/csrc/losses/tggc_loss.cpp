@@ -31,6 +31,7 @@ void tggc_loss_fused(int64_t Pn, int k, const float* D, int W, const int64_t* pi
                      int nt) {
   const View ref = load_view(Kref, Vref, 0, 0);
   const std::vector<View> nbs = load_neighbours(k, Ks, Vs, sizes);
+  const std::vector<ViewGroup> groups = group_views(nbs, maps);
   const int V = k + 1;
   const double s2 = sigma * sigma;
   const bool cam_grad = g_V != nullptr;
@@ -38,7 +39,7 @@ void tggc_loss_fused(int64_t Pn, int k, const float* D, int W, const int64_t* pi
     for (int i = 0; i < 12 * V; ++i) g_V[i] = g_P[i] = 0.0;
 #pragma omp parallel num_threads(nt)
   {
-    std::vector<Pair> pairs(k);
+    std::vector<Pair> pairs(8 * groups.size());
     std::vector<float> Op(2 * V), w(V), wp(V), Y(3 * k), gO(2 * V);
     std::vector<Rows> rows(V);
     // this thread's camera gradients: [R | t] of the reference (0) and the neighbours, and the
@@ -73,9 +74,9 @@ void tggc_loss_fused(int64_t Pn, int k, const float* D, int W, const int64_t* pi
       Op[0] = uvf[0];
       Op[1] = uvf[1];
       w[0] = 1.f;
+      eval_all_pairs(groups, ref, X, r, uvr, rel, occ_px, pairs.data());
       for (int j = 0; j < k; ++j) {
-        Pair& q = pairs[j];
-        q = eval_pair(nbs[j], reinterpret_cast<const float*>(maps[j]), ref, X, r, uvr, rel, occ_px);
+        const Pair& q = pairs[j];
         base[k * p + j] = q.base;
         view_valid[k * p + j] = q.ok ? 1 : 0;
         w[j + 1] = q.ok ? 1.f : 0.f;

@@ -1,6 +1,6 @@
 // The TGGC neighbour observations (triags/losses/triangulation.py, tggc_loss, mode "consensus"),
-// forward and reverse mode, one (pixel, neighbour) pair per inner iteration. For the reference
-// point X_r of pixel p and neighbour j:
+// forward and reverse mode; a pixel's pairs are evaluated eight neighbours at a time
+// (tggc_pixel.h's eval_pairs). For the reference point X_r of pixel p and neighbour j:
 //   uv_j = pi_j(X_r), z_j its depth in j;
 //   d_j = the neighbour's depth at uv_j, bilinear in inverse depth from the four taps around it;
 //   X_j = C_j + (d_j / z_j) (X_r - C_j): the neighbour's own surface point on its ray through
@@ -26,25 +26,30 @@ void tggc_observations(int64_t Pn, int k, const float* Xr, const float* ray, con
                        float* Y, uint8_t* ok, int nt) {
   const View ref = load_view(Kref, Vref, 0, 0);
   const std::vector<View> nbs = load_neighbours(k, Ks, Vs, sizes);
-#pragma omp parallel for schedule(static) num_threads(nt)
-  for (int64_t p = 0; p < Pn; ++p) {
-    double X[3], r[3], uvr[2];
-    load_pixel(p, Xr, ray, uv, X, r, uvr);
-    for (int j = 0; j < k; ++j) {
-      const Pair q = eval_pair(nbs[j], reinterpret_cast<const float*>(maps[j]), ref, X, r, uvr, rel,
-                               occ_px);
-      const int64_t e = p * k + j;
-      ok[e] = q.ok ? 1 : 0;
-      if (q.ok) {
-        double u, v;
-        pix(nbs[j], q.Yc, u, v);
-        o[2 * e] = (float)u;
-        o[2 * e + 1] = (float)v;
-        for (int i = 0; i < 3; ++i) Y[3 * e + i] = (float)q.Y[i];
-      } else {  // gated out: the reference pixel and point (finite, and weighted 0 downstream)
-        o[2 * e] = uv[2 * p];
-        o[2 * e + 1] = uv[2 * p + 1];
-        for (int i = 0; i < 3; ++i) Y[3 * e + i] = Xr[3 * p + i];
+  const std::vector<ViewGroup> groups = group_views(nbs, maps);
+#pragma omp parallel num_threads(nt)
+  {
+    std::vector<Pair> pairs(8 * groups.size());
+#pragma omp for schedule(static)
+    for (int64_t p = 0; p < Pn; ++p) {
+      double X[3], r[3], uvr[2];
+      load_pixel(p, Xr, ray, uv, X, r, uvr);
+      eval_all_pairs(groups, ref, X, r, uvr, rel, occ_px, pairs.data());
+      for (int j = 0; j < k; ++j) {
+        const Pair& q = pairs[j];
+        const int64_t e = p * k + j;
+        ok[e] = q.ok ? 1 : 0;
+        if (q.ok) {
+          double u, v;
+          pix(nbs[j], q.Yc, u, v);
+          o[2 * e] = (float)u;
+          o[2 * e + 1] = (float)v;
+          for (int i = 0; i < 3; ++i) Y[3 * e + i] = (float)q.Y[i];
+        } else {  // gated out: the reference pixel and point (finite, and weighted 0 downstream)
+          o[2 * e] = uv[2 * p];
+          o[2 * e + 1] = uv[2 * p + 1];
+          for (int i = 0; i < 3; ++i) Y[3 * e + i] = Xr[3 * p + i];
+        }
       }
     }
   }
@@ -59,21 +64,27 @@ void tggc_observations_backward(int64_t Pn, int k, const float* Xr, const float*
                                 float* g_Xr, float* g_taps, int64_t* base, int nt) {
   const View ref = load_view(Kref, Vref, 0, 0);
   const std::vector<View> nbs = load_neighbours(k, Ks, Vs, sizes);
-#pragma omp parallel for schedule(static) num_threads(nt)
-  for (int64_t p = 0; p < Pn; ++p) {
-    double X[3], r[3], uvr[2];
-    load_pixel(p, Xr, ray, uv, X, r, uvr);
-    double gX[3] = {0, 0, 0};
-    for (int j = 0; j < k; ++j) {
-      const View& nb = nbs[j];
-      const Pair q = eval_pair(nb, reinterpret_cast<const float*>(maps[j]), ref, X, r, uvr, rel, occ_px);
-      const int64_t e = p * k + j;
-      base[e] = q.base;
-      for (int i = 0; i < 4; ++i) g_taps[4 * e + i] = 0.f;
-      if (!q.ok) continue;
-      pair_backward(nb, q, X, r, g_o[2 * e], g_o[2 * e + 1], gX, g_taps + 4 * e);
+  const std::vector<ViewGroup> groups = group_views(nbs, maps);
+#pragma omp parallel num_threads(nt)
+  {
+    std::vector<Pair> pairs(8 * groups.size());
+#pragma omp for schedule(static)
+    for (int64_t p = 0; p < Pn; ++p) {
+      double X[3], r[3], uvr[2];
+      load_pixel(p, Xr, ray, uv, X, r, uvr);
+      eval_all_pairs(groups, ref, X, r, uvr, rel, occ_px, pairs.data());
+      double gX[3] = {0, 0, 0};
+      for (int j = 0; j < k; ++j) {
+        const View& nb = nbs[j];
+        const Pair& q = pairs[j];
+        const int64_t e = p * k + j;
+        base[e] = q.base;
+        for (int i = 0; i < 4; ++i) g_taps[4 * e + i] = 0.f;
+        if (!q.ok) continue;
+        pair_backward(nb, q, X, r, g_o[2 * e], g_o[2 * e + 1], gX, g_taps + 4 * e);
+      }
+      for (int i = 0; i < 3; ++i) g_Xr[3 * p + i] = (float)gX[i];
     }
-    for (int i = 0; i < 3; ++i) g_Xr[3 * p + i] = (float)gX[i];
   }
 }
 

@@ -9,6 +9,10 @@
 #include <cstdint>
 #include <vector>
 
+#if defined(__AVX512F__)
+#include <immintrin.h>
+#endif
+
 namespace triags {
 namespace tggc {
 
@@ -101,53 +105,171 @@ struct Pair {
   int64_t base;      // y0 * W + x0 (clamped into the map)
 };
 
-inline Pair eval_pair(const View& nb, const float* map, const View& ref, const double Xr[3],
-                      const double ray[3], const double uvr[2], double rel, double occ) {
-  Pair p;
-  p.ok = false;
-  to_cam(nb, Xr, p.Xc);
-  double u, v;
-  pix(nb, p.Xc, u, v);
-  const bool inside = u >= 0.5 && v >= 0.5 && u <= nb.W - 0.5 && v <= nb.H - 0.5;
-  const double fu = u - 0.5, fv = v - 0.5;
-  const double x0f = std::floor(fu), y0f = std::floor(fv);
-  p.ax = fu - x0f;
-  p.ay = fv - y0f;
-  int64_t x0 = std::isfinite(x0f) ? (int64_t)std::max(std::min(x0f, 1e9), -1e9) : -1;
-  int64_t y0 = std::isfinite(y0f) ? (int64_t)std::max(std::min(y0f, 1e9), -1e9) : -1;
-  const bool taps_in = x0 >= 0 && x0 + 1 < nb.W && y0 >= 0 && y0 + 1 < nb.H;
-  x0 = std::max<int64_t>(0, std::min<int64_t>(x0, std::max(nb.W - 2, 0)));
-  y0 = std::max<int64_t>(0, std::min<int64_t>(y0, std::max(nb.H - 2, 0)));
-  p.base = y0 * nb.W + x0;
-  if (!(inside && p.Xc[2] > 0 && taps_in)) return p;
-  const int64_t offs[4] = {0, 1, nb.W, nb.W + 1};
-  double lo = 1e300, hi = -1e300, tap[4];
+// 8-lane double vectors (GCC vector extensions: one AVX-512 register, or what the build has).
+typedef double v8d __attribute__((vector_size(64)));
+typedef int64_t v8l __attribute__((vector_size(64)));
+typedef float v8f_ __attribute__((vector_size(32)));
+
+inline v8d sel(v8l m, v8d a, v8d b) { return m ? a : b; }
+inline v8l sel(v8l m, v8l a, v8l b) { return m ? a : b; }
+inline v8d vabs(v8d x) { return x < 0.0 ? -x : x; }
+
+inline v8d vfloor(v8d x) {
+#if defined(__AVX512F__)
+  __m512d v;
+  __builtin_memcpy(&v, &x, sizeof(v));
+  v = _mm512_roundscale_pd(v, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
+  __builtin_memcpy(&x, &v, sizeof(v));
+  return x;
+#else
+  for (int l = 0; l < 8; ++l) x[l] = std::floor(x[l]);
+  return x;
+#endif
+}
+
+inline v8d vsqrt(v8d x) {
+#if defined(__AVX512F__)
+  __m512d v;
+  __builtin_memcpy(&v, &x, sizeof(v));
+  v = _mm512_sqrt_pd(v);
+  __builtin_memcpy(&x, &v, sizeof(v));
+  return x;
+#else
+  for (int l = 0; l < 8; ++l) x[l] = std::sqrt(x[l]);
+  return x;
+#endif
+}
+
+// Up to eight neighbour views and their depth maps as structure of arrays: eval_pairs runs a
+// pixel's pairs with a whole group in each vector operation. Unused lanes repeat lane 0.
+struct ViewGroup {
+  v8d R[3][3], t[3], fx, fy, cx, cy, sk, C[3], W, H;
+  v8l Wl, Hl;
+  const float* map[8];
+  int n;
+};
+
+inline std::vector<ViewGroup> group_views(const std::vector<View>& nbs, const int64_t* maps) {
+  const int k = (int)nbs.size();
+  std::vector<ViewGroup> gs((k + 7) / 8);
+  for (int gi = 0; gi < (int)gs.size(); ++gi) {
+    ViewGroup& g = gs[gi];
+    g.n = std::min(8, k - 8 * gi);
+    for (int l = 0; l < 8; ++l) {
+      const int j = 8 * gi + (l < g.n ? l : 0);
+      const View& v = nbs[j];
+      for (int a = 0; a < 3; ++a) {
+        for (int b = 0; b < 3; ++b) g.R[a][b][l] = v.R[a][b];
+        g.t[a][l] = v.t[a];
+        g.C[a][l] = v.C[a];
+      }
+      g.fx[l] = v.fx, g.fy[l] = v.fy, g.cx[l] = v.cx, g.cy[l] = v.cy, g.sk[l] = v.sk;
+      g.W[l] = v.W, g.H[l] = v.H, g.Wl[l] = v.W, g.Hl[l] = v.H;
+      g.map[l] = reinterpret_cast<const float*>(maps[j]);
+    }
+  }
+  return gs;
+}
+
+// The pairs of reference point Xr (unit ray, pixel uvr) with every view of group g, written
+// to out[0 .. g.n): the neighbour observation of tggc_obs.cpp, lane by lane. Pixel of a
+// camera-frame point as cameras.project (z clamped away from 0); a failed gate leaves ok
+// false and only Xc, ax, ay and base set.
+inline void eval_pairs(const ViewGroup& g, const View& ref, const double Xr[3],
+                       const double ray[3], const double uvr[2], double rel, double occ,
+                       Pair* out) {
+  v8d Xc[3];
+  for (int i = 0; i < 3; ++i)
+    Xc[i] = g.R[i][0] * Xr[0] + g.R[i][1] * Xr[1] + g.R[i][2] * Xr[2] + g.t[i];
+  const v8d z = sel(vabs(Xc[2]) < 1e-12, v8d{} + 1e-12, Xc[2]);
+  const v8d u = g.fx * Xc[0] / z + g.sk * Xc[1] / z + g.cx;
+  const v8d v = g.fy * Xc[1] / z + g.cy;
+  const v8l inside = (u >= 0.5) & (v >= 0.5) & (u <= g.W - 0.5) & (v <= g.H - 0.5);
+  const v8d fu = u - 0.5, fv = v - 0.5;
+  const v8d x0f = vfloor(fu), y0f = vfloor(fv);
+  const v8d ax = fu - x0f, ay = fv - y0f;
+  // the tap's column and row: clamped to +-1e9, -1 where not finite (defined int conversion)
+  auto index = [](v8d f) {
+    const v8l fin = vabs(f) <= 1.7976931348623157e308;  // false for NaN and +-inf
+    const v8d c = sel(fin, sel(f < -1e9, v8d{} - 1e9, sel(f > 1e9, v8d{} + 1e9, f)), v8d{} - 1.0);
+    return __builtin_convertvector(c, v8l);
+  };
+  v8l x0 = index(x0f), y0 = index(y0f);
+  const v8l taps_in = (x0 >= 0) & (x0 + 1 < g.Wl) & (y0 >= 0) & (y0 + 1 < g.Hl);
+  const v8l xmax = sel(g.Wl - 2 > 0, g.Wl - 2, v8l{}), ymax = sel(g.Hl - 2 > 0, g.Hl - 2, v8l{});
+  x0 = sel(x0 < 0, v8l{}, sel(x0 > xmax, xmax, x0));
+  y0 = sel(y0 < 0, v8l{}, sel(y0 > ymax, ymax, y0));
+  const v8l base = y0 * g.Wl + x0;
+  const v8l reads = inside & (Xc[2] > 0.0) & taps_in;
+  alignas(64) double tp[4][8];
+  for (int l = 0; l < 8; ++l) {
+    if (l < g.n && reads[l]) {
+      const float* m = g.map[l] + base[l];
+      const int64_t W = g.Wl[l];
+      tp[0][l] = m[0], tp[1][l] = m[1], tp[2][l] = m[W], tp[3][l] = m[W + 1];
+    } else {
+      tp[0][l] = tp[1][l] = tp[2][l] = tp[3][l] = 1.0;  // keeps the lane's arithmetic finite
+    }
+  }
+  v8d tap[4], lo = v8d{} + 1e300, hi = v8d{} - 1e300;
   for (int i = 0; i < 4; ++i) {
-    tap[i] = map[p.base + offs[i]];
-    lo = std::min(lo, tap[i]);
-    hi = std::max(hi, tap[i]);
+    __builtin_memcpy(&tap[i], tp[i], sizeof(v8d));
+    lo = sel(tap[i] < lo, tap[i], lo);
+    hi = sel(hi < tap[i], tap[i], hi);
   }
   // (float) as the PyTorch gate, which compares float32 values
-  if (!(lo > 0 && (float)hi <= (float)((1.0 + rel) * lo))) return p;
-  const double w4[4] = {(1 - p.ax) * (1 - p.ay), p.ax * (1 - p.ay), (1 - p.ax) * p.ay, p.ax * p.ay};
-  p.sinv = 0.0;
+  const v8f_ hif = __builtin_convertvector(hi, v8f_);
+  const v8f_ lof = __builtin_convertvector((1.0 + rel) * lo, v8f_);
+  typedef int32_t v8i_ __attribute__((vector_size(32)));
+  const v8l gate = reads & (lo > 0.0) & __builtin_convertvector((v8i_)(hif <= lof), v8l);
+  const v8d w4[4] = {(1 - ax) * (1 - ay), ax * (1 - ay), (1 - ax) * ay, ax * ay};
+  v8d inv[4], sinv = v8d{};
   for (int i = 0; i < 4; ++i) {
-    p.inv[i] = 1.0 / tap[i];
-    p.sinv += w4[i] * p.inv[i];
+    inv[i] = 1.0 / tap[i];
+    sinv += w4[i] * inv[i];
   }
-  p.dj = 1.0 / p.sinv;
-  p.q = p.dj / p.Xc[2];
-  for (int i = 0; i < 3; ++i) p.Xj[i] = nb.C[i] + p.q * (Xr[i] - nb.C[i]);
-  p.tt = 0.0;
-  for (int i = 0; i < 3; ++i) p.tt += (p.Xj[i] - ref.C[i]) * ray[i];
-  for (int i = 0; i < 3; ++i) p.Y[i] = ref.C[i] + p.tt * ray[i];
-  to_cam(nb, p.Y, p.Yc);
-  double Xjc[3], bu, bv;
-  to_cam(ref, p.Xj, Xjc);
-  pix(ref, Xjc, bu, bv);
-  const double fb = std::sqrt((bu - uvr[0]) * (bu - uvr[0]) + (bv - uvr[1]) * (bv - uvr[1]));
-  p.ok = p.tt > 0 && p.Yc[2] > 0 && fb < occ;
-  return p;
+  const v8d dj = 1.0 / sinv;
+  const v8d q = dj / Xc[2];
+  v8d Xj[3], Y[3], Yc[3], Xjc[3], tt = v8d{};
+  for (int i = 0; i < 3; ++i) Xj[i] = g.C[i] + q * (Xr[i] - g.C[i]);
+  for (int i = 0; i < 3; ++i) tt += (Xj[i] - ref.C[i]) * ray[i];
+  for (int i = 0; i < 3; ++i) Y[i] = ref.C[i] + tt * ray[i];
+  for (int i = 0; i < 3; ++i) {
+    Yc[i] = g.R[i][0] * Y[0] + g.R[i][1] * Y[1] + g.R[i][2] * Y[2] + g.t[i];
+    Xjc[i] = ref.R[i][0] * Xj[0] + ref.R[i][1] * Xj[1] + ref.R[i][2] * Xj[2] + ref.t[i];
+  }
+  const v8d zr = sel(vabs(Xjc[2]) < 1e-12, v8d{} + 1e-12, Xjc[2]);
+  const v8d bu = ref.fx * Xjc[0] / zr + ref.sk * Xjc[1] / zr + ref.cx;
+  const v8d bv = ref.fy * Xjc[1] / zr + ref.cy;
+  const v8d fb = vsqrt((bu - uvr[0]) * (bu - uvr[0]) + (bv - uvr[1]) * (bv - uvr[1]));
+  const v8l ok = gate & (tt > 0.0) & (Yc[2] > 0.0) & (fb < occ);
+  for (int l = 0; l < g.n; ++l) {
+    Pair& p = out[l];
+    p.ok = ok[l] != 0;
+    for (int i = 0; i < 3; ++i) p.Xc[i] = Xc[i][l];
+    p.ax = ax[l];
+    p.ay = ay[l];
+    p.base = base[l];
+    if (!p.ok) continue;
+    for (int i = 0; i < 4; ++i) p.inv[i] = inv[i][l];
+    p.sinv = sinv[l];
+    p.dj = dj[l];
+    p.q = q[l];
+    p.tt = tt[l];
+    for (int i = 0; i < 3; ++i) {
+      p.Xj[i] = Xj[i][l];
+      p.Y[i] = Y[i][l];
+      p.Yc[i] = Yc[i][l];
+    }
+  }
+}
+
+// The pairs of a reference point with all k neighbours, group by group (out[0 .. k)).
+inline void eval_all_pairs(const std::vector<ViewGroup>& gs, const View& ref, const double Xr[3],
+                           const double ray[3], const double uvr[2], double rel, double occ,
+                           Pair* out) {
+  for (std::size_t gi = 0; gi < gs.size(); ++gi)
+    eval_pairs(gs[gi], ref, Xr, ray, uvr, rel, occ, out + 8 * gi);
 }
 
 inline std::vector<View> load_neighbours(int k, const float* Ks, const float* Vs, const int* sizes) {
