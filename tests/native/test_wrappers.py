@@ -108,11 +108,11 @@ def test_projection_backward_reads_strided_and_missing_gradients():
 
 
 def test_projection_with_a_tile_mask_skips_only_gaussians_that_miss_its_tiles():
-    """With a tile mask the projection leaves out (radius 0) Gaussians whose extent misses
-    every kept tile, decided before their covariance is built; every Gaussian the full
-    projection puts on a kept tile comes out exactly as without the mask."""
+    """With a tile mask the projection leaves out (radius 0) exactly the Gaussians whose tile
+    rectangle holds no kept tile; every Gaussian the full projection puts on a kept tile comes
+    out exactly as without the mask."""
     g = torch.Generator().manual_seed(11)
-    n = 4000
+    n = 3997  # not a whole number of 16-Gaussian blocks
     means = torch.randn(n, 3, generator=g) * torch.tensor([1.5, 1.2, 0.8])
     means[:, 2] += 4.0
     quats = torch.nn.functional.normalize(torch.randn(n, 4, generator=g), dim=-1)
@@ -145,7 +145,8 @@ def test_projection_with_a_tile_mask_skips_only_gaussians_that_miss_its_tiles():
                 kept[i] = bool(mask[y0:y1, x0:x1].any())
             skipped = part[7] == 0
             assert not (kept & skipped).any(), "a Gaussian on a kept tile was left out"
-            assert int((skipped & (full[7] > 0)).sum()) > n // 10  # the bound does cut
+            assert torch.equal(skipped, ~kept)  # and every other one is
+            assert int((skipped & (full[7] > 0)).sum()) > n // 10
             for a, b in zip(full, part):
                 assert torch.equal(a[kept], b[kept])
             assert torch.equal(part[0][skipped], full[0][skipped])  # centre and depth

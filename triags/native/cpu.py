@@ -75,9 +75,10 @@ def preprocess(
     """Project N Gaussians. Returns ``means2d (N, 2), conic (N, 3), opacity (N,), plane (N, 3),
     bounds (N, 2), normal (N, 3), depths (N,)`` float32 and ``radii (N,), rect (N, 4)`` int32.
 
-    ``tile_mask`` ((tiles_y, tiles_x) bool, or None): a Gaussian whose extent surely misses
-    every kept tile is not projected (radius 0, empty rect; only its centre pixel and depth are
-    written). Binning with the same mask leaves it out either way, so the images are the same.
+    ``tile_mask`` ((tiles_y, tiles_x) bool, or None): a Gaussian whose tile rectangle holds no
+    kept tile gets radius 0 and an empty rect (its other outputs are the full projection's).
+    Binning with the same mask leaves it out either way, so the images are the same; the
+    backward then skips it.
     """
     k = "native.cpu.preprocess"
     n = _n(k, "means", means)

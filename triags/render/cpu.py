@@ -160,8 +160,8 @@ def preprocess(
     tile_mask=None,
 ) -> Projected:
     """:func:`triags.render.projection.preprocess` with the projection in C++ (float32).
-    ``tile_mask`` ((tiles_y, tiles_x) bool, or None): the Gaussians that surely miss every
-    kept tile are not projected (radius 0), for a render that bins with the same mask."""
+    ``tile_mask`` ((tiles_y, tiles_x) bool, or None): the Gaussians whose tile rectangle holds
+    no kept tile get radius 0, for a render that bins with the same mask."""
     scales, opacities = apply_filter_3d(scales, opacities, filter_3d)
     (means2d, conic, opac, plane, normal, bounds, depths, radii, rect) = _Preprocess.apply(
         means,

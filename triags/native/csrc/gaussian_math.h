@@ -189,77 +189,100 @@ struct Camera {
   int width, height;
 };
 
-struct Projected {
-  float u, v;          // projected centre
-  float A, B, C;       // conic
-  float o;             // opacity * 2D-filter factor
-  float pa, pb, pc;    // inverse depth plane
-  float lo, hi;        // inverse depth clamp
-  float nx, ny, nz;    // normal
-  float z;             // camera z of the centre
-  int radius;          // 0: culled
-  int rect[4];         // tiles [x0, y0, x1, y1)
+// One Gaussian's projection, or (F a 16-lane vector, I its int vector) sixteen at once.
+template <class F, class I>
+struct ProjectedT {
+  F u, v;          // projected centre
+  F A, B, C;       // conic
+  F o;             // opacity * 2D-filter factor
+  F pa, pb, pc;    // inverse depth plane
+  F lo, hi;        // inverse depth clamp
+  F nx, ny, nz;    // normal
+  F z;             // camera z of the centre
+  I radius;        // 0: culled
+  I rect[4];       // tiles [x0, y0, x1, y1)
 };
+typedef ProjectedT<float, int> Projected;
 
-TRIAGS_HD void quat_rotmat(const float* q, float* R, float* qn) {
-  const float inv = 1.0f / __builtin_sqrtf(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
-  const float w = q[0] * inv, x = q[1] * inv, y = q[2] * inv, z = q[3] * inv;
+// Lane-wise sqrt, floor and ceil of the number type; the CPU SIMD header specialises them for
+// its vectors (the same correctly rounded operations, so every lane equals the float result).
+template <class F>
+TRIAGS_HD F sqrt_(F x) {
+  return __builtin_sqrtf(x);
+}
+template <class F>
+TRIAGS_HD F floor_(F x) {
+  return __builtin_floorf(x);
+}
+template <class F>
+TRIAGS_HD F ceil_(F x) {
+  return __builtin_ceilf(x);
+}
+
+template <class F>
+TRIAGS_HD void quat_rotmat(const F* q, F* R, F* qn) {
+  const F inv = 1.0f / sqrt_(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
+  const F w = q[0] * inv, x = q[1] * inv, y = q[2] * inv, z = q[3] * inv;
   qn[0] = w; qn[1] = x; qn[2] = y; qn[3] = z;
   R[0] = 1 - 2 * (y * y + z * z); R[1] = 2 * (x * y - w * z); R[2] = 2 * (x * z + w * y);
   R[3] = 2 * (x * y + w * z); R[4] = 1 - 2 * (x * x + z * z); R[5] = 2 * (y * z - w * x);
   R[6] = 2 * (x * z - w * y); R[7] = 2 * (y * z + w * x); R[8] = 1 - 2 * (x * x + y * y);
 }
 
-// Intermediates shared by the forward and the backward pass.
-struct ProjState {
-  float tc[3];          // camera-space centre
-  float zs;             // z, or 1 where culled (keeps the arithmetic finite)
-  float txz, tyz;       // clamped x/z, y/z
-  bool cx_free, cy_free;  // the clamp is inactive
-  float J[6];           // EWA Jacobian, 2x3 row-major
-  float M[9];           // Rw R(q)
-  float qn[4];          // normalised quaternion
-  float s2[3];          // squared scales
-  float Sc[9];          // camera-space covariance
-  float a0, b0, c0, det0, det1, coef;
-  bool coef_ok;
-  float D[3];           // min(s^2) / s^2
-  float m[3];           // ∝ Sigma_c^-1 t
-  float mm, mnorm;
+// Intermediates shared by the forward and the backward pass (M: bool, or the vector's mask).
+template <class F, class M>
+struct ProjStateT {
+  F tc[3];          // camera-space centre
+  F zs;             // z, or 1 where culled (keeps the arithmetic finite)
+  F txz, tyz;       // clamped x/z, y/z
+  M cx_free, cy_free;  // the clamp is inactive
+  F J[6];           // EWA Jacobian, 2x3 row-major
+  F M_[9];          // Rw R(q)
+  F qn[4];          // normalised quaternion
+  F s2[3];          // squared scales
+  F Sc[9];          // camera-space covariance
+  F a0, b0, c0, det0, det1, coef;
+  M coef_ok;
+  F D[3];           // min(s^2) / s^2
+  F m[3];           // ∝ Sigma_c^-1 t
+  F mm, mnorm;
 };
+typedef ProjStateT<float, bool> ProjState;
 
-TRIAGS_HD void project_state(const float* mean, const float* quat, const float* scale,
-                             const Camera& cam, ProjState& st) {
+// Branch-free (selects only), so that the CPU runs it on sixteen Gaussians at once.
+template <class F, class M>
+TRIAGS_HD void project_state(const F* mean, const F* quat, const F* scale, const Camera& cam,
+                             ProjStateT<F, M>& st) {
   const float* Rw = cam.R;
   for (int i = 0; i < 3; ++i)
     st.tc[i] = Rw[3 * i] * mean[0] + Rw[3 * i + 1] * mean[1] + Rw[3 * i + 2] * mean[2] + cam.t[i];
-  const float z = st.tc[2];
-  st.zs = z > cam.near_plane ? z : 1.0f;
-  const float zs = st.zs;
-  const float rx = st.tc[0] / zs, ry = st.tc[1] / zs;
-  st.txz = rx < -cam.lxn ? -cam.lxn : (rx > cam.lxp ? cam.lxp : rx);
-  st.tyz = ry < -cam.lyn ? -cam.lyn : (ry > cam.lyp ? cam.lyp : ry);
-  st.cx_free = rx >= -cam.lxn && rx <= cam.lxp;
-  st.cy_free = ry >= -cam.lyn && ry <= cam.lyp;
+  const F z = st.tc[2];
+  st.zs = z > cam.near_plane ? z : F{} + 1.0f;
+  const F zs = st.zs;
+  const F rx = st.tc[0] / zs, ry = st.tc[1] / zs;
+  st.txz = rx < -cam.lxn ? F{} - cam.lxn : (rx > cam.lxp ? F{} + cam.lxp : rx);
+  st.tyz = ry < -cam.lyn ? F{} - cam.lyn : (ry > cam.lyp ? F{} + cam.lyp : ry);
+  st.cx_free = (rx >= -cam.lxn) & (rx <= cam.lxp);
+  st.cy_free = (ry >= -cam.lyn) & (ry <= cam.lyp);
   st.J[0] = cam.fx / zs; st.J[1] = cam.sk / zs; st.J[2] = -(cam.fx * st.txz + cam.sk * st.tyz) / zs;
-  st.J[3] = 0.0f; st.J[4] = cam.fy / zs; st.J[5] = -cam.fy * st.tyz / zs;
-  float R[9];
+  st.J[3] = F{}; st.J[4] = cam.fy / zs; st.J[5] = -cam.fy * st.tyz / zs;
+  F R[9];
   quat_rotmat(quat, R, st.qn);
   for (int i = 0; i < 3; ++i)
     for (int j = 0; j < 3; ++j)
-      st.M[3 * i + j] = Rw[3 * i] * R[j] + Rw[3 * i + 1] * R[3 + j] + Rw[3 * i + 2] * R[6 + j];
-  float smin = 3.4e38f;
+      st.M_[3 * i + j] = Rw[3 * i] * R[j] + Rw[3 * i + 1] * R[3 + j] + Rw[3 * i + 2] * R[6 + j];
+  F smin = F{} + 3.4e38f;
   for (int k = 0; k < 3; ++k) {
     st.s2[k] = scale[k] * scale[k];
     smin = st.s2[k] < smin ? st.s2[k] : smin;
   }
   for (int i = 0; i < 3; ++i)
     for (int j = 0; j < 3; ++j) {
-      float a = 0.0f;
-      for (int k = 0; k < 3; ++k) a += st.M[3 * i + k] * st.s2[k] * st.M[3 * j + k];
+      F a = F{};
+      for (int k = 0; k < 3; ++k) a += st.M_[3 * i + k] * st.s2[k] * st.M_[3 * j + k];
       st.Sc[3 * i + j] = a;
     }
-  float T[6];  // J Sc
+  F T[6];  // J Sc
   for (int r = 0; r < 2; ++r)
     for (int j = 0; j < 3; ++j)
       T[3 * r + j] = st.J[3 * r] * st.Sc[j] + st.J[3 * r + 1] * st.Sc[3 + j] +
@@ -268,76 +291,84 @@ TRIAGS_HD void project_state(const float* mean, const float* quat, const float* 
   st.b0 = T[0] * st.J[3] + T[1] * st.J[4] + T[2] * st.J[5];
   st.c0 = T[3] * st.J[3] + T[4] * st.J[4] + T[5] * st.J[5];
   st.det0 = st.a0 * st.c0 - st.b0 * st.b0;
-  const float a1 = st.a0 + cam.kernel, c1 = st.c0 + cam.kernel;
+  const F a1 = st.a0 + cam.kernel, c1 = st.c0 + cam.kernel;
   st.det1 = a1 * c1 - st.b0 * st.b0;
-  st.coef_ok = st.det0 > 1e-6f && st.det1 > 1e-6f;
-  const float d0c = st.det0 > 1e-6f ? st.det0 : 1e-6f, d1c = st.det1 > 1e-6f ? st.det1 : 1e-6f;
-  st.coef = st.coef_ok ? __builtin_sqrtf(d0c / (d1c + 1e-6f) + 1e-6f) : 0.0f;
+  st.coef_ok = (st.det0 > 1e-6f) & (st.det1 > 1e-6f);
+  const F d0c = st.det0 > 1e-6f ? st.det0 : F{} + 1e-6f;
+  const F d1c = st.det1 > 1e-6f ? st.det1 : F{} + 1e-6f;
+  st.coef = st.coef_ok ? sqrt_(d0c / (d1c + 1e-6f) + 1e-6f) : F{};
   // m = M D M^T t, D = min(s^2)/s^2 (the common factor cancels in the plane and the normal).
-  float Mt[3];
+  F Mt[3];
   for (int k = 0; k < 3; ++k) {
     st.D[k] = smin / st.s2[k];
-    Mt[k] = (st.M[k] * st.tc[0] + st.M[3 + k] * st.tc[1] + st.M[6 + k] * st.tc[2]) * st.D[k];
+    Mt[k] = (st.M_[k] * st.tc[0] + st.M_[3 + k] * st.tc[1] + st.M_[6 + k] * st.tc[2]) * st.D[k];
   }
   for (int i = 0; i < 3; ++i)
-    st.m[i] = st.M[3 * i] * Mt[0] + st.M[3 * i + 1] * Mt[1] + st.M[3 * i + 2] * Mt[2];
+    st.m[i] = st.M_[3 * i] * Mt[0] + st.M_[3 * i + 1] * Mt[1] + st.M_[3 * i + 2] * Mt[2];
   st.mm = st.m[0] * st.tc[0] + st.m[1] * st.tc[1] + st.m[2] * st.tc[2];
-  st.mnorm = __builtin_sqrtf(st.m[0] * st.m[0] + st.m[1] * st.m[1] + st.m[2] * st.m[2]);
+  st.mnorm = sqrt_(st.m[0] * st.m[0] + st.m[1] * st.m[1] + st.m[2] * st.m[2]);
 }
 
 // The tiles (x0, y0, x1, y1), half-open and clamped to the grid, that a footprint of the given
 // pixel radius around pixel centre (u, v) touches. Monotone in radius: a larger radius gives a
 // rectangle holding the smaller one's (what a conservative cull relies on).
-TRIAGS_HD void tile_rect(float u, float v, float radius, const Camera& cam, int rect[4]) {
+template <class F, class I>
+TRIAGS_HD void tile_rect(F u, F v, F radius, const Camera& cam, I rect[4]) {
   const int gx = (cam.width + kTile - 1) / kTile, gy = (cam.height + kTile - 1) / kTile;
-  const float px = u - 0.5f, py = v - 0.5f;
-  float rf[4] = {__builtin_floorf((px - radius) / kTile), __builtin_floorf((py - radius) / kTile),
-                 __builtin_floorf((px + radius + kTile - 1) / kTile),
-                 __builtin_floorf((py + radius + kTile - 1) / kTile)};
+  const F px = u - 0.5f, py = v - 0.5f;
+  const F rf[4] = {floor_((px - radius) / kTile), floor_((py - radius) / kTile),
+                   floor_((px + radius + kTile - 1) / kTile),
+                   floor_((py + radius + kTile - 1) / kTile)};
   const float lim[4] = {(float)gx, (float)gy, (float)gx, (float)gy};
   for (int k = 0; k < 4; ++k) {
-    float r = rf[k] < 0.0f ? 0.0f : (rf[k] > lim[k] ? lim[k] : rf[k]);
-    rect[k] = r == r ? (int)r : 0;  // NaN -> 0
+    const F r = rf[k] < 0.0f ? F{} : (rf[k] > lim[k] ? F{} + lim[k] : rf[k]);
+    rect[k] = r == r ? cvt<I>(r) : I{};  // NaN -> 0
   }
 }
 
-TRIAGS_HD void project_forward(const float* mean, const float* quat, const float* scale,
-                               float opacity, const Camera& cam, Projected& out) {
-  ProjState st;
+template <class F, class I, class M>
+TRIAGS_HD void project_forward(const F* mean, const F* quat, const F* scale, F opacity,
+                               const Camera& cam, ProjectedT<F, I>& out) {
+  ProjStateT<F, M> st;
   project_state(mean, quat, scale, cam, st);
-  const float x = st.tc[0], y = st.tc[1], z = st.tc[2], zs = st.zs;
+  const F x = st.tc[0], y = st.tc[1], z = st.tc[2], zs = st.zs;
   out.u = (cam.fx * x + cam.sk * y) / zs + cam.cx;
   out.v = cam.fy * y / zs + cam.cy;
   out.z = z;
-  const float a1 = st.a0 + cam.kernel, c1 = st.c0 + cam.kernel;
-  const float det1s = st.det1 > 0.0f ? st.det1 : 1.0f;
+  const F a1 = st.a0 + cam.kernel, c1 = st.c0 + cam.kernel;
+  const F det1s = st.det1 > 0.0f ? st.det1 : F{} + 1.0f;
   out.A = c1 / det1s;
   out.B = -st.b0 / det1s;
   out.C = a1 / det1s;
   out.o = opacity * st.coef;
   for (int j = 0; j < 3; ++j) {
-    const float p = st.m[0] * cam.Ki[j] + st.m[1] * cam.Ki[3 + j] + st.m[2] * cam.Ki[6 + j];
+    const F p = st.m[0] * cam.Ki[j] + st.m[1] * cam.Ki[3 + j] + st.m[2] * cam.Ki[6 + j];
     (&out.pa)[j] = p / st.mm;
   }
   out.nx = -st.m[0] / st.mnorm;
   out.ny = -st.m[1] / st.mnorm;
   out.nz = -st.m[2] / st.mnorm;
-  const float smax = scale[0] > scale[1] ? (scale[0] > scale[2] ? scale[0] : scale[2])
-                                         : (scale[1] > scale[2] ? scale[1] : scale[2]);
-  const float zhi = z - 3.0f * smax, zlo = z + 3.0f * smax;
-  out.hi = 1.0f / (zhi > cam.near_plane ? zhi : cam.near_plane);
-  out.lo = 1.0f / (zlo > cam.near_plane ? zlo : cam.near_plane);
-  const float mid = 0.5f * (a1 + c1);
-  const float disc = mid * mid - st.det1;
-  const float lam = mid + __builtin_sqrtf(disc > 0.1f ? disc : 0.1f);
-  const float radius = __builtin_ceilf(3.0f * __builtin_sqrtf(lam > 0.0f ? lam : 0.0f));
+  const F smax = scale[0] > scale[1] ? (scale[0] > scale[2] ? scale[0] : scale[2])
+                                     : (scale[1] > scale[2] ? scale[1] : scale[2]);
+  const F zhi = z - 3.0f * smax, zlo = z + 3.0f * smax;
+  out.hi = 1.0f / (zhi > cam.near_plane ? zhi : F{} + cam.near_plane);
+  out.lo = 1.0f / (zlo > cam.near_plane ? zlo : F{} + cam.near_plane);
+  const F mid = 0.5f * (a1 + c1);
+  const F disc = mid * mid - st.det1;
+  const F lam = mid + sqrt_(disc > 0.1f ? disc : F{} + 0.1f);
+  const F radius = ceil_(3.0f * sqrt_(lam > 0.0f ? lam : F{}));
   tile_rect(out.u, out.v, radius, cam, out.rect);
-  const int area = (out.rect[2] - out.rect[0]) * (out.rect[3] - out.rect[1]);
-  const bool visible = z > cam.near_plane && z <= cam.far_plane && st.det1 > 0.0f &&
-                       st.coef_ok && area > 0;
-  out.radius = visible ? (int)radius : 0;
-  if (!visible)
-    for (int k = 0; k < 4; ++k) out.rect[k] = 0;
+  const I area = (out.rect[2] - out.rect[0]) * (out.rect[3] - out.rect[1]);
+  const M visible = (z > cam.near_plane) & (z <= cam.far_plane) & (st.det1 > 0.0f) &
+                    st.coef_ok & (area > 0);
+  out.radius = visible ? cvt<I>(radius) : I{};
+  for (int k = 0; k < 4; ++k) out.rect[k] = visible ? out.rect[k] : I{};
+}
+
+// The float (one Gaussian) instance, as CUDA and the backward call it.
+TRIAGS_HD void project_forward(const float* mean, const float* quat, const float* scale,
+                               float opacity, const Camera& cam, Projected& out) {
+  project_forward<float, int, bool>(mean, quat, scale, opacity, cam, out);
 }
 
 // Gradient of one Gaussian's projected quantities back to its inputs and the camera pose.
@@ -395,11 +426,11 @@ TRIAGS_HD void project_backward(const float* mean, const float* quat, const floa
   float gMS[9];  // gSc M
   for (int i = 0; i < 3; ++i)
     for (int k = 0; k < 3; ++k)
-      gMS[3 * i + k] = gSc[3 * i] * st.M[k] + gSc[3 * i + 1] * st.M[3 + k] +
-                       gSc[3 * i + 2] * st.M[6 + k];
+      gMS[3 * i + k] = gSc[3 * i] * st.M_[k] + gSc[3 * i + 1] * st.M_[3 + k] +
+                       gSc[3 * i + 2] * st.M_[6 + k];
   float gs2[3];
   for (int k = 0; k < 3; ++k) {
-    gs2[k] = st.M[k] * gMS[k] + st.M[3 + k] * gMS[3 + k] + st.M[6 + k] * gMS[6 + k];
+    gs2[k] = st.M_[k] * gMS[k] + st.M_[3 + k] * gMS[3 + k] + st.M_[6 + k] * gMS[6 + k];
     for (int i = 0; i < 3; ++i) gM[3 * i + k] = 2.0f * gMS[3 * i + k] * st.s2[k];
   }
   // Plane p = Ki^T m / mm and normal n = -m/|m|.
@@ -420,12 +451,12 @@ TRIAGS_HD void project_backward(const float* mean, const float* quat, const floa
   // m = M D M^T t.
   float Mtt[3], Mtg[3];
   for (int k = 0; k < 3; ++k) {
-    Mtt[k] = st.M[k] * st.tc[0] + st.M[3 + k] * st.tc[1] + st.M[6 + k] * st.tc[2];
-    Mtg[k] = st.M[k] * gm[0] + st.M[3 + k] * gm[1] + st.M[6 + k] * gm[2];
+    Mtt[k] = st.M_[k] * st.tc[0] + st.M_[3 + k] * st.tc[1] + st.M_[6 + k] * st.tc[2];
+    Mtg[k] = st.M_[k] * gm[0] + st.M_[3 + k] * gm[1] + st.M_[6 + k] * gm[2];
   }
   for (int i = 0; i < 3; ++i) {
-    gt[i] += st.M[3 * i] * st.D[0] * Mtg[0] + st.M[3 * i + 1] * st.D[1] * Mtg[1] +
-             st.M[3 * i + 2] * st.D[2] * Mtg[2];
+    gt[i] += st.M_[3 * i] * st.D[0] * Mtg[0] + st.M_[3 * i + 1] * st.D[1] * Mtg[1] +
+             st.M_[3 * i + 2] * st.D[2] * Mtg[2];
     for (int k = 0; k < 3; ++k)
       gM[3 * i + k] += (gm[i] * Mtt[k] + st.tc[i] * Mtg[k]) * st.D[k];
   }

@@ -6,6 +6,7 @@
 #include <vector>
 
 #include "raster_cpu.h"
+#include "simd.h"
 
 namespace triags {
 
@@ -46,38 +47,48 @@ std::vector<int32_t> tile_table(const uint8_t* mask, int gx, int gy) {
 
 namespace {
 
-// True when Gaussian i's tile rectangle surely misses every kept tile, decided from its centre
-// and largest scale before the covariance is built. The bound holds the projection's own
-// extent: the 2D covariance J Sc J^T + kI has largest eigenvalue at most smax^2 l(J J^T) + k
-// (Sc <= smax^2 I), project_forward's eigenvalue adds at most sqrt(0.1) to the true one, and
-// the margins absorb float rounding. Its centre pixel is computed as project_forward's.
-bool misses_tiles(const float* mean, const float* scale, const Camera& cam,
-                  const std::vector<int32_t>& sat, int gx, float& u, float& v, float& z) {
-  const float* R = cam.R;
-  float tc[3];
-  for (int k = 0; k < 3; ++k)
-    tc[k] = R[3 * k] * mean[0] + R[3 * k + 1] * mean[1] + R[3 * k + 2] * mean[2] + cam.t[k];
-  z = tc[2];
-  const float zs = z > cam.near_plane ? z : 1.0f;
-  u = (cam.fx * tc[0] + cam.sk * tc[1]) / zs + cam.cx;
-  v = cam.fy * tc[1] / zs + cam.cy;
-  const float rx = tc[0] / zs, ry = tc[1] / zs;
-  const float txz = rx < -cam.lxn ? -cam.lxn : (rx > cam.lxp ? cam.lxp : rx);
-  const float tyz = ry < -cam.lyn ? -cam.lyn : (ry > cam.lyp ? cam.lyp : ry);
-  // z^2 J J^T, J the EWA Jacobian (2x3, J[1][0] = 0), and its largest eigenvalue
-  const float j2 = cam.fx * txz + cam.sk * tyz, j5 = cam.fy * tyz;
-  const float a = cam.fx * cam.fx + cam.sk * cam.sk + j2 * j2, b = cam.sk * cam.fy + j2 * j5,
-              c = cam.fy * cam.fy + j5 * j5;
-  const float mid = 0.5f * (a + c), half = 0.5f * (a - c);
-  const float jj = (mid + std::sqrt(half * half + b * b)) / (zs * zs);
-  const float smax = std::max(scale[0], std::max(scale[1], scale[2]));
-  const float lam = (smax * smax * jj + cam.kernel) * 1.01f + 0.33f;
-  const float radius = std::ceil(3.0f * std::sqrt(lam)) + 1.0f;
-  if (!(radius < 1e7f) || !(std::fabs(u) < 1e7f) || !(std::fabs(v) < 1e7f))
-    return false;  // too large, or not finite: leave it to the full projection
-  int r[4];
-  tile_rect(u, v, radius, cam, r);  // project_forward's rectangle, for the larger radius
-  return !any_kept(sat, gx, r);
+// Gaussians b .. b + m (m <= 16) projected at once, one per lane (the lanes past m repeat
+// Gaussian b and are not written). With a tile table (sat), a Gaussian whose tile rectangle
+// holds no kept tile gets radius 0 and an empty rectangle: binning leaves it out, so nothing
+// reads the rest, and the backward skips it.
+void project16(int64_t b, int m, const float* means, const float* quats, const float* scales,
+               const float* opac, const Camera& cam, const std::vector<int32_t>* sat, int gx,
+               const PreprocessOut& out) {
+  v16f mean[3], quat[4], scale[3], op;
+  for (int l = 0; l < 16; ++l) {
+    const int64_t i = b + (l < m ? l : 0);
+    for (int c = 0; c < 3; ++c) {
+      mean[c][l] = means[3 * i + c];
+      scale[c][l] = scales[3 * i + c];
+    }
+    for (int c = 0; c < 4; ++c) quat[c][l] = quats[4 * i + c];
+    op[l] = opac[i];
+  }
+  ProjectedT<v16f, v16i> p;
+  project_forward<v16f, v16i, v16i>(mean, quat, scale, op, cam, p);
+  for (int l = 0; l < m; ++l) {
+    const int64_t i = b + l;
+    out.means2d[2 * i] = p.u[l];
+    out.means2d[2 * i + 1] = p.v[l];
+    out.conic[3 * i] = p.A[l];
+    out.conic[3 * i + 1] = p.B[l];
+    out.conic[3 * i + 2] = p.C[l];
+    out.opac[i] = p.o[l];
+    out.plane[3 * i] = p.pa[l];
+    out.plane[3 * i + 1] = p.pb[l];
+    out.plane[3 * i + 2] = p.pc[l];
+    out.bounds[2 * i] = p.lo[l];
+    out.bounds[2 * i + 1] = p.hi[l];
+    out.normal[3 * i] = p.nx[l];
+    out.normal[3 * i + 1] = p.ny[l];
+    out.normal[3 * i + 2] = p.nz[l];
+    out.depths[i] = p.z[l];
+    int32_t r[4] = {p.rect[0][l], p.rect[1][l], p.rect[2][l], p.rect[3][l]};
+    int32_t radius = p.radius[l];
+    if (sat && radius > 0 && !any_kept(*sat, gx, r)) radius = r[0] = r[1] = r[2] = r[3] = 0;
+    out.radii[i] = radius;
+    for (int k = 0; k < 4; ++k) out.rect[4 * i + k] = r[k];
+  }
 }
 
 }  // namespace
@@ -88,41 +99,12 @@ void preprocess_forward(int64_t n, const float* means, const float* quats, const
   const int gx = (cam.width + kTile - 1) / kTile, gy = (cam.height + kTile - 1) / kTile;
   const std::vector<int32_t> sat =
       tile_mask ? tile_table(tile_mask, gx, gy) : std::vector<int32_t>();
-#pragma omp parallel for schedule(dynamic, 2048)
-  for (int64_t i = 0; i < n; ++i) {
-    float u, v, z;
-    if (tile_mask && misses_tiles(means + 3 * i, scales + 3 * i, cam, sat, gx, u, v, z)) {
-      // not binned, so nothing reads the rest; the backward skips it (radius 0)
-      out.means2d[2 * i] = u;
-      out.means2d[2 * i + 1] = v;
-      for (int k = 0; k < 3; ++k)
-        out.conic[3 * i + k] = out.plane[3 * i + k] = out.normal[3 * i + k] = 0.0f;
-      out.opac[i] = 0.0f;
-      out.bounds[2 * i] = out.bounds[2 * i + 1] = 0.0f;
-      out.depths[i] = z;
-      out.radii[i] = 0;
-      for (int k = 0; k < 4; ++k) out.rect[4 * i + k] = 0;
-      continue;
-    }
-    Projected p;
-    project_forward(means + 3 * i, quats + 4 * i, scales + 3 * i, opac[i], cam, p);
-    out.means2d[2 * i] = p.u;
-    out.means2d[2 * i + 1] = p.v;
-    out.conic[3 * i] = p.A;
-    out.conic[3 * i + 1] = p.B;
-    out.conic[3 * i + 2] = p.C;
-    out.opac[i] = p.o;
-    out.plane[3 * i] = p.pa;
-    out.plane[3 * i + 1] = p.pb;
-    out.plane[3 * i + 2] = p.pc;
-    out.bounds[2 * i] = p.lo;
-    out.bounds[2 * i + 1] = p.hi;
-    out.normal[3 * i] = p.nx;
-    out.normal[3 * i + 1] = p.ny;
-    out.normal[3 * i + 2] = p.nz;
-    out.depths[i] = p.z;
-    out.radii[i] = p.radius;
-    for (int k = 0; k < 4; ++k) out.rect[4 * i + k] = p.rect[k];
+  const int64_t nblocks = (n + 15) / 16;
+#pragma omp parallel for schedule(dynamic, 128)
+  for (int64_t blk = 0; blk < nblocks; ++blk) {
+    const int64_t b = 16 * blk;
+    project16(b, (int)std::min<int64_t>(16, n - b), means, quats, scales, opac, cam,
+              tile_mask ? &sat : nullptr, gx, out);
   }
 }
 

@@ -38,9 +38,9 @@ inline bool any_kept(const std::vector<int32_t>& sat, int gx, const int32_t* r) 
 Camera make_camera(const float* viewmat, const float* K, const float* Kinv, int width, int height,
                    float near_plane, float far_plane, float kernel);
 
-// Projection of every Gaussian (scales and opacities already through the 3D filter). With a
-// tile_mask ((H/16, W/16) row-major, or null), a Gaussian whose extent surely misses every kept
-// tile is not projected: radius 0 and an empty rect, its centre pixel and depth only.
+// Projection of every Gaussian (scales and opacities already through the 3D filter), sixteen at
+// a time in vector registers. With a tile_mask ((H/16, W/16) row-major, or null), a Gaussian
+// whose tile rectangle holds no kept tile gets radius 0 and an empty rect.
 void preprocess_forward(int64_t n, const float* means, const float* quats, const float* scales,
                         const float* opac, const Camera& cam, const PreprocessOut& out,
                         const uint8_t* tile_mask = nullptr);

@@ -89,20 +89,43 @@ inline v16f vrcp(v16f x) {
 #endif
 }
 
-// Lane-wise floor (the rounding instruction where there is one).
-inline v16f vfloor(v16f x) {
+// Lane-wise floor, ceil and sqrt (the AVX-512 instructions where there are; each is correctly
+// rounded, so a lane equals the float result).
+template <>
+inline v16f floor_<v16f>(v16f x) {
 #if defined(__AVX512F__)
   __m512 xv;
   __builtin_memcpy(&xv, &x, sizeof(xv));
   xv = _mm512_roundscale_ps(xv, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
-  v16f r;
-  __builtin_memcpy(&r, &xv, sizeof(r));
-  return r;
+  __builtin_memcpy(&x, &xv, sizeof(xv));
 #else
-  v16f r;
-  for (int i = 0; i < 16; ++i) r[i] = __builtin_floorf(x[i]);
-  return r;
+  for (int i = 0; i < 16; ++i) x[i] = __builtin_floorf(x[i]);
 #endif
+  return x;
+}
+template <>
+inline v16f ceil_<v16f>(v16f x) {
+#if defined(__AVX512F__)
+  __m512 xv;
+  __builtin_memcpy(&xv, &x, sizeof(xv));
+  xv = _mm512_roundscale_ps(xv, _MM_FROUND_TO_POS_INF | _MM_FROUND_NO_EXC);
+  __builtin_memcpy(&x, &xv, sizeof(xv));
+#else
+  for (int i = 0; i < 16; ++i) x[i] = __builtin_ceilf(x[i]);
+#endif
+  return x;
+}
+template <>
+inline v16f sqrt_<v16f>(v16f x) {
+#if defined(__AVX512F__)
+  __m512 xv;
+  __builtin_memcpy(&xv, &x, sizeof(xv));
+  xv = _mm512_sqrt_ps(xv);
+  __builtin_memcpy(&x, &xv, sizeof(xv));
+#else
+  for (int i = 0; i < 16; ++i) x[i] = __builtin_sqrtf(x[i]);
+#endif
+  return x;
 }
 
 // base[idx[i]] where mask[i] is set, 0 elsewhere (an unset lane's index is never read).

@@ -32,7 +32,7 @@ inline void sample16(const Gray& im, v16f x, v16f y, float* out, float* gx, floa
   // far lanes read nothing; zeroing them keeps the int conversions defined
   fx = select(near, fx, v16f{});
   fy = select(near, fy, v16f{});
-  const v16f x0f = vfloor(fx), y0f = vfloor(fy);
+  const v16f x0f = floor_(fx), y0f = floor_(fy);
   const v16f ax = fx - x0f, ay = fy - y0f;
   const v16i x0 = cvt<v16i, v16f>(x0f), y0 = cvt<v16i, v16f>(y0f);
   const v16i cx0 = (x0 >= 0) & (x0 < im.W), cx1 = (x0 >= -1) & (x0 + 1 < im.W);
