@@ -375,81 +375,77 @@ TRIAGS_HD void project_forward(const float* mean, const float* quat, const float
 // g holds dL/d(u, v, A, B, C, o, pa, pb, pc, nx, ny, nz). Writes dL/dmean (3), dL/dquat (4,
 // w.r.t. the unnormalised input), dL/dscale (3), dL/dopacity and adds to dL/dRw (9, row-major)
 // and dL/dt (3).
-TRIAGS_HD void project_backward(const float* mean, const float* quat, const float* scale,
-                                float opacity, const Camera& cam, const float* g,
-                                float* g_mean, float* g_quat, float* g_scale, float* g_opac,
-                                float* g_Rw, float* g_tw) {
-  ProjState st;
+template <class F, class M>
+TRIAGS_HD void project_backward(const F* mean, const F* quat, const F* scale, F opacity,
+                                const Camera& cam, const F* g, F* g_mean, F* g_quat, F* g_scale,
+                                F* g_opac, F* g_Rw, F* g_tw) {
+  ProjStateT<F, M> st;
   project_state(mean, quat, scale, cam, st);
-  const float x = st.tc[0], y = st.tc[1], zs = st.zs;
-  const float gu = g[0], gv = g[1], gA = g[2], gB = g[3], gC = g[4], go = g[5];
-  float gt[3] = {0.0f, 0.0f, 0.0f};
+  const F x = st.tc[0], y = st.tc[1], zs = st.zs;
+  const F gu = g[0], gv = g[1], gA = g[2], gB = g[3], gC = g[4], go = g[5];
+  F gt[3] = {F{}, F{}, F{}};
 
   // Opacity and the 2D-filter factor.
   *g_opac = go * st.coef;
-  const float g_coef = go * opacity;
-  float g_det0 = 0.0f, g_det1 = 0.0f;
-  if (st.coef_ok) {
-    const float den = st.det1 + 1e-6f;
-    const float h = g_coef * 0.5f / st.coef;
-    g_det0 = h / den;
-    g_det1 = -h * st.det0 / (den * den);
-  }
+  const F g_coef = go * opacity;
+  // (each branch computed and selected: a discarded lane may hold inf or NaN)
+  const F den = st.det1 + 1e-6f;
+  const F h = g_coef * 0.5f / st.coef;
+  const F g_det0 = st.coef_ok ? h / den : F{};
+  F g_det1 = st.coef_ok ? -h * st.det0 / (den * den) : F{};
   // Conic = adj(cov2 + kI) / det1.
-  const float a1 = st.a0 + cam.kernel, c1 = st.c0 + cam.kernel, b0 = st.b0;
-  float g_a0 = 0.0f, g_b0 = 0.0f, g_c0 = 0.0f;
-  if (st.det1 > 0.0f) {
-    const float id = 1.0f / st.det1;
-    g_det1 += -(gA * c1 - gB * b0 + gC * a1) * id * id;
-    g_a0 = gC * id + g_det1 * c1;
-    g_c0 = gA * id + g_det1 * a1;
-    g_b0 = -gB * id - 2.0f * g_det1 * b0;
-  }
+  const F a1 = st.a0 + cam.kernel, c1 = st.c0 + cam.kernel, b0 = st.b0;
+  const M pos = st.det1 > 0.0f;
+  const F id = 1.0f / st.det1;
+  g_det1 = pos ? g_det1 + -(gA * c1 - gB * b0 + gC * a1) * id * id : g_det1;
+  F g_a0 = pos ? gC * id + g_det1 * c1 : F{};
+  F g_c0 = pos ? gA * id + g_det1 * a1 : F{};
+  F g_b0 = pos ? -gB * id - 2.0f * g_det1 * b0 : F{};
   g_a0 += g_det0 * st.c0;
   g_c0 += g_det0 * st.a0;
   g_b0 += -2.0f * g_det0 * b0;
   // cov2 = J Sc J^T with G2 = [[g_a0, g_b0/2], [g_b0/2, g_c0]].
-  const float G2[4] = {g_a0, 0.5f * g_b0, 0.5f * g_b0, g_c0};
-  float GJ[6];  // G2 J (2x3)
+  const F G2[4] = {g_a0, 0.5f * g_b0, 0.5f * g_b0, g_c0};
+  F GJ[6];  // G2 J (2x3)
   for (int r = 0; r < 2; ++r)
     for (int j = 0; j < 3; ++j) GJ[3 * r + j] = G2[2 * r] * st.J[j] + G2[2 * r + 1] * st.J[3 + j];
-  float gSc[9];  // J^T G2 J
+  F gSc[9];  // J^T G2 J
   for (int i = 0; i < 3; ++i)
     for (int j = 0; j < 3; ++j) gSc[3 * i + j] = st.J[i] * GJ[j] + st.J[3 + i] * GJ[3 + j];
-  float gJ[6];  // 2 G2 J Sc
+  F gJ[6];  // 2 G2 J Sc
   for (int r = 0; r < 2; ++r)
     for (int j = 0; j < 3; ++j)
       gJ[3 * r + j] = 2.0f * (GJ[3 * r] * st.Sc[j] + GJ[3 * r + 1] * st.Sc[3 + j] +
                               GJ[3 * r + 2] * st.Sc[6 + j]);
   // Sc = M diag(s2) M^T: dM = 2 gSc M diag(s2); ds2_k = (M^T gSc M)_kk.
-  float gM[9];
-  float gMS[9];  // gSc M
+  F gM[9];
+  F gMS[9];  // gSc M
   for (int i = 0; i < 3; ++i)
     for (int k = 0; k < 3; ++k)
       gMS[3 * i + k] = gSc[3 * i] * st.M_[k] + gSc[3 * i + 1] * st.M_[3 + k] +
                        gSc[3 * i + 2] * st.M_[6 + k];
-  float gs2[3];
+  F gs2[3];
   for (int k = 0; k < 3; ++k) {
     gs2[k] = st.M_[k] * gMS[k] + st.M_[3 + k] * gMS[3 + k] + st.M_[6 + k] * gMS[6 + k];
     for (int i = 0; i < 3; ++i) gM[3 * i + k] = 2.0f * gMS[3 * i + k] * st.s2[k];
   }
   // Plane p = Ki^T m / mm and normal n = -m/|m|.
-  float pl[3];
+  F pl[3];
   for (int j = 0; j < 3; ++j)
     pl[j] = (st.m[0] * cam.Ki[j] + st.m[1] * cam.Ki[3 + j] + st.m[2] * cam.Ki[6 + j]) / st.mm;
-  const float* gp = g + 6;
-  const float* gn = g + 9;
-  const float gpp = gp[0] * pl[0] + gp[1] * pl[1] + gp[2] * pl[2];
-  float nrm[3] = {-st.m[0] / st.mnorm, -st.m[1] / st.mnorm, -st.m[2] / st.mnorm};
-  const float gnn = gn[0] * nrm[0] + gn[1] * nrm[1] + gn[2] * nrm[2];
-  float gm[3];
+  const F* gp = g + 6;
+  const F* gn = g + 9;
+  const F gpp = gp[0] * pl[0] + gp[1] * pl[1] + gp[2] * pl[2];
+  F nrm[3] = {-st.m[0] / st.mnorm, -st.m[1] / st.mnorm, -st.m[2] / st.mnorm};
+  const F gnn = gn[0] * nrm[0] + gn[1] * nrm[1] + gn[2] * nrm[2];
+  F gm[3];
   for (int i = 0; i < 3; ++i) {
-    const float kg = cam.Ki[3 * i] * gp[0] + cam.Ki[3 * i + 1] * gp[1] + cam.Ki[3 * i + 2] * gp[2];
+    const F kg = cam.Ki[3 * i] * gp[0] + cam.Ki[3 * i + 1] * gp[1] + cam.Ki[3 * i + 2] * gp[2];
     gm[i] = (kg - gpp * st.tc[i]) / st.mm - (gn[i] - gnn * nrm[i]) / st.mnorm;
     gt[i] += -gpp * st.m[i] / st.mm;
   }
   // m = M D M^T t.
-  float Mtt[3], Mtg[3];
+  F Mtt[3], Mtg[3];
   for (int k = 0; k < 3; ++k) {
     Mtt[k] = st.M_[k] * st.tc[0] + st.M_[3 + k] * st.tc[1] + st.M_[6 + k] * st.tc[2];
     Mtg[k] = st.M_[k] * gm[0] + st.M_[3 + k] * gm[1] + st.M_[6 + k] * gm[2];
@@ -461,35 +457,32 @@ TRIAGS_HD void project_backward(const float* mean, const float* quat, const floa
       gM[3 * i + k] += (gm[i] * Mtt[k] + st.tc[i] * Mtg[k]) * st.D[k];
   }
   for (int k = 0; k < 3; ++k) {
-    const float gD = Mtg[k] * Mtt[k];
+    const F gD = Mtg[k] * Mtt[k];
     // D_k = min(s2) / s2_k with min(s2) held constant (it cancels exactly).
     gs2[k] += -gD * st.D[k] / st.s2[k];
     g_scale[k] = 2.0f * scale[k] * gs2[k];
   }
   // J(t): entries fx/z, sk/z, -(fx txz + sk tyz)/z, fy/z, -fy tyz/z.
-  const float iz = 1.0f / zs, iz2 = iz * iz;
-  float gz = -(cam.fx * gJ[0] + cam.sk * gJ[1] + cam.fy * gJ[4]) * iz2 +
+  const F iz = 1.0f / zs, iz2 = iz * iz;
+  F gz = -(cam.fx * gJ[0] + cam.sk * gJ[1] + cam.fy * gJ[4]) * iz2 +
              ((cam.fx * st.txz + cam.sk * st.tyz) * gJ[2] + cam.fy * st.tyz * gJ[5]) * iz2;
-  const float g_txz = -cam.fx * gJ[2] * iz;
-  const float g_tyz = -(cam.sk * gJ[2] + cam.fy * gJ[5]) * iz;
-  if (st.cx_free) {
-    gt[0] += g_txz * iz;
-    gz -= g_txz * st.txz * iz;
-  }
-  if (st.cy_free) {
-    gt[1] += g_tyz * iz;
-    gz -= g_tyz * st.tyz * iz;
-  }
+  const F g_txz = -cam.fx * gJ[2] * iz;
+  const F g_tyz = -(cam.sk * gJ[2] + cam.fy * gJ[5]) * iz;
+  gt[0] = st.cx_free ? gt[0] + g_txz * iz : gt[0];
+  gz = st.cx_free ? gz - g_txz * st.txz * iz : gz;
+  gt[1] = st.cy_free ? gt[1] + g_tyz * iz : gt[1];
+  gz = st.cy_free ? gz - g_tyz * st.tyz * iz : gz;
   // Projected centre.
   gt[0] += gu * cam.fx * iz;
   gt[1] += (gu * cam.sk + gv * cam.fy) * iz;
   gz -= (gu * (cam.fx * x + cam.sk * y) + gv * cam.fy * y) * iz2;
   gt[2] += gz;
-  if (!(st.tc[2] > cam.near_plane)) gt[0] = gt[1] = gt[2] = 0.0f;  // zs is a constant there
+  const M front = st.tc[2] > cam.near_plane;  // zs is a constant behind it
+  for (int k = 0; k < 3; ++k) gt[k] = front ? gt[k] : F{};
   // t = Rw mean + tw; M = Rw R.
-  float R[9], qn[4];
+  F R[9], qn[4];
   quat_rotmat(quat, R, qn);
-  float gR[9];
+  F gR[9];
   for (int i = 0; i < 3; ++i)
     for (int j = 0; j < 3; ++j) {
       gR[3 * i + j] = cam.R[i] * gM[j] + cam.R[3 + i] * gM[3 + j] + cam.R[6 + i] * gM[6 + j];
@@ -501,8 +494,8 @@ TRIAGS_HD void project_backward(const float* mean, const float* quat, const floa
     g_tw[j] += gt[j];
   }
   // R(qn) -> qn -> q.
-  const float w = qn[0], qx = qn[1], qy = qn[2], qz = qn[3];
-  float gq[4];
+  const F w = qn[0], qx = qn[1], qy = qn[2], qz = qn[3];
+  F gq[4];
   gq[0] = 2.0f * (-qz * gR[1] + qy * gR[2] + qz * gR[3] - qx * gR[5] - qy * gR[6] + qx * gR[7]);
   gq[1] = 2.0f * (qy * gR[1] + qz * gR[2] + qy * gR[3] - 2.0f * qx * gR[4] - w * gR[5] +
                   qz * gR[6] + w * gR[7] - 2.0f * qx * gR[8]);
@@ -510,10 +503,19 @@ TRIAGS_HD void project_backward(const float* mean, const float* quat, const floa
                   w * gR[6] + qz * gR[7] - 2.0f * qy * gR[8]);
   gq[3] = 2.0f * (-2.0f * qz * gR[0] - w * gR[1] + qx * gR[2] + w * gR[3] - 2.0f * qz * gR[4] +
                   qy * gR[5] + qx * gR[6] + qy * gR[7]);
-  const float qnorm = __builtin_sqrtf(quat[0] * quat[0] + quat[1] * quat[1] + quat[2] * quat[2] +
-                                      quat[3] * quat[3]);
-  const float dq = gq[0] * qn[0] + gq[1] * qn[1] + gq[2] * qn[2] + gq[3] * qn[3];
+  const F qnorm = sqrt_(quat[0] * quat[0] + quat[1] * quat[1] + quat[2] * quat[2] +
+                        quat[3] * quat[3]);
+  const F dq = gq[0] * qn[0] + gq[1] * qn[1] + gq[2] * qn[2] + gq[3] * qn[3];
   for (int k = 0; k < 4; ++k) g_quat[k] = (gq[k] - dq * qn[k]) / qnorm;
+}
+
+// The float (one Gaussian) instance, as CUDA calls it.
+TRIAGS_HD void project_backward(const float* mean, const float* quat, const float* scale,
+                                float opacity, const Camera& cam, const float* g,
+                                float* g_mean, float* g_quat, float* g_scale, float* g_opac,
+                                float* g_Rw, float* g_tw) {
+  project_backward<float, bool>(mean, quat, scale, opacity, cam, g, g_mean, g_quat, g_scale,
+                                g_opac, g_Rw, g_tw);
 }
 
 }  // namespace triags

@@ -108,6 +108,43 @@ void preprocess_forward(int64_t n, const float* means, const float* quats, const
   }
 }
 
+namespace {
+
+// Reverse mode of Gaussians idx[0 .. m) (m <= 16) at once from their gathered incoming
+// gradients gin[l] (lanes past m repeat the first and are not written); their pose gradients
+// are added, lane by lane in order, to gp (9 rotation, 3 translation).
+void backward16(const int64_t* idx, int m, const float (*gin)[12], const float* means,
+                const float* quats, const float* scales, const float* opac, const Camera& cam,
+                float* g_means, float* g_quats, float* g_scales, float* g_opac, float* gp) {
+  v16f mean[3], quat[4], scale[3], op, g[12];
+  for (int l = 0; l < 16; ++l) {
+    const int s = l < m ? l : 0;
+    const int64_t i = idx[s];
+    for (int c = 0; c < 3; ++c) {
+      mean[c][l] = means[3 * i + c];
+      scale[c][l] = scales[3 * i + c];
+    }
+    for (int c = 0; c < 4; ++c) quat[c][l] = quats[4 * i + c];
+    op[l] = opac[i];
+    for (int c = 0; c < 12; ++c) g[c][l] = gin[s][c];
+  }
+  v16f gm[3], gq[4], gs[3], go, gR[9] = {}, gt[3] = {};
+  project_backward<v16f, v16i>(mean, quat, scale, op, cam, g, gm, gq, gs, &go, gR, gt);
+  for (int l = 0; l < m; ++l) {
+    const int64_t i = idx[l];
+    for (int c = 0; c < 3; ++c) {
+      g_means[3 * i + c] = gm[c][l];
+      g_scales[3 * i + c] = gs[c][l];
+    }
+    for (int c = 0; c < 4; ++c) g_quats[4 * i + c] = gq[c][l];
+    g_opac[i] = go[l];
+    for (int c = 0; c < 9; ++c) gp[c] += gR[c][l];
+    for (int c = 0; c < 3; ++c) gp[9 + c] += gt[c][l];
+  }
+}
+
+}  // namespace
+
 void preprocess_backward(int64_t n, const float* means, const float* quats, const float* scales,
                          const float* opac, const int32_t* radii, const Camera& cam,
                          const ProjectionGrads& grads, float* g_means, float* g_quats,
@@ -124,27 +161,34 @@ void preprocess_backward(int64_t n, const float* means, const float* quats, cons
   for (int64_t blk = 0; blk < nblocks; ++blk) {
     float* gp = pose.data() + 12 * blk;
     const int64_t b = blk * kBlock, e = b + kBlock < n ? b + kBlock : n;
+    int64_t idx[16];
+    float gin[16][12];  // dL/d(u, v, A, B, C, o, pa, pb, pc, nx, ny, nz) of the batch
+    int m = 0;
     for (int64_t i = b; i < e; ++i) {
-      float* gm = g_means + 3 * i;
-      float* gq = g_quats + 4 * i;
-      float* gs = g_scales + 3 * i;
-      float gin[12];  // dL/d(u, v, A, B, C, o, pa, pb, pc, nx, ny, nz)
       bool reached = false;  // no pixel sent it a gradient (hidden, or in no rendered tile)
       if (radii[i] > 0) {
+        float* gi = gin[m];
         for (int p = 0, k = 0; p < 5; k += kWidth[p], ++p)
           for (int c = 0; c < kWidth[p]; ++c)
-            gin[k + c] = grads.ptr[p] ? grads.ptr[p][i * grads.row[p] + c * grads.col[p]] : 0.0f;
-        for (int k = 0; k < 12; ++k) reached |= gin[k] != 0.0f;
+            gi[k + c] = grads.ptr[p] ? grads.ptr[p][i * grads.row[p] + c * grads.col[p]] : 0.0f;
+        for (int k = 0; k < 12; ++k) reached |= gi[k] != 0.0f;
       }
       if (!reached) {  // culled, or nothing reached it
-        for (int k = 0; k < 3; ++k) gm[k] = gs[k] = 0.0f;
-        for (int k = 0; k < 4; ++k) gq[k] = 0.0f;
+        for (int k = 0; k < 3; ++k) g_means[3 * i + k] = g_scales[3 * i + k] = 0.0f;
+        for (int k = 0; k < 4; ++k) g_quats[4 * i + k] = 0.0f;
         g_opac[i] = 0.0f;
         continue;
       }
-      project_backward(means + 3 * i, quats + 4 * i, scales + 3 * i, opac[i], cam,
-                       gin, gm, gq, gs, g_opac + i, gp, gp + 9);
+      idx[m++] = i;
+      if (m == 16) {
+        backward16(idx, m, gin, means, quats, scales, opac, cam, g_means, g_quats, g_scales,
+                   g_opac, gp);
+        m = 0;
+      }
     }
+    if (m > 0)
+      backward16(idx, m, gin, means, quats, scales, opac, cam, g_means, g_quats, g_scales, g_opac,
+                 gp);
   }
   for (int k = 0; k < 16; ++k) g_viewmat[k] = 0.0f;
   for (int64_t t = 0; t < nblocks; ++t)
