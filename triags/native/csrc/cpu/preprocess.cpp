@@ -47,6 +47,25 @@ std::vector<int32_t> tile_table(const uint8_t* mask, int gx, int gy) {
 
 namespace {
 
+// The parameters of Gaussians at(0) .. at(m - 1) (m <= 16), one a lane; the lanes past m
+// repeat the first.
+struct Lanes {
+  v16f mean[3], quat[4], scale[3], op;
+  template <class At>
+  Lanes(At at, int m, const float* means, const float* quats, const float* scales,
+        const float* opac) {
+    for (int l = 0; l < 16; ++l) {
+      const int64_t i = at(l < m ? l : 0);
+      for (int c = 0; c < 3; ++c) {
+        mean[c][l] = means[3 * i + c];
+        scale[c][l] = scales[3 * i + c];
+      }
+      for (int c = 0; c < 4; ++c) quat[c][l] = quats[4 * i + c];
+      op[l] = opac[i];
+    }
+  }
+};
+
 // Gaussians b .. b + m (m <= 16) projected at once, one per lane (the lanes past m repeat
 // Gaussian b and are not written). With a tile table (sat), a Gaussian whose tile rectangle
 // holds no kept tile gets radius 0 and an empty rectangle: binning leaves it out, so nothing
@@ -54,18 +73,9 @@ namespace {
 void project16(int64_t b, int m, const float* means, const float* quats, const float* scales,
                const float* opac, const Camera& cam, const std::vector<int32_t>* sat, int gx,
                const PreprocessOut& out) {
-  v16f mean[3], quat[4], scale[3], op;
-  for (int l = 0; l < 16; ++l) {
-    const int64_t i = b + (l < m ? l : 0);
-    for (int c = 0; c < 3; ++c) {
-      mean[c][l] = means[3 * i + c];
-      scale[c][l] = scales[3 * i + c];
-    }
-    for (int c = 0; c < 4; ++c) quat[c][l] = quats[4 * i + c];
-    op[l] = opac[i];
-  }
+  const Lanes in([b](int l) { return b + l; }, m, means, quats, scales, opac);
   ProjectedT<v16f, v16i> p;
-  project_forward<v16f, v16i, v16i>(mean, quat, scale, op, cam, p);
+  project_forward<v16f, v16i, v16i>(in.mean, in.quat, in.scale, in.op, cam, p);
   for (int l = 0; l < m; ++l) {
     const int64_t i = b + l;
     out.means2d[2 * i] = p.u[l];
@@ -116,20 +126,13 @@ namespace {
 void backward16(const int64_t* idx, int m, const float (*gin)[12], const float* means,
                 const float* quats, const float* scales, const float* opac, const Camera& cam,
                 float* g_means, float* g_quats, float* g_scales, float* g_opac, float* gp) {
-  v16f mean[3], quat[4], scale[3], op, g[12];
-  for (int l = 0; l < 16; ++l) {
-    const int s = l < m ? l : 0;
-    const int64_t i = idx[s];
-    for (int c = 0; c < 3; ++c) {
-      mean[c][l] = means[3 * i + c];
-      scale[c][l] = scales[3 * i + c];
-    }
-    for (int c = 0; c < 4; ++c) quat[c][l] = quats[4 * i + c];
-    op[l] = opac[i];
-    for (int c = 0; c < 12; ++c) g[c][l] = gin[s][c];
-  }
+  const Lanes in([idx](int l) { return idx[l]; }, m, means, quats, scales, opac);
+  v16f g[12];
+  for (int l = 0; l < 16; ++l)
+    for (int c = 0; c < 12; ++c) g[c][l] = gin[l < m ? l : 0][c];
   v16f gm[3], gq[4], gs[3], go, gR[9] = {}, gt[3] = {};
-  project_backward<v16f, v16i>(mean, quat, scale, op, cam, g, gm, gq, gs, &go, gR, gt);
+  project_backward<v16f, v16i>(in.mean, in.quat, in.scale, in.op, cam, g, gm, gq, gs, &go, gR,
+                               gt);
   for (int l = 0; l < m; ++l) {
     const int64_t i = idx[l];
     for (int c = 0; c < 3; ++c) {

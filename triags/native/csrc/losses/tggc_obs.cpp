@@ -20,12 +20,15 @@ namespace triags {
 
 using namespace tggc;
 
-void tggc_observations(int64_t Pn, int k, const float* Xr, const float* ray, const float* uv,
-                       const float* Kref, const float* Vref, const float* Ks, const float* Vs,
-                       const int64_t* maps, const int* sizes, float rel, float occ_px, float* o,
-                       float* Y, uint8_t* ok, int nt) {
+namespace {
+
+// f(p, X, r, pairs) for every pixel p, with its reference point X, unit ray r and its pairs
+// with every neighbour evaluated; the pixels split statically over nt threads.
+template <class Fn>
+void each_pixel(int64_t Pn, const float* Xr, const float* ray, const float* uv,
+                const float* Kref, const float* Vref, const std::vector<View>& nbs,
+                const int64_t* maps, float rel, float occ_px, int nt, Fn&& f) {
   const View ref = load_view(Kref, Vref, 0, 0);
-  const std::vector<View> nbs = load_neighbours(k, Ks, Vs, sizes);
   const std::vector<ViewGroup> groups = group_views(nbs, maps);
 #pragma omp parallel num_threads(nt)
   {
@@ -35,24 +38,37 @@ void tggc_observations(int64_t Pn, int k, const float* Xr, const float* ray, con
       double X[3], r[3], uvr[2];
       load_pixel(p, Xr, ray, uv, X, r, uvr);
       eval_all_pairs(groups, ref, X, r, uvr, rel, occ_px, pairs.data());
-      for (int j = 0; j < k; ++j) {
-        const Pair& q = pairs[j];
-        const int64_t e = p * k + j;
-        ok[e] = q.ok ? 1 : 0;
-        if (q.ok) {
-          double u, v;
-          pix(nbs[j], q.Yc, u, v);
-          o[2 * e] = (float)u;
-          o[2 * e + 1] = (float)v;
-          for (int i = 0; i < 3; ++i) Y[3 * e + i] = (float)q.Y[i];
-        } else {  // gated out: the reference pixel and point (finite, and weighted 0 downstream)
-          o[2 * e] = uv[2 * p];
-          o[2 * e + 1] = uv[2 * p + 1];
-          for (int i = 0; i < 3; ++i) Y[3 * e + i] = Xr[3 * p + i];
-        }
-      }
+      f(p, X, r, pairs.data());
     }
   }
+}
+
+}  // namespace
+
+void tggc_observations(int64_t Pn, int k, const float* Xr, const float* ray, const float* uv,
+                       const float* Kref, const float* Vref, const float* Ks, const float* Vs,
+                       const int64_t* maps, const int* sizes, float rel, float occ_px, float* o,
+                       float* Y, uint8_t* ok, int nt) {
+  const std::vector<View> nbs = load_neighbours(k, Ks, Vs, sizes);
+  each_pixel(Pn, Xr, ray, uv, Kref, Vref, nbs, maps, rel, occ_px, nt,
+             [&](int64_t p, const double*, const double*, const Pair* pairs) {
+               for (int j = 0; j < k; ++j) {
+                 const Pair& q = pairs[j];
+                 const int64_t e = p * k + j;
+                 ok[e] = q.ok ? 1 : 0;
+                 if (q.ok) {
+                   double u, v;
+                   pix(nbs[j], q.Yc, u, v);
+                   o[2 * e] = (float)u;
+                   o[2 * e + 1] = (float)v;
+                   for (int i = 0; i < 3; ++i) Y[3 * e + i] = (float)q.Y[i];
+                 } else {  // gated out: the reference pixel and point (finite, weighted 0)
+                   o[2 * e] = uv[2 * p];
+                   o[2 * e + 1] = uv[2 * p + 1];
+                   for (int i = 0; i < 3; ++i) Y[3 * e + i] = Xr[3 * p + i];
+                 }
+               }
+             });
 }
 
 // g_o (Pn, k, 2) -> g_Xr (Pn, 3), and per pair the gradient of the four taps g_taps (Pn, k, 4)
@@ -62,30 +78,20 @@ void tggc_observations_backward(int64_t Pn, int k, const float* Xr, const float*
                                 const float* Ks, const float* Vs, const int64_t* maps,
                                 const int* sizes, float rel, float occ_px, const float* g_o,
                                 float* g_Xr, float* g_taps, int64_t* base, int nt) {
-  const View ref = load_view(Kref, Vref, 0, 0);
   const std::vector<View> nbs = load_neighbours(k, Ks, Vs, sizes);
-  const std::vector<ViewGroup> groups = group_views(nbs, maps);
-#pragma omp parallel num_threads(nt)
-  {
-    std::vector<Pair> pairs(8 * groups.size());
-#pragma omp for schedule(static)
-    for (int64_t p = 0; p < Pn; ++p) {
-      double X[3], r[3], uvr[2];
-      load_pixel(p, Xr, ray, uv, X, r, uvr);
-      eval_all_pairs(groups, ref, X, r, uvr, rel, occ_px, pairs.data());
-      double gX[3] = {0, 0, 0};
-      for (int j = 0; j < k; ++j) {
-        const View& nb = nbs[j];
-        const Pair& q = pairs[j];
-        const int64_t e = p * k + j;
-        base[e] = q.base;
-        for (int i = 0; i < 4; ++i) g_taps[4 * e + i] = 0.f;
-        if (!q.ok) continue;
-        pair_backward(nb, q, X, r, g_o[2 * e], g_o[2 * e + 1], gX, g_taps + 4 * e);
-      }
-      for (int i = 0; i < 3; ++i) g_Xr[3 * p + i] = (float)gX[i];
-    }
-  }
+  each_pixel(Pn, Xr, ray, uv, Kref, Vref, nbs, maps, rel, occ_px, nt,
+             [&](int64_t p, const double* X, const double* r, const Pair* pairs) {
+               double gX[3] = {0, 0, 0};
+               for (int j = 0; j < k; ++j) {
+                 const Pair& q = pairs[j];
+                 const int64_t e = p * k + j;
+                 base[e] = q.base;
+                 for (int i = 0; i < 4; ++i) g_taps[4 * e + i] = 0.f;
+                 if (!q.ok) continue;
+                 pair_backward(nbs[j], q, X, r, g_o[2 * e], g_o[2 * e + 1], gX, g_taps + 4 * e);
+               }
+               for (int i = 0; i < 3; ++i) g_Xr[3 * p + i] = (float)gX[i];
+             });
 }
 
 }  // namespace triags
