@@ -1,8 +1,9 @@
 // Math of the RaDe-GS rasterizer shared by the CPU kernels and the (later) CUDA kernels.
 //
 // Plain inline functions, no std:: containers and no torch types, so nvcc can compile them for
-// the device. Most per-pixel functions are templates on the number type F: the CPU kernels
-// instantiate them with a 16-lane GCC vector (one tile row) and CUDA with float. Conventions are
+// the device. Most per-pixel and per-Gaussian functions are templates on the number type F:
+// the CPU kernels instantiate them with a 16-lane GCC vector (one tile row, or sixteen
+// Gaussians) and CUDA with float. Conventions are
 // those of triags/render/__init__.py: pixel centres at +0.5, d = pixel - mean2d,
 // power = -0.5 (A dx^2 + C dy^2) - B dx dy, alpha = min(0.99, o exp(power)), inverse plane depth
 // affine in (u, v): 1/z = a u + b v + c, clamped to [lo, hi].
