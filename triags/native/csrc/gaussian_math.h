@@ -203,7 +203,6 @@ struct ProjectedT {
   I radius;        // 0: culled
   I rect[4];       // tiles [x0, y0, x1, y1)
 };
-typedef ProjectedT<float, int> Projected;
 
 // Lane-wise sqrt, floor and ceil of the number type; the CPU SIMD header specialises them for
 // its vectors (the same correctly rounded operations, so every lane equals the float result).
@@ -248,7 +247,6 @@ struct ProjStateT {
   F m[3];           // ∝ Sigma_c^-1 t
   F mm, mnorm;
 };
-typedef ProjStateT<float, bool> ProjState;
 
 // Branch-free (selects only), so that the CPU runs it on sixteen Gaussians at once.
 template <class F, class M>
@@ -366,11 +364,6 @@ TRIAGS_HD void project_forward(const F* mean, const F* quat, const F* scale, F o
   for (int k = 0; k < 4; ++k) out.rect[k] = visible ? out.rect[k] : I{};
 }
 
-// The float (one Gaussian) instance, as CUDA and the backward call it.
-TRIAGS_HD void project_forward(const float* mean, const float* quat, const float* scale,
-                               float opacity, const Camera& cam, Projected& out) {
-  project_forward<float, int, bool>(mean, quat, scale, opacity, cam, out);
-}
 
 // Gradient of one Gaussian's projected quantities back to its inputs and the camera pose.
 // g holds dL/d(u, v, A, B, C, o, pa, pb, pc, nx, ny, nz). Writes dL/dmean (3), dL/dquat (4,
@@ -508,15 +501,6 @@ TRIAGS_HD void project_backward(const F* mean, const F* quat, const F* scale, F 
                         quat[3] * quat[3]);
   const F dq = gq[0] * qn[0] + gq[1] * qn[1] + gq[2] * qn[2] + gq[3] * qn[3];
   for (int k = 0; k < 4; ++k) g_quat[k] = (gq[k] - dq * qn[k]) / qnorm;
-}
-
-// The float (one Gaussian) instance, as CUDA calls it.
-TRIAGS_HD void project_backward(const float* mean, const float* quat, const float* scale,
-                                float opacity, const Camera& cam, const float* g,
-                                float* g_mean, float* g_quat, float* g_scale, float* g_opac,
-                                float* g_Rw, float* g_tw) {
-  project_backward<float, bool>(mean, quat, scale, opacity, cam, g, g_mean, g_quat, g_scale,
-                                g_opac, g_Rw, g_tw);
 }
 
 }  // namespace triags
