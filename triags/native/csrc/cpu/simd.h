@@ -17,6 +17,9 @@ typedef int32_t v16i __attribute__((vector_size(64)));
 // Half a row: the loops take it where a Gaussian's row reaches only 8 of the 16 pixels.
 typedef float v8f __attribute__((vector_size(32)));
 typedef int32_t v8i __attribute__((vector_size(32)));
+// Eight doubles (TGGC's per-neighbour arithmetic) and their 64-bit masks.
+typedef double v8d __attribute__((vector_size(64)));
+typedef int64_t v8l __attribute__((vector_size(64)));
 
 template <>
 inline v16i cvt<v16i, v16f>(v16f x) {
@@ -62,6 +65,9 @@ inline v8i select(v8i m, v8i a, v8i b) { return m ? a : b; }
 inline v8f vmin(v8f a, v8f b) { return a < b ? a : b; }
 inline v8f vmax(v8f a, v8f b) { return a > b ? a : b; }
 inline v8f vabs(v8f a) { return a < 0.0f ? -a : a; }
+inline v8d select(v8l m, v8d a, v8d b) { return m ? a : b; }
+inline v8l select(v8l m, v8l a, v8l b) { return m ? a : b; }
+inline v8d vabs(v8d a) { return a < 0.0 ? -a : a; }
 inline v8f vrcp(v8f x) {  // as the 16-lane one, lane for lane
 #if defined(__AVX512F__) && defined(__AVX512VL__)
   __m256 xv, r;
@@ -90,7 +96,7 @@ inline v16f vrcp(v16f x) {
 }
 
 // Lane-wise floor, ceil and sqrt (the AVX-512 instructions where there are; each is correctly
-// rounded, so a lane equals the float result).
+// rounded, so a lane equals the scalar result).
 template <>
 inline v16f floor_<v16f>(v16f x) {
 #if defined(__AVX512F__)
@@ -112,6 +118,30 @@ inline v16f ceil_<v16f>(v16f x) {
   __builtin_memcpy(&x, &xv, sizeof(xv));
 #else
   for (int i = 0; i < 16; ++i) x[i] = __builtin_ceilf(x[i]);
+#endif
+  return x;
+}
+template <>
+inline v8d floor_<v8d>(v8d x) {
+#if defined(__AVX512F__)
+  __m512d xv;
+  __builtin_memcpy(&xv, &x, sizeof(xv));
+  xv = _mm512_roundscale_pd(xv, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
+  __builtin_memcpy(&x, &xv, sizeof(xv));
+#else
+  for (int i = 0; i < 8; ++i) x[i] = __builtin_floor(x[i]);
+#endif
+  return x;
+}
+template <>
+inline v8d sqrt_<v8d>(v8d x) {
+#if defined(__AVX512F__)
+  __m512d xv;
+  __builtin_memcpy(&xv, &x, sizeof(xv));
+  xv = _mm512_sqrt_pd(xv);
+  __builtin_memcpy(&x, &xv, sizeof(xv));
+#else
+  for (int i = 0; i < 8; ++i) x[i] = __builtin_sqrt(x[i]);
 #endif
   return x;
 }

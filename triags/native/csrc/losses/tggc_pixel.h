@@ -9,9 +9,7 @@
 #include <cstdint>
 #include <vector>
 
-#if defined(__AVX512F__)
-#include <immintrin.h>
-#endif
+#include "../cpu/simd.h"
 
 namespace triags {
 namespace tggc {
@@ -105,41 +103,6 @@ struct Pair {
   int64_t base;      // y0 * W + x0 (clamped into the map)
 };
 
-// 8-lane double vectors (GCC vector extensions: one AVX-512 register, or what the build has).
-typedef double v8d __attribute__((vector_size(64)));
-typedef int64_t v8l __attribute__((vector_size(64)));
-typedef float v8f_ __attribute__((vector_size(32)));
-
-inline v8d sel(v8l m, v8d a, v8d b) { return m ? a : b; }
-inline v8l sel(v8l m, v8l a, v8l b) { return m ? a : b; }
-inline v8d vabs(v8d x) { return x < 0.0 ? -x : x; }
-
-inline v8d vfloor(v8d x) {
-#if defined(__AVX512F__)
-  __m512d v;
-  __builtin_memcpy(&v, &x, sizeof(v));
-  v = _mm512_roundscale_pd(v, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
-  __builtin_memcpy(&x, &v, sizeof(v));
-  return x;
-#else
-  for (int l = 0; l < 8; ++l) x[l] = std::floor(x[l]);
-  return x;
-#endif
-}
-
-inline v8d vsqrt(v8d x) {
-#if defined(__AVX512F__)
-  __m512d v;
-  __builtin_memcpy(&v, &x, sizeof(v));
-  v = _mm512_sqrt_pd(v);
-  __builtin_memcpy(&x, &v, sizeof(v));
-  return x;
-#else
-  for (int l = 0; l < 8; ++l) x[l] = std::sqrt(x[l]);
-  return x;
-#endif
-}
-
 // Up to eight neighbour views and their depth maps as structure of arrays: eval_pairs runs a
 // pixel's pairs with a whole group in each vector operation. Unused lanes repeat lane 0.
 struct ViewGroup {
@@ -181,24 +144,26 @@ inline void eval_pairs(const ViewGroup& g, const View& ref, const double Xr[3],
   v8d Xc[3];
   for (int i = 0; i < 3; ++i)
     Xc[i] = g.R[i][0] * Xr[0] + g.R[i][1] * Xr[1] + g.R[i][2] * Xr[2] + g.t[i];
-  const v8d z = sel(vabs(Xc[2]) < 1e-12, v8d{} + 1e-12, Xc[2]);
+  const v8d z = select(vabs(Xc[2]) < 1e-12, v8d{} + 1e-12, Xc[2]);
   const v8d u = g.fx * Xc[0] / z + g.sk * Xc[1] / z + g.cx;
   const v8d v = g.fy * Xc[1] / z + g.cy;
   const v8l inside = (u >= 0.5) & (v >= 0.5) & (u <= g.W - 0.5) & (v <= g.H - 0.5);
   const v8d fu = u - 0.5, fv = v - 0.5;
-  const v8d x0f = vfloor(fu), y0f = vfloor(fv);
+  const v8d x0f = floor_(fu), y0f = floor_(fv);
   const v8d ax = fu - x0f, ay = fv - y0f;
   // the tap's column and row: clamped to +-1e9, -1 where not finite (defined int conversion)
   auto index = [](v8d f) {
     const v8l fin = vabs(f) <= 1.7976931348623157e308;  // false for NaN and +-inf
-    const v8d c = sel(fin, sel(f < -1e9, v8d{} - 1e9, sel(f > 1e9, v8d{} + 1e9, f)), v8d{} - 1.0);
+    const v8d c =
+        select(fin, select(f < -1e9, v8d{} - 1e9, select(f > 1e9, v8d{} + 1e9, f)), v8d{} - 1.0);
     return __builtin_convertvector(c, v8l);
   };
   v8l x0 = index(x0f), y0 = index(y0f);
   const v8l taps_in = (x0 >= 0) & (x0 + 1 < g.Wl) & (y0 >= 0) & (y0 + 1 < g.Hl);
-  const v8l xmax = sel(g.Wl - 2 > 0, g.Wl - 2, v8l{}), ymax = sel(g.Hl - 2 > 0, g.Hl - 2, v8l{});
-  x0 = sel(x0 < 0, v8l{}, sel(x0 > xmax, xmax, x0));
-  y0 = sel(y0 < 0, v8l{}, sel(y0 > ymax, ymax, y0));
+  const v8l xmax = select(g.Wl - 2 > 0, g.Wl - 2, v8l{});
+  const v8l ymax = select(g.Hl - 2 > 0, g.Hl - 2, v8l{});
+  x0 = select(x0 < 0, v8l{}, select(x0 > xmax, xmax, x0));
+  y0 = select(y0 < 0, v8l{}, select(y0 > ymax, ymax, y0));
   const v8l base = y0 * g.Wl + x0;
   const v8l reads = inside & (Xc[2] > 0.0) & taps_in;
   alignas(64) double tp[4][8];
@@ -214,14 +179,13 @@ inline void eval_pairs(const ViewGroup& g, const View& ref, const double Xr[3],
   v8d tap[4], lo = v8d{} + 1e300, hi = v8d{} - 1e300;
   for (int i = 0; i < 4; ++i) {
     __builtin_memcpy(&tap[i], tp[i], sizeof(v8d));
-    lo = sel(tap[i] < lo, tap[i], lo);
-    hi = sel(hi < tap[i], tap[i], hi);
+    lo = select(tap[i] < lo, tap[i], lo);
+    hi = select(hi < tap[i], tap[i], hi);
   }
   // (float) as the PyTorch gate, which compares float32 values
-  const v8f_ hif = __builtin_convertvector(hi, v8f_);
-  const v8f_ lof = __builtin_convertvector((1.0 + rel) * lo, v8f_);
-  typedef int32_t v8i_ __attribute__((vector_size(32)));
-  const v8l gate = reads & (lo > 0.0) & __builtin_convertvector((v8i_)(hif <= lof), v8l);
+  const v8f hif = __builtin_convertvector(hi, v8f);
+  const v8f lof = __builtin_convertvector((1.0 + rel) * lo, v8f);
+  const v8l gate = reads & (lo > 0.0) & __builtin_convertvector((v8i)(hif <= lof), v8l);
   const v8d w4[4] = {(1 - ax) * (1 - ay), ax * (1 - ay), (1 - ax) * ay, ax * ay};
   v8d inv[4], sinv = v8d{};
   for (int i = 0; i < 4; ++i) {
@@ -238,10 +202,10 @@ inline void eval_pairs(const ViewGroup& g, const View& ref, const double Xr[3],
     Yc[i] = g.R[i][0] * Y[0] + g.R[i][1] * Y[1] + g.R[i][2] * Y[2] + g.t[i];
     Xjc[i] = ref.R[i][0] * Xj[0] + ref.R[i][1] * Xj[1] + ref.R[i][2] * Xj[2] + ref.t[i];
   }
-  const v8d zr = sel(vabs(Xjc[2]) < 1e-12, v8d{} + 1e-12, Xjc[2]);
+  const v8d zr = select(vabs(Xjc[2]) < 1e-12, v8d{} + 1e-12, Xjc[2]);
   const v8d bu = ref.fx * Xjc[0] / zr + ref.sk * Xjc[1] / zr + ref.cx;
   const v8d bv = ref.fy * Xjc[1] / zr + ref.cy;
-  const v8d fb = vsqrt((bu - uvr[0]) * (bu - uvr[0]) + (bv - uvr[1]) * (bv - uvr[1]));
+  const v8d fb = sqrt_((bu - uvr[0]) * (bu - uvr[0]) + (bv - uvr[1]) * (bv - uvr[1]));
   const v8l ok = gate & (tt > 0.0) & (Yc[2] > 0.0) & (fb < occ);
   for (int l = 0; l < g.n; ++l) {
     Pair& p = out[l];
