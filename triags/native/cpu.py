@@ -312,8 +312,8 @@ class TileBins:
     m: int  # visible Gaussians
     ids: torch.Tensor  # (n,) int32, visible ones sorted by depth first
     offsets: torch.Tensor  # (ntiles + 1,) int32
-    lst: torch.Tensor  # (pairs,) int32
-    ent: torch.Tensor  # (pairs,) int32
+    lst: torch.Tensor  # (pairs + 1,) int32, the last a spare slot
+    ent: torch.Tensor  # (pairs + 1,) int32, the last a spare slot
     gstart: torch.Tensor  # (m + 1,) int32
     width: int
     height: int
@@ -385,8 +385,8 @@ def bin_splats(
         splats.data_ptr() + offset,
     )
     npairs = int(offsets[-1])
-    lst = torch.empty(max(npairs, 1), dtype=I32)
-    ent = torch.empty(max(npairs, 1), dtype=I32)
+    lst = torch.empty(npairs + 1, dtype=I32)  # + the fill's spare slot
+    ent = torch.empty(npairs + 1, dtype=I32)
     gstart = torch.empty(m + 1, dtype=I32)
     lib.fill_tiles(
         m,

@@ -67,14 +67,16 @@ void pack_splats(int64_t n, int64_t m, const int32_t* ids, const float* means2d,
 
 // Tile binning, step 1: visible Gaussians (radii > 0; with a tile_mask, those reaching a kept
 // tile) sorted by (depth, index) into sorted_ids (n slots), per-tile counts turned into offsets
-// (ntiles + 1). Returns how many Gaussians were sorted; offsets[ntiles] is the number of tile-Gaussian pairs. tile_mask (ntiles,
-// or null for all) leaves the lists of the tiles it zeroes empty: the composite passes then
-// render those tiles as background and send no gradient through them.
+// (ntiles + 1). Returns how many Gaussians were sorted; offsets[ntiles] is the number of
+// tile-Gaussian pairs. tile_mask (ntiles, or null for all) leaves the lists of the tiles it
+// zeroes empty: the composite passes then render those tiles as background and send no
+// gradient through them.
 int64_t sort_and_count(int64_t n, const float* depths, const int32_t* radii, const int32_t* rect,
                        int width, int height, const uint8_t* tile_mask, int32_t* sorted_ids,
                        int32_t* offsets);
 
-// Step 2: fill each tile's list in depth order (list holds offsets[ntiles] entries). Also the
+// Step 2: fill each tile's list in depth order (list and ent hold offsets[ntiles] entries and
+// a spare slot after them, which a cleared tile's entries are written to). Also the
 // inverse map for the gradient reduction: the list positions of the i-th sorted Gaussian are
 // ent[gstart[i] .. gstart[i + 1]) (gstart has m + 1 slots).
 void fill_tiles(int64_t m, const int32_t* sorted_ids, const int32_t* rect, int width, int height,
