@@ -76,6 +76,20 @@ void project16(int64_t b, int m, const float* means, const float* quats, const f
   const Lanes in([b](int l) { return b + l; }, m, means, quats, scales, opac);
   ProjectedT<v16f, v16i> p;
   project_forward<v16f, v16i, v16i>(in.mean, in.quat, in.scale, in.op, cam, p);
+  if (sat) {
+    // any_kept of the sixteen rectangles in vectors: a sparse render culls a scattered ~40%,
+    // which a per-lane branch would mispredict as often
+    const v16i w = splati(gx + 1);
+    const v16i on = (p.radius > 0) & (p.rect[2] > p.rect[0]) & (p.rect[3] > p.rect[1]);
+    const int32_t* t = sat->data();
+    const v16i kept = gather(t, p.rect[3] * w + p.rect[2], on) -
+                      gather(t, p.rect[1] * w + p.rect[2], on) -
+                      gather(t, p.rect[3] * w + p.rect[0], on) +
+                      gather(t, p.rect[1] * w + p.rect[0], on);
+    const v16i drop = (p.radius > 0) & ~(on & (kept > 0));
+    p.radius = select(drop, splati(0), p.radius);
+    for (int k = 0; k < 4; ++k) p.rect[k] = select(drop, splati(0), p.rect[k]);
+  }
   for (int l = 0; l < m; ++l) {
     const int64_t i = b + l;
     out.means2d[2 * i] = p.u[l];
@@ -93,11 +107,8 @@ void project16(int64_t b, int m, const float* means, const float* quats, const f
     out.normal[3 * i + 1] = p.ny[l];
     out.normal[3 * i + 2] = p.nz[l];
     out.depths[i] = p.z[l];
-    int32_t r[4] = {p.rect[0][l], p.rect[1][l], p.rect[2][l], p.rect[3][l]};
-    int32_t radius = p.radius[l];
-    if (sat && radius > 0 && !any_kept(*sat, gx, r)) radius = r[0] = r[1] = r[2] = r[3] = 0;
-    out.radii[i] = radius;
-    for (int k = 0; k < 4; ++k) out.rect[4 * i + k] = r[k];
+    out.radii[i] = p.radius[l];
+    for (int k = 0; k < 4; ++k) out.rect[4 * i + k] = p.rect[k][l];
   }
 }
 

@@ -176,6 +176,24 @@ inline v16f gather(const float* base, v16i idx, v16i mask) {
 #endif
 }
 
+// The int32 form of gather.
+inline v16i gather(const int32_t* base, v16i idx, v16i mask) {
+#if defined(__AVX512F__)
+  __m512i iv, mv;
+  __builtin_memcpy(&iv, &idx, sizeof(iv));
+  __builtin_memcpy(&mv, &mask, sizeof(mv));
+  const __m512i r = _mm512_mask_i32gather_epi32(_mm512_setzero_si512(),
+                                                _mm512_test_epi32_mask(mv, mv), iv, base, 4);
+  v16i e;
+  __builtin_memcpy(&e, &r, sizeof(e));
+  return e;
+#else
+  v16i r;
+  for (int i = 0; i < 16; ++i) r[i] = mask[i] ? base[idx[i]] : 0;
+  return r;
+#endif
+}
+
 inline bool any(v16i m) {
 #if defined(__AVX512F__)
   __m512i x;
