@@ -373,15 +373,16 @@ inline bool solve_rows(int V, const Rows* R, const float* w, double x[3], double
     return false;
   }
   // inverse of the symmetric 3x3 block by cofactors
-  Minv[0][0] = c0[0] / det;
-  Minv[0][1] = (M[0][2] * M[2][1] - M[0][1] * M[2][2]) / det;
-  Minv[0][2] = (M[0][1] * M[1][2] - M[0][2] * M[1][1]) / det;
-  Minv[1][0] = c0[1] / det;
-  Minv[1][1] = (M[0][0] * M[2][2] - M[0][2] * M[2][0]) / det;
-  Minv[1][2] = (M[0][2] * M[1][0] - M[0][0] * M[1][2]) / det;
-  Minv[2][0] = c0[2] / det;
-  Minv[2][1] = (M[0][1] * M[2][0] - M[0][0] * M[2][1]) / det;
-  Minv[2][2] = (M[0][0] * M[1][1] - M[0][1] * M[1][0]) / det;
+  const double idet = 1.0 / det;
+  Minv[0][0] = c0[0] * idet;
+  Minv[0][1] = (M[0][2] * M[2][1] - M[0][1] * M[2][2]) * idet;
+  Minv[0][2] = (M[0][1] * M[1][2] - M[0][2] * M[1][1]) * idet;
+  Minv[1][0] = c0[1] * idet;
+  Minv[1][1] = (M[0][0] * M[2][2] - M[0][2] * M[2][0]) * idet;
+  Minv[1][2] = (M[0][2] * M[1][0] - M[0][0] * M[1][2]) * idet;
+  Minv[2][0] = c0[2] * idet;
+  Minv[2][1] = (M[0][1] * M[2][0] - M[0][0] * M[2][1]) * idet;
+  Minv[2][2] = (M[0][0] * M[1][1] - M[0][1] * M[1][0]) * idet;
   for (int a = 0; a < 3; ++a)
     x[a] = Minv[a][0] * M[0][3] + Minv[a][1] * M[1][3] + Minv[a][2] * M[2][3];
   return true;
@@ -422,38 +423,38 @@ inline void solve_backward_rows(int V, const Rows* Rs, const float* Op, const fl
                                 double* gP = nullptr) {
   for (int k = 0; k < 2 * V; ++k) gOp[k] = 0.f;
   // x = M33^-1 m: with lam = M33^-1 g_x, dL/dM33 = -lam x^T and dL/dm = lam; G holds dL/dM
-  // for the entries the solve reads (M[:3, :3] and M[:3, 3]), zero elsewhere.
+  // for the entries the solve reads (M[:3, :3] and M[:3, 3]), zero elsewhere. Its rank one
+  // form is used directly: with beta = r[3] - x . r[:3] and gamma = lam . r[:3] for a row r,
+  // G r = beta (lam, 0), G^T r = gamma (-x, 1) and r^T G r = beta gamma.
   double lam[3];
   for (int a = 0; a < 3; ++a) lam[a] = Minv[a][0] * g_x[0] + Minv[a][1] * g_x[1] + Minv[a][2] * g_x[2];
-  double G[4][4] = {};
-  for (int a = 0; a < 3; ++a) {
-    for (int b = 0; b < 3; ++b) G[a][b] = -lam[a] * x[b];
-    G[a][3] = lam[a];
-  }
-  double S[4][4];
-  for (int a = 0; a < 4; ++a)
-    for (int b = 0; b < 4; ++b) S[a][b] = G[a][b] + G[b][a];
   for (int v = 0; v < V; ++v) {
     const double wv = std::max((double)wp[v], 0.0);
     if (wv == 0.0) continue;
     const Rows& R = Rs[v];
-    // T = wv / n2 * sum_j r_j^T G r_j; dT/dr_i = wv/n2 S r_i - 2 wv T' r_i / n2^2
-    double quad = 0.0;
-    for (int j = 0; j < 2; ++j)
-      for (int a = 0; a < 4; ++a)
-        for (int b = 0; b < 4; ++b) quad += R.r[j][a] * G[a][b] * R.r[j][b];
+    // T = wv / n2 * sum_j r_j^T G r_j; dT/dr_i = wv/n2 (G + G^T) r_i - 2 wv T' r_i / n2^2
+    double beta[2], gamma[2];
+    for (int j = 0; j < 2; ++j) {
+      const double* r = R.r[j];
+      beta[j] = r[3] - (x[0] * r[0] + x[1] * r[1] + x[2] * r[2]);
+      gamma[j] = lam[0] * r[0] + lam[1] * r[1] + lam[2] * r[2];
+    }
+    const double quad = beta[0] * gamma[0] + beta[1] * gamma[1];
+    const double c1 = wv / R.n2, c2 = 2.0 * wv * quad / (R.n2 * R.n2);
     double gPc[3][4] = {};  // of P_v T_p
     for (int j = 0; j < 2; ++j) {
-      double g = 0.0;
+      double gr[4];
+      for (int a = 0; a < 3; ++a)
+        gr[a] = c1 * (beta[j] * lam[a] - gamma[j] * x[a]) - c2 * R.r[j][a];
+      gr[3] = c1 * gamma[j] - c2 * R.r[j][3];
+      // r_j = o_j P3 - P_j: d r_j / d o_j = P3
+      gOp[2 * v + j] =
+          (float)(gr[0] * R.p3[0] + gr[1] * R.p3[1] + gr[2] * R.p3[2] + gr[3] * R.p3[3]);
+      if (gP == nullptr) continue;
       for (int a = 0; a < 4; ++a) {
-        double Sr = 0.0;
-        for (int b = 0; b < 4; ++b) Sr += S[a][b] * R.r[j][b];
-        const double gr = wv / R.n2 * Sr - 2.0 * wv * quad * R.r[j][a] / (R.n2 * R.n2);
-        g += gr * R.p3[a];  // r_j = o_j P3 - P_j: d r_j / d o_j = P3
-        gPc[2][a] += Op[2 * v + j] * gr;
-        gPc[j][a] -= gr;
+        gPc[2][a] += Op[2 * v + j] * gr[a];
+        gPc[j][a] -= gr[a];
       }
-      gOp[2 * v + j] = (float)g;
     }
     if (gP == nullptr) continue;
     // P_v T_p = [s P[:, :3], P[:, :3] X0 + P[:, 3]] (T_p a constant of the pixel)
