@@ -2,6 +2,7 @@
 // the image is cut into square blocks of b pixels; depth_blocks lists the blocks holding any
 // positive depth, block_pixels the positive-depth pixels of the chosen blocks. Both in row-major
 // order, as torch.nonzero gives them, so the C++ and PyTorch selections are the same list.
+#include <algorithm>
 #include <cstdint>
 
 #include "losses_cpu.h"
@@ -35,11 +36,13 @@ int64_t block_pixels(const float* depth, int W, int H, int b, const uint8_t* cho
   for (int r = 0; r < H; ++r) {
     const float* row = depth + (int64_t)r * W;
     const uint8_t* brow = chosen + (int64_t)(r / b) * bx;
-    for (int c = 0; c < W; ++c) {
-      if (brow[c / b] && row[c] > 0.0f) {
+    for (int i = 0; i < bx; ++i) {  // the chosen blocks' stretches of the row, left to right
+      if (!brow[i]) continue;
+      for (int c = i * b, e = std::min(W, (i + 1) * b); c < e; ++c) {
+        // written whether kept or not, counted only when kept (no branch on the depth)
         out[2 * n] = c;
         out[2 * n + 1] = r;
-        ++n;
+        n += row[c] > 0.0f;
       }
     }
   }
