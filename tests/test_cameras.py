@@ -1,6 +1,8 @@
 """The camera conventions: projection, back-projection, pixel centres, rotations."""
 
 import math
+from dataclasses import replace
+from types import SimpleNamespace
 
 import pytest
 import torch
@@ -9,6 +11,7 @@ from triags.cameras import (
     Camera,
     backproject_depth,
     camera_center,
+    camera_tensors,
     focus_point,
     look_at,
     pixel_centers,
@@ -106,3 +109,30 @@ def test_intrinsics_inverse_closed_form_and_fallback():
         assert (Ki.double() - ref).abs().max() < (1e-12 if dt == torch.float64 else 1e-7)
     odd = torch.tensor([[2.0, 0.0, 1.0], [0.5, 3.0, 1.0], [0.0, 0.1, 1.0]])  # not a pinhole K
     assert torch.allclose(intrinsics_inverse(odd) @ odd, torch.eye(3), atol=1e-6)
+
+
+def test_camera_tensors_are_kept_until_the_matrices_change():
+    K = torch.tensor([[200.0, 0.0, 64.0], [0.0, 210.0, 48.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    cam = Camera(K=K, viewmat=torch.eye(4, dtype=torch.float64), width=128, height=96)
+    K32, V32 = cam.tensors("cpu", torch.float32)
+    assert K32.dtype == torch.float32 and torch.equal(K32, K.float())
+    again = cam.tensors("cpu", torch.float32)
+    assert again[0] is K32 and again[1] is V32  # converted once
+    cam.K[0, 0] = 300.0  # in place: the copy is stale
+    assert float(cam.tensors("cpu", torch.float32)[0][0, 0]) == 300.0
+    cam.viewmat = torch.diag(torch.tensor([1.0, 1.0, 1.0, 1.0], dtype=torch.float64)) * 2
+    assert float(cam.tensors("cpu", torch.float32)[1][0, 0]) == 2.0  # a new tensor
+    moved = replace(cam, viewmat=torch.eye(4, dtype=torch.float64))
+    assert float(moved.tensors("cpu", torch.float32)[1][0, 0]) == 1.0  # its own copies
+
+
+def test_camera_tensors_of_matrices_with_gradient_stay_in_the_graph():
+    K = torch.tensor([[200.0, 0.0, 64.0], [0.0, 210.0, 48.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    cam = Camera(K=K.clone().requires_grad_(True), viewmat=torch.eye(4), width=128, height=96)
+    for _ in range(2):  # a cached copy would carry the first graph into the second backward
+        K32, _ = cam.tensors("cpu", torch.float32)
+        K32[0, 0].backward()
+    assert float(cam.K.grad[0, 0]) == 2.0
+    # any object with K and viewmat is converted too
+    K32, V32 = camera_tensors(SimpleNamespace(K=K, viewmat=torch.eye(4)), "cpu", torch.float32)
+    assert K32.dtype == V32.dtype == torch.float32

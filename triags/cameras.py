@@ -66,6 +66,7 @@ class Camera:
     image_path: str | None = None
     mask_path: str | None = None
     extras: dict = field(default_factory=dict)
+    _converted: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self):
         self.K = _as_tensor(self.K, torch.float64 if not isinstance(self.K, torch.Tensor) else None)
@@ -124,6 +125,20 @@ class Camera:
     def projmat(self) -> torch.Tensor:
         """(3, 4) projection matrix ``K [R | t]``."""
         return self.K @ self.viewmat[:3, :]
+
+    def tensors(self, device, dtype) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(K, viewmat)`` as ``dtype`` on ``device``. The copies are kept while ``K`` and
+        ``viewmat`` stay the same tensors, unmodified and without gradient: a training step
+        reads a camera's float64 matrices in float32 a dozen times."""
+        K, V = self.K, self.viewmat
+        if K.requires_grad or V.requires_grad:  # in a graph: converted afresh each time
+            return K.to(device, dtype), V.to(device, dtype)
+        hit = self._converted.get((device, dtype))
+        if hit is not None and hit[0] is K and hit[1] is V and hit[2] == (K._version, V._version):
+            return hit[3], hit[4]
+        Kc, Vc = K.to(device, dtype), V.to(device, dtype)
+        self._converted[(device, dtype)] = (K, V, (K._version, V._version), Kc, Vc)
+        return Kc, Vc
 
     def to(self, device=None, dtype=None) -> "Camera":
         return replace(
@@ -240,6 +255,14 @@ def camera_center(viewmat: torch.Tensor) -> torch.Tensor:
     R = viewmat[..., :3, :3]
     t = viewmat[..., :3, 3:]
     return -(R.transpose(-1, -2) @ t)[..., 0]
+
+
+def camera_tensors(cam, device, dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(K, viewmat)`` of ``cam`` as ``dtype`` on ``device``: :meth:`Camera.tensors` for a
+    :class:`Camera`, a plain conversion for any other object with ``K`` and ``viewmat``."""
+    if isinstance(cam, Camera):
+        return cam.tensors(device, dtype)
+    return cam.K.to(device, dtype), cam.viewmat.to(device, dtype)
 
 
 def intrinsics_inverse(K: torch.Tensor) -> torch.Tensor:

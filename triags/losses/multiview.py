@@ -17,7 +17,7 @@ from dataclasses import dataclass, fields
 import torch
 import torch.nn.functional as F
 
-from triags.cameras import backproject_depth, pixel_centers, project
+from triags.cameras import backproject_depth, camera_tensors, pixel_centers, project
 
 __all__ = [
     "MultiViewConfig",
@@ -147,7 +147,7 @@ def sample_depth(depth: torch.Tensor, uv: torch.Tensor):
 
 
 def _cam_tensors(cam, like: torch.Tensor):
-    return cam.K.to(like.device, like.dtype), cam.viewmat.to(like.device, like.dtype)
+    return camera_tensors(cam, like.device, like.dtype)
 
 
 def _flat(pixels: torch.Tensor, width: int) -> torch.Tensor:

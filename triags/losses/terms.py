@@ -29,6 +29,7 @@ from pathlib import Path
 
 import torch
 
+from ..cameras import camera_tensors
 from ..render import pixel_tiles, sample_pixels
 from .multiview import MultiViewConfig, _hw, multiview_losses, neighbor_footprint, to_gray
 from .neighbors import save_neighbors, select_neighbors
@@ -251,14 +252,15 @@ class MultiViewTerms:
 
         D = render.median_depth.detach()
         if D.device.type == "cpu" and _native():  # one pass in C++, no graph
-            f32 = lambda t: t.detach().to(torch.float32)  # noqa: E731
+            K, V = (t.detach() for t in camera_tensors(cam, D.device, torch.float32))
+            Kn, Vn = (t.detach() for t in camera_tensors(nb_cam, D.device, torch.float32))
             return native_cpu.footprint_tiles(
                 pixels,
-                f32(D[..., 0] if D.dim() == 3 else D),
-                f32(cam.K),
-                f32(cam.viewmat),
-                f32(nb_cam.K),
-                f32(nb_cam.viewmat),
+                (D[..., 0] if D.dim() == 3 else D).to(torch.float32),
+                K,
+                V,
+                Kn,
+                Vn,
                 nb_cam.width,
                 nb_cam.height,
                 with_pixels=True,

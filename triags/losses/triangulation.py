@@ -36,7 +36,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from triags.cameras import backproject_depth, project
+from triags.cameras import backproject_depth, camera_tensors, project
 from triags.errors import ConfigError
 from triags.losses.multiview import _from_dict, _hw
 
@@ -758,8 +758,7 @@ def tggc_loss(
         raise ConfigError(f"tggc_loss: scene extent must be positive, got {extent}")
     D = _hw(ref_depth)
     dt, dev = D.dtype, D.device
-    K = ref_cam.K.to(dev, dt)
-    Vm = ref_cam.viewmat.to(dev, dt)
+    K, Vm = camera_tensors(ref_cam, dev, dt)
     pix = _sample_pixels(D, cfg.n_pixels, generator) if pixels is None else pixels.to(dev).long()
     if sigma is None:
         sigma = cfg.released_sigma if mode == "released" else cfg.sigma_start_rel * extent

@@ -57,6 +57,7 @@ from dataclasses import dataclass
 
 import torch
 
+from ..cameras import camera_tensors
 from ..errors import BackendError
 from . import reference
 from .projection import TILE, join_sh, preprocess
@@ -480,10 +481,11 @@ def render_camera(
         if background is None
         else torch.as_tensor(background, dtype=torch.float32, device=dev).reshape(3)
     )
+    K, viewmat = camera_tensors(cam, dev, torch.float32)
     return rasterize(
         **inputs,
-        viewmat=cam.viewmat.to(dev, torch.float32),
-        K=cam.K.to(dev, torch.float32),
+        viewmat=viewmat,
+        K=K,
         width=cam.width,
         height=cam.height,
         background=bg,

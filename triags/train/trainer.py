@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..cameras import camera_tensors
 from ..errors import CheckpointError, TriagsError
 from ..losses.terms import MultiViewState, MultiViewTerms
 from ..model.appearance import DecoupledAppearance, ExposureModel
@@ -490,7 +491,7 @@ class Trainer:
             "multiview": 0.0,
         }
         if c.lambda_depth_normal > 0 and step >= self.sched.regularization_from_iter:
-            K = cam.K.to(self.device, torch.float32)
+            K = camera_tensors(cam, self.device, torch.float32)[0]
             dn = depth_normal_loss(
                 r.normal, r.depth, r.median_depth, K, median_weight=c.depth_normal_median_weight
             )
