@@ -487,6 +487,7 @@ def multiview_losses(
     generator: torch.Generator | None = None,
     pixels: torch.Tensor | None = None,
     maps: bool = True,
+    sample_num: int | None = None,
 ):
     """PGSR's geometric and NCC losses between the reference view and one rendered neighbour.
 
@@ -498,6 +499,7 @@ def multiview_losses(
             drawn from them); None uses every pixel, as PGSR.
         maps: build ``info``'s ``mask`` and ``error`` images (a training step does not read
             them).
+        sample_num: the most NCC patches drawn; None: ``cfg.sample_num``.
     Returns:
         ``(geo, ncc, info)``: weighted scalar losses (zero tensors when nothing is valid) and a dict
         with ``geo_raw``, ``ncc_raw``, ``mask`` (H, W) bool, ``error`` (H, W) px (detached; zero
@@ -539,8 +541,9 @@ def multiview_losses(
     ncc_raw = zero
     if ref_gray is not None and nb_gray is not None and cfg.ncc_weight > 0:
         at = idx
-        if len(pix) > cfg.sample_num:
-            sel = torch.randperm(len(pix), generator=generator, device="cpu")[: cfg.sample_num]
+        cap = cfg.sample_num if sample_num is None else int(sample_num)
+        if len(pix) > cap:
+            sel = torch.randperm(len(pix), generator=generator, device="cpu")[:cap]
             sel = sel.to(pix.device)
             pix, at = pix.index_select(0, sel), idx.index_select(0, sel)
         w_sel = w_all.index_select(0, at)

@@ -301,8 +301,6 @@ class MultiViewTerms:
         t1 = time.perf_counter()
         if self.mv_active(step):
             mv = self.mv
-            if self.cpu and mv.sample_num > mv.cpu_sample_num:
-                mv = replace(mv, sample_num=mv.cpu_sample_num)
             geo, ncc, info = multiview_losses(
                 cam,
                 render,
@@ -314,6 +312,7 @@ class MultiViewTerms:
                 generator=self._sampler(state, generator),
                 pixels=pixels,
                 maps=False,
+                sample_num=min(mv.sample_num, mv.cpu_sample_num) if self.cpu else None,
             )
             total = total + geo + ncc
             terms.update(mv_geo=info["geo_raw"], mv_ncc=info["ncc_raw"], mv_valid=info["n_geo"])
@@ -323,8 +322,11 @@ class MultiViewTerms:
             ids = self.tggc_views(state, view, nb)
             kept, depths = state.cache.gather(ids, live={nb: nb_depth})
             sigma = tggc_sigma(tg, step, self.iterations, self.extent, self.start_step)
-            if self.cpu and tg.n_pixels > tg.cpu_n_pixels:
-                tg = replace(tg, n_pixels=tg.cpu_n_pixels)
+            # the CPU's pixel count: drawn here from the region pixels, or (every pixel in
+            # play) by tggc_loss from the config
+            n_pix = min(tg.n_pixels, tg.cpu_n_pixels) if self.cpu else tg.n_pixels
+            if pixels is None and n_pix != tg.n_pixels:
+                tg = replace(tg, n_pixels=n_pix)
             ref_depth = self.reliable_depth(render)
             tg_pix = None
             if pixels is not None:
@@ -333,7 +335,7 @@ class MultiViewTerms:
                     D = _hw(ref_depth.detach())
                     cand = pixels[D[pixels[:, 1], pixels[:, 0]] > 0]
                 g = self._sampler(state, generator)
-                sel = torch.randperm(len(cand), generator=g)[: tg.n_pixels]
+                sel = torch.randperm(len(cand), generator=g)[:n_pix]
                 tg_pix = cand[sel.to(cand.device)]
             loss, info = tggc_loss(
                 cam,
