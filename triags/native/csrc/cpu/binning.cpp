@@ -53,12 +53,15 @@ int64_t sort_and_count(int64_t n, const float* depths, const int32_t* radii, con
   const std::vector<int32_t> sat =
       tile_mask ? tile_table(tile_mask, gx, gy) : std::vector<int32_t>();
   // written whether kept or not, counted only when kept: a sparse render culls a scattered
-  // ~40%, and a branch on it would be mispredicted as often
+  // ~40%, and a branch on it would be mispredicted as often. A culled Gaussian's rectangle is
+  // not read (it tests the empty one).
+  static const int32_t kEmpty[4] = {0, 0, 0, 0};
   std::vector<int32_t> ids(n);
   int64_t m = 0;
   for (int64_t i = 0; i < n; ++i) {
     ids[m] = (int32_t)i;
-    m += (radii[i] > 0) & (!tile_mask || any_kept(sat, gx, rect + 4 * i));
+    const bool on = radii[i] > 0;
+    m += on & (!tile_mask || any_kept(sat, gx, on ? rect + 4 * i : kEmpty));
   }
   ids.resize(m);
   // counted in index order, before the sort: the rectangles are then read in memory order
