@@ -155,12 +155,11 @@ inline void load8(int64_t b, int n, const float* uv, const float* d, double* u, 
   }
 }
 
-}  // namespace
-
-void geo_forward(int64_t P, const float* uv, const float* d, const float* K, const float* V,
-                 const float* Kn, const float* Vn, const float* Dn, int Wn, int Hn,
-                 float min_depth, float* err, uint8_t* valid, int nthreads) {
-  const Rig g = load_rig(K, V, Kn, Vn);
+// Every block of eight pixels in parallel: its forward, handed to f(b, n, u, v, e) (pixels
+// b .. b + n, their coordinates u, v in double).
+template <class Fn>
+void each_block8(int64_t P, const float* uv, const float* d, const Rig& g, const float* Dn,
+                 int Wn, int Hn, double min_depth, int nthreads, Fn&& f) {
 #pragma omp parallel for num_threads(nthreads) schedule(static)
   for (int64_t b = 0; b < P; b += 8) {
     const int n = (int)(P - b < 8 ? P - b : 8);
@@ -168,11 +167,23 @@ void geo_forward(int64_t P, const float* uv, const float* d, const float* K, con
     load8(b, n, uv, d, u, v, dd);
     Eval8 e;
     eval8(g, u, v, dd, Dn, Wn, Hn, min_depth, e);
-    for (int l = 0; l < n; ++l) {
-      err[b + l] = e.valid[l] ? (float)e.err[l] : 0.0f;
-      valid[b + l] = e.valid[l] != 0;
-    }
+    f(b, n, u, v, e);
   }
+}
+
+}  // namespace
+
+void geo_forward(int64_t P, const float* uv, const float* d, const float* K, const float* V,
+                 const float* Kn, const float* Vn, const float* Dn, int Wn, int Hn,
+                 float min_depth, float* err, uint8_t* valid, int nthreads) {
+  const Rig g = load_rig(K, V, Kn, Vn);
+  each_block8(P, uv, d, g, Dn, Wn, Hn, min_depth, nthreads,
+              [&](int64_t b, int n, const double*, const double*, const Eval8& e) {
+                for (int l = 0; l < n; ++l) {
+                  err[b + l] = e.valid[l] ? (float)e.err[l] : 0.0f;
+                  valid[b + l] = e.valid[l] != 0;
+                }
+              });
 }
 
 void geo_backward(int64_t P, const float* uv, const float* d, const float* K, const float* V,
@@ -186,13 +197,8 @@ void geo_backward(int64_t P, const float* uv, const float* d, const float* K, co
   float* taps = new float[4 * P + 1];
   int64_t* where = new int64_t[4 * P + 1];
   double* rel = g_rel != nullptr ? new double[12 * P + 1] : nullptr;
-#pragma omp parallel for num_threads(nthreads) schedule(static)
-  for (int64_t b = 0; b < P; b += 8) {
-    const int n = (int)(P - b < 8 ? P - b : 8);
-    alignas(64) double u8[8], v8[8], d8[8];
-    load8(b, n, uv, d, u8, v8, d8);
-    Eval8 e8;
-    eval8(g, u8, v8, d8, Dn, Wn, Hn, min_depth, e8);
+  each_block8(P, uv, d, g, Dn, Wn, Hn, min_depth, nthreads,
+              [&](int64_t b, int n, const double* u8, const double* v8, const Eval8& e8) {
     for (int l = 0; l < n; ++l) {
       const int64_t p = b + l;
       if (rel != nullptr)
@@ -246,7 +252,7 @@ void geo_backward(int64_t P, const float* uv, const float* d, const float* K, co
         gr[9 + a] = gXn[a] - gq[a];
       }
     }
-  }
+  });
   for (int64_t i = 0; i < 4 * P; ++i)
     if (where[i] >= 0) g_Dn[where[i]] += taps[i];
   if (rel != nullptr) {
