@@ -106,3 +106,20 @@ def test_a_focal_gradient_takes_the_pytorch_definition(monkeypatch):
     err, valid = forward_backward(ref, D, nb_g, Dn)
     (gK,) = torch.autograd.grad(err.sum(), K)
     assert valid.any() and gK.abs().max() > 0
+
+
+def test_kept_pixels_matches_the_pytorch_selection():
+    from triags.native import cpu as kernels
+
+    g = torch.Generator().manual_seed(3)
+    for P, th in [(0, 1.0), (1, 1.0), (2500, 1.0), (2500, 0.1 + 1e-9), (777, 0.5)]:
+        err = torch.rand(P, generator=g) * 2
+        err[torch.rand(P, generator=g) < 0.05] = float("nan")
+        err[torch.rand(P, generator=g) < 0.05] = 1.0  # ties with the threshold
+        valid = torch.rand(P, generator=g) < 0.8
+        keep, idx = kernels.kept_pixels(err, valid, th)
+        want = valid & (err < th)  # a float32 tensor against a Python number
+        assert torch.equal(keep, want)
+        assert torch.equal(idx, want.nonzero()[:, 0])
+    with pytest.raises(ValueError, match="valid must be torch.bool"):
+        kernels.kept_pixels(torch.zeros(3), torch.zeros(3), 1.0)

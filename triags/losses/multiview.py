@@ -476,6 +476,12 @@ def ncc_homography_loss(
     return torch.where(ok, ncc * weights, 0.0).sum() / n_ok, n_ok
 
 
+def _kept_fused(err: torch.Tensor) -> bool:
+    from .. import native
+
+    return err.device.type == "cpu" and err.dtype == torch.float32 and native.available()
+
+
 def multiview_losses(
     ref_cam,
     ref_maps,
@@ -515,8 +521,13 @@ def multiview_losses(
         ref_cam, D, nb_cam, Dn, pixels=pixels, depths=None if pixels is None else d_all
     )
     err, valid = err.reshape(-1), valid.reshape(-1)
-    keep = valid & (err < cfg.pixel_noise_th)
-    idx = keep.nonzero()[:, 0]  # the kept pixels by index: NCC runs on them alone
+    if _kept_fused(err):  # one C++ pass for the comparison, the mask and the index list
+        from ..native import cpu as native_cpu
+
+        keep, idx = native_cpu.kept_pixels(err.detach(), valid, cfg.pixel_noise_th)
+    else:
+        keep = valid & (err < cfg.pixel_noise_th)
+        idx = keep.nonzero()[:, 0]  # the kept pixels by index: NCC runs on them alone
     if pixels is None:
         pix = torch.stack([idx % W, idx // W], -1)
     else:

@@ -1098,6 +1098,23 @@ def block_pixels(depth, block: int, chosen) -> torch.Tensor:
     return out[:n]
 
 
+def kept_pixels(err, valid, threshold: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """PGSR's geometric term's pixels: ``keep = valid & (err < threshold)`` ((P,) bool) and the
+    kept indices ((n,) int64, ascending, as ``keep.nonzero()`` lists them) of ``err (P)``
+    float32 and ``valid (P)`` bool (csrc/losses/region.cpp). ``threshold`` is compared in
+    float32, as PyTorch compares a float32 tensor with a Python number."""
+    k = "native.cpu.kept_pixels"
+    n = _n(k, "err", err)
+    err = _f(k, "err", err, n)
+    valid = tensor(k, "valid", valid, (n,), torch.bool, "cpu")
+    keep = torch.empty(n, dtype=torch.bool)
+    idx = torch.empty(n, dtype=torch.int64)
+    m = _lib().kept_pixels(
+        n, err.data_ptr(), valid.data_ptr(), float(threshold), keep.data_ptr(), idx.data_ptr()
+    )
+    return keep, idx[:m]
+
+
 # -- losses: PGSR's forward-backward reprojection ----------------------------------------------
 def _geo_args(k, uv, d, K, viewmat, nb_K, nb_viewmat, nb_depth):
     P = _n(k, "uv", uv)

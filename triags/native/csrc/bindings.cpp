@@ -88,6 +88,11 @@ static int64_t block_pixels(addr depth, int W, int H, int b, addr chosen, addr o
   return triags::block_pixels(P<float>(depth), W, H, b, P<uint8_t>(chosen), P<int64_t>(out));
 }
 
+static int64_t kept_pixels(int64_t n, addr err, addr valid, float threshold, addr keep, addr idx) {
+  return triags::kept_pixels(n, P<float>(err), P<uint8_t>(valid), threshold, P<uint8_t>(keep),
+                             P<int64_t>(idx));
+}
+
 static void geo_forward(int64_t n, addr uv, addr d, addr K, addr V, addr Kn, addr Vn, addr Dn,
                         int Wn, int Hn, float min_depth, addr err, addr valid, int nt) {
   triags::geo_forward(n, P<float>(uv), P<float>(d), P<float>(K), P<float>(V), P<float>(Kn),
@@ -281,6 +286,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("footprint_tiles", &footprint_tiles, nogil);
   m.def("depth_blocks", &depth_blocks, nogil);
   m.def("block_pixels", &block_pixels, nogil);
+  m.def("kept_pixels", &kept_pixels, nogil);
   m.def("geo_forward", &geo_forward, nogil);
   m.def("geo_backward", &geo_backward, nogil);
   m.def("plane_homographies", &plane_homographies, nogil);

@@ -143,5 +143,9 @@ void footprint_tiles(int64_t P, const int64_t* pixels, const float* depth, int W
 int64_t depth_blocks(const float* depth, int W, int H, int b, int64_t* out);
 int64_t block_pixels(const float* depth, int W, int H, int b, const uint8_t* chosen,
                      int64_t* out);
+// keep[p] = valid[p] && err[p] < threshold (P of them); idx gets the kept p in order. Returns
+// how many were kept.
+int64_t kept_pixels(int64_t P, const float* err, const uint8_t* valid, float threshold,
+                    uint8_t* keep, int64_t* idx);
 
 }  // namespace triags

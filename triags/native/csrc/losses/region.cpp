@@ -2,6 +2,7 @@
 // the image is cut into square blocks of b pixels; depth_blocks lists the blocks holding any
 // positive depth, block_pixels the positive-depth pixels of the chosen blocks. Both in row-major
 // order, as torch.nonzero gives them, so the C++ and PyTorch selections are the same list.
+// kept_pixels is the geometric term's selection among them (multiview_losses).
 #include <algorithm>
 #include <cstdint>
 
@@ -45,6 +46,18 @@ int64_t block_pixels(const float* depth, int W, int H, int b, const uint8_t* cho
         n += row[c] > 0.0f;
       }
     }
+  }
+  return n;
+}
+
+int64_t kept_pixels(int64_t P, const float* err, const uint8_t* valid, float threshold,
+                    uint8_t* keep, int64_t* idx) {
+  int64_t n = 0;
+  for (int64_t p = 0; p < P; ++p) {
+    const uint8_t k = valid[p] != 0 && err[p] < threshold;  // NaN: not kept
+    keep[p] = k;
+    idx[n] = p;  // written whether kept or not, counted only when kept
+    n += k;
   }
   return n;
 }
