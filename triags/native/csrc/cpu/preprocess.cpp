@@ -77,16 +77,10 @@ void project16(int64_t b, int m, const float* means, const float* quats, const f
   ProjectedT<v16f, v16i> p;
   project_forward<v16f, v16i, v16i>(in.mean, in.quat, in.scale, in.op, cam, p);
   if (sat) {
-    // any_kept of the sixteen rectangles in vectors: a sparse render culls a scattered ~40%,
-    // which a per-lane branch would mispredict as often
-    const v16i w = splati(gx + 1);
-    const v16i on = (p.radius > 0) & (p.rect[2] > p.rect[0]) & (p.rect[3] > p.rect[1]);
-    const int32_t* t = sat->data();
-    const v16i kept = gather(t, p.rect[3] * w + p.rect[2], on) -
-                      gather(t, p.rect[1] * w + p.rect[2], on) -
-                      gather(t, p.rect[3] * w + p.rect[0], on) +
-                      gather(t, p.rect[1] * w + p.rect[0], on);
-    const v16i drop = (p.radius > 0) & ~(on & (kept > 0));
+    // in vectors: a sparse render culls a scattered ~40%, which a per-lane branch would
+    // mispredict as often
+    const v16i on = p.radius > 0;
+    const v16i drop = on & ~any_kept(*sat, gx, p.rect, on);
     p.radius = select(drop, splati(0), p.radius);
     for (int k = 0; k < 4; ++k) p.rect[k] = select(drop, splati(0), p.rect[k]);
   }

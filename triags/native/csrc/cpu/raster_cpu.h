@@ -8,6 +8,7 @@
 #include <vector>
 
 #include "../gaussian_math.h"
+#include "simd.h"
 
 namespace triags {
 
@@ -33,6 +34,17 @@ inline bool any_kept(const std::vector<int32_t>& sat, int gx, const int32_t* r) 
   return sat[r[3] * (gx + 1) + r[2]] - sat[r[1] * (gx + 1) + r[2]] - sat[r[3] * (gx + 1) + r[0]] +
              sat[r[1] * (gx + 1) + r[0]] >
          0;
+}
+
+// any_kept of sixteen rectangles at once (r[k] holds coordinate k of each), in the lanes set in
+// on (the others come out false); masked gathers, no branch per lane.
+inline v16i any_kept(const std::vector<int32_t>& sat, int gx, const v16i r[4], v16i on) {
+  const v16i w = splati(gx + 1);
+  on &= (r[2] > r[0]) & (r[3] > r[1]);
+  const int32_t* t = sat.data();
+  const v16i n = gather(t, r[3] * w + r[2], on) - gather(t, r[1] * w + r[2], on) -
+                 gather(t, r[3] * w + r[0], on) + gather(t, r[1] * w + r[0], on);
+  return on & (n > 0);
 }
 
 Camera make_camera(const float* viewmat, const float* K, const float* Kinv, int width, int height,
