@@ -108,7 +108,7 @@ def test_a_focal_gradient_takes_the_pytorch_definition(monkeypatch):
     assert valid.any() and gK.abs().max() > 0
 
 
-def test_kept_pixels_matches_the_pytorch_selection():
+def test_kept_pixels_matches_the_pytorch_selection_and_weights():
     from triags.native import cpu as kernels
 
     g = torch.Generator().manual_seed(3)
@@ -117,9 +117,36 @@ def test_kept_pixels_matches_the_pytorch_selection():
         err[torch.rand(P, generator=g) < 0.05] = float("nan")
         err[torch.rand(P, generator=g) < 0.05] = 1.0  # ties with the threshold
         valid = torch.rand(P, generator=g) < 0.8
-        keep, idx = kernels.kept_pixels(err, valid, th)
+        w, idx, finite = kernels.kept_pixels(err, valid, th)
         want = valid & (err < th)  # a float32 tensor against a Python number
-        assert torch.equal(keep, want)
+        assert torch.equal(w > 0, want)
+        torch.testing.assert_close(w[want], torch.exp(-err[want]), rtol=2e-7, atol=0.0)
+        assert not w[~want].any()
         assert torch.equal(idx, want.nonzero()[:, 0])
+        assert finite == bool(torch.isfinite(err).all())
+    assert kernels.kept_pixels(torch.rand(10), torch.ones(10, dtype=torch.bool), 0.5)[2]
+    assert not kernels.kept_pixels(
+        torch.tensor([0.1, float("inf")]), torch.ones(2, dtype=torch.bool), 0.5
+    )[2]
     with pytest.raises(ValueError, match="valid must be torch.bool"):
         kernels.kept_pixels(torch.zeros(3), torch.zeros(3), 1.0)
+
+
+def test_below_weights_matches_the_pytorch_selection():
+    """NCC's valid patches: the weights where the score is below the threshold (NaN never is),
+    their count, and whether every score is finite."""
+    from triags.native import cpu as kernels
+
+    g = torch.Generator().manual_seed(4)
+    for P, th in [(0, 0.9), (1, 0.9), (3000, 0.9), (3000, 0.5 + 1e-9)]:
+        x = torch.rand(P, generator=g) * 2
+        x[torch.rand(P, generator=g) < 0.05] = float("nan")
+        x[torch.rand(P, generator=g) < 0.05] = 0.5  # ties with the threshold
+        w = torch.rand(P, generator=g)
+        out, n, finite = kernels.below_weights(x, th, w)
+        ok = x < th
+        assert torch.equal(out, torch.where(ok, w, 0.0)) and n == int(ok.sum())
+        assert finite == bool(torch.isfinite(x).all())
+    assert kernels.below_weights(torch.rand(5), 0.5, torch.ones(5))[2]
+    with pytest.raises(ValueError, match="w must have shape"):
+        kernels.below_weights(torch.zeros(3), 0.5, torch.zeros(4))

@@ -409,33 +409,36 @@ def test_fused_observations_match_pytorch_values_gates_and_gradients(scene):
 
 def test_refined_cameras_get_the_whole_gradient_on_the_cpu(scene):
     """With cameras that carry a gradient (pose refinement), the default path on float32 CPU
-    maps gives every camera the gradient of the PyTorch definition: the C++ observations and
-    solve hold the cameras constant, so they must not run then."""
+    maps gives every camera the gradient of the PyTorch definition (run in float64 here, so
+    that the float32 paths' own rounding is measured against the same truth): the batched C++
+    observations and solve hold the cameras constant, so they must not run then."""
     from dataclasses import replace
 
     from triags.model.poses import se3_exp
 
     cams, D = scene
 
-    def grads(fused):
-        xi = torch.zeros(len(cams), 6, requires_grad=True)
+    def grads(fused, dt=torch.float32):
+        xi = torch.zeros(len(cams), 6, dtype=dt, requires_grad=True)
         live = [
-            replace(c, viewmat=se3_exp(xi[i]) @ c.viewmat.float(), K=c.K.float())
+            replace(c, viewmat=se3_exp(xi[i]) @ c.viewmat.to(dt), K=c.K.to(dt))
             for i, c in enumerate(cams)
         ]
         loss, _ = tggc_loss(
             live[REF],
-            (D[REF] + 0.02).float(),
+            (D[REF] + 0.02).to(dt),
             [live[j] for j in NBS],
-            [D[j].float() for j in NBS],
+            [D[j].to(dt) for j in NBS],
             extent=EXTENT,
             cfg=TGGCConfig(n_pixels=512),
             generator=torch.Generator().manual_seed(0),
             fused=fused,
         )
         loss.backward()
-        return xi.grad
+        return xi.grad.double()
 
-    auto, definition = grads(None), grads(False)
+    auto, definition = grads(None), grads(False, torch.float64)
     assert definition[NBS].abs().sum(1).min() > 0  # every neighbour's pose gets one
-    torch.testing.assert_close(auto, definition)
+    # float32 against float64: ~1e-5 relative (the float32 definition is as far off)
+    torch.testing.assert_close(auto, definition, rtol=1e-4, atol=1e-5)
+    assert float((auto - definition).norm() / definition.norm()) < 2e-5

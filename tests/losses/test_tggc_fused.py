@@ -145,10 +145,8 @@ def test_one_pass_kernel_rejects_bad_pixels(scene):
     from triags.native import cpu as kernels
 
     cams, ref, maps = scene
-    K, V = cams[REF].K.float(), cams[REF].viewmat.float()
-    Ks = torch.stack([cams[j].K.float() for j in NBS])
-    Vs = torch.stack([cams[j].viewmat.float() for j in NBS])
-    P_all = torch.cat([(K @ V[:3])[None], Ks @ Vs[:, :3]])
+    Ks = [cams[j].K.float() for j in (REF, *NBS)]
+    Vs = [cams[j].viewmat.float() for j in (REF, *NBS)]
     kw = dict(
         rel=0.1,
         occ_px=4.0,
@@ -161,11 +159,52 @@ def test_one_pass_kernel_rejects_bad_pixels(scene):
         through_consensus=True,
     )
     with pytest.raises(ValueError, match="tggc_loss_fused: pixels must lie inside"):
-        kernels.tggc_loss_fused(ref, torch.tensor([[80, 0]]), K, V, P_all, Ks, Vs, maps, **kw)
+        kernels.tggc_loss_fused(ref, torch.tensor([[80, 0]]), Ks, Vs, maps, **kw)
+    with pytest.raises(ValueError, match="tggc_loss_fused: pixels must lie inside"):
+        kernels.tggc_loss_fused(ref, torch.tensor([[3, -1]]), Ks, Vs, maps, **kw)
     with pytest.raises(ValueError, match="tggc_loss_fused: pixels must be torch.int64"):
-        kernels.tggc_loss_fused(ref, torch.tensor([[1.0, 0.0]]), K, V, P_all, Ks, Vs, maps, **kw)
-    with pytest.raises(ValueError, match="P_all must have shape"):
-        kernels.tggc_loss_fused(ref, torch.tensor([[1, 0]]), K, V, P_all[:3], Ks, Vs, maps, **kw)
+        kernels.tggc_loss_fused(ref, torch.tensor([[1.0, 0.0]]), Ks, Vs, maps, **kw)
+    bad = [*Vs[:2], Vs[2][:3], *Vs[3:]]
+    with pytest.raises(ValueError, match=r"Vs\[2\] must have shape \(4, 4\)"):
+        kernels.tggc_loss_fused(ref, torch.tensor([[1, 0]]), Ks, bad, maps, **kw)
+    with pytest.raises(ValueError, match="need k \\+ 1 = 7 intrinsics and poses"):
+        kernels.tggc_loss_fused(ref, torch.tensor([[1, 0]]), Ks[:-1], Vs, maps, **kw)
+    with pytest.raises(ValueError, match=r"maps\[0\] must be torch.float32"):
+        kernels.tggc_loss_fused(
+            ref, torch.tensor([[1, 0]]), Ks, Vs, [maps[0].double()] + maps[1:], **kw
+        )
+
+
+def test_one_pass_kernel_sums_and_scatters_as_its_per_pixel_outputs(scene):
+    """The pass's sums (rho, valid pixels, views) and its dense gradient maps are those of
+    its per-pixel outputs, repeated pixels adding up."""
+    from triags.native import cpu as kernels
+
+    cams, ref, maps = scene
+    Ks = [cams[j].K.float() for j in (REF, *NBS)]
+    Vs = [cams[j].viewmat.float() for j in (REF, *NBS)]
+    g = torch.Generator().manual_seed(1)
+    pix = torch.stack(
+        [torch.randint(0, 80, (900,), generator=g), torch.randint(0, 60, (900,), generator=g)], 1
+    )
+    pix = torch.cat([pix, pix[:50]])
+    kw = dict(rel=0.1, occ_px=4.0, min_views=2, irls_scale=0.005, irls_iters=2, sigma=0.01)
+    kw.update(robust="gm", max_r2=1.0, through_consensus=True)
+    out = kernels.tggc_loss_fused(ref, pix, Ks, Vs, maps, grad_depth=True, grad_maps=(1, 5), **kw)
+    v = out.valid
+    assert out.n_valid == int(v.sum()) and 200 < out.n_valid < len(pix)
+    assert out.rho_sum == pytest.approx(float(out.rho[v].double().sum()), rel=1e-12)
+    assert out.views_mean == pytest.approx(float(out.n_views.double().mean()), rel=1e-12)
+    gD = torch.zeros(60 * 80).index_add_(0, pix[:, 1] * 80 + pix[:, 0], out.g_d).view(60, 80)
+    torch.testing.assert_close(out.g_D, gD, rtol=1e-6, atol=1e-12)
+    assert out.g_D.abs().sum() > 0
+    for j in (1, 5):
+        H, W = maps[j].shape
+        idx = out.base[:, j, None] + torch.tensor([0, 1, W, W + 1])
+        gm = torch.zeros(H * W).index_add_(0, idx.reshape(-1), out.g_taps[:, j].reshape(-1))
+        assert out.g_maps[j].shape == (H, W) and out.g_maps[j].abs().sum() > 0
+        torch.testing.assert_close(out.g_maps[j], gm.view(H, W), rtol=1e-6, atol=1e-12)
+    assert set(out.g_maps) == {1, 5} and out.g_V is None
 
 
 def test_one_pass_loss_gives_a_float64_map_its_own_dtype(scene):

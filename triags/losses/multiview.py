@@ -468,12 +468,20 @@ def ncc_homography_loss(
     n = at_pixels(ref_normal, flat).to(D.dtype)  # (P, 3) camera space, facing the camera
     Hm = plane_homographies(uv, d, n, K, V, Kn, Vn, fused)
     ncc = ncc_scores(Hm, uv, ref_gray, nb_gray, s_r, s_n, cfg.patch_size // 2, fused)
-    ok = ncc < cfg.ncc_valid_th
-    n_ok = int(ok.sum())
+    # the weighted mean over the valid patches as one dot product (no gather and no scatter in
+    # its backward); a masked sum where some score is not finite
+    if _kept_fused(ncc) and weights.dtype == torch.float32 and weights.device.type == "cpu":
+        from ..native import cpu as native_cpu
+
+        w_ok, n_ok, finite = native_cpu.below_weights(ncc.detach(), cfg.ncc_valid_th, weights)
+    else:
+        ok = ncc < cfg.ncc_valid_th
+        w_ok, n_ok, finite = torch.where(ok, weights, 0.0), int(ok.sum()), False
     if n_ok == 0:
         return D.new_zeros(()), 0
-    # the mean over the valid patches as a masked sum: no gather and no scatter in its backward
-    return torch.where(ok, ncc * weights, 0.0).sum() / n_ok, n_ok
+    if finite:
+        return torch.dot(w_ok, ncc) / n_ok, n_ok
+    return torch.where(ncc < cfg.ncc_valid_th, ncc * w_ok, 0.0).sum() / n_ok, n_ok
 
 
 def _kept_fused(err: torch.Tensor) -> bool:
@@ -521,13 +529,14 @@ def multiview_losses(
         ref_cam, D, nb_cam, Dn, pixels=pixels, depths=None if pixels is None else d_all
     )
     err, valid = err.reshape(-1), valid.reshape(-1)
-    if _kept_fused(err):  # one C++ pass for the comparison, the mask and the index list
+    if _kept_fused(err):  # one C++ pass for the comparison, the weights and the index list
         from ..native import cpu as native_cpu
 
-        keep, idx = native_cpu.kept_pixels(err.detach(), valid, cfg.pixel_noise_th)
+        w_all, idx, finite = native_cpu.kept_pixels(err.detach(), valid, cfg.pixel_noise_th)
     else:
         keep = valid & (err < cfg.pixel_noise_th)
         idx = keep.nonzero()[:, 0]  # the kept pixels by index: NCC runs on them alone
+        w_all, finite = torch.where(keep, torch.exp(-err.detach()), 0.0), False
     if pixels is None:
         pix = torch.stack([idx % W, idx // W], -1)
     else:
@@ -546,9 +555,10 @@ def multiview_losses(
     if info["n_geo"] == 0:
         info.update(geo_raw=0.0, ncc_raw=0.0)
         return zero, zero, info
-    w_all = torch.exp(-err.detach())
-    # the mean over the kept pixels as a masked sum: no gather and no scatter in its backward
-    geo_raw = torch.where(keep, w_all * err, 0.0).sum() / info["n_geo"]
+    # the weighted mean over the kept pixels (w_all is 0 elsewhere) as one dot product, no
+    # gather and no scatter in its backward; a masked sum where some error is not finite
+    wsum = torch.dot(w_all, err) if finite else torch.where(w_all > 0, w_all * err, 0.0).sum()
+    geo_raw = wsum / info["n_geo"]
     ncc_raw = zero
     if ref_gray is not None and nb_gray is not None and cfg.ncc_weight > 0:
         at = idx

@@ -228,11 +228,17 @@ class MultiViewTerms:
             return torch.zeros(0, 2, dtype=torch.long, device=D.device)
         n = max(1, int(round(self.region * has.numel())))
         g = self._sampler(state, generator)
-        pick = has[torch.randperm(has.numel(), generator=g)[:n].to(has.device)]
+        perm = torch.randperm(has.numel(), generator=g)[:n]
         H, W = D.shape
         by, bx = -(-H // b), -(-W // b)
-        blocks = torch.zeros(by * bx, dtype=torch.bool, device=D.device)
-        blocks[pick] = True
+        if fused:  # the mask built in Python: a few dozen blocks, not three tensor ops
+            ids, chosen = has.tolist(), bytearray(by * bx)
+            for i in perm.tolist():
+                chosen[ids[i]] = 1
+            blocks = torch.frombuffer(chosen, dtype=torch.bool)
+        else:
+            blocks = torch.zeros(by * bx, dtype=torch.bool, device=D.device)
+            blocks[has[perm.to(has.device)]] = True
         return _block_pixels(D, b, blocks.reshape(by, bx), fused)
 
     @staticmethod
@@ -355,7 +361,7 @@ class MultiViewTerms:
                 tggc=info["raw"],
                 tggc_valid=info["n_valid"],
                 tggc_sigma=sigma,
-                tggc_views=float(info["n_views"].float().mean()) if info["n_valid"] else 0.0,
+                tggc_views=info["views_mean"] if info["n_valid"] else 0.0,
                 tggc_cache_age=float(sum(ages) / len(ages)) if ages else 0.0,
             )
             dump = dump_dir or tg.dump_dir

@@ -615,65 +615,64 @@ class _ConsensusObservations(torch.autograd.Function):
 
 class _TGGCFused(torch.autograd.Function):
     """The mean ``rho`` over the valid pixels of the ``consensus`` loss in one C++ pass
-    (``native.cpu.tggc_loss_fused``), differentiable in the reference depth ``D (H, W)``, the
-    neighbour maps and the cameras' ``[R | t]`` (``Vm (4, 4)``, ``Vs (k, 4, 4)``) and projection
-    matrices ``P_all`` (the intrinsics are constants). The pass writes each valid pixel's
-    gradient as it goes (and sums the cameras' when one of them needs it), so the backward
-    scales them by ``1 / n_valid`` and scatters them into ``D`` and the maps."""
+    (``native.cpu.tggc_loss_fused``), differentiable in the reference depth ``D (H, W)``, each
+    view's ``[R | t]`` (k + 1 float32 (4, 4), reference first; the intrinsics are constants)
+    and the neighbour maps. Only what carries a gradient is an input (``tensors``: the poses
+    when one of them does, then the maps that do); the rest rides in ``consts``, as autograd
+    tracks every input. The pass writes the gradients as it goes (summed into dense maps, and
+    over the pixels for the poses when asked), so the backward only scales them by
+    ``1 / n_valid``."""
 
     @staticmethod
-    def forward(ctx, D, Vm, Vs, P_all, consts, *maps):
+    def forward(ctx, D, consts, *tensors):
         from ..native import cpu as kernels
 
-        pix, K, Ks, kw = consts
-        ctx.cam_grad = any(ctx.needs_input_grad[1:4])
-        ms = [m.detach().to(torch.float32) for m in maps]
-        Vm, Vs, P_all = Vm.detach(), Vs.detach(), P_all.detach()
+        pix, Ks, Vs, maps, live, kw, info = consts
+        n_cam = len(tensors) - len(live)  # 0, or every view's pose
+        need = ctx.needs_input_grad
+        ctx.cam_grad = any(need[2 : 2 + n_cam])
+        ctx.live = [j for q, j in enumerate(live) if need[2 + n_cam + q]]
         out = kernels.tggc_loss_fused(
-            D.detach(), pix, K, Vm, P_all, Ks, Vs, ms, cam_grad=ctx.cam_grad, **kw
+            D.detach(),
+            pix,
+            Ks,
+            [v.detach() for v in Vs],
+            [m.detach() if m.dtype is torch.float32 else m.detach().float() for m in maps],
+            cam_grad=ctx.cam_grad,
+            grad_depth=need[0],
+            grad_maps=ctx.live,
+            **kw,
         )
-        valid = out.valid.bool()
-        n = int(valid.sum())
-        ctx.out, ctx.n, ctx.shape, ctx.pix = out, n, D.shape, pix
-        ctx.map_shapes = [(m.shape, m.dtype) for m in maps]
-        ctx.cam_dtype = Vm.dtype
-        raw = out.rho[valid].sum() / n if n else out.rho.new_zeros(())
-        side = (valid, out.residual, out.X_star, out.n_views, out.view_valid.bool())
+        ctx.out, ctx.n_cam, ctx.all_live = out, n_cam, live
+        ctx.map_dtypes = [maps[j].dtype for j in live]
+        ctx.cam_dtypes = [v.dtype for v in Vs]
+        n = out.n_valid
+        info.update(raw=out.rho_sum / n if n else 0.0, n_valid=n, views_mean=out.views_mean)
+        raw = torch.tensor(info["raw"], dtype=D.dtype)
+        side = (out.valid, out.residual, out.X_star, out.n_views, out.view_valid)
         ctx.mark_non_differentiable(*side)
-        return (raw.to(D.dtype), *side)
+        return (raw, *side)
 
     @staticmethod
     def backward(ctx, g_raw, *_g_side):
-        out, n = ctx.out, ctx.n
-        H, W = ctx.shape
-        c = g_raw.to(torch.float32) / n if n else g_raw.to(torch.float32) * 0.0
-        g_D = None
-        if ctx.needs_input_grad[0]:
-            flat = ctx.pix[:, 1] * W + ctx.pix[:, 0]
-            g_D = torch.zeros(H * W).index_add_(0, flat, out.g_d * c).view(H, W)
-        g_Vm = g_Vs = g_P = None
+        out = ctx.out
+        n = out.n_valid
+        c = float(g_raw) / n if n else 0.0
+        g_D = out.g_D * c if out.g_D is not None else None
+        g_Vs = [None] * ctx.n_cam
         if ctx.cam_grad:
-            cd = c.to(torch.float64)
             g_V = torch.zeros(out.g_V.shape[0], 4, 4, dtype=torch.float64)
-            g_V[:, :3] = out.g_V * cd
-            g_Vm = g_V[0].to(ctx.cam_dtype) if ctx.needs_input_grad[1] else None
-            g_Vs = g_V[1:].to(ctx.cam_dtype) if ctx.needs_input_grad[2] else None
-            g_P = (out.g_P * cd).to(ctx.cam_dtype) if ctx.needs_input_grad[3] else None
+            g_V[:, :3] = out.g_V * c
+            need = ctx.needs_input_grad[2 : 2 + ctx.n_cam]
+            g_Vs = [g.to(dt) if w else None for g, dt, w in zip(g_V, ctx.cam_dtypes, need)]
         g_maps = []
-        for j, (shape, dtype) in enumerate(ctx.map_shapes):
-            if not ctx.needs_input_grad[5 + j]:
-                g_maps.append(None)
-                continue
-            Wj = shape[1]
-            idx = out.base[:, j, None] + torch.tensor([0, 1, Wj, Wj + 1])
-            g = torch.zeros(shape[0] * Wj).index_add_(
-                0, idx.reshape(-1), (out.g_taps[:, j] * c).reshape(-1)
-            )
-            g_maps.append(g.view(shape).to(dtype))
-        return (g_D, g_Vm, g_Vs, g_P, None, *g_maps)
+        for j, dt in zip(ctx.all_live, ctx.map_dtypes):
+            g = out.g_maps.get(j)
+            g_maps.append(None if g is None else (g * c).to(dt))
+        return (g_D, None, *g_Vs, *g_maps)
 
 
-def _fused_loss(cfg, mode, sdt, D, fused, intrinsics, maps) -> bool:
+def _fused_loss(cfg, mode, sdt, D, fused, ref_cam, views, maps) -> bool:
     """Whether :func:`tggc_loss` runs as one C++ pass (:class:`_TGGCFused`): ``fused`` not
     False, the consensus with the closed-form solve, float32 on the CPU with the extension,
     and intrinsics without gradient (the pass differentiates the poses, not ``K``)."""
@@ -686,7 +685,8 @@ def _fused_loss(cfg, mode, sdt, D, fused, intrinsics, maps) -> bool:
         and D.dtype == torch.float32
         and native.available()
         and all(m.device.type == "cpu" for m in maps)
-        and not any(t.requires_grad for t in intrinsics)
+        and not ref_cam.K.requires_grad
+        and not any(c.K.requires_grad for c, _ in views)
     )
 
 
@@ -748,7 +748,8 @@ def tggc_loss(
         ``(loss, info)``: ``cfg.weight * mean rho`` over valid pixels (a zero tensor when none) and a
         dict: ``residual`` (P,) ``||X_r - X*||`` (detached), ``valid`` (P,) bool, ``pixels`` (P, 2),
         ``n_views`` (P,) valid neighbours, ``view_valid`` (P, k) bool, ``X_star`` (P, 3),
-        ``sigma``, ``raw`` (unweighted loss), ``n_valid``, ``flipped_frac`` (released).
+        ``sigma``, ``raw`` (unweighted loss), ``n_valid``, ``views_mean`` (mean of ``n_views``),
+        ``flipped_frac`` (released).
     """
     cfg = (cfg or TGGCConfig()).validate()
     mode = mode or cfg.mode
@@ -766,6 +767,11 @@ def tggc_loss(
     views = [
         (c, nd) for c, nd in zip(nb_cams, nb_depths) if (nd is not None or mode != "consensus")
     ]
+    sdt = torch.float64 if cfg.solve_dtype == "float64" else torch.float32
+    maps = [_hw(nd) for _, nd in views] if mode == "consensus" else []
+    if len(views) and len(pix) and _fused_loss(cfg, mode, sdt, D, fused, ref_cam, views, maps):
+        cams = [(K, Vm)] + [camera_tensors(c, dev, dt) for c, _ in views]
+        return _tggc_fused(cfg, D, pix, cams, maps, sigma, extent)
     zero = D.new_zeros(())
     empty = {
         "residual": torch.zeros(len(pix), dtype=dt),
@@ -775,6 +781,7 @@ def tggc_loss(
         "sigma": sigma,
         "raw": 0.0,
         "n_valid": 0,
+        "views_mean": 0.0,
         "flipped_frac": 0.0,
     }
     if len(views) == 0 or len(pix) == 0:
@@ -785,10 +792,6 @@ def tggc_loss(
     Ks = torch.stack([c.K for c, _ in views]).to(dev, dt)  # (k, 3, 3)
     Vs = torch.stack([c.viewmat for c, _ in views]).to(dev, dt)  # (k, 4, 4)
     P_all = torch.cat([(K @ Vm[:3])[None], Ks @ Vs[:, :3]], 0)  # (k+1, 3, 4)
-    sdt = torch.float64 if cfg.solve_dtype == "float64" else torch.float32
-    maps = [_hw(nd) for _, nd in views] if mode == "consensus" else []
-    if _fused_loss(cfg, mode, sdt, D, fused, (K, Ks), maps):
-        return _tggc_fused(cfg, D, pix, K, Vm, P_all, Ks, Vs, maps, sigma, extent, empty)
     if fused is None and any(t.requires_grad for t in (K, Vm, Ks, Vs)):
         # refined cameras outside the one pass: the batched C++ kernels hold the cameras
         # constant, the definitions do not
@@ -829,7 +832,9 @@ def tggc_loss(
         # drop pixels without enough views before solving: their systems are singular, and a
         # singular eigh/svd poisons the backward pass even for masked-out rows
         keep = n_views >= cfg.min_views
-        empty.update(n_views=n_views, view_valid=view_valid)
+        empty.update(
+            n_views=n_views, view_valid=view_valid, views_mean=float(n_views.float().mean())
+        )
         if not keep.any():
             return zero, empty
         uv, d, X_r, O, view_valid, Y_all = (t[keep] for t in (uv, d, X_r, O, view_valid, Y_all))
@@ -900,13 +905,15 @@ def tggc_loss(
         "sigma": sigma,
         "raw": float(raw.detach()),
         "n_valid": int(valid.sum()),
+        "views_mean": float(n_views.float().mean()),
         "flipped_frac": 0.0,
     }
     return cfg.weight * raw, info
 
 
-def _tggc_fused(cfg, D, pix, K, Vm, P_all, Ks, Vs, maps, sigma, extent, empty):
-    """:func:`tggc_loss`'s ``consensus`` result from the one-pass kernel (same ``info``)."""
+def _tggc_fused(cfg, D, pix, cams, maps, sigma, extent):
+    """:func:`tggc_loss`'s ``consensus`` result from the one-pass kernel (same ``info``):
+    ``cams`` the float32 ``(K, viewmat)`` of the reference, then of each neighbour."""
     kw = dict(
         rel=cfg.edge_rel,
         occ_px=cfg.occlusion_px,
@@ -918,19 +925,16 @@ def _tggc_fused(cfg, D, pix, K, Vm, P_all, Ks, Vs, maps, sigma, extent, empty):
         max_r2=(cfg.max_residual_rel * extent) ** 2,
         through_consensus=not cfg.detach_consensus,
     )
-    consts = (pix, K.detach(), Ks.detach(), kw)
+    info = {"pixels": pix, "sigma": sigma, "flipped_frac": 0.0}
+    Vs = [V for _, V in cams]
+    live = [j for j, m in enumerate(maps) if m.requires_grad]
+    consts = (pix, [K.detach() for K, _ in cams], Vs, maps, live, kw, info)
+    posed = Vs if any(V.requires_grad for V in Vs) else []
     raw, valid, residual, X_star, n_views, view_valid = _TGGCFused.apply(
-        D, Vm, Vs, P_all, consts, *maps
+        D, consts, *posed, *(maps[j] for j in live)
     )
-    info = dict(empty)
     info.update(
-        residual=residual,
-        valid=valid,
-        n_views=n_views,
-        view_valid=view_valid,
-        X_star=X_star,
-        raw=float(raw.detach()),
-        n_valid=int(valid.sum()),
+        residual=residual, valid=valid, n_views=n_views, view_valid=view_valid, X_star=X_star
     )
     return cfg.weight * raw, info
 
@@ -977,6 +981,7 @@ def _released(cfg, D, pix, d, X_r, P_all, O, w, n_views, view_valid, sigma, pixe
         X_star=X_star.detach(),
         raw=float(raw.detach()),
         n_valid=int(valid.sum()),
+        views_mean=float(n_views.float().mean()),
         flipped_frac=float((h4[:, 0] < 0)[valid].float().mean()) if valid.any() else 0.0,
     )
     return cfg.weight * raw, info

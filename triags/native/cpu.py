@@ -836,24 +836,39 @@ class TGGCLossOutputs:
     """What :func:`tggc_loss_fused` writes, per sampled pixel (see its doc)."""
 
     rho: torch.Tensor  # (Pn,) robust cost (0 where not valid)
-    valid: torch.Tensor  # (Pn,) uint8
+    valid: torch.Tensor  # (Pn,) bool
     residual: torch.Tensor  # (Pn,) |X_r - X*| (0 where dropped before the solve)
     X_star: torch.Tensor  # (Pn, 3) the consensus (0 where dropped)
     n_views: torch.Tensor  # (Pn,) int64 valid neighbours
-    view_valid: torch.Tensor  # (Pn, k) uint8
+    view_valid: torch.Tensor  # (Pn, k) bool
     g_d: torch.Tensor  # (Pn,) d rho / d depth (0 where not valid)
     g_taps: torch.Tensor  # (Pn, k, 4) d rho / d the four taps of each neighbour map
     base: torch.Tensor  # (Pn, k) int64 flat index of the first tap (taps base + {0, 1, W, W + 1})
+    rho_sum: float = 0.0  # sum of rho over the valid pixels (in double)
+    n_valid: int = 0
+    views_mean: float = 0.0  # mean of n_views over all the pixels
+    g_D: torch.Tensor | None = None  # (H, W) sum over pixels of d rho / d depth
+    g_maps: dict | None = None  # map index -> (H_j, W_j) sum of d rho / d that map
     g_V: torch.Tensor | None = None  # (k + 1, 3, 4) float64 sum over valid pixels, d rho / d [R|t]
-    g_P: torch.Tensor | None = None  # (k + 1, 3, 4) float64 the same for P_all
+
+
+def _mats(kn, name, ts, *shape):
+    """The float32 CPU contiguous tensors ``ts`` of ``shape`` (``None`` entries match any size),
+    checked: the common case in one cheap test, the message from :func:`tensor` otherwise.
+    Returns them contiguous (the list the caller keeps alive while C++ reads them)."""
+    fixed = None not in shape
+    out = list(ts)
+    for j, t in enumerate(out):
+        ok = isinstance(t, torch.Tensor) and t.dtype is F32
+        ok = ok and (t.shape == shape if fixed else t.dim() == len(shape))
+        if not (ok and t.device.type == "cpu" and t.is_contiguous()):
+            out[j] = tensor(kn, f"{name}[{j}]", t, shape, F32, "cpu")
+    return out
 
 
 def tggc_loss_fused(
     D,
     pixels,
-    K,
-    V,
-    P_all,
     Ks,
     Vs,
     maps,
@@ -868,21 +883,22 @@ def tggc_loss_fused(
     max_r2: float,
     through_consensus: bool,
     cam_grad: bool = False,
+    grad_depth: bool = False,
+    grad_maps=(),
 ) -> TGGCLossOutputs:
     """The TGGC ``consensus`` loss in one pass (``csrc/losses/tggc_loss.cpp``): reference depth
-    ``D (H, W)`` at ``pixels (Pn, 2)`` int64 ``(col, row)``, reference ``K (3, 3)``,
-    ``V (4, 4)``, projection matrices ``P_all (k + 1, 3, 4)`` (reference first), neighbours
-    ``Ks (k, 3, 3)``, ``Vs (k, 4, 4)`` and their depth maps ``maps`` (k tensors (H_j, W_j)).
-    The gradients are those of each pixel's ``rho`` (``robust`` ``gm`` or ``l2``); with
-    ``cam_grad`` also ``g_V`` and ``g_P``, summed over the valid pixels: with respect to each
-    view's ``[R | t]`` (reference first; ``P_all`` held fixed) and to ``P_all``."""
+    ``D (H, W)`` at ``pixels (Pn, 2)`` int64 ``(col, row)``; ``Ks`` and ``Vs``, each view's
+    ``K (3, 3)`` and ``[R | t] (4, 4)`` float32 (reference first, then the k neighbours), and
+    the neighbours' depth maps ``maps`` (k float32 tensors (H_j, W_j)). The gradients are those
+    of each pixel's ``rho`` (``robust`` ``gm`` or ``l2``), also summed into ``g_D`` with
+    ``grad_depth`` and into ``g_maps[j]`` for each ``j`` of ``grad_maps``; with ``cam_grad``
+    also ``g_V``, summed over the valid pixels: with respect to each view's ``[R | t]``, the
+    intrinsics held fixed."""
     kn = "native.cpu.tggc_loss_fused"
     D = _f(kn, "depth", D, None, None)
     H, W = D.shape
     pixels = tensor(kn, "pixels", pixels, (None, 2), torch.int64, "cpu")
     Pn, k = pixels.shape[0], len(maps)
-    if Pn and (int(pixels.min()) < 0 or (pixels.amax(0) >= torch.tensor([W, H])).any()):
-        raise ValueError(f"{kn}: pixels must lie inside the ({H}, {W}) depth map")
     if robust not in ("gm", "l2") or irls_iters < 0 or min_views < 0:
         raise ValueError(
             f"{kn}: robust must be gm or l2, irls_iters and min_views >= 0; got {robust!r}, "
@@ -890,37 +906,41 @@ def tggc_loss_fused(
         )
     if irls_iters > 0 and not irls_scale > 0 or not sigma > 0:
         raise ValueError(f"{kn}: irls_scale and sigma must be positive, got {irls_scale}, {sigma}")
-    K, V = _f(kn, "K", K, 3, 3), _f(kn, "viewmat", V, 4, 4)
-    P_all = _f(kn, "P_all", P_all, k + 1, 3, 4)
-    Ks, Vs = _f(kn, "Ks", Ks, k, 3, 3), _f(kn, "Vs", Vs, k, 4, 4)
-    _ms, ptrs, sizes = _depth_maps(kn, maps)  # _ms keeps the addresses alive
+    if len(Ks) != k + 1 or len(Vs) != k + 1:
+        raise ValueError(
+            f"{kn}: need k + 1 = {k + 1} intrinsics and poses, got {len(Ks)}, {len(Vs)}"
+        )
+    Ks, Vs = _mats(kn, "Ks", Ks, 3, 3), _mats(kn, "Vs", Vs, 4, 4)
+    views = [a for K, V in zip(Ks, Vs) for a in (K.data_ptr(), V.data_ptr())]
+    ms = _mats(kn, "maps", maps, None, None)
+    mp = [a for m in ms for a in (m.data_ptr(), m.shape[1], m.shape[0])]
     out = TGGCLossOutputs(
         rho=torch.empty(Pn),
-        valid=torch.empty(Pn, dtype=torch.uint8),
+        valid=torch.empty(Pn, dtype=torch.bool),
         residual=torch.empty(Pn),
         X_star=torch.empty(Pn, 3),
         n_views=torch.empty(Pn, dtype=torch.int64),
-        view_valid=torch.empty(Pn, k, dtype=torch.uint8),
+        view_valid=torch.empty(Pn, k, dtype=torch.bool),
         g_d=torch.empty(Pn),
         g_taps=torch.empty(Pn, k, 4),
         base=torch.empty(Pn, k, dtype=torch.int64),
     )
+    stats = torch.empty(3, dtype=torch.float64)
     if cam_grad:
         out.g_V = torch.empty(k + 1, 3, 4, dtype=torch.float64)
-        out.g_P = torch.empty(k + 1, 3, 4, dtype=torch.float64)
-    _lib().tggc_loss_fused(
+    if grad_depth:
+        out.g_D = torch.empty(H, W)
+    out.g_maps = {int(j): torch.empty(ms[j].shape) for j in grad_maps}
+    gm = [a for j, g in out.g_maps.items() for a in (j, g.data_ptr())]
+    rc = _lib().tggc_loss_fused(
         Pn,
         k,
         D.data_ptr(),
         W,
+        H,
         pixels.data_ptr(),
-        K.data_ptr(),
-        V.data_ptr(),
-        P_all.data_ptr(),
-        Ks.data_ptr(),
-        Vs.data_ptr(),
-        ptrs.data_ptr(),
-        sizes.data_ptr(),
+        views,
+        mp,
         float(rel),
         float(occ_px),
         int(min_views),
@@ -940,9 +960,17 @@ def tggc_loss_fused(
         out.g_taps.data_ptr(),
         out.base.data_ptr(),
         out.g_V.data_ptr() if cam_grad else 0,
-        out.g_P.data_ptr() if cam_grad else 0,
+        stats.data_ptr(),
+        out.g_D.data_ptr() if grad_depth else 0,
+        gm,
         _nt(),
     )
+    if rc != 0:
+        raise ValueError(f"{kn}: pixels must lie inside the ({H}, {W}) depth map")
+    rho_sum, n_valid, views_sum = stats.tolist()
+    out.rho_sum, out.n_valid = rho_sum, int(n_valid)
+    out.views_mean = views_sum / Pn if Pn else 0.0
+    del ms, Ks, Vs
     return out
 
 
@@ -1098,21 +1126,44 @@ def block_pixels(depth, block: int, chosen) -> torch.Tensor:
     return out[:n]
 
 
-def kept_pixels(err, valid, threshold: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """PGSR's geometric term's pixels: ``keep = valid & (err < threshold)`` ((P,) bool) and the
-    kept indices ((n,) int64, ascending, as ``keep.nonzero()`` lists them) of ``err (P)``
-    float32 and ``valid (P)`` bool (csrc/losses/region.cpp). ``threshold`` is compared in
+def kept_pixels(err, valid, threshold: float) -> tuple[torch.Tensor, torch.Tensor, bool]:
+    """PGSR's geometric term's pixels and weights: of ``err (P)`` float32 and ``valid (P)``
+    bool, the weights ``exp(-err)`` where ``valid & (err < threshold)``, 0 elsewhere ((P,)
+    float32), the kept indices ((n,) int64, ascending, as ``keep.nonzero()`` lists them), and
+    whether every ``err`` is finite (csrc/losses/region.cpp). ``threshold`` is compared in
     float32, as PyTorch compares a float32 tensor with a Python number."""
     k = "native.cpu.kept_pixels"
     n = _n(k, "err", err)
     err = _f(k, "err", err, n)
     valid = tensor(k, "valid", valid, (n,), torch.bool, "cpu")
-    keep = torch.empty(n, dtype=torch.bool)
+    weight = torch.empty(n)
     idx = torch.empty(n, dtype=torch.int64)
+    finite = torch.empty(1, dtype=torch.uint8)
     m = _lib().kept_pixels(
-        n, err.data_ptr(), valid.data_ptr(), float(threshold), keep.data_ptr(), idx.data_ptr()
+        n,
+        err.data_ptr(),
+        valid.data_ptr(),
+        float(threshold),
+        weight.data_ptr(),
+        idx.data_ptr(),
+        finite.data_ptr(),
     )
-    return keep, idx[:m]
+    return weight, idx[:m], bool(finite[0])
+
+
+def below_weights(x, threshold: float, w) -> tuple[torch.Tensor, int, bool]:
+    """PGSR's valid NCC patches and their weights: of ``x (P)`` and ``w (P)`` float32, ``w``
+    where ``x < threshold`` (compared in float32), 0 elsewhere ((P,) float32), how many, and
+    whether every ``x`` is finite (csrc/losses/region.cpp)."""
+    k = "native.cpu.below_weights"
+    n = _n(k, "x", x)
+    x, w = _f(k, "x", x, n), _f(k, "w", w, n)
+    out = torch.empty(n)
+    finite = torch.empty(1, dtype=torch.uint8)
+    m = _lib().below_weights(
+        n, x.data_ptr(), float(threshold), w.data_ptr(), out.data_ptr(), finite.data_ptr()
+    )
+    return out, int(m), bool(finite[0])
 
 
 # -- losses: PGSR's forward-backward reprojection ----------------------------------------------

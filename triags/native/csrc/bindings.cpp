@@ -7,6 +7,8 @@
 
 #include <array>
 #include <cstdint>
+#include <stdexcept>
+#include <vector>
 
 #include "cpu/raster_cpu.h"
 #include "losses/losses_cpu.h"
@@ -88,9 +90,15 @@ static int64_t block_pixels(addr depth, int W, int H, int b, addr chosen, addr o
   return triags::block_pixels(P<float>(depth), W, H, b, P<uint8_t>(chosen), P<int64_t>(out));
 }
 
-static int64_t kept_pixels(int64_t n, addr err, addr valid, float threshold, addr keep, addr idx) {
-  return triags::kept_pixels(n, P<float>(err), P<uint8_t>(valid), threshold, P<uint8_t>(keep),
-                             P<int64_t>(idx));
+static int64_t kept_pixels(int64_t n, addr err, addr valid, float threshold, addr weight,
+                           addr idx, addr finite) {
+  return triags::kept_pixels(n, P<float>(err), P<uint8_t>(valid), threshold, P<float>(weight),
+                             P<int64_t>(idx), P<uint8_t>(finite));
+}
+
+static int64_t below_weights(int64_t n, addr x, float threshold, addr w, addr out, addr finite) {
+  return triags::below_weights(n, P<float>(x), threshold, P<float>(w), P<float>(out),
+                               P<uint8_t>(finite));
 }
 
 static void geo_forward(int64_t n, addr uv, addr d, addr K, addr V, addr Kn, addr Vn, addr Dn,
@@ -240,19 +248,21 @@ static void tggc_observations_backward(int64_t Pn, int k, addr Xr, addr ray, add
                                      P<float>(g_Xr), P<float>(g_taps), P<int64_t>(base), nt);
 }
 
-static void tggc_loss_fused(int64_t Pn, int k, addr D, int W, addr pix, addr Kref, addr Vref,
-                            addr Pall, addr Ks, addr Vs, addr maps, addr sizes, float rel,
-                            float occ, int min_views, float irls_scale, int iters, double sigma,
-                            int gm, double max_r2, int through, addr rho, addr valid,
-                            addr residual, addr Xstar, addr n_views, addr view_valid, addr g_d,
-                            addr g_taps, addr base, addr g_V, addr g_P, int nt) {
-  triags::tggc_loss_fused(Pn, k, P<float>(D), W, P<int64_t>(pix), P<float>(Kref), P<float>(Vref),
-                          P<float>(Pall), P<float>(Ks), P<float>(Vs), P<int64_t>(maps),
-                          P<int>(sizes), rel, occ, min_views, irls_scale, iters, sigma, gm,
-                          max_r2, through, P<float>(rho), P<uint8_t>(valid), P<float>(residual),
-                          P<float>(Xstar), P<int64_t>(n_views), P<uint8_t>(view_valid),
-                          P<float>(g_d), P<float>(g_taps), P<int64_t>(base), P<double>(g_V),
-                          P<double>(g_P), nt);
+static int tggc_loss_fused(int64_t Pn, int k, addr D, int W, int H, addr pix,
+                           const std::vector<int64_t>& views, const std::vector<int64_t>& maps,
+                           float rel, float occ, int min_views, float irls_scale, int iters,
+                           double sigma, int gm, double max_r2, int through, addr rho,
+                           addr valid, addr residual, addr Xstar, addr n_views, addr view_valid,
+                           addr g_d, addr g_taps, addr base, addr g_V, addr stats, addr g_D,
+                           const std::vector<int64_t>& gmaps, int nt) {
+  if ((int64_t)views.size() != 2 * (k + 1) || (int64_t)maps.size() != 3 * k || gmaps.size() % 2)
+    throw std::invalid_argument("tggc_loss_fused: views, maps or gmaps of the wrong length");
+  return triags::tggc_loss_fused(
+      Pn, k, P<float>(D), W, H, P<int64_t>(pix), views.data(), maps.data(), rel, occ, min_views,
+      irls_scale, iters, sigma, gm, max_r2, through, P<float>(rho), P<uint8_t>(valid),
+      P<float>(residual), P<float>(Xstar), P<int64_t>(n_views), P<uint8_t>(view_valid),
+      P<float>(g_d), P<float>(g_taps), P<int64_t>(base), P<double>(g_V), P<double>(stats),
+      P<float>(g_D), gmaps.data(), (int)(gmaps.size() / 2), nt);
 }
 
 static void ncc_forward(int64_t Pn, addr H, addr uv, addr ref, int rw, int rh, addr nb, int nw,
@@ -287,6 +297,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("depth_blocks", &depth_blocks, nogil);
   m.def("block_pixels", &block_pixels, nogil);
   m.def("kept_pixels", &kept_pixels, nogil);
+  m.def("below_weights", &below_weights, nogil);
   m.def("geo_forward", &geo_forward, nogil);
   m.def("geo_backward", &geo_backward, nogil);
   m.def("plane_homographies", &plane_homographies, nogil);

@@ -80,14 +80,13 @@ void tggc_observations_backward(int64_t Pn, int k, const float* Xr, const float*
 // (Pn, k, 4) at the flat index base (Pn, k). Pall (k + 1, 3, 4) the projection matrices.
 // g_V and g_P (k + 1, 3, 4) double, both null or both set: the gradients of the sum of rho
 // over the valid pixels with respect to each view's [R | t] (reference first) and to Pall.
-void tggc_loss_fused(int64_t Pn, int k, const float* D, int W, const int64_t* pix,
-                     const float* Kref, const float* Vref, const float* Pall, const float* Ks,
-                     const float* Vs, const int64_t* maps, const int* sizes, float rel,
-                     float occ_px, int min_views, float irls_scale, int iters, double sigma,
-                     int gm, double max_r2, int through_consensus, float* rho, uint8_t* valid,
-                     float* residual, float* Xstar, int64_t* n_views, uint8_t* view_valid,
-                     float* g_d, float* g_taps, int64_t* base, double* g_V, double* g_P,
-                     int nthreads);
+int tggc_loss_fused(int64_t Pn, int k, const float* D, int W, int H, const int64_t* pix,
+                    const int64_t* views, const int64_t* maps, float rel, float occ_px,
+                    int min_views, float irls_scale, int iters, double sigma, int gm,
+                    double max_r2, int through_consensus, float* rho, uint8_t* valid,
+                    float* residual, float* Xstar, int64_t* n_views, uint8_t* view_valid,
+                    float* g_d, float* g_taps, int64_t* base, double* g_V, double* stats,
+                    float* g_D, const int64_t* gmaps, int ng, int nthreads);
 
 // PGSR's NCC of homography-warped patches (ncc.cpp): P patches of side 2 radius + 1 centred on
 // uv (P, 2) render pixels; H (P, 3, 3) maps reference render pixels to neighbour render pixels;
@@ -146,6 +145,10 @@ int64_t block_pixels(const float* depth, int W, int H, int b, const uint8_t* cho
 // keep[p] = valid[p] && err[p] < threshold (P of them); idx gets the kept p in order. Returns
 // how many were kept.
 int64_t kept_pixels(int64_t P, const float* err, const uint8_t* valid, float threshold,
-                    uint8_t* keep, int64_t* idx);
+                    float* weight, int64_t* idx, uint8_t* finite);
+// NCC's valid patches: out = w where x < threshold, 0 elsewhere; returns how many, and
+// whether every x is finite (finite[0]).
+int64_t below_weights(int64_t P, const float* x, float threshold, const float* w, float* out,
+                      uint8_t* finite);
 
 }  // namespace triags

@@ -2,8 +2,10 @@
 // the image is cut into square blocks of b pixels; depth_blocks lists the blocks holding any
 // positive depth, block_pixels the positive-depth pixels of the chosen blocks. Both in row-major
 // order, as torch.nonzero gives them, so the C++ and PyTorch selections are the same list.
-// kept_pixels is the geometric term's selection among them (multiview_losses).
+// kept_pixels is the geometric term's selection among them and its weights, below_weights
+// the NCC term's valid patches and theirs (multiview_losses).
 #include <algorithm>
+#include <cmath>
 #include <cstdint>
 
 #include "losses_cpu.h"
@@ -51,14 +53,31 @@ int64_t block_pixels(const float* depth, int W, int H, int b, const uint8_t* cho
 }
 
 int64_t kept_pixels(int64_t P, const float* err, const uint8_t* valid, float threshold,
-                    uint8_t* keep, int64_t* idx) {
+                    float* weight, int64_t* idx, uint8_t* finite) {
   int64_t n = 0;
+  bool all_finite = true;
   for (int64_t p = 0; p < P; ++p) {
-    const uint8_t k = valid[p] != 0 && err[p] < threshold;  // NaN: not kept
-    keep[p] = k;
+    const bool k = valid[p] != 0 && err[p] < threshold;  // NaN: not kept
+    weight[p] = k ? std::exp(-err[p]) : 0.0f;
+    all_finite &= std::isfinite(err[p]);
     idx[n] = p;  // written whether kept or not, counted only when kept
     n += k;
   }
+  *finite = all_finite ? 1 : 0;
+  return n;
+}
+
+int64_t below_weights(int64_t P, const float* x, float threshold, const float* w, float* out,
+                      uint8_t* finite) {
+  int64_t n = 0;
+  bool all_finite = true;
+  for (int64_t p = 0; p < P; ++p) {
+    const bool k = x[p] < threshold;  // NaN: not counted
+    out[p] = k ? w[p] : 0.0f;
+    all_finite &= std::isfinite(x[p]);
+    n += k;
+  }
+  *finite = all_finite ? 1 : 0;
   return n;
 }
 

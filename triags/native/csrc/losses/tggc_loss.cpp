@@ -9,10 +9,14 @@
 // The loss is the mean of rho over the valid pixels, so the same pass also writes each valid
 // pixel's gradient of its rho with respect to d and to the four taps of each neighbour map it
 // read (through the direct term and, unless the consensus is detached, through the last solve
-// and the observations); the backward only scales and scatters them. With g_V / g_P given
-// (refined cameras) it also sums over the valid pixels the gradient with respect to every
-// view's [R | t] (reference first) and to the projection matrices the solve reads. Arithmetic as the
-// batched kernels (their per-pixel pieces are shared, tggc_pixel.h): observations and the
+// and the observations), sums rho, the valid pixels and the views (stats), and scatters those
+// gradients into dense maps for the reference depth and the maps asked for; the backward only
+// scales them. Views come as the addresses of each one's K (3, 3) and [R | t] (4, 4), reference
+// first; the solve's projection matrices K [R | t] are formed here. With g_V given (refined
+// cameras) it also sums over the valid pixels the gradient with respect to every view's
+// [R | t], through the observations and through the projection matrices (K held constant).
+// Returns -1, having written nothing, when a pixel lies outside the depth map. Arithmetic as
+// the batched kernels (their per-pixel pieces are shared, tggc_pixel.h): observations and the
 // solve's inputs in float32, the rest in double.
 #include "losses_cpu.h"
 #include "tggc_pixel.h"
@@ -21,23 +25,43 @@ namespace triags {
 
 using namespace tggc;
 
-void tggc_loss_fused(int64_t Pn, int k, const float* D, int W, const int64_t* pix,
-                     const float* Kref, const float* Vref, const float* Pall, const float* Ks,
-                     const float* Vs, const int64_t* maps, const int* sizes, float rel,
-                     float occ_px, int min_views, float irls_scale, int iters, double sigma,
-                     int gm, double max_r2, int through_consensus, float* rho, uint8_t* valid,
-                     float* residual, float* Xstar, int64_t* n_views, uint8_t* view_valid,
-                     float* g_d, float* g_taps, int64_t* base, double* g_V, double* g_P,
-                     int nt) {
-  const View ref = load_view(Kref, Vref, 0, 0);
-  const std::vector<View> nbs = load_neighbours(k, Ks, Vs, sizes);
-  const std::vector<ViewGroup> groups = group_views(nbs, maps);
+int tggc_loss_fused(int64_t Pn, int k, const float* D, int W, int H, const int64_t* pix,
+                    const int64_t* views, const int64_t* maps, float rel, float occ_px,
+                    int min_views, float irls_scale, int iters, double sigma, int gm,
+                    double max_r2, int through_consensus, float* rho, uint8_t* valid,
+                    float* residual, float* Xstar, int64_t* n_views, uint8_t* view_valid,
+                    float* g_d, float* g_taps, int64_t* base, double* g_V, double* stats,
+                    float* g_D, const int64_t* gmaps, int ng, int nt) {
+  for (int64_t p = 0; p < Pn; ++p)
+    if (pix[2 * p] < 0 || pix[2 * p] >= W || pix[2 * p + 1] < 0 || pix[2 * p + 1] >= H) return -1;
   const int V = k + 1;
+  auto K_of = [&](int v) { return reinterpret_cast<const float*>(views[2 * v]); };
+  auto V_of = [&](int v) { return reinterpret_cast<const float*>(views[2 * v + 1]); };
+  // the solve's projection matrices P_v = K_v [R_v | t_v], as float (what the solve reads)
+  std::vector<float> Pall(12 * V);
+  for (int v = 0; v < V; ++v)
+    for (int i = 0; i < 3; ++i)
+      for (int c = 0; c < 4; ++c) {
+        double acc = 0.0;
+        for (int a = 0; a < 3; ++a) acc += (double)K_of(v)[3 * i + a] * V_of(v)[4 * a + c];
+        Pall[12 * v + 4 * i + c] = (float)acc;
+      }
+  const View ref = load_view(K_of(0), V_of(0), W, H);
+  std::vector<View> nbs(k);
+  std::vector<int64_t> map_addr(k);
+  for (int j = 0; j < k; ++j) {
+    nbs[j] = load_view(K_of(j + 1), V_of(j + 1), (int)maps[3 * j + 1], (int)maps[3 * j + 2]);
+    map_addr[j] = maps[3 * j];
+  }
+  const std::vector<ViewGroup> groups = group_views(nbs, map_addr.data());
   const double s2 = sigma * sigma;
   const bool cam_grad = g_V != nullptr;
+  std::vector<double> g_P(cam_grad ? 12 * V : 0, 0.0);
   if (cam_grad)
-    for (int i = 0; i < 12 * V; ++i) g_V[i] = g_P[i] = 0.0;
-#pragma omp parallel num_threads(nt)
+    for (int i = 0; i < 12 * V; ++i) g_V[i] = 0.0;
+  double rho_sum = 0.0;
+  int64_t n_valid = 0, views_sum = 0;
+#pragma omp parallel num_threads(nt) reduction(+ : rho_sum, n_valid, views_sum)
   {
     std::vector<Pair> pairs(8 * groups.size());
     std::vector<float> Op(2 * V), w(V), wp(V), Y(3 * k), gO(2 * V);
@@ -94,10 +118,11 @@ void tggc_loss_fused(int64_t Pn, int k, const float* D, int W, const int64_t* pi
         }
       }
       n_views[p] = nv;
+      views_sum += nv;
       if (nv < min_views) continue;
       const float s = std::max(d, 1e-8f);
       double x[3], Minv[3][3];
-      build_rows(V, Pall, Op.data(), w.data(), X, s, rows.data());
+      build_rows(V, Pall.data(), Op.data(), w.data(), X, s, rows.data());
       const bool good = irls_rows(V, rows.data(), w.data(), wp.data(), Xrf, s, Y.data(),
                                   irls_scale, iters, x, Minv);
       const float xf[3] = {(float)x[0], (float)x[1], (float)x[2]};
@@ -113,6 +138,8 @@ void tggc_loss_fused(int64_t Pn, int k, const float* D, int W, const int64_t* pi
       if (!(use && std::isfinite(r2) && r2 < max_r2)) continue;
       valid[p] = 1;
       rho[p] = (float)(gm ? r2 / (r2 + s2) : r2 / s2);
+      rho_sum += rho[p];
+      ++n_valid;
       const double drho = gm ? s2 / ((r2 + s2) * (r2 + s2)) : 1.0 / s2;
       double gX[3], gx[3];
       for (int i = 0; i < 3; ++i) {
@@ -154,6 +181,39 @@ void tggc_loss_fused(int64_t Pn, int k, const float* D, int W, const int64_t* pi
       }
     }
   }
+  stats[0] = rho_sum;
+  stats[1] = (double)n_valid;
+  stats[2] = (double)views_sum;
+  // P_v = K_v [R_v | t_v] with K_v constant: dL/d[R_v | t_v] += K_v^T dL/dP_v
+  if (cam_grad)
+    for (int v = 0; v < V; ++v)
+      for (int a = 0; a < 3; ++a)
+        for (int c = 0; c < 4; ++c) {
+          double acc = 0.0;
+          for (int i = 0; i < 3; ++i) acc += (double)K_of(v)[3 * i + a] * g_P[12 * v + 4 * i + c];
+          g_V[12 * v + 4 * a + c] += acc;
+        }
+  // the per-pixel gradients scattered into dense maps (unscaled: the backward multiplies them
+  // by dL/d(loss) / n_valid); after the parallel pass, as two pixels may share a tap
+  if (g_D != nullptr) {
+    std::fill(g_D, g_D + (int64_t)W * H, 0.f);
+    for (int64_t p = 0; p < Pn; ++p) g_D[pix[2 * p + 1] * (int64_t)W + pix[2 * p]] += g_d[p];
+  }
+  for (int q = 0; q < ng; ++q) {
+    const int j = (int)gmaps[2 * q];
+    float* out = reinterpret_cast<float*>(gmaps[2 * q + 1]);
+    const int64_t Wj = maps[3 * j + 1], Hj = maps[3 * j + 2];
+    std::fill(out, out + Wj * Hj, 0.f);
+    for (int64_t p = 0; p < Pn; ++p) {
+      const float* gt = g_taps + 4 * (k * p + j);
+      const int64_t b = base[k * p + j];
+      out[b] += gt[0];
+      out[b + 1] += gt[1];
+      out[b + Wj] += gt[2];
+      out[b + Wj + 1] += gt[3];
+    }
+  }
+  return 0;
 }
 
 }  // namespace triags
