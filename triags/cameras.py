@@ -271,7 +271,7 @@ def intrinsics_inverse(K: torch.Tensor) -> torch.Tensor:
     scalars (a LAPACK call costs ~0.1 ms on the CPU, every render); any other matrix by
     ``torch.linalg.inv``. The closed form carries no gradient to ``K``: for the kernels'
     constants (a refined focal length takes the PyTorch projection's path)."""
-    k = K.detach().double().cpu().reshape(-1).tolist()
+    k = K.detach().reshape(-1).tolist()  # Python floats: float64, exact for a float32 K
     if k[3] != 0.0 or k[6] != 0.0 or k[7] != 0.0 or k[8] != 1.0 or k[0] == 0.0 or k[4] == 0.0:
         return torch.linalg.inv(K)
     fx, s, cx, fy, cy = k[0], k[1], k[2], k[4], k[5]
@@ -280,7 +280,7 @@ def intrinsics_inverse(K: torch.Tensor) -> torch.Tensor:
         [0.0, 1.0 / fy, -cy / fy],
         [0.0, 0.0, 1.0],
     ]
-    return torch.tensor(inv, dtype=torch.float64).to(K.device, K.dtype)
+    return torch.tensor(inv, dtype=K.dtype, device=K.device)  # rounded once, from float64
 
 
 def pixel_centers(width: int, height: int, dtype=torch.float32, device=None) -> torch.Tensor:

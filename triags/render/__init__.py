@@ -53,6 +53,7 @@ Conventions and decisions (``docs/method.md`` says where they depart from RaDe-G
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 
 import torch
@@ -105,8 +106,14 @@ def _check(name, t, shape, finite=True):
     if not t.is_floating_point():
         raise ValueError(f"rasterize: {name} must be a floating-point tensor, got {t.dtype}")
     # one reduction instead of an elementwise test (this runs every training step): the sum is
-    # finite whenever every element is, and only then is the exact test needed to be sure
-    if finite and not torch.isfinite(t.detach().sum()) and not torch.isfinite(t).all():
+    # finite whenever every element is, and only then is the exact test needed to be sure; a
+    # camera matrix is read as Python floats (one call, not a reduction and a test)
+    if not finite:
+        return
+    if t.numel() <= 16:
+        if not all(math.isfinite(v) for v in t.detach().reshape(-1).tolist()):
+            raise ValueError(f"rasterize: {name} contains NaN or infinite values")
+    elif not torch.isfinite(t.detach().sum()) and not torch.isfinite(t).all():
         raise ValueError(f"rasterize: {name} contains NaN or infinite values")
 
 
@@ -162,7 +169,8 @@ def _validate(
     _check("K", K, (3, 3))
     if int(width) <= 0 or int(height) <= 0:
         raise ValueError(f"rasterize: image size must be positive, got {width}x{height}")
-    if not (K[0, 0] > 0 and K[1, 1] > 0):
+    k = K.detach().reshape(-1).tolist()
+    if not (k[0] > 0 and k[4] > 0):
         raise ValueError("rasterize: K must have positive focal lengths")
     if background is not None:
         _check("background", background, (C,))
@@ -177,7 +185,7 @@ def _validate(
         ("far_plane", far_plane),
         ("kernel_size", kernel_size),
     ):
-        if not torch.isfinite(torch.as_tensor(float(val))):
+        if not math.isfinite(float(val)):
             raise ValueError(f"rasterize: {name} must be finite, got {val}")
     if not 0 < near_plane < far_plane:
         raise ValueError(
