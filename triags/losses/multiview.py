@@ -18,6 +18,7 @@ import torch
 import torch.nn.functional as F
 
 from triags.cameras import backproject_depth, camera_tensors, pixel_centers, project
+from triags.native._checks import kernel_input
 
 __all__ = [
     "MultiViewConfig",
@@ -200,9 +201,7 @@ class _FusedGeo(torch.autograd.Function):
     def forward(ctx, d, nb_depth, uv, K, V, Kn, Vn, min_depth):
         from ..native import cpu as kernels
 
-        t = tuple(
-            x.detach().to(torch.float32).contiguous() for x in (uv, d, K, V, Kn, Vn, nb_depth)
-        )
+        t = tuple(kernel_input(x) for x in (uv, d, K, V, Kn, Vn, nb_depth))
         err, valid = kernels.geo_forward(*t, min_depth)
         ctx.save_for_backward(*t)
         ctx.min_depth = min_depth
@@ -337,9 +336,7 @@ class _FusedNCC(torch.autograd.Function):
     def forward(ctx, Hm, uv, ref_gray, nb_gray, s_r, s_n, radius):
         from ..native import cpu as kernels
 
-        Hm, uv, ref_gray, nb_gray = (
-            t.detach().to(torch.float32).contiguous() for t in (Hm, uv, ref_gray, nb_gray)
-        )
+        Hm, uv, ref_gray, nb_gray = (kernel_input(t) for t in (Hm, uv, ref_gray, nb_gray))
         # the neighbour's samples are kept for the backward (12 bytes a patch pixel), which
         # then does not sample the neighbour again
         score, taps = kernels.ncc_forward(
@@ -398,7 +395,7 @@ class _FusedHomography(torch.autograd.Function):
     def forward(ctx, uv, d, n, K, V, Kn, Vn):
         from ..native import cpu as kernels
 
-        t = tuple(x.detach().to(torch.float32).contiguous() for x in (uv, d, n, K, V, Kn, Vn))
+        t = tuple(kernel_input(x) for x in (uv, d, n, K, V, Kn, Vn))
         ctx.save_for_backward(*t)
         ctx.pose_dtypes = (V.dtype, Vn.dtype)
         return kernels.plane_homographies(*t)

@@ -39,6 +39,7 @@ import torch.nn.functional as F
 from triags.cameras import backproject_depth, camera_tensors, project
 from triags.errors import ConfigError
 from triags.losses.multiview import _from_dict, _hw
+from triags.native._checks import kernel_input
 
 __all__ = [
     "TGGCConfig",
@@ -636,8 +637,8 @@ class _TGGCFused(torch.autograd.Function):
             D.detach(),
             pix,
             Ks,
-            [v.detach() for v in Vs],
-            [m.detach() if m.dtype is torch.float32 else m.detach().float() for m in maps],
+            Vs,  # read by address (a forward records no graph)
+            [kernel_input(m) for m in maps],
             cam_grad=ctx.cam_grad,
             grad_depth=need[0],
             grad_maps=ctx.live,
@@ -928,7 +929,7 @@ def _tggc_fused(cfg, D, pix, cams, maps, sigma, extent):
     info = {"pixels": pix, "sigma": sigma, "flipped_frac": 0.0}
     Vs = [V for _, V in cams]
     live = [j for j, m in enumerate(maps) if m.requires_grad]
-    consts = (pix, [K.detach() for K, _ in cams], Vs, maps, live, kw, info)
+    consts = (pix, [K for K, _ in cams], Vs, maps, live, kw, info)
     posed = Vs if any(V.requires_grad for V in Vs) else []
     raw, valid, residual, X_star, n_views, view_valid = _TGGCFused.apply(
         D, consts, *posed, *(maps[j] for j in live)

@@ -29,3 +29,12 @@ def tensor(
         want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
         raise ValueError(f"{kernel}: {name} must have shape {want}, got {tuple(t.shape)}")
     return t.contiguous() if contiguous else t
+
+
+def kernel_input(t: torch.Tensor, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """``t`` as a kernel reads it: contiguous ``dtype``, ``t`` itself when it is one already.
+    For an autograd Function's forward and backward, which run without recording a graph: a
+    ``detach`` there would only add an alias (an op a tensor, and a Function holds many)."""
+    if t.dtype is dtype and t.is_contiguous():
+        return t
+    return t.detach().to(dtype).contiguous()

@@ -15,11 +15,10 @@ import torch
 
 from ..cameras import intrinsics_inverse
 from ..native import cpu as kernels
+from ..native._checks import kernel_input
 from .projection import TILE, Projected, apply_filter_3d, join_sh, view_colors
 
-
-def _c(t: torch.Tensor, dtype=torch.float32) -> torch.Tensor:
-    return t.detach().to(dtype).contiguous()
+_c = kernel_input
 
 
 class _Preprocess(torch.autograd.Function):
