@@ -334,7 +334,7 @@ def rasterize(
             # (the multi-view footprint) spares the scan
             tile_mask = pixel_tiles(pixel_mask)
     dt = means.dtype if backend == "reference" else torch.float32
-    cast = lambda t: None if t is None else t.to(dt)  # noqa: E731
+    cast = lambda t: t if t is None or t.dtype is dt else t.to(dt)  # noqa: E731
     if isinstance(colors, (tuple, list)):
         # the CPU backend reads the model's DC and rest tensors apart; the others take one
         colors = tuple(map(cast, colors)) if backend == "cpu" else join_sh(colors, sh_degree)
