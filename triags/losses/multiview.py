@@ -465,8 +465,7 @@ def ncc_homography_loss(
     n = at_pixels(ref_normal, flat).to(D.dtype)  # (P, 3) camera space, facing the camera
     Hm = plane_homographies(uv, d, n, K, V, Kn, Vn, fused)
     ncc = ncc_scores(Hm, uv, ref_gray, nb_gray, s_r, s_n, cfg.patch_size // 2, fused)
-    # the weighted mean over the valid patches as one dot product (no gather and no scatter in
-    # its backward); a masked sum where some score is not finite
+    # the weighted mean over the valid patches
     if _kept_fused(ncc) and weights.dtype == torch.float32 and weights.device.type == "cpu":
         from ..native import cpu as native_cpu
 
@@ -476,9 +475,14 @@ def ncc_homography_loss(
         w_ok, n_ok, finite = torch.where(ok, weights, 0.0), int(ok.sum()), False
     if n_ok == 0:
         return D.new_zeros(()), 0
-    if finite:
-        return torch.dot(w_ok, ncc) / n_ok, n_ok
-    return torch.where(ncc < cfg.ncc_valid_th, ncc * w_ok, 0.0).sum() / n_ok, n_ok
+    return _weighted_sum(w_ok, ncc, finite) / n_ok, n_ok
+
+
+def _weighted_sum(w: torch.Tensor, x: torch.Tensor, finite: bool) -> torch.Tensor:
+    """``sum(w * x)`` over the entries ``w`` keeps (``w`` is 0 elsewhere, where ``x`` may not be
+    finite): one dot product when every ``x`` is finite, else a masked sum. Neither gathers, so
+    the backward scatters nothing."""
+    return torch.dot(w, x) if finite else torch.where(w > 0, w * x, 0.0).sum()
 
 
 def _kept_fused(err: torch.Tensor) -> bool:
@@ -552,10 +556,7 @@ def multiview_losses(
     if info["n_geo"] == 0:
         info.update(geo_raw=0.0, ncc_raw=0.0)
         return zero, zero, info
-    # the weighted mean over the kept pixels (w_all is 0 elsewhere) as one dot product, no
-    # gather and no scatter in its backward; a masked sum where some error is not finite
-    wsum = torch.dot(w_all, err) if finite else torch.where(w_all > 0, w_all * err, 0.0).sum()
-    geo_raw = wsum / info["n_geo"]
+    geo_raw = _weighted_sum(w_all, err, finite) / info["n_geo"]  # over the kept pixels
     ncc_raw = zero
     if ref_gray is not None and nb_gray is not None and cfg.ncc_weight > 0:
         at = idx

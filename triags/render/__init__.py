@@ -166,10 +166,12 @@ def _validate(
             )
         C = 3
     _check("viewmat", viewmat, (4, 4))
-    _check("K", K, (3, 3))
+    _check("K", K, (3, 3), finite=False)
+    k = K.detach().reshape(-1).tolist()  # read once, for both tests
+    if not all(math.isfinite(v) for v in k):
+        raise ValueError("rasterize: K contains NaN or infinite values")
     if int(width) <= 0 or int(height) <= 0:
         raise ValueError(f"rasterize: image size must be positive, got {width}x{height}")
-    k = K.detach().reshape(-1).tolist()
     if not (k[0] > 0 and k[4] > 0):
         raise ValueError("rasterize: K must have positive focal lengths")
     if background is not None:
