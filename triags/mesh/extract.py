@@ -1,9 +1,10 @@
 """From a trained model to ``mesh.ply``: render the median depth of every training view, fuse it.
 
 Depth is kept where alpha > ``alpha_threshold`` (0.5) and, when the scene has masks, inside the
-mask (as 2DGS / RaDe-GS fuse); colour comes from the same render. Bounded by the cameras' focus sphere unless
-``MeshConfig.unbounded``. With masks, vertices outside the masks' visual hull are then carved
-away (``carve.py``, ``MeshConfig.carve``): a zero depth does not carve in a TSDF.
+mask (as 2DGS / RaDe-GS fuse); with ``spread_max_rel`` only where the median and expected depths
+agree (one layer on the ray). Colour comes from the same render. Bounded by the cameras' focus
+sphere unless ``MeshConfig.unbounded``. With masks, vertices outside the masks' visual hull are
+then carved away (``carve.py``, ``MeshConfig.carve``): a zero depth does not carve in a TSDF.
 """
 
 from __future__ import annotations
@@ -84,6 +85,8 @@ def extract_mesh(
     bg = scene.background
     use_masks = scene.has_masks() if hasattr(scene, "has_masks") and masks is not False else False
 
+    spread = float(getattr(mesh_cfg, "spread_max_rel", 0.0) or 0.0)
+
     def rendered():
         for cam in tqdm(
             cams,
@@ -102,6 +105,9 @@ def extract_mesh(
                 )
             depth = r.median_depth[..., 0].cpu().numpy().copy()
             keep = r.alpha[..., 0].cpu().numpy() > mesh_cfg.alpha_threshold
+            if spread > 0:
+                expected = r.depth[..., 0].cpu().numpy()
+                keep &= np.abs(expected - depth) <= spread * np.maximum(depth, 1e-12)
             if use_masks:
                 m = scene.mask(cam)
                 if m is not None:

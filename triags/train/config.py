@@ -79,6 +79,11 @@ class MeshConfig:
     """360 scenes: no focus-sphere crop, depth truncation from the extent."""
     alpha_threshold: float = 0.5
     """Pixels whose rendered opacity is below this are not fused."""
+    spread_max_rel: float = 0.0
+    """Pixels whose median and expected (alpha-normalised) depths differ by more than this
+    fraction of the median are not fused; 0: off. Such a ray crosses more than one layer (a thin
+    semi-transparent population in front of the surface, or a silhouette's edge), and its
+    median may sit on either."""
     consistency_views: int = 0
     """Fuse a pixel's depth only where at least this many neighbouring views confirm it
     (``triags.mesh.consistency``, as MVS fusion does); 0: every rendered pixel is fused."""
@@ -612,6 +617,8 @@ def validate(cfg: TrainConfig) -> None:
             f"mesh.consistency_views must be >= 0 and mesh.consistency_k >= 1, got "
             f"{cfg.mesh.consistency_views} and {cfg.mesh.consistency_k}"
         )
+    if not cfg.mesh.spread_max_rel >= 0:
+        raise ConfigError(f"mesh.spread_max_rel must be >= 0, got {cfg.mesh.spread_max_rel!r}")
     if not cfg.mesh.consistency_tol > 0:
         raise ConfigError(f"mesh.consistency_tol must be positive, got {cfg.mesh.consistency_tol}")
     if cfg.mesh.carve_margin < 0:

@@ -45,6 +45,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "(multi-view consistency, as MVS fusion; 0: off, the default)",
     )
     p.add_argument(
+        "--single-layer",
+        type=float,
+        default=None,
+        metavar="REL",
+        help="do not fuse pixels whose median and expected depths differ by more than REL of "
+        "the depth (rays through a floating layer; fewer floaters, more holes; 0: off, the "
+        "default)",
+    )
+    p.add_argument(
         "--crop",
         default=None,
         help="box to mesh: 'auto', 'x0,y0,z0,x1,y1,z1' or 'none'; default: the run's own "
@@ -68,6 +77,7 @@ def run(args) -> int:
             "resolution": args.resolution,
             "num_cluster": args.num_cluster,
             "consistency_views": args.consistency,
+            "spread_max_rel": args.single_layer,
         }.items()
         if v is not None
     }
