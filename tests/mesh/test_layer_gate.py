@@ -40,13 +40,14 @@ def _mesh(monkeypatch, spread):
     monkeypatch.setattr(extract, "render_camera", _fake_render)
     scene = SphereScene(n=24, W=64, H=48, f=60.0, seed=2)
     cfg = MeshConfig(resolution=96, num_cluster=50, color=False, spread_max_rel=spread)
-    mesh, _ = extract.extract_mesh(_Model(), scene, cfg)
-    return np.asarray(mesh.vertices)
+    mesh, info = extract.extract_mesh(_Model(), scene, cfg)
+    return np.asarray(mesh.vertices), info["layered_pixels"]
 
 
 def test_layered_pixels_are_not_fused(monkeypatch):
-    off = _mesh(monkeypatch, 0.0)
-    on = _mesh(monkeypatch, 0.01)
+    off, n_off = _mesh(monkeypatch, 0.0)
+    on, n_on = _mesh(monkeypatch, 0.01)
+    assert n_off == 0 and n_on > 1000
     err_off = np.abs(np.linalg.norm(off, axis=1) - R)
     err_on = np.abs(np.linalg.norm(on, axis=1) - R)
     # ungated, the false layer is fused: a large share of the mesh lies well off the sphere

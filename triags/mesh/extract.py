@@ -86,6 +86,7 @@ def extract_mesh(
     use_masks = scene.has_masks() if hasattr(scene, "has_masks") and masks is not False else False
 
     spread = float(getattr(mesh_cfg, "spread_max_rel", 0.0) or 0.0)
+    layered = [0, 0]  # pixels the single-layer gate dropped, of those it was asked about
 
     def rendered():
         for cam in tqdm(
@@ -107,7 +108,10 @@ def extract_mesh(
             keep = r.alpha[..., 0].cpu().numpy() > mesh_cfg.alpha_threshold
             if spread > 0:
                 expected = r.depth[..., 0].cpu().numpy()
-                keep &= np.abs(expected - depth) <= spread * np.maximum(depth, 1e-12)
+                one = np.abs(expected - depth) <= spread * np.maximum(depth, 1e-12)
+                layered[0] += int((keep & ~one).sum())
+                layered[1] += int(keep.sum())
+                keep &= one
             if use_masks:
                 m = scene.mask(cam)
                 if m is not None:
@@ -171,10 +175,19 @@ def extract_mesh(
         "crop": None if crop is None else crop.to_dict(),
         "carved_vertices": carved,
         "inconsistent_pixels": dropped,
+        "layered_pixels": layered[0],
         "triangles_raw": int(n_raw),
         "triangles": int(len(mesh.triangles)),
         "vertices": int(len(mesh.vertices)),
     }
+    if spread > 0 and layered[0] > 0.5 * max(layered[1], 1):
+        log.warning(
+            "mesh.spread_max_rel %g left out %.0f%% of the rendered pixels (their median and "
+            "expected depths part): this model's surfaces are not single-layer at that "
+            "tolerance; raise it or turn it off",
+            spread,
+            100.0 * layered[0] / layered[1],
+        )
     if len(mesh.triangles) == 0:
         log.warning(
             "TSDF fusion produced an empty mesh (no depth above alpha %.2f inside the bounds)",

@@ -50,8 +50,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         metavar="REL",
         help="do not fuse pixels whose median and expected depths differ by more than REL of "
-        "the depth (rays through a floating layer; fewer floaters, more holes; 0: off, the "
-        "default)",
+        "the depth (rays through a floating layer; fewer floaters, more holes; how far a "
+        "model's surfaces are single-layer varies: a warning says when most pixels go; 0: off, "
+        "the default)",
     )
     p.add_argument(
         "--crop",
