@@ -167,18 +167,9 @@ def run_one(scene_path: Path, out: Path, variant: str, steps: int, extra: dict, 
         scene_path, out, method=method, iterations=steps, device="cpu", progress=False, overrides=ov
     )
     geo = m.get("geometry") or {}
-    depth = {}
-    if (out / "mesh.ply").is_file() and (Path(scene_path) / "mask").is_dir():
-        import open3d as o3d
-        from floaters import depth_errors
-
-        from triags.data import load_scene
-
-        mesh = o3d.io.read_triangle_mesh(str(out / "mesh.ply"))
-        depth = depth_errors(mesh, load_scene(scene_path), Path(scene_path))
     return {
         **_geometry(geo),
-        **{f"depth_{k}": v for k, v in depth.items()},
+        **depth_scores(out / "mesh.ply", Path(scene_path)),
         "psnr": (m.get("images") or {}).get("psnr"),
         "its_per_s": m["train"]["its_per_s"],
         "train_s": m["train"]["seconds"],
@@ -188,6 +179,22 @@ def run_one(scene_path: Path, out: Path, variant: str, steps: int, extra: dict, 
         "events": m["train"].get("events"),
         "steps": steps,
         "resolution": m.get("resolution"),
+    }
+
+
+def depth_scores(mesh_path: Path, scene_path: Path) -> dict:
+    """The mesh's per-pixel depth errors against the scene's exact depth maps, split by its masks
+    (``floaters.depth_errors``), keyed ``depth_*``; empty without a mesh or masks."""
+    if not (mesh_path.is_file() and (scene_path / "mask").is_dir()):
+        return {}
+    import open3d as o3d
+    from floaters import depth_errors
+
+    from triags.data import load_scene
+
+    mesh = o3d.io.read_triangle_mesh(str(mesh_path))
+    return {
+        f"depth_{k}": v for k, v in depth_errors(mesh, load_scene(scene_path), scene_path).items()
     }
 
 

@@ -28,20 +28,15 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 
 def score(run_dir: Path, scene_dir: Path, gate: float, tmp: Path) -> dict:
-    import open3d as o3d
-    from floaters import depth_errors
+    from ablation import _geometry, depth_scores
 
     from triags.app.pipeline import mesh_run
-    from triags.data import load_scene
 
     out = tmp / f"mesh_{gate:g}.ply"
     info = mesh_run(run_dir, out, device="cpu", overrides={"spread_max_rel": gate}, progress=False)
-    geo = info.get("geometry") or {}
-    mesh = o3d.io.read_triangle_mesh(str(out))
-    depth = depth_errors(mesh, load_scene(scene_dir), scene_dir)
     return {
-        **{k: geo.get(k) for k in ("chamfer", "f1", "accuracy", "completeness")},
-        **{f"depth_{k}": v for k, v in depth.items()},
+        **_geometry(info.get("geometry") or {}),
+        **depth_scores(out, scene_dir),
         "triangles": info.get("triangles"),
     }
 
